@@ -1,0 +1,148 @@
+"""Task references (SPEC section 4): the desired centroid path sigma_{1,d}(t) and the formation.
+
+Because J = [J_1; J_2] of (10)-(12) is square and invertible, J^{-1} sigma_d is simply the
+vector of desired positions x_d (centroid plus each member's polygon offset), and (13)
+reduces exactly to ``u_hat = x_d_dot + k_c (x_d - x_hat)`` (J^{-1} J = I). The brain uses
+that form; ``tests/test_controller.py`` checks it against the literal J^+ expression.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+Vec = tuple[float, ...]
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class CirclePath(_Frozen):
+    """A circle of ``radius`` about ``center`` in the first two axes, one lap per ``period_s``."""
+
+    kind: Literal["circle"] = "circle"
+    center: Vec = (0.0, 0.0)
+    radius: float = Field(1.0, gt=0)
+    period_s: float = Field(60.0, gt=0)
+
+
+class Figure8Path(_Frozen):
+    """A Lissajous figure eight (closed, smooth): x = a sin(wt), y = b sin(2wt) / 2."""
+
+    kind: Literal["figure8"] = "figure8"
+    center: Vec = (0.0, 0.0)
+    a: float = Field(1.5, gt=0)
+    b: float = Field(1.0, gt=0)
+    period_s: float = Field(60.0, gt=0)
+
+
+class SinePath(_Frozen):
+    """An open path: ``start + velocity t`` plus a sideways sine of ``amplitude`` (first two axes)."""
+
+    kind: Literal["sine"] = "sine"
+    start: Vec = (0.0, 0.0)
+    velocity: Vec = (0.05, 0.0)
+    amplitude: float = 0.5
+    period_s: float = Field(80.0, gt=0)
+
+
+class HoldPath(_Frozen):
+    """A fixed centroid."""
+
+    kind: Literal["hold"] = "hold"
+    center: Vec = (0.0, 0.0)
+
+
+PathSpec = Annotated[CirclePath | Figure8Path | SinePath | HoldPath, Field(discriminator="kind")]
+
+
+def _embed(v: Vec, dim: int) -> NDArray[np.float64]:
+    out = np.zeros(dim)
+    k = min(dim, len(v))
+    out[:k] = v[:k]
+    return out
+
+
+class CentroidPath:
+    """sigma_{1,d}(t) and its time derivative, evaluated in closed form (no state)."""
+
+    def __init__(self, spec: CirclePath | Figure8Path | SinePath | HoldPath, dim: int) -> None:
+        self.spec = spec
+        self.dim = dim
+        origin = spec.start if isinstance(spec, SinePath) else spec.center
+        self._base = _embed(origin, dim)
+        if isinstance(spec, SinePath):
+            self._vel = _embed(spec.velocity, dim)
+            speed = float(np.linalg.norm(self._vel[:2]))
+            # Sideways direction: the velocity turned by +90 degrees in the first two axes.
+            perp = np.zeros(dim)
+            if dim >= 2 and speed > 0:
+                perp[0], perp[1] = -self._vel[1] / speed, self._vel[0] / speed
+            self._perp = perp
+
+    def __call__(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(sigma_1d(t), d sigma_1d/dt (t))."""
+        s = self.spec
+        pos = self._base.copy()
+        vel = np.zeros(self.dim)
+        if isinstance(s, CirclePath):
+            w = 2 * math.pi / s.period_s
+            c, sn = math.cos(w * t), math.sin(w * t)
+            pos[0] += s.radius * c
+            vel[0] = -s.radius * w * sn
+            if self.dim >= 2:
+                pos[1] += s.radius * sn
+                vel[1] = s.radius * w * c
+        elif isinstance(s, Figure8Path):
+            w = 2 * math.pi / s.period_s
+            pos[0] += s.a * math.sin(w * t)
+            vel[0] = s.a * w * math.cos(w * t)
+            if self.dim >= 2:
+                pos[1] += 0.5 * s.b * math.sin(2 * w * t)
+                vel[1] = s.b * w * math.cos(2 * w * t)
+        elif isinstance(s, SinePath):
+            w = 2 * math.pi / s.period_s
+            pos += self._vel * t + self._perp * (s.amplitude * math.sin(w * t))
+            vel = self._vel + self._perp * (s.amplitude * w * math.cos(w * t))
+        return pos, vel
+
+
+class Formation(_Frozen):
+    """A regular polygon about the centroid, vertices in member order (sorted ids).
+
+    Give ``side`` (the paper's simulation: 0.42 m) or ``radius`` (circumradius). In one
+    dimension the members sit on a line ``side`` apart; beyond two dimensions the polygon
+    lies in the first two axes.
+    """
+
+    shape: Literal["polygon"] = "polygon"
+    side: float | None = Field(None, gt=0)
+    radius: float | None = Field(None, gt=0)
+    phase_deg: float = 90.0
+
+    def circumradius(self, m: int) -> float:
+        if self.radius is not None:
+            return self.radius
+        side = 0.42 if self.side is None else self.side
+        return side / (2 * math.sin(math.pi / m)) if m >= 2 else 0.0
+
+    def offsets(self, m: int, dim: int) -> NDArray[np.float64]:
+        """(m, dim) offsets of a regular m-gon, zero mean (so J_1 x_d is the centroid)."""
+        out = np.zeros((m, dim))
+        if m <= 1:
+            return out
+        if dim == 1:
+            spacing = self.side if self.side is not None else 2 * self.circumradius(m) / (m - 1)
+            out[:, 0] = (np.arange(m) - (m - 1) / 2) * spacing
+            return out
+        r = self.circumradius(m)
+        ang = math.radians(self.phase_deg) + 2 * math.pi * np.arange(m) / m
+        out[:, 0] = r * np.cos(ang)
+        out[:, 1] = r * np.sin(ang)
+        out -= out.mean(axis=0)  # exact zero mean despite rounding
+        return out

@@ -1,0 +1,85 @@
+"""The brain's parameters: gains, detection rules, thresholds (frozen, validated once)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Gains(_Frozen):
+    """Observer/controller/estimator gains; K and G are scalars times the identity (paper)."""
+
+    k_o: float = Field(5.0, gt=0, description="observer gain of (6)")
+    k_c: float = Field(3.0, gt=0, description="task gain of (13)")
+    K: float = Field(2.0, gt=0, description="local observer gain of (16), K = K * I_n")
+    G: float = Field(0.05, gt=0, description="adaptation gain of (17), G = G * I_n")
+    phi_filter_tau: float = Field(
+        0.3,
+        ge=0,
+        description=(
+            "time constant (s) of the first-order low-pass on phi_hat (SPEC 5 pitfall): "
+            "G^-1 = 20 passes measurement noise straight into phi_hat; 0 disables it"
+        ),
+    )
+
+
+class Detection(_Frozen):
+    """Local fault detection (t_f,i of (18)), isolation persistence (24), exclusion (IV.D)."""
+
+    local_threshold: float = Field(
+        0.03, gt=0, description="||filtered (x_m - z)|| above this starts compensation (t_f,i)"
+    )
+    local_filter_tau: float = Field(
+        0.1, ge=0, description="low-pass (s) on x_m - z before comparing to local_threshold"
+    )
+    persistence_s: float = Field(
+        0.3, ge=0, description="(24) must hold continuously this long before robot i isolates l"
+    )
+    warmup_s: float = Field(
+        2.0, ge=0, description="no isolation before this time (the observer's initial transient)"
+    )
+    delta_d_max: float = Field(
+        18.0, ge=0, description="Delta_{d,max}: robot i sends the reduced vector from t_d + this"
+    )
+    resize: Literal["paper", "immediate"] = Field(
+        "paper",
+        description=(
+            "'paper': keep the full vector until t_d + delta_d_max (Section IV.D); "
+            "'immediate': resize at t_d, neighbours align blocks by the ids in each message"
+        ),
+    )
+
+
+class AnalyticThresholds(_Frozen):
+    """Appendix A thresholds (28): needs k_o * lambda_min(L~*) > N/2 to exist."""
+
+    mode: Literal["analytic"] = "analytic"
+    eta_bar: float | None = Field(
+        None, gt=0, description="noise bound; default 4 sigma per component, as a norm"
+    )
+    phi_d: float = Field(0.5, ge=0, description="bound on ||d phi/dt||")
+    y0_bound: float | None = Field(
+        None, gt=0, description="||y~*_k(0)||; default from the start area"
+    )
+
+
+class CalibratedThresholds(_Frozen):
+    """Thresholds from fault-free seeded runs: largest residual seen times ``margin``.
+
+    ``values[i][k]`` is robot (i+1)'s constant threshold about robot (k+1). When absent, or
+    when ``fingerprint`` does not match the scenario's fault-free configuration, they are
+    computed (and cached) before the run.
+    """
+
+    mode: Literal["calibrated"] = "calibrated"
+    margin: float = Field(2.0, gt=1.0)
+    seeds: int = Field(6, ge=1, description="number of fault-free calibration runs")
+    seed_base: int = Field(10_000, ge=0, description="calibration seeds are seed_base + 0..seeds-1")
+    duration: float | None = Field(None, gt=0, description="calibration run length (default: the scenario's)")
+    fingerprint: str | None = None
+    values: tuple[tuple[float, ...], ...] | None = None

@@ -1,0 +1,141 @@
+"""Scenario files: one TOML file, one frozen pydantic model, errors that name the field.
+
+A scenario holds everything a run needs: team, topology, gains, noise, step, duration,
+formation, centroid path, thresholds, faults, network, seed.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from agents.formation import Formation, HoldPath, PathSpec
+from agents.params import AnalyticThresholds, CalibratedThresholds, Detection, Gains
+from agents.topology import Topology, TopologyError, TopologyKind, make_topology
+from netem.config import NetworkConfig
+from plant.faults import FaultSpec
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be run; the message names the field and the bad value."""
+
+
+class _Frozen(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+
+class Team(_Frozen):
+    robots: int = Field(5, ge=3, le=256)
+    topology: TopologyKind = TopologyKind.RING
+    edges: tuple[tuple[int, int], ...] = ()
+    hub: int = Field(1, ge=1, description="centre of a star")
+
+
+class Noise(_Frozen):
+    sigma: float = Field(0.01, ge=0, description="std of eta_i per component (m), (3)")
+
+
+class Start(_Frozen):
+    """Robots start at their formation slot plus a uniform offset up to ``spread`` (m)."""
+
+    spread: float = Field(0.1, ge=0)
+    prior_radius: float = Field(
+        1.0, gt=0, description="known start area: other robots' blocks start at its centre"
+    )
+
+
+Thresholds = Annotated[AnalyticThresholds | CalibratedThresholds, Field(discriminator="mode")]
+
+
+class Scenario(_Frozen):
+    name: str = "scenario"
+    description: str = ""
+    seed: int = 0
+    dim: int = Field(2, ge=1, le=6, description="state dimension n")
+    dt: float = Field(0.01, gt=0, le=0.1)
+    duration: float = Field(120.0, gt=0)
+    team: Team = Team()
+    gains: Gains = Gains()
+    noise: Noise = Noise()
+    start: Start = Start()
+    formation: Formation = Formation()
+    path: PathSpec = HoldPath()
+    detection: Detection = Detection()
+    thresholds: Thresholds = CalibratedThresholds()
+    faults: tuple[FaultSpec, ...] = ()
+    network: NetworkConfig = NetworkConfig()
+    speed_limit: float | None = Field(
+        None, gt=0, description="actuator saturation: ||u|| <= this (m/s); none by default"
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Scenario:
+        n = self.team.robots
+        for k, f in enumerate(self.faults):
+            if f.robot > n:
+                raise ValueError(f"faults[{k}].robot = {f.robot}: the team has robots 1..{n}")
+            for name in ("value", "rate"):
+                v = getattr(f, name)
+                if v is not None and len(v) != self.dim:
+                    raise ValueError(
+                        f"faults[{k}].{name} = {list(v)}: needs {self.dim} components (dim = {self.dim})"
+                    )
+        try:
+            self.topology()
+        except TopologyError as exc:
+            raise ValueError(f"team: {exc}") from None
+        return self
+
+    def topology(self) -> Topology:
+        t = self.team
+        return make_topology(t.topology, t.robots, t.edges, t.hub)
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return tuple(range(1, self.team.robots + 1))
+
+    def with_overrides(self, **changes: Any) -> Scenario:
+        """A validated copy with dotted-path overrides, e.g. ``{"team.robots": 6}``."""
+        data = self.model_dump(mode="python")
+        for dotted, value in changes.items():
+            node = data
+            *parents, leaf = dotted.split(".")
+            for p in parents:
+                node = node[p]
+            node[leaf] = value
+        return validate_scenario(data, source=f"{self.name} (overridden)")
+
+
+def _describe(exc: ValidationError, source: str) -> str:
+    lines = [f"{source}: invalid scenario"]
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        msg = err["msg"].removeprefix("Value error, ")
+        got = err.get("input")
+        shown = "" if isinstance(got, dict) else f" (got {got!r})"
+        lines.append(f"  {where}: {msg}{shown}")
+    return "\n".join(lines)
+
+
+def validate_scenario(data: dict[str, Any], source: str = "scenario") -> Scenario:
+    try:
+        return Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise ScenarioError(_describe(exc, source)) from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    p = Path(path)
+    try:
+        raw = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(f"{p}: cannot read scenario file ({exc.strerror})") from None
+    try:
+        data = tomllib.loads(raw)
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+    data.setdefault("name", p.stem)
+    return validate_scenario(data, source=str(p))
