@@ -1,17 +1,58 @@
-"""Fault catalogue (schema). Behaviour lives in plant/dynamics.py.
+"""Fault catalogue (schema and command-line syntax). Behaviour lives in plant/dynamics.py.
 
 CONTRACT (owned by the plant helper; fields may be added, not renamed):
   FaultSpec(robot, kind, t_start, t_end=None, expect=None, value=None, tau=None,
             rate=None, gain=None, period=None, duty=None)
   FaultSpec.expected -> "isolate" | "compensate"   (kind default unless ``expect`` is set)
+  FaultSpec.expected_with(speed_limit) -> "isolate" | "compensate"
+  check_fault(fault, dim) -> fault                 (raises FaultError)
+  parse_fault_spec("5:stop@60", dim) -> FaultSpec   (raises FaultSpecError)
+  fault_from_params(robot, kind, {"value": "0.1,0"}, at, duration, dim) -> FaultSpec
+  format_fault_spec(fault) -> "5:stop@60"           (parse_fault_spec's inverse)
+
+The catalogue. Every fault acts on one robot i over t_start <= t < t_end (t_end None: for
+ever); t0 = t_start. Motion faults change the velocity v_i the robot really moves with in
+(1), dx_i/dt = u_i + phi_i, so phi_i = v_i - u_i. Starting from the commanded input (clipped
+to ||u_i|| <= speed_limit when the plant saturates), the active faults of a robot act in
+start order, each one on the velocity the previous ones left:
+
+  bias          v <- v + value                                         (constant offset)
+  onset         v <- v + value (1 - exp(-(t - t0)/tau))                (the paper's Section V)
+  ramp          v <- v + rate (t - t0)                                  (drift growing in time)
+  stop          v <- 0, so phi_i = -u_i                                  (the paper's Section VI)
+  stuck         v <- u_i(t_s), the last input commanded before t0      (frozen actuator)
+  gain          v <- (1 - gain) v,  0 < gain <= 1                       (loss of effectiveness)
+  intermittent  v <- v + value  while (t - t0) mod period < duty period (a bias switching
+                                                                          on and off)
+  sensor_bias   x_{i,m} <- x_i + eta_i + value  in (3); no effect on the motion
+
+``FaultSpec.expected`` says what the scheme should do about a fault: "compensate" it locally
+(Section 5 of SPEC, (15)-(18)) or "isolate" the robot (Sections 6 and 7).
 """
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from enum import StrEnum
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+
+class FaultError(ValueError):
+    """A fault that cannot be applied; the message names the fault and the bad field."""
+
+
+class FaultSpecError(FaultError):
+    """A command-line fault spec that cannot be read; the message shows the expected form."""
 
 
 class FaultKind(StrEnum):
@@ -27,18 +68,341 @@ class FaultKind(StrEnum):
 
 Expect = Literal["isolate", "compensate"]
 
+#: The parameters each kind needs (all of them required; any other one is rejected).
+KIND_PARAMS: Mapping[FaultKind, tuple[str, ...]] = {
+    FaultKind.BIAS: ("value",),
+    FaultKind.ONSET: ("value", "tau"),
+    FaultKind.RAMP: ("rate",),
+    FaultKind.STOP: (),
+    FaultKind.STUCK: (),
+    FaultKind.GAIN: ("gain",),
+    FaultKind.INTERMITTENT: ("value", "period", "duty"),
+    FaultKind.SENSOR_BIAS: ("value",),
+}
+
+#: Parameters that are vectors of ``dim`` components; the others are scalars.
+VECTOR_PARAMS: frozenset[str] = frozenset({"value", "rate"})
+
+#: Faults that change the motion (all but the measurement fault).
+MOTION_KINDS: frozenset[FaultKind] = frozenset(set(FaultKind) - {FaultKind.SENSOR_BIAS})
+
+_ALL_PARAMS: tuple[str, ...] = ("value", "tau", "rate", "gain", "period", "duty")
+
+_PARAM_HELP: Mapping[str, str] = {
+    "value": "a vector, one component per dimension",
+    "rate": "a vector, one component per dimension (per second)",
+    "tau": "a time constant > 0 (s)",
+    "gain": "the lost fraction a, 0 < a <= 1",
+    "period": "a period > 0 (s)",
+    "duty": "the fraction of each period the fault is on, 0 < duty <= 1",
+}
+
+
+def _num(x: float) -> str:
+    """Shortest text that reads back as the same float (``60`` rather than ``60.0``)."""
+    s = repr(float(x))
+    return s[:-2] if s.endswith(".0") else s
+
 
 class FaultSpec(BaseModel):
+    """One fault on one robot (see the module docstring for each kind's formula).
+
+    Validated once here for everything that does not depend on the state dimension (the
+    kind's parameters present and no others, finite numbers, t_end > t_start); the plant
+    checks vector lengths against its dimension (:func:`check_fault`).
+    """
+
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     robot: int = Field(ge=1)
     kind: FaultKind
-    t_start: float = Field(ge=0)
-    t_end: float | None = None
+    t_start: float = Field(ge=0, allow_inf_nan=False)
+    t_end: float | None = Field(None, allow_inf_nan=False)
     expect: Expect | None = None
     value: tuple[float, ...] | None = None
-    tau: float | None = Field(None, gt=0)
+    tau: float | None = Field(None, gt=0, allow_inf_nan=False)
     rate: tuple[float, ...] | None = None
     gain: float | None = None
-    period: float | None = Field(None, gt=0)
+    period: float | None = Field(None, gt=0, allow_inf_nan=False)
     duty: float | None = Field(None, gt=0, le=1)
+
+    @field_validator("value", "rate", mode="before")
+    @classmethod
+    def _scalar_is_one_component(cls, v: Any) -> Any:
+        # n = 1 scenarios may write value = 0.1 rather than value = [0.1].
+        if isinstance(v, int | float) and not isinstance(v, bool):
+            return (v,)
+        return v
+
+    @model_validator(mode="after")
+    def _kind_params(self) -> FaultSpec:
+        name = self.label
+        needed = KIND_PARAMS[self.kind]
+        for p in _ALL_PARAMS:
+            given = getattr(self, p)
+            if p in needed and given is None:
+                raise FaultError(f"fault {name}: {p} is required ({_PARAM_HELP[p]})")
+            if p not in needed and given is not None:
+                takes = ", ".join(needed) if needed else "no parameters"
+                raise FaultError(
+                    f"fault {name}: {p} = {given!r} does not apply to {self.kind.value} "
+                    f"(it takes {takes})"
+                )
+        for p in VECTOR_PARAMS:
+            vec = getattr(self, p)
+            if vec is None:
+                continue
+            if len(vec) == 0:
+                raise FaultError(f"fault {name}: {p} is empty ({_PARAM_HELP[p]})")
+            if not all(math.isfinite(c) for c in vec):
+                raise FaultError(f"fault {name}: {p} = {list(vec)} must be finite")
+        if self.gain is not None and not 0.0 < self.gain <= 1.0:
+            raise FaultError(f"fault {name}: gain = {self.gain} must be in (0, 1]")
+        if self.t_end is not None and not self.t_end > self.t_start:
+            raise FaultError(
+                f"fault {name}: t_end = {self.t_end} must be after t_start = {self.t_start}"
+            )
+        return self
+
+    @property
+    def label(self) -> str:
+        """Short name in the command-line syntax, e.g. ``5:stop@60``."""
+        return f"{self.robot}:{self.kind.value}@{_num(self.t_start)}"
+
+    @property
+    def expected(self) -> Expect:
+        """``expect`` if set, else the kind's default.
+
+        stop, stuck, and gain with a = 1 (the robot no longer moves): "isolate"; gain with
+        a < 1 and every additive or sensor fault: "compensate".
+        """
+        if self.expect is not None:
+            return self.expect
+        if self.kind in (FaultKind.STOP, FaultKind.STUCK):
+            return "isolate"
+        if self.kind is FaultKind.GAIN:
+            return "isolate" if self.gain is not None and self.gain >= 1.0 else "compensate"
+        return "compensate"
+
+    def additive_size(self) -> float | None:
+        """Largest ||phi|| an additive motion fault reaches, None for the other kinds.
+
+        bias, intermittent: ||value||; onset: ||value|| (its limit); ramp: ||rate|| (t_end -
+        t_start), infinite when it never ends.
+        """
+        if self.kind in (FaultKind.BIAS, FaultKind.ONSET, FaultKind.INTERMITTENT):
+            assert self.value is not None
+            return math.hypot(*self.value)
+        if self.kind is FaultKind.RAMP:
+            assert self.rate is not None
+            if self.t_end is None:
+                return math.inf
+            return math.hypot(*self.rate) * (self.t_end - self.t_start)
+        return None
+
+    def expected_with(self, speed_limit: float | None) -> Expect:
+        """:attr:`expected` under actuator saturation ||u_i|| <= ``speed_limit``.
+
+        An additive fault larger than the limit cannot be cancelled by u_i = ... - phi_hat_i
+        (15), so it is "isolate" unless ``expect`` says otherwise.
+        """
+        if self.expect is not None or speed_limit is None:
+            return self.expected
+        size = self.additive_size()
+        if size is not None and size > speed_limit:
+            return "isolate"
+        return self.expected
+
+
+def _validation_message(exc: ValidationError, name: str) -> str:
+    """pydantic's first error as one line: ours verbatim, its own ones with the field named."""
+    err = exc.errors()[0]
+    msg = str(err["msg"]).removeprefix("Value error, ")
+    if err["type"] == "value_error":
+        return msg
+    where = ".".join(str(p) for p in err["loc"]) or "(fault)"
+    return f"fault {name}: {where} = {err.get('input')!r}: {msg}"
+
+
+def check_fault(fault: FaultSpec, dim: int) -> FaultSpec:
+    """Check ``fault`` against a state of dimension ``dim``; return it unchanged.
+
+    Re-checks the per-kind rules too, so a spec built with ``model_construct`` is caught.
+    Raises :class:`FaultError` naming the fault and the field.
+    """
+    if not isinstance(fault, FaultSpec):
+        raise FaultError(f"fault must be a FaultSpec, got {type(fault).__name__}: {fault!r}")
+    try:
+        FaultSpec.model_validate(fault.model_dump())
+    except ValidationError as exc:
+        raise FaultError(_validation_message(exc, fault.label)) from None
+    for p in VECTOR_PARAMS:
+        vec = getattr(fault, p)
+        if vec is not None and len(vec) != dim:
+            raise FaultError(
+                f"fault {fault.label}: {p} = {list(vec)} needs {dim} components (dim = {dim})"
+            )
+    return fault
+
+
+# ---- command-line syntax -------------------------------------------------------------------
+
+SPEC_FORM = "ROBOT:KIND@T[:key=value]... e.g. 5:stop@60 or 3:bias@20:value=0.1,0:for=10"
+_KINDS_TEXT = ", ".join(k.value for k in FaultKind)
+_TIME_KEYS = ("until", "for", "expect")
+
+
+def _kind_form(kind: FaultKind) -> str:
+    keys = "".join(f":{p}=..." for p in KIND_PARAMS[kind])
+    return f"ROBOT:{kind.value}@T{keys}[:until=T|:for=D][:expect=isolate|compensate]"
+
+
+def _float(text: str, what: str, form: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise FaultSpecError(f"{what} = {text!r} is not a number; expected {form}") from None
+    if not math.isfinite(x):
+        raise FaultSpecError(f"{what} = {text!r} must be finite; expected {form}")
+    return x
+
+
+def fault_from_params(
+    robot: int | str,
+    kind: str | FaultKind,
+    params: Mapping[str, str],
+    at: float | str,
+    duration: float | str | None,
+    dim: int,
+) -> FaultSpec:
+    """Build a fault from text parameters (``fdir inject ROBOT KIND key=value ... --at T``).
+
+    ``params`` holds the kind's parameters (vectors comma-separated, e.g. ``"0.1,0"``) and
+    optionally ``until`` (t_end), ``for`` (t_end = at + D) and ``expect``; ``duration`` is
+    the ``--for`` option. Raises :class:`FaultSpecError` naming the bad part.
+    """
+    try:
+        k = FaultKind(str(kind).strip().lower())
+    except ValueError:
+        raise FaultSpecError(
+            f"unknown fault kind {str(kind)!r}; kinds: {_KINDS_TEXT}; expected {SPEC_FORM}"
+        ) from None
+    form = _kind_form(k)
+    if isinstance(robot, str):
+        try:
+            robot_id = int(robot.strip())
+        except ValueError:
+            raise FaultSpecError(
+                f"robot = {robot!r} is not a robot id (an integer >= 1); expected {form}"
+            ) from None
+    else:
+        robot_id = robot
+    if robot_id < 1:
+        raise FaultSpecError(f"robot = {robot_id}: robot ids start at 1; expected {form}")
+    t0 = _float(at, "start time", form) if isinstance(at, str) else float(at)
+    if not (math.isfinite(t0) and t0 >= 0):
+        raise FaultSpecError(f"start time = {at!r} must be a finite time >= 0; expected {form}")
+
+    needed = KIND_PARAMS[k]
+    fields: dict[str, Any] = {}
+    t_end: float | None = None
+    expect: str | None = None
+    for key, text in params.items():
+        key = key.strip().lower()
+        text = str(text).strip()
+        if key == "expect":
+            if text not in ("isolate", "compensate"):
+                raise FaultSpecError(
+                    f"expect = {text!r} must be isolate or compensate; expected {form}"
+                )
+            expect = text
+        elif key in ("until", "for"):
+            if t_end is not None or (key == "for" and duration is not None):
+                raise FaultSpecError(f"give one end (until= or for=), not two; expected {form}")
+            x = _float(text, key, form)
+            t_end = x if key == "until" else t0 + x
+            if key == "for" and not x > 0:
+                raise FaultSpecError(f"for = {text!r} must be a duration > 0; expected {form}")
+        elif key in needed:
+            if key in VECTOR_PARAMS:
+                vec = tuple(_float(c.strip(), f"{key} component", form) for c in text.split(","))
+                if len(vec) != dim:
+                    raise FaultSpecError(
+                        f"{key} = {text!r} has {len(vec)} components, needs {dim} "
+                        f"(dim = {dim}); expected {form}"
+                    )
+                fields[key] = vec
+            else:
+                fields[key] = _float(text, key, form)
+        else:
+            takes = ", ".join((*needed, *_TIME_KEYS))
+            raise FaultSpecError(
+                f"{k.value} takes no parameter {key!r} (it takes {takes}); expected {form}"
+            )
+    if duration is not None:
+        d = _float(duration, "duration", form) if isinstance(duration, str) else float(duration)
+        if not d > 0:
+            raise FaultSpecError(f"duration = {duration!r} must be > 0; expected {form}")
+        t_end = t0 + d
+    missing = [p for p in needed if p not in fields]
+    if missing:
+        raise FaultSpecError(
+            f"{k.value} needs {', '.join(missing)} ({_PARAM_HELP[missing[0]]}); expected {form}"
+        )
+    try:
+        spec = FaultSpec(robot=robot_id, kind=k, t_start=t0, t_end=t_end, expect=expect, **fields)
+    except ValidationError as exc:
+        name = f"{robot_id}:{k.value}@{_num(t0)}"
+        raise FaultSpecError(f"{_validation_message(exc, name)}; expected {form}") from None
+    return spec
+
+
+def parse_fault_spec(text: str, dim: int) -> FaultSpec:
+    """Read ``ROBOT:KIND@T[:key=value]...`` (``5:stop@60``, ``3:bias@20:value=0.1,0``).
+
+    Keys: the kind's parameters (vectors comma-separated), ``until=T`` (t_end), ``for=D``
+    (t_end = T + D) and ``expect=isolate|compensate``. Raises :class:`FaultSpecError`.
+    """
+    raw = text.strip()
+    head, *rest = raw.split(":")
+    if not rest:
+        raise FaultSpecError(f"fault spec {text!r} has no KIND; expected {SPEC_FORM}")
+    kind_at = rest[0]
+    if "@" not in kind_at:
+        raise FaultSpecError(
+            f"fault spec {text!r}: {kind_at!r} has no start time (@T); expected {SPEC_FORM}"
+        )
+    kind, at = kind_at.split("@", 1)
+    if not at.strip():
+        raise FaultSpecError(f"fault spec {text!r}: empty start time after @; expected {SPEC_FORM}")
+    params: dict[str, str] = {}
+    for part in rest[1:]:
+        key, eq, value = part.partition("=")
+        key = key.strip().lower()
+        if not eq or not key or not value.strip():
+            raise FaultSpecError(
+                f"fault spec {text!r}: {part!r} is not key=value; expected {SPEC_FORM}"
+            )
+        if key in params:
+            raise FaultSpecError(f"fault spec {text!r}: {key} given twice; expected {SPEC_FORM}")
+        params[key] = value
+    try:
+        return fault_from_params(head, kind, params, at, None, dim)
+    except FaultSpecError as exc:
+        raise FaultSpecError(f"fault spec {text!r}: {exc}") from None
+
+
+def format_fault_spec(fault: FaultSpec) -> str:
+    """The command-line text of ``fault``: ``parse_fault_spec(format_fault_spec(f)) == f``."""
+    parts = [fault.label]
+    for p in KIND_PARAMS[fault.kind]:
+        v = getattr(fault, p)
+        if isinstance(v, tuple):
+            parts.append(f"{p}=" + ",".join(_num(c) for c in v))
+        elif v is not None:
+            parts.append(f"{p}={_num(v)}")
+    if fault.t_end is not None:
+        parts.append(f"until={_num(fault.t_end)}")
+    if fault.expect is not None:
+        parts.append(f"expect={fault.expect}")
+    return ":".join(parts)

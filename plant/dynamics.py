@@ -1,0 +1,310 @@
+"""The plant: the true robot states, integrated with the faults acting on them (SPEC section 1).
+
+    (1)  dx_i/dt = u_i + phi_i        integrated by explicit Euler at the caller's step:
+                                      x_{k+1} = x_k + dt v_k,  v_k = u_k + phi_k
+    (3)  x_{i,m} = x_i + eta_i        eta_i ~ Normal(0, sigma) per component, uncorrelated
+
+Only the plant knows x; robots see ``measure``. The fault formulas are in plant/faults.py.
+Optional actuator saturation: the commanded input is first clipped to
+||u_i|| <= speed_limit, then the faults act on it (so phi_i = v_i - u_i includes the clipping,
+and an additive fault larger than the limit can no longer be cancelled by the input).
+
+Randomness: exactly one ``rng.standard_normal((N, n))`` draw per ``measure`` call, whatever
+faults exist, so runs with one seed are identical and adding a fault does not shift the noise.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from plant.faults import FaultError, FaultKind, FaultSpec, check_fault
+
+FloatArray = NDArray[np.float64]
+
+
+class PlantError(ValueError):
+    """A plant that cannot be built or stepped; the message names the bad argument."""
+
+
+@dataclass(eq=False)
+class _Active:
+    """A fault as the plant runs it: its row, its time window, its vectors as arrays."""
+
+    spec: FaultSpec
+    seq: int
+    row: int
+    t_start: float
+    t_end: float
+    value: FloatArray | None
+    rate: FloatArray | None
+    frozen: FloatArray | None = None  # stuck: the input held since t_start
+
+    @property
+    def sort_key(self) -> tuple[float, int]:
+        return (self.t_start, self.seq)
+
+
+class Plant:
+    """N robots of dimension n following (1), measured through (3).
+
+    ``ids`` are the robot ids (rows of every array are in this order); ``x0`` the initial
+    states (N, n); ``noise_sigma`` the std of eta per component; ``rng`` the Generator all
+    noise comes from; ``faults`` the scheduled faults; ``speed_limit`` the actuator saturation
+    (None: none). Everything is validated here; errors name the bad argument.
+    """
+
+    def __init__(
+        self,
+        ids: tuple[int, ...],
+        x0: ArrayLike,
+        noise_sigma: float,
+        rng: np.random.Generator,
+        faults: Sequence[FaultSpec] = (),
+        speed_limit: float | None = None,
+    ) -> None:
+        ids = tuple(ids)
+        if not ids:
+            raise PlantError("ids = (): the team needs at least one robot")
+        for r in ids:
+            if isinstance(r, bool) or not isinstance(r, int | np.integer) or r < 1:
+                raise PlantError(f"ids = {ids}: robot id {r!r} is not an integer >= 1")
+        if len(set(ids)) != len(ids):
+            raise PlantError(f"ids = {ids}: robot ids must be distinct")
+        try:
+            x = np.array(x0, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise PlantError(f"x0 is not a numeric array: {exc}") from None
+        if x.ndim == 1 and len(ids) == 1:
+            x = x.reshape(1, -1)
+        if x.ndim != 2 or x.shape[0] != len(ids) or x.shape[1] < 1:
+            raise PlantError(
+                f"x0 has shape {x.shape}: needs ({len(ids)}, n) with n >= 1, one row per robot"
+            )
+        if not np.all(np.isfinite(x)):
+            raise PlantError(f"x0 = {x.tolist()} must be finite")
+        if not (isinstance(noise_sigma, int | float) and math.isfinite(noise_sigma)):
+            raise PlantError(f"noise_sigma = {noise_sigma!r} must be a finite number")
+        if noise_sigma < 0:
+            raise PlantError(f"noise_sigma = {noise_sigma} must be >= 0")
+        if not isinstance(rng, np.random.Generator):
+            raise PlantError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+        if speed_limit is not None and not (
+            isinstance(speed_limit, int | float) and math.isfinite(speed_limit) and speed_limit > 0
+        ):
+            raise PlantError(f"speed_limit = {speed_limit!r} must be a finite number > 0 or None")
+
+        self._ids = tuple(int(r) for r in ids)
+        self._row = {r: k for k, r in enumerate(self._ids)}
+        self._shape: tuple[int, int] = (x.shape[0], x.shape[1])
+        self._x: FloatArray = x
+        self._phi: FloatArray = np.zeros(self._shape)
+        self._u_last: FloatArray = np.zeros(self._shape)  # last (clipped) command, for stuck
+        self._sigma = float(noise_sigma)
+        self._rng = rng
+        self._limit = None if speed_limit is None else float(speed_limit)
+        self._sqrt_n = math.sqrt(self._shape[1])
+        self._faults: list[_Active] = []
+        self._seq = 0
+        # Active faults are cached for the window [_valid_from, _valid_until) in which the set
+        # cannot change; outside it (or after inject/clear) they are recomputed.
+        self._valid_from = math.inf
+        self._valid_until = -math.inf
+        self._motion: list[_Active] = []
+        self._sensor: list[_Active] = []
+        for k, f in enumerate(faults):
+            try:
+                self.inject(f)
+            except FaultError as exc:
+                raise FaultError(f"faults[{k}]: {exc}") from None
+
+    # ---- read-only views -------------------------------------------------------------------
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return self._ids
+
+    @property
+    def dim(self) -> int:
+        """n, the state dimension of each robot."""
+        return self._shape[1]
+
+    @property
+    def x(self) -> FloatArray:
+        """A copy of the true states (N, n)."""
+        return self._x.copy()
+
+    @property
+    def phi(self) -> FloatArray:
+        """The fault actually applied at the last step, phi = v - u_commanded (N, n)."""
+        return self._phi.copy()
+
+    @property
+    def noise_sigma(self) -> float:
+        return self._sigma
+
+    @property
+    def speed_limit(self) -> float | None:
+        return self._limit
+
+    @property
+    def faults(self) -> tuple[FaultSpec, ...]:
+        """Every fault injected so far, in start order (t_end set by ``clear`` if it was)."""
+        return tuple(a.spec for a in self._faults)
+
+    def row(self, robot: int) -> int:
+        """The 0-based row of ``robot`` in every array."""
+        try:
+            return self._row[robot]
+        except KeyError:
+            raise PlantError(f"robot {robot} is not in the plant {list(self._ids)}") from None
+
+    # ---- faults ------------------------------------------------------------------------------
+
+    def inject(self, fault: FaultSpec) -> None:
+        """Schedule ``fault`` (live or up front); it composes after earlier-starting ones.
+
+        A fault whose t_start has already passed acts from the next step; a stuck one then
+        holds the input of the last step taken.
+        """
+        check_fault(fault, self.dim)
+        if fault.robot not in self._row:
+            raise FaultError(
+                f"fault {fault.label}: robot = {fault.robot} is not in the plant {list(self._ids)}"
+            )
+        value = None if fault.value is None else np.array(fault.value, dtype=np.float64)
+        rate = None if fault.rate is None else np.array(fault.rate, dtype=np.float64)
+        active = _Active(
+            spec=fault,
+            seq=self._seq,
+            row=self._row[fault.robot],
+            t_start=fault.t_start,
+            t_end=math.inf if fault.t_end is None else fault.t_end,
+            value=value,
+            rate=rate,
+        )
+        self._seq += 1
+        self._faults.append(active)
+        self._faults.sort(key=lambda a: a.sort_key)
+        self._invalidate()
+
+    def clear(self, robot: int, t: float) -> int:
+        """End every fault of ``robot`` active at ``t`` (t_end = t); return how many.
+
+        Faults scheduled to start after ``t`` stay scheduled.
+        """
+        row = self.row(robot)
+        n = 0
+        for a in self._faults:
+            if a.row == row and a.t_start <= t < a.t_end:
+                a.t_end = t
+                a.spec = a.spec.model_copy(update={"t_end": t})
+                n += 1
+        if n:
+            self._invalidate()
+        return n
+
+    def active_faults(self, t: float) -> list[FaultSpec]:
+        """The faults acting at ``t`` (t_start <= t < t_end), in start order."""
+        return [a.spec for a in self._faults if a.t_start <= t < a.t_end]
+
+    def _invalidate(self) -> None:
+        self._valid_from = math.inf
+        self._valid_until = -math.inf
+
+    def _refresh(self, t: float) -> None:
+        motion: list[_Active] = []
+        sensor: list[_Active] = []
+        lo, hi = -math.inf, math.inf
+        for a in self._faults:
+            for edge in (a.t_start, a.t_end):
+                if edge <= t:
+                    lo = max(lo, edge)
+                else:
+                    hi = min(hi, edge)
+            if a.t_start <= t < a.t_end:
+                (sensor if a.spec.kind is FaultKind.SENSOR_BIAS else motion).append(a)
+        self._motion, self._sensor = motion, sensor
+        self._valid_from, self._valid_until = lo, hi
+
+    # ---- (1) and (3) -------------------------------------------------------------------------
+
+    def measure(self, t: float) -> FloatArray:
+        """x_{i,m} = x_i + eta_i (3), plus the offset of any active sensor_bias (N, n)."""
+        y: FloatArray = self._rng.standard_normal(self._shape)
+        y *= self._sigma
+        y += self._x
+        if not self._valid_from <= t < self._valid_until:
+            self._refresh(t)
+        for a in self._sensor:
+            assert a.value is not None
+            y[a.row] += a.value
+        return y
+
+    def step(self, t: float, dt: float, u: ArrayLike) -> None:
+        """Advance (1) from t to t + dt: x <- x + dt v, v = faulted(saturated(u)) at time t.
+
+        ``u`` holds the commanded inputs (N, n), rows in ``ids`` order.
+        """
+        uc = np.asarray(u, dtype=np.float64)
+        if uc.shape != self._shape:
+            raise PlantError(f"u has shape {uc.shape}: needs {self._shape}, rows in ids order")
+        if not dt > 0:
+            raise PlantError(f"dt = {dt!r} must be > 0")
+        u_sat = uc
+        # ||u_i|| <= sqrt(n) max|u_ij|: the cheap bound skips the norms when nothing clips.
+        if self._limit is not None and np.abs(uc).max() * self._sqrt_n > self._limit:
+            norm = np.sqrt(np.square(uc).sum(axis=1))
+            if norm.max() > self._limit:
+                np.maximum(norm, self._limit, out=norm)
+                u_sat = uc * np.divide(self._limit, norm, out=norm)[:, None]
+        if not self._valid_from <= t < self._valid_until:
+            self._refresh(t)
+        v = self._faulted(t, u_sat) if self._motion else u_sat
+        np.copyto(self._u_last, u_sat)  # after _faulted: stuck holds the previous step's
+        self._x += dt * v
+        np.subtract(v, uc, out=self._phi)
+
+    def _faulted(self, t: float, u_sat: FloatArray) -> FloatArray:
+        """Apply the active motion faults, in start order, to the (clipped) input."""
+        v = u_sat.copy()
+        for a in self._motion:
+            r, kind, spec = a.row, a.spec.kind, a.spec
+            if kind is FaultKind.BIAS:
+                assert a.value is not None
+                v[r] += a.value
+            elif kind is FaultKind.ONSET:
+                assert a.value is not None and spec.tau is not None
+                v[r] += a.value * -math.expm1(-(t - a.t_start) / spec.tau)
+            elif kind is FaultKind.RAMP:
+                assert a.rate is not None
+                v[r] += a.rate * (t - a.t_start)
+            elif kind is FaultKind.STOP:
+                v[r] = 0.0
+            elif kind is FaultKind.STUCK:
+                if a.frozen is None:
+                    a.frozen = self._u_last[r].copy()
+                v[r] = a.frozen
+            elif kind is FaultKind.GAIN:
+                assert spec.gain is not None
+                v[r] *= 1.0 - spec.gain
+            elif kind is FaultKind.INTERMITTENT:
+                assert a.value is not None and spec.period is not None and spec.duty is not None
+                if _switched_on(t - a.t_start, spec.period, spec.duty):
+                    v[r] += a.value
+        return v
+
+
+def _switched_on(elapsed: float, period: float, duty: float) -> bool:
+    """(elapsed mod period) < duty period, with phases within 1e-9 of an edge snapped to it.
+
+    The snap keeps a step time such as 0.3 (= 3 x 0.1 in floating point) on the right side
+    of the edge it is meant to sit on.
+    """
+    phase = elapsed / period
+    frac = phase - math.floor(phase + 1e-9)
+    return frac < duty - 1e-9
