@@ -6,6 +6,7 @@ CONTRACT (owned by the plant helper; fields may be added, not renamed):
   FaultSpec.expected -> "isolate" | "compensate"   (kind default unless ``expect`` is set)
   FaultSpec.expected_with(speed_limit) -> "isolate" | "compensate"
   check_fault(fault, dim) -> fault                 (raises FaultError)
+  fault_from_fields({"robot": 5, "kind": "stop", "t_start": 60}, dim) -> FaultSpec
   parse_fault_spec("5:stop@60", dim) -> FaultSpec   (raises FaultSpecError)
   fault_from_params(robot, kind, {"value": "0.1,0"}, at, duration, dim) -> FaultSpec
   format_fault_spec(fault) -> "5:stop@60"           (parse_fault_spec's inverse)
@@ -243,6 +244,17 @@ def check_fault(fault: FaultSpec, dim: int) -> FaultSpec:
                 f"fault {fault.label}: {p} = {list(vec)} needs {dim} components (dim = {dim})"
             )
     return fault
+
+
+def fault_from_fields(data: Mapping[str, Any], dim: int) -> FaultSpec:
+    """A fault from plain fields (a wire message's ``fault`` dict, a JSON record), checked
+    against ``dim``. Raises :class:`FaultError` with one line naming the bad field."""
+    try:
+        fault = FaultSpec.model_validate(dict(data))
+    except ValidationError as exc:
+        name = f"{data.get('robot', '?')}:{data.get('kind', '?')}@{data.get('t_start', '?')}"
+        raise FaultError(_validation_message(exc, name)) from None
+    return check_fault(fault, dim)
 
 
 # ---- command-line syntax -------------------------------------------------------------------

@@ -17,6 +17,7 @@ from plant.faults import (
     FaultSpec,
     FaultSpecError,
     check_fault,
+    fault_from_fields,
     fault_from_params,
     format_fault_spec,
     parse_fault_spec,
@@ -215,3 +216,16 @@ def test_fault_from_params_for_live_inject() -> None:
         fault_from_params(1, "stop", {}, 0.0, -1.0, 2)
     with pytest.raises(FaultSpecError, match="kinds: bias"):
         fault_from_params(1, "explode", {}, 0.0, None, 2)
+
+
+def test_fault_from_fields_for_wire_messages() -> None:
+    f = fault_from_fields({"robot": 5, "kind": "stop", "t_start": 60}, 2)
+    assert f == parse_fault_spec("5:stop@60", 2)
+    with pytest.raises(FaultError, match=r"fault 5:boom@60: kind = 'boom': Input should be"):
+        fault_from_fields({"robot": 5, "kind": "boom", "t_start": 60}, 2)
+    with pytest.raises(FaultError, match="fault 3:bias@1: value is required"):
+        fault_from_fields({"robot": 3, "kind": "bias", "t_start": 1.0}, 2)
+    with pytest.raises(FaultError, match="needs 2 components"):
+        fault_from_fields({"robot": 3, "kind": "bias", "t_start": 1.0, "value": [1.0]}, 2)
+    with pytest.raises(FaultError, match="colour"):
+        fault_from_fields({"robot": 3, "kind": "stop", "t_start": 1.0, "colour": "red"}, 2)
