@@ -1,9 +1,264 @@
-"""Network emulation configuration (placeholder; the netem helper owns this file)."""
+"""The ``network`` section of a scenario, and the ``--net SPEC`` command-line syntax.
+
+TOML::
+
+    [network.default]
+    delay = "100ms"      # or 0.1 (seconds)
+    jitter = "10ms"
+    loss = 0.2           # or "20%"
+    [[network.links]]
+    link = "1-2"         # both directions; "1>2" one direction; "*>3" every link into 3
+    down = true
+
+``--net`` (repeatable, applied in order)::
+
+    delay=50ms,jitter=10ms,loss=10%      all links
+    1-2:down                             selector ":" settings
+    1>2:loss=5%
+    ge=p/r/bad/good   ge_p=..,ge_r=..    Gilbert-Elliott (netem order: p r 1-h 1-k)
+    reorder=25%  duplicate=1%  rate=100kbit  jitter_dist=normal  up  reset
+
+A setting given for all links replaces that setting in every per-link override too, so
+``--net delay=0`` really makes every link instantaneous. ``reset`` starts from an ideal link.
+"""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
+
+from netem.errors import NetSpecError
+from netem.links import IDEAL, LinkSettings
+
+_SELECTOR = re.compile(r"^\s*(\d+|\*)\s*([->])\s*(\d+|\*)\s*$")
+_SETTING_NAMES = frozenset(LinkSettings.model_fields)
+
+
+@dataclass(frozen=True, slots=True)
+class LinkSelector:
+    """``src > dst`` (or both directions); ``None`` is the ``*`` wildcard."""
+
+    src: int | None
+    dst: int | None
+    both: bool
+
+    def matches(self, src: int, dst: int) -> bool:
+        def one(a: int | None, b: int | None) -> bool:
+            return (a is None or a == src) and (b is None or b == dst)
+
+        return one(self.src, self.dst) or (self.both and one(self.dst, self.src))
+
+
+def parse_selector(text: str) -> LinkSelector:
+    """``"1-2"`` (both directions), ``"1>2"`` (one), ``*`` for any robot."""
+    m = _SELECTOR.match(text)
+    if m is None:
+        raise NetSpecError(f"link {text!r}: expected 'A-B' (both directions) or 'A>B', "
+                           "A and B robot ids or '*'")
+    ids: list[int | None] = []
+    for g in (m.group(1), m.group(3)):
+        if g == "*":
+            ids.append(None)
+        elif int(g) < 1:
+            raise NetSpecError(f"link {text!r}: robot ids start at 1")
+        else:
+            ids.append(int(g))
+    if ids[0] is not None and ids[0] == ids[1]:
+        raise NetSpecError(f"link {text!r}: a link joins two different robots")
+    return LinkSelector(ids[0], ids[1], both=m.group(2) == "-")
+
+
+class LinkOverride(LinkSettings):
+    """Settings for the links a selector names; only the fields given here override."""
+
+    link: str
+
+    @field_validator("link")
+    @classmethod
+    def _valid_link(cls, v: str) -> str:
+        try:
+            parse_selector(v)
+        except NetSpecError as exc:
+            raise ValueError(str(exc)) from None
+        return v.strip()
+
+    @property
+    def selector(self) -> LinkSelector:
+        return parse_selector(self.link)
+
+    @property
+    def changes(self) -> dict[str, Any]:
+        return {k: getattr(self, k) for k in self.model_fields_set if k != "link"}
 
 
 class NetworkConfig(BaseModel):
+    """Per-link impairments: a default for every link, then overrides in order.
+
+    ``NetworkConfig()`` is an ideal network.
+    """
+
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+    default: LinkSettings = IDEAL
+    links: tuple[LinkOverride, ...] = ()
+
+    def settings_for(self, src: int, dst: int) -> LinkSettings:
+        """The effective settings of link ``src -> dst``."""
+        changes: dict[str, Any] = {}
+        for o in self.links:
+            if o.selector.matches(src, dst):
+                changes.update(o.changes)
+        return self.default.model_copy(update=changes) if changes else self.default
+
+    @property
+    def is_ideal(self) -> bool:
+        return self.default.is_ideal and all(
+            self.default.model_copy(update=o.changes).is_ideal for o in self.links
+        )
+
+    def with_change(
+        self,
+        changes: Mapping[str, Any],
+        link: str | None = None,
+        *,
+        replace: bool = False,
+    ) -> NetworkConfig:
+        """A new config with ``changes`` (validated setting values) applied.
+
+        ``link=None``: every link, the given fields replace the same fields of every override;
+        ``replace=True`` first forgets all settings (of those links) for an ideal link.
+        """
+        try:
+            LinkSettings(**changes)
+        except ValidationError as exc:
+            raise NetSpecError(_describe(exc)) from None
+        if link is None:
+            if replace:
+                return NetworkConfig(default=LinkSettings(**changes))
+            kept = []
+            for o in self.links:
+                rest = {k: v for k, v in o.changes.items() if k not in changes}
+                if rest:
+                    kept.append(LinkOverride(link=o.link, **rest))
+            return NetworkConfig(
+                default=self.default.model_copy(update=dict(changes)), links=tuple(kept)
+            )
+        parse_selector(link)
+        full = LinkSettings(**changes).model_dump() if replace else dict(changes)
+        return NetworkConfig(
+            default=self.default, links=(*self.links, LinkOverride(link=link, **full))
+        )
+
+
+def _describe(exc: ValidationError) -> str:
+    parts = []
+    for e in exc.errors():
+        where = ".".join(str(p) for p in e["loc"]) or "value"
+        parts.append(f"{where} = {e.get('input')!r}: {e['msg']}")
+    return "; ".join(parts)
+
+
+@dataclass(frozen=True, slots=True)
+class NetSpec:
+    """One parsed ``--net`` spec: which links (``None``: all), which settings, reset or not."""
+
+    link: str | None
+    changes: Mapping[str, Any]
+    replace: bool = False
+
+
+_ALIASES = {"dup": "duplicate", "duplication": "duplicate", "jitter-dist": "jitter_dist",
+            "distribution": "jitter_dist", "ge_loss_bad": "ge_bad", "ge_loss_good": "ge_good"}
+
+
+def _complement(value: str, name: str, spec: str) -> float:
+    from netem.units import parse_fraction
+
+    try:
+        return 1.0 - parse_fraction(value)
+    except ValueError as exc:
+        raise NetSpecError(f"--net {spec!r}: {name}={value!r}: {exc}") from None
+
+
+def parse_net_spec(spec: str) -> NetSpec:
+    """Parse one ``--net`` spec (see the module docstring); raises :class:`NetSpecError`."""
+    text = spec.strip()
+    if not text:
+        raise NetSpecError("--net '': empty spec")
+    link: str | None = None
+    if ":" in text:
+        head, text = text.split(":", 1)
+        try:
+            link = head.strip()
+            parse_selector(link)
+        except NetSpecError as exc:
+            raise NetSpecError(f"--net {spec!r}: {exc}") from None
+    if not text.strip():
+        raise NetSpecError(f"--net {spec!r}: no settings after the link")
+    raw: dict[str, Any] = {}
+    replace = False
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            raise NetSpecError(f"--net {spec!r}: empty item between commas")
+        if "=" not in part:
+            flag = part.lower()
+            if flag == "down":
+                raw["down"] = True
+            elif flag == "up":
+                raw["down"] = False
+            elif flag in ("reset", "ideal", "clear"):
+                replace = True
+            else:
+                raise NetSpecError(f"--net {spec!r}: {part!r} is not 'name=value', 'down', "
+                                   "'up' or 'reset'")
+            continue
+        name, value = (s.strip() for s in part.split("=", 1))
+        name = _ALIASES.get(name.lower(), name.lower())
+        if name == "ge":
+            fields = value.split("/")
+            if not 1 <= len(fields) <= 4:
+                raise NetSpecError(f"--net {spec!r}: ge={value!r}: expected p[/r[/1-h[/1-k]]]")
+            for key, v in zip(("ge_p", "ge_r", "ge_bad", "ge_good"), fields, strict=False):
+                raw[key] = v
+        elif name == "ge_h":  # classic GE: h = P(no loss | bad)
+            raw["ge_bad"] = _complement(value, name, spec)
+        elif name == "ge_k":  # k = P(no loss | good)
+            raw["ge_good"] = _complement(value, name, spec)
+        elif name == "down":
+            if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise NetSpecError(f"--net {spec!r}: down={value!r}: expected true or false")
+            raw["down"] = value.lower() in ("true", "1", "yes")
+        elif name in _SETTING_NAMES:
+            raw[name] = value
+        else:
+            known = ", ".join(sorted(_SETTING_NAMES | {"ge", "ge_h", "ge_k"}))
+            raise NetSpecError(f"--net {spec!r}: unknown setting {name!r} (known: {known})")
+    try:
+        validated = LinkSettings(**raw)
+    except ValidationError as exc:
+        raise NetSpecError(f"--net {spec!r}: {_describe(exc)}") from None
+    changes = {k: getattr(validated, k) for k in raw}
+    return NetSpec(link=link, changes=changes, replace=replace)
+
+
+def combine(config: NetworkConfig, specs: Iterable[str]) -> NetworkConfig:
+    """``config`` with the ``--net`` specs applied in order."""
+    for spec in specs:
+        parsed = parse_net_spec(spec)
+        config = config.with_change(parsed.changes, parsed.link, replace=parsed.replace)
+    return config
+
+
+def partition(*groups: Iterable[int]) -> tuple[str, ...]:
+    """Selectors of every link between different groups: ``partition([1, 2], [3, 4, 5])``.
+    Use each with ``down=True`` to split the team."""
+    sets = [sorted(set(g)) for g in groups]
+    out: list[str] = []
+    for a in range(len(sets)):
+        for b in range(a + 1, len(sets)):
+            out.extend(f"{i}-{j}" for i in sets[a] for j in sets[b])
+    return tuple(out)

@@ -1,0 +1,368 @@
+"""Link emulation as a wrapper around any transport (receiver side).
+
+Robot ``i``'s :class:`EmulatedTransport` applies link ``j -> i`` (netem.links) to the YHat
+messages that arrive on robot ``j``'s yhat key; every other message passes untouched, at once.
+Delayed copies come out through a :class:`~netem.scheduler.Scheduler`: a
+:class:`~netem.scheduler.VirtualScheduler` in lockstep (optionally quantised to the step
+``dt``, so delays are whole steps), an :class:`~netem.scheduler.AsyncioScheduler` in real time.
+
+Per link it counts (see :class:`LinkStats`) what the sender sent (from its sequence numbers),
+what arrived at the emulator, what the emulation did with it, and separately the sequence
+gaps: messages the transport itself lost, which are never counted as emulated drops.
+
+Lockstep: the receiver of step ``k`` waits until :meth:`EmulatedTransport.has_step` says every
+neighbour's raw step-``k`` message has arrived (whatever the emulation then does to it), then
+runs its VirtualScheduler to ``t_k``; with ``clock="stamp"`` the delivery time depends only on
+the message's stamp and the link's draws, never on when the raw message happened to arrive.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from functools import partial
+from typing import TYPE_CHECKING, Any, Literal
+
+from pydantic import BaseModel, ConfigDict
+
+from netem import keys
+from netem.config import NetworkConfig
+from netem.errors import NetSpecError, TransportClosedError
+from netem.links import LinkModel, LinkSettings, link_rng
+from netem.scheduler import Scheduler, quantise
+from netem.transport import Callback, Subscription, Transport, TransportState, keyexpr_matches
+from netem.wire import Message, NetCommand, YHat, encode
+
+if TYPE_CHECKING:
+    from netem.aio import MessageStream
+
+_log = logging.getLogger(__name__)
+_EPS = 1e-9
+
+
+class LinkStats(BaseModel):
+    """A snapshot of one link's counters.
+
+    ``sent``: from the sender's sequence numbers (highest seen - first seen + 1);
+    ``arrived``: reached the emulator; ``seq_gaps``: sent but never arrived (the transport's
+    own losses); ``dropped``: dropped by emulation (``dropped_down`` of them: link down);
+    ``duplicated``/``reordered``: emulation decisions; ``out_of_order``: delivered after a
+    message with a higher seq; ``in_flight``: scheduled, not yet delivered.
+    """
+
+    model_config = ConfigDict(frozen=True)
+
+    sent: int = 0
+    arrived: int = 0
+    delivered: int = 0
+    dropped: int = 0
+    dropped_down: int = 0
+    duplicated: int = 0
+    reordered: int = 0
+    out_of_order: int = 0
+    seq_gaps: int = 0
+    in_flight: int = 0
+
+
+@dataclass(slots=True)
+class _Link:
+    src: int
+    dst: int
+    model: LinkModel
+    first_seq: int | None = None
+    max_seq: int = -1
+    max_step: int = -1
+    arrived: int = 0
+    delivered: int = 0
+    dropped: int = 0
+    dropped_down: int = 0
+    duplicated: int = 0
+    reordered: int = 0
+    out_of_order: int = 0
+    in_flight: int = 0
+    max_delivered_seq: int = -1
+    extra: dict[str, int] = field(default_factory=dict)
+
+    def stats(self) -> LinkStats:
+        sent = 0 if self.first_seq is None else self.max_seq - self.first_seq + 1
+        return LinkStats(sent=sent, arrived=self.arrived, delivered=self.delivered,
+                         dropped=self.dropped, dropped_down=self.dropped_down,
+                         duplicated=self.duplicated, reordered=self.reordered,
+                         out_of_order=self.out_of_order, seq_gaps=max(0, sent - self.arrived),
+                         in_flight=self.in_flight)
+
+
+class _LocalSub:
+    __slots__ = ("_owner", "callback", "inner", "keyexpr")
+
+    def __init__(self, owner: EmulatedTransport, keyexpr: str, callback: Callback) -> None:
+        self._owner = owner
+        self.keyexpr = keyexpr
+        self.callback = callback
+        self.inner: Subscription | None = None
+
+    def close(self) -> None:
+        self._owner._remove(self)
+
+    def __enter__(self) -> _LocalSub:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+LinkRef = str | tuple[int, int]
+
+
+class EmulatedTransport:
+    """``inner`` with link emulation on the y_hat traffic into robot ``robot``.
+
+    ``clock="arrival"``: a message enters the link when it arrives (real time, netem's
+    reading); ``clock="stamp"``: at its sender's stamp (lockstep: the step time, so delivery
+    does not depend on arrival timing). ``quantum``: deliver at the first multiple of it at or
+    after the computed time. ``seed``: with (src, dst), the seed of each link's generator.
+    ``listen_commands``: apply NetCommands arriving on ``fdir/<team>/net/cmd``.
+    """
+
+    def __init__(
+        self,
+        inner: Transport,
+        *,
+        team: str,
+        robot: int,
+        scheduler: Scheduler,
+        config: NetworkConfig | None = None,
+        seed: int = 0,
+        quantum: float | None = None,
+        clock: Literal["arrival", "stamp"] = "arrival",
+        listen_commands: bool = True,
+        size_of: Callable[[Message], int] | None = None,
+    ) -> None:
+        if quantum is not None and not quantum > 0:
+            raise ValueError(f"quantum = {quantum!r}: must be > 0")
+        self._inner = inner
+        self.team = team
+        self.robot = robot
+        self._scheduler = scheduler
+        self._config = config or NetworkConfig()
+        self._seed = seed
+        self._quantum = quantum
+        self._use_stamp = clock == "stamp"
+        self._size_of = size_of or (lambda m: len(encode(m)))
+        self._links: dict[int, _Link] = {}
+        self._subs: list[_LocalSub] = []
+        self._lock = threading.Lock()
+        self._state = TransportState.OPEN
+        self._arrival_listeners: list[Callable[[int, Message], None]] = []
+        self._yhat_expr = keys.all_robots(team, keys.Channel.YHAT)
+        self._own = [inner.subscribe(self._yhat_expr, self._arrive)]
+        if listen_commands:
+            self._own.append(inner.subscribe(keys.net_cmd(team), self._on_command))
+
+    # ---- Transport -----------------------------------------------------------------------
+
+    @property
+    def state(self) -> TransportState:
+        return self._state
+
+    @property
+    def inner(self) -> Transport:
+        return self._inner
+
+    @property
+    def config(self) -> NetworkConfig:
+        return self._config
+
+    def _open(self) -> None:
+        if self._state is not TransportState.OPEN:
+            raise TransportClosedError("this emulated transport is closed")
+
+    def publish(self, key: str, msg: Message) -> None:
+        self._open()
+        self._inner.publish(key, msg)
+
+    def subscribe(self, keyexpr: str, callback: Callback) -> Subscription:
+        self._open()
+        sub = _LocalSub(self, keyexpr, callback)
+        with self._lock:
+            self._subs.append(sub)
+        # Non-y_hat traffic comes straight from the inner transport; y_hat only through the
+        # links, from the emulator's own single subscription, so one arrival is one decision.
+        sub.inner = self._inner.subscribe(keyexpr, partial(self._passthrough, sub))
+        return sub
+
+    def stream(self, keyexpr: str) -> MessageStream:
+        from netem.aio import MessageStream
+
+        return MessageStream(self, keyexpr)
+
+    def rejected(self) -> dict[str, int]:
+        return self._inner.rejected()
+
+    def close(self) -> None:
+        if self._state is TransportState.CLOSED:
+            return
+        self._state = TransportState.CLOSED
+        for s in (*self._own, *(x.inner for x in self._subs if x.inner is not None)):
+            with contextlib.suppress(TransportClosedError):
+                s.close()
+        self._subs.clear()
+        self._inner.close()
+
+    def __enter__(self) -> EmulatedTransport:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    def _remove(self, sub: _LocalSub) -> None:
+        with self._lock:
+            if sub in self._subs:
+                self._subs.remove(sub)
+        if sub.inner is not None:
+            sub.inner.close()
+            sub.inner = None
+
+    def _passthrough(self, sub: _LocalSub, key: str, msg: Message) -> None:
+        if keyexpr_matches(self._yhat_expr, key):
+            return
+        sub.callback(key, msg)
+
+    # ---- emulation -----------------------------------------------------------------------
+
+    def _link(self, src: int) -> _Link:
+        link = self._links.get(src)
+        if link is None:
+            settings = self._config.settings_for(src, self.robot)
+            link = _Link(src, self.robot, LinkModel(settings, link_rng(self._seed, src,
+                                                                       self.robot)))
+            self._links[src] = link
+        return link
+
+    def _dispatch(self, key: str, msg: Message) -> None:
+        with self._lock:
+            targets = [s for s in self._subs if keyexpr_matches(s.keyexpr, key)]
+        for s in targets:
+            s.callback(key, msg)
+
+    def _arrive(self, key: str, msg: Message) -> None:
+        if self._state is not TransportState.OPEN:
+            return
+        src = keys.robot_id(key)
+        if not isinstance(msg, YHat) or src is None or src == self.robot:
+            self._dispatch(key, msg)  # own loopback (or not y_hat): no link in between
+            return
+        now = self._scheduler.now()
+        deliver_now = 0
+        with self._lock:
+            link = self._link(src)
+            link.arrived += 1
+            link.first_seq = msg.seq if link.first_seq is None else min(link.first_seq, msg.seq)
+            link.max_seq = max(link.max_seq, msg.seq)
+            link.max_step = max(link.max_step, msg.step)
+            t = msg.stamp if self._use_stamp else now
+            size = self._size_of(msg) if link.model.settings.rate is not None else 0
+            d = link.model.transmit(t, size)
+            if d.lost:
+                link.dropped += 1
+                link.dropped_down += d.down
+            link.duplicated += d.duplicated
+            link.reordered += d.reordered
+            for when in d.times:
+                if self._quantum is not None:
+                    when = quantise(when, self._quantum)
+                if when <= now + _EPS:
+                    deliver_now += 1
+                else:
+                    link.in_flight += 1
+                    self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True))
+            listeners = tuple(self._arrival_listeners)
+        for _ in range(deliver_now):
+            self._deliver(link, key, msg, False)
+        for fn in listeners:
+            fn(src, msg)
+
+    def _deliver(self, link: _Link, key: str, msg: Message, scheduled: bool) -> None:
+        if self._state is not TransportState.OPEN:
+            return
+        with self._lock:
+            link.in_flight -= scheduled
+            link.delivered += 1
+            if msg.seq < link.max_delivered_seq:
+                link.out_of_order += 1
+            else:
+                link.max_delivered_seq = msg.seq
+        self._dispatch(key, msg)
+
+    # ---- control -------------------------------------------------------------------------
+
+    def apply(
+        self,
+        settings: LinkSettings | Mapping[str, Any],
+        links: Iterable[LinkRef] | None = None,
+        *,
+        replace: bool = False,
+    ) -> None:
+        """Change the settings of ``links`` (``"j>i"``, ``"j-i"``, ``(j, i)``; None: all).
+
+        A :class:`LinkSettings` replaces the links' settings wholesale; a mapping changes
+        only the fields it names (unless ``replace``). Takes effect for the next arrival;
+        generators and burst state carry on, so a change does not reseed anything.
+        """
+        if isinstance(settings, LinkSettings):
+            changes: Mapping[str, Any] = settings.model_dump()
+            replace = True
+        else:
+            changes = settings
+        selectors: list[str | None]
+        if links is None:
+            selectors = [None]
+        else:
+            selectors = [f"{x[0]}>{x[1]}" if isinstance(x, tuple) else x for x in links]
+        with self._lock:
+            config = self._config
+            for sel in selectors:
+                config = config.with_change(changes, sel, replace=replace)
+            self._config = config
+            for link in self._links.values():
+                link.model.settings = config.settings_for(link.src, link.dst)
+
+    def _on_command(self, _key: str, msg: Message) -> None:
+        if not isinstance(msg, NetCommand):
+            return
+        try:
+            self.apply(msg.changes, msg.links, replace=msg.replace)
+        except NetSpecError as exc:
+            _log.warning("robot %d: ignored a net command: %s", self.robot, exc)
+
+    # ---- counters and lockstep -----------------------------------------------------------
+
+    def counters(self) -> dict[str, LinkStats]:
+        """Counters per link ``"j>i"`` that has seen traffic."""
+        with self._lock:
+            return {f"{k.src}>{k.dst}": k.stats() for k in self._links.values()}
+
+    def counters_dict(self) -> dict[str, dict[str, int]]:
+        return {k: v.model_dump() for k, v in self.counters().items()}
+
+    def settings_for(self, src: int) -> LinkSettings:
+        return self._config.settings_for(src, self.robot)
+
+    def arrived_step(self, src: int) -> int:
+        """The highest step of a raw y_hat from ``src`` that reached the emulator (-1: none)."""
+        with self._lock:
+            link = self._links.get(src)
+            return -1 if link is None else link.max_step
+
+    def has_step(self, step: int, sources: Iterable[int]) -> bool:
+        """True once every source's raw y_hat of ``step`` (or later) has arrived."""
+        return all(self.arrived_step(s) >= step for s in sources if s != self.robot)
+
+    def add_arrival_listener(self, fn: Callable[[int, Message], None]) -> None:
+        """Call ``fn(src, msg)`` after every raw y_hat arrival (e.g. to wake a lockstep loop
+        waiting on :meth:`has_step`); runs on the inner transport's callback thread."""
+        with self._lock:
+            self._arrival_listeners.append(fn)

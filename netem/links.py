@@ -1,0 +1,146 @@
+"""Pure models of one directed link's impairments, with ``tc netem`` semantics.
+
+A :class:`LinkModel` decides, for each message offered to it at time ``t``, the times at which
+copies of it come out of the link (none: lost; two: duplicated). It owns its random generator,
+seeded from ``(seed, src, dst)`` by :func:`link_rng`, so one link's decisions never depend on
+another link's traffic or on the order links are evaluated in. Every message consumes exactly
+``DRAWS`` uniforms whatever the settings, so changing, say, the loss rate does not shift the
+jitter drawn for later messages.
+
+Order of the stages for one message (as in netem): link down -> loss (Bernoulli, then
+Gilbert-Elliott) -> duplication -> rate limit (serialisation + queueing) -> delay, jitter,
+reordering (with probability ``reorder`` a message skips the delay, netem's reading).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Annotated, Literal
+
+import numpy as np
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
+
+from netem.units import parse_duration, parse_fraction, parse_rate
+
+Seconds = Annotated[float, BeforeValidator(parse_duration), Field(ge=0)]
+Probability = Annotated[float, BeforeValidator(parse_fraction), Field(ge=0, le=1)]
+Rate = Annotated[float, BeforeValidator(parse_rate), Field(gt=0)]
+
+# Per message: loss, GE transition, GE loss, duplicate, reorder, jitter (2: Box-Muller), and the
+# duplicate's own jitter (2) and reorder.
+DRAWS = 10
+
+
+class LinkSettings(BaseModel):
+    """Impairments of one directed link. Defaults: an ideal link.
+
+    Gilbert-Elliott (netem ``loss gemodel p r 1-h 1-k``): ``ge_p`` = P(good -> bad) per
+    message, ``ge_r`` = P(bad -> good), ``ge_bad`` = loss probability in the bad state (1-h),
+    ``ge_good`` = loss probability in the good state (1-k). Off while ``ge_p`` is 0. With
+    ``ge_bad = 1, ge_good = 0`` the mean burst length is ``1 / ge_r`` and the stationary loss
+    ``ge_p / (ge_p + ge_r)``. Bernoulli ``loss`` applies on top, independently.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    delay: Seconds = 0.0
+    jitter: Seconds = 0.0
+    jitter_dist: Literal["uniform", "normal"] = "uniform"
+    loss: Probability = 0.0
+    ge_p: Probability = 0.0
+    ge_r: Probability = 1.0
+    ge_bad: Probability = 1.0
+    ge_good: Probability = 0.0
+    reorder: Probability = 0.0
+    duplicate: Probability = 0.0
+    rate: Rate | None = Field(None, description="bytes/s; None: unlimited")
+    down: bool = False
+
+    @property
+    def is_ideal(self) -> bool:
+        """True when the link delivers every message at once, exactly once."""
+        return (
+            self.delay == 0
+            and self.jitter == 0
+            and self.loss == 0
+            and self.ge_p == 0
+            and self.duplicate == 0
+            and self.rate is None
+            and not self.down
+        )
+
+
+IDEAL = LinkSettings()
+
+
+def link_rng(seed: int, src: int, dst: int) -> np.random.Generator:
+    """The generator of link ``src -> dst``; a function of the three numbers only."""
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([seed, src, dst])))
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """What the link does with one message: the exit times of its copies (empty: lost)."""
+
+    times: tuple[float, ...]
+    lost: bool = False
+    down: bool = False
+    duplicated: bool = False
+    reordered: bool = False
+
+
+def _normal(u1: float, u2: float) -> float:
+    # Box-Muller from two uniforms, so the draw count per message is fixed.
+    return math.sqrt(-2.0 * math.log(1.0 - u1)) * math.cos(2.0 * math.pi * u2)
+
+
+class LinkModel:
+    """One directed link: settings (replaceable while running), generator, GE and queue state."""
+
+    def __init__(self, settings: LinkSettings, rng: np.random.Generator) -> None:
+        self.settings = settings
+        self._rng = rng
+        self._bad = False  # Gilbert-Elliott state
+        self._busy_until = -math.inf  # rate limiter: when the last byte leaves
+
+    def _latency(self, s: LinkSettings, u_reorder: float, u1: float, u2: float) -> tuple[
+        float, bool
+    ]:
+        if s.reorder > 0 and u_reorder < s.reorder:
+            return 0.0, True
+        if s.jitter == 0:
+            return s.delay, False
+        if s.jitter_dist == "normal":
+            d = s.delay + s.jitter * _normal(u1, u2)
+        else:
+            d = s.delay + s.jitter * (2.0 * u1 - 1.0)
+        return max(d, 0.0), False
+
+    def transmit(self, t: float, size: int) -> Decision:
+        """Offer a message of ``size`` bytes at time ``t``; see the module docstring."""
+        s = self.settings
+        u = self._rng.random(DRAWS).tolist()
+        if s.down:
+            return Decision((), lost=True, down=True)
+        lost = s.loss > 0 and u[0] < s.loss
+        if s.ge_p > 0:
+            # Transition first, then lose with the new state's probability (netem order).
+            self._bad = (u[1] >= s.ge_r) if self._bad else (u[1] < s.ge_p)
+            p_loss = s.ge_bad if self._bad else s.ge_good
+            lost = lost or u[2] < p_loss
+        if lost:
+            return Decision((), lost=True)
+        copies = 2 if (s.duplicate > 0 and u[3] < s.duplicate) else 1
+        times: list[float] = []
+        reordered = False
+        for c in range(copies):
+            start = t
+            if s.rate is not None:
+                start = max(t, self._busy_until) + size / s.rate
+                self._busy_until = start
+            base = 4 + 3 * c
+            d, skipped = self._latency(s, u[base], u[base + 1], u[base + 2])
+            reordered = reordered or skipped
+            times.append(start + d)
+        return Decision(tuple(times), duplicated=copies == 2, reordered=reordered)

@@ -1,0 +1,748 @@
+"""The wire format: every message that crosses between processes, defined once.
+
+Each message is a frozen pydantic model (the schema) and travels as one msgpack array::
+
+    [version, kind, sender, seq, stamp, <the kind's own fields in declaration order>]
+
+Arrays travel as ``[shape, raw little-endian float64 bytes]``, tuples as arrays, dicts as
+maps. Sender id 0 is infrastructure (plant, launcher, CLI); robots are 1..N.
+
+:func:`decode` validates everything and raises :class:`~netem.errors.WireError` (and nothing
+else) with a stable ``reason`` code from :data:`REASONS`. The hot kinds (YHat, Measurement,
+Input) have a hand-written path that applies the same checks as the model validators (the
+check functions below are shared) and skips pydantic's per-message overhead; a test proves
+both paths give the same bytes and the same objects. Receivers count rejections with a
+:class:`RejectCounter`, which logs once per reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import struct
+import sys
+import threading
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Annotated, Any, ClassVar, Literal, Self
+
+import msgpack
+import numpy as np
+import numpy.typing as npt
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    PlainValidator,
+    ValidationError,
+    ValidationInfo,
+    model_validator,
+)
+
+from netem import keys
+from netem.config import parse_net_spec, parse_selector
+from netem.errors import WireError
+from netem.links import LinkSettings
+
+WIRE_VERSION = 1
+MAX_ROBOT_ID = 65535
+"""Upper bound on ids when no :class:`Limits` is given (keeps ids sane on the wire)."""
+
+REASONS = (
+    "truncated",        # the msgpack data ends early
+    "trailing_data",    # bytes after one complete msgpack object
+    "not_msgpack",      # not msgpack at all
+    "not_message",      # msgpack, but not a message array
+    "bad_version",      # version field is not WIRE_VERSION
+    "unknown_kind",     # kind code not in the catalogue
+    "bad_field",        # a field of the wrong type or an invalid value
+    "id_out_of_range",  # a robot id outside 1..max_robot (or members not strictly increasing)
+    "size_mismatch",    # array bytes vs shape, shape vs members / state dimension
+    "not_finite",       # NaN or inf anywhere
+    "sender_mismatch",  # sender inconsistent with the key it came on or with the kind
+    "kind_mismatch",    # a message of another kind than the key carries
+)
+
+FloatArray = npt.NDArray[np.float64]
+_LITTLE = sys.byteorder == "little"
+_U63 = 1 << 63
+_log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """What the receiver knows: robot ids are 1..max_robot, state dimension ``dim``."""
+
+    max_robot: int = MAX_ROBOT_ID
+    dim: int | None = None
+
+
+_NO_LIMITS = Limits()
+
+
+def _limits(info: ValidationInfo) -> Limits:
+    ctx = info.context
+    if isinstance(ctx, Mapping):
+        lim = ctx.get("limits")
+        if isinstance(lim, Limits):
+            return lim
+    return _NO_LIMITS
+
+
+# ---- shared checks: used by the model validators and by the fast decode path -------------
+
+
+def _check_int(v: object, name: str) -> int:
+    if type(v) is not int or not 0 <= v < _U63:
+        raise WireError("bad_field", f"{name} = {v!r}: expected an int in [0, 2**63)")
+    return v
+
+
+def _check_robot(v: object, name: str, lim: Limits) -> int:
+    if type(v) is not int:
+        raise WireError("bad_field", f"{name} = {v!r}: expected an int robot id")
+    if not 1 <= v <= lim.max_robot:
+        raise WireError("id_out_of_range", f"{name} = {v}: robot ids are 1..{lim.max_robot}")
+    return v
+
+
+def _check_stamp(v: object) -> float:
+    if type(v) is not float and type(v) is not int:
+        raise WireError("bad_field", f"stamp = {v!r}: expected a float")
+    if not math.isfinite(v):
+        raise WireError("not_finite", f"stamp = {v!r}")
+    return float(v)
+
+
+def _check_ids(v: object, name: str, lim: Limits) -> tuple[int, ...]:
+    if not isinstance(v, tuple | list) or not v:
+        raise WireError("bad_field", f"{name} = {v!r}: expected a non-empty list of robot ids")
+    prev = 0
+    for x in v:
+        if type(x) is not int:
+            raise WireError("bad_field", f"{name} = {list(v)!r}: ids are ints")
+        if x <= prev:
+            reason = "id_out_of_range"
+            raise WireError(reason, f"{name} = {list(v)!r}: ids are >= 1, strictly increasing")
+        prev = x
+    if prev > lim.max_robot:
+        raise WireError("id_out_of_range", f"{name} = {list(v)!r}: robot ids are "
+                        f"1..{lim.max_robot}")
+    return tuple(v)
+
+
+def _check_finite(a: FloatArray, name: str) -> None:
+    # Small arrays (the hot messages): a Python scan beats numpy's per-call overhead.
+    # (a.sum() would be cheaper still but overflows to inf on large finite values.)
+    ok = all(map(math.isfinite, a.ravel().tolist())) if a.size <= 64 else bool(np.isfinite(a).all())
+    if not ok:
+        raise WireError("not_finite", f"{name} holds NaN or inf")
+
+
+def _check_rows(a: FloatArray, name: str, rows: int, lim: Limits) -> None:
+    if a.ndim != 2 or a.shape[0] != rows:
+        raise WireError("size_mismatch", f"{name}.shape = {a.shape}: expected ({rows}, n)")
+    if lim.dim is not None and a.shape[1] != lim.dim:
+        raise WireError("size_mismatch", f"{name}.shape = {a.shape}: state dimension is {lim.dim}")
+    if a.shape[1] < 1:
+        raise WireError("size_mismatch", f"{name}.shape = {a.shape}: empty blocks")
+
+
+def _check_vector(a: FloatArray, name: str, lim: Limits, size: int | None = None) -> None:
+    want = size if size is not None else lim.dim
+    if a.ndim != 1 or (want is not None and a.shape[0] != want) or a.shape[0] < 1:
+        raise WireError("size_mismatch", f"{name}.shape = {a.shape}: expected ({want or 'n'},)")
+
+
+def _to_array(v: object) -> FloatArray:
+    """The model-side array validator: a read-only float64 array, finite."""
+    try:
+        a = np.array(v, dtype=np.float64)  # copies, so the message owns its data
+    except (TypeError, ValueError) as exc:
+        raise WireError("bad_field", f"not a float array: {exc}") from None
+    _check_finite(a, "array")
+    a.flags.writeable = False
+    return a
+
+
+def _array_list(a: FloatArray) -> list[Any]:
+    return a.tolist()  # type: ignore[no-any-return]
+
+
+Array = Annotated[
+    FloatArray,
+    PlainValidator(_to_array),
+    PlainSerializer(_array_list, when_used="json"),
+]
+
+
+# ---- the messages ------------------------------------------------------------------------
+
+
+class Message(BaseModel):
+    """Header common to every message. Models are frozen; arrays are read-only."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", arbitrary_types_allowed=True)
+
+    KIND: ClassVar[int] = 0
+    CHANNEL: ClassVar[keys.Channel | None] = None
+
+    version: int = WIRE_VERSION
+    sender: int = Field(ge=0, le=MAX_ROBOT_ID)
+    seq: int = Field(0, ge=0, lt=_U63)
+    stamp: float = 0.0
+
+    @model_validator(mode="after")
+    def _check_header(self, info: ValidationInfo) -> Self:
+        if self.version != WIRE_VERSION:
+            raise WireError("bad_version", f"version = {self.version!r}, expected {WIRE_VERSION}")
+        _check_stamp(self.stamp)
+        self._check(_limits(info))
+        return self
+
+    def _check(self, lim: Limits) -> None:
+        """Kind-specific invariants; raise WireError."""
+
+    def __eq__(self, other: object) -> bool:
+        if type(other) is not type(self):
+            return NotImplemented
+        for name in type(self).model_fields:
+            a, b = getattr(self, name), getattr(other, name)
+            if isinstance(a, np.ndarray):
+                if not (isinstance(b, np.ndarray) and a.shape == b.shape
+                        and bool(np.array_equal(a, b))):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    def __hash__(self) -> int:
+        return hash((type(self).__name__, self.sender, self.seq, self.stamp))
+
+
+class YHat(Message):
+    """Robot ``sender``'s estimate ^i y_hat of the team, eq. (6): one block per member id."""
+
+    KIND: ClassVar[int] = 1
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.YHAT
+
+    step: int = Field(ge=0, lt=_U63)
+    members: tuple[int, ...]
+    y_hat: Array
+
+    def _check(self, lim: Limits) -> None:
+        _check_yhat(self.sender, self.members, self.y_hat, lim)
+
+
+def _check_yhat(sender: int, members: tuple[int, ...], y_hat: FloatArray, lim: Limits) -> None:
+    _check_robot(sender, "sender", lim)
+    _check_ids(members, "members", lim)
+    if sender not in members:
+        raise WireError("sender_mismatch", f"sender {sender} is not in members {list(members)}")
+    _check_rows(y_hat, "y_hat", len(members), lim)
+
+
+class Measurement(Message):
+    """x_{i,m} = x_i + eta_i, eq. (3), from the plant (sender 0) to robot ``robot``."""
+
+    KIND: ClassVar[int] = 2
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.MEAS
+
+    sender: int = 0
+    step: int = Field(ge=0, lt=_U63)
+    robot: int
+    x_m: Array
+
+    def _check(self, lim: Limits) -> None:
+        _check_measurement(self.sender, self.robot, self.x_m, lim)
+
+
+def _check_measurement(sender: int, robot: int, x_m: FloatArray, lim: Limits) -> None:
+    if sender != 0:
+        raise WireError("sender_mismatch", f"sender = {sender}: measurements come from 0")
+    _check_robot(robot, "robot", lim)
+    _check_vector(x_m, "x_m", lim)
+
+
+class Input(Message):
+    """u_i, eq. (14)/(15), from robot ``sender`` to the plant."""
+
+    KIND: ClassVar[int] = 3
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.INPUT
+
+    step: int = Field(ge=0, lt=_U63)
+    u: Array
+
+    def _check(self, lim: Limits) -> None:
+        _check_input(self.sender, self.u, lim)
+
+
+def _check_input(sender: int, u: FloatArray, lim: Limits) -> None:
+    _check_robot(sender, "sender", lim)
+    _check_vector(u, "u", lim)
+
+
+class Truth(Message):
+    """The plant's true state and faults, for recording and display only."""
+
+    KIND: ClassVar[int] = 4
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.TRUTH
+
+    sender: int = 0
+    step: int = Field(ge=0, lt=_U63)
+    ids: tuple[int, ...]
+    x: Array
+    phi: Array
+
+    def _check(self, lim: Limits) -> None:
+        if self.sender != 0:
+            raise WireError("sender_mismatch", f"sender = {self.sender}: truth comes from 0")
+        _check_ids(self.ids, "ids", lim)
+        _check_rows(self.x, "x", len(self.ids), lim)
+        _check_rows(self.phi, "phi", len(self.ids), lim)
+        if self.phi.shape != self.x.shape:
+            raise WireError("size_mismatch", f"phi.shape {self.phi.shape} != x.shape "
+                            f"{self.x.shape}")
+
+
+Scalar = int | float | str | bool | None
+Plain = Scalar | tuple[Scalar, ...] | list[Scalar]
+
+
+class FaultCommand(Message):
+    """Inject or clear a fault at the plant; ``fault`` holds plant.faults.FaultSpec fields,
+    which the plant validates."""
+
+    KIND: ClassVar[int] = 5
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.FAULT
+
+    sender: int = 0
+    action: Literal["inject", "clear"]
+    robot: int
+    fault: dict[str, Plain] = {}
+
+    def _check(self, lim: Limits) -> None:
+        _check_robot(self.robot, "robot", lim)
+
+
+class FaultAck(Message):
+    """The plant's answer to a FaultCommand."""
+
+    KIND: ClassVar[int] = 6
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.FAULT
+
+    sender: int = 0
+    ok: bool
+    message: str = Field("", max_length=4096)
+
+
+class NetCommand(Message):
+    """Change link emulation while running: ``changes`` are LinkSettings fields, applied to
+    the links ``links`` names (selectors such as ``"1>2"``, ``"1-2"``; None: every link);
+    ``replace`` starts those links from an ideal link. See netem.config.parse_net_spec."""
+
+    KIND: ClassVar[int] = 7
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.NET_CMD
+
+    sender: int = 0
+    changes: dict[str, Scalar] = {}
+    links: tuple[str, ...] | None = None
+    replace: bool = False
+
+    def _check(self, lim: Limits) -> None:
+        try:
+            LinkSettings(**self.changes)
+            for sel in self.links or ():
+                parse_selector(sel)
+        except ValueError as exc:
+            raise WireError("bad_field", f"net command: {exc}") from None
+
+    @classmethod
+    def from_spec(cls, spec: str, *, seq: int = 0, stamp: float = 0.0) -> NetCommand:
+        """The command a ``--net`` spec stands for."""
+        p = parse_net_spec(spec)
+        return cls(changes=dict(p.changes), links=None if p.link is None else (p.link,),
+                   replace=p.replace, seq=seq, stamp=stamp)
+
+
+class Status(Message):
+    """A robot's periodic report: members, whom it isolated, ||r_k|| / mu_k per member."""
+
+    KIND: ClassVar[int] = 8
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.STATUS
+
+    step: int = Field(ge=0, lt=_U63)
+    robot: int
+    members: tuple[int, ...]
+    isolated: tuple[int, ...] = ()
+    ratio: Array
+    counters: dict[str, Scalar] = {}
+
+    def _check(self, lim: Limits) -> None:
+        _check_robot(self.robot, "robot", lim)
+        if self.sender != self.robot:
+            raise WireError("sender_mismatch", f"sender {self.sender} != robot {self.robot}")
+        _check_ids(self.members, "members", lim)
+        if self.isolated:
+            _check_ids(self.isolated, "isolated", lim)
+        _check_vector(self.ratio, "ratio", lim, size=len(self.members))
+
+
+KINDS: dict[int, type[Message]] = {
+    cls.KIND: cls
+    for cls in (YHat, Measurement, Input, Truth, FaultCommand, FaultAck, NetCommand, Status)
+}
+_FIELDS: dict[type[Message], tuple[str, ...]] = {
+    cls: tuple(n for n in cls.model_fields if n not in ("version", "sender", "seq", "stamp"))
+    for cls in KINDS.values()
+}
+_TUPLE_FIELDS = {"members", "ids", "isolated", "links"}
+_ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio"}
+
+
+# ---- encoding ----------------------------------------------------------------------------
+
+
+def _le_bytes(a: FloatArray) -> bytes:
+    return a.tobytes() if _LITTLE else a.astype("<f8").tobytes()
+
+
+def _wire_value(v: object) -> object:
+    if isinstance(v, np.ndarray):
+        return [list(v.shape), _le_bytes(v)]
+    if isinstance(v, tuple):
+        return list(v)
+    return v
+
+
+_packb = msgpack.Packer(use_bin_type=True, autoreset=True).pack
+
+
+def encode(msg: Message) -> bytes:
+    """The bytes of ``msg``. Fast for YHat, Measurement and Input."""
+    t = type(msg)
+    if t is YHat:
+        m: Any = msg
+        y = m.y_hat
+        return _packb([WIRE_VERSION, 1, m.sender, m.seq, m.stamp, m.step, list(m.members),
+                       [list(y.shape), _le_bytes(y)]])
+    if t is Measurement:
+        m = msg
+        x = m.x_m
+        return _packb([WIRE_VERSION, 2, 0, m.seq, m.stamp, m.step, m.robot,
+                       [list(x.shape), _le_bytes(x)]])
+    if t is Input:
+        m = msg
+        u = m.u
+        return _packb([WIRE_VERSION, 3, m.sender, m.seq, m.stamp, m.step,
+                       [list(u.shape), _le_bytes(u)]])
+    return encode_generic(msg)
+
+
+def encode_generic(msg: Message) -> bytes:
+    """The schema-driven encoder (what :func:`encode` does for the cold kinds)."""
+    out: list[object] = [msg.version, msg.KIND, msg.sender, msg.seq, msg.stamp]
+    out.extend(_wire_value(getattr(msg, n)) for n in _FIELDS[type(msg)])
+    try:
+        return _packb(out)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise WireError("bad_field", f"{type(msg).__name__} cannot be packed: {exc}") from None
+
+
+# ---- decoding ----------------------------------------------------------------------------
+
+
+def _unpack(payload: bytes) -> object:
+    try:
+        return msgpack.unpackb(payload, raw=False, use_list=True, strict_map_key=True)
+    except msgpack.ExtraData:
+        raise WireError("trailing_data", f"{len(payload)} bytes hold more than one object")\
+            from None
+    except (msgpack.FormatError, msgpack.StackError) as exc:
+        raise WireError("not_msgpack", str(exc) or type(exc).__name__) from None
+    except ValueError as exc:
+        text = str(exc)
+        if "exceeds max" in text or "incomplete" in text:
+            raise WireError("truncated", f"{len(payload)} bytes: {text}") from None
+        raise WireError("not_msgpack", text) from None
+    except Exception as exc:  # msgpack raises TypeError etc. on odd input
+        raise WireError("not_msgpack", f"{type(exc).__name__}: {exc}") from None
+
+
+def _array(v: object, name: str) -> FloatArray:
+    if type(v) is not list or len(v) != 2:
+        raise WireError("bad_field", f"{name}: expected [shape, bytes]")
+    shape, data = v
+    if type(shape) is not list or not 1 <= len(shape) <= 2 or type(data) is not bytes:
+        raise WireError("bad_field", f"{name}: expected [shape, bytes]")
+    count = 1
+    for d in shape:
+        if type(d) is not int or not 0 <= d <= 1 << 20:
+            raise WireError("bad_field", f"{name}: shape {shape!r}")
+        count *= d
+    if count * 8 != len(data):
+        raise WireError("size_mismatch", f"{name}: shape {shape} needs {count * 8} bytes, "
+                        f"got {len(data)}")
+    if count <= 64:
+        if not all(map(math.isfinite, _unpack_from(f"<{count}d", data))):
+            raise WireError("not_finite", f"{name} holds NaN or inf")
+        a = np.frombuffer(data, dtype="<f8")  # read-only view of the payload, no copy
+    else:
+        a = np.frombuffer(data, dtype="<f8")
+        _check_finite(a, name)
+    return a.reshape(shape) if len(shape) == 2 else a
+
+
+_unpack_from = struct.unpack_from
+_new = object.__new__
+_set = object.__setattr__
+
+
+def _build(cls: type[Message], fields: dict[str, Any]) -> Message:
+    # The fields were checked by the shared check functions; skip pydantic's re-validation.
+    m = _new(cls)
+    _set(m, "__dict__", fields)
+    _set(m, "__pydantic_fields_set__", set(fields))
+    _set(m, "__pydantic_extra__", None)
+    _set(m, "__pydantic_private__", None)
+    return m
+
+
+def _small_finite(data: bytes, count: int) -> bool:
+    return count <= 64 and all(map(math.isfinite, _unpack_from(f"<{count}d", data)))
+
+
+def _ok_ids(ids: list[Any], lim: Limits) -> bool:
+    prev = 0
+    for x in ids:
+        if type(x) is not int or x <= prev:
+            return False
+        prev = x
+    return 0 < prev <= lim.max_robot
+
+
+# The hot decoders: an optimistic predicate over the whole message first (no function call
+# per field); only when it fails does the careful path run, which names the exact reason.
+# Both rest on the same checks; tests/test_netem_wire.py proves they agree.
+
+
+def _decode_yhat(o: list[Any], lim: Limits) -> Message:
+    if len(o) == 8:
+        _, _, sender, seq, stamp, step, members, y = o
+        if (type(sender) is int and type(seq) is int and type(step) is int
+                and type(stamp) is float and type(members) is list and type(y) is list
+                and len(y) == 2 and 0 <= seq < _U63 and 0 <= step < _U63
+                and math.isfinite(stamp) and _ok_ids(members, lim) and sender in members):
+            shape, data = y
+            if type(shape) is list and len(shape) == 2 and type(data) is bytes:
+                r, c = shape
+                if (r == len(members) and type(c) is int and c >= 1
+                        and (lim.dim is None or c == lim.dim) and len(data) == 8 * r * c
+                        and _small_finite(data, r * c)):
+                    return _build(YHat, {
+                        "version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
+                        "step": step, "members": tuple(members),
+                        "y_hat": np.frombuffer(data, dtype="<f8").reshape(r, c)})
+    return _careful_yhat(o, lim)
+
+
+def _careful_yhat(o: list[Any], lim: Limits) -> Message:
+    if len(o) != 8:
+        raise WireError("bad_field", f"YHat has 8 items, got {len(o)}")
+    _, _, sender, seq, stamp, step, members, y = o
+    _check_int(seq, "seq")
+    _check_int(step, "step")
+    stamp = _check_stamp(stamp)
+    if type(members) is not list:
+        raise WireError("bad_field", f"members = {members!r}")
+    members = tuple(members)
+    y_hat = _array(y, "y_hat")
+    _check_yhat(sender, members, y_hat, lim)
+    return _build(YHat, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
+                         "step": step, "members": members, "y_hat": y_hat})
+
+
+def _decode_vector(o: list[Any], lim: Limits, n_items: int) -> tuple[int, int, int, float,
+                                                                       FloatArray] | None:
+    """The optimistic predicate shared by Measurement and Input: (sender, seq, step, stamp,
+    vector) when every header field and the vector look right, else None."""
+    if len(o) != n_items:
+        return None
+    sender, seq, stamp, step, v = o[2], o[3], o[4], o[5], o[-1]
+    if not (type(sender) is int and type(seq) is int and type(step) is int
+            and type(stamp) is float and type(v) is list and len(v) == 2
+            and 0 <= sender <= lim.max_robot and 0 <= seq < _U63 and 0 <= step < _U63
+            and math.isfinite(stamp)):
+        return None
+    shape, data = v
+    if not (type(shape) is list and len(shape) == 1 and type(data) is bytes):
+        return None
+    (c,) = shape
+    if not (type(c) is int and c >= 1 and (lim.dim is None or c == lim.dim)
+            and len(data) == 8 * c and _small_finite(data, c)):
+        return None
+    return sender, seq, step, stamp, np.frombuffer(data, dtype="<f8")
+
+
+def _decode_measurement(o: list[Any], lim: Limits) -> Message:
+    fast = _decode_vector(o, lim, 8)
+    if fast is not None:
+        sender, seq, step, stamp, x_m = fast
+        robot = o[6]
+        if sender == 0 and type(robot) is int and 1 <= robot <= lim.max_robot:
+            return _build(Measurement, {"version": WIRE_VERSION, "sender": 0, "seq": seq,
+                                        "stamp": stamp, "step": step, "robot": robot,
+                                        "x_m": x_m})
+    if len(o) != 8:
+        raise WireError("bad_field", f"Measurement has 8 items, got {len(o)}")
+    _, _, sender, seq, stamp, step, robot, x = o
+    _check_int(seq, "seq")
+    _check_int(step, "step")
+    stamp = _check_stamp(stamp)
+    if type(sender) is not int:
+        raise WireError("bad_field", f"sender = {sender!r}")
+    x_m = _array(x, "x_m")
+    _check_measurement(sender, robot, x_m, lim)
+    return _build(Measurement, {"version": WIRE_VERSION, "sender": 0, "seq": seq,
+                                "stamp": stamp, "step": step, "robot": robot, "x_m": x_m})
+
+
+def _decode_input(o: list[Any], lim: Limits) -> Message:
+    fast = _decode_vector(o, lim, 7)
+    if fast is not None:
+        sender, seq, step, stamp, u = fast
+        if sender >= 1:
+            return _build(Input, {"version": WIRE_VERSION, "sender": sender, "seq": seq,
+                                  "stamp": stamp, "step": step, "u": u})
+    if len(o) != 7:
+        raise WireError("bad_field", f"Input has 7 items, got {len(o)}")
+    _, _, sender, seq, stamp, step, v = o
+    _check_int(seq, "seq")
+    _check_int(step, "step")
+    stamp = _check_stamp(stamp)
+    u = _array(v, "u")
+    _check_input(sender, u, lim)
+    return _build(Input, {"version": WIRE_VERSION, "sender": sender, "seq": seq,
+                          "stamp": stamp, "step": step, "u": u})
+
+
+def _validation_reason(exc: ValidationError) -> WireError:
+    for e in exc.errors():
+        inner = (e.get("ctx") or {}).get("error")
+        if isinstance(inner, WireError):
+            return inner
+    e = exc.errors()[0]
+    where = ".".join(str(p) for p in e["loc"]) or "message"
+    return WireError("bad_field", f"{where} = {e.get('input')!r}: {e['msg']}"[:300])
+
+
+def decode_generic(o: list[Any], lim: Limits) -> Message:
+    """The schema-driven decoder (pydantic validation) for an unpacked message array."""
+    cls = KINDS[o[1]]
+    names = _FIELDS[cls]
+    if len(o) != 5 + len(names):
+        raise WireError("bad_field", f"{cls.__name__} has {5 + len(names)} items, got {len(o)}")
+    data: dict[str, Any] = {"version": o[0], "sender": o[2], "seq": o[3],
+                            "stamp": _check_stamp(o[4])}
+    for name, v in zip(names, o[5:], strict=True):
+        if name in _ARRAY_FIELDS:
+            v = _array(v, name)
+        elif name in _TUPLE_FIELDS and type(v) is list:
+            v = tuple(v)
+        data[name] = v
+    try:
+        return cls.model_validate(data, strict=True, context={"limits": lim})
+    except ValidationError as exc:
+        raise _validation_reason(exc) from None
+    except (TypeError, ValueError) as exc:  # a validator tripping over an odd value
+        raise WireError("bad_field", f"{cls.__name__}: {exc}"[:300]) from None
+
+
+_FAST: dict[int, Callable[[list[Any], Limits], Message]] = {
+    1: _decode_yhat, 2: _decode_measurement, 3: _decode_input,
+}
+
+
+def decode(payload: bytes | bytearray | memoryview, key: str | None = None,
+           limits: Limits | None = None) -> Message:
+    """Validate and decode one message; raises :class:`WireError` and nothing else.
+
+    With ``key`` the message must be of the kind that key carries and its sender must match
+    the id in the key (``robot/<id>/...``: sender ``id``, or sender 0 and ``robot == id`` for
+    measurements; plant and net keys: sender 0).
+    """
+    lim = limits or _NO_LIMITS
+    if type(payload) is not bytes:
+        payload = bytes(payload)
+    o = _unpack(payload)
+    if type(o) is not list or len(o) < 5:
+        raise WireError("not_message", f"expected a message array, got {type(o).__name__}")
+    if o[0] != WIRE_VERSION or type(o[0]) is not int:
+        raise WireError("bad_version", f"version = {o[0]!r}, expected {WIRE_VERSION}")
+    kind = o[1]
+    if type(kind) is not int or kind not in KINDS:
+        raise WireError("unknown_kind", f"kind = {kind!r}")
+    fast = _FAST.get(kind)
+    msg = fast(o, lim) if fast is not None else decode_generic(o, lim)
+    if key is not None:
+        check_key(msg, key)
+    return msg
+
+
+def check_key(msg: Message, key: str) -> None:
+    """Raise WireError unless ``msg`` may arrive on ``key`` (see :func:`decode`)."""
+    info = keys.parse(key)
+    if info is None or info.channel is None:
+        raise WireError("kind_mismatch", f"key {key!r} carries no messages")
+    if info.channel is not msg.CHANNEL:
+        raise WireError("kind_mismatch", f"{type(msg).__name__} on {key!r}")
+    if info.robot is None:
+        if msg.sender != 0:
+            raise WireError("sender_mismatch", f"sender {msg.sender} on {key!r}: expected 0")
+    elif isinstance(msg, Measurement):
+        if msg.robot != info.robot:
+            raise WireError("sender_mismatch", f"measurement for robot {msg.robot} on {key!r}")
+    elif msg.sender != info.robot:
+        raise WireError("sender_mismatch", f"sender {msg.sender} on {key!r}")
+
+
+# ---- the receiving end ---------------------------------------------------------------------
+
+
+class RejectCounter:
+    """Counts dropped payloads per reason; logs the first of each reason only, so a flood
+    of garbage cannot flood the log. Thread-safe (zenoh calls back on its own threads)."""
+
+    def __init__(self, name: str = "", logger: logging.Logger | None = None) -> None:
+        self._name = name
+        self._log = logger or _log
+        self._counts: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def reject(self, exc: WireError, key: str | None) -> None:
+        with self._lock:
+            n = self._counts.get(exc.reason, 0) + 1
+            self._counts[exc.reason] = n
+        if n == 1:
+            self._log.warning("%sdropped a message on %s: %s (further %r drops are counted, "
+                              "not logged)", f"{self._name}: " if self._name else "", key, exc,
+                              exc.reason)
+
+    def counts(self) -> dict[str, int]:
+        with self._lock:
+            return dict(self._counts)
+
+    @property
+    def total(self) -> int:
+        with self._lock:
+            return sum(self._counts.values())
+
+    def decode(self, payload: bytes | bytearray | memoryview, key: str | None,
+               limits: Limits | None) -> Message | None:
+        """:func:`decode`, or None (counted and maybe logged) for a bad payload."""
+        try:
+            return decode(payload, key, limits)
+        except WireError as exc:
+            self.reject(exc, key)
+            return None
