@@ -1,0 +1,372 @@
+"""The transport over eclipse-zenoh 1.x: encodes and decodes at its boundary.
+
+zenoh calls back on its own threads. Callbacks given here run through ``dispatch``: by
+default inline on zenoh's thread (they must then be quick and must not call zenoh), or, with
+``dispatch=netem.aio.loop_dispatch(loop)``, on the asyncio loop. Bad payloads are dropped and
+counted per reason (:meth:`ZenohTransport.rejected`), never raised into zenoh.
+
+Congestion control per key: ``Delivery.LOCKSTEP`` (block, reliable: nothing is lost, a slow
+receiver slows the sender) or ``Delivery.REALTIME`` (drop, best effort: for y_hat in real
+time, where a stale estimate is worth less than a fresh one).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Mapping
+from enum import Enum
+from functools import partial
+from typing import TYPE_CHECKING, Any
+
+import zenoh
+
+from netem.aio import Dispatch, inline
+from netem.errors import (
+    QueryFailedError,
+    QueryTimeoutError,
+    TransportClosedError,
+    TransportError,
+    WireError,
+)
+from netem.transport import Callback, Subscription, TransportState, keyexpr_matches
+from netem.wire import Limits, Message, RejectCounter, decode, encode
+from netem.zconfig import ZenohSettings
+
+if TYPE_CHECKING:
+    from netem.aio import MessageStream
+
+_log = logging.getLogger(__name__)
+
+QueryHandler = Callable[[str, Message], Message]
+LivelinessCallback = Callable[[str, bool], None]
+
+
+class Delivery(Enum):
+    LOCKSTEP = "lockstep"  # congestion BLOCK, reliable
+    REALTIME = "realtime"  # congestion DROP, best effort
+
+
+_QOS: dict[Delivery, tuple[zenoh.CongestionControl, zenoh.Reliability]] = {
+    Delivery.LOCKSTEP: (zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE),
+    Delivery.REALTIME: (zenoh.CongestionControl.DROP, zenoh.Reliability.BEST_EFFORT),
+}
+
+
+class _Handle:
+    """A zenoh entity (subscriber, queryable, token) behind the Subscription interface."""
+
+    __slots__ = ("_closed", "_entity", "_owner")
+
+    def __init__(self, owner: ZenohTransport, entity: Any) -> None:
+        self._owner = owner
+        self._entity = entity
+        self._closed = False
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._owner._forget(self)
+        try:
+            self._entity.undeclare()
+        except zenoh.ZError as exc:  # session already closed: nothing left to undeclare
+            _log.debug("undeclare: %s", exc)
+
+    def __enter__(self) -> _Handle:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+class ZenohTransport:
+    """A :class:`~netem.transport.Transport` on one zenoh session.
+
+    ``session``: an open session (closed by :meth:`close` only if ``owns_session``), or use
+    :meth:`open`. ``delivery``: the default QoS; ``per_key``: key expression -> QoS for the
+    keys that differ (first match wins).
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        *,
+        limits: Limits | None = None,
+        dispatch: Dispatch = inline,
+        delivery: Delivery = Delivery.LOCKSTEP,
+        per_key: Mapping[str, Delivery] | None = None,
+        owns_session: bool = False,
+        name: str = "",
+    ) -> None:
+        self._session = session
+        self.limits = limits
+        self._dispatch = dispatch
+        self._delivery = delivery
+        self._per_key = dict(per_key or {})
+        self._owns = owns_session
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._handles: set[_Handle] = set()
+        self._lock = threading.Lock()
+        self._state = TransportState.OPEN
+        self._rejects = RejectCounter(name or "zenoh")
+        self._callback_errors = 0
+
+    @classmethod
+    def open(cls, settings: ZenohSettings | zenoh.Config, **kwargs: Any) -> ZenohTransport:
+        """Open a session from settings (or a ready zenoh.Config); the transport owns it."""
+        conf = settings.to_config() if isinstance(settings, ZenohSettings) else settings
+        try:
+            session = zenoh.open(conf)
+        except zenoh.ZError as exc:
+            raise TransportError(f"cannot open a zenoh session: {exc}") from exc
+        return cls(session, owns_session=True, **kwargs)
+
+    @property
+    def state(self) -> TransportState:
+        return self._state
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self._session
+
+    def _open(self) -> None:
+        if self._state is not TransportState.OPEN:
+            raise TransportClosedError("this zenoh transport is closed; open a new one")
+
+    def _forget(self, handle: _Handle) -> None:
+        with self._lock:
+            self._handles.discard(handle)
+
+    def _keep(self, entity: Any) -> _Handle:
+        h = _Handle(self, entity)
+        with self._lock:
+            self._handles.add(h)
+        return h
+
+    def delivery_for(self, key: str) -> Delivery:
+        for expr, d in self._per_key.items():
+            if keyexpr_matches(expr, key):
+                return d
+        return self._delivery
+
+    # ---- pub/sub ------------------------------------------------------------------------
+
+    def _publisher(self, key: str) -> zenoh.Publisher:
+        pub = self._publishers.get(key)
+        if pub is None:
+            congestion, reliability = _QOS[self.delivery_for(key)]
+            try:
+                pub = self._session.declare_publisher(
+                    key, congestion_control=congestion, reliability=reliability
+                )
+            except zenoh.ZError as exc:
+                raise TransportError(f"declare_publisher({key!r}): {exc}") from exc
+            with self._lock:
+                pub = self._publishers.setdefault(key, pub)
+        return pub
+
+    def publish(self, key: str, msg: Message) -> None:
+        self._open()
+        payload = encode(msg)
+        try:
+            self._publisher(key).put(payload)
+        except zenoh.ZError as exc:
+            raise TransportError(f"put on {key!r}: {exc}") from exc
+
+    def _run(self, fn: Callable[[], None]) -> None:
+        # A user callback that raises must not take zenoh's thread (or the loop) down.
+        try:
+            fn()
+        except Exception:
+            self._callback_errors += 1
+            _log.exception("a subscriber callback raised")
+
+    def subscribe(self, keyexpr: str, callback: Callback) -> Subscription:
+        self._open()
+        rejects, limits, dispatch, run = self._rejects, self.limits, self._dispatch, self._run
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key = str(sample.key_expr)
+            msg = rejects.decode(sample.payload.to_bytes(), key, limits)
+            if msg is not None:
+                if dispatch is inline:  # the hot path: no closures per message
+                    run(partial(callback, key, msg))
+                else:
+                    dispatch(partial(run, partial(callback, key, msg)))
+
+        try:
+            sub = self._session.declare_subscriber(keyexpr, zenoh.handlers.Callback(on_sample))
+        except zenoh.ZError as exc:
+            raise TransportError(f"declare_subscriber({keyexpr!r}): {exc}") from exc
+        return self._keep(sub)
+
+    def stream(self, keyexpr: str) -> MessageStream:
+        from netem.aio import MessageStream
+
+        return MessageStream(self, keyexpr)
+
+    def rejected(self) -> dict[str, int]:
+        return self._rejects.counts()
+
+    def wait_matching(self, key: str, timeout: float = 5.0) -> bool:
+        """Block until a subscriber somewhere matches ``key`` (readiness without sleeping)."""
+        self._open()
+        pub = self._publisher(key)
+        if pub.matching_status:
+            return True
+        ready = threading.Event()
+        def on_status(status: zenoh.MatchingStatus) -> None:
+            if status.matching:
+                ready.set()
+
+        listener = pub.declare_matching_listener(on_status)
+        try:
+            return pub.matching_status or ready.wait(timeout)
+        finally:
+            listener.undeclare()  # type: ignore[no-untyped-call]  # stub lacks "-> None"
+
+    # ---- queries ------------------------------------------------------------------------
+
+    def declare_queryable(self, key: str, handler: QueryHandler) -> Subscription:
+        """Answer queries on ``key``: ``handler(key, request) -> reply`` (via ``dispatch``).
+        A bad request, or a handler that raises, gets an error reply."""
+        self._open()
+        rejects, limits, dispatch = self._rejects, self.limits, self._dispatch
+
+        def on_query(query: zenoh.Query) -> None:
+            qkey = str(query.key_expr)
+            payload = query.payload
+            request = None if payload is None else rejects.decode(payload.to_bytes(), qkey,
+                                                                  limits)
+
+            def answer() -> None:
+                try:
+                    if request is None:
+                        query.reply_err(b"bad request")
+                    else:
+                        query.reply(qkey, encode(handler(qkey, request)))
+                except Exception as exc:
+                    _log.exception("query handler on %s raised", qkey)
+                    query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+                finally:
+                    query.drop()  # type: ignore[no-untyped-call]  # finalises the reply stream now, not at garbage collection
+
+            dispatch(answer)
+
+        try:
+            q = self._session.declare_queryable(key, zenoh.handlers.Callback(on_query))
+        except zenoh.ZError as exc:
+            raise TransportError(f"declare_queryable({key!r}): {exc}") from exc
+        return self._keep(q)
+
+    def query(self, key: str, msg: Message, timeout: float = 5.0) -> Message:
+        """Send ``msg`` to the queryable on ``key`` and return its reply (blocking: from
+        asyncio use ``await netem.aio.in_thread(transport.query, key, msg, timeout)``)."""
+        self._open()
+        try:
+            replies = self._session.get(key, payload=encode(msg), timeout=timeout)
+            for reply in replies:
+                ok = reply.ok
+                if ok is not None:
+                    return decode(ok.payload.to_bytes(), None, self.limits)
+                err = reply.err
+                text = err.payload.to_string() if err is not None else "?"
+                raise QueryFailedError(f"query {key!r}: error reply: {text}")
+        except WireError as exc:
+            raise QueryFailedError(f"query {key!r}: bad reply: {exc}") from exc
+        except zenoh.ZError as exc:
+            raise TransportError(f"query {key!r}: {exc}") from exc
+        raise QueryTimeoutError(f"query {key!r}: no reply within {timeout} s")
+
+    # ---- liveliness ---------------------------------------------------------------------
+
+    def declare_token(self, key: str) -> Subscription:
+        """A liveliness token on ``key``, alive until closed or until this process dies."""
+        self._open()
+        try:
+            token = self._session.liveliness().declare_token(key)
+        except zenoh.ZError as exc:
+            raise TransportError(f"declare_token({key!r}): {exc}") from exc
+        return self._keep(token)
+
+    def subscribe_liveliness(self, keyexpr: str, callback: LivelinessCallback, *,
+                             history: bool = True, dispatch: Dispatch | None = None
+                             ) -> Subscription:
+        """``callback(key, alive)`` when a token matching ``keyexpr`` appears or goes;
+        ``history``: also for the tokens alive already. ``dispatch``: this transport's
+        unless given."""
+        self._open()
+        dispatch, run = dispatch or self._dispatch, self._run
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            key, alive = str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+            dispatch(lambda: run(lambda: callback(key, alive)))
+
+        try:
+            sub = self._session.liveliness().declare_subscriber(
+                keyexpr, zenoh.handlers.Callback(on_sample), history=history
+            )
+        except zenoh.ZError as exc:
+            raise TransportError(f"liveliness subscriber({keyexpr!r}): {exc}") from exc
+        return self._keep(sub)
+
+    def alive(self, keyexpr: str, timeout: float = 2.0) -> list[str]:
+        """The keys of the liveliness tokens alive now (blocking liveliness get)."""
+        self._open()
+        out: list[str] = []
+        try:
+            for reply in self._session.liveliness().get(keyexpr, timeout=timeout):
+                ok = reply.ok
+                if ok is not None:
+                    out.append(str(ok.key_expr))
+        except zenoh.ZError as exc:
+            raise TransportError(f"liveliness get({keyexpr!r}): {exc}") from exc
+        return sorted(out)
+
+    def wait_alive(self, keyexprs: list[str], timeout: float = 10.0) -> bool:
+        """Block until a token matching each key expression is alive."""
+        pending = set(keyexprs)
+        done = threading.Event()
+        lock = threading.Lock()
+
+        def seen(key: str, alive: bool) -> None:
+            with lock:
+                for expr in [e for e in pending if alive and keyexpr_matches(e, key)]:
+                    pending.discard(expr)
+                if not pending:
+                    done.set()
+
+        # Inline: the caller blocks here, possibly on the very loop ``dispatch`` targets.
+        subs = [self.subscribe_liveliness(e, seen, dispatch=inline) for e in keyexprs]
+        try:
+            return not keyexprs or done.wait(timeout)
+        finally:
+            for s in subs:
+                s.close()
+
+    # ---- lifecycle ----------------------------------------------------------------------
+
+    def close(self) -> None:
+        if self._state is TransportState.CLOSED:
+            return
+        self._state = TransportState.CLOSED
+        with self._lock:
+            handles = list(self._handles)
+            publishers = list(self._publishers.values())
+            self._publishers.clear()
+        for h in handles:
+            h.close()
+        for p in publishers:
+            try:
+                p.undeclare()  # type: ignore[no-untyped-call]  # stub lacks "-> None"
+            except zenoh.ZError as exc:
+                _log.debug("undeclare publisher: %s", exc)
+        if self._owns:
+            self._session.close()  # type: ignore[no-untyped-call]  # stub lacks "-> None"
+
+    def __enter__(self) -> ZenohTransport:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
