@@ -85,8 +85,22 @@ class CentroidPath:
                 perp[0], perp[1] = -self._vel[1] / speed, self._vel[0] / speed
             self._perp = perp
 
+        self._last_t = math.nan
+        self._last: tuple[NDArray[np.float64], NDArray[np.float64]] = (self._base, self._base)
+
     def __call__(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(sigma_1d(t), d sigma_1d/dt (t))."""
+        """(sigma_1d(t), d sigma_1d/dt (t)); the arrays returned must not be modified.
+
+        The last value is memoised: the robots of one process share one path and ask for
+        the same t in turn.
+        """
+        if t == self._last_t:
+            return self._last
+        out = self._evaluate(t)
+        self._last_t, self._last = t, out
+        return out
+
+    def _evaluate(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         s = self.spec
         pos = self._base.copy()
         vel = np.zeros(self.dim)

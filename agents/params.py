@@ -32,13 +32,18 @@ class Detection(_Frozen):
     """Local fault detection (t_f,i of (18)), isolation persistence (24), exclusion (IV.D)."""
 
     local_threshold: float = Field(
-        0.03, gt=0, description="||filtered (x_m - z)|| above this starts compensation (t_f,i)"
+        0.015,
+        gt=0,
+        description=(
+            "||low-passed (x_m - z)|| above this starts compensation (t_f,i); about 5 times "
+            "the filtered noise for sigma = 0.01 m, local_filter_tau = 0.1 s, dt = 0.01 s"
+        ),
     )
     local_filter_tau: float = Field(
         0.1, ge=0, description="low-pass (s) on x_m - z before comparing to local_threshold"
     )
     persistence_s: float = Field(
-        0.3, ge=0, description="(24) must hold continuously this long before robot i isolates l"
+        0.5, ge=0, description="(24) must hold continuously this long before robot i isolates l"
     )
     warmup_s: float = Field(
         2.0, ge=0, description="no isolation before this time (the observer's initial transient)"
@@ -77,9 +82,11 @@ class CalibratedThresholds(_Frozen):
     """
 
     mode: Literal["calibrated"] = "calibrated"
-    margin: float = Field(2.0, gt=1.0)
+    margin: float = Field(2.5, gt=1.0)
     seeds: int = Field(6, ge=1, description="number of fault-free calibration runs")
     seed_base: int = Field(10_000, ge=0, description="calibration seeds are seed_base + 0..seeds-1")
-    duration: float | None = Field(None, gt=0, description="calibration run length (default: the scenario's)")
+    duration: float | None = Field(
+        None, gt=0, description="calibration run length (default: the scenario's)"
+    )
     fingerprint: str | None = None
     values: tuple[tuple[float, ...], ...] | None = None

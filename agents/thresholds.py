@@ -1,0 +1,168 @@
+"""Thresholds (28) and the Appendix A bound beta (38).
+
+mu_k(t) = (2 d_i + delta_ik) ||y~*_k(0)|| e^{-lambda t} + (2 d_i + delta_ik) beta + delta_ik eta_bar
+
+- lambda = k_o * min_k lambda_min(L + e_k e_k^T): block k of every robot's estimate obeys
+  d y~*_k/dt = -k_o (L + e_k e_k^T) y~*_k (decoupled per block, SPEC 3), so its worst mode.
+- beta from Appendix A, optimised over the free matrices. With K = k I, G = g I and E_j = eps_j I
+  the constants of (35) are gamma_1 = N/eps_1, gamma_2 = g^2/eps_2, gamma_3 = N k^2/eps_3,
+  gamma_4 = N k^2/eps_4, rho_1 = k_o lambda_min(L~*) - eps_1 - 1/gamma_5, and Lambda > 0 of (36)
+  reads a = 2k - eps_4 > 0, b = 2 - gamma_5 N - eps_2 - eps_3 > 0, a b > 1.
+  rho_1 > 0 needs gamma_5 > 1/(k_o lambda_min) and a b > 1 needs gamma_5 < (2 - 1/(2k))/N, so a
+  solution exists iff k_o > N / ((2 - 1/(2k)) lambda_min(L~*)) (the SPEC's N/2 bound, sharpened
+  by the a b > 1 condition). :func:`analytic_beta` says so and names that k_o when it fails.
+
+Calibrated thresholds keep the transient term of (28) and replace its constant part by the
+largest residual seen in fault-free seeded runs times a stated margin (cli/calibrate.py).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.topology import Topology
+
+
+class ThresholdError(ValueError):
+    """Thresholds that cannot be built (e.g. Appendix A infeasible)."""
+
+
+def lambda_min_tilde(laplacian: NDArray[np.float64]) -> float:
+    """lambda_min(L~*) = min_k lambda_min(L + e_k e_k^T) (L~* is that, block-permuted)."""
+    n = laplacian.shape[0]
+    best = math.inf
+    for k in range(n):
+        m = laplacian.copy()
+        m[k, k] += 1.0
+        best = min(best, float(np.linalg.eigvalsh(m)[0]))
+    return best
+
+
+def decay_rate(topology: Topology, k_o: float) -> float:
+    """lambda of (26)/(28): the slowest decay of any block's estimation error."""
+    return k_o * lambda_min_tilde(topology.laplacian())
+
+
+def min_feasible_k_o(topology: Topology, K: float) -> float:
+    """Appendix A has a solution for every k_o strictly above this value."""
+    lam = lambda_min_tilde(topology.laplacian())
+    return topology.n_robots / ((2.0 - 1.0 / (2.0 * K)) * lam)
+
+
+@dataclass(frozen=True)
+class AnalyticResult:
+    feasible: bool
+    beta: float | None
+    k_o_min: float
+    lambda_min: float
+    detail: str
+    eps: tuple[float, float, float, float] | None = None
+    gamma5: float | None = None
+
+
+def analytic_beta(
+    topology: Topology, k_o: float, K: float, G: float, eta_bar: float, phi_d: float
+) -> AnalyticResult:
+    """beta(eta_bar, phi_d) of (38), minimised over eps_1..eps_4 and gamma_5."""
+    n_rob = topology.n_robots
+    lam = lambda_min_tilde(topology.laplacian())
+    k_min = min_feasible_k_o(topology, K)
+    if k_o <= k_min:
+        return AnalyticResult(
+            False,
+            None,
+            k_min,
+            lam,
+            (
+                f"Appendix A has no solution: k_o = {k_o:g} gives k_o*lambda_min(L~*) = "
+                f"{k_o * lam:.3f}, it needs more than N/(2 - 1/(2K)) = "
+                f"{n_rob / (2 - 1 / (2 * K)):.3f}; any k_o > {k_min:.3f} would give one"
+            ),
+        )
+    from scipy.optimize import minimize
+
+    c = k_o * lam
+    g5_lo = 1.0 / c
+    g5_hi = (2.0 - 1.0 / (2.0 * K)) / n_rob
+
+    def unpack(v: NDArray[np.float64]) -> tuple[float, float, float, float, float]:
+        # gamma_5 on (g5_lo, g5_hi) by a logistic, eps_j = exp(v_j).
+        g5 = g5_lo + (g5_hi - g5_lo) / (1.0 + math.exp(-v[4]))
+        return math.exp(v[0]), math.exp(v[1]), math.exp(v[2]), math.exp(v[3]), g5
+
+    def margins(v: NDArray[np.float64]) -> tuple[float, float, float, float]:
+        e1, e2, e3, e4, g5 = unpack(v)
+        rho1 = c - e1 - 1.0 / g5
+        a = 2.0 * K - e4
+        b = 2.0 - g5 * n_rob - e2 - e3
+        return rho1, a, b, a * b - 1.0
+
+    def beta_sq(v: NDArray[np.float64]) -> float:
+        e1, e2, e3, e4, _ = unpack(v)
+        rho1, a, b, ab = margins(v)
+        if min(rho1, a, b, ab) <= 0:
+            return 1e30
+        g1, g2 = n_rob / e1, G * G / e2
+        g3, g4 = n_rob * K * K / e3, n_rob * K * K / e4
+        return ((g1 + g3 + g4) * eta_bar**2 + g2 * phi_d**2) / rho1
+
+    cons = [{"type": "ineq", "fun": (lambda v, i=i: margins(v)[i] - 1e-9)} for i in range(4)]
+    best: tuple[float, NDArray[np.float64]] | None = None
+    for e_start in (-6.0, -3.0, -1.0):
+        for g_start in (-2.0, 0.0, 2.0):
+            x0 = np.array([e_start, e_start, e_start, e_start, g_start])
+            if beta_sq(x0) >= 1e30:
+                x0 = np.array([math.log(1e-3 * c)] + [math.log(1e-3)] * 3 + [g_start])
+            if beta_sq(x0) >= 1e30:
+                continue
+            res = minimize(beta_sq, x0, method="SLSQP", constraints=cons, options={"maxiter": 500})
+            val = beta_sq(res.x)
+            if val < 1e30 and (best is None or val < best[0]):
+                best = (val, res.x)
+    if best is None:
+        return AnalyticResult(False, None, k_min, lam, "optimiser found no feasible point")
+    e1, e2, e3, e4, g5 = unpack(best[1])
+    return AnalyticResult(
+        True,
+        math.sqrt(best[0]),
+        k_min,
+        lam,
+        f"beta = {math.sqrt(best[0]):.4g} (eps = {e1:.3g}, {e2:.3g}, {e3:.3g}, {e4:.3g}; gamma_5 = {g5:.3g})",
+        (e1, e2, e3, e4),
+        g5,
+    )
+
+
+def transient_coefficients(topology: Topology, robot: int, y0_bound: float) -> dict[int, float]:
+    """(2 d_i + delta_ik) ||y~*_k(0)|| for every k (the e^{-lambda t} term of (28))."""
+    d = len(topology.neighbours(robot))
+    return {k: (2 * d + (1 if k == robot else 0)) * y0_bound for k in topology.ids}
+
+
+def analytic_constants(
+    topology: Topology, robot: int, beta: float, eta_bar: float
+) -> dict[int, float]:
+    """(2 d_i + delta_ik) beta + delta_ik eta_bar for every k."""
+    d = len(topology.neighbours(robot))
+    return {
+        k: (2 * d + (1 if k == robot else 0)) * beta + (eta_bar if k == robot else 0.0)
+        for k in topology.ids
+    }
+
+
+def y0_bound(n_robots: int, start_radius: float, eta_bar: float) -> float:
+    """||y~*_k(0)|| for a start area of radius ``start_radius`` about the prior.
+
+    Robot k initialises its own block from its measurement (error <= eta_bar); every other
+    robot starts block k at the prior, at most ``start_radius`` away; stacked over N robots.
+    """
+    return math.sqrt((n_robots - 1) * start_radius**2 + eta_bar**2)
+
+
+def as_table(values: Mapping[int, Mapping[int, float]], ids: tuple[int, ...]) -> list[list[float]]:
+    return [[float(values[i][k]) for k in ids] for i in ids]

@@ -1,0 +1,130 @@
+"""Turn a Scenario into brains, a plant and initial conditions (shared by every run mode)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.brain import Brain, Thresholds
+from agents.formation import CentroidPath
+from agents.params import AnalyticThresholds
+from agents.thresholds import (
+    analytic_beta,
+    analytic_constants,
+    decay_rate,
+    transient_coefficients,
+    y0_bound,
+)
+from agents.topology import Topology
+from cli.scenario import Scenario, ScenarioError
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class Streams:
+    """The run's seeded generators, one per concern, so adding one never shifts another."""
+
+    start: np.random.Generator
+    noise: np.random.Generator
+    net_seed: int
+
+    @classmethod
+    def from_seed(cls, seed: int) -> Streams:
+        ss = np.random.SeedSequence(seed)
+        a, b, c = ss.spawn(3)
+        return cls(
+            np.random.default_rng(a),
+            np.random.default_rng(b),
+            int(c.generate_state(1, dtype=np.uint32)[0]),
+        )
+
+
+def eta_bar(sc: Scenario) -> float:
+    """Noise bound used by the thresholds: 4 sigma per component, as a norm."""
+    th = sc.thresholds
+    if isinstance(th, AnalyticThresholds) and th.eta_bar is not None:
+        return th.eta_bar
+    return 4.0 * sc.noise.sigma * math.sqrt(sc.dim)
+
+
+def start_radius(sc: Scenario) -> float:
+    """Radius of the known start area about the path's start (the prior)."""
+    return sc.formation.circumradius(sc.team.robots) + sc.start.spread
+
+
+def initial_positions(sc: Scenario, rng: np.random.Generator) -> FloatArray:
+    """Formation slots about the path's start, each moved by up to ``start.spread``."""
+    n, dim = sc.team.robots, sc.dim
+    c0, _ = CentroidPath(sc.path, dim)(0.0)
+    x0 = c0 + sc.formation.offsets(n, dim)
+    d = rng.standard_normal((n, dim))
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    radius = sc.start.spread * rng.random((n, 1)) ** (1.0 / dim)
+    return np.asarray(x0 + d * radius, dtype=np.float64)
+
+
+def transient_and_decay(sc: Scenario, topo: Topology) -> tuple[dict[int, dict[int, float]], float]:
+    y0 = y0_bound(sc.team.robots, start_radius(sc), eta_bar(sc))
+    trans = {i: transient_coefficients(topo, i, y0) for i in topo.ids}
+    return trans, decay_rate(topo, sc.gains.k_o)
+
+
+def analytic_thresholds(sc: Scenario, topo: Topology) -> dict[int, Thresholds]:
+    th = sc.thresholds
+    assert isinstance(th, AnalyticThresholds)
+    eb = eta_bar(sc)
+    res = analytic_beta(topo, sc.gains.k_o, sc.gains.K, sc.gains.G, eb, th.phi_d)
+    if not res.feasible or res.beta is None:
+        raise ScenarioError(f"thresholds.mode = 'analytic': {res.detail}")
+    trans, lam = transient_and_decay(sc, topo)
+    if th.y0_bound is not None:
+        trans = {i: transient_coefficients(topo, i, th.y0_bound) for i in topo.ids}
+    return {
+        i: Thresholds(analytic_constants(topo, i, res.beta, eb), trans[i], lam, "analytic")
+        for i in topo.ids
+    }
+
+
+def thresholds_from_table(
+    sc: Scenario, topo: Topology, table: tuple[tuple[float, ...], ...] | list[list[float]]
+) -> dict[int, Thresholds]:
+    ids = topo.ids
+    if len(table) != len(ids) or any(len(row) != len(ids) for row in table):
+        raise ScenarioError(
+            f"thresholds.values must be a {len(ids)} x {len(ids)} table, got {len(table)} rows"
+        )
+    trans, lam = transient_and_decay(sc, topo)
+    return {
+        i: Thresholds({k: float(table[a][b]) for b, k in enumerate(ids)}, trans[i], lam)
+        for a, i in enumerate(ids)
+    }
+
+
+def make_brain(
+    sc: Scenario,
+    topo: Topology,
+    robot: int,
+    thresholds: Thresholds,
+    first_measurement: FloatArray,
+    path: CentroidPath | None = None,
+) -> Brain:
+    """Robot ``robot``'s brain; brains of one process may share one ``path`` (memoised)."""
+    path = CentroidPath(sc.path, sc.dim) if path is None else path
+    prior = path(0.0)[0].copy()
+    return Brain(
+        robot_id=robot,
+        members=topo.ids,
+        neighbours=topo.neighbours(robot),
+        gains=sc.gains,
+        detection=sc.detection,
+        formation=sc.formation,
+        path=path,
+        thresholds=thresholds,
+        dt=sc.dt,
+        first_measurement=first_measurement,
+        prior=prior,
+    )

@@ -1,0 +1,148 @@
+"""Calibrated thresholds: the largest residual of fault-free seeded runs, times a margin.
+
+For robot i about robot k the calibrated constant is
+
+    c_ik = margin * max_{seeds} max_{t >= warmup} ( ||^i r_k(t)|| - a_ik e^{-lambda t} )
+
+where a_ik e^{-lambda t} is the transient term of (28) that the threshold keeps. The runs
+are the scenario itself with its faults removed, on seeds ``seed_base + 0 .. seeds - 1``
+(never the seeds a user runs by default), with the scenario's network. The result is tied
+to a fingerprint of everything that shapes the residuals (team, topology, gains, noise,
+formation, path, detection warm-up, network, step), so a scenario changed on the command
+line (``--robots 6``) is recalibrated, not run with stale values.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.brain import Brain, Thresholds
+from agents.params import CalibratedThresholds
+from cli.build import analytic_thresholds, thresholds_from_table, transient_and_decay
+from cli.inprocess import Recorder, run_inprocess
+from cli.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class Calibration:
+    fingerprint: str
+    margin: float
+    seeds: tuple[int, ...]
+    duration: float
+    maxima: tuple[tuple[float, ...], ...]  # worst residual (less transient) per (i, k)
+    values: tuple[tuple[float, ...], ...]  # maxima * margin
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "fingerprint": self.fingerprint,
+            "margin": self.margin,
+            "seeds": list(self.seeds),
+            "duration": self.duration,
+            "maxima": [list(r) for r in self.maxima],
+            "values": [list(r) for r in self.values],
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> Calibration:
+        return cls(
+            str(d["fingerprint"]),
+            float(d["margin"]),
+            tuple(int(s) for s in d["seeds"]),
+            float(d["duration"]),
+            tuple(tuple(float(v) for v in r) for r in d["maxima"]),
+            tuple(tuple(float(v) for v in r) for r in d["values"]),
+        )
+
+
+def fingerprint(sc: Scenario) -> str:
+    """Hash of what shapes fault-free residuals (plus the calibration settings)."""
+    th = sc.thresholds
+    assert isinstance(th, CalibratedThresholds)
+    data = sc.model_dump(
+        mode="json", exclude={"name", "description", "seed", "faults", "thresholds"}
+    )
+    data["calibration"] = {
+        "margin": th.margin,
+        "seeds": th.seeds,
+        "seed_base": th.seed_base,
+        "duration": th.duration,
+    }
+    blob = json.dumps(data, sort_keys=True).encode()
+    return hashlib.sha256(blob).hexdigest()[:16]
+
+
+def _cache_dir() -> Path:
+    base = os.environ.get("FDIR_CACHE") or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "fdir"
+    )
+    return Path(base) / "calibration"
+
+
+def calibrate(sc: Scenario, progress: Any = None) -> Calibration:
+    th = sc.thresholds
+    assert isinstance(th, CalibratedThresholds)
+    topo = sc.topology()
+    ids = topo.ids
+    trans, lam = transient_and_decay(sc, topo)
+    never = {i: Thresholds(dict.fromkeys(ids, math.inf), trans[i], lam) for i in ids}
+    duration = th.duration if th.duration is not None else sc.duration
+    free = sc.model_copy(update={"faults": (), "duration": duration})
+    worst = np.zeros((len(ids), len(ids)))
+    a = np.array([[trans[i][k] for k in ids] for i in ids])
+    warm = sc.detection.warmup_s
+    seeds = tuple(th.seed_base + s for s in range(th.seeds))
+
+    def record(t: float, brains: dict[int, Brain]) -> None:
+        if t < warm:
+            return
+        decay = math.exp(-lam * t)
+        for p, i in enumerate(ids):
+            b = brains[i]
+            np.maximum(worst[p], b.residual_norms() - a[p] * decay, out=worst[p])
+
+    for n, s in enumerate(seeds):
+        run_inprocess(free, never, seed=s, recorder=Recorder(record), record_truth=False)
+        if progress is not None:
+            progress(n + 1, len(seeds))
+    maxima = tuple(tuple(float(v) for v in row) for row in worst)
+    values = tuple(tuple(float(max(v, 1e-9) * th.margin) for v in row) for row in worst)
+    return Calibration(fingerprint(sc), th.margin, seeds, duration, maxima, values)
+
+
+def cached_calibration(sc: Scenario, progress: Any = None) -> Calibration:
+    fp = fingerprint(sc)
+    path = _cache_dir() / f"{fp}.json"
+    try:
+        cal = Calibration.from_json(json.loads(path.read_text()))
+        if cal.fingerprint == fp:
+            return cal
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    cal = calibrate(sc, progress)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(cal.to_json()))
+        tmp.replace(path)
+    except OSError:
+        pass  # a read-only cache only costs a recalibration next time
+    return cal
+
+
+def resolve_thresholds(sc: Scenario, progress: Any = None) -> dict[int, Thresholds]:
+    """The thresholds a run uses: analytic, or calibrated (from the file, cache, or fresh)."""
+    topo = sc.topology()
+    th = sc.thresholds
+    if not isinstance(th, CalibratedThresholds):
+        return analytic_thresholds(sc, topo)
+    if th.values is not None and th.fingerprint == fingerprint(sc):
+        return thresholds_from_table(sc, topo, th.values)
+    return thresholds_from_table(sc, topo, cached_calibration(sc, progress).values)

@@ -1,0 +1,217 @@
+"""`fdir run` and `fdir calibrate`: headless runs of a scenario file."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from agents.params import CalibratedThresholds
+from agents.topology import TopologyKind
+from cli.calibrate import calibrate, fingerprint, resolve_thresholds
+from cli.inprocess import run_inprocess
+from cli.options import apply_overrides
+from cli.scenario import Scenario, ScenarioError, load_scenario
+from cli.summary import render, summarise
+
+err = Console(stderr=True)
+
+ScenarioArg = Annotated[
+    Path, typer.Argument(help="scenario TOML file, e.g. scenarios/paper_experiment.toml")
+]
+SeedOpt = Annotated[
+    int | None, typer.Option("--seed", help="seed of the run (default: the file's)")
+]
+RobotsOpt = Annotated[int | None, typer.Option("--robots", min=3, help="team size N")]
+TopoOpt = Annotated[TopologyKind | None, typer.Option("--topology", help="communication graph")]
+DimOpt = Annotated[int | None, typer.Option("--dim", min=1, max=6, help="state dimension n")]
+DurOpt = Annotated[float | None, typer.Option("--duration", min=0.01, help="simulated seconds")]
+ClearOpt = Annotated[bool, typer.Option("--clear-faults", help="drop the file's faults first")]
+FaultOpt = Annotated[
+    list[str] | None,
+    typer.Option("--fault", help="ROBOT:KIND@T[:key=value...], e.g. 5:stop@60 (repeatable)"),
+]
+JsonOpt = Annotated[
+    bool, typer.Option("--json", help="print one JSON object on stdout, nothing else")
+]
+
+
+def _load(
+    path: Path,
+    seed: int | None = None,
+    robots: int | None = None,
+    topology: TopologyKind | None = None,
+    dim: int | None = None,
+    duration: float | None = None,
+    clear_faults: bool = False,
+    faults: list[str] | None = None,
+) -> Scenario:
+    try:
+        sc = load_scenario(path)
+        return apply_overrides(
+            sc,
+            robots=robots,
+            topology=topology,
+            dim=dim,
+            duration=duration,
+            seed=seed,
+            clear_faults=clear_faults,
+            faults=faults or (),
+        )
+    except ScenarioError as exc:
+        err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
+        raise typer.Exit(code=2) from None
+
+
+def _progress_wanted(json_out: bool) -> bool:
+    return sys.stderr.isatty()
+
+
+def run(
+    scenario: ScenarioArg,
+    seed: SeedOpt = None,
+    robots: RobotsOpt = None,
+    topology: TopoOpt = None,
+    dim: DimOpt = None,
+    duration: DurOpt = None,
+    clear_faults: ClearOpt = False,
+    fault: FaultOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Run a scenario headless and print what the team decided and how well it did."""
+    sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault)
+    show = _progress_wanted(json_out)
+    try:
+        with Progress(
+            TextColumn("{task.description}"),
+            BarColumn(),
+            TextColumn("{task.fields[info]}"),
+            TimeElapsedColumn(),
+            console=err,
+            disable=not show,
+            transient=True,
+        ) as bar:
+            cal_task = bar.add_task("calibrating", total=None, info="", visible=False)
+
+            def cal_progress(done: int, total: int) -> None:
+                bar.update(
+                    cal_task,
+                    visible=True,
+                    total=total,
+                    completed=done,
+                    info=f"{done}/{total} fault-free runs",
+                )
+
+            thresholds = resolve_thresholds(sc, cal_progress)
+            bar.update(cal_task, visible=False)
+            task = bar.add_task("simulating", total=sc.duration, info="")
+
+            def progress(t: float) -> None:
+                bar.update(task, completed=t, info=f"t = {t:6.1f} s")
+
+            res = run_inprocess(sc, thresholds, progress=progress)
+    except ScenarioError as exc:
+        err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
+        raise typer.Exit(code=2) from None
+    summary = summarise(sc, res)
+    if json_out:
+        sys.stdout.write(json.dumps(summary) + "\n")
+    else:
+        typer.echo(render(summary))
+
+
+def calibrate_cmd(
+    scenario: ScenarioArg,
+    robots: RobotsOpt = None,
+    topology: TopoOpt = None,
+    dim: DimOpt = None,
+    margin: Annotated[
+        float | None,
+        typer.Option("--margin", min=1.0, help="threshold = margin x largest residual"),
+    ] = None,
+    seeds: Annotated[
+        int | None, typer.Option("--seeds", min=1, help="number of fault-free runs")
+    ] = None,
+    write: Annotated[
+        bool, typer.Option("--write", help="write the values into the scenario file")
+    ] = False,
+    json_out: JsonOpt = False,
+) -> None:
+    """Calibrate thresholds from fault-free seeded runs of the scenario; print (and --write) them."""
+    sc = _load(scenario, robots=robots, topology=topology, dim=dim)
+    th = sc.thresholds
+    if not isinstance(th, CalibratedThresholds):
+        th = CalibratedThresholds()
+    update: dict[str, Any] = {}
+    if margin is not None:
+        update["margin"] = margin
+    if seeds is not None:
+        update["seeds"] = seeds
+    sc = sc.model_copy(update={"thresholds": th.model_copy(update=update)})
+    done = {"n": 0}
+
+    def progress(n: int, total: int) -> None:
+        done["n"] = n
+        if sys.stderr.isatty():
+            err.print(f"  fault-free run {n}/{total}", highlight=False)
+
+    cal = calibrate(sc, progress)
+    out = cal.to_json() | {"scenario": sc.name, "robots": list(sc.ids)}
+    if json_out:
+        sys.stdout.write(json.dumps(out) + "\n")
+    else:
+        typer.echo(
+            f"calibrated thresholds for {sc.name}: margin {cal.margin:g} over "
+            f"{len(cal.seeds)} fault-free runs (seeds {cal.seeds[0]}..{cal.seeds[-1]}, "
+            f"{cal.duration:g} s each), fingerprint {cal.fingerprint}"
+        )
+        typer.echo("row i = robot i, column k = threshold about robot k (m):")
+        ids = sc.ids
+        typer.echo("      " + "".join(f"{k:>9d}" for k in ids))
+        for i, row in zip(ids, cal.values, strict=True):
+            typer.echo(f"  {i:3d} " + "".join(f"{v:9.4f}" for v in row))
+    if write:
+        _write_values(scenario, sc, cal.values, cal.margin, len(cal.seeds))
+        if not json_out:
+            typer.echo(f"written to {scenario} [thresholds]")
+
+
+def _write_values(
+    path: Path, sc: Scenario, values: tuple[tuple[float, ...], ...], margin: float, seeds: int
+) -> None:
+    """Replace the file's [thresholds] table, keep every other line as it is."""
+    text = path.read_text(encoding="utf-8").splitlines()
+    out: list[str] = []
+    skipping = False
+    for line in text:
+        stripped = line.strip()
+        if stripped.startswith("["):
+            skipping = stripped == "[thresholds]"
+            if skipping:
+                continue
+        if not skipping:
+            out.append(line)
+    while out and not out[-1].strip():
+        out.pop()
+    rows = ",\n".join("  [" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in values)
+    block = [
+        "",
+        "[thresholds]",
+        'mode = "calibrated"',
+        f"margin = {margin:g}",
+        f"seeds = {seeds}",
+        f'fingerprint = "{fingerprint(sc)}"   # written by fdir calibrate --write',
+        f"values = [\n{rows},\n]",
+    ]
+    # [thresholds] must not land inside an array of tables ([[faults]]): put it before them.
+    try:
+        first_array = next(k for k, ln in enumerate(out) if ln.strip().startswith("[["))
+    except StopIteration:
+        first_array = len(out)
+    merged = out[:first_array] + block[1:] + [""] + out[first_array:]
+    path.write_text("\n".join(merged).rstrip() + "\n", encoding="utf-8")

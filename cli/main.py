@@ -1,0 +1,21 @@
+"""The `fdir` command: one small module per command group, composed here."""
+
+from __future__ import annotations
+
+import typer
+
+from cli import cmd_run
+
+app = typer.Typer(
+    name="fdir",
+    help="Distributed fault detection, isolation and recovery for networked robots.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+app.command("run")(cmd_run.run)
+app.command("calibrate")(cmd_run.calibrate_cmd)
+
+
+if __name__ == "__main__":
+    app()
