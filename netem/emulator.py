@@ -5,6 +5,8 @@ messages that arrive on robot ``j``'s yhat key; every other message passes untou
 Delayed copies come out through a :class:`~netem.scheduler.Scheduler`: a
 :class:`~netem.scheduler.VirtualScheduler` in lockstep (optionally quantised to the step
 ``dt``, so delays are whole steps), an :class:`~netem.scheduler.AsyncioScheduler` in real time.
+With ``clock="arrival"`` a copy due now is delivered from inside the arrival callback; with
+``clock="stamp"`` every copy goes through the scheduler (delivered by ``run_until``).
 
 Per link it counts (see :class:`LinkStats`) what the sender sent (from its sequence numbers),
 what arrived at the emulator, what the emulation did with it, and separately the sequence
@@ -274,11 +276,14 @@ class EmulatedTransport:
             for when in d.times:
                 if self._quantum is not None:
                     when = quantise(when, self._quantum)
-                if when <= now + _EPS:
+                # With stamp time nothing is delivered from inside the arrival callback: the
+                # run's clock (run_until) decides, whatever the arrival timing was.
+                if when <= now + _EPS and not self._use_stamp:
                     deliver_now += 1
                 else:
                     link.in_flight += 1
-                    self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True))
+                    self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True),
+                                            (src,))
             listeners = tuple(self._arrival_listeners)
         for _ in range(deliver_now):
             self._deliver(link, key, msg, False)

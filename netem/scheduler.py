@@ -20,24 +20,28 @@ class Scheduler(Protocol):
     def now(self) -> float:
         """Current time (s) on the run's clock."""
 
-    def call_at(self, t: float, fn: Callable[[], None]) -> None:
-        """Run ``fn`` at time ``t`` (at once if ``t`` is not in the future)."""
+    def call_at(self, t: float, fn: Callable[[], None], tie: tuple[int, ...] = ()) -> None:
+        """Run ``fn`` at time ``t`` (as soon as possible if ``t`` is not in the future).
+        ``tie`` orders events due at the same time before insertion order does, where the
+        scheduler keeps an order at all (the virtual one)."""
 
 
 class VirtualScheduler:
-    """Virtual time, advanced only by :meth:`run_until`; events run in (time, insertion)
-    order, so a seeded run is reproducible bit for bit."""
+    """Virtual time, advanced only by :meth:`run_until`; events run in (time, tie,
+    insertion) order, so a seeded run is reproducible bit for bit. The emulator's tie is
+    the source robot, so equal-time deliveries do not depend on which of two processes'
+    messages happened to arrive first."""
 
     def __init__(self, start: float = 0.0) -> None:
         self._now = start
-        self._heap: list[tuple[float, int, Callable[[], None]]] = []
+        self._heap: list[tuple[float, tuple[int, ...], int, Callable[[], None]]] = []
         self._counter = itertools.count()
 
     def now(self) -> float:
         return self._now
 
-    def call_at(self, t: float, fn: Callable[[], None]) -> None:
-        heapq.heappush(self._heap, (t, next(self._counter), fn))
+    def call_at(self, t: float, fn: Callable[[], None], tie: tuple[int, ...] = ()) -> None:
+        heapq.heappush(self._heap, (t, tie, next(self._counter), fn))
 
     def run_until(self, t: float) -> int:
         """Run every event due by ``t`` (events they schedule too), then set the clock to
@@ -45,7 +49,7 @@ class VirtualScheduler:
         ran = 0
         heap = self._heap
         while heap and heap[0][0] <= t + _EPS:
-            when, _, fn = heapq.heappop(heap)
+            when, _, _, fn = heapq.heappop(heap)
             self._now = max(self._now, when)
             fn()
             ran += 1
@@ -76,7 +80,7 @@ class AsyncioScheduler:
     def now(self) -> float:
         return (self._loop.time() - self._origin) * self._speed
 
-    def call_at(self, t: float, fn: Callable[[], None]) -> None:
+    def call_at(self, t: float, fn: Callable[[], None], tie: tuple[int, ...] = ()) -> None:
         self._loop.call_at(self._origin + t / self._speed, fn)
 
 

@@ -53,6 +53,12 @@ _QOS: dict[Delivery, tuple[zenoh.CongestionControl, zenoh.Reliability]] = {
 }
 
 
+def _matching(pub: zenoh.Publisher) -> bool:
+    # The stubs say bool; 1.10 returns a MatchingStatus object, which is always truthy.
+    status: Any = pub.matching_status
+    return bool(getattr(status, "matching", status))
+
+
 class _Handle:
     """A zenoh entity (subscriber, queryable, token) behind the Subscription interface."""
 
@@ -213,7 +219,7 @@ class ZenohTransport:
         """Block until a subscriber somewhere matches ``key`` (readiness without sleeping)."""
         self._open()
         pub = self._publisher(key)
-        if pub.matching_status:
+        if _matching(pub):
             return True
         ready = threading.Event()
         def on_status(status: zenoh.MatchingStatus) -> None:
@@ -222,7 +228,7 @@ class ZenohTransport:
 
         listener = pub.declare_matching_listener(on_status)
         try:
-            return pub.matching_status or ready.wait(timeout)
+            return _matching(pub) or ready.wait(timeout)
         finally:
             listener.undeclare()  # type: ignore[no-untyped-call]  # stub lacks "-> None"
 
