@@ -356,7 +356,8 @@ class NetCommand(Message):
             for sel in self.links or ():
                 parse_selector(sel)
         except ValueError as exc:
-            raise WireError("bad_field", f"net command: {exc}") from None
+            first = " ".join(str(exc).split("\n")[:2])
+            raise WireError("bad_field", f"net command: {first}"[:300]) from None
 
     @classmethod
     def from_spec(cls, spec: str, *, seq: int = 0, stamp: float = 0.0) -> NetCommand:

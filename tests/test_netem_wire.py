@@ -1,0 +1,190 @@
+"""The codec: round trips, fast path == schema path, and a flood of malformed payloads."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from netem import keys
+from netem.errors import WireError
+from netem.transport import MemoryBus
+from netem.wire import (
+    REASONS,
+    FaultAck,
+    FaultCommand,
+    Input,
+    Limits,
+    Measurement,
+    Message,
+    NetCommand,
+    Status,
+    Truth,
+    YHat,
+    decode,
+    decode_generic,
+    encode,
+    encode_generic,
+)
+
+LIM = Limits(max_robot=5, dim=2)
+T = "w"
+
+
+def _y(sender: int = 2, members: tuple[int, ...] = (1, 2, 3, 4, 5), seq: int = 7) -> YHat:
+    y = np.arange(2.0 * len(members)).reshape(len(members), 2)
+    return YHat(sender=sender, seq=seq, stamp=0.25, step=25, members=members, y_hat=y)
+
+
+SAMPLES: list[tuple[str, Message]] = [
+    (keys.yhat(T, 2), _y()),
+    (keys.meas(T, 4), Measurement(seq=3, stamp=0.1, step=10, robot=4, x_m=[0.5, -1.0])),
+    (keys.input_(T, 3), Input(sender=3, seq=1, stamp=0.1, step=10, u=[0.1, 0.2])),
+    (keys.truth(T), Truth(step=1, ids=(1, 2, 3), x=np.ones((3, 2)), phi=np.zeros((3, 2)))),
+    (keys.fault(T), FaultCommand(action="inject", robot=5, fault={"kind": "stop", "t_start":
+                                                                   60.0, "value": [1.0, 2.0]})),
+    (keys.fault(T), FaultAck(ok=False, message="no such robot")),
+    (keys.net_cmd(T), NetCommand.from_spec("1>2:loss=5%,delay=20ms")),
+    (keys.status(T, 1), Status(sender=1, robot=1, step=3, members=(1, 2, 3), isolated=(3,),
+                               ratio=[0.1, 0.2, 1.5], counters={"rejected": 0, "mode": "rt"})),
+]
+
+
+@pytest.mark.parametrize(("key", "msg"), SAMPLES, ids=[type(m).__name__ for _, m in SAMPLES])
+def test_round_trip_and_fast_path_agree(key: str, msg: Message) -> None:
+    data = encode(msg)
+    assert data == encode_generic(msg)
+    back = decode(data, key, LIM)
+    assert back == msg and type(back) is type(msg)
+    assert decode_generic(msgpack.unpackb(data), LIM) == back
+    # A decoded array is read-only: the message is frozen all the way down.
+    for v in back.__dict__.values():
+        if isinstance(v, np.ndarray):
+            assert not v.flags.writeable
+
+
+def test_arrays_are_raw_little_endian_float64() -> None:
+    o = msgpack.unpackb(encode(_y()))
+    shape, data = o[-1]
+    assert shape == [5, 2] and data == np.arange(10.0).astype("<f8").tobytes()
+
+
+@pytest.mark.parametrize(
+    ("payload", "key", "reason"),
+    [
+        (b"", None, "truncated"),
+        (encode(_y())[:-3], None, "truncated"),
+        (encode(_y()) + b"\x00", None, "trailing_data"),
+        (b"\xc1", None, "not_msgpack"),
+        (msgpack.packb({"a": 1}), None, "not_message"),
+        (msgpack.packb([2, 1, 2, 0, 0.0, 0, [2], [[1, 2], b"\0" * 16]]), None, "bad_version"),
+        (msgpack.packb([1, 99, 2, 0, 0.0]), None, "unknown_kind"),
+        (msgpack.packb([1, 1, 2, -1, 0.0, 0, [2], [[1, 2], b"\0" * 16]]), None, "bad_field"),
+        (msgpack.packb([1, 1, 9, 0, 0.0, 0, [2, 9], [[2, 2], b"\0" * 32]]), None,
+         "id_out_of_range"),
+        (msgpack.packb([1, 1, 2, 0, 0.0, 0, [2, 1], [[2, 2], b"\0" * 32]]), None,
+         "id_out_of_range"),
+        (msgpack.packb([1, 1, 2, 0, 0.0, 0, [1, 2], [[2, 2], b"\0" * 24]]), None,
+         "size_mismatch"),
+        (msgpack.packb([1, 1, 2, 0, 0.0, 0, [1, 2], [[1, 2], b"\0" * 16]]), None,
+         "size_mismatch"),
+        (msgpack.packb([1, 1, 2, 0, 0.0, 0, [2], [[1, 3], b"\0" * 24]]), None, "size_mismatch"),
+        (msgpack.packb([1, 1, 2, 0, math.nan, 0, [2], [[1, 2], b"\0" * 16]]), None,
+         "not_finite"),
+        (msgpack.packb([1, 1, 2, 0, 0.0, 0, [2], [[1, 2], np.array([1, np.inf]).tobytes()]]),
+         None, "not_finite"),
+        (encode(_y(sender=3, members=(1, 3))), keys.yhat(T, 2), "sender_mismatch"),
+        (msgpack.packb([1, 1, 2, 0, 0.0, 0, [1, 3], [[2, 2], b"\0" * 32]]), None,
+         "sender_mismatch"),
+        (encode(SAMPLES[1][1]), keys.meas(T, 3), "sender_mismatch"),
+        (encode(_y()), keys.input_(T, 2), "kind_mismatch"),
+        (msgpack.packb([1, 7, 0, 0, 0.0, {"loss": 3.0}, None, False]), None, "bad_field"),
+        (msgpack.packb([1, 8, 1, 0, 0.0, 0, 1, [1, 2], [], [[3], b"\0" * 24], {}]), None,
+         "size_mismatch"),
+    ],
+)
+def test_each_reason(payload: bytes, key: str | None, reason: str) -> None:
+    assert reason in REASONS
+    with pytest.raises(WireError) as info:
+        decode(payload, key, LIM)
+    assert info.value.reason == reason
+
+
+def _mutations() -> st.SearchStrategy[bytes]:
+    good = [encode(m) for _, m in SAMPLES]
+    header_junk = st.one_of(st.integers(-(2**63), 2**64 - 1), st.floats(),
+                            st.booleans(), st.none(), st.text(max_size=4),
+                            st.binary(max_size=16))
+    raw = st.binary(max_size=200)
+    truncated = st.tuples(st.sampled_from(good), st.integers(0, 200)).map(
+        lambda t: t[0][: t[1] % max(len(t[0]), 1)])
+    flipped = st.tuples(st.sampled_from(good), st.integers(0, 10_000), st.integers(0, 255)).map(
+        lambda t: t[0][: t[1] % len(t[0])] + bytes([t[2]]) + t[0][t[1] % len(t[0]) + 1:])
+
+    def replace_item(t: tuple[bytes, int, object]) -> bytes:
+        o = msgpack.unpackb(t[0])
+        o[t[1] % len(o)] = t[2]
+        return bytes(msgpack.packb(o))
+
+    replaced = st.tuples(st.sampled_from(good), st.integers(0, 20), header_junk).map(
+        replace_item)
+    nonfinite = st.tuples(st.integers(1, 5), st.sampled_from([math.nan, math.inf, -math.inf]),
+                          st.integers(0, 9)).map(
+        lambda t: bytes(msgpack.packb([1, 1, t[0], 0, 0.0, 0, [1, 2, 3, 4, 5],
+                                       [[5, 2], np.where(np.arange(10) == t[2], t[1],
+                                                         0.0).tobytes()]])))
+    wrong_sizes = st.tuples(st.lists(st.integers(-3, 9), max_size=6), st.integers(0, 4),
+                            st.integers(0, 80)).map(
+        lambda t: bytes(msgpack.packb([1, 1, 2, 0, 0.0, 0, t[0], [[len(t[0]), t[1]],
+                                                                   b"\0" * t[2]]])))
+    return st.one_of(raw, truncated, flipped, replaced, nonfinite, wrong_sizes)
+
+
+_KEYS = [keys.yhat(T, 2), keys.yhat(T, 3), keys.meas(T, 4), keys.input_(T, 3),
+         keys.truth(T), keys.net_cmd(T), keys.status(T, 1), "fdir/w/robot/2/other"]
+
+
+@settings(max_examples=10_000, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(payload=_mutations(), key=st.sampled_from(_KEYS))
+def test_malformed_payloads_never_escape(payload: bytes, key: str) -> None:
+    """Decoder: WireError or a valid message, nothing else. Receiving path: the same
+    payload injected on the bus is either delivered (valid) or counted, never raised."""
+    try:
+        msg: Message | None = decode(payload, key, LIM)
+    except WireError as exc:
+        assert exc.reason in REASONS
+        msg = None
+    bus = MemoryBus()
+    rx = bus.transport(wire=True, limits=LIM)
+    got: list[Message] = []
+    rx.subscribe("fdir/**", lambda _k, m: got.append(m))
+    bus.transport().inject(key, payload)
+    if msg is None:
+        assert got == [] and sum(rx.rejected().values()) == 1
+    else:
+        assert got == [msg] and rx.rejected() == {}
+        assert encode(msg) == encode_generic(msg)
+
+
+def test_reject_counter_logs_once_per_reason(caplog: pytest.LogCaptureFixture) -> None:
+    bus = MemoryBus()
+    rx = bus.transport(wire=True, limits=LIM)
+    rx.subscribe("fdir/**", lambda _k, _m: None)
+    tx = bus.transport()
+    for _ in range(5):
+        tx.inject(keys.yhat(T, 2), b"\xc1")
+        tx.inject(keys.yhat(T, 2), encode(_y(sender=3, members=(3,))))
+    assert rx.rejected() == {"not_msgpack": 5, "sender_mismatch": 5}
+    assert len([r for r in caplog.records if "dropped a message" in r.message]) == 2
+
+
+def test_constructing_a_bad_message_raises_a_value_error() -> None:
+    with pytest.raises(ValueError, match="not_finite"):
+        Input(sender=1, step=0, u=[math.nan, 0.0])
+    with pytest.raises(ValueError, match="sender_mismatch"):
+        Measurement(sender=3, step=0, robot=1, x_m=[0.0])
