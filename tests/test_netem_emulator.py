@@ -1,0 +1,181 @@
+"""Emulation over the in-memory transport: reproducible, counted, changeable while running."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from netem import keys
+from netem.config import NetSpecError, NetworkConfig, combine, parse_net_spec, partition
+from netem.emulator import EmulatedTransport
+from netem.errors import TransportClosedError
+from netem.links import LinkSettings
+from netem.scheduler import AsyncioScheduler, VirtualScheduler, quantise
+from netem.transport import MemoryBus, keyexpr_matches
+from netem.wire import Measurement, Message, NetCommand, YHat
+
+T = "e"
+DT = 0.01
+
+
+def _yhat(j: int, k: int) -> YHat:
+    return YHat(sender=j, seq=k, stamp=k * DT, step=k, members=(1, 2, 3),
+                y_hat=np.full((3, 2), float(k)))
+
+
+def _run(seed: int, wire: bool = False, specs: tuple[str, ...] = (
+        "delay=30ms,jitter=20ms,loss=10%,duplicate=5%,reorder=10%", "3>1:ge=0.1/0.3"),
+         steps: int = 300, skip: frozenset[int] = frozenset()) -> tuple[
+             list[tuple[float, str, int, int]], dict[str, dict[str, int]]]:
+    bus = MemoryBus()
+    sched = VirtualScheduler()
+    rx = EmulatedTransport(bus.transport(wire=wire), team=T, robot=1, scheduler=sched,
+                           config=combine(NetworkConfig(), specs), seed=seed, quantum=DT)
+    got: list[tuple[float, str, int, int]] = []
+
+    def on(key: str, msg: Message) -> None:
+        assert isinstance(msg, YHat)
+        got.append((sched.now(), key, msg.seq, msg.step))
+
+    rx.subscribe(keys.all_robots(T, keys.Channel.YHAT), on)
+    tx = bus.transport()
+    for k in range(steps):
+        sched.run_until(k * DT)
+        for j in (1, 2, 3):
+            if (j, k) not in {(2, s) for s in skip}:
+                tx.publish(keys.yhat(T, j), _yhat(j, k))
+    sched.run_until(steps * DT + 1.0)
+    return got, rx.counters_dict()
+
+
+def test_bit_for_bit_reproducible_and_codec_path_identical() -> None:
+    a = _run(seed=11)
+    assert a == _run(seed=11)
+    assert a == _run(seed=11, wire=True)
+    assert a != _run(seed=12)
+
+
+def test_counters_add_up() -> None:
+    got, counters = _run(seed=4)
+    assert set(counters) == {"2>1", "3>1"}  # own y_hat: no link
+    for c in counters.values():
+        assert c["sent"] == c["arrived"] == 300 and c["seq_gaps"] == 0
+        assert c["delivered"] == c["arrived"] - c["dropped"] + c["duplicated"]
+        assert c["in_flight"] == 0 and c["dropped"] > 0
+    assert counters["3>1"]["dropped"] > counters["2>1"]["dropped"]  # GE on top of loss
+    assert sum(1 for _, k, _, _ in got if k.endswith("/1/yhat")) == 300
+    # Whole-step delays: every delivery falls on a step time.
+    assert all(abs(t / DT - round(t / DT)) < 1e-6 for t, *_ in got)
+
+
+def test_transport_losses_are_gaps_not_drops() -> None:
+    _, counters = _run(seed=1, specs=(), skip=frozenset({5, 6, 100}))
+    c = counters["2>1"]
+    assert (c["sent"], c["arrived"], c["seq_gaps"], c["dropped"]) == (300, 297, 3, 0)
+
+
+def test_ideal_network_delivers_at_once() -> None:
+    bus = MemoryBus()
+    rx = EmulatedTransport(bus.transport(), team=T, robot=1, scheduler=VirtualScheduler())
+    got: list[int] = []
+    rx.subscribe(keys.yhat(T, 2), lambda _k, m: got.append(m.seq))
+    bus.transport().publish(keys.yhat(T, 2), _yhat(2, 0))
+    assert got == [0]
+
+
+def test_other_kinds_pass_untouched_and_commands_apply() -> None:
+    bus = MemoryBus()
+    sched = VirtualScheduler()
+    rx = EmulatedTransport(bus.transport(), team=T, robot=1, scheduler=sched,
+                           config=combine(NetworkConfig(), ["down"]))
+    seen: list[str] = []
+    rx.subscribe(f"fdir/{T}/**", lambda k, _m: seen.append(k))
+    tx = bus.transport()
+    tx.publish(keys.meas(T, 1), Measurement(step=0, robot=1, x_m=[0.0, 0.0]))
+    tx.publish(keys.yhat(T, 2), _yhat(2, 0))
+    assert seen == [keys.meas(T, 1)]
+    tx.publish(keys.net_cmd(T), NetCommand.from_spec("2>1:up"))
+    tx.publish(keys.yhat(T, 2), _yhat(2, 1))
+    tx.publish(keys.yhat(T, 3), _yhat(3, 1))
+    assert seen[-2:] == [keys.net_cmd(T), keys.yhat(T, 2)]
+    assert rx.counters()["2>1"].dropped_down == 1 and rx.counters()["3>1"].dropped_down == 1
+    rx.apply(LinkSettings(delay=0.05))
+    tx.publish(keys.yhat(T, 3), _yhat(3, 2))
+    assert seen[-1] == keys.yhat(T, 2)
+    sched.run_until(0.05)
+    assert seen[-1] == keys.yhat(T, 3)
+    rx.apply({"delay": 0.0}, links=[(3, 1)])
+    assert rx.settings_for(3).delay == 0.0 and rx.settings_for(2).delay == 0.05
+    rx.close()
+    with pytest.raises(TransportClosedError):
+        rx.publish(keys.yhat(T, 1), _yhat(1, 0))
+
+
+def test_lockstep_has_step() -> None:
+    bus = MemoryBus()
+    rx = EmulatedTransport(bus.transport(), team=T, robot=1, scheduler=VirtualScheduler(),
+                           clock="stamp")
+    tx = bus.transport()
+    tx.publish(keys.yhat(T, 2), _yhat(2, 3))
+    assert rx.has_step(3, [1, 2]) and not rx.has_step(3, [2, 3]) and rx.arrived_step(3) == -1
+
+
+def test_asyncio_scheduler_and_stream() -> None:
+    async def main() -> list[int]:
+        bus = MemoryBus()
+        sched = AsyncioScheduler(speed=10.0)
+        rx = EmulatedTransport(bus.transport(), team=T, robot=1, scheduler=sched,
+                               config=combine(NetworkConfig(), ["delay=100ms"]))
+        out: list[int] = []
+        async with rx.stream(keys.all_robots(T, keys.Channel.YHAT)) as stream:
+            for k in range(3):
+                bus.transport().publish(keys.yhat(T, 2), _yhat(2, k))
+            for _ in range(3):
+                _key, msg = await stream.get(timeout=5)
+                out.append(msg.seq)
+        return out
+
+    assert asyncio.run(main()) == [0, 1, 2]
+
+
+def test_spec_parsing_and_combining() -> None:
+    cfg = combine(NetworkConfig(), ["delay=50ms,jitter=10ms,loss=10%", "1-2:down",
+                                    "1>2:loss=5%", "ge=0.01/0.2/0.9/0.01", "rate=100kbit",
+                                    "reorder=25%,duplicate=1%,jitter_dist=normal"])
+    s12, s21, s31 = cfg.settings_for(1, 2), cfg.settings_for(2, 1), cfg.settings_for(3, 1)
+    assert s12.down and s21.down and not s31.down
+    assert (s12.loss, s21.loss, s31.loss) == (0.05, 0.1, 0.1)
+    assert s31.delay == 0.05 and s31.rate == 12_500 and s31.ge_bad == 0.9
+    assert s31.jitter_dist == "normal" and s31.reorder == 0.25
+    assert combine(cfg, ["delay=0"]).settings_for(1, 2).delay == 0
+    assert combine(cfg, ["reset"]).is_ideal
+    assert parse_net_spec("ge_p=1%,ge_r=20%,ge_h=0.1").changes == {
+        "ge_p": 0.01, "ge_r": 0.2, "ge_bad": pytest.approx(0.9)}
+    assert NetworkConfig().is_ideal
+    toml_like = {"default": {"delay": "100ms", "jitter": 0.01, "loss": "20%"},
+                 "links": [{"link": "1-2", "down": True}]}
+    cfg2 = NetworkConfig.model_validate(toml_like)
+    assert cfg2.settings_for(2, 1).down and cfg2.settings_for(2, 3).delay == 0.1
+    assert partition([1, 2], [3]) == ("1-3", "2-3")
+
+
+@pytest.mark.parametrize("bad", ["delay=5x", "1=2:down", "foo=1", "loss=120%", "1>2:",
+                                 "ge=1/2/3/4/5", "1>1:down", "rate=-3kbit", "down=maybe", ""])
+def test_bad_specs_name_the_bad_part(bad: str) -> None:
+    with pytest.raises(NetSpecError, match=r"--net|link"):
+        parse_net_spec(bad)
+
+
+def test_keys_and_matching() -> None:
+    assert keys.yhat("a", 3) == "fdir/a/robot/3/yhat"
+    assert keys.robot_id(keys.meas("a", 12)) == 12 and keys.robot_id(keys.truth("a")) is None
+    assert keys.robot_id(keys.alive("a", "robot", 4)) == 4
+    assert keyexpr_matches("fdir/a/**", "fdir/a/robot/1/yhat")
+    assert keyexpr_matches("fdir/*/robot/*/yhat", "fdir/a/robot/1/yhat")
+    assert not keyexpr_matches("fdir/a/robot/*/yhat", "fdir/b/robot/1/yhat")
+    assert not keyexpr_matches("fdir/a/*", "fdir/a/robot/1")
+    assert quantise(0.1 + 0.03, 0.01) == pytest.approx(0.13)
+    with pytest.raises(ValueError):
+        keys.yhat("a/b", 1)
