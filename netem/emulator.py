@@ -86,6 +86,7 @@ class _Link:
     out_of_order: int = 0
     in_flight: int = 0
     max_delivered_seq: int = -1
+    ideal: bool = False
     extra: dict[str, int] = field(default_factory=dict)
 
     def stats(self) -> LinkStats:
@@ -193,7 +194,12 @@ class EmulatedTransport:
             self._subs.append(sub)
         # Non-y_hat traffic comes straight from the inner transport; y_hat only through the
         # links, from the emulator's own single subscription, so one arrival is one decision.
-        sub.inner = self._inner.subscribe(keyexpr, partial(self._passthrough, sub))
+        # An expression that can only match y_hat keys needs no inner subscription at all.
+        parts = keyexpr.split("/")
+        only_yhat = (len(parts) == 5 and parts[:3] == [keys.ROOT, self.team, "robot"]
+                     and parts[4] == keys.Channel.YHAT.value and "**" not in parts[3])
+        if not only_yhat:
+            sub.inner = self._inner.subscribe(keyexpr, partial(self._passthrough, sub))
         return sub
 
     def stream(self, keyexpr: str) -> MessageStream:
@@ -240,7 +246,8 @@ class EmulatedTransport:
         if link is None:
             settings = self._config.settings_for(src, self.robot)
             link = _Link(src, self.robot, LinkModel(settings, link_rng(self._seed, src,
-                                                                       self.robot)))
+                                                                       self.robot)),
+                         ideal=settings.is_ideal)
             self._links[src] = link
         return link
 
@@ -259,9 +266,25 @@ class EmulatedTransport:
             return
         now = self._scheduler.now()
         deliver_now = 0
+        listeners: tuple[Callable[[int, Message], None], ...] = ()
         with self._lock:
             link = self._link(src)
             link.arrived += 1
+            if link.ideal and not self._use_stamp:
+                # The common case: no draws, no scheduling; only the bookkeeping. (An ideal
+                # link therefore consumes no random numbers; runs stay reproducible.)
+                link.first_seq = msg.seq if link.first_seq is None else min(link.first_seq,
+                                                                            msg.seq)
+                link.max_seq = max(link.max_seq, msg.seq)
+                link.max_step = max(link.max_step, msg.step)
+                listeners = tuple(self._arrival_listeners)
+                deliver_now = 1
+        if deliver_now:
+            self._deliver(link, key, msg, False)
+            for fn in listeners:
+                fn(src, msg)
+            return
+        with self._lock:
             link.first_seq = msg.seq if link.first_seq is None else min(link.first_seq, msg.seq)
             link.max_seq = max(link.max_seq, msg.seq)
             link.max_step = max(link.max_step, msg.step)
@@ -334,6 +357,7 @@ class EmulatedTransport:
             self._config = config
             for link in self._links.values():
                 link.model.settings = config.settings_for(link.src, link.dst)
+                link.ideal = link.model.settings.is_ideal
 
     def _on_command(self, _key: str, msg: Message) -> None:
         if not isinstance(msg, NetCommand):

@@ -7,6 +7,10 @@
     fdir/<team>/plant/truth          Truth       plant -> recorder / display
     fdir/<team>/plant/fault          queryable: FaultCommand -> FaultAck
     fdir/<team>/net/cmd              NetCommand  CLI -> every emulator
+    fdir/<team>/robot/<id>/event     Event       robot -> CLI / recorder (isolations, resizes)
+    fdir/<team>/robot/<id>/report    Report      robot -> launcher, at the end of a run
+    fdir/<team>/plant/report         PlantReport plant -> launcher, at the end of a run
+    fdir/<team>/ctl                  Control     launcher -> every process (start, stop)
     fdir/<team>/alive/<role>/<id>    liveliness tokens (readiness)
 """
 
@@ -29,6 +33,10 @@ class Channel(StrEnum):
     TRUTH = "truth"
     FAULT = "fault"
     NET_CMD = "cmd"
+    EVENT = "event"
+    REPORT = "report"
+    PLANT_REPORT = "plant_report"
+    CONTROL = "ctl"
 
 
 def _team(team: str) -> str:
@@ -48,9 +56,14 @@ def prefix(team: str) -> str:
 
 
 def robot_key(team: str, robot: int, channel: Channel) -> str:
-    if channel not in (Channel.YHAT, Channel.INPUT, Channel.MEAS, Channel.STATUS):
+    if channel not in _PER_ROBOT:
         raise ValueError(f"channel {channel!r} is not a per-robot channel")
     return f"{prefix(team)}/robot/{_robot(robot)}/{channel.value}"
+
+
+_PER_ROBOT = (
+    Channel.YHAT, Channel.INPUT, Channel.MEAS, Channel.STATUS, Channel.EVENT, Channel.REPORT,
+)
 
 
 def yhat(team: str, robot: int) -> str:
@@ -67,6 +80,22 @@ def meas(team: str, robot: int) -> str:
 
 def status(team: str, robot: int) -> str:
     return robot_key(team, robot, Channel.STATUS)
+
+
+def event(team: str, robot: int) -> str:
+    return robot_key(team, robot, Channel.EVENT)
+
+
+def report(team: str, robot: int) -> str:
+    return robot_key(team, robot, Channel.REPORT)
+
+
+def plant_report(team: str) -> str:
+    return f"{prefix(team)}/plant/report"
+
+
+def control(team: str) -> str:
+    return f"{prefix(team)}/ctl"
 
 
 def all_robots(team: str, channel: Channel) -> str:
@@ -112,6 +141,8 @@ class KeyInfo:
 def parse(key: str) -> KeyInfo | None:
     """Parse a concrete fdir key; None for anything that is not one."""
     parts = key.split("/")
+    if len(parts) == 3 and parts[0] == ROOT and parts[2] == "ctl":
+        return KeyInfo(parts[1], Channel.CONTROL)
     if len(parts) < 4 or parts[0] != ROOT:
         return None
     team = parts[1]
@@ -121,11 +152,14 @@ def parse(key: str) -> KeyInfo | None:
         if not ident.isdigit() or ident[0] == "0":
             return None
         try:
-            return KeyInfo(team, Channel(parts[4]), int(ident))
+            channel = Channel(parts[4])
         except ValueError:
             return None
+        return KeyInfo(team, channel, int(ident)) if channel in _PER_ROBOT else None
     if kind == "plant" and len(parts) == 4 and parts[3] in ("truth", "fault"):
         return KeyInfo(team, Channel(parts[3]))
+    if kind == "plant" and len(parts) == 4 and parts[3] == "report":
+        return KeyInfo(team, Channel.PLANT_REPORT)
     if kind == "net" and len(parts) == 4 and parts[3] == "cmd":
         return KeyInfo(team, Channel.NET_CMD)
     if kind == "alive" and len(parts) == 5:

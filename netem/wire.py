@@ -390,16 +390,96 @@ class Status(Message):
         _check_vector(self.ratio, "ratio", lim, size=len(self.members))
 
 
+class Control(Message):
+    """Launcher -> every process of a team: ``start`` (at wall time ``epoch`` in realtime;
+    at once in lockstep) or ``stop``."""
+
+    KIND: ClassVar[int] = 9
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.CONTROL
+
+    sender: int = 0
+    action: Literal["start", "stop"]
+    epoch: float = 0.0
+
+    def _check(self, lim: Limits) -> None:
+        if not math.isfinite(self.epoch):
+            raise WireError("not_finite", "epoch is not finite")
+
+
+class Event(Message):
+    """A decision of robot ``sender`` at simulated time ``t``: it isolated ``subject``
+    (``kind="isolate"``), dropped it from its vectors (``"resize"``, ``members`` left), or
+    noticed a local fault on itself and started compensating (``"local_fault"``)."""
+
+    KIND: ClassVar[int] = 10
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.EVENT
+
+    kind: Literal["isolate", "resize", "local_fault"]
+    subject: int
+    t: float
+    members: tuple[int, ...] = ()
+
+    def _check(self, lim: Limits) -> None:
+        _check_robot(self.sender, "sender", lim)
+        _check_robot(self.subject, "subject", lim)
+        _check_stamp(self.t)
+        if self.members:
+            _check_ids(self.members, "members", lim)
+
+
+class Report(Message):
+    """Robot ``sender``'s account of a finished run (for the launcher's summary):
+    ``isolations`` as [robot, t] pairs, ``resizes`` as [removed, t] pairs, its final
+    ``members``, its phi_hat at every step (steps, n) and its tick lateness (s) p50/p99/max."""
+
+    KIND: ClassVar[int] = 11
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.REPORT
+
+    steps: int = Field(ge=0, lt=_U63)
+    members: tuple[int, ...]
+    isolations: list[tuple[int, float]] = []
+    resizes: list[tuple[int, float]] = []
+    phi_hat: Array
+    lateness: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rejected: dict[str, int] = {}
+
+    def _check(self, lim: Limits) -> None:
+        _check_robot(self.sender, "sender", lim)
+        _check_ids(self.members, "members", lim)
+        _check_finite(self.phi_hat, "phi_hat")
+
+
+class PlantReport(Message):
+    """The plant's record of a finished run: true states ``x`` (steps + 1, N n) and
+    applied faults ``phi`` (steps, N n), rows flattened robot by robot."""
+
+    KIND: ClassVar[int] = 12
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.PLANT_REPORT
+
+    sender: int = 0
+    ids: tuple[int, ...]
+    x: Array
+    phi: Array
+
+    def _check(self, lim: Limits) -> None:
+        _check_ids(self.ids, "ids", lim)
+        _check_finite(self.x, "x")
+        _check_finite(self.phi, "phi")
+
+
 KINDS: dict[int, type[Message]] = {
     cls.KIND: cls
-    for cls in (YHat, Measurement, Input, Truth, FaultCommand, FaultAck, NetCommand, Status)
+    for cls in (
+        YHat, Measurement, Input, Truth, FaultCommand, FaultAck, NetCommand, Status,
+        Control, Event, Report, PlantReport,
+    )
 }
 _FIELDS: dict[type[Message], tuple[str, ...]] = {
     cls: tuple(n for n in cls.model_fields if n not in ("version", "sender", "seq", "stamp"))
     for cls in KINDS.values()
 }
-_TUPLE_FIELDS = {"members", "ids", "isolated", "links"}
-_ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio"}
+_TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness"}
+_ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
 
 
 # ---- encoding ----------------------------------------------------------------------------
