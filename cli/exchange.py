@@ -28,14 +28,19 @@ class DirectExchange:
         self._out = {i: topology.neighbours(i) for i in topology.ids}
         self._inbox: dict[int, dict[int, Estimate]] = {i: {} for i in topology.ids}
         self._sent = dict.fromkeys(topology.ids, 0)
+        # Held until the next deliver_until: a robot stepping at t must see its neighbours'
+        # estimates for t, not the ones robots earlier in the loop already published for t + dt.
+        self._held: list[tuple[int, Estimate]] = []
 
     def publish(self, sender: int, step: int, stamp: float, estimate: Estimate) -> None:
-        for j in self._out[sender]:
-            self._inbox[j][sender] = estimate
+        self._held.append((sender, estimate))
         self._sent[sender] += 1
 
     def deliver_until(self, t: float) -> None:
-        return None
+        for sender, estimate in self._held:
+            for j in self._out[sender]:
+                self._inbox[j][sender] = estimate
+        self._held.clear()
 
     def inbox(self, robot: int) -> Mapping[int, Estimate]:
         return self._inbox[robot]
