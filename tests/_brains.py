@@ -1,0 +1,79 @@
+"""Helpers shared by the brain tests: brains built by hand and stepped in lockstep."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.brain import Brain, Estimate, StepResult, Thresholds
+from agents.formation import CentroidPath, Formation, HoldPath, PathSpec
+from agents.params import Detection, Gains
+from agents.topology import Topology
+
+FloatArray = NDArray[np.float64]
+
+
+def never(ids: tuple[int, ...]) -> Thresholds:
+    """Thresholds that no residual crosses: the brain never isolates anybody."""
+    return Thresholds(dict.fromkeys(ids, math.inf), {}, 0.0)
+
+
+def flat(ids: tuple[int, ...], value: float = 1.0) -> Thresholds:
+    """mu_k(t) = value for every k, no transient."""
+    return Thresholds(dict.fromkeys(ids, value), {}, 0.0)
+
+
+def team(
+    topo: Topology,
+    x0: FloatArray,
+    *,
+    gains: Gains | None = None,
+    detection: Detection | None = None,
+    path: PathSpec | None = None,
+    thresholds: Thresholds | None = None,
+    dt: float = 0.01,
+    prior: FloatArray | None = None,
+) -> dict[int, Brain]:
+    """One brain per robot of ``topo``; robot i's first measurement is x0[i - 1] exactly."""
+    dim = x0.shape[1]
+    cpath = CentroidPath(path if path is not None else HoldPath(), dim)
+    pri = np.zeros(dim) if prior is None else prior
+    return {
+        i: Brain(
+            robot_id=i,
+            members=topo.ids,
+            neighbours=topo.neighbours(i),
+            gains=gains or Gains(),
+            detection=detection or Detection(),
+            formation=Formation(radius=0.5),
+            path=cpath,
+            thresholds=thresholds or never(topo.ids),
+            dt=dt,
+            first_measurement=x0[p],
+            prior=pri,
+        )
+        for p, i in enumerate(topo.ids)
+    }
+
+
+def lockstep(
+    brains: Mapping[int, Brain], x: FloatArray, t: float, dt: float
+) -> tuple[FloatArray, dict[int, StepResult]]:
+    """One noise-free, fault-free step of every brain at t (Jacobi: all see the estimates of t).
+
+    Returns the true positions at t + dt (plant (1) with phi = 0) and each brain's result.
+    """
+    ids = sorted(brains)
+    published: dict[int, Estimate] = {i: brains[i].estimate() for i in ids}
+    out: dict[int, StepResult] = {}
+    u = np.zeros_like(x)
+    for p, i in enumerate(ids):
+        b = brains[i]
+        inbox = {j: published[j] for j in b.neighbours}
+        res = b.step(t, x[p].copy(), inbox)
+        u[p] = res.u
+        out[i] = res
+    return x + dt * u, out
