@@ -91,9 +91,12 @@ def analytic_beta(
     g5_hi = (2.0 - 1.0 / (2.0 * K)) / n_rob
 
     def unpack(v: NDArray[np.float64]) -> tuple[float, float, float, float, float]:
-        # gamma_5 on (g5_lo, g5_hi) by a logistic, eps_j = exp(v_j).
-        g5 = g5_lo + (g5_hi - g5_lo) / (1.0 + math.exp(-v[4]))
-        return math.exp(v[0]), math.exp(v[1]), math.exp(v[2]), math.exp(v[3]), g5
+        # gamma_5 on (g5_lo, g5_hi) by a logistic, eps_j = exp(v_j). The optimiser's steps
+        # can be huge near the feasibility bound: clip, so that exp neither overflows nor
+        # underflows to an eps of 0.
+        w = np.clip(v, -40.0, 40.0)
+        g5 = g5_lo + (g5_hi - g5_lo) / (1.0 + math.exp(-w[4]))
+        return math.exp(w[0]), math.exp(w[1]), math.exp(w[2]), math.exp(w[3]), g5
 
     def margins(v: NDArray[np.float64]) -> tuple[float, float, float, float]:
         e1, e2, e3, e4, g5 = unpack(v)
@@ -111,6 +114,20 @@ def analytic_beta(
         g3, g4 = n_rob * K * K / e3, n_rob * K * K / e4
         return ((g1 + g3 + g4) * eta_bar**2 + g2 * phi_d**2) / rho1
 
+    # A start that is feasible however close k_o is to k_min: gamma_5 mid-interval, each eps
+    # a fraction of the margin it eats into (rho_1 > 0, b > 0 and a b > 1 all hold).
+    g5_mid = 0.5 * (g5_lo + g5_hi)
+    slack = 2.0 - g5_mid * n_rob - 1.0 / (2.0 * K)  # > 0 since g5_mid < g5_hi
+    q = 0.1 * (1.5 * K * slack) / (1.0 + 1.5 * K * slack)
+    feasible_start = np.array(
+        [
+            math.log(0.5 * (c - 1.0 / g5_mid)),
+            math.log(slack / 8.0),
+            math.log(slack / 8.0),
+            math.log(2.0 * K * q),
+            0.0,
+        ]
+    )
     cons = [{"type": "ineq", "fun": (lambda v, i=i: margins(v)[i] - 1e-9)} for i in range(4)]
     best: tuple[float, NDArray[np.float64]] | None = None
     for e_start in (-6.0, -3.0, -1.0):
@@ -119,7 +136,7 @@ def analytic_beta(
             if beta_sq(x0) >= 1e30:
                 x0 = np.array([math.log(1e-3 * c)] + [math.log(1e-3)] * 3 + [g_start])
             if beta_sq(x0) >= 1e30:
-                continue
+                x0 = feasible_start
             res = minimize(beta_sq, x0, method="SLSQP", constraints=cons, options={"maxiter": 500})
             val = beta_sq(res.x)
             if val < 1e30 and (best is None or val < best[0]):
