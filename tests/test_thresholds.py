@@ -5,6 +5,7 @@ mu_k(t) = (2 d_i + delta_ik) ||y~*_k(0)|| e^{-lambda t} + (2 d_i + delta_ik) bet
 
 from __future__ import annotations
 
+import itertools
 import math
 from pathlib import Path
 
@@ -185,7 +186,7 @@ def test_beta_decreases_as_k_o_grows() -> None:
         res = analytic_beta(topo, k_o, 2.0, 0.05, ETA, PHI_D)
         assert res.feasible and res.beta is not None, res.detail
         betas.append(res.beta)
-    assert all(a > b for a, b in zip(betas, betas[1:], strict=False)), betas
+    assert all(a > b for a, b in itertools.pairwise(betas)), betas
 
 
 def test_beta_grows_with_the_noise_bound_and_the_fault_rate() -> None:
@@ -205,7 +206,7 @@ def test_analytic_mode_at_the_paper_gains_is_refused_naming_k_o() -> None:
     sc = sc.with_overrides(thresholds={"mode": "analytic"})
     with pytest.raises(ScenarioError, match=r"k_o = 5 .*any k_o > 12\.26"):
         analytic_thresholds(sc, sc.topology())
-    with pytest.raises(ScenarioError, match="thresholds.mode = 'analytic'"):
+    with pytest.raises(ScenarioError, match=r"thresholds\.mode = 'analytic'"):
         resolve_thresholds(sc)
 
 
