@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import cmd_run
+from cli import cmd_run, cmd_team
 
 app = typer.Typer(
     name="fdir",
@@ -15,6 +15,7 @@ app = typer.Typer(
 )
 app.command("run")(cmd_run.run)
 app.command("calibrate")(cmd_run.calibrate_cmd)
+cmd_team.register(app)
 
 
 if __name__ == "__main__":
