@@ -243,7 +243,10 @@ class Brain:
         e = x_m - self.z
         ef = self._e_filt
         ef += self._ef_alpha * (e - ef)
-        if self.t_fault is None and float(ef @ ef) > self._lt_sq:
+        # Not before warmup_s: z starts at one noisy measurement, so e carries -eta(0), which
+        # decays at rate K only and which no low-pass removes; a third of healthy robots would
+        # otherwise "notice" a fault in their first tenths of a second.
+        if self.t_fault is None and t >= self._warmup and float(ef @ ef) > self._lt_sq:
             self.t_fault = t
         if self.t_fault is None:
             u = u_nom.copy()

@@ -46,7 +46,12 @@ class Detection(_Frozen):
         0.5, ge=0, description="(24) must hold continuously this long before robot i isolates l"
     )
     warmup_s: float = Field(
-        2.0, ge=0, description="no isolation before this time (the observer's initial transient)"
+        2.0,
+        ge=0,
+        description=(
+            "no isolation, and no local fault detection (t_f,i), before this time: the "
+            "observers' initial transients"
+        ),
     )
     delta_d_max: float = Field(
         18.0, ge=0, description="Delta_{d,max}: robot i sends the reduced vector from t_d + this"
