@@ -1,57 +1,101 @@
-"""How y_hat estimates travel between robots inside one process.
-
-``make_exchange`` picks the path: with an ideal network (no impairment) a direct latest-value
-store; otherwise the netem in-memory transport with link emulation.
+"""How y_hat estimates travel between robots inside one process: the netem in-memory
+transport, each robot behind its own receiver-side link emulator, exactly as in the
+distributed lockstep run (stamp clock, delays quantised to whole steps, one seeded generator
+per link), so an in-process run and a lockstep run over Zenoh make the same decisions.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Protocol
+from functools import partial
 
 from agents.brain import Estimate
 from agents.topology import Topology
 from cli.scenario import Scenario
+from netem import keys
+from netem.emulator import EmulatedTransport
+from netem.scheduler import VirtualScheduler
+from netem.transport import MemoryBus, MemoryTransport
+from netem.wire import Message, YHat, trusted_yhat
+
+TEAM = "inprocess"
 
 
-class Exchange(Protocol):
-    def publish(self, sender: int, step: int, stamp: float, estimate: Estimate) -> None: ...
-    def deliver_until(self, t: float) -> None: ...
-    def inbox(self, robot: int) -> Mapping[int, Estimate]: ...
-    def counters(self) -> dict[str, dict[str, int]]: ...
+class Inbox:
+    """The newest estimate from each neighbour (a stale, reordered one never replaces it)."""
+
+    __slots__ = ("estimates", "newest", "stale")
+
+    def __init__(self) -> None:
+        self.estimates: dict[int, Estimate] = {}
+        self.newest: dict[int, int] = {}
+        self.stale = 0
+
+    def put(self, key: str, msg: Message) -> None:
+        if not isinstance(msg, YHat):
+            return
+        j = msg.sender
+        if msg.step <= self.newest.get(j, -1):
+            self.stale += 1
+            return
+        self.newest[j] = msg.step
+        self.estimates[j] = Estimate(msg.members, msg.y_hat)
 
 
-class DirectExchange:
-    """Ideal network: each estimate reaches every neighbour for the next step."""
+class TransportExchange:
+    """All robots on one :class:`MemoryBus`, one VirtualScheduler for the run's clock."""
 
-    def __init__(self, topology: Topology) -> None:
-        self._out = {i: topology.neighbours(i) for i in topology.ids}
-        self._inbox: dict[int, dict[int, Estimate]] = {i: {} for i in topology.ids}
-        self._sent = dict.fromkeys(topology.ids, 0)
-        # Held until the next deliver_until: a robot stepping at t must see its neighbours'
-        # estimates for t, not the ones robots earlier in the loop already published for t + dt.
-        self._held: list[tuple[int, Estimate]] = []
+    def __init__(
+        self, sc: Scenario, topology: Topology, net_seed: int, *, wire: bool = False
+    ) -> None:
+        self.bus = MemoryBus()
+        self.scheduler = VirtualScheduler()
+        self._pub: dict[int, MemoryTransport] = {}
+        self._emu: dict[int, EmulatedTransport] = {}
+        self._inbox: dict[int, Inbox] = {}
+        self._key = {i: keys.yhat(TEAM, i) for i in topology.ids}
+        for i in topology.ids:
+            self._pub[i] = self.bus.transport(wire=wire, name=f"robot{i}")
+            emu = EmulatedTransport(
+                self.bus.transport(wire=wire, name=f"robot{i}-rx"),
+                team=TEAM,
+                robot=i,
+                scheduler=self.scheduler,
+                config=sc.network,
+                seed=net_seed,
+                quantum=sc.dt,
+                clock="stamp",
+                listen_commands=False,
+                sources=topology.neighbours(i),
+            )
+            box = Inbox()
+            for j in topology.neighbours(i):
+                emu.subscribe(self._key[j], partial(Inbox.put, box))
+            self._emu[i] = emu
+            self._inbox[i] = box
 
     def publish(self, sender: int, step: int, stamp: float, estimate: Estimate) -> None:
-        self._held.append((sender, estimate))
-        self._sent[sender] += 1
+        msg = trusted_yhat(sender, step, stamp, step, estimate.members, estimate.y_hat)
+        self._pub[sender].publish(self._key[sender], msg)
 
     def deliver_until(self, t: float) -> None:
-        for sender, estimate in self._held:
-            for j in self._out[sender]:
-                self._inbox[j][sender] = estimate
-        self._held.clear()
+        self.scheduler.run_until(t)
 
     def inbox(self, robot: int) -> Mapping[int, Estimate]:
-        return self._inbox[robot]
+        return self._inbox[robot].estimates
 
     def counters(self) -> dict[str, dict[str, int]]:
-        return {
-            f"{j}>{i}": {"sent": self._sent[j], "delivered": self._sent[j]}
-            for j, outs in self._out.items()
-            for i in outs
-        }
+        out: dict[str, dict[str, int]] = {}
+        for emu in self._emu.values():
+            out.update(emu.counters_dict())
+        return dict(sorted(out.items()))
+
+    def close(self) -> None:
+        for emu in self._emu.values():
+            emu.close()
+        for pub in self._pub.values():
+            pub.close()
 
 
-def make_exchange(sc: Scenario, topology: Topology, net_seed: int) -> Exchange:
-    return DirectExchange(topology)
+def make_exchange(sc: Scenario, topology: Topology, net_seed: int) -> TransportExchange:
+    return TransportExchange(sc, topology, net_seed)

@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from agents.brain import Brain, Estimate, Isolation, Resize, Thresholds
 from agents.formation import CentroidPath
 from cli.build import Streams, initial_positions, make_brain
-from cli.exchange import Exchange, make_exchange
+from cli.exchange import TransportExchange, make_exchange
 from cli.scenario import Scenario
 from plant.dynamics import Plant
 
@@ -62,7 +62,7 @@ def run_inprocess(
     progress: Callable[[float], None] | None = None,
     recorder: Recorder | None = None,
     record_truth: bool = True,
-    exchange: Exchange | None = None,
+    exchange: TransportExchange | None = None,
 ) -> RunResult:
     seed = sc.seed if seed is None else seed
     topo = sc.topology()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from cli import cmd_run, cmd_team
+from cli import cmd_proc, cmd_run, cmd_team
 
 app = typer.Typer(
     name="fdir",
@@ -15,6 +15,8 @@ app = typer.Typer(
 )
 app.command("run")(cmd_run.run)
 app.command("calibrate")(cmd_run.calibrate_cmd)
+app.command("agent")(cmd_proc.agent)
+app.command("plant")(cmd_proc.plant)
 cmd_team.register(app)
 
 

@@ -143,6 +143,7 @@ class EmulatedTransport:
         clock: Literal["arrival", "stamp"] = "arrival",
         listen_commands: bool = True,
         size_of: Callable[[Message], int] | None = None,
+        sources: Iterable[int] | None = None,
     ) -> None:
         if quantum is not None and not quantum > 0:
             raise ValueError(f"quantum = {quantum!r}: must be > 0")
@@ -157,11 +158,20 @@ class EmulatedTransport:
         self._size_of = size_of or (lambda m: len(encode(m)))
         self._links: dict[int, _Link] = {}
         self._subs: list[_LocalSub] = []
+        self._routes: dict[str, tuple[_LocalSub, ...]] = {}  # key -> matching subs
         self._lock = threading.Lock()
         self._state = TransportState.OPEN
         self._arrival_listeners: list[Callable[[int, Message], None]] = []
         self._yhat_expr = keys.all_robots(team, keys.Channel.YHAT)
-        self._own = [inner.subscribe(self._yhat_expr, self._arrive)]
+        # ``sources``: listen to these robots' y_hat only (a robot's neighbours), so a team
+        # of N does not carry N^2 y_hat streams; None: every robot's.
+        self._source_subs: dict[int, Subscription] = {}
+        self._own: list[Subscription] = []
+        if sources is None:
+            self._own.append(inner.subscribe(self._yhat_expr, self._arrive))
+        else:
+            for src in sources:
+                self.add_source(src)
         if listen_commands:
             self._own.append(inner.subscribe(keys.net_cmd(team), self._on_command))
 
@@ -187,11 +197,26 @@ class EmulatedTransport:
         self._open()
         self._inner.publish(key, msg)
 
+    def add_source(self, src: int) -> None:
+        """Start receiving robot ``src``'s y_hat (only with an explicit ``sources`` list)."""
+        self._open()
+        if src not in self._source_subs:
+            self._source_subs[src] = self._inner.subscribe(keys.yhat(self.team, src),
+                                                           self._arrive)
+
+    def drop_source(self, src: int) -> None:
+        """Stop receiving robot ``src``'s y_hat (an excluded teammate)."""
+        sub = self._source_subs.pop(src, None)
+        if sub is not None:
+            with contextlib.suppress(TransportClosedError):
+                sub.close()
+
     def subscribe(self, keyexpr: str, callback: Callback) -> Subscription:
         self._open()
         sub = _LocalSub(self, keyexpr, callback)
         with self._lock:
             self._subs.append(sub)
+            self._routes.clear()
         # Non-y_hat traffic comes straight from the inner transport; y_hat only through the
         # links, from the emulator's own single subscription, so one arrival is one decision.
         # An expression that can only match y_hat keys needs no inner subscription at all.
@@ -214,10 +239,12 @@ class EmulatedTransport:
         if self._state is TransportState.CLOSED:
             return
         self._state = TransportState.CLOSED
-        for s in (*self._own, *(x.inner for x in self._subs if x.inner is not None)):
+        for s in (*self._own, *self._source_subs.values(),
+                  *(x.inner for x in self._subs if x.inner is not None)):
             with contextlib.suppress(TransportClosedError):
                 s.close()
         self._subs.clear()
+        self._source_subs.clear()
         self._inner.close()
 
     def __enter__(self) -> EmulatedTransport:
@@ -230,6 +257,7 @@ class EmulatedTransport:
         with self._lock:
             if sub in self._subs:
                 self._subs.remove(sub)
+                self._routes.clear()
         if sub.inner is not None:
             sub.inner.close()
             sub.inner = None
@@ -253,7 +281,10 @@ class EmulatedTransport:
 
     def _dispatch(self, key: str, msg: Message) -> None:
         with self._lock:
-            targets = [s for s in self._subs if keyexpr_matches(s.keyexpr, key)]
+            targets = self._routes.get(key)
+            if targets is None:
+                targets = tuple(s for s in self._subs if keyexpr_matches(s.keyexpr, key))
+                self._routes[key] = targets
         for s in targets:
             s.callback(key, msg)
 
@@ -270,17 +301,27 @@ class EmulatedTransport:
         with self._lock:
             link = self._link(src)
             link.arrived += 1
-            if link.ideal and not self._use_stamp:
-                # The common case: no draws, no scheduling; only the bookkeeping. (An ideal
-                # link therefore consumes no random numbers; runs stay reproducible.)
+            if link.ideal:
+                # The common case: no draws, only the bookkeeping (an ideal link consumes no
+                # random numbers; runs stay reproducible), and with the stamp clock one
+                # scheduled delivery at the stamp's step.
                 link.first_seq = msg.seq if link.first_seq is None else min(link.first_seq,
                                                                             msg.seq)
                 link.max_seq = max(link.max_seq, msg.seq)
                 link.max_step = max(link.max_step, msg.step)
                 listeners = tuple(self._arrival_listeners)
-                deliver_now = 1
-        if deliver_now:
-            self._deliver(link, key, msg, False)
+                if self._use_stamp:
+                    when = msg.stamp
+                    if self._quantum is not None:
+                        when = quantise(when, self._quantum)
+                    link.in_flight += 1
+                    self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True),
+                                            (src,))
+                else:
+                    deliver_now = 1
+        if link.ideal:
+            if deliver_now:
+                self._deliver(link, key, msg, False)
             for fn in listeners:
                 fn(src, msg)
             return

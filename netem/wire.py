@@ -437,11 +437,12 @@ class Report(Message):
 
     steps: int = Field(ge=0, lt=_U63)
     members: tuple[int, ...]
-    isolations: list[tuple[int, float]] = []
-    resizes: list[tuple[int, float]] = []
+    isolations: tuple[tuple[int, float], ...] = ()
+    resizes: tuple[tuple[int, float], ...] = ()
     phi_hat: Array
     lateness: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rejected: dict[str, int] = {}
+    links: dict[str, int] = {}  # "j>i.<counter>": this robot's incoming links
 
     def _check(self, lim: Limits) -> None:
         _check_robot(self.sender, "sender", lim)
@@ -478,7 +479,7 @@ _FIELDS: dict[type[Message], tuple[str, ...]] = {
     cls: tuple(n for n in cls.model_fields if n not in ("version", "sender", "seq", "stamp"))
     for cls in KINDS.values()
 }
-_TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness"}
+_TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes"}
 _ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
 
 
@@ -587,6 +588,16 @@ def _build(cls: type[Message], fields: dict[str, Any]) -> Message:
     _set(m, "__pydantic_fields_set__", set(fields))
     _set(m, "__pydantic_extra__", None)
     _set(m, "__pydantic_private__", None)
+    return m
+
+
+def trusted_yhat(sender: int, seq: int, stamp: float, step: int, members: tuple[int, ...],
+                 y_hat: FloatArray) -> YHat:
+    """A YHat from values this process made itself (no validation: the in-process runner's
+    hot path; anything that crosses a process boundary is validated by :func:`decode`)."""
+    m = _build(YHat, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
+                      "step": step, "members": members, "y_hat": y_hat})
+    assert isinstance(m, YHat)
     return m
 
 
@@ -730,7 +741,7 @@ def decode_generic(o: list[Any], lim: Limits) -> Message:
         if name in _ARRAY_FIELDS:
             v = _array(v, name)
         elif name in _TUPLE_FIELDS and type(v) is list:
-            v = tuple(v)
+            v = tuple(tuple(x) if type(x) is list else x for x in v)
         data[name] = v
     try:
         return cls.model_validate(data, strict=True, context={"limits": lim})

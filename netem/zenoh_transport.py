@@ -163,8 +163,10 @@ class ZenohTransport:
         if pub is None:
             congestion, reliability = _QOS[self.delivery_for(key)]
             try:
+                # express: sent at once, never held back to fill a batch (each step of a
+                # lockstep run waits on these messages; latency is the run's speed).
                 pub = self._session.declare_publisher(
-                    key, congestion_control=congestion, reliability=reliability
+                    key, congestion_control=congestion, reliability=reliability, express=True
                 )
             except zenoh.ZError as exc:
                 raise TransportError(f"declare_publisher({key!r}): {exc}") from exc

@@ -1,0 +1,167 @@
+"""`fdir agent` and `fdir plant`: one process of a team (the launcher starts them; start them
+by hand to spread a team over several machines, each connecting to a Zenoh router)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from agents.topology import TopologyKind
+from cli.options import apply_overrides
+from cli.runspec import Mode, RunSpec
+from cli.scenario import ScenarioError, load_scenario
+from netem.zconfig import Mode as ZMode
+from netem.zconfig import ZenohSettings
+
+SpecOpt = Annotated[
+    Path | None, typer.Option("--spec", help="RunSpec JSON written by the launcher")
+]
+ScenarioOpt = Annotated[
+    Path | None, typer.Option("--scenario", help="scenario TOML (without --spec)")
+]
+TeamOpt = Annotated[str, typer.Option("--team", help="team name (Zenoh key prefix fdir/<team>)")]
+ConnectOpt = Annotated[
+    list[str] | None,
+    typer.Option("--connect", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)"),
+]
+ModeOpt = Annotated[str, typer.Option("--mode", help="realtime | lockstep")]
+SpeedOpt = Annotated[
+    float, typer.Option("--speed", min=0.001, help="realtime: simulated s per wall s")
+]
+SeedOpt = Annotated[int | None, typer.Option("--seed", help="seed (default: the scenario's)")]
+RobotsOpt = Annotated[int | None, typer.Option("--robots", min=3, help="team size N")]
+TopoOpt = Annotated[TopologyKind | None, typer.Option("--topology", help="communication graph")]
+ZConfOpt = Annotated[Path | None, typer.Option("--zenoh-config", help="zenoh JSON5 config file")]
+RemoteOpt = Annotated[bool, typer.Option("--allow-remote", help="allow non-loopback endpoints")]
+ForeverOpt = Annotated[bool, typer.Option("--until-stopped", help="realtime: run until stopped")]
+
+
+def _spec(
+    spec: Path | None,
+    scenario: Path | None,
+    team: str,
+    connect: list[str] | None,
+    mode: str,
+    speed: float,
+    seed: int | None,
+    robots: int | None,
+    topology: TopologyKind | None,
+    zenoh_config: Path | None,
+    allow_remote: bool,
+    until_stopped: bool,
+) -> RunSpec:
+    if spec is not None:
+        try:
+            return RunSpec.read(spec)
+        except (OSError, ValueError) as exc:
+            typer.echo(f"error: cannot read run spec {spec}: {exc}", err=True)
+            raise typer.Exit(code=2) from None
+    if scenario is None:
+        typer.echo("error: give --spec FILE or --scenario FILE", err=True)
+        raise typer.Exit(code=2)
+    if mode not in ("realtime", "lockstep"):
+        typer.echo(f"error: --mode {mode!r}: choose realtime or lockstep", err=True)
+        raise typer.Exit(code=2)
+    try:
+        sc = apply_overrides(load_scenario(scenario), robots=robots, topology=topology, seed=seed)
+        zs = ZenohSettings(
+            mode=ZMode.CLIENT if connect else ZMode.PEER,
+            connect=tuple(connect or ()),
+            config_file=zenoh_config,
+            allow_remote=allow_remote,
+        )
+    except (ScenarioError, ValueError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(code=2) from None
+    m: Mode = "lockstep" if mode == "lockstep" else "realtime"
+    return RunSpec(
+        scenario=sc,
+        team=team,
+        mode=m,
+        speed=speed,
+        seed=sc.seed,
+        zenoh=zs,
+        until_stopped=until_stopped,
+    ).with_thresholds()
+
+
+def _logging() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def agent(
+    robot: Annotated[int, typer.Option("--id", min=1, help="this robot's id (1..N)")],
+    spec: SpecOpt = None,
+    scenario: ScenarioOpt = None,
+    team: TeamOpt = "default",
+    connect: ConnectOpt = None,
+    mode: ModeOpt = "realtime",
+    speed: SpeedOpt = 1.0,
+    seed: SeedOpt = None,
+    robots: RobotsOpt = None,
+    topology: TopoOpt = None,
+    zenoh_config: ZConfOpt = None,
+    allow_remote: RemoteOpt = False,
+    until_stopped: ForeverOpt = False,
+) -> None:
+    """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped."""
+    rs = _spec(
+        spec,
+        scenario,
+        team,
+        connect,
+        mode,
+        speed,
+        seed,
+        robots,
+        topology,
+        zenoh_config,
+        allow_remote,
+        until_stopped,
+    )
+    _logging()
+    from cli.proc_agent import main
+
+    try:
+        raise typer.Exit(code=main(rs, robot))
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(code=2) from None
+
+
+def plant(
+    spec: SpecOpt = None,
+    scenario: ScenarioOpt = None,
+    team: TeamOpt = "default",
+    connect: ConnectOpt = None,
+    mode: ModeOpt = "realtime",
+    speed: SpeedOpt = 1.0,
+    seed: SeedOpt = None,
+    robots: RobotsOpt = None,
+    topology: TopoOpt = None,
+    zenoh_config: ZConfOpt = None,
+    allow_remote: RemoteOpt = False,
+    until_stopped: ForeverOpt = False,
+) -> None:
+    """Run the plant (dynamics, measurement noise, faults) until the run ends or it is stopped."""
+    rs = _spec(
+        spec,
+        scenario,
+        team,
+        connect,
+        mode,
+        speed,
+        seed,
+        robots,
+        topology,
+        zenoh_config,
+        allow_remote,
+        until_stopped,
+    )
+    _logging()
+    from cli.proc_plant import main
+
+    raise typer.Exit(code=main(rs))

@@ -1,0 +1,153 @@
+"""`fdir run --mode lockstep|realtime`: a scenario run headless across OS processes.
+
+The launcher starts the router, the plant and every robot; each robot sends a Report at the
+end (its isolations, resizes, members, phi_hat per step), the plant a PlantReport (true
+states and faults per step); from those this module builds the same RunResult as the
+in-process runner, so the summary is the same JSON (``mode`` says which).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from agents.brain import Isolation, Resize
+from cli.inprocess import RunResult, healthy_ids
+from cli.launcher import start_team
+from cli.runspec import Mode, RunSpec
+from cli.scenario import Scenario
+from netem import keys
+from netem.wire import Message, PlantReport, Report, Status
+
+
+class DistributedRunError(RuntimeError):
+    """A distributed run that did not finish (a process died, a report never came)."""
+
+
+def run_distributed(
+    sc: Scenario,
+    thresholds_table: tuple[tuple[float, ...], ...],
+    *,
+    mode: Mode,
+    seed: int,
+    port: int,
+    thresholds_source: str = "calibrated",
+    speed: float = 1.0,
+    team: str | None = None,
+    workdir: Path | None = None,
+    timeout: float | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> RunResult:
+    team = team or f"run{port}"
+    spec = RunSpec(
+        scenario=sc,
+        thresholds=thresholds_table,
+        thresholds_source=thresholds_source,
+        team=team,
+        mode=mode,
+        speed=speed,
+        seed=seed,
+        until_stopped=False,
+    )
+    ids = sc.ids
+    reports: dict[int, Report] = {}
+    plant_report: list[PlantReport] = []
+    links: dict[str, dict[str, int]] = {}
+    done = threading.Condition()
+
+    def on_report(_key: str, msg: Message) -> None:
+        with done:
+            if isinstance(msg, Report):
+                reports[msg.sender] = msg
+            elif isinstance(msg, PlantReport):
+                plant_report.append(msg)
+            done.notify_all()
+
+    def on_status(_key: str, msg: Message) -> None:
+        if isinstance(msg, Status):
+            if progress is not None:
+                t = msg.counters.get("t")
+                if isinstance(t, float | int):
+                    progress(float(t))
+
+    budget = timeout if timeout is not None else max(120.0, 4 * sc.duration / speed + 60.0)
+    with start_team(spec, port=port, workdir=workdir) as handle:
+        tr = handle.transport
+        tr.subscribe(keys.all_robots(team, keys.Channel.REPORT), on_report)
+        tr.subscribe(keys.plant_report(team), on_report)
+        tr.subscribe(keys.all_robots(team, keys.Channel.STATUS), on_status)
+        handle.wait_ready(timeout=60.0)
+        t0 = time.perf_counter()
+        handle.start()
+        deadline = time.monotonic() + budget
+        with done:
+            while len(reports) < len(ids) or not plant_report:
+                dead = [c for c in handle.children if c.popen.poll() not in (None, 0)]
+                if dead:
+                    names = ", ".join(
+                        f"{c.name} (exit {c.popen.returncode}, log {c.log_path})" for c in dead
+                    )
+                    raise DistributedRunError(f"{mode} run failed: {names}")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    missing = [i for i in ids if i not in reports]
+                    raise DistributedRunError(
+                        f"{mode} run: no report after {budget:.0f} s from robots {missing}"
+                        + ("" if plant_report else " and the plant")
+                    )
+                done.wait(min(left, 0.5))
+        wall = time.perf_counter() - t0
+        handle.wait_exit(10.0)
+    pr = plant_report[0]
+    steps = pr.phi.shape[0]
+    x = np.asarray(pr.x, dtype=np.float64).reshape(pr.x.shape[0], len(ids), sc.dim)
+    phi = np.asarray(pr.phi, dtype=np.float64).reshape(steps, len(ids), sc.dim)
+    isolations = sorted(
+        (Isolation(i, int(r), float(t)) for i, rep in reports.items() for r, t in rep.isolations),
+        key=lambda d: (d.t, d.by),
+    )
+    resizes: list[Resize] = []
+    members_after: dict[int, list[int]] = {i: list(ids) for i in ids}
+    for i, rep in sorted(reports.items()):
+        for r, t in rep.resizes:
+            members_after[i] = [m for m in members_after[i] if m != int(r)]
+            resizes.append(Resize(i, int(r), float(t), tuple(members_after[i])))
+    resizes.sort(key=lambda z: (z.t, z.by))
+    healthy = healthy_ids(sc)
+    ref = min(healthy) if healthy else ids[0]
+    team_members: list[tuple[float, tuple[int, ...]]] = [(0.0, ids)]
+    team_members += [(z.t, z.members) for z in resizes if z.by == ref]
+    comp = {
+        f.robot: f.t_start + 5.0
+        for f in sc.faults
+        if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
+    }
+    row = {r: p for p, r in enumerate(ids)}
+    phi_err = {
+        r: (t_from, np.asarray(reports[r].phi_hat, dtype=np.float64)[:steps] - phi[:, row[r]])
+        for r, t_from in comp.items()
+    }
+    for rep in reports.values():
+        for flat, count in rep.links.items():
+            link, _, name = flat.partition(".")
+            links.setdefault(link, {})[name] = count
+    links = dict(sorted(links.items()))
+    return RunResult(
+        scenario=sc,
+        seed=seed,
+        ids=ids,
+        times=np.arange(x.shape[0], dtype=np.float64) * sc.dt,
+        x=x,
+        isolations=isolations,
+        resizes=resizes,
+        final_members={i: reports[i].members for i in ids},
+        phi_err=phi_err,
+        team_members=team_members,
+        wall_s=wall,
+        link_counters=links,
+        thresholds_source=thresholds_source,
+    )

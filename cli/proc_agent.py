@@ -1,0 +1,379 @@
+"""One robot as an OS process: an asyncio loop around its brain, over Zenoh.
+
+Per step it reads its measurement and the latest y_hat of each neighbour (after link
+emulation), steps the brain, sends its input to the plant and its y_hat to its neighbours.
+Lockstep: step k waits for exactly what it needs (measurement k, every live neighbour's raw
+y_hat of step k); realtime: it steps on its own timer with whatever has arrived.
+
+It also closes a gap of the paper: a teammate whose process dies (its liveliness token
+goes) is invisible to the residuals (only robot l corrects block l), so it is excluded as
+if isolated at that instant.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import time
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.brain import Brain, Isolation, Resize
+from agents.formation import CentroidPath
+from cli.build import Streams, make_brain
+from cli.exchange import Inbox
+from cli.runspec import RunSpec
+from cli.runtime import Clock, LockstepClock, RealtimeClock
+from netem import keys
+from netem.aio import loop_dispatch
+from netem.emulator import EmulatedTransport
+from netem.scheduler import AsyncioScheduler, Scheduler, VirtualScheduler
+from netem.wire import (
+    Control,
+    Event,
+    Input,
+    Limits,
+    Measurement,
+    Message,
+    Report,
+    Status,
+    YHat,
+)
+from netem.zenoh_transport import Delivery, ZenohTransport
+
+_log = logging.getLogger("fdir.agent")
+FloatArray = NDArray[np.float64]
+
+
+@dataclass
+class _Shared:
+    """What the callbacks (on the loop thread) hand to the step loop."""
+
+    meas: dict[int, FloatArray] = field(default_factory=dict)
+    latest: FloatArray | None = None
+    latest_step: int = -1
+    start: Control | None = None
+    stop: bool = False
+    dead: dict[int, float] = field(default_factory=dict)  # robot -> wall time it vanished
+
+
+def open_transport(spec: RunSpec, loop: asyncio.AbstractEventLoop, name: str) -> ZenohTransport:
+    sc = spec.scenario
+    per_key = {}
+    if spec.mode == "realtime":
+        # A stale estimate is worth less than a fresh one: y_hat is best effort in real time.
+        per_key[keys.all_robots(spec.team, keys.Channel.YHAT)] = Delivery.REALTIME
+    return ZenohTransport.open(
+        spec.zenoh,
+        limits=Limits(max_robot=sc.team.robots, dim=sc.dim),
+        dispatch=loop_dispatch(loop),
+        delivery=Delivery.LOCKSTEP,
+        per_key=per_key,
+        name=name,
+    )
+
+
+class AgentProcess:
+    def __init__(self, spec: RunSpec, robot: int) -> None:
+        sc = spec.scenario
+        if robot not in sc.ids:
+            raise ValueError(f"--id {robot}: the team has robots 1..{sc.team.robots}")
+        self.spec = spec
+        self.robot = robot
+        self.topology = sc.topology()
+        self.neighbours = self.topology.neighbours(robot)
+        self.thresholds = spec.resolved_thresholds()[robot]
+        self.streams = Streams.from_seed(spec.seed)
+        self.shared = _Shared()
+        self.isolations: list[Isolation] = []
+        self.resizes: list[Resize] = []
+        self.seq = 0
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_meas(self, _key: str, msg: Message) -> None:
+        if isinstance(msg, Measurement):
+            if self.spec.mode == "lockstep":
+                self.shared.meas[msg.step] = msg.x_m
+            if msg.step >= self.shared.latest_step:
+                self.shared.latest, self.shared.latest_step = msg.x_m, msg.step
+            self.clock_notify()
+
+    def _on_control(self, _key: str, msg: Message) -> None:
+        if isinstance(msg, Control):
+            if msg.action == "start" and self.shared.start is None:
+                self.shared.start = msg
+            elif msg.action == "stop":
+                self.shared.stop = True
+            self.clock_notify()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        rid = keys.robot_id(key)
+        if rid is None or rid == self.robot:
+            return
+        if alive:
+            self.shared.dead.pop(rid, None)
+        else:
+            self.shared.dead.setdefault(rid, time.time())
+        self.clock_notify()
+
+    def _stopping(self) -> bool:
+        return self.shared.stop
+
+    def clock_notify(self) -> None:
+        clock = getattr(self, "clock", None)
+        if clock is not None:
+            clock.notify()
+        self._wake.set()
+
+    # ------------------------------------------------------------------ main
+    async def run(self) -> None:
+        spec, sc = self.spec, self.spec.scenario
+        loop = asyncio.get_running_loop()
+        self._wake = asyncio.Event()
+        team, i = spec.team, self.robot
+        transport = open_transport(spec, loop, f"robot{i}")
+        lockstep = spec.mode == "lockstep"
+        scheduler: Scheduler = (
+            VirtualScheduler() if lockstep else AsyncioScheduler(loop, speed=spec.speed)
+        )
+        emu = EmulatedTransport(
+            transport,
+            team=team,
+            robot=i,
+            scheduler=scheduler,
+            config=sc.network,
+            seed=self.streams.net_seed,
+            quantum=sc.dt if lockstep else None,
+            clock="stamp" if lockstep else "arrival",
+            listen_commands=True,
+            sources=self.neighbours,
+        )
+        inbox = Inbox()
+        try:
+            for j in self.neighbours:
+                emu.subscribe(keys.yhat(team, j), inbox.put)
+            emu.add_arrival_listener(lambda _src, _msg: self.clock_notify())
+            transport.subscribe(keys.meas(team, i), self._on_meas)
+            transport.subscribe(keys.control(team), self._on_control)
+            transport.subscribe_liveliness(keys.alive_all(team, "robot"), self._on_alive)
+            transport.declare_token(keys.alive(team, "robot", i))
+            _log.info("robot %d ready (%s, team %s)", i, spec.mode, team)
+            while self.shared.start is None and not self.shared.stop:
+                self._wake.clear()
+                await self._wake.wait()
+            if self.shared.stop or self.shared.start is None:
+                return
+            if lockstep:
+                self.clock: Clock = LockstepClock(sc.dt)
+            else:
+                self.clock = RealtimeClock(sc.dt, self.shared.start.epoch, spec.speed)
+            await self._loop(transport, emu, inbox, scheduler)
+        finally:
+            emu.close()
+            transport.close()
+
+    async def _first_measurement(self) -> FloatArray:
+        while True:
+            if self.spec.mode == "lockstep":
+                if 0 in self.shared.meas:
+                    return self.shared.meas[0]
+            elif self.shared.latest is not None:
+                return self.shared.latest
+            if self.shared.stop:
+                raise asyncio.CancelledError
+            self._wake.clear()
+            await self._wake.wait()
+
+    async def _loop(
+        self,
+        transport: ZenohTransport,
+        emu: EmulatedTransport,
+        inbox: Inbox,
+        scheduler: Scheduler,
+    ) -> None:
+        spec, sc = self.spec, self.spec.scenario
+        team, i, dt = spec.team, self.robot, sc.dt
+        lockstep = spec.mode == "lockstep"
+        steps = round(sc.duration / dt)
+        forever = spec.until_stopped and not lockstep
+        x0 = await self._first_measurement()
+        path = CentroidPath(sc.path, sc.dim)
+        brain = make_brain(sc, self.topology, i, self.thresholds, x0, path)
+        yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
+        status_key, event_key = keys.status(team, i), keys.event(team, i)
+        transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
+        record = not forever
+        phi_hat = np.zeros((steps if record else 0, sc.dim))
+        status_every = 1.0 / spec.status_hz
+        next_status = time.monotonic()
+        meas = self.shared.meas
+        dead_handled: set[int] = set()
+        k = 0
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        while (forever or k < steps) and not self.shared.stop:
+
+            def ready(k: int = k) -> bool:
+                if self.shared.stop:
+                    return True
+                if k not in meas:
+                    return False
+                waiting = [j for j in brain.neighbours if j not in self.shared.dead]
+                return emu.has_step(k, waiting)
+
+            await self.clock.wait_step(k, ready)
+            if self._stopping():
+                break
+            t = k * dt
+            if lockstep:
+                assert isinstance(scheduler, VirtualScheduler)
+                scheduler.run_until(t)
+                x_m = meas.pop(k)
+            else:
+                assert self.shared.latest is not None
+                x_m = self.shared.latest
+            for rid, _when in list(self.shared.dead.items()):
+                if rid not in dead_handled and rid in brain.members:
+                    dead_handled.add(rid)
+                    _log.warning(
+                        "robot %d: robot %d went silent (liveliness lost) at t=%.2f", i, rid, t
+                    )
+                    brain.exclude(rid, t)
+                    self.isolations.append(Isolation(i, rid, t))
+                    self._event(transport, event_key, "isolate", rid, t, brain.members)
+            res = brain.step(t, x_m, inbox.estimates)
+            transport.publish(input_key, Input(sender=i, seq=k, stamp=t, step=k, u=res.u))
+            transport.publish(yhat_key, self._yhat(brain, k + 1, t + dt))
+            if record:
+                phi_hat[k] = brain.phi_hat
+            if brain.t_fault is not None and brain.t_fault == t:
+                self._event(transport, event_key, "local_fault", i, t, brain.members)
+            for iso in res.isolations:
+                self.isolations.append(iso)
+                _log.info("robot %d isolates robot %d at t=%.2f", i, iso.robot, iso.t)
+                self._event(transport, event_key, "isolate", iso.robot, iso.t, brain.members)
+            for rz in res.resizes:
+                self.resizes.append(rz)
+                emu.drop_source(rz.removed)
+                _log.info(
+                    "robot %d drops robot %d at t=%.2f: members %s", i, rz.removed, rz.t, rz.members
+                )
+                self._event(transport, event_key, "resize", rz.removed, rz.t, rz.members)
+            now = time.monotonic()
+            if now >= next_status:
+                next_status = now + status_every
+                transport.publish(status_key, self._status(brain, emu, transport, k, t))
+            k += 1
+        t_end = k * dt
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+        _log.info(
+            "robot %d: %d steps in %.2f s wall, %.2f s cpu (%.0f us cpu/step)",
+            i,
+            k,
+            wall,
+            cpu,
+            1e6 * cpu / max(k, 1),
+        )
+        transport.publish(status_key, self._status(brain, emu, transport, k, t_end))
+        if record:
+            report = Report(
+                sender=i,
+                seq=0,
+                stamp=t_end,
+                steps=k,
+                members=brain.members,
+                isolations=tuple((d.robot, d.t) for d in self.isolations),
+                resizes=tuple((r.removed, r.t) for r in self.resizes),
+                phi_hat=phi_hat[:k],
+                lateness=self.clock.lateness(),
+                rejected=transport.rejected(),
+                links={
+                    f"{link}.{name}": int(v)
+                    for link, stats in emu.counters_dict().items()
+                    for name, v in stats.items()
+                },
+            )
+            transport.publish(keys.report(team, i), report)
+
+    def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
+        self.seq += 1
+        return YHat(
+            sender=self.robot,
+            seq=step,
+            stamp=stamp,
+            step=step,
+            members=brain.members,
+            y_hat=brain.y_hat,
+        )
+
+    def _event(
+        self,
+        transport: ZenohTransport,
+        key: str,
+        kind: Literal["isolate", "resize", "local_fault"],
+        subject: int,
+        t: float,
+        members: tuple[int, ...],
+    ) -> None:
+        transport.publish(
+            key,
+            Event(
+                sender=self.robot,
+                seq=self.seq,
+                stamp=t,
+                kind=kind,
+                subject=subject,
+                t=t,
+                members=members,
+            ),
+        )
+
+    def _status(
+        self, brain: Brain, emu: EmulatedTransport, transport: ZenohTransport, k: int, t: float
+    ) -> Status:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.nan_to_num(brain.residual_norms() / brain.threshold(t), nan=0.0, posinf=1e9)
+        p50, p99, _ = self.clock.lateness()
+        counters: dict[str, int | float | str | bool | None] = {
+            "t": round(t, 4),
+            "local_fault": brain.t_fault is not None,
+            "lateness_p50_ms": round(p50 * 1e3, 3),
+            "lateness_p99_ms": round(p99 * 1e3, 3),
+            "ticks": k,
+            "rejected": sum(transport.rejected().values()),
+        }
+        for link, stats in emu.counters_dict().items():
+            for name in ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered"):
+                counters[f"{link}.{name}"] = stats.get(name, 0)
+        return Status(
+            sender=self.robot,
+            seq=k,
+            stamp=t,
+            step=k,
+            robot=self.robot,
+            members=brain.members,
+            isolated=tuple(sorted(brain.isolated)),
+            ratio=np.asarray(ratio, dtype=np.float64),
+            counters=counters,
+        )
+
+
+def main(spec: RunSpec, robot: int) -> int:
+    """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT."""
+
+    async def runner() -> None:
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        assert task is not None
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError):
+                loop.add_signal_handler(sig, task.cancel)
+        await AgentProcess(spec, robot).run()
+
+    with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
+        asyncio.run(runner())
+    return 0

@@ -1,0 +1,251 @@
+"""The plant as an OS process: integrates (1) for every robot, applies faults, measures (3).
+
+Lockstep: publish the measurements of step k, wait for the input of step k of every live
+robot, integrate to step k + 1 (exactly the in-process runner's order, so a lockstep run is
+bit-for-bit the in-process one). Realtime: on its own timer, integrate with the latest
+input of each robot (zero-order hold) and publish the measurements.
+
+Faults are injected live through a Zenoh queryable (``fdir inject``): each command is
+validated and acknowledged; a bad one gets ``ok = False`` and a message, nothing else.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from cli.build import Streams, initial_positions
+from cli.proc_agent import open_transport
+from cli.runspec import RunSpec
+from cli.runtime import Clock, LockstepClock, RealtimeClock
+from netem import keys
+from netem.wire import (
+    Control,
+    FaultAck,
+    FaultCommand,
+    Input,
+    Measurement,
+    Message,
+    PlantReport,
+    Truth,
+)
+from netem.zenoh_transport import ZenohTransport
+from plant.dynamics import Plant
+from plant.faults import FaultError, fault_from_fields
+
+_log = logging.getLogger("fdir.plant")
+FloatArray = NDArray[np.float64]
+
+
+class PlantProcess:
+    def __init__(self, spec: RunSpec) -> None:
+        self.spec = spec
+        sc = spec.scenario
+        self.ids = sc.ids
+        self.row = {r: p for p, r in enumerate(self.ids)}
+        streams = Streams.from_seed(spec.seed)
+        self.plant = Plant(
+            self.ids,
+            initial_positions(sc, streams.start),
+            sc.noise.sigma,
+            streams.noise,
+            sc.faults,
+            sc.speed_limit,
+        )
+        self.inputs: dict[int, dict[int, FloatArray]] = {}
+        self.u = np.zeros((len(self.ids), sc.dim))
+        self.start: Control | None = None
+        self.stop = False
+        self.alive: set[int] = set()
+        self.ever_alive: set[int] = set()
+        self.t = 0.0
+        self._wake: asyncio.Event | None = None
+        self.clock: Clock | None = None
+
+    def _notify(self) -> None:
+        if self.clock is not None:
+            self.clock.notify()
+        if self._wake is not None:
+            self._wake.set()
+
+    def _on_input(self, _key: str, msg: Message) -> None:
+        if isinstance(msg, Input) and msg.sender in self.row:
+            if self.spec.mode == "lockstep":
+                self.inputs.setdefault(msg.step, {})[msg.sender] = msg.u
+            else:
+                self.u[self.row[msg.sender]] = msg.u
+            self._notify()
+
+    def _on_control(self, _key: str, msg: Message) -> None:
+        if isinstance(msg, Control):
+            if msg.action == "start" and self.start is None:
+                self.start = msg
+            elif msg.action == "stop":
+                self.stop = True
+            self._notify()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        rid = keys.robot_id(key)
+        if rid is None or rid not in self.row:
+            return
+        if alive:
+            self.alive.add(rid)
+            self.ever_alive.add(rid)
+        else:
+            self.alive.discard(rid)
+            _log.warning("robot %d went away at t=%.2f", rid, self.t)
+        self._notify()
+
+    def _on_fault(self, _key: str, msg: Message) -> Message:
+        if not isinstance(msg, FaultCommand):
+            return FaultAck(ok=False, message=f"expected a FaultCommand, got {type(msg).__name__}")
+        try:
+            if msg.action == "clear":
+                n = self.plant.clear(msg.robot, self.t)
+                text = f"robot {msg.robot}: {n} fault(s) ended at t={self.t:.2f} s"
+            else:
+                fields: dict[str, Any] = dict(msg.fault)
+                fields["robot"] = msg.robot
+                if fields.get("t_start") is None:
+                    fields["t_start"] = self.t
+                    if fields.get("t_end") is None and fields.get("duration") is not None:
+                        fields["t_end"] = self.t + float(fields["duration"])
+                fields.pop("duration", None)
+                fault = fault_from_fields(fields, self.spec.scenario.dim)
+                self.plant.inject(fault)
+                text = f"injected {fault.label} (now t={self.t:.2f} s)"
+        except (FaultError, ValueError, TypeError) as exc:
+            _log.info("fault command refused: %s", exc)
+            return FaultAck(ok=False, message=str(exc)[:4000])
+        _log.info(text)
+        return FaultAck(ok=True, message=text)
+
+    async def run(self) -> None:
+        spec, sc = self.spec, self.spec.scenario
+        loop = asyncio.get_running_loop()
+        self._wake = asyncio.Event()
+        team = spec.team
+        transport = open_transport(spec, loop, "plant")
+        try:
+            transport.subscribe(keys.all_robots(team, keys.Channel.INPUT), self._on_input)
+            transport.subscribe(keys.control(team), self._on_control)
+            transport.subscribe_liveliness(keys.alive_all(team, "robot"), self._on_alive)
+            transport.declare_queryable(keys.fault(team), self._on_fault)
+            transport.declare_token(keys.alive(team, "plant", 0))
+            _log.info("plant ready (%s, team %s, %d robots)", spec.mode, team, len(self.ids))
+            while self.start is None and not self.stop:
+                self._wake.clear()
+                await self._wake.wait()
+            if self.stop or self.start is None:
+                return
+            if spec.mode == "lockstep":
+                self.clock = LockstepClock(sc.dt)
+                await self._lockstep(transport)
+            else:
+                self.clock = RealtimeClock(sc.dt, self.start.epoch, spec.speed)
+                await self._realtime(transport)
+        finally:
+            transport.close()
+
+    def _publish_meas(self, transport: ZenohTransport, k: int, xm: FloatArray) -> None:
+        team, t = self.spec.team, k * self.spec.scenario.dt
+        for p, r in enumerate(self.ids):
+            transport.publish(
+                keys.meas(team, r), Measurement(seq=k, stamp=t, step=k, robot=r, x_m=xm[p])
+            )
+
+    def _truth(self, transport: ZenohTransport, k: int) -> None:
+        transport.publish(
+            keys.truth(self.spec.team),
+            Truth(seq=k, stamp=self.t, step=k, ids=self.ids, x=self.plant.x, phi=self.plant.phi),
+        )
+
+    async def _lockstep(self, transport: ZenohTransport) -> None:
+        sc = self.spec.scenario
+        dt, n = sc.dt, len(self.ids)
+        steps = round(sc.duration / dt)
+        xs = np.empty((steps + 1, n * sc.dim))
+        phis = np.empty((steps, n * sc.dim))
+        xs[0] = self.plant.x.ravel()
+        self._publish_meas(transport, 0, self.plant.measure(0.0))
+        u = np.zeros((n, sc.dim))
+        truth_every = 1.0 / self.spec.truth_hz
+        next_truth = time.monotonic()
+        assert self.clock is not None
+        for k in range(steps):
+            self.t = k * dt
+
+            def ready(k: int = k) -> bool:
+                got = self.inputs.get(k, {})
+                # Wait for every robot but those seen alive that have since gone away.
+                return self.stop or all(
+                    r in got or (r in self.ever_alive and r not in self.alive) for r in self.ids
+                )
+
+            await self.clock.wait_step(k, ready)
+            if self.stop:
+                break
+            got = self.inputs.pop(k, {})
+            for r, v in got.items():
+                u[self.row[r]] = v
+            self.plant.step(self.t, dt, u)
+            xs[k + 1] = self.plant.x.ravel()
+            phis[k] = self.plant.phi.ravel()
+            self.t = (k + 1) * dt
+            if k + 1 < steps:
+                self._publish_meas(transport, k + 1, self.plant.measure(self.t))
+            now = time.monotonic()
+            if now >= next_truth:
+                next_truth = now + truth_every
+                self._truth(transport, k + 1)
+        else:
+            k = steps
+        done = k if self.stop else steps
+        transport.publish(
+            keys.plant_report(self.spec.team),
+            PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: done + 1], phi=phis[:done]),
+        )
+
+    async def _realtime(self, transport: ZenohTransport) -> None:
+        sc = self.spec.scenario
+        dt = sc.dt
+        forever = self.spec.until_stopped
+        steps = round(sc.duration / dt)
+        truth_every = 1.0 / self.spec.truth_hz
+        next_truth = time.monotonic()
+        assert self.clock is not None
+        k = 0
+        while (forever or k < steps) and not self.stop:
+            await self.clock.wait_step(k, lambda: True)
+            self.t = k * dt
+            self._publish_meas(transport, k, self.plant.measure(self.t))
+            self.plant.step(self.t, dt, self.u)
+            now = time.monotonic()
+            if now >= next_truth:
+                next_truth = now + truth_every
+                self._truth(transport, k)
+            k += 1
+
+
+def main(spec: RunSpec) -> int:
+    """Entry point of ``fdir plant``."""
+
+    async def runner() -> None:
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        assert task is not None
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError):
+                loop.add_signal_handler(sig, task.cancel)
+        await PlantProcess(spec).run()
+
+    with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
+        asyncio.run(runner())
+    return 0

@@ -1,0 +1,72 @@
+"""What every process of a distributed run needs, in one frozen model (written by the launcher).
+
+The launcher resolves the scenario (overrides applied) and its thresholds once, writes a
+RunSpec as JSON and starts each process with ``--spec FILE``, so every robot uses the very
+same numbers. A process started on its own (another machine) builds the same RunSpec from
+``--scenario`` and the same options; calibration is deterministic, so it gets the same
+thresholds.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from agents.brain import Thresholds
+from cli.build import thresholds_from_table
+from cli.calibrate import resolve_thresholds
+from cli.scenario import Scenario
+from netem.zconfig import ZenohSettings
+
+Mode = Literal["realtime", "lockstep"]
+
+
+class RunSpec(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    scenario: Scenario
+    thresholds: tuple[tuple[float, ...], ...] | None = Field(
+        None, description="constant thresholds table (row i about column k); None: resolve"
+    )
+    thresholds_source: str = "calibrated"
+    team: str = "default"
+    mode: Mode = "realtime"
+    speed: float = Field(1.0, gt=0, description="realtime: simulated seconds per wall second")
+    seed: int = 0
+    zenoh: ZenohSettings = ZenohSettings()
+    until_stopped: bool = Field(
+        False, description="realtime: ignore the scenario's duration, run until told to stop"
+    )
+    status_hz: float = Field(5.0, gt=0, description="Status messages per wall second")
+    truth_hz: float = Field(10.0, gt=0, description="Truth messages per wall second (realtime)")
+
+    def resolved_thresholds(self) -> dict[int, Thresholds]:
+        sc = self.scenario
+        if self.thresholds is None:
+            return resolve_thresholds(sc)
+        out = thresholds_from_table(sc, sc.topology(), self.thresholds)
+        return {
+            i: Thresholds(t.constant, t.transient, t.decay, self.thresholds_source)
+            for i, t in out.items()
+        }
+
+    def with_thresholds(self) -> RunSpec:
+        """A copy with the threshold table filled in (what the launcher hands out)."""
+        if self.thresholds is not None:
+            return self
+        th = resolve_thresholds(self.scenario)
+        ids = self.scenario.ids
+        table = tuple(tuple(th[i].constant[k] for k in ids) for i in ids)
+        source = next(iter(th.values())).source
+        return self.model_copy(update={"thresholds": table, "thresholds_source": source})
+
+    def write(self, path: Path) -> None:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(self.model_dump_json(indent=1), encoding="utf-8")
+        tmp.replace(path)
+
+    @classmethod
+    def read(cls, path: Path) -> RunSpec:
+        return cls.model_validate_json(path.read_text(encoding="utf-8"))

@@ -1,0 +1,91 @@
+"""Time for the robot and plant processes: one clock interface, two implementations.
+
+SimPy-style: the process loops are written against :class:`Clock`; the brain never knows
+which one runs.
+
+- :class:`LockstepClock`: virtual time. Step k starts when what it needs has arrived (the
+  caller's ``ready`` predicate: a measurement of step k, every neighbour's raw y_hat of
+  step k); nothing sleeps, so a run goes as fast as the slowest process allows.
+- :class:`RealtimeClock`: wall clock times ``speed``. Step k starts at
+  ``epoch + k dt / speed`` whatever has arrived; its lateness (how late the loop got there)
+  is recorded for the bench and the status.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable
+from typing import Protocol
+
+import numpy as np
+
+
+class Clock(Protocol):
+    dt: float
+
+    async def wait_step(self, k: int, ready: Callable[[], bool]) -> None: ...
+
+    def notify(self) -> None:
+        """Something arrived: re-check ``ready`` (lockstep)."""
+
+    def lateness(self) -> tuple[float, float, float]:
+        """(p50, p99, max) tick lateness in seconds (realtime; zeros in lockstep)."""
+
+
+class LockstepClock:
+    def __init__(self, dt: float) -> None:
+        self.dt = dt
+        self._event = asyncio.Event()
+
+    def notify(self) -> None:
+        self._event.set()
+
+    async def wait_step(self, k: int, ready: Callable[[], bool]) -> None:
+        while not ready():
+            self._event.clear()
+            if ready():
+                return
+            await self._event.wait()
+
+    def lateness(self) -> tuple[float, float, float]:
+        return (0.0, 0.0, 0.0)
+
+
+class RealtimeClock:
+    """``epoch``: wall time (``time.time()``) of step 0, shared by every process of a team."""
+
+    def __init__(self, dt: float, epoch: float, speed: float = 1.0, keep: int = 200_000) -> None:
+        self.dt = dt
+        self.speed = speed
+        loop = asyncio.get_running_loop()
+        # Map the wall-clock epoch onto the loop's monotonic clock once.
+        self._origin = loop.time() + (epoch - time.time())
+        self._late: list[float] = []
+        self._keep = keep
+        self._loop = loop
+
+    def notify(self) -> None:
+        return None
+
+    def target(self, k: int) -> float:
+        return self._origin + k * self.dt / self.speed
+
+    def sim_now(self) -> float:
+        """Simulated time now (s since step 0)."""
+        return (self._loop.time() - self._origin) * self.speed
+
+    async def wait_step(self, k: int, ready: Callable[[], bool]) -> None:
+        target = self.target(k)
+        delay = target - self._loop.time()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        late = max(0.0, self._loop.time() - target)
+        if len(self._late) < self._keep:
+            self._late.append(late)
+
+    def lateness(self) -> tuple[float, float, float]:
+        if not self._late:
+            return (0.0, 0.0, 0.0)
+        a = np.asarray(self._late)
+        return (float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max()))
