@@ -41,6 +41,7 @@ class RobotView:
     position: tuple[float, ...] | None = None
     phi_norm: float = 0.0
     isolations: list[tuple[int, float]] = field(default_factory=list)
+    resizes: list[tuple[int, float, tuple[int, ...]]] = field(default_factory=list)
 
 
 @dataclass
@@ -80,6 +81,7 @@ class Snapshot:
                           if s else None),
                 "counters": {k: v for k, v in s.counters.items() if ">" not in k} if s else None,
                 "isolations": [[k, t] for k, t in rv.isolations],
+                "resizes": [[k, t, list(m)] for k, t, m in rv.resizes],
             }
         return {"team": self.team, "plant_alive": self.plant_alive,
                 "launcher_alive": self.launcher_alive, "t": self.sim_t, "robots": robots,
@@ -156,6 +158,7 @@ class TeamMonitor:
                 self._robot(msg.sender).isolations.append((msg.subject, msg.t))
                 line = f"robot {msg.sender} isolated robot {msg.subject} (at t={msg.t:.2f})"
             elif msg.kind == "resize":
+                self._robot(msg.sender).resizes.append((msg.subject, msg.t, msg.members))
                 members = ",".join(map(str, msg.members))
                 line = (f"robot {msg.sender} resized without robot {msg.subject}: members "
                         f"{members} (at t={msg.t:.2f})")
@@ -206,7 +209,7 @@ class TeamMonitor:
         with self._lock:
             robots = {i: RobotView(rv.robot, rv.alive, rv.ever_alive, rv.status,
                                    rv.status_wall, rv.position, rv.phi_norm,
-                                   list(rv.isolations))
+                                   list(rv.isolations), list(rv.resizes))
                       for i, rv in self._robots.items()}
             return Snapshot(self.team, robots, self._plant_alive, self._launcher_alive,
                             self._sim_t, list(self._events))

@@ -1,0 +1,84 @@
+"""`fdir up | inject | net | status | down` without a team: clear errors and exit codes
+(no process is started)."""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cli.main import app
+
+runner = CliRunner()
+
+
+@pytest.fixture(autouse=True)
+def empty_state(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    d = tmp_path / "state"
+    monkeypatch.setenv("FDIR_STATE", str(d))
+    monkeypatch.delenv("FDIR_TEAM", raising=False)
+    return d
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("args", [
+    ["inject", "3", "stop"],
+    ["inject", "--clear", "3"],
+    ["net", "delay=50ms"],
+    ["net", "--show"],
+    ["status"],
+    ["status", "--json"],
+    ["down"],
+])
+def test_no_team_running_exits_1_with_a_clear_message(args: list[str]) -> None:
+    r = runner.invoke(app, [*args, "--team", "nobody"])
+    assert r.exit_code == 1, r.output
+    assert "no team 'nobody' is running" in r.output
+    assert "fdir up" in r.output
+
+
+@pytest.mark.timeout(30)
+def test_a_stale_state_file_is_reported_and_removed(empty_state: Path) -> None:
+    from cli import state as st
+
+    empty_state.mkdir(parents=True)
+    dead = st.TeamState(team="old", endpoint="tcp/127.0.0.1:1", port=1,
+                        supervisor_pid=2**22 + 12345, supervisor_pgid=2**22 + 12345,
+                        robots=(1, 2, 3), spec_path="x", log_dir="y")
+    st.write_state(dead)
+    r = runner.invoke(app, ["status", "--team", "old"])
+    assert r.exit_code == 1
+    assert "is gone" in r.output
+    assert not st.state_path("old").exists()
+
+
+@pytest.mark.timeout(30)
+def test_bad_arguments_exit_2() -> None:
+    r = runner.invoke(app, ["net", "--team", "nobody", "delay=fast"])
+    assert r.exit_code == 2, r.output
+    r = runner.invoke(app, ["net", "--team", "nobody"])
+    assert r.exit_code == 2
+    r = runner.invoke(app, ["up", "--robots", "5", "--net", "bogus=1", "--team", "x"])
+    assert r.exit_code == 2
+    assert "unknown setting" in r.output
+
+
+@pytest.mark.timeout(30)
+def test_up_on_a_busy_port_names_the_port() -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = runner.invoke(app, ["up", "--detach", "--team", "busy", "--port", str(port)])
+    assert r.exit_code == 1, r.output
+    assert f"port {port}" in r.output and "in use" in r.output
+
+
+@pytest.mark.timeout(30)
+@pytest.mark.parametrize("cmd", ["up", "inject", "net", "status", "down"])
+def test_help(cmd: str) -> None:
+    r = runner.invoke(app, [cmd, "--help"])
+    assert r.exit_code == 0
+    assert "--team" in r.output
