@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -14,10 +15,20 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from agents.params import CalibratedThresholds
 from agents.topology import TopologyKind
 from cli.calibrate import calibrate, fingerprint, resolve_thresholds
+from cli.distributed import DistributedRunError, run_distributed
 from cli.inprocess import run_inprocess
+from cli.launcher import LauncherError
 from cli.options import apply_overrides
 from cli.scenario import Scenario, ScenarioError, load_scenario
 from cli.summary import render, summarise
+from netem.zconfig import free_port
+
+
+class RunMode(StrEnum):
+    INPROCESS = "inprocess"
+    LOCKSTEP = "lockstep"
+    REALTIME = "realtime"
+
 
 err = Console(stderr=True)
 
@@ -36,6 +47,13 @@ FaultOpt = Annotated[
     list[str] | None,
     typer.Option("--fault", help="ROBOT:KIND@T[:key=value...], e.g. 5:stop@60 (repeatable)"),
 ]
+NetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--net",
+        help="link emulation, e.g. delay=50ms,jitter=10ms,loss=10% (all links) or 1-2:down (repeatable)",
+    ),
+]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="print one JSON object on stdout, nothing else")
 ]
@@ -50,6 +68,7 @@ def _load(
     duration: float | None = None,
     clear_faults: bool = False,
     faults: list[str] | None = None,
+    net: list[str] | None = None,
 ) -> Scenario:
     try:
         sc = load_scenario(path)
@@ -62,6 +81,7 @@ def _load(
             seed=seed,
             clear_faults=clear_faults,
             faults=faults or (),
+            net=net or (),
         )
     except ScenarioError as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
@@ -81,10 +101,25 @@ def run(
     duration: DurOpt = None,
     clear_faults: ClearOpt = False,
     fault: FaultOpt = None,
+    net: NetOpt = None,
+    mode: Annotated[
+        RunMode,
+        typer.Option(
+            "--mode",
+            help="inprocess: one process; lockstep / realtime: one OS process per robot and the plant, over Zenoh",
+        ),
+    ] = RunMode.INPROCESS,
+    speed: Annotated[
+        float, typer.Option("--speed", min=0.01, help="realtime: simulated seconds per wall second")
+    ] = 1.0,
+    port: Annotated[
+        int | None,
+        typer.Option("--port", help="router port for lockstep/realtime (default: a free one)"),
+    ] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
-    sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault)
+    sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net)
     show = _progress_wanted(json_out)
     try:
         with Progress(
@@ -114,11 +149,28 @@ def run(
             def progress(t: float) -> None:
                 bar.update(task, completed=t, info=f"t = {t:6.1f} s")
 
-            res = run_inprocess(sc, thresholds, progress=progress)
+            if mode is RunMode.INPROCESS:
+                res = run_inprocess(sc, thresholds, progress=progress)
+            else:
+                ids = sc.ids
+                table = tuple(tuple(thresholds[i].constant[k] for k in ids) for i in ids)
+                res = run_distributed(
+                    sc,
+                    table,
+                    mode="lockstep" if mode is RunMode.LOCKSTEP else "realtime",
+                    seed=sc.seed,
+                    speed=speed,
+                    port=port or free_port(),
+                    thresholds_source=next(iter(thresholds.values())).source,
+                    progress=progress,
+                )
     except ScenarioError as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
         raise typer.Exit(code=2) from None
-    summary = summarise(sc, res)
+    except (DistributedRunError, LauncherError) as exc:
+        err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
+        raise typer.Exit(code=1) from None
+    summary = summarise(sc, res, mode=mode.value)
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
     else:
@@ -137,13 +189,14 @@ def calibrate_cmd(
     seeds: Annotated[
         int | None, typer.Option("--seeds", min=1, help="number of fault-free runs")
     ] = None,
+    net: NetOpt = None,
     write: Annotated[
         bool, typer.Option("--write", help="write the values into the scenario file")
     ] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Calibrate thresholds from fault-free seeded runs of the scenario; print (and --write) them."""
-    sc = _load(scenario, robots=robots, topology=topology, dim=dim)
+    sc = _load(scenario, robots=robots, topology=topology, dim=dim, net=net)
     th = sc.thresholds
     if not isinstance(th, CalibratedThresholds):
         th = CalibratedThresholds()

@@ -68,11 +68,10 @@ def run_distributed(
             done.notify_all()
 
     def on_status(_key: str, msg: Message) -> None:
-        if isinstance(msg, Status):
-            if progress is not None:
-                t = msg.counters.get("t")
-                if isinstance(t, float | int):
-                    progress(float(t))
+        if isinstance(msg, Status) and progress is not None:
+            t = msg.counters.get("t")
+            if isinstance(t, float | int):
+                progress(float(t))
 
     budget = timeout if timeout is not None else max(120.0, 4 * sc.duration / speed + 60.0)
     with start_team(spec, port=port, workdir=workdir) as handle:

@@ -7,6 +7,8 @@ from typing import Any
 
 from agents.topology import TopologyKind
 from cli.scenario import Scenario, ScenarioError, load_scenario, validate_scenario
+from netem.config import combine
+from netem.errors import NetSpecError
 from plant.faults import FaultError, parse_fault_spec
 
 
@@ -20,8 +22,14 @@ def apply_overrides(
     seed: int | None = None,
     clear_faults: bool = False,
     faults: Sequence[str] = (),
+    net: Sequence[str] = (),
 ) -> Scenario:
     """The scenario with the command line's changes, validated as a whole."""
+    if net:
+        try:
+            sc = sc.model_copy(update={"network": combine(sc.network, net)})
+        except NetSpecError as exc:
+            raise ScenarioError(f"--net: {exc}") from None
     data: dict[str, Any] = sc.model_dump(mode="python", exclude_none=False)
     if robots is not None:
         data["team"]["robots"] = robots
