@@ -28,11 +28,12 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.formation import CentroidPath, Formation
+from agents.formation import CentroidPath, Formation, Reference
 from agents.params import Detection, Gains
 
 FloatArray = NDArray[np.float64]
@@ -48,6 +49,16 @@ class Estimate:
 
     members: tuple[int, ...]
     y_hat: FloatArray
+
+
+class EstimateLike(Protocol):
+    """Anything holding a neighbour's estimate: an :class:`Estimate` or a wire YHat."""
+
+    @property
+    def members(self) -> tuple[int, ...]: ...
+
+    @property
+    def y_hat(self) -> FloatArray: ...
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,6 +123,7 @@ class Brain:
         dt: float,
         first_measurement: FloatArray,
         prior: FloatArray,
+        reference: Reference | None = None,
     ) -> None:
         if list(members) != sorted(set(members)):
             raise BrainError(f"members must be sorted distinct ids, got {list(members)}")
@@ -150,6 +162,10 @@ class Brain:
         )
         self._persist_steps = max(1, math.ceil(detection.persistence_s / dt - 1e-9))
         self._kc = gains.k_c
+        self._dtK = dt * gains.K
+        self.reference = reference if reference is not None else Reference(path, formation, gains.k_c)
+        if self.reference.k_c != gains.k_c:
+            raise BrainError(f"reference has k_c = {self.reference.k_c}, gains say {gains.k_c}")
         self._lt_sq = detection.local_threshold**2
         self._warmup = detection.warmup_s
         self._decay = thresholds.decay
@@ -181,10 +197,9 @@ class Brain:
         self.members = members
         self._index = {k: p for p, k in enumerate(members)}
         self._self = self._index[self.id]
-        self._offsets = self.formation.offsets(len(members), self.dim)
+        self._offsets = self.reference.offsets(members)
         self._mu_c = np.array([self.thresholds.constant[k] for k in members])
         self._mu_a = np.array([self.thresholds.transient.get(k, 0.0) for k in members])
-        self._kc_off = self._kc * self._offsets
         # Only members not yet isolated by this robot compete in (24).
         self._watch = np.array([k not in self.isolated for k in members])
         self._refresh_watch()
@@ -222,7 +237,7 @@ class Brain:
         return Estimate(self.members, self.y_hat)
 
     # ----------------------------------------------------------------- the step
-    def step(self, t: float, x_m: FloatArray, received: Mapping[int, Estimate]) -> StepResult:
+    def step(self, t: float, x_m: FloatArray, received: Mapping[int, EstimateLike]) -> StepResult:
         """Advance from ``t`` to ``t + dt``.
 
         ``received`` maps neighbour id to the latest estimate that arrived from it (stale or
@@ -234,9 +249,8 @@ class Brain:
         kc = self._kc
 
         # (13): u_hat = x_d_dot + k_c (x_d - x_hat), whole team, from this robot's estimate.
-        centroid, centroid_dot = self.path(t)
         x_hat = y + self.U
-        u_hat = (self._kc_off + (centroid_dot + kc * centroid)) - kc * x_hat
+        u_hat = self.reference.feedforward(t, self.members) - kc * x_hat
         u_nom = u_hat[s]
 
         # (16)-(18) with the noise filter.
@@ -249,13 +263,15 @@ class Brain:
         if self.t_fault is None and t >= self._warmup and float(ef @ ef) > self._lt_sq:
             self.t_fault = t
         if self.t_fault is None:
-            u = u_nom.copy()
+            u = u_nom  # a row of this step's fresh u_hat, never written to afterwards
         else:
             self._e_int += self.dt * e
             self._phi_raw = self._ginv * (e + self.gains.K * self._e_int)
             self.phi_hat = self.phi_hat + self._phi_alpha * (self._phi_raw - self.phi_hat)
             u = u_nom - self.phi_hat  # (15)
-        self.z = self.z + self.dt * (u_nom + self.gains.K * e)
+        z = self.z
+        z += self.dt * u_nom
+        z += self._dtK * e
 
         # (22): consensus over the neighbours' aligned blocks, plus the own-block innovation
         # y_{m,i} - y_hat_i = x_{i,m} - x_hat_i (since x_hat = y_hat + U).
@@ -276,17 +292,18 @@ class Brain:
         result.estimate = Estimate(self.members, self.y_hat)
         return result
 
-    def _consensus(self, y: FloatArray, received: Mapping[int, Estimate]) -> FloatArray:
+    def _consensus(self, y: FloatArray, received: Mapping[int, EstimateLike]) -> FloatArray:
         """sum_{j in N_i} (^j y_hat - ^i y_hat), block by block over the blocks j holds."""
         total: FloatArray | None = None
         count = 0
-        partial: list[Estimate] = []
+        partial: list[EstimateLike] = []
         for j in self.neighbours:
             est = received.get(j)
             if est is None:
                 continue
             if est.members == self.members:
-                total = est.y_hat.copy() if total is None else total + est.y_hat
+                # No copy: the sums below always make new arrays.
+                total = est.y_hat if total is None else total + est.y_hat
                 count += 1
             else:
                 partial.append(est)

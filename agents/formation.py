@@ -160,3 +160,37 @@ class Formation(_Frozen):
         out[:, 1] = r * np.sin(ang)
         out -= out.mean(axis=0)  # exact zero mean despite rounding
         return out
+
+
+class Reference:
+    """The feed-forward part of (13) for a member list: ``k_c x_d(t) + x_d_dot(t)``.
+
+    With it, (13) is ``u_hat = ff - k_c x_hat``. A pure function of (t, members), memoised
+    per member list for the last t: the brains of one process share one Reference.
+    """
+
+    def __init__(self, path: CentroidPath, formation: Formation, k_c: float) -> None:
+        self.path = path
+        self.formation = formation
+        self.k_c = k_c
+        self._offsets: dict[tuple[int, ...], NDArray[np.float64]] = {}
+        self._last: dict[tuple[int, ...], tuple[float, NDArray[np.float64]]] = {}
+
+    def offsets(self, members: tuple[int, ...]) -> NDArray[np.float64]:
+        off = self._offsets.get(members)
+        if off is None:
+            off = self.formation.offsets(len(members), self.path.dim)
+            off.setflags(write=False)
+            self._offsets[members] = off
+        return off
+
+    def feedforward(self, t: float, members: tuple[int, ...]) -> NDArray[np.float64]:
+        """k_c (sigma_1d(t) + offsets) + d sigma_1d/dt, one row per member (read-only)."""
+        last = self._last.get(members)
+        if last is not None and last[0] == t:
+            return last[1]
+        c, cd = self.path(t)
+        ff = self.k_c * (self.offsets(members) + c) + cd
+        ff.setflags(write=False)
+        self._last[members] = (t, ff)
+        return ff

@@ -9,7 +9,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.brain import Brain, Thresholds
-from agents.formation import CentroidPath
+from agents.formation import CentroidPath, Reference
 from agents.params import AnalyticThresholds
 from agents.thresholds import (
     analytic_beta,
@@ -110,10 +110,11 @@ def make_brain(
     robot: int,
     thresholds: Thresholds,
     first_measurement: FloatArray,
-    path: CentroidPath | None = None,
+    reference: Reference | None = None,
 ) -> Brain:
-    """Robot ``robot``'s brain; brains of one process may share one ``path`` (memoised)."""
-    path = CentroidPath(sc.path, sc.dim) if path is None else path
+    """Robot ``robot``'s brain; brains of one process may share one ``reference`` (memoised)."""
+    reference = make_reference(sc) if reference is None else reference
+    path = reference.path
     prior = path(0.0)[0].copy()
     return Brain(
         robot_id=robot,
@@ -127,4 +128,10 @@ def make_brain(
         dt=sc.dt,
         first_measurement=first_measurement,
         prior=prior,
+        reference=reference,
     )
+
+
+def make_reference(sc: Scenario) -> Reference:
+    """The task reference (path, formation, k_c) a process's brains share."""
+    return Reference(CentroidPath(sc.path, sc.dim), sc.formation, sc.gains.k_c)

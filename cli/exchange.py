@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from functools import partial
 
-from agents.brain import Estimate
+from agents.brain import Estimate, EstimateLike
 from agents.topology import Topology
 from cli.scenario import Scenario
 from netem import keys
@@ -27,19 +27,19 @@ class Inbox:
     __slots__ = ("estimates", "newest", "stale")
 
     def __init__(self) -> None:
-        self.estimates: dict[int, Estimate] = {}
+        self.estimates: dict[int, EstimateLike] = {}
         self.newest: dict[int, int] = {}
         self.stale = 0
 
     def put(self, key: str, msg: Message) -> None:
-        if not isinstance(msg, YHat):
+        if type(msg) is not YHat:
             return
         j = msg.sender
         if msg.step <= self.newest.get(j, -1):
             self.stale += 1
             return
         self.newest[j] = msg.step
-        self.estimates[j] = Estimate(msg.members, msg.y_hat)
+        self.estimates[j] = msg  # a YHat is an estimate: it has .members and .y_hat
 
 
 class TransportExchange:
@@ -81,7 +81,7 @@ class TransportExchange:
     def deliver_until(self, t: float) -> None:
         self.scheduler.run_until(t)
 
-    def inbox(self, robot: int) -> Mapping[int, Estimate]:
+    def inbox(self, robot: int) -> Mapping[int, EstimateLike]:
         return self._inbox[robot].estimates
 
     def counters(self) -> dict[str, dict[str, int]]:

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from agents.brain import Brain, Estimate, Isolation, Resize, Thresholds
 from agents.formation import CentroidPath
-from cli.build import Streams, initial_positions, make_brain
+from cli.build import Streams, initial_positions, make_brain, make_reference
 from cli.exchange import TransportExchange, make_exchange
 from cli.scenario import Scenario
 from plant.dynamics import Plant
@@ -81,10 +81,8 @@ def run_inprocess(
     ex = exchange if exchange is not None else make_exchange(sc, topo, streams.net_seed)
 
     xm = plant.measure(0.0)
-    shared_path = CentroidPath(sc.path, dim)
-    brains = {
-        i: make_brain(sc, topo, i, thresholds[i], xm[p], shared_path) for p, i in enumerate(ids)
-    }
+    shared = make_reference(sc)
+    brains = {i: make_brain(sc, topo, i, thresholds[i], xm[p], shared) for p, i in enumerate(ids)}
     for i, b in brains.items():
         ex.publish(i, 0, 0.0, b.estimate())
 

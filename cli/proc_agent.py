@@ -24,7 +24,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from agents.brain import Brain, Isolation, Resize
-from agents.formation import CentroidPath
 from cli.build import Streams, make_brain
 from cli.exchange import Inbox
 from cli.runspec import RunSpec
@@ -202,8 +201,7 @@ class AgentProcess:
         steps = round(sc.duration / dt)
         forever = spec.until_stopped and not lockstep
         x0 = await self._first_measurement()
-        path = CentroidPath(sc.path, sc.dim)
-        brain = make_brain(sc, self.topology, i, self.thresholds, x0, path)
+        brain = make_brain(sc, self.topology, i, self.thresholds, x0)
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
         transport.publish(yhat_key, self._yhat(brain, 0, 0.0))

@@ -161,7 +161,8 @@ class EmulatedTransport:
         self._routes: dict[str, tuple[_LocalSub, ...]] = {}  # key -> matching subs
         self._lock = threading.Lock()
         self._state = TransportState.OPEN
-        self._arrival_listeners: list[Callable[[int, Message], None]] = []
+        # A tuple, replaced on change: the hot path iterates it without the lock.
+        self._listeners: tuple[Callable[[int, Message], None], ...] = ()
         self._yhat_expr = keys.all_robots(team, keys.Channel.YHAT)
         # ``sources``: listen to these robots' y_hat only (a robot's neighbours), so a team
         # of N does not carry N^2 y_hat streams; None: every robot's.
@@ -292,43 +293,36 @@ class EmulatedTransport:
         if self._state is not TransportState.OPEN:
             return
         src = keys.robot_id(key)
-        if not isinstance(msg, YHat) or src is None or src == self.robot:
+        if type(msg) is not YHat or src is None or src == self.robot:
             self._dispatch(key, msg)  # own loopback (or not y_hat): no link in between
             return
         now = self._scheduler.now()
-        deliver_now = 0
-        listeners: tuple[Callable[[int, Message], None], ...] = ()
+        seq = msg.seq
         with self._lock:
-            link = self._link(src)
+            link = self._links.get(src) or self._link(src)
             link.arrived += 1
-            if link.ideal:
-                # The common case: no draws, only the bookkeeping (an ideal link consumes no
-                # random numbers; runs stay reproducible), and with the stamp clock one
-                # scheduled delivery at the stamp's step.
-                link.first_seq = msg.seq if link.first_seq is None else min(link.first_seq,
-                                                                            msg.seq)
-                link.max_seq = max(link.max_seq, msg.seq)
-                link.max_step = max(link.max_step, msg.step)
-                listeners = tuple(self._arrival_listeners)
-                if self._use_stamp:
-                    when = msg.stamp
-                    if self._quantum is not None:
-                        when = quantise(when, self._quantum)
-                    link.in_flight += 1
-                    self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True),
-                                            (src,))
-                else:
-                    deliver_now = 1
-        if link.ideal:
-            if deliver_now:
+            if link.first_seq is None or seq < link.first_seq:
+                link.first_seq = seq
+            if seq > link.max_seq:
+                link.max_seq = seq
+            if msg.step > link.max_step:
+                link.max_step = msg.step
+            ideal = link.ideal
+            if ideal and self._use_stamp:
+                # The common case: no draws (an ideal link consumes no random numbers, so
+                # runs stay reproducible), one delivery at the stamp's step.
+                when = msg.stamp if self._quantum is None else quantise(msg.stamp, self._quantum)
+                link.in_flight += 1
+                self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True),
+                                        (src,))
+        if ideal:
+            if not self._use_stamp:
                 self._deliver(link, key, msg, False)
-            for fn in listeners:
+            for fn in self._listeners:
                 fn(src, msg)
             return
+        deliver_now = 0
         with self._lock:
-            link.first_seq = msg.seq if link.first_seq is None else min(link.first_seq, msg.seq)
-            link.max_seq = max(link.max_seq, msg.seq)
-            link.max_step = max(link.max_step, msg.step)
             t = msg.stamp if self._use_stamp else now
             size = self._size_of(msg) if link.model.settings.rate is not None else 0
             d = link.model.transmit(t, size)
@@ -348,10 +342,9 @@ class EmulatedTransport:
                     link.in_flight += 1
                     self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True),
                                             (src,))
-            listeners = tuple(self._arrival_listeners)
         for _ in range(deliver_now):
             self._deliver(link, key, msg, False)
-        for fn in listeners:
+        for fn in self._listeners:
             fn(src, msg)
 
     def _deliver(self, link: _Link, key: str, msg: Message, scheduled: bool) -> None:
@@ -364,7 +357,12 @@ class EmulatedTransport:
                 link.out_of_order += 1
             else:
                 link.max_delivered_seq = msg.seq
-        self._dispatch(key, msg)
+            targets = self._routes.get(key)
+        if targets is None:
+            self._dispatch(key, msg)
+            return
+        for sub in targets:
+            sub.callback(key, msg)
 
     # ---- control -------------------------------------------------------------------------
 
@@ -435,4 +433,4 @@ class EmulatedTransport:
         """Call ``fn(src, msg)`` after every raw y_hat arrival (e.g. to wake a lockstep loop
         waiting on :meth:`has_step`); runs on the inner transport's callback thread."""
         with self._lock:
-            self._arrival_listeners.append(fn)
+            self._listeners = (*self._listeners, fn)
