@@ -342,10 +342,17 @@ def status(
     team: TeamOpt = "default",
     json_out: JsonOpt = False,
     timeout: Annotated[float, typer.Option("--timeout", min=0.1)] = 3.0,
+    watch: Annotated[bool, typer.Option("--watch", help="the live view until Ctrl-C")] = False,
 ) -> None:
     """Each process of the team alive or not, members, isolations, link counters."""
     state = _state(team)
     transport = _connect(state)
+    if watch:
+        try:
+            _watch(state, transport)
+        finally:
+            transport.close()
+        return
     try:
         snap, alive = _observe(state, transport, timeout)
     finally:
@@ -358,10 +365,12 @@ def status(
             "endpoint": state.endpoint, "supervisor_pid": state.supervisor_pid,
             "detached": state.detached, "processes": procs,
             "pids": {c.name: c.pid for c in state.children}, "all_alive": all_up,
+            "exits": state.exits,
         }
         sys.stdout.write(json.dumps(doc) + "\n")
     else:
-        down = [n for n, a in procs.items() if not a]
+        down = [n + (f" (exit code {state.exits[n]})" if n in state.exits else "")
+                for n, a in procs.items() if not a]
         out.print(f"team {team!r} on {state.endpoint}, supervisor pid {state.supervisor_pid}"
                   f" ({'detached' if state.detached else 'attached'}): "
                   f"{sum(procs.values())}/{len(procs)} processes alive"
@@ -370,6 +379,30 @@ def status(
         out.print(links_table(snap))
     if not all_up:
         raise typer.Exit(code=3)
+
+
+def _watch(state: st.TeamState, transport: ZenohTransport) -> None:
+    spec = _spec(state)
+    monitor = TeamMonitor(transport, state.team, state.robots, spec.scenario.dt)
+    hint = "Ctrl-C leaves the view (the team keeps running).   " + _hints(state.team)
+    restore = ln.install_stop_signals()
+    try:
+        if sys.stdout.isatty():
+            with Live(render(monitor.snapshot(), hint=hint), console=out,
+                      refresh_per_second=4) as live:
+                while True:
+                    monitor.wait(0.25)
+                    live.update(render(monitor.snapshot(), hint=hint))
+        else:
+            while True:
+                monitor.wait(0.25)
+                for line in monitor.drain():
+                    print(line, flush=True)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        restore()
+        monitor.close()
 
 
 def _settings_table(state: st.TeamState) -> Table:

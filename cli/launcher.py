@@ -411,12 +411,22 @@ def serve(spec_path: Path, port: int, ready_timeout: float = 60.0,
             st.write_state(state)
             token = handle.transport.declare_token(keys.alive(handle.team, "launcher", 0))
             say({"ready": True, "epoch": epoch, "state": state.model_dump(mode="json")})
-            while handle.running():
-                for ex in handle.exited():
+            exits: dict[str, int] = {}
+
+            def record() -> None:
+                nonlocal state
+                new = handle.exited()
+                for ex in new:
                     _log.warning("%s", ex.describe())
+                    exits[ex.name] = ex.returncode
+                if new:
+                    state = state.model_copy(update={"exits": dict(exits)})
+                    st.write_state(state)
+
+            while handle.running():
+                record()
                 time.sleep(0.2)  # supervision poll, not a readiness signal
-            for ex in handle.exited():
-                _log.warning("%s", ex.describe())
+            record()
             _log.warning("every process of team %r has exited", handle.team)
     except KeyboardInterrupt as exc:
         _log.info("stopping team %r (%s)", spec.team, exc or "SIGINT")

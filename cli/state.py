@@ -47,6 +47,7 @@ class TeamState(BaseModel):
     detached: bool = False
     started: float = 0.0
     network: NetworkConfig = NetworkConfig()
+    exits: dict[str, int] = {}  # child name -> exit code, as the supervisor saw it
 
 
 def state_dir() -> Path:

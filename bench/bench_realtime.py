@@ -1,0 +1,176 @@
+"""Realtime bench: tick lateness of real robot processes over Zenoh, and the largest team that
+holds the rate.
+
+For each team size N it starts the embedded router, the plant and N robot processes
+(cli/launcher.py, exactly what `fdir up` runs), runs the default team scenario in realtime
+for ``--duration`` simulated seconds at 1/dt ticks per second (100 Hz by default), and
+reads each robot's tick lateness p50 / p99 (how late each tick started past
+epoch + k dt / speed, over the whole run, from its end-of-run Report; its last Status if
+the Report is missing) and the ticks done. A size *holds* the rate
+when every robot did every tick and the worst robot's p99 is under one tick (dt / speed).
+
+    .venv/bin/python bench/bench_realtime.py                  # 5 robots, then 8, 16, 24, 32, 40
+    .venv/bin/python bench/bench_realtime.py --sizes 5,32 --duration 20 --json
+
+Thresholds are a fixed table (no calibration: the bench measures time, not decisions).
+Everything stays on 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from cli import launcher as ln
+from cli.options import apply_overrides
+from cli.runspec import RunSpec
+from cli.scenario import load_scenario
+from netem import keys
+from netem.wire import Message, Report, Status
+from netem.zconfig import free_port
+
+
+@dataclass
+class Row:
+    robots: int
+    hz: float
+    ticks_expected: int
+    ticks_min: int
+    p50_ms_median: float
+    p50_ms_max: float
+    p99_ms_median: float
+    p99_ms_max: float
+    startup_s: float
+    holds: bool
+    note: str = ""
+    load_before: float = 0.0
+
+
+def _spec(n: int, duration: float, hz: float, speed: float, team: str) -> RunSpec:
+    sc = load_scenario(ln.PROJECT_ROOT / "scenarios" / "team.toml")
+    sc = apply_overrides(sc, robots=n, duration=duration)
+    sc = sc.with_overrides(**{"dt": 1.0 / hz})
+    table = tuple(tuple(1.0 for _ in range(n)) for _ in range(n))
+    return RunSpec(scenario=sc, team=team, mode="realtime", speed=speed, until_stopped=False,
+                   thresholds=table, thresholds_source="bench (fixed)")
+
+
+def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: float) -> Row:
+    team = f"bench{n}_{os.getpid()}"
+    spec = _spec(n, duration, hz, speed, team)
+    last: dict[int, Status] = {}
+    reports: dict[int, Report] = {}
+    lock = threading.Lock()
+
+    def on_status(_key: str, msg: Message) -> None:
+        with lock:
+            if isinstance(msg, Status):
+                last[msg.robot] = msg
+            elif isinstance(msg, Report):
+                reports[msg.sender] = msg
+
+    load = round(os.getloadavg()[0], 2)
+    expected = round(duration * hz)
+    tick_ms = 1e3 / (hz * speed)
+    t0 = time.monotonic()
+    with tempfile.TemporaryDirectory(prefix="fdir-bench-") as work, ln.start_team(
+        spec, port=free_port(), workdir=Path(work)
+    ) as handle:
+        handle.transport.subscribe(keys.all_robots(team, keys.Channel.STATUS), on_status)
+        handle.transport.subscribe(keys.all_robots(team, keys.Channel.REPORT), on_status)
+        try:
+            handle.wait_ready(ready_timeout)
+        except ln.NotReadyError as exc:
+            return Row(n, hz, expected, 0, 0, 0, 0, 0, time.monotonic() - t0, False,
+                       f"not ready: {str(exc).splitlines()[0]}", load)
+        startup = time.monotonic() - t0
+        handle.start()
+        finished = handle.wait_exit(duration / speed + 60.0)
+        dead = [e for e in handle.exited() if e.returncode != 0]
+    with lock:
+        got, final = dict(last), dict(reports)
+    p50: list[float] = []
+    p99: list[float] = []
+    ticks: list[int] = []
+    for i in spec.scenario.ids:
+        # The end-of-run Report (whole-run lateness) first; the last Status otherwise.
+        if i in final:
+            r = final[i]
+            p50.append(1e3 * r.lateness[0])
+            p99.append(1e3 * r.lateness[1])
+            ticks.append(r.steps)
+        elif i in got:
+            s = got[i]
+            p50.append(float(s.counters.get("lateness_p50_ms") or 0.0))
+            p99.append(float(s.counters.get("lateness_p99_ms") or 0.0))
+            ticks.append(int(s.counters.get("ticks") or s.step))
+    if len(ticks) < n:
+        return Row(n, hz, expected, 0, 0, 0, 0, 0, startup, False,
+                   f"Report or Status from {len(ticks)}/{n} robots", load)
+    note = "" if finished else "did not finish in time"
+    if dead:
+        note = (note + "; " if note else "") + "; ".join(e.describe() for e in dead)
+    holds = finished and not dead and min(ticks) >= expected and max(p99) < tick_ms
+    return Row(n, hz, expected, min(ticks), round(statistics.median(p50), 3),
+               round(max(p50), 3), round(statistics.median(p99), 3), round(max(p99), 3),
+               round(startup, 1), holds, note, load)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", default="5,8,16,24,32,40",
+                    help="team sizes to try, in order (stops after two sizes that fail)")
+    ap.add_argument("--duration", type=float, default=15.0, help="simulated seconds per run")
+    ap.add_argument("--hz", type=float, default=100.0, help="ticks per simulated second")
+    ap.add_argument("--speed", type=float, default=1.0, help="simulated s per wall s")
+    ap.add_argument("--ready-timeout", type=float, default=180.0)
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    ap.add_argument("--keep-going", action="store_true", help="try every size")
+    args = ap.parse_args(argv)
+    sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    rows: list[Row] = []
+    fails = 0
+    for n in sizes:
+        if not args.json:
+            print(f"  {n} robots ...", file=sys.stderr, flush=True)
+        row = measure(n, args.duration, args.hz, args.speed, args.ready_timeout)
+        rows.append(row)
+        fails = 0 if row.holds else fails + 1
+        if fails >= 2 and not args.keep_going:
+            break
+    held = [r.robots for r in rows if r.holds]
+    largest = max(held) if held else None
+    doc = {"cpus": os.cpu_count(), "hz": args.hz, "speed": args.speed,
+           "duration_s": args.duration, "tick_ms": 1e3 / (args.hz * args.speed),
+           "rows": [asdict(r) for r in rows], "largest_holding": largest}
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    print(f"realtime bench: {args.hz:g} Hz x speed {args.speed:g} (tick "
+          f"{doc['tick_ms']:.2f} ms), {args.duration:g} s simulated per run, "
+          f"{os.cpu_count()} CPUs; lateness from each robot's end-of-run Report")
+    head = (f"{'robots':>6} {'ticks min/exp':>14} {'p50 med':>8} {'p50 max':>8} "
+            f"{'p99 med':>8} {'p99 max':>8} {'startup':>8} {'load':>5}  holds  note")
+    print(head)
+    for r in rows:
+        print(f"{r.robots:>6} {f'{r.ticks_min}/{r.ticks_expected}':>14} "
+              f"{r.p50_ms_median:>6.2f}ms {r.p50_ms_max:>6.2f}ms {r.p99_ms_median:>6.2f}ms "
+              f"{r.p99_ms_max:>6.2f}ms {r.startup_s:>7.1f}s {r.load_before:>5.1f}  "
+              f"{'yes' if r.holds else 'NO ':5}  {r.note}")
+    print(f"largest team holding {args.hz:g} Hz with p99 < one tick: "
+          f"{largest if largest is not None else 'none'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
