@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from agents.formation import Formation, HoldPath, PathSpec
 from agents.params import AnalyticThresholds, CalibratedThresholds, Detection, Gains
-from agents.topology import Topology, TopologyError, TopologyKind, make_topology
+from agents.topology import Topology, TopologyKind, make_topology
 from netem.config import NetworkConfig
 from plant.faults import FaultSpec
 
@@ -32,6 +32,11 @@ class Team(_Frozen):
     topology: TopologyKind = TopologyKind.RING
     edges: tuple[tuple[int, int], ...] = ()
     hub: int = Field(1, ge=1, description="centre of a star")
+
+    @model_validator(mode="after")
+    def _graph(self) -> Team:
+        make_topology(self.topology, self.robots, self.edges, self.hub)  # TopologyError is a ValueError
+        return self
 
 
 class Noise(_Frozen):
@@ -83,10 +88,6 @@ class Scenario(_Frozen):
                     raise ValueError(
                         f"faults[{k}].{name} = {list(v)}: needs {self.dim} components (dim = {self.dim})"
                     )
-        try:
-            self.topology()
-        except TopologyError as exc:
-            raise ValueError(f"team: {exc}") from None
         return self
 
     def topology(self) -> Topology:

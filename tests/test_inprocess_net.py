@@ -1,0 +1,72 @@
+"""The in-process runner over the emulated network: reproducible, codec-transparent, robust."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cli.build import Streams
+from cli.calibrate import resolve_thresholds
+from cli.exchange import TransportExchange
+from cli.inprocess import run_inprocess
+from cli.options import apply_overrides
+from cli.scenario import Scenario, load_scenario
+from cli.summary import summarise
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def experiment(**kw: object) -> Scenario:
+    return apply_overrides(load_scenario(ROOT / "scenarios" / "paper_experiment.toml"), **kw)  # type: ignore[arg-type]
+
+
+def strip(s: dict[str, object]) -> dict[str, object]:
+    return {k: v for k, v in s.items() if k not in ("wall_s", "rtf")}
+
+
+@pytest.mark.timeout(120)
+def test_impaired_runs_are_bit_for_bit_reproducible() -> None:
+    sc = experiment(duration=70.0, net=["delay=40ms,jitter=20ms,loss=15%,duplicate=3%,reorder=10%"])
+    th = resolve_thresholds(sc)
+    a = run_inprocess(sc, th, seed=4)
+    b = run_inprocess(sc, th, seed=4)
+    c = run_inprocess(sc, th, seed=5)
+    assert strip(summarise(sc, a)) == strip(summarise(sc, b))
+    assert np.array_equal(a.x, b.x)
+    assert not np.array_equal(a.x, c.x)
+    counters = summarise(sc, a)["links"]
+    assert isinstance(counters, dict)
+    assert all(v["dropped"] > 0 and v["duplicated"] > 0 for v in counters.values())
+    assert all(v["seq_gaps"] == 0 for v in counters.values())
+
+
+@pytest.mark.timeout(120)
+def test_codec_path_gives_the_same_run() -> None:
+    """Every y_hat encoded to bytes and decoded again: the very same decisions and states."""
+    sc = experiment(duration=70.0, net=["delay=20ms,loss=5%"])
+    th = resolve_thresholds(sc)
+    seed = 1
+    topo = sc.topology()
+    plain = run_inprocess(sc, th, seed=seed)
+    wired = run_inprocess(
+        sc, th, seed=seed,
+        exchange=TransportExchange(sc, topo, Streams.from_seed(seed).net_seed, wire=True),
+    )
+    assert strip(summarise(sc, plain)) == strip(summarise(sc, wired))
+    assert np.array_equal(plain.x, wired.x)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_isolation_survives_delay_and_loss(seed: int) -> None:
+    """`fdir run paper_experiment --net delay=100ms,loss=20%`: thresholds calibrated for that
+    network; every healthy robot isolates robot 5, no false alarm."""
+    sc = experiment(net=["delay=100ms,loss=20%"])
+    s = summarise(sc, run_inprocess(sc, resolve_thresholds(sc), seed=seed))
+    assert not s["false_alarms"]
+    assert not s["missed"]
+    assert {d["by"] for d in s["isolations"] if d["robot"] == 5} >= {1, 2, 3, 4}
+    assert all(v == [1, 2, 3, 4] for v in s["final_members"].values())
