@@ -268,17 +268,27 @@ class TeamHandle:
         child reaped and the router closed. Idempotent. Returns each child's exit code."""
         if not self._stopped:
             self._stopped = True
-            if self.running():
-                with contextlib.suppress(TransportError):
-                    self.transport.publish(keys.control(self.team),
-                                           Control(action="stop", stamp=time.time()))
-                if not self.wait_exit(grace):
-                    self._signal_groups(signal.SIGTERM)
-                    if not self.wait_exit(grace):
-                        self._signal_groups(signal.SIGKILL)
-                        self.wait_exit(None)
-            self.transport.close()
+            try:
+                self._stop(grace)
+            except KeyboardInterrupt:  # a second Ctrl-C: no more patience, but still reap
+                self._signal_groups(signal.SIGKILL)
+                self.wait_exit(None)
+                raise
+            finally:
+                self.transport.close()
         return {c.name: c.popen.returncode for c in self.children}
+
+    def _stop(self, grace: float) -> None:
+        if not self.running():
+            return
+        with contextlib.suppress(TransportError):
+            self.transport.publish(keys.control(self.team),
+                                   Control(action="stop", stamp=time.time()))
+        if not self.wait_exit(grace):
+            self._signal_groups(signal.SIGTERM)
+            if not self.wait_exit(grace):
+                self._signal_groups(signal.SIGKILL)
+                self.wait_exit(None)
 
     def __enter__(self) -> TeamHandle:
         return self
@@ -401,14 +411,16 @@ def serve(spec_path: Path, port: int, ready_timeout: float = 60.0,
     token = None
     try:
         with handle:
+            # Written before readiness, so `down` (or a test's cleanup) finds every pid even
+            # while the team is still coming up.
+            state = state_of(handle, detached=True)
+            st.write_state(state)
             try:
                 handle.wait_ready(ready_timeout)
             except NotReadyError as exc:
                 say({"ready": False, "error": str(exc)})
                 return 1
             epoch = handle.start()
-            state = state_of(handle, detached=True)
-            st.write_state(state)
             token = handle.transport.declare_token(keys.alive(handle.team, "launcher", 0))
             say({"ready": True, "epoch": epoch, "state": state.model_dump(mode="json")})
             exits: dict[str, int] = {}

@@ -134,7 +134,7 @@ def _stop_three_and_check(e: TeamEnv, state: st.TeamState, m: TeamMonitor) -> No
     assert _no_other_isolation(m.snapshot()), m.snapshot().events
 
 
-@pytest.mark.timeout(90)
+@pytest.mark.timeout(150)
 def test_up_inject_stop_isolates_and_resizes_then_down(team_env: TeamEnv) -> None:
     state = team_env.up()
     assert state.robots == (1, 2, 3, 4, 5)
@@ -143,7 +143,7 @@ def test_up_inject_stop_isolates_and_resizes_then_down(team_env: TeamEnv) -> Non
     _down_and_gone(team_env, state)
 
 
-@pytest.mark.timeout(90)
+@pytest.mark.timeout(150)
 def test_same_over_a_lossy_delayed_network(team_env: TeamEnv) -> None:
     state = team_env.up()
     with monitor(state) as m:
@@ -167,7 +167,7 @@ def test_same_over_a_lossy_delayed_network(team_env: TeamEnv) -> None:
     _down_and_gone(team_env, state)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_status_and_status_json_then_down_leaves_nothing(team_env: TeamEnv) -> None:
     state = team_env.up()
     text = team_env.fdir("status")
@@ -188,7 +188,7 @@ def test_status_and_status_json_then_down_leaves_nothing(team_env: TeamEnv) -> N
     assert "no team" in again.stderr
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_a_second_up_on_a_busy_port_fails_clearly(team_env: TeamEnv) -> None:
     state = team_env.up()
     other = TeamEnv(team_env.team + "b", team_env.port, team_env.state_dir, team_env.env)

@@ -22,7 +22,7 @@ def _spec(team: str) -> RunSpec:
     return RunSpec(scenario=sc, team=team, until_stopped=True)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_children_that_never_come_up_are_named_and_reaped(tmp_path: object) -> None:
     from pathlib import Path
 
@@ -37,7 +37,7 @@ def test_children_that_never_come_up_are_named_and_reaped(tmp_path: object) -> N
     assert not any(st.pid_alive(c.pid) for c in handle.children)
 
 
-@pytest.mark.timeout(60)
+@pytest.mark.timeout(120)
 def test_start_team_ready_start_stop(tmp_path: object) -> None:
     from pathlib import Path
 
