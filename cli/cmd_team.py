@@ -161,13 +161,13 @@ def _up_attached(spec: RunSpec, port: int, ready_timeout: float) -> None:
         except ln.LauncherError as exc:
             raise _fail(str(exc)) from None
         with handle:
+            st.write_state(ln.state_of(handle, detached=False))  # `down` finds every pid
             try:
                 handle.wait_ready(ready_timeout)
             except ln.NotReadyError as exc:
                 raise _fail(str(exc)) from None
             monitor = TeamMonitor(handle.transport, spec.team, spec.scenario.ids,
                                   spec.scenario.dt)
-            st.write_state(ln.state_of(handle, detached=False))
             handle.start()
             monitor.note(f"team {spec.team!r} started: plant + {len(spec.scenario.ids)} "
                          f"robots on {handle.endpoint}, speed x{spec.speed:g}")

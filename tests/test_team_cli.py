@@ -199,3 +199,33 @@ def test_a_second_up_on_a_busy_port_fails_clearly(team_env: TeamEnv) -> None:
     assert same.returncode == 1
     assert "already running" in same.stderr
     _down_and_gone(team_env, state)
+
+
+@pytest.mark.timeout(120)
+def test_attached_up_prints_plain_lines_and_ctrl_c_stops_everything(team_env: TeamEnv) -> None:
+    p = subprocess.Popen(
+        [sys.executable, "-m", "cli.main", "up", "--team", team_env.team, "--port",
+         str(team_env.port)],
+        env=team_env.env, cwd=ln.PROJECT_ROOT, stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE, text=True, start_new_session=True,
+    )
+    try:
+        assert p.stdout is not None
+        first = p.stdout.readline()  # the first event line: the team started
+        assert "started: plant + 5 robots" in first, first + (p.stderr.read() if p.stderr
+                                                              else "")
+        state = team_env.state()
+        assert not state.detached
+        r = team_env.fdir("inject", str(FAULTY), "stop")
+        assert r.returncode == 0, r.stderr
+        for line in p.stdout:  # plain event lines, not a live view
+            if "fault acting on robot 3" in line:
+                break
+        p.send_signal(signal.SIGINT)
+        assert p.wait(60) == 0
+        assert [q for q in team_env.all_pids(state)[1:] if st.pid_alive(q)] == []
+        assert not (team_env.state_dir / f"{team_env.team}.json").exists()
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
