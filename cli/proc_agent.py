@@ -256,7 +256,8 @@ class AgentProcess:
                 self._event(transport, event_key, "isolate", iso.robot, iso.t, brain.members)
             for rz in res.resizes:
                 self.resizes.append(rz)
-                emu.drop_source(rz.removed)
+                # The brain no longer reads rz.removed; its y_hat still arrives (and is
+                # counted), so the link counters do not depend on arrival timing.
                 _log.info(
                     "robot %d drops robot %d at t=%.2f: members %s", i, rz.removed, rz.t, rz.members
                 )
@@ -267,6 +268,14 @@ class AgentProcess:
                 transport.publish(status_key, self._status(brain, emu, transport, k, t))
             k += 1
         t_end = k * dt
+        if lockstep and not self._stopping():
+            # The neighbours' last y_hat (of step ``steps``) still counts as an arrival, as in
+            # the in-process run: wait for it, so the link counters do not depend on timing.
+            def last_in(k: int = k) -> bool:
+                waiting = [j for j in self.neighbours if j not in self.shared.dead]
+                return self._stopping() or emu.has_step(k, waiting)
+
+            await self.clock.wait_step(k, last_in)
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         _log.info(
             "robot %d: %d steps in %.2f s wall, %.2f s cpu (%.0f us cpu/step)",

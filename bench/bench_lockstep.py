@@ -1,0 +1,73 @@
+"""Lockstep distributed run versus the in-process runner, side by side, on one scenario.
+
+The same scenario and seed, once in-process and once as one OS process per robot plus the
+plant over a Zenoh router on 127.0.0.1 (lockstep clock); reports each one's real-time factor
+(simulated seconds per wall second, process start-up excluded), their ratio, and whether
+the two runs made the same decisions (they must: lockstep is bit-for-bit the in-process run).
+
+    python bench/bench_lockstep.py [--duration 160] [--robots 5] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from cli.calibrate import resolve_thresholds  # noqa: E402
+from cli.distributed import run_distributed  # noqa: E402
+from cli.inprocess import run_inprocess  # noqa: E402
+from cli.options import apply_overrides  # noqa: E402
+from cli.scenario import load_scenario  # noqa: E402
+from cli.summary import summarise  # noqa: E402
+from netem.zconfig import free_port  # noqa: E402
+
+SAME = ("isolations", "resizes", "final_members", "task_error", "phi_hat_rms")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper_experiment.toml"))
+    ap.add_argument("--duration", type=float, default=None)
+    ap.add_argument("--robots", type=int, default=None)
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    sc = apply_overrides(load_scenario(args.scenario), duration=args.duration, robots=args.robots)
+    th = resolve_thresholds(sc)
+    ids = sc.ids
+    table = tuple(tuple(th[i].constant[k] for k in ids) for i in ids)
+    inproc = run_inprocess(sc, th, seed=args.seed)
+    with tempfile.TemporaryDirectory() as work:
+        dist = run_distributed(
+            sc, table, mode="lockstep", seed=args.seed, port=free_port(), workdir=Path(work)
+        )
+    a, b = summarise(sc, inproc), summarise(sc, dist, mode="lockstep")
+    out = {
+        "scenario": sc.name,
+        "robots": len(ids),
+        "duration_s": sc.duration,
+        "inprocess_rtf": round(sc.duration / inproc.wall_s, 1),
+        "lockstep_rtf": round(sc.duration / dist.wall_s, 1),
+        "ratio": round(inproc.wall_s / dist.wall_s, 3),
+        "same_decisions": all(a[k] == b[k] for k in SAME),
+    }
+    if args.json:
+        print(json.dumps(out))
+    else:
+        print(f"{sc.name}: {len(ids)} robots, {sc.duration:g} s simulated, seed {args.seed}")
+        print(f"  in-process          {out['inprocess_rtf']:8.1f} x real time")
+        print(f"  lockstep processes  {out['lockstep_rtf']:8.1f} x real time")
+        print(
+            f"  lockstep / in-process speed {out['ratio']:.3f}; same decisions: "
+            f"{out['same_decisions']}"
+        )
+
+
+if __name__ == "__main__":
+    main()
