@@ -411,8 +411,11 @@ def _settings_table(state: st.TeamState) -> Table:
     t.add_column("links")
     t.add_column("settings")
     t.add_row("default", _settings_text(net.default.model_dump(exclude_defaults=True)))
+    base = net.default.model_dump()
     for o in net.links:
-        t.add_row(o.link, _settings_text(o.changes))
+        # Only what differs from the default (a spec read back from JSON names every field).
+        t.add_row(o.link, _settings_text({k: v for k, v in o.changes.items()
+                                          if v != base.get(k)}))
     return t
 
 

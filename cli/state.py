@@ -73,7 +73,8 @@ def write_state(state: TeamState) -> Path:
     path = state_path(state.team)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(state.model_dump_json(indent=1), encoding="utf-8")
+    # exclude_unset: a link override keeps only the settings it was given (see NetworkConfig).
+    tmp.write_text(state.model_dump_json(indent=1, exclude_unset=True), encoding="utf-8")
     tmp.replace(path)
     return path
 
