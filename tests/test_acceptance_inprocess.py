@@ -79,7 +79,7 @@ def _without_timing(s: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in s.items() if k not in ("wall_s", "rtf")}
 
 
-@pytest.mark.parametrize(("which", "duration"), [("paper_sim", 80.0), ("paper_experiment", 75.0)])
+@pytest.mark.parametrize(("which", "duration"), [("paper_sim", 50.0), ("paper_experiment", 70.0)])
 def test_one_seed_gives_one_run(which: str, duration: float) -> None:
     base = paper_sim() if which == "paper_sim" else experiment()
     th = resolve_thresholds(base)

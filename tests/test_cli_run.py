@@ -74,22 +74,21 @@ def test_run_json_reports_the_exclusion_of_robot_5(experiment_json: dict[str, An
     assert s["task_error"]["centroid_rms"] < 0.05 and s["task_error"]["formation_rms"] < 0.05
 
 
-def test_run_human_output() -> None:
-    res = runner.invoke(app, ["run", EXPERIMENT, "--seed", "2"])
+def test_run_human_output_with_another_seed(experiment_json: dict[str, Any]) -> None:
+    res = runner.invoke(app, ["run", EXPERIMENT, "--seed", "3"])
     assert res.exit_code == 0, res.stderr
     out = res.stdout
-    assert "scenario paper_experiment" in out and "seed 2" in out
+    assert "scenario paper_experiment" in out and "seed 3" in out
     assert "isolates robot 5" in out
     assert "false alarms: 0" in out
     assert "final members: [1, 2, 3, 4]" in out
-
-
-def test_run_seed_option_changes_the_run(experiment_json: dict[str, Any]) -> None:
-    res = runner.invoke(app, ["run", EXPERIMENT, "--json", "--seed", "3"])
-    assert res.exit_code == 0, res.stderr
-    other = one_json(res.stdout)
-    assert other["seed"] == 3
-    assert other["isolations"] != experiment_json["isolations"]
+    # Another seed, other noise: the decision times printed are not seed 1's.
+    seed1 = {
+        f"t={d['t']:8.2f} s  robot {d['by']} isolates robot 5"
+        for d in experiment_json["isolations"]
+    }
+    lines = {ln.strip() for ln in out.splitlines() if "isolates robot 5" in ln}
+    assert lines and lines != {ln.strip() for ln in seed1}
 
 
 def test_bad_scenario_path(tmp_path: Path) -> None:

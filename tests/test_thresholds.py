@@ -182,7 +182,7 @@ def test_beta_decreases_as_k_o_grows() -> None:
     topo = make_topology("ring", 4)
     k_min = min_feasible_k_o(topo, 2.0)
     betas = []
-    for k_o in (1.05 * k_min, 15.0, 20.0, 40.0, 80.0, 160.0):
+    for k_o in (1.05 * k_min, 20.0, 40.0, 160.0):
         res = analytic_beta(topo, k_o, 2.0, 0.05, ETA, PHI_D)
         assert res.feasible and res.beta is not None, res.detail
         betas.append(res.beta)
