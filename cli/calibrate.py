@@ -8,12 +8,14 @@ where a_ik e^{-lambda t} is the transient term of (28) that the threshold keeps.
 are the scenario itself with its faults removed, on seeds ``seed_base + 0 .. seeds - 1``
 (never the seeds a user runs by default), with the scenario's network. The result is tied
 to a fingerprint of everything that shapes the residuals (team, topology, gains, noise,
-formation, path, detection warm-up, network, step), so a scenario changed on the command
+formation, path, detection warm-up, network, step) and to the code that computes them, so a
+scenario changed on the command
 line (``--robots 6``) is recalibrated, not run with stale values.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import math
@@ -62,8 +64,30 @@ class Calibration:
         )
 
 
+# The code that shapes fault-free residuals: a change to any of it invalidates calibrations.
+_CODE = (
+    "agents/brain.py", "agents/formation.py", "agents/params.py", "agents/thresholds.py",
+    "agents/topology.py", "plant/dynamics.py", "cli/build.py", "cli/exchange.py",
+    "cli/inprocess.py", "netem/emulator.py", "netem/links.py", "netem/scheduler.py",
+)
+
+
+@functools.cache
+def code_version() -> str:
+    """Hash of the sources in ``_CODE`` (so a stale cache never outlives a fix)."""
+    root = Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for rel in _CODE:
+        try:
+            h.update((root / rel).read_bytes())
+        except OSError:
+            h.update(rel.encode())
+    return h.hexdigest()[:12]
+
+
 def fingerprint(sc: Scenario) -> str:
-    """Hash of what shapes fault-free residuals (plus the calibration settings)."""
+    """Hash of what shapes fault-free residuals: the scenario less its faults, seed and
+    names, the calibration settings, and the code (:func:`code_version`)."""
     th = sc.thresholds
     assert isinstance(th, CalibratedThresholds)
     data = sc.model_dump(
@@ -75,6 +99,7 @@ def fingerprint(sc: Scenario) -> str:
         "seed_base": th.seed_base,
         "duration": th.duration,
     }
+    data["code"] = code_version()
     blob = json.dumps(data, sort_keys=True).encode()
     return hashlib.sha256(blob).hexdigest()[:16]
 
