@@ -9,8 +9,8 @@ are the scenario itself with its faults removed, on seeds ``seed_base + 0 .. see
 (never the seeds a user runs by default), with the scenario's network. The result is tied
 to a fingerprint of everything that shapes the residuals (team, topology, gains, noise,
 formation, path, detection warm-up, network, step) and to the code that computes them, so a
-scenario changed on the command
-line (``--robots 6``) is recalibrated, not run with stale values.
+scenario changed on the command line (``--robots 6``), or a new version of fdir, is
+recalibrated, not run with stale values.
 """
 
 from __future__ import annotations
