@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import statistics
 import sys
 import tempfile
@@ -54,6 +55,7 @@ class Row:
     holds: bool
     note: str = ""
     load_before: float = 0.0
+    cpu_us_per_step: float = 0.0  # median over robots, from each robot's last log line
 
 
 def _spec(n: int, duration: float, hz: float, speed: float, team: str) -> RunSpec:
@@ -65,7 +67,11 @@ def _spec(n: int, duration: float, hz: float, speed: float, team: str) -> RunSpe
                    thresholds=table, thresholds_source="bench (fixed)")
 
 
-def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: float) -> Row:
+_CPU = re.compile(r"\((\d+) us cpu/step\)")
+
+
+def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: float,
+            nice: int = 0) -> Row:
     team = f"bench{n}_{os.getpid()}"
     spec = _spec(n, duration, hz, speed, team)
     last: dict[int, Status] = {}
@@ -86,6 +92,11 @@ def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: flo
     with tempfile.TemporaryDirectory(prefix="fdir-bench-") as work, ln.start_team(
         spec, port=free_port(), workdir=Path(work)
     ) as handle:
+        if nice:
+            # The team's process group (and this launcher, the router's host) at a higher
+            # priority: how the software does with the CPU it is given, on a shared machine.
+            for pgid in handle.pgids:
+                os.setpriority(os.PRIO_PGRP, pgid, nice)
         handle.transport.subscribe(keys.all_robots(team, keys.Channel.STATUS), on_status)
         handle.transport.subscribe(keys.all_robots(team, keys.Channel.REPORT), on_status)
         try:
@@ -97,6 +108,8 @@ def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: flo
         handle.start()
         finished = handle.wait_exit(duration / speed + 60.0)
         dead = [e for e in handle.exited() if e.returncode != 0]
+        cpu = [float(m.group(1)) for c in handle.children if c.name != "plant"
+               for m in [_CPU.search(c.log_tail(10))] if m]
     with lock:
         got, final = dict(last), dict(reports)
     p50: list[float] = []
@@ -123,7 +136,14 @@ def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: flo
     holds = finished and not dead and min(ticks) >= expected and max(p99) < tick_ms
     return Row(n, hz, expected, min(ticks), round(statistics.median(p50), 3),
                round(max(p50), 3), round(statistics.median(p99), 3), round(max(p99), 3),
-               round(startup, 1), holds, note, load)
+               round(startup, 1), holds, note, load,
+               round(statistics.median(cpu), 1) if cpu else 0.0)
+
+
+def _share(r: Row, cpus: int) -> float:
+    """The robots' CPU time per wall second, as a share of the whole machine (%)."""
+    tick_us = 1e6 / r.hz
+    return 100.0 * r.robots * r.cpu_us_per_step / (tick_us * cpus)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -136,21 +156,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ready-timeout", type=float, default=180.0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--keep-going", action="store_true", help="try every size")
+    ap.add_argument("--nice", type=int, default=0,
+                    help="run the team (and the router) at this nice value, e.g. -10 "
+                         "(negative needs root); reported with the results")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    if args.nice:
+        os.setpriority(os.PRIO_PROCESS, 0, args.nice)
     rows: list[Row] = []
     fails = 0
     for n in sizes:
         if not args.json:
             print(f"  {n} robots ...", file=sys.stderr, flush=True)
-        row = measure(n, args.duration, args.hz, args.speed, args.ready_timeout)
+        row = measure(n, args.duration, args.hz, args.speed, args.ready_timeout, args.nice)
         rows.append(row)
         fails = 0 if row.holds else fails + 1
         if fails >= 2 and not args.keep_going:
             break
     held = [r.robots for r in rows if r.holds]
     largest = max(held) if held else None
-    doc = {"cpus": os.cpu_count(), "hz": args.hz, "speed": args.speed,
+    doc = {"cpus": os.cpu_count(), "hz": args.hz, "speed": args.speed, "nice": args.nice,
            "duration_s": args.duration, "tick_ms": 1e3 / (args.hz * args.speed),
            "rows": [asdict(r) for r in rows], "largest_holding": largest}
     if args.json:
@@ -158,15 +183,21 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     print(f"realtime bench: {args.hz:g} Hz x speed {args.speed:g} (tick "
           f"{doc['tick_ms']:.2f} ms), {args.duration:g} s simulated per run, "
-          f"{os.cpu_count()} CPUs; lateness from each robot's end-of-run Report")
+          f"{os.cpu_count()} CPUs, nice {args.nice}; lateness from each robot's end-of-run Report")
     head = (f"{'robots':>6} {'ticks min/exp':>14} {'p50 med':>8} {'p50 max':>8} "
-            f"{'p99 med':>8} {'p99 max':>8} {'startup':>8} {'load':>5}  holds  note")
+            f"{'p99 med':>8} {'p99 max':>8} {'cpu/step':>9} {'robots cpu':>10} {'startup':>8} "
+            f"{'load':>5}  holds  note")
     print(head)
+    cpus = os.cpu_count() or 1
     for r in rows:
         print(f"{r.robots:>6} {f'{r.ticks_min}/{r.ticks_expected}':>14} "
               f"{r.p50_ms_median:>6.2f}ms {r.p50_ms_max:>6.2f}ms {r.p99_ms_median:>6.2f}ms "
-              f"{r.p99_ms_max:>6.2f}ms {r.startup_s:>7.1f}s {r.load_before:>5.1f}  "
+              f"{r.p99_ms_max:>6.2f}ms {r.cpu_us_per_step:>7.0f}us {_share(r, cpus):>9.0f}% "
+              f"{r.startup_s:>7.1f}s {r.load_before:>5.1f}  "
               f"{'yes' if r.holds else 'NO ':5}  {r.note}")
+    print("cpu/step: CPU time per tick of one robot (median); robots cpu: N x that per tick, "
+          f"as a share of all {cpus} CPUs (over 100%: the rate cannot hold here whatever "
+          "else runs); load: 1-min load average before the run")
     print(f"largest team holding {args.hz:g} Hz with p99 < one tick: "
           f"{largest if largest is not None else 'none'}")
     return 0
