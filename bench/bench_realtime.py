@@ -56,6 +56,7 @@ class Row:
     note: str = ""
     load_before: float = 0.0
     cpu_us_per_step: float = 0.0  # median over robots, from each robot's last log line
+    router_cpu_pct: float = 0.0  # this process (the zenoh router's host) during the run
 
 
 def _spec(n: int, duration: float, hz: float, speed: float, team: str) -> RunSpec:
@@ -106,7 +107,9 @@ def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: flo
                        f"not ready: {str(exc).splitlines()[0]}", load)
         startup = time.monotonic() - t0
         handle.start()
+        cpu0, wall0 = time.process_time(), time.monotonic()
         finished = handle.wait_exit(duration / speed + 60.0)
+        router = 100.0 * (time.process_time() - cpu0) / max(time.monotonic() - wall0, 1e-9)
         dead = [e for e in handle.exited() if e.returncode != 0]
         cpu = [float(m.group(1)) for c in handle.children if c.name != "plant"
                for m in [_CPU.search(c.log_tail(10))] if m]
@@ -137,7 +140,7 @@ def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: flo
     return Row(n, hz, expected, min(ticks), round(statistics.median(p50), 3),
                round(max(p50), 3), round(statistics.median(p99), 3), round(max(p99), 3),
                round(startup, 1), holds, note, load,
-               round(statistics.median(cpu), 1) if cpu else 0.0)
+               round(statistics.median(cpu), 1) if cpu else 0.0, round(router, 1))
 
 
 def _share(r: Row, cpus: int) -> float:
@@ -193,11 +196,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{r.robots:>6} {f'{r.ticks_min}/{r.ticks_expected}':>14} "
               f"{r.p50_ms_median:>6.2f}ms {r.p50_ms_max:>6.2f}ms {r.p99_ms_median:>6.2f}ms "
               f"{r.p99_ms_max:>6.2f}ms {r.cpu_us_per_step:>7.0f}us {_share(r, cpus):>9.0f}% "
+              f"{r.router_cpu_pct:>5.0f}% "
               f"{r.startup_s:>7.1f}s {r.load_before:>5.1f}  "
               f"{'yes' if r.holds else 'NO ':5}  {r.note}")
     print("cpu/step: CPU time per tick of one robot (median); robots cpu: N x that per tick, "
           f"as a share of all {cpus} CPUs (over 100%: the rate cannot hold here whatever "
-          "else runs); load: 1-min load average before the run")
+          "else runs); router: CPU of the launcher process (the zenoh router) in % of one "
+          "CPU; load: 1-min load average before the run")
     print(f"largest team holding {args.hz:g} Hz with p99 < one tick: "
           f"{largest if largest is not None else 'none'}")
     return 0
