@@ -82,3 +82,15 @@ def test_help(cmd: str) -> None:
     r = runner.invoke(app, [cmd, "--help"])
     assert r.exit_code == 0
     assert "--team" in r.output
+
+
+@pytest.mark.timeout(30)
+def test_the_default_team_scenario() -> None:
+    from cli.launcher import PROJECT_ROOT
+    from cli.scenario import load_scenario
+
+    sc = load_scenario(PROJECT_ROOT / "scenarios" / "team.toml")
+    assert sc.team.robots == 5 and sc.team.topology.value == "ring"
+    assert sc.path.kind in ("circle", "figure8")  # a closed path: it can run for ever
+    assert sc.faults == ()
+    assert sc.network.is_ideal
