@@ -182,6 +182,15 @@ def test_status_and_status_json_then_down_leaves_nothing(team_env: TeamEnv) -> N
     assert all(v["members"] == [1, 2, 3, 4, 5] for v in doc["robots"].values())
     assert doc["links"], "link counters from Status"
     assert set(doc["pids"].values()) == {c.pid for c in state.children}
+    # A robot that dies is reported: its liveliness token goes, the supervisor its exit code.
+    victim = next(c for c in state.children if c.name == "robot 5")
+    with monitor(state) as m:
+        assert m.wait_for(lambda s: s.robots[5].alive, 10)
+        os.kill(victim.pid, signal.SIGKILL)
+        assert m.wait_for(lambda s: not s.robots[5].alive, 20)
+    r = team_env.fdir("status")
+    assert r.returncode == 3, r.stdout + r.stderr
+    assert "5/6 processes alive; DOWN: robot 5 (exit code -9)" in " ".join(r.stdout.split())
     _down_and_gone(team_env, state)
     again = team_env.fdir("status")
     assert again.returncode == 1
