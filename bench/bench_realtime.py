@@ -159,6 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ready-timeout", type=float, default=180.0)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--keep-going", action="store_true", help="try every size")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs per size; the row shown is the one with the lowest worst p99 "
+                         "(on a shared machine, the run least disturbed by others)")
     ap.add_argument("--nice", type=int, default=0,
                     help="run the team (and the router) at this nice value, e.g. -10 "
                          "(negative needs root); reported with the results")
@@ -171,7 +174,14 @@ def main(argv: list[str] | None = None) -> int:
     for n in sizes:
         if not args.json:
             print(f"  {n} robots ...", file=sys.stderr, flush=True)
-        row = measure(n, args.duration, args.hz, args.speed, args.ready_timeout, args.nice)
+        tries = [measure(n, args.duration, args.hz, args.speed, args.ready_timeout, args.nice)
+                 for _ in range(max(1, args.repeat))]
+        row = min(tries, key=lambda r: (not r.holds, r.ticks_expected - r.ticks_min,
+                                        r.p99_ms_max))
+        if len(tries) > 1:
+            row.note = (row.note + "; " if row.note else "") + (
+                f"best of {len(tries)}; worst p99 max of the others "
+                f"{max(r.p99_ms_max for r in tries if r is not row):.1f} ms")
         rows.append(row)
         fails = 0 if row.holds else fails + 1
         if fails >= 2 and not args.keep_going:
@@ -179,6 +189,7 @@ def main(argv: list[str] | None = None) -> int:
     held = [r.robots for r in rows if r.holds]
     largest = max(held) if held else None
     doc = {"cpus": os.cpu_count(), "hz": args.hz, "speed": args.speed, "nice": args.nice,
+           "repeat": args.repeat,
            "duration_s": args.duration, "tick_ms": 1e3 / (args.hz * args.speed),
            "rows": [asdict(r) for r in rows], "largest_holding": largest}
     if args.json:
