@@ -113,7 +113,15 @@ def _isolated_and_resized(s: Snapshot) -> bool:
 
 
 def _no_other_isolation(s: Snapshot) -> bool:
-    return all(k == FAULTY for rv in s.robots.values() for k, _t in rv.isolations)
+    # What the healthy robots decide (the faulty one's own opinions do not count: it is out).
+    return all(k == FAULTY for i, rv in s.robots.items() if i != FAULTY
+               for k, _t in rv.isolations)
+
+
+def _why(s: Snapshot) -> str:
+    late = {i: rv.status.counters.get("lateness_p99_ms") for i, rv in s.robots.items()
+            if rv.status is not None}
+    return f"events: {s.events}\nlateness p99 (ms) per robot: {late}"
 
 
 def _down_and_gone(e: TeamEnv, state: st.TeamState) -> None:
@@ -130,8 +138,8 @@ def _stop_three_and_check(e: TeamEnv, state: st.TeamState, m: TeamMonitor) -> No
     r = e.fdir("inject", str(FAULTY), "stop")
     assert r.returncode == 0, r.stdout + r.stderr
     assert "injected stop on robot 3" in r.stdout
-    assert m.wait_for(_isolated_and_resized, 40), m.snapshot().events
-    assert _no_other_isolation(m.snapshot()), m.snapshot().events
+    assert m.wait_for(_isolated_and_resized, 40), _why(m.snapshot())
+    assert _no_other_isolation(m.snapshot()), _why(m.snapshot())
 
 
 @pytest.mark.timeout(150)
