@@ -8,7 +8,9 @@ callback onto the event loop, so everything above the transport runs on the loop
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
+import threading
 import logging
 from collections.abc import AsyncIterator, Callable
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
@@ -29,17 +31,54 @@ def inline(fn: Callable[[], None]) -> None:
     fn()
 
 
-def loop_dispatch(loop: asyncio.AbstractEventLoop) -> Dispatch:
-    """A dispatch that runs each callback on ``loop``; once the loop is closed, callbacks
-    are dropped (a process shutting down must not crash zenoh's threads)."""
+class LoopDispatch:
+    """A dispatch that runs each callback on ``loop``, in arrival order; once the loop is
+    closed, callbacks are dropped (a process shutting down must not crash zenoh's threads).
 
-    def dispatch(fn: Callable[[], None]) -> None:
+    Waking a loop costs a system call and a context switch, which on a busy 2-core machine
+    costs more than everything a robot does in a step. So callbacks are queued and the loop
+    is woken only when the queue goes from empty to not empty: a burst of messages (the
+    plant's five inputs of one step) costs one wake-up, not five.
+    """
+
+    __slots__ = ("_lock", "_loop", "_pending", "_scheduled", "wakeups")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+        self._pending: collections.deque[Callable[[], None]] = collections.deque()
+        self._lock = threading.Lock()
+        self._scheduled = False
+        self.wakeups = 0
+
+    def __call__(self, fn: Callable[[], None]) -> None:
+        self._pending.append(fn)
+        with self._lock:
+            if self._scheduled:
+                return  # the drain already due will run it
+            self._scheduled = True
+            self.wakeups += 1
         try:
-            loop.call_soon_threadsafe(fn)
+            self._loop.call_soon_threadsafe(self._drain)
         except RuntimeError:  # loop closed
             _log.debug("event loop closed; dropped a callback")
 
-    return dispatch
+    def _drain(self) -> None:
+        # Clear the flag first: whatever arrives from now on schedules another drain, and
+        # whatever arrived before is popped below (the deque is thread-safe).
+        with self._lock:
+            self._scheduled = False
+        pending = self._pending
+        while pending:
+            try:
+                fn = pending.popleft()
+            except IndexError:
+                return
+            fn()
+
+
+def loop_dispatch(loop: asyncio.AbstractEventLoop) -> Dispatch:
+    """A dispatch that runs each callback on ``loop`` (see :class:`LoopDispatch`)."""
+    return LoopDispatch(loop)
 
 
 class _Subscribable(Protocol):

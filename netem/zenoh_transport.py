@@ -204,10 +204,17 @@ class ZenohTransport:
                     dispatch(partial(run, partial(callback, key, msg)))
 
         try:
-            sub = self._session.declare_subscriber(keyexpr, zenoh.handlers.Callback(on_sample))
+            sub = self._session.declare_subscriber(keyexpr, self._handler(on_sample))
         except zenoh.ZError as exc:
             raise TransportError(f"declare_subscriber({keyexpr!r}): {exc}") from exc
         return self._keep(sub)
+
+    def _handler(self, fn: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback[zenoh.Sample]:
+        # With a loop dispatch our part on zenoh's side only decodes and queues: it can run
+        # on zenoh's own network thread (indirect=False), which spares a thread hand-off (a
+        # wake-up) per message. Inline dispatch runs user code there, so it keeps zenoh's
+        # separate Python thread.
+        return zenoh.handlers.Callback(fn, indirect=self._dispatch is inline)
 
     def stream(self, keyexpr: str) -> MessageStream:
         from netem.aio import MessageStream
@@ -313,7 +320,7 @@ class ZenohTransport:
 
         try:
             sub = self._session.liveliness().declare_subscriber(
-                keyexpr, zenoh.handlers.Callback(on_sample), history=history
+                keyexpr, self._handler(on_sample), history=history
             )
         except zenoh.ZError as exc:
             raise TransportError(f"liveliness subscriber({keyexpr!r}): {exc}") from exc
