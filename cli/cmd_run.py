@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import sys
 from enum import StrEnum
 from pathlib import Path
@@ -234,37 +235,54 @@ def calibrate_cmd(
             typer.echo(f"written to {scenario} [thresholds]")
 
 
+_HEADER = re.compile(r"^\s*\[{1,2}\s*[A-Za-z_][A-Za-z0-9_.\-]*\s*\]{1,2}\s*(#.*)?$")
+
+
 def _write_values(
     path: Path, sc: Scenario, values: tuple[tuple[float, ...], ...], margin: float, seeds: int
 ) -> None:
-    """Replace the file's [thresholds] table, keep every other line as it is."""
-    text = path.read_text(encoding="utf-8").splitlines()
+    """Replace the file's [thresholds] table, keep every other line as it is.
+
+    The new table keeps every calibration setting of the scenario (seed_base, duration...),
+    so the fingerprint written is the one the file will compute when loaded again.
+    """
+    lines = path.read_text(encoding="utf-8").splitlines()
     out: list[str] = []
     skipping = False
-    for line in text:
-        stripped = line.strip()
-        if stripped.startswith("["):
-            skipping = stripped == "[thresholds]"
+    for line in lines:
+        # Only a real table header ends or starts a table: the rows of a multi-line
+        # ``values = [...]`` start with "[" too.
+        if _HEADER.match(line):
+            skipping = line.strip().split("#")[0].strip() == "[thresholds]"
             if skipping:
                 continue
         if not skipping:
             out.append(line)
     while out and not out[-1].strip():
         out.pop()
+    th = sc.thresholds
+    assert isinstance(th, CalibratedThresholds)
     rows = ",\n".join("  [" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in values)
     block = [
-        "",
         "[thresholds]",
         'mode = "calibrated"',
         f"margin = {margin:g}",
         f"seeds = {seeds}",
+        f"seed_base = {th.seed_base}",
+    ]
+    if th.duration is not None:
+        block.append(f"duration = {th.duration:g}")
+    block += [
         f'fingerprint = "{fingerprint(sc)}"   # written by fdir calibrate --write',
         f"values = [\n{rows},\n]",
     ]
     # [thresholds] must not land inside an array of tables ([[faults]]): put it before them.
-    try:
-        first_array = next(k for k, ln in enumerate(out) if ln.strip().startswith("[["))
-    except StopIteration:
-        first_array = len(out)
-    merged = out[:first_array] + block[1:] + [""] + out[first_array:]
+    first_array = next(
+        (k for k, ln in enumerate(out) if _HEADER.match(ln) and ln.strip().startswith("[[")),
+        len(out),
+    )
+    head = out[:first_array]
+    while head and not head[-1].strip():
+        head.pop()
+    merged = [*head, "", *block, "", *out[first_array:]]
     path.write_text("\n".join(merged).rstrip() + "\n", encoding="utf-8")

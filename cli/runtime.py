@@ -55,14 +55,17 @@ class LockstepClock:
 class RealtimeClock:
     """``epoch``: wall time (``time.time()``) of step 0, shared by every process of a team."""
 
-    def __init__(self, dt: float, epoch: float, speed: float = 1.0, keep: int = 200_000) -> None:
+    def __init__(self, dt: float, epoch: float, speed: float = 1.0, keep: int = 10_000) -> None:
         self.dt = dt
         self.speed = speed
         loop = asyncio.get_running_loop()
         # Map the wall-clock epoch onto the loop's monotonic clock once.
         self._origin = loop.time() + (epoch - time.time())
-        self._late: list[float] = []
-        self._keep = keep
+        # The last ``keep`` lateness samples (a ring), and the worst of the whole run: the
+        # percentiles cost O(keep) whenever asked, however long the run.
+        self._late = np.zeros(keep)
+        self._count = 0
+        self._worst = 0.0
         self._loop = loop
 
     def notify(self) -> None:
@@ -81,11 +84,14 @@ class RealtimeClock:
         if delay > 0:
             await asyncio.sleep(delay)
         late = max(0.0, self._loop.time() - target)
-        if len(self._late) < self._keep:
-            self._late.append(late)
+        self._late[self._count % len(self._late)] = late
+        self._count += 1
+        self._worst = max(self._worst, late)
 
     def lateness(self) -> tuple[float, float, float]:
-        if not self._late:
+        """(p50, p99) over the last ``keep`` ticks, and the worst of the run (s)."""
+        if not self._count:
             return (0.0, 0.0, 0.0)
-        a = np.asarray(self._late)
-        return (float(np.percentile(a, 50)), float(np.percentile(a, 99)), float(a.max()))
+        a = self._late[: min(self._count, len(self._late))]
+        p50, p99 = np.percentile(a, (50, 99))
+        return (float(p50), float(p99), self._worst)
