@@ -114,9 +114,10 @@ class PlantProcess:
                 fields: dict[str, Any] = dict(msg.fault)
                 fields["robot"] = msg.robot
                 if fields.get("t_start") is None:
-                    fields["t_start"] = self.t
+                    now = round(self.t, 6)  # k * dt, without its float residue in messages
+                    fields["t_start"] = now
                     if fields.get("t_end") is None and fields.get("duration") is not None:
-                        fields["t_end"] = self.t + float(fields["duration"])
+                        fields["t_end"] = now + float(fields["duration"])
                 fields.pop("duration", None)
                 fault = fault_from_fields(fields, self.spec.scenario.dim)
                 self.plant.inject(fault)

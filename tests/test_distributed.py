@@ -18,8 +18,20 @@ from netem.zconfig import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENT = ROOT / "scenarios" / "paper_experiment.toml"
-SAME = ("isolations", "resizes", "final_members", "task_error", "false_alarms", "missed",
-        "phi_hat_rms", "faults", "robots", "seed", "duration_s", "dt_s")
+SAME = (
+    "isolations",
+    "resizes",
+    "final_members",
+    "task_error",
+    "false_alarms",
+    "missed",
+    "phi_hat_rms",
+    "faults",
+    "robots",
+    "seed",
+    "duration_s",
+    "dt_s",
+)
 
 
 def fdir_json(*args: str, timeout: float, env_dir: Path) -> dict[str, Any]:
@@ -29,7 +41,12 @@ def fdir_json(*args: str, timeout: float, env_dir: Path) -> dict[str, Any]:
     full_env = {**os.environ, **env}
     out = subprocess.run(
         [sys.executable, "-m", "cli.main", "run", *args, "--json"],
-        capture_output=True, text=True, timeout=timeout, cwd=ROOT, env=full_env, check=False,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        env=full_env,
+        check=False,
     )
     assert out.returncode == 0, out.stderr[-3000:]
     lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
@@ -41,10 +58,20 @@ def fdir_json(*args: str, timeout: float, env_dir: Path) -> dict[str, Any]:
 @pytest.mark.multiprocess
 @pytest.mark.timeout(420)
 def test_lockstep_equals_inprocess_on_the_paper_experiment(tmp_path: Path) -> None:
-    inproc = fdir_json(str(EXPERIMENT), "--mode", "inprocess", "--seed", "3",
-                       timeout=300, env_dir=tmp_path)
-    lock = fdir_json(str(EXPERIMENT), "--mode", "lockstep", "--seed", "3",
-                     "--port", str(free_port()), timeout=400, env_dir=tmp_path)
+    inproc = fdir_json(
+        str(EXPERIMENT), "--mode", "inprocess", "--seed", "3", timeout=300, env_dir=tmp_path
+    )
+    lock = fdir_json(
+        str(EXPERIMENT),
+        "--mode",
+        "lockstep",
+        "--seed",
+        "3",
+        "--port",
+        str(free_port()),
+        timeout=400,
+        env_dir=tmp_path,
+    )
     assert inproc["mode"] == "inprocess" and lock["mode"] == "lockstep"
     for key in SAME:
         assert lock[key] == inproc[key], key
@@ -60,13 +87,26 @@ def test_lockstep_equals_inprocess_on_the_paper_experiment(tmp_path: Path) -> No
 @pytest.mark.multiprocess
 @pytest.mark.timeout(300)
 def test_lockstep_with_impairments_equals_inprocess(tmp_path: Path) -> None:
-    args = (str(EXPERIMENT), "--seed", "2", "--duration", "70",
-            "--net", "delay=30ms,jitter=20ms,loss=10%,duplicate=2%,reorder=5%")
+    # Robot 5 stops at 15 s (not 60) to keep the run short; isolations come within seconds.
+    args = (
+        str(EXPERIMENT),
+        "--seed",
+        "2",
+        "--duration",
+        "30",
+        "--clear-faults",
+        "--fault",
+        "5:stop@15",
+        "--net",
+        "delay=30ms,jitter=20ms,loss=10%,duplicate=2%,reorder=5%",
+    )
     inproc = fdir_json(*args, "--mode", "inprocess", timeout=200, env_dir=tmp_path)
-    lock = fdir_json(*args, "--mode", "lockstep", "--port", str(free_port()), timeout=250,
-                     env_dir=tmp_path)
+    lock = fdir_json(
+        *args, "--mode", "lockstep", "--port", str(free_port()), timeout=250, env_dir=tmp_path
+    )
     for key in SAME:
         assert lock[key] == inproc[key], key
+    assert {d["by"] for d in lock["isolations"] if d["robot"] == 5} >= {1, 2, 3, 4}
     for link, counts in inproc["links"].items():
         for name in ("delivered", "dropped", "duplicated", "reordered"):
             assert lock["links"][link][name] == counts[name], (link, name)

@@ -16,6 +16,7 @@ from cli.scenario import Scenario, load_scenario
 from cli.summary import summarise
 
 ROOT = Path(__file__).resolve().parents[1]
+IMPAIRED = "delay=40ms,jitter=20ms,loss=15%,duplicate=3%,reorder=10%"
 
 
 def experiment(**kw: object) -> Scenario:
@@ -28,7 +29,7 @@ def strip(s: dict[str, object]) -> dict[str, object]:
 
 @pytest.mark.timeout(120)
 def test_impaired_runs_are_bit_for_bit_reproducible() -> None:
-    sc = experiment(duration=70.0, net=["delay=40ms,jitter=20ms,loss=15%,duplicate=3%,reorder=10%"])
+    sc = experiment(duration=70.0, net=[IMPAIRED])
     th = resolve_thresholds(sc)
     a = run_inprocess(sc, th, seed=4)
     b = run_inprocess(sc, th, seed=4)
@@ -45,13 +46,15 @@ def test_impaired_runs_are_bit_for_bit_reproducible() -> None:
 @pytest.mark.timeout(120)
 def test_codec_path_gives_the_same_run() -> None:
     """Every y_hat encoded to bytes and decoded again: the very same decisions and states."""
-    sc = experiment(duration=70.0, net=["delay=20ms,loss=5%"])
+    sc = experiment(duration=70.0, net=[IMPAIRED])  # the same network: one calibration
     th = resolve_thresholds(sc)
     seed = 1
     topo = sc.topology()
     plain = run_inprocess(sc, th, seed=seed)
     wired = run_inprocess(
-        sc, th, seed=seed,
+        sc,
+        th,
+        seed=seed,
         exchange=TransportExchange(sc, topo, Streams.from_seed(seed).net_seed, wire=True),
     )
     assert strip(summarise(sc, plain)) == strip(summarise(sc, wired))
