@@ -78,6 +78,7 @@ def _spec(
         raise typer.Exit(code=2) from None
     m: Mode = "lockstep" if mode == "lockstep" else "realtime"
     return RunSpec(
+        autostart=True,
         scenario=sc,
         team=team,
         mode=m,
@@ -165,3 +166,37 @@ def plant(
     from cli.proc_plant import main
 
     raise typer.Exit(code=main(rs))
+
+
+def router(
+    listen: Annotated[
+        list[str] | None,
+        typer.Option("--listen", help="endpoint to listen on (repeatable), e.g. tcp/0.0.0.0:7447"),
+    ] = None,
+    allow_remote: RemoteOpt = False,
+    zenoh_config: ZConfOpt = None,
+) -> None:
+    """Run a Zenoh router (embedded, no other binary) for processes on several machines."""
+    import signal
+    import threading
+
+    from netem.errors import TransportError, ZenohConfigError
+    from netem.zenoh_transport import ZenohTransport
+
+    try:
+        zs = ZenohSettings(
+            mode=ZMode.ROUTER, listen=tuple(listen or ("tcp/127.0.0.1:7447",)),
+            config_file=zenoh_config, allow_remote=allow_remote,
+        )
+        transport = ZenohTransport.open(zs, name="router")
+    except (ValueError, ZenohConfigError, TransportError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(code=1) from None
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    typer.echo(f"zenoh router listening on {', '.join(zs.listen)}; Ctrl-C stops it")
+    try:
+        done.wait()
+    finally:
+        transport.close()

@@ -17,6 +17,7 @@ app.command("run")(cmd_run.run)
 app.command("calibrate")(cmd_run.calibrate_cmd)
 app.command("agent")(cmd_proc.agent)
 app.command("plant")(cmd_proc.plant)
+app.command("router")(cmd_proc.router)
 cmd_team.register(app)
 
 

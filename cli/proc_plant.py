@@ -141,7 +141,14 @@ class PlantProcess:
             transport.declare_queryable(keys.fault(team), self._on_fault)
             transport.declare_token(keys.alive(team, "plant", 0))
             _log.info("plant ready (%s, team %s, %d robots)", spec.mode, team, len(self.ids))
+            announced = False
             while self.start is None and not self.stop:
+                if spec.autostart and not announced and self.alive >= set(self.ids):
+                    # No launcher: every robot is up, so the plant starts the team.
+                    announced = True
+                    _log.info("every robot is up: starting the team")
+                    transport.publish(keys.control(team),
+                                      Control(action="start", epoch=time.time() + 0.5))
                 self._wake.clear()
                 await self._wake.wait()
             if self.stop or self.start is None:

@@ -39,6 +39,13 @@ class RunSpec(BaseModel):
     until_stopped: bool = Field(
         False, description="realtime: ignore the scenario's duration, run until told to stop"
     )
+    autostart: bool = Field(
+        False,
+        description=(
+            "the plant starts the team itself once every robot's liveliness token is seen "
+            "(processes started by hand, without a launcher)"
+        ),
+    )
     status_hz: float = Field(5.0, gt=0, description="Status messages per wall second")
     truth_hz: float = Field(10.0, gt=0, description="Truth messages per wall second (realtime)")
 
