@@ -50,6 +50,15 @@ def _message() -> YHat:
                 y_hat=np.arange(10.0).reshape(5, 2))
 
 
+def _sets(event: threading.Event) -> zenoh.handlers.Callback[zenoh.Sample]:
+    """A zenoh callback that sets ``event`` on every sample."""
+
+    def on_sample(_sample: zenoh.Sample) -> None:
+        event.set()
+
+    return zenoh.handlers.Callback(on_sample)
+
+
 def _emulated(session: zenoh.Session, team: str, robot: int) -> EmulatedTransport:
     inner = ZenohTransport(session, limits=LIMITS)
     return EmulatedTransport(inner, team=team, robot=robot, scheduler=VirtualScheduler(),
@@ -106,8 +115,7 @@ def pong(port: int) -> None:
         rx = _emulated(session, TEAM_GO, 2)
         rx.subscribe(keys.yhat(TEAM_GO, 1), on_layer)
         stop = threading.Event()
-        subs.append(session.declare_subscriber("bench/stop",
-                                               zenoh.handlers.Callback(lambda _s: stop.set())))
+        subs.append(session.declare_subscriber("bench/stop", _sets(stop)))
         token = session.liveliness().declare_token(READY)
         stop.wait(300)
         token.undeclare()  # type: ignore[no-untyped-call]
@@ -169,7 +177,7 @@ def run(rounds: int, messages: int, pings: int) -> dict[str, Any]:
     try:
         ready = threading.Event()
         live = session.liveliness().declare_subscriber(
-            READY, zenoh.handlers.Callback(lambda _s: ready.set()), history=True)
+            READY, _sets(ready), history=True)
         if not ready.wait(30):
             raise RuntimeError("the echo process did not come up")
         driver = Driver(session)
@@ -179,8 +187,7 @@ def run(rounds: int, messages: int, pings: int) -> dict[str, Any]:
 
         raw_pub = session.declare_publisher(RAW_PING, congestion_control=zenoh.CongestionControl.BLOCK)
         raw_back = threading.Event()
-        raw_sub = session.declare_subscriber(RAW_PONG,
-                                             zenoh.handlers.Callback(lambda _s: raw_back.set()))
+        raw_sub = session.declare_subscriber(RAW_PONG, _sets(raw_back))
         tx = ZenohTransport(session)
         rx = _emulated(session, TEAM_BACK, 2)
         layer_back = threading.Event()

@@ -21,6 +21,9 @@ BIAS = (0.12, -0.08)
 T_FAULT = 20.0
 ROBOT = 2
 
+# (run, times, phi_hat of ROBOT per step, t_fault per robot at the end)
+Run = tuple[RunResult, np.ndarray, np.ndarray, dict[int, float | None]]
+
 
 def _scenario(sigma: float, tau: float, **extra: Any) -> Scenario:
     return Scenario.model_validate(
@@ -37,7 +40,7 @@ def _scenario(sigma: float, tau: float, **extra: Any) -> Scenario:
     )
 
 
-def _run(sc: Scenario, seed: int = 4) -> tuple[RunResult, np.ndarray, np.ndarray, dict]:
+def _run(sc: Scenario, seed: int = 4) -> Run:
     times: list[float] = []
     phi: list[np.ndarray] = []
 
@@ -54,31 +57,33 @@ def _run(sc: Scenario, seed: int = 4) -> tuple[RunResult, np.ndarray, np.ndarray
 
 
 @pytest.fixture(scope="module")
-def filtered() -> tuple:
+def filtered() -> Run:
     return _run(_scenario(0.01, 0.3))
 
 
 @pytest.fixture(scope="module")
-def unfiltered() -> tuple:
+def unfiltered() -> Run:
     return _run(_scenario(0.01, 0.0))
 
 
-def test_only_the_faulty_robot_notices_a_local_fault_soon_after_it(filtered: tuple) -> None:
+def test_only_the_faulty_robot_notices_a_local_fault_soon_after_it(filtered: Run) -> None:
     _, _, _, t_fault = filtered
     t_f = t_fault[ROBOT]
     assert t_f is not None and T_FAULT <= t_f < T_FAULT + 1.0
     assert all(t_fault[i] is None for i in t_fault if i != ROBOT)
 
 
-def test_phi_hat_is_zero_before_t_f(filtered: tuple) -> None:
+def test_phi_hat_is_zero_before_t_f(filtered: Run) -> None:
     _, times, phi, t_fault = filtered
-    before = times < t_fault[ROBOT]
+    t_f = t_fault[ROBOT]
+    assert t_f is not None
+    before = times < t_f
     assert before.sum() > 1000
     np.testing.assert_array_equal(phi[before], 0.0)
-    assert np.abs(phi[times >= t_fault[ROBOT] + 1.0]).max() > 0.05
+    assert np.abs(phi[times >= t_f + 1.0]).max() > 0.05
 
 
-def test_constant_bias_is_estimated_with_noise(filtered: tuple) -> None:
+def test_constant_bias_is_estimated_with_noise(filtered: Run) -> None:
     res, times, phi, _ = filtered
     settled = times >= T_FAULT + 5.0
     err = phi[settled] - np.array(BIAS)
@@ -92,7 +97,7 @@ def test_constant_bias_is_estimated_with_noise(filtered: tuple) -> None:
     np.testing.assert_allclose(np.sqrt((seg**2).mean(axis=0)), rms, rtol=0.05)
 
 
-def test_bias_is_compensated_so_the_robot_keeps_its_slot(filtered: tuple) -> None:
+def test_bias_is_compensated_so_the_robot_keeps_its_slot(filtered: Run) -> None:
     res, _, _, _ = filtered
     sc = res.scenario
     path = CentroidPath(sc.path, 2)
@@ -102,7 +107,7 @@ def test_bias_is_compensated_so_the_robot_keeps_its_slot(filtered: tuple) -> Non
     assert np.linalg.norm(res.x[k, ROBOT - 1] - slot) < 0.03
 
 
-def test_the_filter_reduces_noise_on_phi_hat(filtered: tuple, unfiltered: tuple) -> None:
+def test_the_filter_reduces_noise_on_phi_hat(filtered: Run, unfiltered: Run) -> None:
     _, t1, p1, _ = filtered
     _, t0, p0, _ = unfiltered
     rms1 = np.sqrt(((p1[t1 >= T_FAULT + 5.0] - BIAS) ** 2).mean(axis=0))

@@ -17,13 +17,15 @@ import pytest
 from agents.formation import SinePath
 from agents.params import Gains
 from agents.thresholds import decay_rate
-from agents.topology import make_topology
+from agents.topology import Topology, make_topology
 from tests._brains import FloatArray, lockstep, team
 
 DT = 0.01
 
 
-def _run(kind: str, n_robots: int, dim: int, seconds: float, seed: int = 0) -> tuple:
+def _run(
+    kind: str, n_robots: int, dim: int, seconds: float, seed: int = 0
+) -> tuple[Topology, FloatArray, FloatArray, FloatArray]:
     topo = make_topology(kind, n_robots)
     rng = np.random.default_rng(seed)
     x0: FloatArray = rng.uniform(-1.0, 1.0, (n_robots, dim))

@@ -22,10 +22,13 @@ from cli.scenario import Scenario, load_scenario
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 STOP_AT = 60.0
 
+# (run, times recorded while every brain holds five blocks, residual norms per such step)
+Residuals = tuple[RunResult, list[float], list[np.ndarray]]
+
 
 def _residuals(
     sc: Scenario, thresholds: dict[int, Thresholds], seed: int
-) -> tuple[RunResult, list[float], list[np.ndarray]]:
+) -> Residuals:
     times: list[float] = []
     rows: list[np.ndarray] = []
 
@@ -39,7 +42,7 @@ def _residuals(
 
 
 @pytest.fixture(scope="module")
-def pair() -> tuple:
+def pair() -> tuple[Residuals, Residuals]:
     base = load_scenario(SCENARIOS / "paper_experiment.toml")
     thresholds = resolve_thresholds(base)
     short = base.model_copy(update={"duration": 90.0})
@@ -49,7 +52,7 @@ def pair() -> tuple:
     return _residuals(faulty, thresholds, 7), _residuals(free, thresholds, 7)
 
 
-def test_stop_of_robot_5_leaves_every_other_residual_unchanged(pair: tuple) -> None:
+def test_stop_of_robot_5_leaves_every_other_residual_unchanged(pair: tuple[Residuals, Residuals]) -> None:
     (res_f, t_f, r_f), (_, t_0, r_0) = pair
     assert res_f.resizes, "robot 5 should have been excluded within 90 s"
     first_resize = min(r.t for r in res_f.resizes)
@@ -61,7 +64,7 @@ def test_stop_of_robot_5_leaves_every_other_residual_unchanged(pair: tuple) -> N
     assert np.abs(a - b).max() <= 1e-12
 
 
-def test_residual_about_the_stopped_robot_grows(pair: tuple) -> None:
+def test_residual_about_the_stopped_robot_grows(pair: tuple[Residuals, Residuals]) -> None:
     (_, t_f, r_f), (_, _, r_0) = pair
     times = np.array(t_f)
     a = np.stack(r_f)[:, :, 4]  # (step, robot i) about robot 5
@@ -77,6 +80,6 @@ def test_residual_about_the_stopped_robot_grows(pair: tuple) -> None:
     assert a[window].max(axis=0)[4] > free_max[4]
 
 
-def test_fault_free_isolates_nobody_with_the_same_thresholds(pair: tuple) -> None:
+def test_fault_free_isolates_nobody_with_the_same_thresholds(pair: tuple[Residuals, Residuals]) -> None:
     _, (res_0, _, _) = pair
     assert res_0.isolations == []

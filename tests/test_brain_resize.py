@@ -7,11 +7,12 @@ residual (as in test_brain_isolation.py), then the resize rule decides when it d
 from __future__ import annotations
 
 import copy
+from typing import cast
 
 import numpy as np
 import pytest
 
-from agents.brain import Brain, Estimate, Resize
+from agents.brain import Brain, Estimate, Resize, StepResult
 from agents.params import Detection
 from agents.topology import make_topology
 from tests._brains import flat, team
@@ -21,13 +22,21 @@ IDS = (1, 2, 3, 4, 5)
 X0 = np.array([[0.5, 0.0], [0.15, 0.48], [-0.4, 0.3], [-0.4, -0.3], [0.15, -0.48]])
 
 
+def _approx(expected: float, tol: float | None = None) -> float:
+    """``pytest.approx`` (absolute ``tol``) typed as the float it compares equal to.
+
+    ``Resize.t`` is a ``float``; the approx object stands in for it in ``==`` comparisons.
+    """
+    return cast(float, pytest.approx(expected, abs=tol))
+
+
 def robot(i: int = 1, **detection: float | str) -> Brain:
     topo = make_topology("ring", 5)
-    det = Detection(**{"persistence_s": 0.2, "warmup_s": 1.0, **detection})  # type: ignore[arg-type]
+    det = Detection(**{"persistence_s": 0.2, "warmup_s": 1.0, **detection})
     return team(topo, X0, detection=det, thresholds=flat(IDS, 1.0))[i]
 
 
-def step_with(b: Brain, t: float, over: tuple[int, ...] = ()) -> tuple:
+def step_with(b: Brain, t: float, over: tuple[int, ...] = ()) -> StepResult:
     d = np.zeros_like(b.y_hat)
     for k in over:
         if k in b.members:
@@ -37,9 +46,9 @@ def step_with(b: Brain, t: float, over: tuple[int, ...] = ()) -> tuple:
     return res
 
 
-def isolate_5(b: Brain) -> tuple[float, list]:
+def isolate_5(b: Brain) -> tuple[float, list[tuple[float, StepResult]]]:
     """Drive until robot 5 is isolated; return t_d and the step results seen."""
-    results = []
+    results: list[tuple[float, StepResult]] = []
     t = 0.0
     while not b.isolated:
         results.append((t, step_with(b, t, (5,))))
@@ -52,7 +61,7 @@ def test_paper_rule_keeps_the_full_vector_until_t_d_plus_delta() -> None:
     b = robot(resize="paper", delta_d_max=3.0)
     t_d, _ = isolate_5(b)
     t = t_d + DT
-    published = []
+    published: list[tuple[float, StepResult]] = []
     while t < t_d + 5.0:
         res = step_with(b, t)
         published.append((t, res))
@@ -60,7 +69,7 @@ def test_paper_rule_keeps_the_full_vector_until_t_d_plus_delta() -> None:
     resized = [(t, r) for t, r in published if r.resizes]
     assert len(resized) == 1
     _, res_r = resized[0]
-    assert res_r.resizes == [Resize(1, 5, pytest.approx(t_d + 3.0, abs=1e-9), (1, 2, 3, 4))]
+    assert res_r.resizes == [Resize(1, 5, _approx(t_d + 3.0, 1e-9), (1, 2, 3, 4))]
     for t, r in published:
         if t + DT < t_d + 3.0 - 1e-9:  # estimate for t + dt still before t_d + delta
             assert r.estimate.members == IDS and r.estimate.y_hat.shape == (5, 2)
@@ -99,7 +108,7 @@ def test_immediate_rule_resizes_in_the_isolation_step() -> None:
     t_last, res = results[-1]
     assert t_last == pytest.approx(t_d)
     assert [(i.by, i.robot) for i in res.isolations] == [(1, 5)]
-    assert res.resizes == [Resize(1, 5, pytest.approx(t_d + DT), (1, 2, 3, 4))]
+    assert res.resizes == [Resize(1, 5, _approx(t_d + DT), (1, 2, 3, 4))]
     assert res.estimate.members == (1, 2, 3, 4)
     assert b.neighbours == (2,)
 

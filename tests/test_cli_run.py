@@ -10,6 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 import cli.calibrate as calibrate_module
+from agents.params import CalibratedThresholds
 from cli.calibrate import fingerprint, resolve_thresholds
 from cli.main import app
 from cli.scenario import load_scenario
@@ -192,6 +193,7 @@ def test_changing_the_scenario_invalidates_written_values(short_sim: Path) -> No
     assert res.exit_code == 0, res.stderr
     sc = load_scenario(short_sim)
     other = sc.with_overrides(**{"noise.sigma": 0.02})
+    assert isinstance(sc.thresholds, CalibratedThresholds)
     assert sc.thresholds.fingerprint == fingerprint(sc) != fingerprint(other)
 
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from netem import keys
-from netem.config import NetSpecError, NetworkConfig, combine, parse_net_spec, partition
+from netem.config import NetworkConfig, combine, parse_net_spec, partition
 from netem.emulator import EmulatedTransport
-from netem.errors import TransportClosedError
+from netem.errors import NetSpecError, TransportClosedError
 from netem.links import LinkSettings
 from netem.scheduler import AsyncioScheduler, VirtualScheduler, quantise
 from netem.transport import MemoryBus, keyexpr_matches

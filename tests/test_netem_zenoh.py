@@ -141,8 +141,12 @@ def test_query_liveliness_and_bad_payloads(pair: tuple[ZenohTransport, ZenohTran
     # Garbage and a spoofed sender on a robot key: dropped and counted, nothing raised.
     got: list[Message] = []
     done = threading.Event()
-    b.subscribe(keys.all_robots(TEAM, keys.Channel.YHAT),
-                lambda _k, m: (got.append(m), done.set()))
+
+    def on_yhat(_k: str, m: Message) -> None:
+        got.append(m)
+        done.set()
+
+    b.subscribe(keys.all_robots(TEAM, keys.Channel.YHAT), on_yhat)
     key2 = keys.yhat(TEAM, 2)
     assert a.wait_matching(key2, timeout=10)
     good = YHat(sender=2, seq=0, stamp=0.0, step=0, members=(1, 2), y_hat=np.zeros((2, 2)))
