@@ -40,6 +40,7 @@ ForeverOpt = Annotated[bool, typer.Option("--until-stopped", help="realtime: run
 
 
 def _spec(
+    *,
     spec: Path | None,
     scenario: Path | None,
     team: str,
@@ -109,20 +110,9 @@ def agent(
     until_stopped: ForeverOpt = False,
 ) -> None:
     """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped."""
-    rs = _spec(
-        spec,
-        scenario,
-        team,
-        connect,
-        mode,
-        speed,
-        seed,
-        robots,
-        topology,
-        zenoh_config,
-        allow_remote,
-        until_stopped,
-    )
+    options = dict(locals())
+    del options["robot"]
+    rs = _spec(**options)
     _logging()
     from cli.proc_agent import main
 
@@ -148,20 +138,7 @@ def plant(
     until_stopped: ForeverOpt = False,
 ) -> None:
     """Run the plant (dynamics, measurement noise, faults) until the run ends or it is stopped."""
-    rs = _spec(
-        spec,
-        scenario,
-        team,
-        connect,
-        mode,
-        speed,
-        seed,
-        robots,
-        topology,
-        zenoh_config,
-        allow_remote,
-        until_stopped,
-    )
+    rs = _spec(**locals())
     _logging()
     from cli.proc_plant import main
 
