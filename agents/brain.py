@@ -197,7 +197,6 @@ class Brain:
         self.members = members
         self._index = {k: p for p, k in enumerate(members)}
         self._self = self._index[self.id]
-        self._offsets = self.reference.offsets(members)
         self._mu_c = np.array([self.thresholds.constant[k] for k in members])
         self._mu_a = np.array([self.thresholds.transient.get(k, 0.0) for k in members])
         # Only members not yet isolated by this robot compete in (24).
