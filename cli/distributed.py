@@ -86,6 +86,12 @@ def run_distributed(
         with done:
             while len(reports) < len(ids) or not plant_report:
                 dead = [c for c in handle.children if c.popen.poll() not in (None, 0)]
+                if not dead and not handle.running():
+                    missing = [i for i in ids if i not in reports]
+                    raise DistributedRunError(
+                        f"{mode} run: every process exited, but reports never came from "
+                        f"robots {missing}" + ("" if plant_report else " and the plant")
+                    )
                 if dead:
                     names = ", ".join(
                         f"{c.name} (exit {c.popen.returncode}, log {c.log_path})" for c in dead
@@ -100,7 +106,7 @@ def run_distributed(
                     )
                 done.wait(min(left, 0.5))
         wall = time.perf_counter() - t0
-        handle.wait_exit(10.0)
+        handle.stop()  # Control(stop): the processes waited for it, reports delivered
     pr = plant_report[0]
     steps = pr.phi.shape[0]
     x = np.asarray(pr.x, dtype=np.float64).reshape(pr.x.shape[0], len(ids), sc.dim)

@@ -27,7 +27,7 @@ from agents.brain import Brain, Isolation, Resize
 from cli.build import Streams, make_brain
 from cli.exchange import Inbox
 from cli.runspec import RunSpec
-from cli.runtime import Clock, LockstepClock, RealtimeClock
+from cli.runtime import Clock, LockstepClock, RealtimeClock, wait_until
 from netem import keys
 from netem.aio import loop_dispatch
 from netem.emulator import EmulatedTransport
@@ -305,6 +305,9 @@ class AgentProcess:
                 },
             )
             transport.publish(keys.report(team, i), report)
+            # A report is large and the session's close does not wait for it to leave: stay
+            # until the launcher, which has it then, says stop (or a minute has passed).
+            await wait_until(lambda: self.shared.stop, self._wake, REPORT_GRACE_S)
 
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
@@ -367,6 +370,9 @@ class AgentProcess:
             ratio=np.asarray(ratio, dtype=np.float64),
             counters=counters,
         )
+
+
+REPORT_GRACE_S = 60.0
 
 
 def main(spec: RunSpec, robot: int) -> int:

@@ -22,9 +22,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from cli.build import Streams, initial_positions
-from cli.proc_agent import open_transport
+from cli.proc_agent import REPORT_GRACE_S, open_transport
 from cli.runspec import RunSpec
-from cli.runtime import Clock, LockstepClock, RealtimeClock
+from cli.runtime import Clock, LockstepClock, RealtimeClock, wait_until
 from netem import keys
 from netem.wire import (
     Control,
@@ -220,6 +220,8 @@ class PlantProcess:
             keys.plant_report(self.spec.team),
             PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: done + 1], phi=phis[:done]),
         )
+        assert self._wake is not None
+        await wait_until(lambda: self.stop, self._wake, REPORT_GRACE_S)  # see proc_agent
 
     async def _realtime(self, transport: ZenohTransport) -> None:
         sc = self.spec.scenario

@@ -14,6 +14,7 @@ which one runs.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
 from collections.abc import Callable
 from typing import Protocol
@@ -95,3 +96,16 @@ class RealtimeClock:
         a = self._late[: min(self._count, len(self._late))]
         p50, p99 = np.percentile(a, (50, 99))
         return (float(p50), float(p99), self._worst)
+
+
+async def wait_until(done: Callable[[], bool], wake: asyncio.Event, timeout: float) -> None:
+    """Wait until ``done()`` (re-checked whenever ``wake`` is set), at most ``timeout`` s."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while not done():
+        wake.clear()
+        left = deadline - loop.time()
+        if left <= 0:
+            return
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(wake.wait(), left)
