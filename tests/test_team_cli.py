@@ -196,6 +196,16 @@ def test_status_and_status_json_then_down_leaves_nothing(team_env: TeamEnv) -> N
         assert m.wait_for(lambda s: s.robots[5].alive, 10)
         os.kill(victim.pid, signal.SIGKILL)
         assert m.wait_for(lambda s: not s.robots[5].alive, 20)
+        # Silent robots are invisible to the residuals (only robot 5 corrects block 5): the
+        # others exclude it because its liveliness token went, and re-form without it.
+        def excluded(s: Snapshot) -> bool:
+            return all(
+                (st_ := s.robots[i].status) is not None
+                and 5 in st_.isolated and 5 not in st_.members
+                for i in (1, 2, 3, 4)
+            )
+
+        assert m.wait_for(excluded, 30), _why(m.snapshot())
     r = team_env.fdir("status")
     assert r.returncode == 3, r.stdout + r.stderr
     assert "5/6 processes alive; DOWN: robot 5 (exit code -9)" in " ".join(r.stdout.split())
