@@ -23,19 +23,23 @@ def _split(text: str, what: str) -> tuple[float, str]:
     return float(m.group(1)), m.group(2).lower()
 
 
+def _scaled(value: object, what: str, units: dict[str, float], hint: str) -> float:
+    """A number as is, or a string ``<number><unit>`` scaled by ``units[unit]``."""
+    if isinstance(value, bool):
+        raise ValueError(f"{what} {value!r} is a boolean")
+    if isinstance(value, int | float):
+        return float(value)
+    if isinstance(value, str):
+        number, unit = _split(value, what)
+        if unit not in units:
+            raise ValueError(f"{what} {value!r}: unknown unit {unit!r} (use {hint})")
+        return number * units[unit]
+    raise ValueError(f"{what} {value!r} is neither a number nor a string")
+
+
 def parse_duration(value: object) -> float:
     """Seconds from a number (already seconds) or a string such as ``"100ms"``, ``"1.5s"``."""
-    if isinstance(value, bool):
-        raise ValueError(f"duration {value!r} is a boolean")
-    if isinstance(value, int | float):
-        seconds = float(value)
-    elif isinstance(value, str):
-        number, unit = _split(value, "duration")
-        if unit not in _DURATION_UNITS:
-            raise ValueError(f"duration {value!r}: unknown unit {unit!r} (use s, ms, us)")
-        seconds = number * _DURATION_UNITS[unit]
-    else:
-        raise ValueError(f"duration {value!r} is neither a number nor a string")
+    seconds = _scaled(value, "duration", _DURATION_UNITS, "s, ms, us")
     if not math.isfinite(seconds) or seconds < 0:
         raise ValueError(f"duration {value!r} must be finite and >= 0")
     return seconds
@@ -65,17 +69,7 @@ def parse_fraction(value: object) -> float:
 def parse_rate(value: object) -> float:
     """Bytes per second from a number (bytes/s) or tc syntax: ``"100kbit"``, ``"1mbit"``,
     ``"10kbps"`` (tc's ``bps`` means bytes per second)."""
-    if isinstance(value, bool):
-        raise ValueError(f"rate {value!r} is a boolean")
-    if isinstance(value, int | float):
-        rate = float(value)
-    elif isinstance(value, str):
-        number, unit = _split(value, "rate")
-        if unit not in _RATE_UNITS:
-            raise ValueError(f"rate {value!r}: unknown unit {unit!r} (use bit, kbit, mbit, kbps)")
-        rate = number * _RATE_UNITS[unit]
-    else:
-        raise ValueError(f"rate {value!r} is neither a number nor a string")
+    rate = _scaled(value, "rate", _RATE_UNITS, "bit, kbit, mbit, kbps")
     if not math.isfinite(rate) or rate <= 0:
         raise ValueError(f"rate {value!r} must be finite and > 0")
     return rate
