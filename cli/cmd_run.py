@@ -172,6 +172,13 @@ def run(
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
         raise typer.Exit(code=1) from None
     summary = summarise(sc, res, mode=mode.value)
+    if summary.get("kept_up") is False:
+        err.print(
+            "[yellow]warning:[/yellow] the robots' ticks ran more than one step late (p99, see "
+            "lateness_ms): they acted on stale data, so this machine did not keep up at this "
+            "--speed and the results may not be meaningful; try a lower --speed or --mode lockstep",
+            markup=True, highlight=False,
+        )
     if json_out:
         sys.stdout.write(json.dumps(summary) + "\n")
     else:

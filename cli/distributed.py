@@ -132,10 +132,12 @@ def run_distributed(
         if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
     }
     row = {r: p for p, r in enumerate(ids)}
-    phi_err = {
-        r: (t_from, np.asarray(reports[r].phi_hat, dtype=np.float64)[:steps] - phi[:, row[r]])
-        for r, t_from in comp.items()
-    }
+    phi_err = {}
+    for r, t_from in comp.items():
+        # Realtime: the robot's and the plant's step counts may differ by a tick or two.
+        est = np.asarray(reports[r].phi_hat, dtype=np.float64)
+        m = min(len(est), steps)
+        phi_err[r] = (t_from, est[:m] - phi[:m, row[r]])
     for rep in reports.values():
         for flat, count in rep.links.items():
             link, _, name = flat.partition(".")
@@ -155,4 +157,9 @@ def run_distributed(
         wall_s=wall,
         link_counters=links,
         thresholds_source=thresholds_source,
+        lateness=(
+            {i: (rep.lateness[0], rep.lateness[1], rep.lateness[2]) for i, rep in reports.items()}
+            if mode == "realtime"
+            else {}
+        ),
     )

@@ -53,6 +53,8 @@ class RunResult:
     wall_s: float
     link_counters: dict[str, dict[str, int]] = field(default_factory=dict)
     thresholds_source: str = "calibrated"
+    # Realtime runs: each robot's tick lateness (p50, p99, max) in seconds.
+    lateness: dict[int, tuple[float, float, float]] = field(default_factory=dict)
 
 
 def run_inprocess(

@@ -225,9 +225,14 @@ class PlantProcess:
 
     async def _realtime(self, transport: ZenohTransport) -> None:
         sc = self.spec.scenario
-        dt = sc.dt
+        dt, n = sc.dt, len(self.ids)
         forever = self.spec.until_stopped
         steps = round(sc.duration / dt)
+        # A run of known length is recorded for its summary, as in lockstep.
+        xs = np.empty((0 if forever else steps + 1, n * sc.dim))
+        phis = np.empty((0 if forever else steps, n * sc.dim))
+        if not forever:
+            xs[0] = self.plant.x.ravel()
         truth_every = 1.0 / self.spec.truth_hz
         next_truth = time.monotonic()
         assert self.clock is not None
@@ -237,11 +242,21 @@ class PlantProcess:
             self.t = k * dt
             self._publish_meas(transport, k, self.plant.measure(self.t))
             self.plant.step(self.t, dt, self.u)
+            if not forever:
+                xs[k + 1] = self.plant.x.ravel()
+                phis[k] = self.plant.phi.ravel()
             now = time.monotonic()
             if now >= next_truth:
                 next_truth = now + truth_every
                 self._truth(transport, k)
             k += 1
+        if not forever:
+            transport.publish(
+                keys.plant_report(self.spec.team),
+                PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: k + 1], phi=phis[:k]),
+            )
+            assert self._wake is not None
+            await wait_until(lambda: self.stop, self._wake, REPORT_GRACE_S)
 
 
 def main(spec: RunSpec) -> int:

@@ -11,8 +11,10 @@ from cli.scenario import Scenario
 
 
 def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str, Any]:
-    faulty = expected_faulty(sc)
-    healthy = healthy_ids(sc)
+    # A fault scheduled after the end of the run cannot be missed.
+    started = {f.robot for f in sc.faults if f.t_start < sc.duration}
+    faulty = [r for r in expected_faulty(sc) if r in started]
+    healthy = sorted(set(healthy_ids(sc)) | (set(expected_faulty(sc)) - started))
     isolations = [{"by": d.by, "robot": d.robot, "t": round(d.t, 6)} for d in res.isolations]
     false_alarms = [d for d in isolations if d["robot"] not in faulty]
     found = {(d.by, d.robot) for d in res.isolations}
@@ -71,8 +73,25 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         },
         "phi_hat_rms": phi_rms,
         "links": res.link_counters,
+        **_lateness(sc, res),
         "wall_s": round(res.wall_s, 4),
         "rtf": round(sc.duration / res.wall_s, 2) if res.wall_s > 0 else None,
+    }
+
+
+def _lateness(sc: Scenario, res: RunResult) -> dict[str, Any]:
+    """Realtime runs: how late the robots' ticks were, and whether the machine kept up."""
+    if not res.lateness:
+        return {}
+    worst_p99 = max(v[1] for v in res.lateness.values())
+    return {
+        "lateness_ms": {
+            str(i): {"p50": round(v[0] * 1e3, 3), "p99": round(v[1] * 1e3, 3),
+                     "max": round(v[2] * 1e3, 3)}
+            for i, v in sorted(res.lateness.items())
+        },
+        # Ticks later than a step: the robots acted on stale data, the loop's delay grew.
+        "kept_up": worst_p99 <= sc.dt,
     }
 
 
@@ -121,6 +140,13 @@ def render(summary: dict[str, Any]) -> str:
     for robot, rms in s["phi_hat_rms"].items():
         lines.append(
             f"phi_hat tracking, robot {robot}: RMS " + ", ".join(f"{v:.4f}" for v in rms) + " m/s"
+        )
+    if "kept_up" in s:
+        worst = max(v["p99"] for v in s["lateness_ms"].values())
+        lines.append(
+            f"realtime tick lateness p99 up to {worst:.1f} ms"
+            + ("" if s["kept_up"] else
+               " (more than one step: the machine did not keep up; results may not be meaningful)")
         )
     if s["rtf"] is not None:
         lines.append(f"wall {s['wall_s']:.2f} s, {s['rtf']:.0f}x real time")

@@ -110,3 +110,18 @@ def test_lockstep_with_impairments_equals_inprocess(tmp_path: Path) -> None:
     for link, counts in inproc["links"].items():
         for name in ("delivered", "dropped", "duplicated", "reordered"):
             assert lock["links"][link][name] == counts[name], (link, name)
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(240)
+def test_realtime_run_gives_the_same_summary(tmp_path: Path) -> None:
+    """`fdir run --mode realtime`: robots on their own timers, the same JSON summary."""
+    rt = fdir_json(str(EXPERIMENT), "--mode", "realtime", "--speed", "1", "--duration", "20",
+                   "--clear-faults", "--fault", "5:stop@8", "--port", str(free_port()),
+                   timeout=200, env_dir=tmp_path)
+    assert rt["mode"] == "realtime"
+    for key in (*SAME, "links", "wall_s", "rtf", "lateness_ms", "kept_up"):
+        assert key in rt, key
+    assert set(rt["lateness_ms"]) == {"1", "2", "3", "4", "5"}
+    assert {d["by"] for d in rt["isolations"] if d["robot"] == 5} >= {1, 2, 3, 4}
+    assert not rt["false_alarms"]
