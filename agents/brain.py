@@ -31,10 +31,9 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+from fdir.agents.formation import CentroidPath, Formation, Reference
+from fdir.agents.params import Detection, Gains
 from numpy.typing import NDArray
-
-from agents.formation import CentroidPath, Formation, Reference
-from agents.params import Detection, Gains
 
 FloatArray = NDArray[np.float64]
 

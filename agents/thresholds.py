@@ -23,9 +23,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from fdir.agents.topology import Topology
 from numpy.typing import NDArray
-
-from agents.topology import Topology
 
 
 class ThresholdError(ValueError):

@@ -14,19 +14,12 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "bench"))
-
-import naive_centralised  # noqa: E402
-
-from cli.calibrate import resolve_thresholds  # noqa: E402
-from cli.inprocess import run_inprocess  # noqa: E402
-from cli.scenario import load_scenario  # noqa: E402
+import naive_centralised
+from fdir.cli.runners.inprocess import run_inprocess
+from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.model import load_scenario, packaged_scenario
 
 
 def main() -> None:
@@ -34,7 +27,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    sc = load_scenario(ROOT / "scenarios" / "paper_experiment.toml")
+    sc = load_scenario(packaged_scenario("paper_experiment"))
     thresholds = resolve_thresholds(sc)
     steps = round(sc.duration / sc.dt)
     ours: list[float] = []

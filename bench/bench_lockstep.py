@@ -12,27 +12,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from cli.calibrate import resolve_thresholds  # noqa: E402
-from cli.distributed import run_distributed  # noqa: E402
-from cli.inprocess import run_inprocess  # noqa: E402
-from cli.options import apply_overrides  # noqa: E402
-from cli.scenario import load_scenario  # noqa: E402
-from cli.summary import summarise  # noqa: E402
-from netem.zconfig import free_port  # noqa: E402
+from fdir.cli.runners.distributed import run_distributed
+from fdir.cli.runners.inprocess import run_inprocess
+from fdir.cli.runners.summary import summarise
+from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.model import load_scenario, packaged_scenario
+from fdir.cli.scenario.overrides import apply_overrides
+from fdir.netem.zconfig import free_port
 
 SAME = ("isolations", "resizes", "final_members", "task_error", "phi_hat_rms")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "paper_experiment.toml"))
+    ap.add_argument("--scenario", default=str(packaged_scenario("paper_experiment")))
     ap.add_argument("--duration", type=float, default=None)
     ap.add_argument("--robots", type=int, default=None)
     ap.add_argument("--seed", type=int, default=3)

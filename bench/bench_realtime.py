@@ -30,15 +30,13 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from cli import launcher as ln
-from cli.options import apply_overrides
-from cli.runspec import RunSpec
-from cli.scenario import load_scenario
-from netem import keys
-from netem.wire import Message, Report, Status
-from netem.zconfig import free_port
+from fdir.cli.launch import launcher as ln
+from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.scenario.model import load_scenario, packaged_scenario
+from fdir.cli.scenario.overrides import apply_overrides
+from fdir.netem import keys
+from fdir.netem.wire import Message, Report, Status
+from fdir.netem.zconfig import free_port
 
 
 @dataclass
@@ -60,7 +58,7 @@ class Row:
 
 
 def _spec(n: int, duration: float, hz: float, speed: float, team: str) -> RunSpec:
-    sc = load_scenario(ln.PROJECT_ROOT / "scenarios" / "team.toml")
+    sc = load_scenario(packaged_scenario("team"))
     sc = apply_overrides(sc, robots=n, duration=duration)
     sc = sc.with_overrides(**{"dt": 1.0 / hz})
     table = tuple(tuple(1.0 for _ in range(n)) for _ in range(n))

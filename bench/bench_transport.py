@@ -24,20 +24,16 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zenoh
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from netem import keys
-from netem.emulator import EmulatedTransport
-from netem.scheduler import VirtualScheduler
-from netem.wire import Limits, Message, YHat, encode
-from netem.zconfig import ZenohSettings, free_port, loopback
-from netem.zenoh_transport import ZenohTransport
+from fdir.netem import keys
+from fdir.netem.emulator import EmulatedTransport
+from fdir.netem.scheduler import VirtualScheduler
+from fdir.netem.wire import Limits, Message, YHat, encode
+from fdir.netem.zconfig import ZenohSettings, free_port, loopback
+from fdir.netem.zenoh_transport import ZenohTransport
 
 TEAM_GO, TEAM_BACK = "bench", "benchback"
 RAW_PING, RAW_PONG, DONE = "bench/raw/ping", "bench/raw/pong", "bench/done"

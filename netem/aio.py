@@ -15,11 +15,11 @@ import threading
 from collections.abc import AsyncIterator, Callable
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
-from netem.errors import TransportClosedError
+from fdir.netem.errors import TransportClosedError
 
 if TYPE_CHECKING:
-    from netem.transport import Subscription
-    from netem.wire import Message
+    from fdir.netem.transport import Subscription
+    from fdir.netem.wire import Message
 
 Dispatch = Callable[[Callable[[], None]], None]
 _T = TypeVar("_T")

@@ -29,10 +29,9 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from fdir.netem.errors import NetSpecError
+from fdir.netem.links import IDEAL, LinkSettings
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
-
-from netem.errors import NetSpecError
-from netem.links import IDEAL, LinkSettings
 
 _SELECTOR = re.compile(r"^\s*(\d+|\*)\s*([->])\s*(\d+|\*)\s*$")
 _SETTING_NAMES = frozenset(LinkSettings.model_fields)
@@ -176,7 +175,7 @@ _ALIASES = {"dup": "duplicate", "duplication": "duplicate", "jitter-dist": "jitt
 
 
 def _complement(value: str, name: str, spec: str) -> float:
-    from netem.units import parse_fraction
+    from fdir.netem.units import parse_fraction
 
     try:
         return 1.0 - parse_fraction(value)

@@ -1,10 +1,10 @@
 """Link emulation as a wrapper around any transport (receiver side).
 
-Robot ``i``'s :class:`EmulatedTransport` applies link ``j -> i`` (netem.links) to the YHat
+Robot ``i``'s :class:`EmulatedTransport` applies link ``j -> i`` (fdir.netem.links) to the YHat
 messages that arrive on robot ``j``'s yhat key; every other message passes untouched, at once.
-Delayed copies come out through a :class:`~netem.scheduler.Scheduler`: a
-:class:`~netem.scheduler.VirtualScheduler` in lockstep (optionally quantised to the step
-``dt``, so delays are whole steps), an :class:`~netem.scheduler.AsyncioScheduler` in real time.
+Delayed copies come out through a :class:`~fdir.netem.scheduler.Scheduler`: a
+:class:`~fdir.netem.scheduler.VirtualScheduler` in lockstep (optionally quantised to the step
+``dt``, so delays are whole steps), an :class:`~fdir.netem.scheduler.AsyncioScheduler` in real time.
 With ``clock="arrival"`` a copy due now is delivered from inside the arrival callback; with
 ``clock="stamp"`` every copy goes through the scheduler (delivered by ``run_until``).
 
@@ -28,18 +28,17 @@ from dataclasses import dataclass, field
 from functools import partial
 from typing import TYPE_CHECKING, Any, Literal
 
+from fdir.netem import keys
+from fdir.netem.config import NetworkConfig
+from fdir.netem.errors import NetSpecError, TransportClosedError
+from fdir.netem.links import LinkModel, LinkSettings, link_rng
+from fdir.netem.scheduler import Scheduler, quantise
+from fdir.netem.transport import Callback, Subscription, Transport, TransportState, keyexpr_matches
+from fdir.netem.wire import Message, NetCommand, YHat, encode
 from pydantic import BaseModel, ConfigDict
 
-from netem import keys
-from netem.config import NetworkConfig
-from netem.errors import NetSpecError, TransportClosedError
-from netem.links import LinkModel, LinkSettings, link_rng
-from netem.scheduler import Scheduler, quantise
-from netem.transport import Callback, Subscription, Transport, TransportState, keyexpr_matches
-from netem.wire import Message, NetCommand, YHat, encode
-
 if TYPE_CHECKING:
-    from netem.aio import MessageStream
+    from fdir.netem.aio import MessageStream
 
 _log = logging.getLogger(__name__)
 _EPS = 1e-9
@@ -229,7 +228,7 @@ class EmulatedTransport:
         return sub
 
     def stream(self, keyexpr: str) -> MessageStream:
-        from netem.aio import MessageStream
+        from fdir.netem.aio import MessageStream
 
         return MessageStream(self, keyexpr)
 

@@ -1,7 +1,7 @@
 """The exceptions netem raises, each a subclass of the built-in its callers already catch.
 
 ``WireError`` is the only exception the codec raises for bad input; its ``reason`` is a short
-stable code (see ``netem.wire.REASONS``) that receivers count by.
+stable code (see ``fdir.netem.wire.REASONS``) that receivers count by.
 """
 
 from __future__ import annotations

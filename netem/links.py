@@ -19,9 +19,8 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import numpy as np
+from fdir.netem.units import parse_duration, parse_fraction, parse_rate
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field
-
-from netem.units import parse_duration, parse_fraction, parse_rate
 
 Seconds = Annotated[float, BeforeValidator(parse_duration), Field(ge=0)]
 Probability = Annotated[float, BeforeValidator(parse_fraction), Field(ge=0, le=1)]

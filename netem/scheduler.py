@@ -67,7 +67,7 @@ class VirtualScheduler:
 class AsyncioScheduler:
     """Wall-clock time times ``speed`` (2.0: the run goes twice as fast as real time),
     on an asyncio loop. ``now()`` is 0 at construction unless ``start`` says otherwise.
-    Must be used from the loop's thread (netem.aio hands zenoh callbacks over to it)."""
+    Must be used from the loop's thread (fdir.netem.aio hands zenoh callbacks over to it)."""
 
     def __init__(self, loop: asyncio.AbstractEventLoop | None = None, *, speed: float = 1.0,
                  start: float = 0.0) -> None:

@@ -1,6 +1,6 @@
 """The transport interface, and the in-memory implementation most tests run on.
 
-A transport carries typed messages (:class:`netem.wire.Message`) between keys. The Zenoh one
+A transport carries typed messages (:class:`fdir.netem.wire.Message`) between keys. The Zenoh one
 encodes and decodes at its boundary; :class:`MemoryTransport` skips serialisation unless
 ``wire=True``, in which case every message goes through encode and decode exactly as over the
 network (tests prove runs are identical both ways).
@@ -15,11 +15,11 @@ from enum import Enum
 from functools import lru_cache
 from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
-from netem.errors import TransportClosedError
-from netem.wire import Limits, Message, RejectCounter, encode
+from fdir.netem.errors import TransportClosedError
+from fdir.netem.wire import Limits, Message, RejectCounter, encode
 
 if TYPE_CHECKING:
-    from netem.aio import MessageStream
+    from fdir.netem.aio import MessageStream
 
 Callback = Callable[[str, Message], None]
 _log = logging.getLogger(__name__)
@@ -53,7 +53,7 @@ class Transport(Protocol):
         """The async-iterator form of :meth:`subscribe`: ``async for key, msg in ...``."""
 
     def rejected(self) -> dict[str, int]:
-        """Payloads dropped at this end, by :data:`netem.wire.REASONS` code."""
+        """Payloads dropped at this end, by :data:`fdir.netem.wire.REASONS` code."""
 
     def close(self) -> None:
         """Release everything; afterwards every call raises TransportClosedError."""
@@ -198,7 +198,7 @@ class MemoryTransport:
         return sub
 
     def stream(self, keyexpr: str) -> MessageStream:
-        from netem.aio import MessageStream
+        from fdir.netem.aio import MessageStream
 
         return MessageStream(self, keyexpr)
 

@@ -7,7 +7,7 @@ Each message is a frozen pydantic model (the schema) and travels as one msgpack 
 Arrays travel as ``[shape, raw little-endian float64 bytes]``, tuples as arrays, dicts as
 maps. Sender id 0 is infrastructure (plant, launcher, CLI); robots are 1..N.
 
-:func:`decode` validates everything and raises :class:`~netem.errors.WireError` (and nothing
+:func:`decode` validates everything and raises :class:`~fdir.netem.errors.WireError` (and nothing
 else) with a stable ``reason`` code from :data:`REASONS`. The hot kinds (YHat, Measurement,
 Input) have a hand-written path that applies the same checks as the model validators (the
 check functions below are shared) and skips pydantic's per-message overhead; a test proves
@@ -29,6 +29,10 @@ from typing import Annotated, Any, ClassVar, Literal, Self
 import msgpack
 import numpy as np
 import numpy.typing as npt
+from fdir.netem import keys
+from fdir.netem.config import parse_net_spec, parse_selector
+from fdir.netem.errors import WireError
+from fdir.netem.links import LinkSettings
 from pydantic import (
     BaseModel,
     ConfigDict,
@@ -39,11 +43,6 @@ from pydantic import (
     ValidationInfo,
     model_validator,
 )
-
-from netem import keys
-from netem.config import parse_net_spec, parse_selector
-from netem.errors import WireError
-from netem.links import LinkSettings
 
 WIRE_VERSION = 1
 MAX_ROBOT_ID = 65535
@@ -311,7 +310,7 @@ Plain = Scalar | tuple[Scalar, ...] | list[Scalar]
 
 
 class FaultCommand(Message):
-    """Inject or clear a fault at the plant; ``fault`` holds plant.faults.FaultSpec fields,
+    """Inject or clear a fault at the plant; ``fault`` holds fdir.plant.faults.FaultSpec fields,
     which the plant validates."""
 
     KIND: ClassVar[int] = 5
@@ -340,7 +339,7 @@ class FaultAck(Message):
 class NetCommand(Message):
     """Change link emulation while running: ``changes`` are LinkSettings fields, applied to
     the links ``links`` names (selectors such as ``"1>2"``, ``"1-2"``; None: every link);
-    ``replace`` starts those links from an ideal link. See netem.config.parse_net_spec."""
+    ``replace`` starts those links from an ideal link. See fdir.netem.config.parse_net_spec."""
 
     KIND: ClassVar[int] = 7
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.NET_CMD

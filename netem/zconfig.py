@@ -19,9 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+from fdir.netem.errors import ZenohConfigError
 from pydantic import BaseModel, ConfigDict, field_validator
-
-from netem.errors import ZenohConfigError
 
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/(\[[0-9a-fA-F:]+\]|[^:/\[\]]+):(\d+)(#.*)?$")
 _LOOPBACK = {"127.0.0.1", "localhost", "[::1]"}

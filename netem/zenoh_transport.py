@@ -2,7 +2,7 @@
 
 zenoh calls back on its own threads. Callbacks given here run through ``dispatch``: by
 default inline on zenoh's thread (they must then be quick and must not call zenoh), or, with
-``dispatch=netem.aio.loop_dispatch(loop)``, on the asyncio loop. Bad payloads are dropped and
+``dispatch=fdir.netem.aio.loop_dispatch(loop)``, on the asyncio loop. Bad payloads are dropped and
 counted per reason (:meth:`ZenohTransport.rejected`), never raised into zenoh.
 
 Congestion control per key: ``Delivery.LOCKSTEP`` (block, reliable: nothing is lost, a slow
@@ -20,21 +20,20 @@ from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import zenoh
-
-from netem.aio import Dispatch, inline
-from netem.errors import (
+from fdir.netem.aio import Dispatch, inline
+from fdir.netem.errors import (
     QueryFailedError,
     QueryTimeoutError,
     TransportClosedError,
     TransportError,
     WireError,
 )
-from netem.transport import Callback, Subscription, TransportState, keyexpr_matches
-from netem.wire import Limits, Message, RejectCounter, decode, encode
-from netem.zconfig import ZenohSettings
+from fdir.netem.transport import Callback, Subscription, TransportState, keyexpr_matches
+from fdir.netem.wire import Limits, Message, RejectCounter, decode, encode
+from fdir.netem.zconfig import ZenohSettings
 
 if TYPE_CHECKING:
-    from netem.aio import MessageStream
+    from fdir.netem.aio import MessageStream
 
 _log = logging.getLogger(__name__)
 
@@ -87,7 +86,7 @@ class _Handle:
 
 
 class ZenohTransport:
-    """A :class:`~netem.transport.Transport` on one zenoh session.
+    """A :class:`~fdir.netem.transport.Transport` on one zenoh session.
 
     ``session``: an open session (closed by :meth:`close` only if ``owns_session``), or use
     :meth:`open`. ``delivery``: the default QoS; ``per_key``: key expression -> QoS for the
@@ -217,7 +216,7 @@ class ZenohTransport:
         return zenoh.handlers.Callback(fn, indirect=self._dispatch is inline)
 
     def stream(self, keyexpr: str) -> MessageStream:
-        from netem.aio import MessageStream
+        from fdir.netem.aio import MessageStream
 
         return MessageStream(self, keyexpr)
 
@@ -277,7 +276,7 @@ class ZenohTransport:
 
     def query(self, key: str, msg: Message, timeout: float = 5.0) -> Message:
         """Send ``msg`` to the queryable on ``key`` and return its reply (blocking: from
-        asyncio use ``await netem.aio.in_thread(transport.query, key, msg, timeout)``)."""
+        asyncio use ``await fdir.netem.aio.in_thread(transport.query, key, msg, timeout)``)."""
         self._open()
         try:
             replies = self._session.get(key, payload=encode(msg), timeout=timeout)

@@ -1,7 +1,7 @@
 """The plant process's model: true robot states (1), measurements (3) and injected faults."""
 
-from plant.dynamics import Plant, PlantError
-from plant.faults import (
+from fdir.plant.dynamics import Plant, PlantError
+from fdir.plant.faults import (
     FaultError,
     FaultKind,
     FaultSpec,

@@ -20,9 +20,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from fdir.plant.faults import FaultError, FaultKind, FaultSpec, check_fault
 from numpy.typing import ArrayLike, NDArray
-
-from plant.faults import FaultError, FaultKind, FaultSpec, check_fault
 
 FloatArray = NDArray[np.float64]
 

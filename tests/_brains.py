@@ -6,12 +6,11 @@ import math
 from collections.abc import Mapping
 
 import numpy as np
+from fdir.agents.brain import Brain, Estimate, StepResult, Thresholds
+from fdir.agents.formation import CentroidPath, Formation, HoldPath, PathSpec
+from fdir.agents.params import Detection, Gains
+from fdir.agents.topology import Topology
 from numpy.typing import NDArray
-
-from agents.brain import Brain, Estimate, StepResult, Thresholds
-from agents.formation import CentroidPath, Formation, HoldPath, PathSpec
-from agents.params import Detection, Gains
-from agents.topology import Topology
 
 FloatArray = NDArray[np.float64]
 

@@ -10,12 +10,12 @@ import math
 
 import numpy as np
 import pytest
+from fdir.agents.formation import CentroidPath, Formation, SinePath
+from fdir.agents.params import Detection, Gains
+from fdir.agents.topology import make_topology
+from fdir.cli.runners.inprocess import run_inprocess
+from fdir.cli.scenario.model import Scenario
 
-from agents.formation import CentroidPath, Formation, SinePath
-from agents.params import Detection, Gains
-from agents.topology import make_topology
-from cli.inprocess import run_inprocess
-from cli.scenario import Scenario
 from tests._brains import FloatArray, never, team
 
 

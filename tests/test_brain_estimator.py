@@ -10,11 +10,11 @@ from typing import Any
 
 import numpy as np
 import pytest
+from fdir.agents.brain import Brain
+from fdir.agents.formation import CentroidPath
+from fdir.cli.runners.inprocess import Recorder, RunResult, run_inprocess
+from fdir.cli.scenario.model import Scenario
 
-from agents.brain import Brain
-from agents.formation import CentroidPath
-from cli.inprocess import Recorder, RunResult, run_inprocess
-from cli.scenario import Scenario
 from tests._brains import never
 
 BIAS = (0.12, -0.08)

@@ -9,10 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fdir.agents.brain import Brain, Estimate, Isolation, StepResult, Thresholds
+from fdir.agents.params import Detection
+from fdir.agents.topology import make_topology
 
-from agents.brain import Brain, Estimate, Isolation, StepResult, Thresholds
-from agents.params import Detection
-from agents.topology import make_topology
 from tests._brains import flat, team
 
 DT = 0.01

@@ -13,11 +13,11 @@ import math
 
 import numpy as np
 import pytest
+from fdir.agents.formation import SinePath
+from fdir.agents.params import Gains
+from fdir.agents.thresholds import decay_rate
+from fdir.agents.topology import Topology, make_topology
 
-from agents.formation import SinePath
-from agents.params import Gains
-from agents.thresholds import decay_rate
-from agents.topology import Topology, make_topology
 from tests._brains import FloatArray, lockstep, team
 
 DT = 0.01

@@ -13,11 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from agents.brain import Brain, Thresholds
-from cli.calibrate import resolve_thresholds
-from cli.inprocess import Recorder, RunResult, run_inprocess
-from cli.scenario import Scenario, load_scenario
+from fdir.agents.brain import Brain, Thresholds
+from fdir.cli.runners.inprocess import Recorder, RunResult, run_inprocess
+from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.model import Scenario, load_scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 STOP_AT = 60.0

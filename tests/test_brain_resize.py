@@ -11,10 +11,10 @@ from typing import cast
 
 import numpy as np
 import pytest
+from fdir.agents.brain import Brain, Estimate, Resize, StepResult
+from fdir.agents.params import Detection
+from fdir.agents.topology import make_topology
 
-from agents.brain import Brain, Estimate, Resize, StepResult
-from agents.params import Detection
-from agents.topology import make_topology
 from tests._brains import flat, team
 
 DT = 0.01

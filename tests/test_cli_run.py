@@ -6,14 +6,13 @@ import json
 from pathlib import Path
 from typing import Any
 
+import fdir.cli.scenario.calibrate as calibrate_module
 import pytest
+from fdir.agents.params import CalibratedThresholds
+from fdir.cli.commands import app
+from fdir.cli.scenario.calibrate import fingerprint, resolve_thresholds
+from fdir.cli.scenario.model import load_scenario
 from typer.testing import CliRunner
-
-import cli.calibrate as calibrate_module
-from agents.params import CalibratedThresholds
-from cli.calibrate import fingerprint, resolve_thresholds
-from cli.main import app
-from cli.scenario import load_scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 EXPERIMENT = str(SCENARIOS / "paper_experiment.toml")

@@ -7,9 +7,8 @@ import socket
 from pathlib import Path
 
 import pytest
+from fdir.cli.commands import app
 from typer.testing import CliRunner
-
-from cli.main import app
 
 runner = CliRunner()
 
@@ -41,7 +40,7 @@ def test_no_team_running_exits_1_with_a_clear_message(args: list[str]) -> None:
 
 @pytest.mark.timeout(30)
 def test_a_stale_state_file_is_reported_and_removed(empty_state: Path) -> None:
-    from cli import state as st
+    from fdir.cli.launch import state as st
 
     empty_state.mkdir(parents=True)
     dead = st.TeamState(team="old", endpoint="tcp/127.0.0.1:1", port=1,
@@ -86,10 +85,9 @@ def test_help(cmd: str) -> None:
 
 @pytest.mark.timeout(30)
 def test_the_default_team_scenario() -> None:
-    from cli.launcher import PROJECT_ROOT
-    from cli.scenario import load_scenario
+    from fdir.cli.scenario.model import load_scenario, packaged_scenario
 
-    sc = load_scenario(PROJECT_ROOT / "scenarios" / "team.toml")
+    sc = load_scenario(packaged_scenario("team"))
     assert sc.team.robots == 5 and sc.team.topology.value == "ring"
     assert sc.path.kind in ("circle", "figure8")  # a closed path: it can run for ever
     assert sc.faults == ()

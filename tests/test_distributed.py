@@ -1,7 +1,7 @@
 """The distributed lockstep run is the in-process run, bit for bit (multi-process, Zenoh).
 
 Every robot and the plant run as their own OS process over a Zenoh router on loopback; the
-launcher reaps every child even when the test fails (cli.launcher.TeamHandle.stop).
+launcher reaps every child even when the test fails (fdir.cli.launch.launcher.TeamHandle.stop).
 """
 
 from __future__ import annotations
@@ -13,8 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-
-from netem.zconfig import free_port
+from fdir.netem.zconfig import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 EXPERIMENT = ROOT / "scenarios" / "paper_experiment.toml"
@@ -40,7 +39,7 @@ def fdir_json(*args: str, timeout: float, env_dir: Path) -> dict[str, Any]:
 
     full_env = {**os.environ, **env}
     out = subprocess.run(
-        [sys.executable, "-m", "cli.main", "run", *args, "--json"],
+        [sys.executable, "-m", "fdir.cli", "run", *args, "--json"],
         capture_output=True,
         text=True,
         timeout=timeout,

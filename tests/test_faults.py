@@ -6,10 +6,7 @@ import math
 from typing import Any
 
 import pytest
-from hypothesis import given
-from hypothesis import strategies as st
-
-from plant.faults import (
+from fdir.plant.faults import (
     KIND_PARAMS,
     VECTOR_PARAMS,
     FaultError,
@@ -22,6 +19,8 @@ from plant.faults import (
     format_fault_spec,
     parse_fault_spec,
 )
+from hypothesis import given
+from hypothesis import strategies as st
 
 # ---- schema --------------------------------------------------------------------------------
 

@@ -6,14 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from cli.build import Streams
-from cli.calibrate import resolve_thresholds
-from cli.exchange import TransportExchange
-from cli.inprocess import run_inprocess
-from cli.options import apply_overrides
-from cli.scenario import Scenario, load_scenario
-from cli.summary import summarise
+from fdir.cli.runners.exchange import TransportExchange
+from fdir.cli.runners.inprocess import run_inprocess
+from fdir.cli.runners.summary import summarise
+from fdir.cli.scenario.build import Streams
+from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.model import Scenario, load_scenario
+from fdir.cli.scenario.overrides import apply_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 IMPAIRED = "delay=40ms,jitter=20ms,loss=15%,duplicate=3%,reorder=10%"

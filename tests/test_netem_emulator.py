@@ -6,15 +6,14 @@ import asyncio
 
 import numpy as np
 import pytest
-
-from netem import keys
-from netem.config import NetworkConfig, combine, parse_net_spec, partition
-from netem.emulator import EmulatedTransport
-from netem.errors import NetSpecError, TransportClosedError
-from netem.links import LinkSettings
-from netem.scheduler import AsyncioScheduler, VirtualScheduler, quantise
-from netem.transport import MemoryBus, keyexpr_matches
-from netem.wire import Measurement, Message, NetCommand, YHat
+from fdir.netem import keys
+from fdir.netem.config import NetworkConfig, combine, parse_net_spec, partition
+from fdir.netem.emulator import EmulatedTransport
+from fdir.netem.errors import NetSpecError, TransportClosedError
+from fdir.netem.links import LinkSettings
+from fdir.netem.scheduler import AsyncioScheduler, VirtualScheduler, quantise
+from fdir.netem.transport import MemoryBus, keyexpr_matches
+from fdir.netem.wire import Measurement, Message, NetCommand, YHat
 
 T = "e"
 DT = 0.01

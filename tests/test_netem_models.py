@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from netem.links import LinkModel, LinkSettings, link_rng
+from fdir.netem.links import LinkModel, LinkSettings, link_rng
 
 N = 20_000
 

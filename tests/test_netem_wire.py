@@ -7,13 +7,10 @@ import math
 import msgpack
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-
-from netem import keys
-from netem.errors import WireError
-from netem.transport import MemoryBus
-from netem.wire import (
+from fdir.netem import keys
+from fdir.netem.errors import WireError
+from fdir.netem.transport import MemoryBus
+from fdir.netem.wire import (
     REASONS,
     FaultAck,
     FaultCommand,
@@ -30,6 +27,8 @@ from netem.wire import (
     encode,
     encode_generic,
 )
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 LIM = Limits(max_robot=5, dim=2)
 T = "w"

@@ -8,16 +8,15 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-
-from netem import keys
-from netem.config import NetworkConfig, combine
-from netem.emulator import EmulatedTransport
-from netem.errors import QueryTimeoutError, TransportClosedError
-from netem.scheduler import VirtualScheduler
-from netem.transport import MemoryBus, Transport
-from netem.wire import FaultAck, FaultCommand, Limits, Message, YHat, encode
-from netem.zconfig import ZenohSettings, peer_pair
-from netem.zenoh_transport import ZenohTransport
+from fdir.netem import keys
+from fdir.netem.config import NetworkConfig, combine
+from fdir.netem.emulator import EmulatedTransport
+from fdir.netem.errors import QueryTimeoutError, TransportClosedError
+from fdir.netem.scheduler import VirtualScheduler
+from fdir.netem.transport import MemoryBus, Transport
+from fdir.netem.wire import FaultAck, FaultCommand, Limits, Message, YHat, encode
+from fdir.netem.zconfig import ZenohSettings, peer_pair
+from fdir.netem.zenoh_transport import ZenohTransport
 
 TEAM = "zt"
 N_MSG = 60

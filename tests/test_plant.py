@@ -8,9 +8,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from plant.dynamics import Plant, PlantError
-from plant.faults import FaultError, FaultKind, FaultSpec
+from fdir.plant.dynamics import Plant, PlantError
+from fdir.plant.faults import FaultError, FaultKind, FaultSpec
 
 DT = 0.25  # a power of two: Euler sums below are exact in floating point
 

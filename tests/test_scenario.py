@@ -6,12 +6,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from agents.params import CalibratedThresholds
-from agents.topology import TopologyKind
-from cli.options import apply_overrides
-from cli.scenario import Scenario, ScenarioError, load_scenario
-from plant.faults import FaultKind
+from fdir.agents.params import CalibratedThresholds
+from fdir.agents.topology import TopologyKind
+from fdir.cli.scenario.model import Scenario, ScenarioError, load_scenario
+from fdir.cli.scenario.overrides import apply_overrides
+from fdir.plant.faults import FaultKind
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 

@@ -19,12 +19,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-
-from cli import launcher as ln
-from cli import state as st
-from cli.view import Snapshot, TeamMonitor
-from netem.zconfig import free_port
-from netem.zenoh_transport import ZenohTransport
+from fdir.cli.launch import launcher as ln
+from fdir.cli.launch import state as st
+from fdir.cli.view.live import Snapshot, TeamMonitor
+from fdir.netem.zconfig import free_port
+from fdir.netem.zenoh_transport import ZenohTransport
 
 pytestmark = pytest.mark.multiprocess
 
@@ -40,8 +39,8 @@ class TeamEnv:
 
     def fdir(self, *args: str, timeout: float = 90.0) -> subprocess.CompletedProcess[str]:
         return subprocess.run(
-            [sys.executable, "-m", "cli.main", *args, "--team", self.team],
-            env=self.env, cwd=ln.PROJECT_ROOT, capture_output=True, text=True,
+            [sys.executable, "-m", "fdir.cli", *args, "--team", self.team],
+            env=self.env, capture_output=True, text=True,
             timeout=timeout, check=False,
         )
 
@@ -231,9 +230,9 @@ def test_a_second_up_on_a_busy_port_fails_clearly(team_env: TeamEnv) -> None:
 @pytest.mark.timeout(120)
 def test_attached_up_prints_plain_lines_and_ctrl_c_stops_everything(team_env: TeamEnv) -> None:
     p = subprocess.Popen(
-        [sys.executable, "-m", "cli.main", "up", "--team", team_env.team, "--port",
+        [sys.executable, "-m", "fdir.cli", "up", "--team", team_env.team, "--port",
          str(team_env.port)],
-        env=team_env.env, cwd=ln.PROJECT_ROOT, stdout=subprocess.PIPE,
+        env=team_env.env, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True, start_new_session=True,
     )
     try:

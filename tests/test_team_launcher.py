@@ -7,18 +7,17 @@ from __future__ import annotations
 import time
 
 import pytest
-
-from cli import launcher as ln
-from cli import state as st
-from cli.runspec import RunSpec
-from cli.scenario import load_scenario
-from netem.zconfig import free_port
+from fdir.cli.launch import launcher as ln
+from fdir.cli.launch import state as st
+from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.scenario.model import load_scenario, packaged_scenario
+from fdir.netem.zconfig import free_port
 
 pytestmark = pytest.mark.multiprocess
 
 
 def _spec(team: str) -> RunSpec:
-    sc = load_scenario(ln.PROJECT_ROOT / "scenarios" / "team.toml")
+    sc = load_scenario(packaged_scenario("team"))
     return RunSpec(scenario=sc, team=team, until_stopped=True)
 
 

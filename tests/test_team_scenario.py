@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from agents.params import CalibratedThresholds
-from cli.calibrate import fingerprint
-from cli.scenario import load_scenario
+from fdir.agents.params import CalibratedThresholds
+from fdir.cli.scenario.calibrate import fingerprint
+from fdir.cli.scenario.model import load_scenario
 
 TEAM = Path(__file__).resolve().parents[1] / "scenarios" / "team.toml"
 

@@ -11,11 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from agents.brain import Brain, Thresholds
-from agents.formation import CentroidPath, Formation, HoldPath
-from agents.params import Detection, Gains
-from agents.thresholds import (
+from fdir.agents.brain import Brain, Thresholds
+from fdir.agents.formation import CentroidPath, Formation, HoldPath
+from fdir.agents.params import Detection, Gains
+from fdir.agents.thresholds import (
     analytic_beta,
     analytic_constants,
     decay_rate,
@@ -24,10 +23,10 @@ from agents.thresholds import (
     transient_coefficients,
     y0_bound,
 )
-from agents.topology import Topology, make_topology
-from cli.build import analytic_thresholds, eta_bar
-from cli.calibrate import resolve_thresholds
-from cli.scenario import ScenarioError, load_scenario
+from fdir.agents.topology import Topology, make_topology
+from fdir.cli.scenario.build import analytic_thresholds, eta_bar
+from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.model import ScenarioError, load_scenario
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 ETA = 4 * 0.01 * math.sqrt(2)

@@ -9,14 +9,14 @@ from __future__ import annotations
 from collections.abc import Mapping
 from functools import partial
 
-from agents.brain import Estimate, EstimateLike
-from agents.topology import Topology
-from cli.scenario import Scenario
-from netem import keys
-from netem.emulator import EmulatedTransport
-from netem.scheduler import VirtualScheduler
-from netem.transport import MemoryBus, MemoryTransport
-from netem.wire import Message, YHat, trusted_yhat
+from fdir.agents.brain import Estimate, EstimateLike
+from fdir.agents.topology import Topology
+from fdir.cli.scenario.model import Scenario
+from fdir.netem import keys
+from fdir.netem.emulator import EmulatedTransport
+from fdir.netem.scheduler import VirtualScheduler
+from fdir.netem.transport import MemoryBus, MemoryTransport
+from fdir.netem.wire import Message, YHat, trusted_yhat
 
 TEAM = "inprocess"
 

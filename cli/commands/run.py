@@ -10,19 +10,18 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from fdir.agents.params import CalibratedThresholds
+from fdir.agents.topology import TopologyKind
+from fdir.cli.launch.launcher import LauncherError
+from fdir.cli.runners.distributed import DistributedRunError, run_distributed
+from fdir.cli.runners.inprocess import run_inprocess
+from fdir.cli.runners.summary import render, summarise
+from fdir.cli.scenario.calibrate import calibrate, fingerprint, resolve_thresholds
+from fdir.cli.scenario.model import Scenario, ScenarioError, load_scenario
+from fdir.cli.scenario.overrides import apply_overrides
+from fdir.netem.zconfig import free_port
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
-
-from agents.params import CalibratedThresholds
-from agents.topology import TopologyKind
-from cli.calibrate import calibrate, fingerprint, resolve_thresholds
-from cli.distributed import DistributedRunError, run_distributed
-from cli.inprocess import run_inprocess
-from cli.launcher import LauncherError
-from cli.options import apply_overrides
-from cli.scenario import Scenario, ScenarioError, load_scenario
-from cli.summary import render, summarise
-from netem.zconfig import free_port
 
 
 class RunMode(StrEnum):

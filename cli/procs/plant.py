@@ -19,14 +19,12 @@ import time
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
-
-from cli.build import Streams, initial_positions
-from cli.proc_agent import REPORT_GRACE_S, open_transport
-from cli.runspec import RunSpec
-from cli.runtime import Clock, LockstepClock, RealtimeClock, wait_until
-from netem import keys
-from netem.wire import (
+from fdir.cli.procs.agent import REPORT_GRACE_S, open_transport
+from fdir.cli.procs.clock import Clock, LockstepClock, RealtimeClock, wait_until
+from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.scenario.build import Streams, initial_positions
+from fdir.netem import keys
+from fdir.netem.wire import (
     Control,
     FaultAck,
     FaultCommand,
@@ -36,9 +34,10 @@ from netem.wire import (
     PlantReport,
     Truth,
 )
-from netem.zenoh_transport import ZenohTransport
-from plant.dynamics import Plant
-from plant.faults import FaultError, fault_from_fields
+from fdir.netem.zenoh_transport import ZenohTransport
+from fdir.plant.dynamics import Plant
+from fdir.plant.faults import FaultError, fault_from_fields
+from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.plant")
 FloatArray = NDArray[np.float64]

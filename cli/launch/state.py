@@ -13,9 +13,8 @@ import contextlib
 import os
 from pathlib import Path
 
+from fdir.netem.config import NetworkConfig
 from pydantic import BaseModel, ConfigDict, ValidationError
-
-from netem.config import NetworkConfig
 
 
 class StateError(RuntimeError):
@@ -102,7 +101,7 @@ def is_ours(pid: int) -> bool:
         cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
     except OSError:
         return True
-    return b"cli.main" in cmdline or b"fdir" in cmdline
+    return b"fdir.cli" in cmdline or b"fdir" in cmdline
 
 
 def read_state(team: str) -> TeamState:

@@ -18,14 +18,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from fdir.netem import keys
+from fdir.netem.transport import Subscription
+from fdir.netem.wire import Event, Message, Status, Truth
+from fdir.netem.zenoh_transport import ZenohTransport
 from rich.console import Group
 from rich.table import Table
 from rich.text import Text
-
-from netem import keys
-from netem.transport import Subscription
-from netem.wire import Event, Message, Status, Truth
-from netem.zenoh_transport import ZenohTransport
 
 _FAULT_ON = 1e-6  # ||phi_i|| above this (m/s): a fault acts on robot i
 LINK_FIELDS = ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered")

@@ -12,13 +12,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
+from fdir.agents.brain import Thresholds
+from fdir.cli.scenario.build import thresholds_from_table
+from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.model import Scenario
+from fdir.netem.zconfig import ZenohSettings
 from pydantic import BaseModel, ConfigDict, Field
-
-from agents.brain import Thresholds
-from cli.build import thresholds_from_table
-from cli.calibrate import resolve_thresholds
-from cli.scenario import Scenario
-from netem.zconfig import ZenohSettings
 
 Mode = Literal["realtime", "lockstep"]
 

@@ -7,16 +7,16 @@ formation, centroid path, thresholds, faults, network, seed.
 from __future__ import annotations
 
 import tomllib
+from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any
 
+from fdir.agents.formation import Formation, HoldPath, PathSpec
+from fdir.agents.params import AnalyticThresholds, CalibratedThresholds, Detection, Gains
+from fdir.agents.topology import Topology, TopologyKind, make_topology
+from fdir.netem.config import NetworkConfig
+from fdir.plant.faults import FaultSpec
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
-
-from agents.formation import Formation, HoldPath, PathSpec
-from agents.params import AnalyticThresholds, CalibratedThresholds, Detection, Gains
-from agents.topology import Topology, TopologyKind, make_topology
-from netem.config import NetworkConfig
-from plant.faults import FaultSpec
 
 
 class ScenarioError(ValueError):
@@ -128,8 +128,36 @@ def validate_scenario(data: dict[str, Any], source: str = "scenario") -> Scenari
         raise ScenarioError(_describe(exc, source)) from None
 
 
-def load_scenario(path: str | Path) -> Scenario:
+def packaged_scenario(name: str) -> Path:
+    """A scenario file shipped with fdir (``fdir.scenarios``), by file name or stem."""
+    base = Path(str(resources.files("fdir.scenarios")))
+    return base / (name if name.endswith(".toml") else f"{name}.toml")
+
+
+def packaged_scenarios() -> list[str]:
+    """The stems of the scenario files shipped with fdir."""
+    base = Path(str(resources.files("fdir.scenarios")))
+    return sorted(p.stem for p in base.glob("*.toml"))
+
+
+def resolve_scenario_path(path: str | Path) -> Path:
+    """``path`` itself when it exists; otherwise the packaged scenario of that name
+    (``paper_experiment``, ``scenarios/paper_experiment.toml``), so the scenarios the README
+    names work from any directory after ``pip install``."""
     p = Path(path)
+    if p.exists():
+        return p
+    if p.parent in (Path("."), Path("scenarios")):
+        shipped = packaged_scenario(p.name)
+        if shipped.exists():
+            return shipped
+    return p
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate a scenario TOML file (a packaged one by name, see
+    :func:`resolve_scenario_path`)."""
+    p = resolve_scenario_path(path)
     try:
         raw = p.read_text(encoding="utf-8")
     except OSError as exc:

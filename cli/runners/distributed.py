@@ -14,14 +14,13 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-
-from agents.brain import Isolation, Resize
-from cli.inprocess import RunResult, healthy_ids
-from cli.launcher import start_team
-from cli.runspec import Mode, RunSpec
-from cli.scenario import Scenario
-from netem import keys
-from netem.wire import Message, PlantReport, Report, Status
+from fdir.agents.brain import Isolation, Resize
+from fdir.cli.launch.launcher import start_team
+from fdir.cli.procs.runspec import Mode, RunSpec
+from fdir.cli.runners.inprocess import RunResult, healthy_ids
+from fdir.cli.scenario.model import Scenario
+from fdir.netem import keys
+from fdir.netem.wire import Message, PlantReport, Report, Status
 
 
 class DistributedRunError(RuntimeError):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import importlib.util
 import json
 import math
 import os
@@ -25,12 +26,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from agents.brain import Brain, Thresholds
-from agents.params import CalibratedThresholds
-from cli.build import analytic_thresholds, thresholds_from_table, transient_and_decay
-from cli.inprocess import Recorder, run_inprocess
-from cli.scenario import Scenario
+from fdir.agents.brain import Brain, Thresholds
+from fdir.agents.params import CalibratedThresholds
+from fdir.cli.runners.inprocess import Recorder, run_inprocess
+from fdir.cli.scenario.build import analytic_thresholds, thresholds_from_table, transient_and_decay
+from fdir.cli.scenario.model import Scenario
 
 
 @dataclass(frozen=True)
@@ -65,23 +65,26 @@ class Calibration:
 
 
 # The code that shapes fault-free residuals: a change to any of it invalidates calibrations.
+# Modules, not paths, so an installed fdir and a clone of the same code agree.
 _CODE = (
-    "agents/brain.py", "agents/formation.py", "agents/params.py", "agents/thresholds.py",
-    "agents/topology.py", "plant/dynamics.py", "cli/build.py", "cli/exchange.py",
-    "cli/inprocess.py", "netem/emulator.py", "netem/links.py", "netem/scheduler.py",
+    "fdir.agents.brain", "fdir.agents.formation", "fdir.agents.params",
+    "fdir.agents.thresholds", "fdir.agents.topology", "fdir.plant.dynamics",
+    "fdir.cli.scenario.build", "fdir.cli.runners.exchange", "fdir.cli.runners.inprocess",
+    "fdir.netem.emulator", "fdir.netem.links", "fdir.netem.scheduler",
 )
 
 
 @functools.cache
 def code_version() -> str:
-    """Hash of the sources in ``_CODE`` (so a stale cache never outlives a fix)."""
-    root = Path(__file__).resolve().parents[1]
+    """Hash of the sources of ``_CODE`` (so a stale cache never outlives a fix)."""
     h = hashlib.sha256()
-    for rel in _CODE:
+    for name in _CODE:
+        spec = importlib.util.find_spec(name)
+        origin = spec.origin if spec is not None else None
         try:
-            h.update((root / rel).read_bytes())
+            h.update(Path(origin).read_bytes() if origin else name.encode())
         except OSError:
-            h.update(rel.encode())
+            h.update(name.encode())
     return h.hexdigest()[:12]
 
 

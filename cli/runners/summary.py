@@ -5,9 +5,8 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
-from cli.inprocess import RunResult, expected_faulty, healthy_ids, task_errors
-from cli.scenario import Scenario
+from fdir.cli.runners.inprocess import RunResult, expected_faulty, healthy_ids, task_errors
+from fdir.cli.scenario.model import Scenario
 
 
 def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str, Any]:

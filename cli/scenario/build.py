@@ -6,20 +6,19 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
-
-from agents.brain import Brain, Thresholds
-from agents.formation import CentroidPath, Reference
-from agents.params import AnalyticThresholds
-from agents.thresholds import (
+from fdir.agents.brain import Brain, Thresholds
+from fdir.agents.formation import CentroidPath, Reference
+from fdir.agents.params import AnalyticThresholds
+from fdir.agents.thresholds import (
     analytic_beta,
     analytic_constants,
     decay_rate,
     transient_coefficients,
     y0_bound,
 )
-from agents.topology import Topology
-from cli.scenario import Scenario, ScenarioError
+from fdir.agents.topology import Topology
+from fdir.cli.scenario.model import Scenario, ScenarioError
+from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 

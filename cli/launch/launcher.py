@@ -9,7 +9,7 @@
 
 The router is a zenoh session in router mode in this process, listening on
 ``tcp/127.0.0.1:<port>`` with multicast scouting off; the children connect to it as clients.
-The children run ``python -m cli.main agent|plant --spec FILE`` in one process group of their
+The children run ``python -m fdir.cli agent|plant --spec FILE`` in one process group of their
 own (the plant leads it), so a terminal's Ctrl-C reaches only the launcher, which then stops
 them in order. Signals go only to that group or to pids this module started.
 
@@ -37,22 +37,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 
-import cli
-from agents.params import CalibratedThresholds
-from cli import state as st
-from cli.calibrate import _cache_dir, fingerprint
-from cli.runspec import RunSpec
-from cli.scenario import Scenario
-from netem import keys
-from netem.errors import TransportError
-from netem.wire import Control
-from netem.zconfig import Mode, ZenohSettings, loopback
-from netem.zenoh_transport import ZenohTransport
+from fdir.agents.params import CalibratedThresholds
+from fdir.cli.launch import state as st
+from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.scenario.calibrate import _cache_dir, fingerprint
+from fdir.cli.scenario.model import Scenario
+from fdir.netem import keys
+from fdir.netem.errors import TransportError
+from fdir.netem.wire import Control
+from fdir.netem.zconfig import Mode, ZenohSettings, loopback
+from fdir.netem.zenoh_transport import ZenohTransport
 
 _log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 7447
-PROJECT_ROOT = Path(cli.__file__).resolve().parent.parent
 
 
 class LauncherError(RuntimeError):
@@ -146,8 +144,6 @@ class ChildExit:
 
 def _child_env(extra: Mapping[str, str] | None) -> dict[str, str]:
     env = dict(os.environ)
-    path = env.get("PYTHONPATH")
-    env["PYTHONPATH"] = str(PROJECT_ROOT) + (os.pathsep + path if path else "")
     env["PYTHONUNBUFFERED"] = "1"
     env.update(extra or {})
     return env
@@ -303,7 +299,7 @@ def _spawn(argv: Sequence[str], log_path: Path, pgid: int, env: dict[str, str]
     with log_path.open("ab") as log:
         return subprocess.Popen(
             list(argv), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
-            env=env, cwd=PROJECT_ROOT, process_group=pgid, close_fds=True,
+            env=env, process_group=pgid, close_fds=True,
         )
 
 
@@ -336,7 +332,7 @@ def start_team(
     try:
         transport.subscribe_liveliness(keys.alive_all(team), handle._on_liveliness)
         cenv = _child_env(env)
-        base = [sys.executable, "-m", "cli.main"]
+        base = [sys.executable, "-m", "fdir.cli"]
         jobs: list[tuple[str, str, list[str]]] = [
             ("plant", keys.alive(team, "plant", 0),
              [*base, "plant", "--spec", str(spec_file), *extra_args])]
@@ -485,10 +481,10 @@ def start_detached(spec: RunSpec, port: int, ready_timeout: float = 60.0) -> st.
     log_path = d / f"{spec.team}.supervisor.log"
     with log_path.open("ab") as log:
         p = subprocess.Popen(
-            [sys.executable, "-m", "cli.main", "_serve", "--spec", str(path), "--port",
+            [sys.executable, "-m", "fdir.cli", "_serve", "--spec", str(path), "--port",
              str(port), "--ready-timeout", str(ready_timeout)],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log,
-            env=_child_env(None), cwd=PROJECT_ROOT, start_new_session=True,
+            env=_child_env(None), start_new_session=True,
         )
     assert p.stdout is not None
     line = b""

@@ -21,18 +21,16 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
-
-from agents.brain import Brain, Isolation, Resize
-from cli.build import Streams, make_brain
-from cli.exchange import Inbox
-from cli.runspec import RunSpec
-from cli.runtime import Clock, LockstepClock, RealtimeClock, wait_until
-from netem import keys
-from netem.aio import loop_dispatch
-from netem.emulator import EmulatedTransport
-from netem.scheduler import AsyncioScheduler, Scheduler, VirtualScheduler
-from netem.wire import (
+from fdir.agents.brain import Brain, Isolation, Resize
+from fdir.cli.procs.clock import Clock, LockstepClock, RealtimeClock, wait_until
+from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.runners.exchange import Inbox
+from fdir.cli.scenario.build import Streams, make_brain
+from fdir.netem import keys
+from fdir.netem.aio import loop_dispatch
+from fdir.netem.emulator import EmulatedTransport
+from fdir.netem.scheduler import AsyncioScheduler, Scheduler, VirtualScheduler
+from fdir.netem.wire import (
     Control,
     Event,
     Input,
@@ -43,7 +41,8 @@ from netem.wire import (
     Status,
     YHat,
 )
-from netem.zenoh_transport import Delivery, ZenohTransport
+from fdir.netem.zenoh_transport import Delivery, ZenohTransport
+from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.agent")
 FloatArray = NDArray[np.float64]

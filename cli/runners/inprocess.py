@@ -18,14 +18,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from fdir.agents.brain import Brain, Estimate, Isolation, Resize, Thresholds
+from fdir.agents.formation import CentroidPath
+from fdir.cli.runners.exchange import TransportExchange, make_exchange
+from fdir.cli.scenario.build import Streams, initial_positions, make_brain, make_reference
+from fdir.cli.scenario.model import Scenario
+from fdir.plant.dynamics import Plant
 from numpy.typing import NDArray
-
-from agents.brain import Brain, Estimate, Isolation, Resize, Thresholds
-from agents.formation import CentroidPath
-from cli.build import Streams, initial_positions, make_brain, make_reference
-from cli.exchange import TransportExchange, make_exchange
-from cli.scenario import Scenario
-from plant.dynamics import Plant
 
 FloatArray = NDArray[np.float64]
 

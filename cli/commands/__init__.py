@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import typer
-
-from cli import cmd_proc, cmd_run, cmd_team
+from fdir.cli.commands import proc as cmd_proc
+from fdir.cli.commands import run as cmd_run
+from fdir.cli.commands import team as cmd_team
 
 app = typer.Typer(
     name="fdir",
@@ -21,5 +22,3 @@ app.command("router")(cmd_proc.router)
 cmd_team.register(app)
 
 
-if __name__ == "__main__":
-    app()

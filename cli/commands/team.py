@@ -17,28 +17,33 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
+from fdir.agents.topology import TopologyKind
+from fdir.cli.launch import launcher as ln
+from fdir.cli.launch import state as st
+from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.scenario.model import (
+    Scenario,
+    ScenarioError,
+    load_scenario,
+    packaged_scenario,
+    validate_scenario,
+)
+from fdir.cli.scenario.overrides import apply_overrides
+from fdir.cli.view.live import LINK_FIELDS, Snapshot, TeamMonitor, links_table, render, robots_table
+from fdir.netem import keys
+from fdir.netem.config import combine
+from fdir.netem.errors import NetSpecError, TransportError
+from fdir.netem.wire import FaultAck, FaultCommand, NetCommand, Truth
+from fdir.netem.zenoh_transport import ZenohTransport
+from fdir.plant.faults import FaultError, fault_from_params
 from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from agents.topology import TopologyKind
-from cli import launcher as ln
-from cli import state as st
-from cli.options import apply_overrides
-from cli.runspec import RunSpec
-from cli.scenario import Scenario, ScenarioError, load_scenario, validate_scenario
-from cli.view import LINK_FIELDS, Snapshot, TeamMonitor, links_table, render, robots_table
-from netem import keys
-from netem.config import combine
-from netem.errors import NetSpecError, TransportError
-from netem.wire import FaultAck, FaultCommand, NetCommand, Truth
-from netem.zenoh_transport import ZenohTransport
-from plant.faults import FaultError, fault_from_params
-
 out = Console(width=None if sys.stdout.isatty() else 160)
 err = Console(stderr=True)
 
-DEFAULT_SCENARIO = ln.PROJECT_ROOT / "scenarios" / "team.toml"
+DEFAULT_SCENARIO = packaged_scenario("team")
 
 TeamOpt = Annotated[str, typer.Option("--team", envvar="FDIR_TEAM",
                                       help="team name (several teams can run at once)")]

@@ -5,11 +5,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from agents.topology import TopologyKind
-from cli.scenario import Scenario, ScenarioError, load_scenario, validate_scenario
-from netem.config import combine
-from netem.errors import NetSpecError
-from plant.faults import FaultError, parse_fault_spec
+from fdir.agents.topology import TopologyKind
+from fdir.cli.scenario.model import Scenario, ScenarioError, load_scenario, validate_scenario
+from fdir.netem.config import combine
+from fdir.netem.errors import NetSpecError
+from fdir.plant.faults import FaultError, parse_fault_spec
 
 
 def apply_overrides(

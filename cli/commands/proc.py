@@ -8,13 +8,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-
-from agents.topology import TopologyKind
-from cli.options import apply_overrides
-from cli.runspec import Mode, RunSpec
-from cli.scenario import ScenarioError, load_scenario
-from netem.zconfig import Mode as ZMode
-from netem.zconfig import ZenohSettings
+from fdir.agents.topology import TopologyKind
+from fdir.cli.procs.runspec import Mode, RunSpec
+from fdir.cli.scenario.model import ScenarioError, load_scenario
+from fdir.cli.scenario.overrides import apply_overrides
+from fdir.netem.zconfig import Mode as ZMode
+from fdir.netem.zconfig import ZenohSettings
 
 SpecOpt = Annotated[
     Path | None, typer.Option("--spec", help="RunSpec JSON written by the launcher")
@@ -114,7 +113,7 @@ def agent(
     del options["robot"]
     rs = _spec(**options)
     _logging()
-    from cli.proc_agent import main
+    from fdir.cli.procs.agent import main
 
     try:
         raise typer.Exit(code=main(rs, robot))
@@ -140,7 +139,7 @@ def plant(
     """Run the plant (dynamics, measurement noise, faults) until the run ends or it is stopped."""
     rs = _spec(**locals())
     _logging()
-    from cli.proc_plant import main
+    from fdir.cli.procs.plant import main
 
     raise typer.Exit(code=main(rs))
 
@@ -157,8 +156,8 @@ def router(
     import signal
     import threading
 
-    from netem.errors import TransportError, ZenohConfigError
-    from netem.zenoh_transport import ZenohTransport
+    from fdir.netem.errors import TransportError, ZenohConfigError
+    from fdir.netem.zenoh_transport import ZenohTransport
 
     try:
         zs = ZenohSettings(

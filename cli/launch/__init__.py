@@ -1,0 +1,1 @@
+"""Starting, supervising and stopping a team; the team state file."""

@@ -1,0 +1,1 @@
+"""Runs of a scenario: in-process and distributed, and their shared result and summary."""
