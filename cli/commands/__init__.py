@@ -1,11 +1,10 @@
-"""The `fdir` command: one small module per command group, composed here."""
+"""The `fdir` command: one small typer app per command group (its own module), composed here
+with ``add_typer``. This package is the only place typer is imported."""
 
 from __future__ import annotations
 
 import typer
-from fdir.cli.commands import proc as cmd_proc
-from fdir.cli.commands import run as cmd_run
-from fdir.cli.commands import team as cmd_team
+from fdir.cli.commands import proc, run, team
 
 app = typer.Typer(
     name="fdir",
@@ -14,11 +13,6 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-app.command("run")(cmd_run.run)
-app.command("calibrate")(cmd_run.calibrate_cmd)
-app.command("agent")(cmd_proc.agent)
-app.command("plant")(cmd_proc.plant)
-app.command("router")(cmd_proc.router)
-cmd_team.register(app)
-
-
+app.add_typer(run.app)
+app.add_typer(team.app)
+app.add_typer(proc.app)

@@ -15,6 +15,8 @@ from fdir.cli.scenario.overrides import apply_overrides
 from fdir.netem.zconfig import Mode as ZMode
 from fdir.netem.zconfig import ZenohSettings
 
+app = typer.Typer(help="One process of a team, started by hand.")
+
 SpecOpt = Annotated[
     Path | None, typer.Option("--spec", help="RunSpec JSON written by the launcher")
 ]
@@ -93,6 +95,7 @@ def _logging() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
 
+@app.command("agent")
 def agent(
     robot: Annotated[int, typer.Option("--id", min=1, help="this robot's id (1..N)")],
     spec: SpecOpt = None,
@@ -122,6 +125,7 @@ def agent(
         raise typer.Exit(code=2) from None
 
 
+@app.command("plant")
 def plant(
     spec: SpecOpt = None,
     scenario: ScenarioOpt = None,
@@ -144,6 +148,7 @@ def plant(
     raise typer.Exit(code=main(rs))
 
 
+@app.command("router")
 def router(
     listen: Annotated[
         list[str] | None,

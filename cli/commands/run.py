@@ -23,6 +23,8 @@ from fdir.netem.zconfig import free_port
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+app = typer.Typer(help="Headless runs and calibration.")
+
 
 class RunMode(StrEnum):
     INPROCESS = "inprocess"
@@ -92,6 +94,7 @@ def _progress_wanted(json_out: bool) -> bool:
     return sys.stderr.isatty()
 
 
+@app.command("run")
 def run(
     scenario: ScenarioArg,
     seed: SeedOpt = None,
@@ -184,6 +187,7 @@ def run(
         typer.echo(render(summary))
 
 
+@app.command("calibrate")
 def calibrate_cmd(
     scenario: ScenarioArg,
     robots: RobotsOpt = None,

@@ -40,6 +40,8 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
+app = typer.Typer(help="A live team of processes.")
+
 out = Console(width=None if sys.stdout.isatty() else 160)
 err = Console(stderr=True)
 
@@ -95,6 +97,7 @@ def _scenario(path: Path | None, robots: int | None, topology: TopologyKind | No
         raise _fail(str(exc), 2) from None
 
 
+@app.command("up")
 def up(
     robots: Annotated[int | None, typer.Option("--robots", min=3, help="team size N")] = None,
     topology: Annotated[TopologyKind | None, typer.Option("--topology",
@@ -222,6 +225,7 @@ def _follow(handle: ln.TeamHandle, monitor: TeamMonitor) -> int:
     return 1
 
 
+@app.command("_serve", hidden=True)
 def serve_cmd(
     spec: Annotated[Path, typer.Option("--spec", help="RunSpec JSON")],
     port: Annotated[int, typer.Option("--port")] = ln.DEFAULT_PORT,
@@ -255,6 +259,7 @@ def _now(transport: ZenohTransport, team: str, dt: float, timeout: float = 3.0) 
         sub.close()
 
 
+@app.command("inject")
 def inject(
     robot: Annotated[int, typer.Argument(help="robot id (1..N)", min=1)],
     kind: Annotated[str | None, typer.Argument(
@@ -343,6 +348,7 @@ def _observe(state: st.TeamState, transport: ZenohTransport, timeout: float
         monitor.close()
 
 
+@app.command("status")
 def status(
     team: TeamOpt = "default",
     json_out: JsonOpt = False,
@@ -428,6 +434,7 @@ def _settings_text(d: dict[str, Any]) -> str:
     return ", ".join(f"{k}={v}" for k, v in d.items()) or "ideal"
 
 
+@app.command("net")
 def net(
     specs: Annotated[list[str] | None, typer.Argument(
         help="--net specs, applied in order: delay=50ms,loss=10%  1-2:down  reset")] = None,
@@ -479,6 +486,7 @@ def net(
 # ---- down ----------------------------------------------------------------------------------
 
 
+@app.command("down")
 def down(
     team: TeamOpt = "default",
     timeout: Annotated[float, typer.Option("--timeout", min=1)] = 20.0,
@@ -494,12 +502,3 @@ def down(
         raise _fail(f"team {team!r}: still running after SIGKILL: {', '.join(left)}")
     extra = f" ({', '.join(killed)} had to be killed)" if killed else ""
     out.print(f"team {team!r} stopped: {n} processes, none left{extra}", highlight=False)
-
-
-def register(app: typer.Typer) -> None:
-    app.command("up")(up)
-    app.command("inject")(inject)
-    app.command("net")(net)
-    app.command("status")(status)
-    app.command("down")(down)
-    app.command("_serve", hidden=True)(serve_cmd)
