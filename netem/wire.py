@@ -8,11 +8,12 @@ Arrays travel as ``[shape, raw little-endian float64 bytes]``, tuples as arrays,
 maps. Sender id 0 is infrastructure (plant, launcher, CLI); robots are 1..N.
 
 :func:`decode` validates everything and raises :class:`~fdir.netem.errors.WireError` (and nothing
-else) with a stable ``reason`` code from :data:`REASONS`. The hot kinds (YHat, Measurement,
-Input) have a hand-written path that applies the same checks as the model validators (the
-check functions below are shared) and skips pydantic's per-message overhead; a test proves
-both paths give the same bytes and the same objects. Receivers count rejections with a
-:class:`RejectCounter`, which logs once per reason.
+else) with a stable ``reason`` code from :data:`REASONS`. One set of checks (the functions
+below), two callers: pydantic's validators for every kind, and one straight-line decoder for
+each hot kind (YHat, Measurement, Input: several a tick per robot), which skips pydantic's
+per-message overhead. tests/test_netem_wire.py proves both accept the same payloads and build
+equal messages. Receivers count rejections with a :class:`RejectCounter`, which logs once per
+reason.
 """
 
 from __future__ import annotations
@@ -66,6 +67,8 @@ REASONS = (
 FloatArray = npt.NDArray[np.float64]
 _LITTLE = sys.byteorder == "little"
 _U63 = 1 << 63
+_SMALL = 64  # arrays up to this size are checked in Python: cheaper than a numpy call
+_MAX_DIM = 1 << 20  # bound on each array dimension on the wire
 _log = logging.getLogger(__name__)
 
 
@@ -89,13 +92,7 @@ def _limits(info: ValidationInfo) -> Limits:
     return _NO_LIMITS
 
 
-# ---- shared checks: used by the model validators and by the fast decode path -------------
-
-
-def _check_int(v: object, name: str) -> int:
-    if type(v) is not int or not 0 <= v < _U63:
-        raise WireError("bad_field", f"{name} = {v!r}: expected an int in [0, 2**63)")
-    return v
+# ---- the checks the model validators share ----------------------------------------------
 
 
 def _check_robot(v: object, name: str, lim: Limits) -> int:
@@ -132,10 +129,9 @@ def _check_ids(v: object, name: str, lim: Limits) -> tuple[int, ...]:
 
 
 def _check_finite(a: FloatArray, name: str) -> None:
-    # Small arrays (the hot messages): a Python scan beats numpy's per-call overhead.
-    # (a.sum() would be cheaper still but overflows to inf on large finite values.)
-    ok = all(map(math.isfinite, a.ravel().tolist())) if a.size <= 64 else bool(np.isfinite(a).all())
-    if not ok:
+    # (a.sum() would be cheaper than either, but overflows to inf on large finite values.)
+    small = a.size <= _SMALL
+    if not (all(map(math.isfinite, a.ravel().tolist())) if small else np.isfinite(a).all()):
         raise WireError("not_finite", f"{name} holds NaN or inf")
 
 
@@ -231,15 +227,12 @@ class YHat(Message):
     y_hat: Array
 
     def _check(self, lim: Limits) -> None:
-        _check_yhat(self.sender, self.members, self.y_hat, lim)
-
-
-def _check_yhat(sender: int, members: tuple[int, ...], y_hat: FloatArray, lim: Limits) -> None:
-    _check_robot(sender, "sender", lim)
-    _check_ids(members, "members", lim)
-    if sender not in members:
-        raise WireError("sender_mismatch", f"sender {sender} is not in members {list(members)}")
-    _check_rows(y_hat, "y_hat", len(members), lim)
+        _check_robot(self.sender, "sender", lim)
+        _check_ids(self.members, "members", lim)
+        if self.sender not in self.members:
+            raise WireError("sender_mismatch", f"sender {self.sender} is not in members "
+                            f"{list(self.members)}")
+        _check_rows(self.y_hat, "y_hat", len(self.members), lim)
 
 
 class Measurement(Message):
@@ -254,14 +247,11 @@ class Measurement(Message):
     x_m: Array
 
     def _check(self, lim: Limits) -> None:
-        _check_measurement(self.sender, self.robot, self.x_m, lim)
-
-
-def _check_measurement(sender: int, robot: int, x_m: FloatArray, lim: Limits) -> None:
-    if sender != 0:
-        raise WireError("sender_mismatch", f"sender = {sender}: measurements come from 0")
-    _check_robot(robot, "robot", lim)
-    _check_vector(x_m, "x_m", lim)
+        if self.sender != 0:
+            raise WireError("sender_mismatch", f"sender = {self.sender}: measurements come "
+                            "from 0")
+        _check_robot(self.robot, "robot", lim)
+        _check_vector(self.x_m, "x_m", lim)
 
 
 class Input(Message):
@@ -274,12 +264,8 @@ class Input(Message):
     u: Array
 
     def _check(self, lim: Limits) -> None:
-        _check_input(self.sender, self.u, lim)
-
-
-def _check_input(sender: int, u: FloatArray, lim: Limits) -> None:
-    _check_robot(sender, "sender", lim)
-    _check_vector(u, "u", lim)
+        _check_robot(self.sender, "sender", lim)
+        _check_vector(self.u, "u", lim)
 
 
 class Truth(Message):
@@ -484,51 +470,26 @@ _ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
 
 # ---- encoding ----------------------------------------------------------------------------
 
-
-def _le_bytes(a: FloatArray) -> bytes:
-    return a.tobytes() if _LITTLE else a.astype("<f8").tobytes()
-
-
-def _wire_value(v: object) -> object:
-    if isinstance(v, np.ndarray):
-        return [list(v.shape), _le_bytes(v)]
-    if isinstance(v, tuple):
-        return list(v)
-    return v
-
-
-_packb = msgpack.Packer(use_bin_type=True, autoreset=True).pack
+_packb = msgpack.Packer(use_bin_type=True, autoreset=True).pack  # packs tuples as arrays
 
 
 def encode(msg: Message) -> bytes:
-    """The bytes of ``msg``. Fast for YHat, Measurement and Input."""
-    t = type(msg)
-    if t is YHat:
-        m: Any = msg
-        y = m.y_hat
-        return _packb([WIRE_VERSION, 1, m.sender, m.seq, m.stamp, m.step, list(m.members),
-                       [list(y.shape), _le_bytes(y)]])
-    if t is Measurement:
-        m = msg
-        x = m.x_m
-        return _packb([WIRE_VERSION, 2, 0, m.seq, m.stamp, m.step, m.robot,
-                       [list(x.shape), _le_bytes(x)]])
-    if t is Input:
-        m = msg
-        u = m.u
-        return _packb([WIRE_VERSION, 3, m.sender, m.seq, m.stamp, m.step,
-                       [list(u.shape), _le_bytes(u)]])
-    return encode_generic(msg)
-
-
-def encode_generic(msg: Message) -> bytes:
-    """The schema-driven encoder (what :func:`encode` does for the cold kinds)."""
-    out: list[object] = [msg.version, msg.KIND, msg.sender, msg.seq, msg.stamp]
-    out.extend(_wire_value(getattr(msg, n)) for n in _FIELDS[type(msg)])
+    """The bytes of ``msg`` (one schema-driven encoder for every kind)."""
+    d = msg.__dict__
+    out: list[object] = [d["version"], msg.KIND, d["sender"], d["seq"], d["stamp"]]
+    for name in _FIELDS[type(msg)]:
+        v = d[name]
+        if isinstance(v, np.ndarray):
+            v = [list(v.shape), v.tobytes() if _LITTLE else v.astype("<f8").tobytes()]
+        out.append(v)
     try:
         return _packb(out)
     except (TypeError, ValueError, OverflowError) as exc:
         raise WireError("bad_field", f"{type(msg).__name__} cannot be packed: {exc}") from None
+
+
+encode_generic = encode
+"""The same encoder (there is one; the name stays for callers of the two-encoder days)."""
 
 
 # ---- decoding ----------------------------------------------------------------------------
@@ -551,7 +512,11 @@ def _unpack(payload: bytes) -> object:
         raise WireError("not_msgpack", f"{type(exc).__name__}: {exc}") from None
 
 
+_unpack_from = struct.unpack_from
+
+
 def _array(v: object, name: str) -> FloatArray:
+    """``[shape, bytes]`` -> a read-only view of the payload (no copy), finite."""
     if type(v) is not list or len(v) != 2:
         raise WireError("bad_field", f"{name}: expected [shape, bytes]")
     shape, data = v
@@ -559,29 +524,27 @@ def _array(v: object, name: str) -> FloatArray:
         raise WireError("bad_field", f"{name}: expected [shape, bytes]")
     count = 1
     for d in shape:
-        if type(d) is not int or not 0 <= d <= 1 << 20:
+        if type(d) is not int or not 0 <= d <= _MAX_DIM:
             raise WireError("bad_field", f"{name}: shape {shape!r}")
         count *= d
     if count * 8 != len(data):
         raise WireError("size_mismatch", f"{name}: shape {shape} needs {count * 8} bytes, "
                         f"got {len(data)}")
-    if count <= 64:
+    a = np.frombuffer(data, dtype="<f8")
+    if count <= _SMALL:
         if not all(map(math.isfinite, _unpack_from(f"<{count}d", data))):
             raise WireError("not_finite", f"{name} holds NaN or inf")
-        a = np.frombuffer(data, dtype="<f8")  # read-only view of the payload, no copy
     else:
-        a = np.frombuffer(data, dtype="<f8")
         _check_finite(a, name)
     return a.reshape(shape) if len(shape) == 2 else a
 
 
-_unpack_from = struct.unpack_from
 _new = object.__new__
 _set = object.__setattr__
 
 
 def _build(cls: type[Message], fields: dict[str, Any]) -> Message:
-    # The fields were checked by the shared check functions; skip pydantic's re-validation.
+    # The fields were checked by the same functions the validators call: skip pydantic.
     m = _new(cls)
     _set(m, "__dict__", fields)
     _set(m, "__pydantic_fields_set__", set(fields))
@@ -600,122 +563,95 @@ def trusted_yhat(sender: int, seq: int, stamp: float, step: int, members: tuple[
     return m
 
 
-def _small_finite(data: bytes, count: int) -> bool:
-    return count <= 64 and all(map(math.isfinite, _unpack_from(f"<{count}d", data)))
+# The hot decoders: one predicate over the whole message, no call per field. A message it
+# does not accept goes to pydantic, which accepts it after all (the fuzz test proves it never
+# does) or names the reason. So the reasons and the rules live in one place, the models.
 
 
-def _ok_ids(ids: list[Any], lim: Limits) -> bool:
-    prev = 0
-    for x in ids:
-        if type(x) is not int or x <= prev:
-            return False
-        prev = x
-    return 0 < prev <= lim.max_robot
+def _finite(data: bytes, count: int) -> bool:
+    if count <= _SMALL:
+        return all(map(math.isfinite, _unpack_from(f"<{count}d", data)))
+    return bool(np.isfinite(np.frombuffer(data, dtype="<f8")).all())
 
 
-# The hot decoders: an optimistic predicate over the whole message first (no function call
-# per field); only when it fails does the careful path run, which names the exact reason.
-# Both rest on the same checks; tests/test_netem_wire.py proves they agree.
-
-
-def _decode_yhat(o: list[Any], lim: Limits) -> Message:
-    if len(o) == 8:
-        _, _, sender, seq, stamp, step, members, y = o
+def _fast_header(o: list[Any], n: int) -> tuple[int, int, float, int] | None:
+    """(sender, seq, stamp, step) when ``o`` has ``n`` items and these four look right."""
+    if len(o) == n:
+        sender, seq, stamp, step = o[2], o[3], o[4], o[5]
         if (type(sender) is int and type(seq) is int and type(step) is int
-                and type(stamp) is float and type(members) is list and type(y) is list
-                and len(y) == 2 and 0 <= seq < _U63 and 0 <= step < _U63
-                and math.isfinite(stamp) and _ok_ids(members, lim) and sender in members):
-            shape, data = y
-            if type(shape) is list and len(shape) == 2 and type(data) is bytes:
-                r, c = shape
-                if (r == len(members) and type(c) is int and c >= 1
-                        and (lim.dim is None or c == lim.dim) and len(data) == 8 * r * c
-                        and _small_finite(data, r * c)):
-                    return _build(YHat, {
-                        "version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
-                        "step": step, "members": tuple(members),
-                        "y_hat": np.frombuffer(data, dtype="<f8").reshape(r, c)})
-    return _careful_yhat(o, lim)
+                and 0 <= seq < _U63 and 0 <= step < _U63
+                and (type(stamp) is float or type(stamp) is int) and math.isfinite(stamp)):
+            return sender, seq, float(stamp), step
+    return None
 
 
-def _careful_yhat(o: list[Any], lim: Limits) -> Message:
-    if len(o) != 8:
-        raise WireError("bad_field", f"YHat has 8 items, got {len(o)}")
-    _, _, sender, seq, stamp, step, members, y = o
-    _check_int(seq, "seq")
-    _check_int(step, "step")
-    stamp = _check_stamp(stamp)
-    if type(members) is not list:
-        raise WireError("bad_field", f"members = {members!r}")
-    members = tuple(members)
-    y_hat = _array(y, "y_hat")
-    _check_yhat(sender, members, y_hat, lim)
+def _fast_vector(v: object, lim: Limits) -> FloatArray | None:
+    if type(v) is list and len(v) == 2:
+        shape, data = v
+        if type(shape) is list and len(shape) == 1 and type(data) is bytes:
+            (c,) = shape
+            if (type(c) is int and 1 <= c <= _MAX_DIM and (lim.dim is None or c == lim.dim)
+                    and len(data) == 8 * c and _finite(data, c)):
+                return np.frombuffer(data, dtype="<f8")
+    return None
+
+
+def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
+    head = _fast_header(o, 8)
+    if head is None:
+        return None
+    sender, seq, stamp, step = head
+    members, y = o[6], o[7]
+    if type(members) is not list or not members or sender not in members:
+        return None
+    prev = 0
+    for x in members:
+        if type(x) is not int or x <= prev:
+            return None
+        prev = x
+    if prev > lim.max_robot or type(y) is not list or len(y) != 2:
+        return None
+    shape, data = y
+    if type(shape) is not list or len(shape) != 2 or type(data) is not bytes:
+        return None
+    r, c = shape
+    if not (r == len(members) and type(c) is int and 1 <= c <= _MAX_DIM
+            and (lim.dim is None or c == lim.dim) and len(data) == 8 * r * c
+            and _finite(data, r * c)):
+        return None
     return _build(YHat, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
-                         "step": step, "members": members, "y_hat": y_hat})
+                         "step": step, "members": tuple(members),
+                         "y_hat": np.frombuffer(data, dtype="<f8").reshape(r, c)})
 
 
-def _decode_vector(o: list[Any], lim: Limits, n_items: int) -> tuple[int, int, int, float,
-                                                                       FloatArray] | None:
-    """The optimistic predicate shared by Measurement and Input: (sender, seq, step, stamp,
-    vector) when every header field and the vector look right, else None."""
-    if len(o) != n_items:
+def _fast_measurement(o: list[Any], lim: Limits) -> Message | None:
+    head = _fast_header(o, 8)
+    robot = o[6] if head is not None else None
+    if head is None or head[0] != 0 or type(robot) is not int or not 1 <= robot <= lim.max_robot:
         return None
-    sender, seq, stamp, step, v = o[2], o[3], o[4], o[5], o[-1]
-    if not (type(sender) is int and type(seq) is int and type(step) is int
-            and type(stamp) is float and type(v) is list and len(v) == 2
-            and 0 <= sender <= lim.max_robot and 0 <= seq < _U63 and 0 <= step < _U63
-            and math.isfinite(stamp)):
+    x_m = _fast_vector(o[7], lim)
+    if x_m is None:
         return None
-    shape, data = v
-    if not (type(shape) is list and len(shape) == 1 and type(data) is bytes):
-        return None
-    (c,) = shape
-    if not (type(c) is int and c >= 1 and (lim.dim is None or c == lim.dim)
-            and len(data) == 8 * c and _small_finite(data, c)):
-        return None
-    return sender, seq, step, stamp, np.frombuffer(data, dtype="<f8")
-
-
-def _decode_measurement(o: list[Any], lim: Limits) -> Message:
-    fast = _decode_vector(o, lim, 8)
-    if fast is not None:
-        sender, seq, step, stamp, x_m = fast
-        robot = o[6]
-        if sender == 0 and type(robot) is int and 1 <= robot <= lim.max_robot:
-            return _build(Measurement, {"version": WIRE_VERSION, "sender": 0, "seq": seq,
-                                        "stamp": stamp, "step": step, "robot": robot,
-                                        "x_m": x_m})
-    if len(o) != 8:
-        raise WireError("bad_field", f"Measurement has 8 items, got {len(o)}")
-    _, _, sender, seq, stamp, step, robot, x = o
-    _check_int(seq, "seq")
-    _check_int(step, "step")
-    stamp = _check_stamp(stamp)
-    if type(sender) is not int:
-        raise WireError("bad_field", f"sender = {sender!r}")
-    x_m = _array(x, "x_m")
-    _check_measurement(sender, robot, x_m, lim)
+    _, seq, stamp, step = head
     return _build(Measurement, {"version": WIRE_VERSION, "sender": 0, "seq": seq,
                                 "stamp": stamp, "step": step, "robot": robot, "x_m": x_m})
 
 
-def _decode_input(o: list[Any], lim: Limits) -> Message:
-    fast = _decode_vector(o, lim, 7)
-    if fast is not None:
-        sender, seq, step, stamp, u = fast
-        if sender >= 1:
-            return _build(Input, {"version": WIRE_VERSION, "sender": sender, "seq": seq,
-                                  "stamp": stamp, "step": step, "u": u})
-    if len(o) != 7:
-        raise WireError("bad_field", f"Input has 7 items, got {len(o)}")
-    _, _, sender, seq, stamp, step, v = o
-    _check_int(seq, "seq")
-    _check_int(step, "step")
-    stamp = _check_stamp(stamp)
-    u = _array(v, "u")
-    _check_input(sender, u, lim)
+def _fast_input(o: list[Any], lim: Limits) -> Message | None:
+    head = _fast_header(o, 7)
+    if head is None or not 1 <= head[0] <= lim.max_robot:
+        return None
+    u = _fast_vector(o[6], lim)
+    if u is None:
+        return None
+    sender, seq, stamp, step = head
     return _build(Input, {"version": WIRE_VERSION, "sender": sender, "seq": seq,
                           "stamp": stamp, "step": step, "u": u})
+
+
+_FAST: dict[int, Callable[[list[Any], Limits], Message | None]] = {
+    1: _fast_yhat, 2: _fast_measurement, 3: _fast_input,
+}
 
 
 def _validation_reason(exc: ValidationError) -> WireError:
@@ -750,11 +686,6 @@ def decode_generic(o: list[Any], lim: Limits) -> Message:
         raise WireError("bad_field", f"{cls.__name__}: {exc}"[:300]) from None
 
 
-_FAST: dict[int, Callable[[list[Any], Limits], Message]] = {
-    1: _decode_yhat, 2: _decode_measurement, 3: _decode_input,
-}
-
-
 def decode(payload: bytes | bytearray | memoryview, key: str | None = None,
            limits: Limits | None = None) -> Message:
     """Validate and decode one message; raises :class:`WireError` and nothing else.
@@ -775,7 +706,9 @@ def decode(payload: bytes | bytearray | memoryview, key: str | None = None,
     if type(kind) is not int or kind not in KINDS:
         raise WireError("unknown_kind", f"kind = {kind!r}")
     fast = _FAST.get(kind)
-    msg = fast(o, lim) if fast is not None else decode_generic(o, lim)
+    msg = fast(o, lim) if fast is not None else None
+    if msg is None:
+        msg = decode_generic(o, lim)
     if key is not None:
         check_key(msg, key)
     return msg

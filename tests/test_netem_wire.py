@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -11,6 +12,7 @@ from fdir.netem import keys
 from fdir.netem.errors import WireError
 from fdir.netem.transport import MemoryBus
 from fdir.netem.wire import (
+    _FAST,
     REASONS,
     FaultAck,
     FaultCommand,
@@ -168,6 +170,48 @@ def test_malformed_payloads_never_escape(payload: bytes, key: str) -> None:
     else:
         assert got == [msg] and rx.rejected() == {}
         assert encode(msg) == encode_generic(msg)
+
+
+def _hot_arrays() -> st.SearchStrategy[list[Any]]:
+    """Unpacked YHat / Measurement / Input arrays with one to three items replaced by values
+    near the edges of what is valid (ids, sizes, finiteness, types)."""
+    good = [msgpack.unpackb(encode(m)) for _, m in SAMPLES[:3]]
+    good += [msgpack.unpackb(encode(_y(sender=s, members=m))) for s, m in
+             [(2, (2,)), (1, (1, 3)), (5, (1, 2, 3, 4, 5))]]
+
+    def array(t: tuple[list[int], float]) -> list[Any]:
+        shape, value = t
+        return [shape, np.full(max(math.prod(shape), 0), value).tobytes()]
+
+    arrays = st.tuples(st.lists(st.integers(-1, 6), max_size=3),
+                       st.sampled_from([0.5, -1e300, math.nan, math.inf])).map(array)
+    junk = st.one_of(st.integers(-2, 7), st.integers(-(2**63), 2**64 - 1),
+                     st.floats(), st.booleans(), st.none(), st.binary(max_size=24),
+                     st.lists(st.integers(-1, 7), max_size=6), arrays)
+
+    def replace(t: tuple[list[Any], list[tuple[int, Any]]]) -> list[Any]:
+        o = list(t[0])
+        for i, v in t[1]:
+            o[2 + i % (len(o) - 2)] = v
+        return o
+
+    return st.tuples(st.sampled_from(good),
+                     st.lists(st.tuples(st.integers(0, 10), junk), min_size=1, max_size=3)
+                     ).map(replace)
+
+
+@settings(max_examples=3000, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow])
+@given(o=_hot_arrays())
+def test_fast_path_accepts_exactly_what_pydantic_accepts(o: list[Any]) -> None:
+    """The hot kinds' predicate and the models' validators agree, message for message: the
+    predicate never lets through what pydantic rejects, nor sends pydantic what it accepts."""
+    fast = _FAST[o[1]](o, LIM)
+    try:
+        ref: Message | None = decode_generic(o, LIM)
+    except WireError:
+        ref = None
+    assert fast == ref
 
 
 def test_reject_counter_logs_once_per_reason(caplog: pytest.LogCaptureFixture) -> None:
