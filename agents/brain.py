@@ -355,7 +355,7 @@ class Brain:
         result.isolations.append(Isolation(self.id, k, t))
         if k == self.id:
             return  # a robot that finds itself faulty reports it; it cannot drop its own block
-        delay = self.detection.delta_d_max if self.detection.resize == "paper" else 0.0
+        delay = 0.0 if self.detection.resize == "immediate" else self.detection.delta_d_max
         self._pending[k] = t + delay
 
     def _apply_resizes(self, t_next: float, result: StepResult) -> None:
@@ -379,5 +379,5 @@ class Brain:
             self.isolated.setdefault(robot, t)
             self._watch[self._index[robot]] = False
             self._refresh_watch()
-            delay = self.detection.delta_d_max if self.detection.resize == "paper" else 0.0
+            delay = 0.0 if self.detection.resize == "immediate" else self.detection.delta_d_max
             self._pending[robot] = t + delay

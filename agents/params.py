@@ -56,11 +56,14 @@ class Detection(_Frozen):
     delta_d_max: float = Field(
         18.0, ge=0, description="Delta_{d,max}: robot i sends the reduced vector from t_d + this"
     )
-    resize: Literal["paper", "immediate"] = Field(
+    resize: Literal["paper", "immediate", "agreement"] = Field(
         "paper",
         description=(
             "'paper': keep the full vector until t_d + delta_d_max (Section IV.D); "
-            "'immediate': resize at t_d, neighbours align blocks by the ids in each message"
+            "'immediate': resize at t_d, neighbours align blocks by the ids in each message; "
+            "'agreement': resize once this robot has isolated l and knows every remaining "
+            "member has confirmed it (verdicts ride on each y_hat message), delta_d_max "
+            "only as a bound for a member that never confirms"
         ),
     )
 
