@@ -15,6 +15,7 @@ import json
 import tempfile
 from pathlib import Path
 
+from fdir.cli.procs.runspec import Mode
 from fdir.cli.runners.distributed import run_distributed
 from fdir.cli.runners.inprocess import run_inprocess
 from fdir.cli.runners.summary import summarise
@@ -41,7 +42,7 @@ def main() -> None:
     inproc = run_inprocess(sc, th, seed=args.seed)
     with tempfile.TemporaryDirectory() as work:
         dist = run_distributed(
-            sc, table, mode="lockstep", seed=args.seed, port=free_port(), workdir=Path(work)
+            sc, table, mode=Mode.LOCKSTEP, seed=args.seed, port=free_port(), workdir=Path(work)
         )
     a, b = summarise(sc, inproc), summarise(sc, dist, mode="lockstep")
     out = {

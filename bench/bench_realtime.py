@@ -31,7 +31,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from fdir.cli.launch import launcher as ln
-from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.procs.runspec import Mode, RunSpec
 from fdir.cli.scenario.model import load_scenario, packaged_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.netem import keys
@@ -55,6 +55,7 @@ class Row:
     load_before: float = 0.0
     cpu_us_per_step: float = 0.0  # median over robots, from each robot's last log line
     router_cpu_pct: float = 0.0  # this process (the zenoh router's host) during the run
+    load_after: float = 0.0  # 1-min load average when the run ended
 
 
 def _spec(n: int, duration: float, hz: float, speed: float, team: str) -> RunSpec:
@@ -62,7 +63,7 @@ def _spec(n: int, duration: float, hz: float, speed: float, team: str) -> RunSpe
     sc = apply_overrides(sc, robots=n, duration=duration)
     sc = sc.with_overrides(**{"dt": 1.0 / hz})
     table = tuple(tuple(1.0 for _ in range(n)) for _ in range(n))
-    return RunSpec(scenario=sc, team=team, mode="realtime", speed=speed, until_stopped=False,
+    return RunSpec(scenario=sc, team=team, mode=Mode.REALTIME, speed=speed, until_stopped=False,
                    thresholds=table, thresholds_source="bench (fixed)")
 
 
@@ -75,7 +76,7 @@ def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: flo
     spec = _spec(n, duration, hz, speed, team)
     last: dict[int, Status] = {}
     reports: dict[int, Report] = {}
-    lock = threading.Lock()
+    lock = threading.Condition()
 
     def on_status(_key: str, msg: Message) -> None:
         with lock:
@@ -83,6 +84,7 @@ def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: flo
                 last[msg.robot] = msg
             elif isinstance(msg, Report):
                 reports[msg.sender] = msg
+                lock.notify_all()
 
     load = round(os.getloadavg()[0], 2)
     expected = round(duration * hz)
@@ -106,8 +108,13 @@ def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: flo
         startup = time.monotonic() - t0
         handle.start()
         cpu0, wall0 = time.process_time(), time.monotonic()
-        finished = handle.wait_exit(duration / speed + 60.0)
+        # Done when every robot's end-of-run Report is in (each process then stays until
+        # told to stop, as under the launcher): that is the run, not the processes' exit.
+        with lock:
+            finished = lock.wait_for(lambda: len(reports) >= n, duration / speed + 60.0)
         router = 100.0 * (time.process_time() - cpu0) / max(time.monotonic() - wall0, 1e-9)
+        load_after = round(os.getloadavg()[0], 2)
+        handle.stop()
         dead = [e for e in handle.exited() if e.returncode != 0]
         cpu = [float(m.group(1)) for c in handle.children if c.name != "plant"
                for m in [_CPU.search(c.log_tail(10))] if m]
@@ -131,14 +138,14 @@ def measure(n: int, duration: float, hz: float, speed: float, ready_timeout: flo
     if len(ticks) < n:
         return Row(n, hz, expected, 0, 0, 0, 0, 0, startup, False,
                    f"Report or Status from {len(ticks)}/{n} robots", load)
-    note = "" if finished else "did not finish in time"
+    note = "" if finished else f"{n - len(final)} robot(s) sent no end-of-run Report in time"
     if dead:
         note = (note + "; " if note else "") + "; ".join(e.describe() for e in dead)
     holds = finished and not dead and min(ticks) >= expected and max(p99) < tick_ms
     return Row(n, hz, expected, min(ticks), round(statistics.median(p50), 3),
                round(max(p50), 3), round(statistics.median(p99), 3), round(max(p99), 3),
                round(startup, 1), holds, note, load,
-               round(statistics.median(cpu), 1) if cpu else 0.0, round(router, 1))
+               round(statistics.median(cpu), 1) if cpu else 0.0, round(router, 1), load_after)
 
 
 def _share(r: Row, cpus: int) -> float:
@@ -198,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{os.cpu_count()} CPUs, nice {args.nice}; lateness from each robot's end-of-run Report")
     head = (f"{'robots':>6} {'ticks min/exp':>14} {'p50 med':>8} {'p50 max':>8} "
             f"{'p99 med':>8} {'p99 max':>8} {'cpu/step':>9} {'robots cpu':>10} {'startup':>8} "
-            f"{'load':>5}  holds  note")
+            f"{'load':>11}  holds  note")
     print(head)
     cpus = os.cpu_count() or 1
     for r in rows:
@@ -206,12 +213,12 @@ def main(argv: list[str] | None = None) -> int:
               f"{r.p50_ms_median:>6.2f}ms {r.p50_ms_max:>6.2f}ms {r.p99_ms_median:>6.2f}ms "
               f"{r.p99_ms_max:>6.2f}ms {r.cpu_us_per_step:>7.0f}us {_share(r, cpus):>9.0f}% "
               f"{r.router_cpu_pct:>5.0f}% "
-              f"{r.startup_s:>7.1f}s {r.load_before:>5.1f}  "
+              f"{r.startup_s:>7.1f}s {r.load_before:>5.1f}/{r.load_after:<5.1f}  "
               f"{'yes' if r.holds else 'NO ':5}  {r.note}")
     print("cpu/step: CPU time per tick of one robot (median); robots cpu: N x that per tick, "
           f"as a share of all {cpus} CPUs (over 100%: the rate cannot hold here whatever "
           "else runs); router: CPU of the launcher process (the zenoh router) in % of one "
-          "CPU; load: 1-min load average before the run")
+          "CPU; load: 1-min load average before/after the run")
     print(f"largest team holding {args.hz:g} Hz with p99 < one tick: "
           f"{largest if largest is not None else 'none'}")
     return 0

@@ -29,8 +29,8 @@ from typing import Any
 import numpy as np
 import zenoh
 from fdir.netem import keys
+from fdir.netem.clock import Clock
 from fdir.netem.emulator import EmulatedTransport
-from fdir.netem.scheduler import VirtualScheduler
 from fdir.netem.wire import Limits, Message, YHat, encode
 from fdir.netem.zconfig import ZenohSettings, free_port, loopback
 from fdir.netem.zenoh_transport import ZenohTransport
@@ -57,7 +57,7 @@ def _sets(event: threading.Event) -> zenoh.handlers.Callback[zenoh.Sample]:
 
 def _emulated(session: zenoh.Session, team: str, robot: int) -> EmulatedTransport:
     inner = ZenohTransport(session, limits=LIMITS)
-    return EmulatedTransport(inner, team=team, robot=robot, scheduler=VirtualScheduler(),
+    return EmulatedTransport(inner, team=team, robot=robot, scheduler=Clock(),
                              listen_commands=False)
 
 

@@ -76,6 +76,81 @@ class LoopDispatch:
             fn()
 
 
+class Waker:
+    """The one way a process's loop is woken: ``poke()`` from any thread (a zenoh callback,
+    after it has stored what it brought), ``wait(until)`` on the loop.
+
+    A poke wakes the loop only when the condition the loop waits for now holds (evaluated
+    on the poking thread), and a wake-up already under way absorbs the next ones: a lockstep
+    step costs one wake-up however many messages it waits for, and an arrival nobody waits
+    for (a realtime y_hat overwriting its slot) costs none.
+    """
+
+    __slots__ = ("_event", "_lock", "_loop", "_scheduled", "_thread", "_until", "wakeups")
+
+    def __init__(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
+        self._loop = loop or asyncio.get_running_loop()
+        self._thread = threading.get_ident()
+        self._event = asyncio.Event()
+        self._lock = threading.Lock()
+        self._scheduled = False
+        self._until: Callable[[], bool] | None = None
+        self.wakeups = 0
+
+    def poke(self) -> None:
+        """Something changed: wake the loop if what it waits for now holds."""
+        until = self._until
+        if until is None:
+            return
+        try:
+            if not until():
+                return
+        except Exception:  # a predicate racing the loop's own update: let the loop decide
+            _log.debug("wake predicate raised on a callback thread", exc_info=True)
+        self.wake()
+
+    def wake(self) -> None:
+        """Wake the loop whatever it waits for (it re-checks its condition)."""
+        if threading.get_ident() == self._thread:
+            self._event.set()
+            return
+        with self._lock:
+            if self._scheduled:
+                return
+            self._scheduled = True
+            self.wakeups += 1
+        try:
+            self._loop.call_soon_threadsafe(self._set)
+        except RuntimeError:  # loop closed: nobody is waiting any more
+            _log.debug("event loop closed; dropped a wake-up")
+
+    def _set(self) -> None:
+        with self._lock:
+            self._scheduled = False
+        self._event.set()
+
+    async def wait(self, until: Callable[[], bool], timeout: float | None = None) -> bool:
+        """Wait until ``until()`` (re-checked on every wake-up), at most ``timeout`` s.
+        Returns whether it holds."""
+        deadline = None if timeout is None else self._loop.time() + timeout
+        self._until = until
+        try:
+            while True:
+                self._event.clear()
+                if until():
+                    return True
+                if deadline is None:
+                    await self._event.wait()
+                    continue
+                left = deadline - self._loop.time()
+                if left <= 0:
+                    return False
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._event.wait(), left)
+        finally:
+            self._until = None
+
+
 def loop_dispatch(loop: asyncio.AbstractEventLoop) -> Dispatch:
     """A dispatch that runs each callback on ``loop`` (see :class:`LoopDispatch`)."""
     return LoopDispatch(loop)

@@ -2,11 +2,11 @@
 
 Robot ``i``'s :class:`EmulatedTransport` applies link ``j -> i`` (fdir.netem.links) to the YHat
 messages that arrive on robot ``j``'s yhat key; every other message passes untouched, at once.
-Delayed copies come out through a :class:`~fdir.netem.scheduler.Scheduler`: a
-:class:`~fdir.netem.scheduler.VirtualScheduler` in lockstep (optionally quantised to the step
-``dt``, so delays are whole steps), an :class:`~fdir.netem.scheduler.AsyncioScheduler` in real time.
-With ``clock="arrival"`` a copy due now is delivered from inside the arrival callback; with
-``clock="stamp"`` every copy goes through the scheduler (delivered by ``run_until``).
+Delayed copies come out through the run's :class:`~fdir.netem.clock.Clock`: virtual time in
+lockstep (optionally quantised to the step ``dt``, so delays are whole steps), a
+:class:`~fdir.netem.clock.RealtimeClock` in real time. With ``clock="arrival"`` a copy due now
+is delivered from inside the arrival callback; with ``clock="stamp"`` every copy goes through
+the clock (delivered by ``run_until``).
 
 Per link it counts (see :class:`LinkStats`) what the sender sent (from its sequence numbers),
 what arrived at the emulator, what the emulation did with it, and separately the sequence
@@ -14,7 +14,7 @@ gaps: messages the transport itself lost, which are never counted as emulated dr
 
 Lockstep: the receiver of step ``k`` waits until :meth:`EmulatedTransport.has_step` says every
 neighbour's raw step-``k`` message has arrived (whatever the emulation then does to it), then
-runs its VirtualScheduler to ``t_k``; with ``clock="stamp"`` the delivery time depends only on
+runs its clock to ``t_k``; with ``clock="stamp"`` the delivery time depends only on
 the message's stamp and the link's draws, never on when the raw message happened to arrive.
 """
 
@@ -29,11 +29,19 @@ from functools import partial
 from typing import TYPE_CHECKING, Any, Literal
 
 from fdir.netem import keys
+from fdir.netem.clock import Clock, quantise
 from fdir.netem.config import NetworkConfig
 from fdir.netem.errors import NetSpecError, TransportClosedError
 from fdir.netem.links import LinkModel, LinkSettings, link_rng
-from fdir.netem.scheduler import Scheduler, quantise
-from fdir.netem.transport import Callback, Subscription, Transport, TransportState, keyexpr_matches
+from fdir.netem.transport import (
+    Callback,
+    LivelinessCallback,
+    QueryHandler,
+    Subscription,
+    Transport,
+    TransportState,
+    keyexpr_matches,
+)
 from fdir.netem.wire import Message, NetCommand, YHat, encode
 from pydantic import BaseModel, ConfigDict
 
@@ -135,7 +143,7 @@ class EmulatedTransport:
         *,
         team: str,
         robot: int,
-        scheduler: Scheduler,
+        scheduler: Clock,
         config: NetworkConfig | None = None,
         seed: int = 0,
         quantum: float | None = None,
@@ -234,6 +242,20 @@ class EmulatedTransport:
 
     def rejected(self) -> dict[str, int]:
         return self._inner.rejected()
+
+    # Liveliness and queries are not y_hat traffic: the inner transport's, untouched.
+    def declare_queryable(self, key: str, handler: QueryHandler) -> Subscription:
+        self._open()
+        return self._inner.declare_queryable(key, handler)
+
+    def declare_token(self, key: str) -> Subscription:
+        self._open()
+        return self._inner.declare_token(key)
+
+    def subscribe_liveliness(self, keyexpr: str, callback: LivelinessCallback, *,
+                             history: bool = True) -> Subscription:
+        self._open()
+        return self._inner.subscribe_liveliness(keyexpr, callback, history=history)
 
     def close(self) -> None:
         if self._state is TransportState.CLOSED:

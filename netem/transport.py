@@ -22,6 +22,8 @@ if TYPE_CHECKING:
     from fdir.netem.aio import MessageStream
 
 Callback = Callable[[str, Message], None]
+QueryHandler = Callable[[str, Message], Message]
+LivelinessCallback = Callable[[str, bool], None]
 _log = logging.getLogger(__name__)
 
 
@@ -55,6 +57,17 @@ class Transport(Protocol):
     def rejected(self) -> dict[str, int]:
         """Payloads dropped at this end, by :data:`fdir.netem.wire.REASONS` code."""
 
+    def declare_queryable(self, key: str, handler: QueryHandler) -> Subscription:
+        """Answer queries on ``key`` with ``handler(key, request) -> reply``."""
+
+    def declare_token(self, key: str) -> Subscription:
+        """A liveliness token on ``key``, alive until closed or until this end goes."""
+
+    def subscribe_liveliness(self, keyexpr: str, callback: LivelinessCallback, *,
+                             history: bool = True) -> Subscription:
+        """``callback(key, alive)`` when a token matching ``keyexpr`` appears or goes;
+        ``history``: also for the tokens alive already."""
+
     def close(self) -> None:
         """Release everything; afterwards every call raises TransportClosedError."""
 
@@ -79,6 +92,34 @@ def _match(pat: tuple[str, ...], key: tuple[str, ...]) -> bool:
     if head == "*" or head == key[0]:
         return _match(pat[1:], key[1:])
     return False
+
+
+class _Entity:
+    """A token, liveliness subscription or queryable on the bus; closing undoes it."""
+
+    __slots__ = ("_undo",)
+
+    def __init__(self, undo: Callable[[], None]) -> None:
+        self._undo: Callable[[], None] | None = undo
+
+    def close(self) -> None:
+        undo, self._undo = self._undo, None
+        if undo is not None:
+            undo()
+
+    def __enter__(self) -> _Entity:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+class _Watch:
+    __slots__ = ("callback", "keyexpr")
+
+    def __init__(self, keyexpr: str, callback: LivelinessCallback) -> None:
+        self.keyexpr = keyexpr
+        self.callback = callback
 
 
 class _Sub:
@@ -118,6 +159,9 @@ class MemoryBus:
         self._route: dict[str, list[_Sub]] = {}  # key -> matching subs, rebuilt on change
         self._queue: deque[tuple[str, Message | None, bytes | None]] = deque()
         self._delivering = False
+        self._tokens: dict[str, int] = {}  # key -> live tokens on it
+        self._watchers: list[_Watch] = []
+        self._queryables: dict[str, tuple[MemoryTransport, QueryHandler]] = {}
 
     def transport(self, *, wire: bool = False, limits: Limits | None = None,
                   name: str = "") -> MemoryTransport:
@@ -138,6 +182,41 @@ class MemoryBus:
             subs = [s for s in self._subs if keyexpr_matches(s.keyexpr, key)]
             self._route[key] = subs
         return subs
+
+    # ---- liveliness and queries (synchronous, like everything on the bus) ----------------
+
+    def _token(self, key: str, delta: int) -> None:
+        was = self._tokens.get(key, 0)
+        now = was + delta
+        if now:
+            self._tokens[key] = now
+        else:
+            self._tokens.pop(key, None)
+        if (was == 0) != (now == 0):
+            for w in tuple(self._watchers):
+                if w in self._watchers and keyexpr_matches(w.keyexpr, key):
+                    w.callback(key, now > 0)
+
+    def _watch(self, w: _Watch, history: bool) -> None:
+        self._watchers.append(w)
+        if history:
+            for key in sorted(self._tokens):
+                if keyexpr_matches(w.keyexpr, key):
+                    w.callback(key, True)
+
+    def query(self, key: str, msg: Message) -> Message:
+        from fdir.netem.errors import QueryTimeoutError
+
+        entry = self._queryables.get(key)
+        if entry is None:
+            raise QueryTimeoutError(f"query {key!r}: no queryable on the bus")
+        owner, handler = entry
+        if owner.wire:
+            req = owner._rejects.decode(encode(msg), key, owner.limits)
+            if req is None:
+                raise QueryTimeoutError(f"query {key!r}: the queryable rejected the request")
+            msg = req
+        return handler(key, msg)
 
     def post(self, key: str, msg: Message | None, payload: bytes | None) -> None:
         """Queue a message (typed, or as raw bytes) and deliver unless already delivering."""
@@ -170,6 +249,7 @@ class MemoryTransport:
         self.wire = wire
         self.limits = limits
         self._subs: list[_Sub] = []
+        self._entities: list[_Entity] = []
         self._state = TransportState.OPEN
         self._rejects = RejectCounter(name or "memory")
 
@@ -205,6 +285,45 @@ class MemoryTransport:
     def rejected(self) -> dict[str, int]:
         return self._rejects.counts()
 
+    def _entity(self, undo: Callable[[], None]) -> _Entity:
+        e = _Entity(undo)
+        self._entities.append(e)
+        return e
+
+    def declare_queryable(self, key: str, handler: QueryHandler) -> Subscription:
+        self._open()
+        bus = self._bus
+        bus._queryables[key] = (self, handler)
+
+        def undo() -> None:
+            if bus._queryables.get(key, (None,))[0] is self:
+                del bus._queryables[key]
+
+        return self._entity(undo)
+
+    def query(self, key: str, msg: Message, timeout: float = 5.0) -> Message:
+        """Ask the queryable on ``key`` (synchronous: the bus has no network to wait for)."""
+        self._open()
+        return self._bus.query(key, msg)
+
+    def declare_token(self, key: str) -> Subscription:
+        self._open()
+        bus = self._bus
+        bus._token(key, +1)
+        return self._entity(lambda: bus._token(key, -1))
+
+    def subscribe_liveliness(self, keyexpr: str, callback: LivelinessCallback, *,
+                             history: bool = True) -> Subscription:
+        self._open()
+        bus, w = self._bus, _Watch(keyexpr, callback)
+        bus._watch(w, history)
+
+        def undo() -> None:
+            if w in bus._watchers:
+                bus._watchers.remove(w)
+
+        return self._entity(undo)
+
     def _receive(self, sub: _Sub, key: str, msg: Message | None, payload: bytes | None) -> None:
         if self._state is not TransportState.OPEN:
             return
@@ -224,6 +343,9 @@ class MemoryTransport:
         for sub in self._subs:
             sub.close()
         self._subs.clear()
+        for e in reversed(self._entities):  # its tokens go, as when a process dies
+            e.close()
+        self._entities.clear()
 
     def __enter__(self) -> MemoryTransport:
         return self

@@ -28,7 +28,14 @@ from fdir.netem.errors import (
     TransportError,
     WireError,
 )
-from fdir.netem.transport import Callback, Subscription, TransportState, keyexpr_matches
+from fdir.netem.transport import (
+    Callback,
+    LivelinessCallback,
+    QueryHandler,
+    Subscription,
+    TransportState,
+    keyexpr_matches,
+)
 from fdir.netem.wire import Limits, Message, RejectCounter, decode, encode
 from fdir.netem.zconfig import ZenohSettings
 
@@ -36,9 +43,6 @@ if TYPE_CHECKING:
     from fdir.netem.aio import MessageStream
 
 _log = logging.getLogger(__name__)
-
-QueryHandler = Callable[[str, Message], Message]
-LivelinessCallback = Callable[[str, bool], None]
 
 
 class Delivery(Enum):

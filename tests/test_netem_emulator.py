@@ -7,11 +7,11 @@ import asyncio
 import numpy as np
 import pytest
 from fdir.netem import keys
+from fdir.netem.clock import Clock, RealtimeClock, quantise
 from fdir.netem.config import NetworkConfig, combine, parse_net_spec, partition
 from fdir.netem.emulator import EmulatedTransport
 from fdir.netem.errors import NetSpecError, TransportClosedError
 from fdir.netem.links import LinkSettings
-from fdir.netem.scheduler import AsyncioScheduler, VirtualScheduler, quantise
 from fdir.netem.transport import MemoryBus, keyexpr_matches
 from fdir.netem.wire import Measurement, Message, NetCommand, YHat
 
@@ -29,7 +29,7 @@ def _run(seed: int, wire: bool = False, specs: tuple[str, ...] = (
          steps: int = 300, skip: frozenset[int] = frozenset()) -> tuple[
              list[tuple[float, str, int, int]], dict[str, dict[str, int]]]:
     bus = MemoryBus()
-    sched = VirtualScheduler()
+    sched = Clock()
     rx = EmulatedTransport(bus.transport(wire=wire), team=T, robot=1, scheduler=sched,
                            config=combine(NetworkConfig(), specs), seed=seed, quantum=DT)
     got: list[tuple[float, str, int, int]] = []
@@ -77,7 +77,7 @@ def test_transport_losses_are_gaps_not_drops() -> None:
 
 def test_ideal_network_delivers_at_once() -> None:
     bus = MemoryBus()
-    rx = EmulatedTransport(bus.transport(), team=T, robot=1, scheduler=VirtualScheduler())
+    rx = EmulatedTransport(bus.transport(), team=T, robot=1, scheduler=Clock())
     got: list[int] = []
     rx.subscribe(keys.yhat(T, 2), lambda _k, m: got.append(m.seq))
     bus.transport().publish(keys.yhat(T, 2), _yhat(2, 0))
@@ -86,7 +86,7 @@ def test_ideal_network_delivers_at_once() -> None:
 
 def test_other_kinds_pass_untouched_and_commands_apply() -> None:
     bus = MemoryBus()
-    sched = VirtualScheduler()
+    sched = Clock()
     rx = EmulatedTransport(bus.transport(), team=T, robot=1, scheduler=sched,
                            config=combine(NetworkConfig(), ["down"]))
     seen: list[str] = []
@@ -114,7 +114,7 @@ def test_other_kinds_pass_untouched_and_commands_apply() -> None:
 
 def test_lockstep_has_step() -> None:
     bus = MemoryBus()
-    rx = EmulatedTransport(bus.transport(), team=T, robot=1, scheduler=VirtualScheduler(),
+    rx = EmulatedTransport(bus.transport(), team=T, robot=1, scheduler=Clock(),
                            clock="stamp")
     tx = bus.transport()
     tx.publish(keys.yhat(T, 2), _yhat(2, 3))
@@ -124,7 +124,7 @@ def test_lockstep_has_step() -> None:
 def test_asyncio_scheduler_and_stream() -> None:
     async def main() -> list[int]:
         bus = MemoryBus()
-        sched = AsyncioScheduler(speed=10.0)
+        sched = RealtimeClock(speed=10.0, timers=True)
         rx = EmulatedTransport(bus.transport(), team=T, robot=1, scheduler=sched,
                                config=combine(NetworkConfig(), ["delay=100ms"]))
         out: list[int] = []

@@ -9,10 +9,10 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 from fdir.netem import keys
+from fdir.netem.clock import Clock
 from fdir.netem.config import NetworkConfig, combine
 from fdir.netem.emulator import EmulatedTransport
 from fdir.netem.errors import QueryTimeoutError, TransportClosedError
-from fdir.netem.scheduler import VirtualScheduler
 from fdir.netem.transport import MemoryBus, Transport
 from fdir.netem.wire import FaultAck, FaultCommand, Limits, Message, YHat, encode
 from fdir.netem.zconfig import ZenohSettings, peer_pair
@@ -49,7 +49,7 @@ def _messages() -> list[tuple[str, YHat]]:
 
 
 def _collect(tx: Transport, rx: Transport, ready: threading.Event | None = None,
-             wait_for: int = 2 * N_MSG, sched: VirtualScheduler | None = None) -> list[
+             wait_for: int = 2 * N_MSG, sched: Clock | None = None) -> list[
                  tuple[str, Message]]:
     got: list[tuple[str, Message]] = []
     done = threading.Event()
@@ -90,8 +90,8 @@ def test_emulated_same_as_memory(pair: tuple[ZenohTransport, ZenohTransport]) ->
     a, b = pair
     cfg = combine(NetworkConfig(), ["loss=20%", "2>1:duplicate=10%"])
 
-    def emulated(inner: Transport) -> tuple[EmulatedTransport, VirtualScheduler]:
-        sched = VirtualScheduler()
+    def emulated(inner: Transport) -> tuple[EmulatedTransport, Clock]:
+        sched = Clock()
         return EmulatedTransport(inner, team=TEAM, robot=1, scheduler=sched, config=cfg,
                                  seed=3, clock="stamp", quantum=0.01), sched
 

@@ -28,7 +28,7 @@ ConnectOpt = Annotated[
     list[str] | None,
     typer.Option("--connect", help="Zenoh router endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)"),
 ]
-ModeOpt = Annotated[str, typer.Option("--mode", help="realtime | lockstep")]
+ModeOpt = Annotated[Mode, typer.Option("--mode", help="how the team keeps time")]
 SpeedOpt = Annotated[
     float, typer.Option("--speed", min=0.001, help="realtime: simulated s per wall s")
 ]
@@ -46,7 +46,7 @@ def _spec(
     scenario: Path | None,
     team: str,
     connect: list[str] | None,
-    mode: str,
+    mode: Mode,
     speed: float,
     seed: int | None,
     robots: int | None,
@@ -64,9 +64,6 @@ def _spec(
     if scenario is None:
         typer.echo("error: give --spec FILE or --scenario FILE", err=True)
         raise typer.Exit(code=2)
-    if mode not in ("realtime", "lockstep"):
-        typer.echo(f"error: --mode {mode!r}: choose realtime or lockstep", err=True)
-        raise typer.Exit(code=2)
     try:
         sc = apply_overrides(load_scenario(scenario), robots=robots, topology=topology, seed=seed)
         zs = ZenohSettings(
@@ -78,12 +75,11 @@ def _spec(
     except (ScenarioError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
-    m: Mode = "lockstep" if mode == "lockstep" else "realtime"
     return RunSpec(
         autostart=True,
         scenario=sc,
         team=team,
-        mode=m,
+        mode=mode,
         speed=speed,
         seed=sc.seed,
         zenoh=zs,
@@ -102,7 +98,7 @@ def agent(
     scenario: ScenarioOpt = None,
     team: TeamOpt = "default",
     connect: ConnectOpt = None,
-    mode: ModeOpt = "realtime",
+    mode: ModeOpt = Mode.REALTIME,
     speed: SpeedOpt = 1.0,
     seed: SeedOpt = None,
     robots: RobotsOpt = None,
@@ -131,7 +127,7 @@ def plant(
     scenario: ScenarioOpt = None,
     team: TeamOpt = "default",
     connect: ConnectOpt = None,
-    mode: ModeOpt = "realtime",
+    mode: ModeOpt = Mode.REALTIME,
     speed: SpeedOpt = 1.0,
     seed: SeedOpt = None,
     robots: RobotsOpt = None,

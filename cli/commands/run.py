@@ -13,6 +13,7 @@ import typer
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import TopologyKind
 from fdir.cli.launch.launcher import LauncherError
+from fdir.cli.procs.runspec import Mode
 from fdir.cli.runners.distributed import DistributedRunError, run_distributed
 from fdir.cli.runners.inprocess import run_inprocess
 from fdir.cli.runners.summary import render, summarise
@@ -160,7 +161,7 @@ def run(
                 res = run_distributed(
                     sc,
                     table,
-                    mode="lockstep" if mode is RunMode.LOCKSTEP else "realtime",
+                    mode=Mode(mode.value),
                     seed=sc.seed,
                     speed=speed,
                     port=port or free_port(),

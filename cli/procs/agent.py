@@ -12,138 +12,77 @@ if isolated at that instant.
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import logging
-import signal
 import time
-from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 from fdir.agents.brain import Brain, Isolation, Resize
-from fdir.cli.procs.clock import Clock, LockstepClock, RealtimeClock, wait_until
+from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.runners.exchange import Inbox
 from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
-from fdir.netem.aio import loop_dispatch
 from fdir.netem.emulator import EmulatedTransport
-from fdir.netem.scheduler import AsyncioScheduler, Scheduler, VirtualScheduler
-from fdir.netem.wire import (
-    Control,
-    Event,
-    Input,
-    Limits,
-    Measurement,
-    Message,
-    Report,
-    Status,
-    YHat,
-)
-from fdir.netem.zenoh_transport import Delivery, ZenohTransport
+from fdir.netem.transport import Transport
+from fdir.netem.wire import Event, Input, Measurement, Message, Report, Status, YHat
 from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.agent")
 FloatArray = NDArray[np.float64]
 
 
-@dataclass
-class _Shared:
-    """What the callbacks (on the loop thread) hand to the step loop."""
+class AgentProcess(ProcessBase):
+    role = "robot"
 
-    meas: dict[int, FloatArray] = field(default_factory=dict)
-    latest: FloatArray | None = None
-    latest_step: int = -1
-    start: Control | None = None
-    stop: bool = False
-    dead: dict[int, float] = field(default_factory=dict)  # robot -> wall time it vanished
-
-
-def open_transport(spec: RunSpec, loop: asyncio.AbstractEventLoop, name: str) -> ZenohTransport:
-    sc = spec.scenario
-    per_key = {}
-    if spec.mode == "realtime":
-        # A stale estimate is worth less than a fresh one: y_hat is best effort in real time.
-        per_key[keys.all_robots(spec.team, keys.Channel.YHAT)] = Delivery.REALTIME
-    return ZenohTransport.open(
-        spec.zenoh,
-        limits=Limits(max_robot=sc.team.robots, dim=sc.dim),
-        dispatch=loop_dispatch(loop),
-        delivery=Delivery.LOCKSTEP,
-        per_key=per_key,
-        name=name,
-    )
-
-
-class AgentProcess:
-    def __init__(self, spec: RunSpec, robot: int) -> None:
+    def __init__(self, spec: RunSpec, robot: int,
+                 transport: TransportFactory | None = None) -> None:
+        super().__init__(spec, transport)
         sc = spec.scenario
         if robot not in sc.ids:
             raise ValueError(f"--id {robot}: the team has robots 1..{sc.team.robots}")
-        self.spec = spec
-        self.robot = robot
+        self.robot = self.ident = robot
+        self.name = f"robot{robot}"
         self.topology = sc.topology()
         self.neighbours = self.topology.neighbours(robot)
         self.thresholds = spec.resolved_thresholds()[robot]
         self.streams = Streams.from_seed(spec.seed)
-        self.shared = _Shared()
+        self.meas: dict[int, FloatArray] = {}  # lockstep: step -> measurement
+        self.latest: FloatArray | None = None  # realtime: the newest measurement
+        self.latest_step = -1
+        self.inbox = Inbox()
         self.isolations: list[Isolation] = []
         self.resizes: list[Resize] = []
         self.seq = 0
+        self._emu: EmulatedTransport | None = None
 
     # ------------------------------------------------------------------ callbacks
     def _on_meas(self, _key: str, msg: Message) -> None:
         if isinstance(msg, Measurement):
-            if self.spec.mode == "lockstep":
-                self.shared.meas[msg.step] = msg.x_m
-            if msg.step >= self.shared.latest_step:
-                self.shared.latest, self.shared.latest_step = msg.x_m, msg.step
-            self.clock_notify()
+            if self.lockstep:
+                self.meas[msg.step] = msg.x_m
+            if msg.step >= self.latest_step:
+                self.latest, self.latest_step = msg.x_m, msg.step
+            self.poke()
 
-    def _on_control(self, _key: str, msg: Message) -> None:
-        if isinstance(msg, Control):
-            if msg.action == "start" and self.shared.start is None:
-                self.shared.start = msg
-            elif msg.action == "stop":
-                self.shared.stop = True
-            self.clock_notify()
+    def _on_arrival(self, _src: int, _msg: Message) -> None:
+        self.poke()
 
-    def _on_alive(self, key: str, alive: bool) -> None:
-        rid = keys.robot_id(key)
-        if rid is None or rid == self.robot:
-            return
-        if alive:
-            self.shared.dead.pop(rid, None)
-        else:
-            self.shared.dead.setdefault(rid, time.time())
-        self.clock_notify()
+    @property
+    def emu(self) -> EmulatedTransport:
+        assert self._emu is not None
+        return self._emu
 
-    def _stopping(self) -> bool:
-        return self.shared.stop
-
-    def clock_notify(self) -> None:
-        clock = getattr(self, "clock", None)
-        if clock is not None:
-            clock.notify()
-        self._wake.set()
-
-    # ------------------------------------------------------------------ main
-    async def run(self) -> None:
-        spec, sc = self.spec, self.spec.scenario
-        loop = asyncio.get_running_loop()
-        self._wake = asyncio.Event()
-        team, i = spec.team, self.robot
-        transport = open_transport(spec, loop, f"robot{i}")
-        lockstep = spec.mode == "lockstep"
-        scheduler: Scheduler = (
-            VirtualScheduler() if lockstep else AsyncioScheduler(loop, speed=spec.speed)
-        )
-        emu = EmulatedTransport(
+    # ------------------------------------------------------------------ lifecycle
+    def setup(self, transport: Transport) -> None:
+        spec, sc, i = self.spec, self.spec.scenario, self.robot
+        lockstep = self.lockstep
+        # The emulator shares the process's transport (close() is ours, in teardown).
+        self._emu = emu = EmulatedTransport(
             transport,
-            team=team,
+            team=spec.team,
             robot=i,
-            scheduler=scheduler,
+            scheduler=self.clock,
             config=sc.network,
             seed=self.streams.net_seed,
             quantum=sc.dt if lockstep else None,
@@ -151,55 +90,35 @@ class AgentProcess:
             listen_commands=True,
             sources=self.neighbours,
         )
-        inbox = Inbox()
-        try:
-            for j in self.neighbours:
-                emu.subscribe(keys.yhat(team, j), inbox.put)
-            emu.add_arrival_listener(lambda _src, _msg: self.clock_notify())
-            transport.subscribe(keys.meas(team, i), self._on_meas)
-            transport.subscribe(keys.control(team), self._on_control)
-            transport.subscribe_liveliness(keys.alive_all(team, "robot"), self._on_alive)
-            transport.declare_token(keys.alive(team, "robot", i))
-            _log.info("robot %d ready (%s, team %s)", i, spec.mode, team)
-            while self.shared.start is None and not self.shared.stop:
-                self._wake.clear()
-                await self._wake.wait()
-            if self.shared.stop or self.shared.start is None:
-                return
-            if lockstep:
-                self.clock: Clock = LockstepClock(sc.dt)
-            else:
-                self.clock = RealtimeClock(sc.dt, self.shared.start.epoch, spec.speed)
-            await self._loop(transport, emu, inbox, scheduler)
-        finally:
-            emu.close()
-            transport.close()
+        for j in self.neighbours:
+            emu.subscribe(keys.yhat(spec.team, j), self.inbox.put)
+        emu.add_arrival_listener(self._on_arrival)
+        transport.subscribe(keys.meas(spec.team, i), self._on_meas)
 
-    async def _first_measurement(self) -> FloatArray:
-        while True:
-            if self.spec.mode == "lockstep":
-                if 0 in self.shared.meas:
-                    return self.shared.meas[0]
-            elif self.shared.latest is not None:
-                return self.shared.latest
-            if self.shared.stop:
-                raise asyncio.CancelledError
-            self._wake.clear()
-            await self._wake.wait()
+    def teardown(self) -> None:
+        if self._emu is not None:
+            self._emu.close()
 
-    async def _loop(
-        self,
-        transport: ZenohTransport,
-        emu: EmulatedTransport,
-        inbox: Inbox,
-        scheduler: Scheduler,
-    ) -> None:
+    def _waiting(self, brain_neighbours: tuple[int, ...] | list[int]) -> list[int]:
+        gone = self.gone
+        return [j for j in brain_neighbours if j not in gone]
+
+    async def _first_measurement(self) -> FloatArray | None:
+        if self.lockstep:
+            await self.waker.wait(lambda: 0 in self.meas or self.stop)
+            return None if self.stop else self.meas[0]
+        await self.waker.wait(lambda: self.latest is not None or self.stop)
+        return None if self.stop else self.latest
+
+    async def body(self, transport: Transport) -> None:
         spec, sc = self.spec, self.spec.scenario
         team, i, dt = spec.team, self.robot, sc.dt
-        lockstep = spec.mode == "lockstep"
+        lockstep, clock, emu = self.lockstep, self.clock, self.emu
         steps = round(sc.duration / dt)
         forever = spec.until_stopped and not lockstep
         x0 = await self._first_measurement()
+        if x0 is None:
+            return
         brain = make_brain(sc, self.topology, i, self.thresholds, x0)
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
@@ -208,41 +127,41 @@ class AgentProcess:
         phi_hat = np.zeros((steps if record else 0, sc.dim))
         status_every = 1.0 / spec.status_hz
         next_status = time.monotonic()
-        meas = self.shared.meas
+        meas, estimates = self.meas, self.inbox.estimates
         dead_handled: set[int] = set()
         k = 0
         wall0, cpu0 = time.perf_counter(), time.process_time()
-        while (forever or k < steps) and not self.shared.stop:
+        while (forever or k < steps) and not self.stop:
 
             def ready(k: int = k) -> bool:
-                if self.shared.stop:
-                    return True
-                if k not in meas:
-                    return False
-                waiting = [j for j in brain.neighbours if j not in self.shared.dead]
-                return emu.has_step(k, waiting)
+                return self.stop or (k in meas
+                                     and emu.has_step(k, self._waiting(brain.neighbours)))
 
-            await self.clock.wait_step(k, ready)
-            if self._stopping():
+            await clock.wait_step(k, ready, self.waker)
+            if self.stopping():
                 break
             t = k * dt
+            clock.run_until(t)
             if lockstep:
-                assert isinstance(scheduler, VirtualScheduler)
-                scheduler.run_until(t)
                 x_m = meas.pop(k)
+                received = estimates
             else:
-                assert self.shared.latest is not None
-                x_m = self.shared.latest
-            for rid, _when in list(self.shared.dead.items()):
-                if rid not in dead_handled and rid in brain.members:
-                    dead_handled.add(rid)
-                    _log.warning(
-                        "robot %d: robot %d went silent (liveliness lost) at t=%.2f", i, rid, t
-                    )
-                    brain.exclude(rid, t)
-                    self.isolations.append(Isolation(i, rid, t))
-                    self._event(transport, event_key, "isolate", rid, t, brain.members)
-            res = brain.step(t, x_m, inbox.estimates)
+                assert self.latest is not None
+                x_m = self.latest
+                # A snapshot: zenoh's thread may write a slot meanwhile (dict() is atomic).
+                received = dict(estimates)
+            if self.gone:
+                for rid in list(self.gone):
+                    if rid not in dead_handled and rid in brain.members:
+                        dead_handled.add(rid)
+                        _log.warning(
+                            "robot %d: robot %d went silent (liveliness lost) at t=%.2f",
+                            i, rid, t,
+                        )
+                        brain.exclude(rid, t)
+                        self.isolations.append(Isolation(i, rid, t))
+                        self._event(transport, event_key, "isolate", rid, t, brain.members)
+            res = brain.step(t, x_m, received)
             transport.publish(input_key, Input(sender=i, seq=k, stamp=t, step=k, u=res.u))
             transport.publish(yhat_key, self._yhat(brain, k + 1, t + dt))
             if record:
@@ -264,17 +183,16 @@ class AgentProcess:
             now = time.monotonic()
             if now >= next_status:
                 next_status = now + status_every
-                transport.publish(status_key, self._status(brain, emu, transport, k, t))
+                transport.publish(status_key, self._status(brain, transport, k, t))
             k += 1
         t_end = k * dt
-        if lockstep and not self._stopping():
+        if lockstep and not self.stopping():
             # The neighbours' last y_hat (of step ``steps``) still counts as an arrival, as in
             # the in-process run: wait for it, so the link counters do not depend on timing.
             def last_in(k: int = k) -> bool:
-                waiting = [j for j in self.neighbours if j not in self.shared.dead]
-                return self._stopping() or emu.has_step(k, waiting)
+                return self.stop or emu.has_step(k, self._waiting(self.neighbours))
 
-            await self.clock.wait_step(k, last_in)
+            await clock.wait_step(k, last_in, self.waker)
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         _log.info(
             "robot %d: %d steps in %.2f s wall, %.2f s cpu (%.0f us cpu/step)",
@@ -284,7 +202,7 @@ class AgentProcess:
             cpu,
             1e6 * cpu / max(k, 1),
         )
-        transport.publish(status_key, self._status(brain, emu, transport, k, t_end))
+        transport.publish(status_key, self._status(brain, transport, k, t_end))
         if record:
             report = Report(
                 sender=i,
@@ -295,7 +213,7 @@ class AgentProcess:
                 isolations=tuple((d.robot, d.t) for d in self.isolations),
                 resizes=tuple((r.removed, r.t) for r in self.resizes),
                 phi_hat=phi_hat[:k],
-                lateness=self.clock.lateness(),
+                lateness=clock.lateness(),
                 rejected=transport.rejected(),
                 links={
                     f"{link}.{name}": int(v)
@@ -304,10 +222,7 @@ class AgentProcess:
                 },
             )
             transport.publish(keys.report(team, i), report)
-            # A report is large and the session's close does not wait for it to leave: stay
-            # until the launcher, which has it then, says stop (or a minute has passed).
-            await wait_until(lambda: self.shared.stop, self._wake, REPORT_GRACE_S)
-
+            await self.linger()
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
         return YHat(
@@ -321,7 +236,7 @@ class AgentProcess:
 
     def _event(
         self,
-        transport: ZenohTransport,
+        transport: Transport,
         key: str,
         kind: Literal["isolate", "resize", "local_fault"],
         subject: int,
@@ -341,9 +256,7 @@ class AgentProcess:
             ),
         )
 
-    def _status(
-        self, brain: Brain, emu: EmulatedTransport, transport: ZenohTransport, k: int, t: float
-    ) -> Status:
+    def _status(self, brain: Brain, transport: Transport, k: int, t: float) -> Status:
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.nan_to_num(brain.residual_norms() / brain.threshold(t), nan=0.0, posinf=1e9)
         p50, p99, _ = self.clock.lateness()
@@ -355,7 +268,7 @@ class AgentProcess:
             "ticks": k,
             "rejected": sum(transport.rejected().values()),
         }
-        for link, stats in emu.counters_dict().items():
+        for link, stats in self.emu.counters_dict().items():
             for name in ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered"):
                 counters[f"{link}.{name}"] = stats.get(name, 0)
         return Status(
@@ -371,21 +284,6 @@ class AgentProcess:
         )
 
 
-REPORT_GRACE_S = 60.0
-
-
 def main(spec: RunSpec, robot: int) -> int:
     """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT."""
-
-    async def runner() -> None:
-        loop = asyncio.get_running_loop()
-        task = asyncio.current_task()
-        assert task is not None
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            with contextlib.suppress(NotImplementedError):
-                loop.add_signal_handler(sig, task.cancel)
-        await AgentProcess(spec, robot).run()
-
-    with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
-        asyncio.run(runner())
-    return 0
+    return run_process(AgentProcess(spec, robot))

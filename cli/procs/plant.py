@@ -11,19 +11,17 @@ validated and acknowledged; a bad one gets ``ok = False`` and a message, nothing
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import logging
-import signal
+import threading
 import time
 from typing import Any
 
 import numpy as np
-from fdir.cli.procs.agent import REPORT_GRACE_S, open_transport
-from fdir.cli.procs.clock import Clock, LockstepClock, RealtimeClock, wait_until
+from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
 from fdir.cli.procs.runspec import RunSpec
-from fdir.cli.scenario.build import Streams, initial_positions
+from fdir.cli.scenario.build import Streams, make_plant
 from fdir.netem import keys
+from fdir.netem.transport import Transport
 from fdir.netem.wire import (
     Control,
     FaultAck,
@@ -34,8 +32,6 @@ from fdir.netem.wire import (
     PlantReport,
     Truth,
 )
-from fdir.netem.zenoh_transport import ZenohTransport
-from fdir.plant.dynamics import Plant
 from fdir.plant.faults import FaultError, fault_from_fields
 from numpy.typing import NDArray
 
@@ -43,66 +39,39 @@ _log = logging.getLogger("fdir.plant")
 FloatArray = NDArray[np.float64]
 
 
-class PlantProcess:
-    def __init__(self, spec: RunSpec) -> None:
-        self.spec = spec
+class PlantProcess(ProcessBase):
+    name = "plant"
+    role = "plant"
+
+    def __init__(self, spec: RunSpec, transport: TransportFactory | None = None) -> None:
+        super().__init__(spec, transport)
         sc = spec.scenario
         self.ids = sc.ids
         self.row = {r: p for p, r in enumerate(self.ids)}
-        streams = Streams.from_seed(spec.seed)
-        self.plant = Plant(
-            self.ids,
-            initial_positions(sc, streams.start),
-            sc.noise.sigma,
-            streams.noise,
-            sc.faults,
-            sc.speed_limit,
-        )
-        self.inputs: dict[int, dict[int, FloatArray]] = {}
-        self.u = np.zeros((len(self.ids), sc.dim))
-        self.start: Control | None = None
-        self.stop = False
-        self.alive: set[int] = set()
-        self.ever_alive: set[int] = set()
+        self.plant = make_plant(sc, Streams.from_seed(spec.seed))
+        self.inputs: dict[int, dict[int, FloatArray]] = {}  # lockstep: step -> robot -> u
+        self.u = np.zeros((len(self.ids), sc.dim))  # realtime: the latest u of each robot
         self.t = 0.0
-        self._wake: asyncio.Event | None = None
-        self.clock: Clock | None = None
-
-    def _notify(self) -> None:
-        if self.clock is not None:
-            self.clock.notify()
-        if self._wake is not None:
-            self._wake.set()
+        self._announced = False
+        # Fault commands come on zenoh's thread; the plant steps on the loop's.
+        self._lock = threading.Lock()
 
     def _on_input(self, _key: str, msg: Message) -> None:
         if isinstance(msg, Input) and msg.sender in self.row:
-            if self.spec.mode == "lockstep":
+            if self.lockstep:
                 self.inputs.setdefault(msg.step, {})[msg.sender] = msg.u
+                self.poke()
             else:
-                self.u[self.row[msg.sender]] = msg.u
-            self._notify()
+                self.u[self.row[msg.sender]] = msg.u  # zero-order hold: no wake-up
 
-    def _on_control(self, _key: str, msg: Message) -> None:
-        if isinstance(msg, Control):
-            if msg.action == "start" and self.start is None:
-                self.start = msg
-            elif msg.action == "stop":
-                self.stop = True
-            self._notify()
-
-    def _on_alive(self, key: str, alive: bool) -> None:
-        rid = keys.robot_id(key)
-        if rid is None or rid not in self.row:
-            return
-        if alive:
-            self.alive.add(rid)
-            self.ever_alive.add(rid)
-        else:
-            self.alive.discard(rid)
-            _log.warning("robot %d went away at t=%.2f", rid, self.t)
-        self._notify()
+    def on_gone(self, robot: int) -> None:
+        _log.warning("robot %d went away at t=%.2f", robot, self.t)
 
     def _on_fault(self, _key: str, msg: Message) -> Message:
+        with self._lock:  # zenoh's thread; the loop steps the plant under the same lock
+            return self._fault(msg)
+
+    def _fault(self, msg: Message) -> Message:
         if not isinstance(msg, FaultCommand):
             return FaultAck(ok=False, message=f"expected a FaultCommand, got {type(msg).__name__}")
         try:
@@ -127,54 +96,42 @@ class PlantProcess:
         _log.info(text)
         return FaultAck(ok=True, message=text)
 
-    async def run(self) -> None:
-        spec, sc = self.spec, self.spec.scenario
-        loop = asyncio.get_running_loop()
-        self._wake = asyncio.Event()
-        team = spec.team
-        transport = open_transport(spec, loop, "plant")
-        try:
-            transport.subscribe(keys.all_robots(team, keys.Channel.INPUT), self._on_input)
-            transport.subscribe(keys.control(team), self._on_control)
-            transport.subscribe_liveliness(keys.alive_all(team, "robot"), self._on_alive)
-            transport.declare_queryable(keys.fault(team), self._on_fault)
-            transport.declare_token(keys.alive(team, "plant", 0))
-            _log.info("plant ready (%s, team %s, %d robots)", spec.mode, team, len(self.ids))
-            announced = False
-            while self.start is None and not self.stop:
-                if spec.autostart and not announced and self.alive >= set(self.ids):
-                    # No launcher: every robot is up, so the plant starts the team.
-                    announced = True
-                    _log.info("every robot is up: starting the team")
-                    transport.publish(keys.control(team),
-                                      Control(action="start", epoch=time.time() + 0.5))
-                self._wake.clear()
-                await self._wake.wait()
-            if self.stop or self.start is None:
-                return
-            if spec.mode == "lockstep":
-                self.clock = LockstepClock(sc.dt)
-                await self._lockstep(transport)
-            else:
-                self.clock = RealtimeClock(sc.dt, self.start.epoch, spec.speed)
-                await self._realtime(transport)
-        finally:
-            transport.close()
+    def setup(self, transport: Transport) -> None:
+        team = self.spec.team
+        transport.subscribe(keys.all_robots(team, keys.Channel.INPUT), self._on_input)
+        transport.declare_queryable(keys.fault(team), self._on_fault)
 
-    def _publish_meas(self, transport: ZenohTransport, k: int, xm: FloatArray) -> None:
+    def may_announce(self) -> bool:
+        return self.spec.autostart and not self._announced and self.alive >= set(self.ids)
+
+    def announce(self, transport: Transport) -> bool:
+        # No launcher: every robot is up, so the plant starts the team.
+        self._announced = True
+        _log.info("every robot is up: starting the team")
+        transport.publish(keys.control(self.spec.team),
+                          Control(action="start", epoch=time.time() + 0.5))
+        return True
+
+    async def body(self, transport: Transport) -> None:
+        if self.lockstep:
+            await self._lockstep(transport)
+        else:
+            await self._realtime(transport)
+
+    def _publish_meas(self, transport: Transport, k: int, xm: FloatArray) -> None:
         team, t = self.spec.team, k * self.spec.scenario.dt
         for p, r in enumerate(self.ids):
             transport.publish(
                 keys.meas(team, r), Measurement(seq=k, stamp=t, step=k, robot=r, x_m=xm[p])
             )
 
-    def _truth(self, transport: ZenohTransport, k: int) -> None:
+    def _truth(self, transport: Transport, k: int) -> None:
         transport.publish(
             keys.truth(self.spec.team),
             Truth(seq=k, stamp=self.t, step=k, ids=self.ids, x=self.plant.x, phi=self.plant.phi),
         )
 
-    async def _lockstep(self, transport: ZenohTransport) -> None:
+    async def _lockstep(self, transport: Transport) -> None:
         sc = self.spec.scenario
         dt, n = sc.dt, len(self.ids)
         steps = round(sc.duration / dt)
@@ -185,44 +142,44 @@ class PlantProcess:
         u = np.zeros((n, sc.dim))
         truth_every = 1.0 / self.spec.truth_hz
         next_truth = time.monotonic()
-        assert self.clock is not None
+        clock, lock, gone = self.clock, self._lock, self.gone
         for k in range(steps):
             self.t = k * dt
 
             def ready(k: int = k) -> bool:
                 got = self.inputs.get(k, {})
                 # Wait for every robot but those seen alive that have since gone away.
-                return self.stop or all(
-                    r in got or (r in self.ever_alive and r not in self.alive) for r in self.ids
-                )
+                return self.stop or all(r in got or r in gone for r in self.ids)
 
-            await self.clock.wait_step(k, ready)
-            if self.stop:
+            await clock.wait_step(k, ready, self.waker)
+            if self.stopping():
                 break
             got = self.inputs.pop(k, {})
             for r, v in got.items():
                 u[self.row[r]] = v
-            self.plant.step(self.t, dt, u)
-            xs[k + 1] = self.plant.x.ravel()
-            phis[k] = self.plant.phi.ravel()
-            self.t = (k + 1) * dt
+            with lock:
+                self.plant.step(self.t, dt, u)
+                xs[k + 1] = self.plant.x.ravel()
+                phis[k] = self.plant.phi.ravel()
+                self.t = (k + 1) * dt
+                if k + 1 < steps:
+                    xm = self.plant.measure(self.t)
             if k + 1 < steps:
-                self._publish_meas(transport, k + 1, self.plant.measure(self.t))
+                self._publish_meas(transport, k + 1, xm)
             now = time.monotonic()
             if now >= next_truth:
                 next_truth = now + truth_every
                 self._truth(transport, k + 1)
         else:
             k = steps
-        done = k if self.stop else steps
+        done = k if self.stopping() else steps
         transport.publish(
             keys.plant_report(self.spec.team),
             PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: done + 1], phi=phis[:done]),
         )
-        assert self._wake is not None
-        await wait_until(lambda: self.stop, self._wake, REPORT_GRACE_S)  # see proc_agent
+        await self.linger()
 
-    async def _realtime(self, transport: ZenohTransport) -> None:
+    async def _realtime(self, transport: Transport) -> None:
         sc = self.spec.scenario
         dt, n = sc.dt, len(self.ids)
         forever = self.spec.until_stopped
@@ -234,16 +191,19 @@ class PlantProcess:
             xs[0] = self.plant.x.ravel()
         truth_every = 1.0 / self.spec.truth_hz
         next_truth = time.monotonic()
-        assert self.clock is not None
+        clock, lock = self.clock, self._lock
         k = 0
         while (forever or k < steps) and not self.stop:
-            await self.clock.wait_step(k, lambda: True)
-            self.t = k * dt
-            self._publish_meas(transport, k, self.plant.measure(self.t))
-            self.plant.step(self.t, dt, self.u)
-            if not forever:
-                xs[k + 1] = self.plant.x.ravel()
-                phis[k] = self.plant.phi.ravel()
+            await clock.wait_step(k, _always, self.waker)
+            with lock:
+                self.t = k * dt
+                xm = self.plant.measure(self.t)
+            self._publish_meas(transport, k, xm)
+            with lock:
+                self.plant.step(self.t, dt, self.u)
+                if not forever:
+                    xs[k + 1] = self.plant.x.ravel()
+                    phis[k] = self.plant.phi.ravel()
             now = time.monotonic()
             if now >= next_truth:
                 next_truth = now + truth_every
@@ -254,22 +214,13 @@ class PlantProcess:
                 keys.plant_report(self.spec.team),
                 PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: k + 1], phi=phis[:k]),
             )
-            assert self._wake is not None
-            await wait_until(lambda: self.stop, self._wake, REPORT_GRACE_S)
+            await self.linger()
+
+
+def _always() -> bool:
+    return True
 
 
 def main(spec: RunSpec) -> int:
     """Entry point of ``fdir plant``."""
-
-    async def runner() -> None:
-        loop = asyncio.get_running_loop()
-        task = asyncio.current_task()
-        assert task is not None
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            with contextlib.suppress(NotImplementedError):
-                loop.add_signal_handler(sig, task.cancel)
-        await PlantProcess(spec).run()
-
-    with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
-        asyncio.run(runner())
-    return 0
+    return run_process(PlantProcess(spec))

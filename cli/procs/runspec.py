@@ -9,8 +9,8 @@ thresholds.
 
 from __future__ import annotations
 
+from enum import StrEnum
 from pathlib import Path
-from typing import Literal
 
 from fdir.agents.brain import Thresholds
 from fdir.cli.scenario.build import thresholds_from_table
@@ -19,7 +19,12 @@ from fdir.cli.scenario.model import Scenario
 from fdir.netem.zconfig import ZenohSettings
 from pydantic import BaseModel, ConfigDict, Field
 
-Mode = Literal["realtime", "lockstep"]
+
+class Mode(StrEnum):
+    """How the processes of a team keep time (fdir.netem.clock)."""
+
+    REALTIME = "realtime"  # each on its own timer, wall clock times the speed
+    LOCKSTEP = "lockstep"  # step k starts when what it needs has arrived
 
 
 class RunSpec(BaseModel):
@@ -31,7 +36,7 @@ class RunSpec(BaseModel):
     )
     thresholds_source: str = "calibrated"
     team: str = "default"
-    mode: Mode = "realtime"
+    mode: Mode = Mode.REALTIME
     speed: float = Field(1.0, gt=0, description="realtime: simulated seconds per wall second")
     seed: int = 0
     zenoh: ZenohSettings = ZenohSettings()

@@ -13,8 +13,8 @@ from fdir.agents.brain import Estimate, EstimateLike
 from fdir.agents.topology import Topology
 from fdir.cli.scenario.model import Scenario
 from fdir.netem import keys
+from fdir.netem.clock import Clock
 from fdir.netem.emulator import EmulatedTransport
-from fdir.netem.scheduler import VirtualScheduler
 from fdir.netem.transport import MemoryBus, MemoryTransport
 from fdir.netem.wire import Message, YHat, trusted_yhat
 
@@ -43,13 +43,13 @@ class Inbox:
 
 
 class TransportExchange:
-    """All robots on one :class:`MemoryBus`, one VirtualScheduler for the run's clock."""
+    """All robots on one :class:`MemoryBus`, one virtual Clock for the run."""
 
     def __init__(
         self, sc: Scenario, topology: Topology, net_seed: int, *, wire: bool = False
     ) -> None:
         self.bus = MemoryBus()
-        self.scheduler = VirtualScheduler()
+        self.scheduler = Clock(sc.dt)
         self._pub: dict[int, MemoryTransport] = {}
         self._emu: dict[int, EmulatedTransport] = {}
         self._inbox: dict[int, Inbox] = {}

@@ -18,6 +18,7 @@ from fdir.agents.thresholds import (
 )
 from fdir.agents.topology import Topology
 from fdir.cli.scenario.model import Scenario, ScenarioError
+from fdir.plant.dynamics import Plant
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -64,6 +65,13 @@ def initial_positions(sc: Scenario, rng: np.random.Generator) -> FloatArray:
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
     radius = sc.start.spread * rng.random((n, 1)) ** (1.0 / dim)
     return np.asarray(x0 + d * radius, dtype=np.float64)
+
+
+def make_plant(sc: Scenario, streams: Streams) -> Plant:
+    """The team's plant (dynamics (1), faults, measurements (3)) from the run's streams: the
+    same one in the in-process runner and the plant process."""
+    return Plant(sc.ids, initial_positions(sc, streams.start), sc.noise.sigma, streams.noise,
+                 sc.faults, sc.speed_limit)
 
 
 def transient_and_decay(sc: Scenario, topo: Topology) -> tuple[dict[int, dict[int, float]], float]:

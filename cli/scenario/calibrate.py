@@ -70,7 +70,7 @@ _CODE = (
     "fdir.agents.brain", "fdir.agents.formation", "fdir.agents.params",
     "fdir.agents.thresholds", "fdir.agents.topology", "fdir.plant.dynamics",
     "fdir.cli.scenario.build", "fdir.cli.runners.exchange", "fdir.cli.runners.inprocess",
-    "fdir.netem.emulator", "fdir.netem.links", "fdir.netem.scheduler",
+    "fdir.netem.emulator", "fdir.netem.links", "fdir.netem.clock",
 )
 
 

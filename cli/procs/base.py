@@ -1,0 +1,194 @@
+"""What the robot and plant processes share: their transport, control, liveliness, signals,
+clock and the one way their loop is woken.
+
+A process talks to the network only through the :class:`~fdir.netem.transport.Transport`
+protocol (by default a Zenoh session; in tests a :class:`~fdir.netem.transport.MemoryBus`
+participant), so a robot loop runs unchanged on the in-memory bus.
+
+Threads: the Zenoh transport calls back on zenoh's threads (``dispatch=inline``), and every
+callback here only stores what it brought and pokes the :class:`~fdir.netem.aio.Waker`. The
+loop is woken only when what it waits for now holds: in real time a y_hat or a measurement
+that overwrites its slot costs no wake-up; in lockstep a step costs one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import time
+from collections.abc import Callable
+
+from fdir.cli.procs.runspec import Mode, RunSpec
+from fdir.netem import keys
+from fdir.netem.aio import Waker, inline
+from fdir.netem.clock import Clock, RealtimeClock
+from fdir.netem.transport import Subscription, Transport
+from fdir.netem.wire import Control, Limits, Message
+from fdir.netem.zenoh_transport import Delivery, ZenohTransport
+
+_log = logging.getLogger("fdir.procs")
+
+# A report is large and a session's close does not wait for it to leave: a process that has
+# published its report stays until the launcher, which has it then, says stop (or this long).
+REPORT_GRACE_S = 60.0
+
+TransportFactory = Callable[[str], Transport]
+
+
+def zenoh_factory(spec: RunSpec) -> TransportFactory:
+    """Open a process's Zenoh session: lockstep QoS (block, reliable) for everything but,
+    in real time, y_hat (best effort: a stale estimate is worth less than a fresh one)."""
+    sc = spec.scenario
+    per_key = {}
+    if spec.mode is Mode.REALTIME:
+        per_key[keys.all_robots(spec.team, keys.Channel.YHAT)] = Delivery.REALTIME
+
+    def open_(name: str) -> Transport:
+        return ZenohTransport.open(
+            spec.zenoh,
+            limits=Limits(max_robot=sc.team.robots, dim=sc.dim),
+            dispatch=inline,  # callbacks only store and poke the Waker; see the module doc
+            delivery=Delivery.LOCKSTEP,
+            per_key=per_key,
+            name=name,
+        )
+
+    return open_
+
+
+class ProcessBase:
+    """One process of a team: subclasses fill :meth:`setup` (their subscriptions) and
+    :meth:`body` (their loop, run once the team's ``start`` has come)."""
+
+    name = "process"
+    role = "robot"  # liveliness role of this process's token
+    ident = 0
+
+    def __init__(self, spec: RunSpec, transport: TransportFactory | None = None) -> None:
+        self.spec = spec
+        self.lockstep = spec.mode is Mode.LOCKSTEP
+        self._factory = transport or zenoh_factory(spec)
+        self.start: Control | None = None
+        self.stop = False
+        self.alive: set[int] = set()  # robots whose liveliness token is up
+        self.gone: dict[int, float] = {}  # robot -> wall time its token went (seen alive first)
+        self._waker: Waker | None = None
+        self._subs: list[Subscription] = []
+
+    # ---- the one wake mechanism -------------------------------------------------------------
+
+    @property
+    def waker(self) -> Waker:
+        assert self._waker is not None, "the waker exists once run() has started"
+        return self._waker
+
+    def stopping(self) -> bool:
+        """Told to stop (a method: the loop reads it after every await)."""
+        return self.stop
+
+    def poke(self) -> None:
+        """Something arrived (any thread): wake the loop if what it waits for holds now."""
+        w = self._waker
+        if w is not None:
+            w.poke()
+
+    # ---- callbacks (any thread: quick, store and poke) ----------------------------------------
+
+    def _on_control(self, _key: str, msg: Message) -> None:
+        if isinstance(msg, Control):
+            if msg.action == "start" and self.start is None:
+                self.start = msg
+            elif msg.action == "stop":
+                self.stop = True
+            self.poke()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        rid = keys.robot_id(key)
+        if rid is None or (self.role == "robot" and rid == self.ident):
+            return
+        if alive:
+            self.alive.add(rid)
+            self.gone.pop(rid, None)
+        elif rid in self.alive:
+            self.alive.discard(rid)
+            self.gone.setdefault(rid, time.time())
+            self.on_gone(rid)
+        self.poke()
+
+    def on_gone(self, robot: int) -> None:
+        """A teammate's liveliness token went (called on the callback's thread)."""
+
+    # ---- lifecycle ----------------------------------------------------------------------------
+
+    def setup(self, transport: Transport) -> None:
+        """Declare this process's subscriptions (before its token: ready means subscribed)."""
+
+    def announce(self, transport: Transport) -> bool:
+        """Before the start: publish something when :meth:`may_announce` holds (the plant
+        starting a team that has no launcher). Returns whether it did."""
+        return False
+
+    def may_announce(self) -> bool:
+        return False
+
+    async def body(self, transport: Transport) -> None:
+        raise NotImplementedError
+
+    def teardown(self) -> None:
+        """Release what :meth:`setup` made beyond subscriptions on ``transport``."""
+
+    async def run(self) -> None:
+        spec, sc = self.spec, self.spec.scenario
+        loop = asyncio.get_running_loop()
+        self._waker = Waker(loop)
+        self.clock: Clock = (
+            Clock(sc.dt) if self.lockstep else RealtimeClock(sc.dt, speed=spec.speed, loop=loop)
+        )
+        transport = self._factory(self.name)
+        try:
+            self.setup(transport)
+            transport.subscribe(keys.control(spec.team), self._on_control)
+            transport.subscribe_liveliness(keys.alive_all(spec.team, "robot"), self._on_alive)
+            transport.declare_token(keys.alive(spec.team, self.role, self.ident))
+            _log.info("%s ready (%s, team %s)", self.name, spec.mode.value, spec.team)
+            if not await self._wait_start(transport):
+                return
+            assert self.start is not None
+            self.clock.start(self.start.epoch)
+            await self.body(transport)
+        finally:
+            self.teardown()
+            transport.close()
+
+    async def _wait_start(self, transport: Transport) -> bool:
+        while True:
+            await self.waker.wait(lambda: self.start is not None or self.stop
+                                  or self.may_announce())
+            if self.stop:
+                return False
+            if self.start is not None:
+                return True
+            self.announce(transport)
+
+    async def linger(self) -> None:
+        """After the report: stay until told to stop (or :data:`REPORT_GRACE_S`)."""
+        await self.waker.wait(lambda: self.stop, REPORT_GRACE_S)
+
+
+def run_process(proc: ProcessBase) -> int:
+    """Run ``proc`` until done, stopped, SIGTERM or SIGINT (the ``fdir agent/plant`` entry)."""
+
+    async def runner() -> None:
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        assert task is not None
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError):
+                loop.add_signal_handler(sig, task.cancel)
+        await proc.run()
+
+    with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
+        asyncio.run(runner())
+    return 0
