@@ -367,7 +367,9 @@ class NetCommand(Message):
 
 
 class Status(Message):
-    """A robot's periodic report: members, whom it isolated, ||r_k|| / mu_k per member."""
+    """A robot's periodic report: members, whom it isolated, ||r_k|| / mu_k per member,
+    and its decisions so far with their times (``isolations`` as [robot, t] pairs,
+    ``resizes`` as [removed, t] pairs), so a monitor that joins late still sees them."""
 
     KIND: ClassVar[int] = 8
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.STATUS
@@ -378,9 +380,13 @@ class Status(Message):
     isolated: tuple[int, ...] = ()
     ratio: Array
     counters: dict[str, Scalar] = {}
+    isolations: tuple[tuple[int, float], ...] = ()
+    resizes: tuple[tuple[int, float], ...] = ()
 
     def _check(self, lim: Limits) -> None:
         _check_robot(self.robot, "robot", lim)
+        for k, _t in (*self.isolations, *self.resizes):
+            _check_robot(k, "isolations/resizes robot", lim)
         if self.sender != self.robot:
             raise WireError("sender_mismatch", f"sender {self.sender} != robot {self.robot}")
         _check_ids(self.members, "members", lim)

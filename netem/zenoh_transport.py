@@ -94,7 +94,9 @@ class ZenohTransport:
 
     ``session``: an open session (closed by :meth:`close` only if ``owns_session``), or use
     :meth:`open`. ``delivery``: the default QoS; ``per_key``: key expression -> QoS for the
-    keys that differ (first match wins).
+    keys that differ (first match wins). ``quick``: the callbacks given here only store what
+    they get and return (never block, never call zenoh), so with inline dispatch they run on
+    zenoh's network thread itself, sparing a thread hand-off (a wake-up) per message.
     """
 
     def __init__(
@@ -107,6 +109,7 @@ class ZenohTransport:
         per_key: Mapping[str, Delivery] | None = None,
         owns_session: bool = False,
         name: str = "",
+        quick: bool = False,
     ) -> None:
         self._session = session
         self.limits = limits
@@ -120,6 +123,7 @@ class ZenohTransport:
         self._state = TransportState.OPEN
         self._rejects = RejectCounter(name or "zenoh")
         self._callback_errors = 0
+        self._quick = quick
 
     @classmethod
     def open(cls, settings: ZenohSettings | zenoh.Config, **kwargs: Any) -> ZenohTransport:
@@ -216,8 +220,8 @@ class ZenohTransport:
         # With a loop dispatch our part on zenoh's side only decodes and queues: it can run
         # on zenoh's own network thread (indirect=False), which spares a thread hand-off (a
         # wake-up) per message. Inline dispatch runs user code there, so it keeps zenoh's
-        # separate Python thread.
-        return zenoh.handlers.Callback(fn, indirect=self._dispatch is inline)
+        # separate Python thread, unless that code is ``quick``.
+        return zenoh.handlers.Callback(fn, indirect=self._dispatch is inline and not self._quick)
 
     def stream(self, keyexpr: str) -> MessageStream:
         from fdir.netem.aio import MessageStream

@@ -25,7 +25,16 @@ from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
 from fdir.netem.emulator import EmulatedTransport
 from fdir.netem.transport import Transport
-from fdir.netem.wire import Event, Input, Measurement, Message, Report, Status, YHat
+from fdir.netem.wire import (
+    Event,
+    Input,
+    Measurement,
+    Message,
+    Report,
+    Status,
+    YHat,
+    trusted_yhat,
+)
 from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.agent")
@@ -162,7 +171,9 @@ class AgentProcess(ProcessBase):
                         self.isolations.append(Isolation(i, rid, t))
                         self._event(transport, event_key, "isolate", rid, t, brain.members)
             res = brain.step(t, x_m, received)
-            transport.publish(input_key, Input(sender=i, seq=k, stamp=t, step=k, u=res.u))
+            # Our own values: built without pydantic's validation (the receiver validates).
+            transport.publish(input_key, Input.model_construct(sender=i, seq=k, stamp=t,
+                                                               step=k, u=res.u))
             transport.publish(yhat_key, self._yhat(brain, k + 1, t + dt))
             if record:
                 phi_hat[k] = brain.phi_hat
@@ -225,14 +236,7 @@ class AgentProcess(ProcessBase):
             await self.linger()
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
-        return YHat(
-            sender=self.robot,
-            seq=step,
-            stamp=stamp,
-            step=step,
-            members=brain.members,
-            y_hat=brain.y_hat,
-        )
+        return trusted_yhat(self.robot, step, stamp, step, brain.members, brain.y_hat)
 
     def _event(
         self,
@@ -281,6 +285,8 @@ class AgentProcess(ProcessBase):
             isolated=tuple(sorted(brain.isolated)),
             ratio=np.asarray(ratio, dtype=np.float64),
             counters=counters,
+            isolations=tuple((d.robot, d.t) for d in self.isolations),
+            resizes=tuple((r.removed, r.t) for r in self.resizes),
         )
 
 

@@ -50,6 +50,7 @@ def zenoh_factory(spec: RunSpec) -> TransportFactory:
             spec.zenoh,
             limits=Limits(max_robot=sc.team.robots, dim=sc.dim),
             dispatch=inline,  # callbacks only store and poke the Waker; see the module doc
+            quick=True,
             delivery=Delivery.LOCKSTEP,
             per_key=per_key,
             name=name,

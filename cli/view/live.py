@@ -19,9 +19,8 @@ from typing import Any
 
 import numpy as np
 from fdir.netem import keys
-from fdir.netem.transport import Subscription
+from fdir.netem.transport import Subscription, Transport
 from fdir.netem.wire import Event, Message, Status, Truth
-from fdir.netem.zenoh_transport import ZenohTransport
 from rich.console import Group
 from rich.table import Table
 from rich.text import Text
@@ -95,10 +94,30 @@ def _link_order(link: str) -> tuple[int, int]:
         return (1 << 30, 0)
 
 
+def _merge_decisions(rv: RobotView, msg: Status) -> None:
+    """Add the decisions a Status carries that no Event brought (a monitor that joined after
+    them, or an Event lost): the Status holds every decision of the robot, with its time."""
+    new = [(k, t) for k, t in msg.isolations if (k, t) not in rv.isolations]
+    if new:
+        rv.isolations.extend(new)
+        rv.isolations.sort(key=lambda d: d[1])
+    known = {(k, t) for k, t, _ in rv.resizes}
+    added = False
+    for k, t in msg.resizes:
+        if (k, t) not in known:
+            # A resize only removes: the members right after it are today's members plus
+            # whoever later resizes removed.
+            later = {kk for kk, tt in msg.resizes if tt > t}
+            rv.resizes.append((k, t, tuple(sorted(set(msg.members) | later))))
+            added = True
+    if added:
+        rv.resizes.sort(key=lambda d: d[1])
+
+
 class TeamMonitor:
     """Follows one team over ``transport`` (any session on the team's router)."""
 
-    def __init__(self, transport: ZenohTransport, team: str, robots: Sequence[int],
+    def __init__(self, transport: Transport, team: str, robots: Sequence[int],
                  dt: float, *, max_events: int = 200) -> None:
         self.team = team
         self.dt = dt
@@ -144,6 +163,7 @@ class TeamMonitor:
             rv = self._robot(msg.robot)
             rv.status = msg
             rv.status_wall = time.monotonic()
+            _merge_decisions(rv, msg)
             t = msg.counters.get("t")
             if isinstance(t, int | float) and (self._sim_t is None or t > self._sim_t):
                 self._sim_t = float(t)
@@ -154,10 +174,15 @@ class TeamMonitor:
             return
         with self._changed:
             if msg.kind == "isolate":
-                self._robot(msg.sender).isolations.append((msg.subject, msg.t))
+                rv = self._robot(msg.sender)
+                if (msg.subject, msg.t) not in rv.isolations:  # a Status may have brought it
+                    rv.isolations.append((msg.subject, msg.t))
                 line = f"robot {msg.sender} isolated robot {msg.subject} (at t={msg.t:.2f})"
             elif msg.kind == "resize":
-                self._robot(msg.sender).resizes.append((msg.subject, msg.t, msg.members))
+                rv = self._robot(msg.sender)
+                rv.resizes = [r for r in rv.resizes if r[:2] != (msg.subject, msg.t)]
+                rv.resizes.append((msg.subject, msg.t, msg.members))
+                rv.resizes.sort(key=lambda d: d[1])
                 members = ",".join(map(str, msg.members))
                 line = (f"robot {msg.sender} resized without robot {msg.subject}: members "
                         f"{members} (at t={msg.t:.2f})")
