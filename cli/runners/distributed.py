@@ -3,7 +3,7 @@
 The launcher starts the router, the plant and every robot; each robot sends a Report at the
 end (its isolations, resizes, members, phi_hat per step), the plant a PlantReport (true
 states and faults per step); from those this module builds the same RunResult as the
-in-process runner, so the summary is the same JSON (``mode`` says which).
+in-process runner (fdir.cli.runners.result.build_result), so the summary is the same JSON (``mode`` says which).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 from fdir.agents.brain import Isolation, Resize
 from fdir.cli.launch.launcher import start_team
 from fdir.cli.procs.runspec import Mode, RunSpec
-from fdir.cli.runners.inprocess import RunResult, healthy_ids
+from fdir.cli.runners.result import RunResult, build_result, compensated
 from fdir.cli.scenario.model import Scenario
 from fdir.netem import keys
 from fdir.netem.wire import Message, PlantReport, Report, Status
@@ -55,7 +55,6 @@ def run_distributed(
     ids = sc.ids
     reports: dict[int, Report] = {}
     plant_report: list[PlantReport] = []
-    links: dict[str, dict[str, int]] = {}
     done = threading.Condition()
 
     def on_report(_key: str, msg: Message) -> None:
@@ -110,55 +109,33 @@ def run_distributed(
     steps = pr.phi.shape[0]
     x = np.asarray(pr.x, dtype=np.float64).reshape(pr.x.shape[0], len(ids), sc.dim)
     phi = np.asarray(pr.phi, dtype=np.float64).reshape(steps, len(ids), sc.dim)
-    isolations = sorted(
-        (Isolation(i, int(r), float(t)) for i, rep in reports.items() for r, t in rep.isolations),
-        key=lambda d: (d.t, d.by),
-    )
     resizes: list[Resize] = []
-    members_after: dict[int, list[int]] = {i: list(ids) for i in ids}
     for i, rep in sorted(reports.items()):
+        members = list(ids)  # the Report carries (removed, t); rebuild what was left
         for r, t in rep.resizes:
-            members_after[i] = [m for m in members_after[i] if m != int(r)]
-            resizes.append(Resize(i, int(r), float(t), tuple(members_after[i])))
-    resizes.sort(key=lambda z: (z.t, z.by))
-    healthy = healthy_ids(sc)
-    ref = min(healthy) if healthy else ids[0]
-    team_members: list[tuple[float, tuple[int, ...]]] = [(0.0, ids)]
-    team_members += [(z.t, z.members) for z in resizes if z.by == ref]
-    comp = {
-        f.robot: f.t_start + 5.0
-        for f in sc.faults
-        if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
-    }
-    row = {r: p for p, r in enumerate(ids)}
-    phi_err = {}
-    for r, t_from in comp.items():
-        # Realtime: the robot's and the plant's step counts may differ by a tick or two.
-        est = np.asarray(reports[r].phi_hat, dtype=np.float64)
-        m = min(len(est), steps)
-        phi_err[r] = (t_from, est[:m] - phi[:m, row[r]])
+            members = [m for m in members if m != int(r)]
+            resizes.append(Resize(i, int(r), float(t), tuple(members)))
+    links: dict[str, dict[str, int]] = {}
     for rep in reports.values():
         for flat, count in rep.links.items():
             link, _, name = flat.partition(".")
             links.setdefault(link, {})[name] = count
-    links = dict(sorted(links.items()))
-    return RunResult(
-        scenario=sc,
+    row = {r: p for p, r in enumerate(ids)}
+    comp = compensated(sc)
+    return build_result(
+        sc,
         seed=seed,
-        ids=ids,
-        times=np.arange(x.shape[0], dtype=np.float64) * sc.dt,
+        steps=steps,
         x=x,
-        isolations=isolations,
+        isolations=[Isolation(i, int(r), float(t)) for i, rep in reports.items()
+                    for r, t in rep.isolations],
         resizes=resizes,
         final_members={i: reports[i].members for i in ids},
-        phi_err=phi_err,
-        team_members=team_members,
+        phi_hat={r: np.asarray(reports[r].phi_hat, dtype=np.float64) for r in comp},
+        phi={r: phi[:, row[r]] for r in comp},
         wall_s=wall,
         link_counters=links,
         thresholds_source=thresholds_source,
-        lateness=(
-            {i: (rep.lateness[0], rep.lateness[1], rep.lateness[2]) for i, rep in reports.items()}
-            if mode == "realtime"
-            else {}
-        ),
+        lateness=({i: (rep.lateness[0], rep.lateness[1], rep.lateness[2])
+                   for i, rep in reports.items()} if mode == "realtime" else None),
     )

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from fdir.cli.runners.inprocess import RunResult, expected_faulty, healthy_ids, task_errors
+from fdir.cli.runners.result import RunResult, expected_faulty, healthy_ids, task_errors
 from fdir.cli.scenario.model import Scenario
 
 
