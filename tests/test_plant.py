@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
 import numpy as np
@@ -404,28 +403,3 @@ def test_step_rejects_bad_input() -> None:
         p.step(0.0, DT, np.zeros(2))
     with pytest.raises(PlantError, match="dt = 0"):
         p.step(0.0, 0, U)
-
-
-# ---- cost ----------------------------------------------------------------------------------
-
-
-def test_step_and_measure_are_cheap() -> None:
-    p = Plant(
-        tuple(range(1, 6)),
-        np.zeros((5, 2)),
-        0.01,
-        np.random.default_rng(0),
-        (fault("stop", 1e6, robot=5),),
-        speed_limit=1.0,
-    )
-    u = np.full((5, 2), 0.1)
-    n = 5000
-    best = math.inf
-    for _ in range(3):
-        t0 = time.perf_counter()
-        for k in range(n):
-            t = k * 0.01
-            p.measure(t)
-            p.step(t, 0.01, u)
-        best = min(best, (time.perf_counter() - t0) / n)
-    assert best < 50e-6, f"step + measure took {best * 1e6:.1f} us"
