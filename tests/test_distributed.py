@@ -111,16 +111,77 @@ def test_lockstep_with_impairments_equals_inprocess(tmp_path: Path) -> None:
             assert lock["links"][link][name] == counts[name], (link, name)
 
 
+# Realtime against in-process, same seed: robots on their own timers act on estimates a tick
+# or more stale, so decisions come a little later and the task error differs. Tolerances,
+# for a run that kept up (p99 tick lateness within one step, as the summary reports):
+DECISION_S = 1.0  # each isolation / resize / detection latency within 1 s of in-process
+TASK_M = 0.1  # centroid and formation RMS within 0.1 m (the formation radius is 0.5 m)
+DELIVERED = 0.95  # each link delivers at least 95 % of what in-process delivers (no loss set)
+SETUP = ("robots", "seed", "duration_s", "dt_s", "faults", "thresholds", "topology", "dim")
+OUTCOME = ("final_members", "false_alarms", "missed", "phi_hat_rms")
+
+
+def _decisions(summary: dict[str, Any], name: str) -> dict[tuple[int, ...], float]:
+    """Who decided about whom -> when: isolations (by, robot), resizes (robot, removed,
+    *members left)."""
+    out: dict[tuple[int, ...], float] = {}
+    for d in summary[name]:
+        key = ((d["by"], d["robot"]) if name == "isolations"
+               else (d["robot"], d["removed"], *d["members"]))
+        assert key not in out, (name, key)
+        out[key] = d["t"]
+    return out
+
+
 @pytest.mark.multiprocess
 @pytest.mark.timeout(240)
 def test_realtime_run_gives_the_same_summary(tmp_path: Path) -> None:
-    """`fdir run --mode realtime`: robots on their own timers, the same JSON summary."""
-    rt = fdir_json(str(EXPERIMENT), "--mode", "realtime", "--speed", "1", "--duration", "20",
-                   "--clear-faults", "--fault", "5:stop@8", "--port", str(free_port()),
+    """`fdir run --mode realtime`: robots on their own timers, the same JSON summary as the
+    in-process run of the same seed, value for value, within the tolerances above."""
+    args = (str(EXPERIMENT), "--duration", "20", "--clear-faults", "--fault", "5:stop@8")
+    inproc = fdir_json(*args, "--mode", "inprocess", timeout=120, env_dir=tmp_path)
+    rt = fdir_json(*args, "--mode", "realtime", "--speed", "1", "--port", str(free_port()),
                    timeout=200, env_dir=tmp_path)
     assert rt["mode"] == "realtime"
-    for key in (*SAME, "links", "wall_s", "rtf", "lateness_ms", "kept_up"):
-        assert key in rt, key
+    assert set(rt) == set(inproc) | {"lateness_ms", "kept_up"}
+    for key in SETUP:
+        assert rt[key] == inproc[key], key
+    assert rt["links"].keys() == inproc["links"].keys()
+    assert rt["rtf"] <= 1.05, rt["rtf"]  # paced at --speed 1: never faster than real time
     assert set(rt["lateness_ms"]) == {"1", "2", "3", "4", "5"}
+    for v in rt["lateness_ms"].values():
+        assert 0 <= v["p50"] <= v["p99"] <= v["max"]
+    worst = max(v["p99"] for v in rt["lateness_ms"].values())
+    assert rt["kept_up"] == (worst <= 1e3 * rt["dt_s"])
+    if not rt["kept_up"]:
+        # The run says it did not keep up (and `fdir run` warns): its robots acted on stale
+        # data, so its decisions are not comparable. That is the machine, not the code.
+        pytest.skip(f"this machine did not keep up with 100 Hz (p99 tick lateness {worst:.0f} "
+                    "ms): realtime values not compared")
+    assert_realtime_matches(inproc, rt)
+
+
+def assert_realtime_matches(inproc: dict[str, Any], rt: dict[str, Any]) -> None:
+    """The realtime summary of a run that kept up, value for value beside in-process."""
+    assert rt["rtf"] >= 0.8, rt["rtf"]
+    for key in OUTCOME:
+        assert rt[key] == inproc[key], key
+    # Same decisions (who, whom, members left), each at nearly the same simulated time.
+    for name in ("isolations", "resizes"):
+        want, got = _decisions(inproc, name), _decisions(rt, name)
+        assert got.keys() == want.keys(), name
+        for k, t in want.items():
+            assert abs(got[k] - t) <= DECISION_S, (name, k, got[k], t)
     assert {d["by"] for d in rt["isolations"] if d["robot"] == 5} >= {1, 2, 3, 4}
-    assert not rt["false_alarms"]
+    assert rt["detection_latency"].keys() == inproc["detection_latency"].keys()
+    for f, lat in inproc["detection_latency"].items():
+        assert rt["detection_latency"][f]["by"] == lat["by"]
+        for edge in ("first_s", "last_s"):
+            assert abs(rt["detection_latency"][f][edge] - lat[edge]) <= DECISION_S, (f, edge)
+    for key in ("centroid_rms", "formation_rms"):
+        assert abs(rt["task_error"][key] - inproc["task_error"][key]) <= TASK_M, key
+    # Nothing dropped or duplicated on loopback, nearly everything delivered.
+    for link, counts in inproc["links"].items():
+        got_link = rt["links"][link]
+        assert got_link["dropped"] == got_link["duplicated"] == 0, link
+        assert got_link["delivered"] >= DELIVERED * counts["delivered"], (link, got_link)

@@ -16,7 +16,15 @@ from fdir.cli.launch.launcher import LauncherError
 from fdir.cli.runners.distributed import DistributedRunError, run_distributed
 from fdir.cli.runners.inprocess import run_inprocess
 from fdir.cli.runners.summary import render, summarise
-from fdir.cli.scenario.calibrate import calibrate, fingerprint, resolve_thresholds
+from fdir.cli.scenario.calibrate import (
+    CHECK_TOLERANCE,
+    CalibrationCheck,
+    CalibrationCheckError,
+    calibrate,
+    check_calibration,
+    fingerprint,
+    resolve_thresholds,
+)
 from fdir.cli.scenario.model import Scenario, ScenarioError, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.netem.zconfig import free_port
@@ -204,9 +212,33 @@ def calibrate_cmd(
     write: Annotated[
         bool, typer.Option("--write", help="write the values into the scenario file")
     ] = False,
+    check: Annotated[
+        bool,
+        typer.Option(
+            "--check",
+            help="recalibrate and compare with the file's values: name every threshold that "
+            "moved beyond --tolerance and exit 1 if any did (a stale fingerprint alone is fine)",
+        ),
+    ] = False,
+    tolerance: Annotated[
+        float,
+        typer.Option("--tolerance", min=0.0, help="--check: relative change allowed (0.01 = 1 %)"),
+    ] = CHECK_TOLERANCE,
     json_out: JsonOpt = False,
 ) -> None:
     """Calibrate thresholds from fault-free seeded runs of the scenario; print (and --write) them."""
+    if check:
+        given = [name for name, v in (("--robots", robots), ("--topology", topology),
+                                      ("--dim", dim), ("--margin", margin), ("--seeds", seeds),
+                                      ("--net", net)) if v]
+        if write:
+            given.append("--write")
+        if given:
+            err.print(f"[red]error:[/red] --check compares the file with the code as it is: "
+                      f"it takes no {', '.join(given)}", markup=True, highlight=False)
+            raise typer.Exit(code=2)
+        _check(scenario, _load(scenario), tolerance, json_out)
+        return
     sc = _load(scenario, robots=robots, topology=topology, dim=dim, net=net)
     th = sc.thresholds
     if not isinstance(th, CalibratedThresholds):
@@ -243,6 +275,53 @@ def calibrate_cmd(
         _write_values(scenario, sc, cal.values, cal.margin, len(cal.seeds))
         if not json_out:
             typer.echo(f"written to {scenario} [thresholds]")
+
+
+def _check(path: Path, sc: Scenario, tolerance: float, json_out: bool) -> None:
+    def progress(n: int, total: int) -> None:
+        if sys.stderr.isatty():
+            err.print(f"  fault-free run {n}/{total}", highlight=False)
+
+    try:
+        res = check_calibration(sc, tolerance, progress)
+    except CalibrationCheckError as exc:
+        err.print(f"[red]error:[/red] {path}: {exc}", markup=True, highlight=False)
+        raise typer.Exit(code=2) from None
+    if json_out:
+        sys.stdout.write(json.dumps(res.to_json() | {"scenario": sc.name, "file": str(path)})
+                         + "\n")
+    else:
+        typer.echo(_check_text(path, res))
+    if not res.ok:
+        raise typer.Exit(code=1)
+
+
+def _check_text(path: Path, res: CalibrationCheck) -> str:
+    cal = res.calibration
+    big = res.largest
+    lines = [
+        f"{path}: {len(res.changes)} thresholds beside a recalibration with this code "
+        f"(margin {cal.margin:g}, {len(cal.seeds)} fault-free runs, seeds "
+        f"{cal.seeds[0]}..{cal.seeds[-1]}, {cal.duration:g} s each)",
+        f"fingerprint: file {res.file_fingerprint}, now {cal.fingerprint}"
+        + ("" if res.fingerprint_current else
+           " (stale: the scenario or the code it covers changed since --write)"),
+        f"largest change {100 * big.change:+.4g} % (robot {big.robot} about robot {big.about}), "
+        f"tolerance {100 * res.tolerance:g} %",
+    ]
+    if res.ok:
+        lines.append("every threshold within tolerance: the file's values stand")
+        if not res.fingerprint_current:
+            lines.append(f"(`fdir calibrate {path} --write` refreshes the fingerprint; until "
+                         "then a run recalibrates, or uses the cache, before it starts)")
+        return "\n".join(lines)
+    lines.append(f"{len(res.moved)} thresholds moved beyond {100 * res.tolerance:g} %:")
+    for c in res.moved:
+        lines.append(f"  robot {c.robot} about robot {c.about}: {c.file:.6g} -> {c.now:.6g} "
+                     f"({100 * c.change:+.3g} %)")
+    lines.append(f"the file's thresholds do not fit the code: check why they moved, then "
+                 f"`fdir calibrate {path} --write`")
+    return "\n".join(lines)
 
 
 _HEADER = re.compile(r"^\s*\[{1,2}\s*[A-Za-z_][A-Za-z0-9_.\-]*\s*\]{1,2}\s*(#.*)?$")

@@ -174,3 +174,96 @@ def resolve_thresholds(sc: Scenario, progress: Any = None) -> dict[int, Threshol
     if th.values is not None and th.fingerprint == fingerprint(sc):
         return thresholds_from_table(sc, topo, th.values)
     return thresholds_from_table(sc, topo, cached_calibration(sc, progress).values)
+
+
+# ---- checking a file's thresholds against the code ---------------------------------------
+
+CHECK_TOLERANCE = 0.01
+"""Default relative change a threshold may show under ``fdir calibrate --check`` (1 %; the
+file stores 6 significant digits, and a same-code recalibration is bit-for-bit the same)."""
+
+
+class CalibrationCheckError(ValueError):
+    """A scenario whose thresholds cannot be checked (none written, or the wrong shape)."""
+
+
+@dataclass(frozen=True)
+class ThresholdChange:
+    """Robot ``robot``'s threshold about robot ``about``: in the file, and recalibrated now."""
+
+    robot: int
+    about: int
+    file: float
+    now: float
+
+    @property
+    def change(self) -> float:
+        """Relative change, (now - file) / file."""
+        return (self.now - self.file) / max(abs(self.file), 1e-300)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"robot": self.robot, "about": self.about, "file": self.file, "now": self.now,
+                "change": self.change}
+
+
+@dataclass(frozen=True)
+class CalibrationCheck:
+    """The file's thresholds beside a recalibration with the code as it is now."""
+
+    file_fingerprint: str | None
+    calibration: Calibration
+    tolerance: float
+    changes: tuple[ThresholdChange, ...]  # every (robot, about) pair, row by row
+
+    @property
+    def fingerprint_current(self) -> bool:
+        return self.file_fingerprint == self.calibration.fingerprint
+
+    @property
+    def moved(self) -> tuple[ThresholdChange, ...]:
+        """The thresholds that changed by more than the tolerance."""
+        return tuple(c for c in self.changes if not abs(c.change) <= self.tolerance)
+
+    @property
+    def largest(self) -> ThresholdChange:
+        return max(self.changes, key=lambda c: abs(c.change))
+
+    @property
+    def ok(self) -> bool:
+        return not self.moved
+
+    def to_json(self) -> dict[str, Any]:
+        cal = self.calibration
+        return {
+            "ok": self.ok,
+            "tolerance": self.tolerance,
+            "fingerprint": {"file": self.file_fingerprint, "now": cal.fingerprint,
+                            "current": self.fingerprint_current},
+            "seeds": list(cal.seeds),
+            "duration": cal.duration,
+            "margin": cal.margin,
+            "largest": self.largest.to_json(),
+            "moved": [c.to_json() for c in self.moved],
+        }
+
+
+def check_calibration(sc: Scenario, tolerance: float = CHECK_TOLERANCE,
+                      progress: Any = None) -> CalibrationCheck:
+    """Recalibrate ``sc`` (or reuse the cache of this very code and scenario) and compare
+    with the values the scenario file holds, threshold by threshold."""
+    th = sc.thresholds
+    if not isinstance(th, CalibratedThresholds) or th.values is None:
+        raise CalibrationCheckError(
+            f"{sc.name}: the file holds no calibrated threshold values to check "
+            "(write them with `fdir calibrate FILE --write`)")
+    ids = sc.ids
+    if len(th.values) != len(ids) or any(len(row) != len(ids) for row in th.values):
+        raise CalibrationCheckError(
+            f"{sc.name}: [thresholds] values are not {len(ids)} x {len(ids)} for "
+            f"{len(ids)} robots (recalibrate with `fdir calibrate FILE --write`)")
+    cal = cached_calibration(sc, progress)
+    changes = tuple(
+        ThresholdChange(i, k, float(th.values[a][b]), cal.values[a][b])
+        for a, i in enumerate(ids) for b, k in enumerate(ids)
+    )
+    return CalibrationCheck(th.fingerprint, cal, tolerance, changes)
