@@ -8,12 +8,13 @@ Arrays travel as ``[shape, raw little-endian float64 bytes]``, tuples as arrays,
 maps. Sender id 0 is infrastructure (plant, launcher, CLI); robots are 1..N.
 
 :func:`decode` validates everything and raises :class:`~fdir.netem.errors.WireError` (and nothing
-else) with a stable ``reason`` code from :data:`REASONS`. One set of checks (the functions
-below), two callers: pydantic's validators for every kind, and one straight-line decoder for
-each hot kind (YHat, Measurement, Input: several a tick per robot), which skips pydantic's
-per-message overhead. tests/test_netem_wire.py proves both accept the same payloads and build
-equal messages. Receivers count rejections with a :class:`RejectCounter`, which logs once per
-reason.
+else) with a stable ``reason`` code from :data:`REASONS`. The rules live in the models'
+validators. The hot kinds (YHat, Measurement, Input: several a tick per robot) first meet a
+fast predicate that builds the message without pydantic's per-message overhead; whatever it
+does not accept goes through pydantic, which names the reason (or accepts it after all: the
+predicate is an optimisation, never the judge). tests/test_netem_wire.py proves the two
+accept exactly the same payloads and build equal messages. Receivers count rejections with a
+:class:`RejectCounter`, which logs once per reason.
 """
 
 from __future__ import annotations
