@@ -565,8 +565,8 @@ def trusted_yhat(sender: int, seq: int, stamp: float, step: int, members: tuple[
 
 
 # The hot decoders: one predicate over the whole message, no call per field. A message it
-# does not accept goes to pydantic, which accepts it after all (the fuzz test proves it never
-# does) or names the reason. So the reasons and the rules live in one place, the models.
+# does not accept goes to pydantic, which names the reason (and which, the agreement test
+# shows, never accepts what the predicate refused). The rules live in one place, the models.
 
 
 def _finite(data: bytes, count: int) -> bool:
