@@ -36,7 +36,9 @@ from fdir.netem.links import LinkModel, LinkSettings, link_rng
 from fdir.netem.transport import (
     Callback,
     LivelinessCallback,
+    Mailbox,
     QueryHandler,
+    RingMailbox,
     Subscription,
     Transport,
     TransportState,
@@ -50,6 +52,9 @@ if TYPE_CHECKING:
 
 _log = logging.getLogger(__name__)
 _EPS = 1e-9
+# poll=True: y_hat kept per source between pumps; a reader that stalls longer than this many
+# of a source's messages loses the oldest (counted as seq_gaps: they never reached the links).
+POLL_KEEP = 64
 
 
 class LinkStats(BaseModel):
@@ -135,6 +140,8 @@ class EmulatedTransport:
     does not depend on arrival timing). ``quantum``: deliver at the first multiple of it at or
     after the computed time. ``seed``: with (src, dst), the seed of each link's generator.
     ``listen_commands``: apply NetCommands arriving on ``fdir/<team>/net/cmd``.
+    ``poll`` (with ``sources``): the sources' y_hat wait in mailboxes until :meth:`pump`
+    (no callback per arrival; a realtime robot pumps once per tick).
     """
 
     def __init__(
@@ -151,6 +158,7 @@ class EmulatedTransport:
         listen_commands: bool = True,
         size_of: Callable[[Message], int] | None = None,
         sources: Iterable[int] | None = None,
+        poll: bool = False,
     ) -> None:
         if quantum is not None and not quantum > 0:
             raise ValueError(f"quantum = {quantum!r}: must be > 0")
@@ -174,6 +182,8 @@ class EmulatedTransport:
         # ``sources``: listen to these robots' y_hat only (a robot's neighbours), so a team
         # of N does not carry N^2 y_hat streams; None: every robot's.
         self._source_subs: dict[int, Subscription] = {}
+        self._poll = poll and sources is not None
+        self._boxes: dict[int, Mailbox] = {}
         self._own: list[Subscription] = []
         if sources is None:
             self._own.append(inner.subscribe(self._yhat_expr, self._arrive))
@@ -208,13 +218,17 @@ class EmulatedTransport:
     def add_source(self, src: int) -> None:
         """Start receiving robot ``src``'s y_hat (only with an explicit ``sources`` list)."""
         self._open()
+        if self._poll:
+            if src not in self._boxes:
+                self._boxes[src] = self._inner.mailbox(keys.yhat(self.team, src), POLL_KEEP)
+            return
         if src not in self._source_subs:
             self._source_subs[src] = self._inner.subscribe(keys.yhat(self.team, src),
                                                            self._arrive)
 
     def drop_source(self, src: int) -> None:
         """Stop receiving robot ``src``'s y_hat (an excluded teammate)."""
-        sub = self._source_subs.pop(src, None)
+        sub = self._source_subs.pop(src, None) or self._boxes.pop(src, None)
         if sub is not None:
             with contextlib.suppress(TransportClosedError):
                 sub.close()
@@ -240,6 +254,22 @@ class EmulatedTransport:
 
         return MessageStream(self, keyexpr)
 
+    def mailbox(self, keyexpr: str, capacity: int = 1) -> Mailbox:
+        # What comes out of the links (y_hat) as well as what passes: a ring on ourselves.
+        self._open()
+        return RingMailbox(self, keyexpr, capacity)
+
+    def pump(self) -> int:
+        """``poll=True``: take every y_hat that arrived since the last pump through the
+        links now (its arrival time is now: a realtime robot pumps once per tick). Returns
+        how many."""
+        n = 0
+        for box in tuple(self._boxes.values()):
+            for key, msg in box.drain():
+                self._arrive(key, msg)
+                n += 1
+        return n
+
     def rejected(self) -> dict[str, int]:
         return self._inner.rejected()
 
@@ -261,12 +291,13 @@ class EmulatedTransport:
         if self._state is TransportState.CLOSED:
             return
         self._state = TransportState.CLOSED
-        for s in (*self._own, *self._source_subs.values(),
+        for s in (*self._own, *self._source_subs.values(), *self._boxes.values(),
                   *(x.inner for x in self._subs if x.inner is not None)):
             with contextlib.suppress(TransportClosedError):
                 s.close()
         self._subs.clear()
         self._source_subs.clear()
+        self._boxes.clear()
         self._inner.close()
 
     def __enter__(self) -> EmulatedTransport:

@@ -38,6 +38,17 @@ class Subscription(Protocol):
 
 
 @runtime_checkable
+class Mailbox(Protocol):
+    """Messages kept for a reader that asks (see :meth:`Transport.mailbox`)."""
+
+    def drain(self) -> list[tuple[str, Message]]:
+        """Every message kept since the last drain, oldest first (bad payloads are
+        rejected and counted on the way, as for a subscription)."""
+
+    def close(self) -> None: ...
+
+
+@runtime_checkable
 class Transport(Protocol):
     """What a robot, the plant or the CLI needs from the network."""
 
@@ -53,6 +64,11 @@ class Transport(Protocol):
 
     def stream(self, keyexpr: str) -> MessageStream:
         """The async-iterator form of :meth:`subscribe`: ``async for key, msg in ...``."""
+
+    def mailbox(self, keyexpr: str, capacity: int = 1) -> Mailbox:
+        """Keep the newest ``capacity`` messages on keys matching ``keyexpr`` until
+        :meth:`Mailbox.drain`: an arrival costs the reader nothing (no callback, no
+        wake-up) until it asks, as a realtime loop does once per tick."""
 
     def rejected(self) -> dict[str, int]:
         """Payloads dropped at this end, by :data:`fdir.netem.wire.REASONS` code."""
@@ -120,6 +136,30 @@ class _Watch:
     def __init__(self, keyexpr: str, callback: LivelinessCallback) -> None:
         self.keyexpr = keyexpr
         self.callback = callback
+
+
+class RingMailbox:
+    """A ring of the newest ``capacity`` messages, filled by a subscription on
+    ``transport`` (for transports without a native one: the bus, the emulator)."""
+
+    __slots__ = ("_ring", "_sub")
+
+    def __init__(self, transport: Transport, keyexpr: str, capacity: int) -> None:
+        if capacity < 1:
+            raise ValueError(f"capacity = {capacity!r}: must be >= 1")
+        self._ring: deque[tuple[str, Message]] = deque(maxlen=capacity)
+        self._sub = transport.subscribe(keyexpr, self._put)
+
+    def _put(self, key: str, msg: Message) -> None:
+        self._ring.append((key, msg))
+
+    def drain(self) -> list[tuple[str, Message]]:
+        out = list(self._ring)
+        self._ring.clear()
+        return out
+
+    def close(self) -> None:
+        self._sub.close()
 
 
 class _Sub:
@@ -281,6 +321,10 @@ class MemoryTransport:
         from fdir.netem.aio import MessageStream
 
         return MessageStream(self, keyexpr)
+
+    def mailbox(self, keyexpr: str, capacity: int = 1) -> Mailbox:
+        self._open()
+        return RingMailbox(self, keyexpr, capacity)
 
     def rejected(self) -> dict[str, int]:
         return self._rejects.counts()

@@ -31,6 +31,7 @@ from fdir.netem.errors import (
 from fdir.netem.transport import (
     Callback,
     LivelinessCallback,
+    Mailbox,
     QueryHandler,
     Subscription,
     TransportState,
@@ -87,6 +88,38 @@ class _Handle:
 
     def __exit__(self, *_exc: object) -> None:
         self.close()
+
+
+class _ZenohMailbox:
+    """A zenoh subscriber on a ring channel: zenoh's thread only pushes the sample (no
+    Python, no GIL); :meth:`drain` decodes on the reader's thread."""
+
+    __slots__ = ("_handle", "_limits", "_rejects", "_sub")
+
+    def __init__(self, owner: ZenohTransport, sub: zenoh.Subscriber[zenoh.handlers.Handler[
+            zenoh.Sample]]) -> None:
+        self._sub = sub
+        self._handle = owner._keep(sub)
+        self._rejects = owner._rejects
+        self._limits = owner.limits
+
+    def drain(self) -> list[tuple[str, Message]]:
+        out: list[tuple[str, Message]] = []
+        recv, decode_, limits = self._sub.try_recv, self._rejects.decode, self._limits
+        while True:
+            try:
+                sample = recv()
+            except zenoh.ZError:  # undeclared under us (closing)
+                return out
+            if sample is None:
+                return out
+            key = str(sample.key_expr)
+            msg = decode_(sample.payload.to_bytes(), key, limits)
+            if msg is not None:
+                out.append((key, msg))
+
+    def close(self) -> None:
+        self._handle.close()
 
 
 class ZenohTransport:
@@ -227,6 +260,16 @@ class ZenohTransport:
         from fdir.netem.aio import MessageStream
 
         return MessageStream(self, keyexpr)
+
+    def mailbox(self, keyexpr: str, capacity: int = 1) -> Mailbox:
+        self._open()
+        if capacity < 1:
+            raise ValueError(f"capacity = {capacity!r}: must be >= 1")
+        try:
+            sub = self._session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(capacity))
+        except zenoh.ZError as exc:
+            raise TransportError(f"declare_subscriber({keyexpr!r}): {exc}") from exc
+        return _ZenohMailbox(self, sub)
 
     def rejected(self) -> dict[str, int]:
         return self._rejects.counts()

@@ -12,6 +12,7 @@ if isolated at that instant.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from typing import Literal
@@ -24,7 +25,7 @@ from fdir.cli.runners.exchange import Inbox
 from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
 from fdir.netem.emulator import EmulatedTransport
-from fdir.netem.transport import Transport
+from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
     Event,
     Input,
@@ -64,6 +65,7 @@ class AgentProcess(ProcessBase):
         self.resizes: list[Resize] = []
         self.seq = 0
         self._emu: EmulatedTransport | None = None
+        self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
 
     # ------------------------------------------------------------------ callbacks
     def _on_meas(self, _key: str, msg: Message) -> None:
@@ -76,6 +78,12 @@ class AgentProcess(ProcessBase):
 
     def _on_arrival(self, _src: int, _msg: Message) -> None:
         self.poke()
+
+    def _take_meas(self) -> None:
+        assert self._meas_box is not None
+        for _key, msg in self._meas_box.drain():
+            if isinstance(msg, Measurement) and msg.step >= self.latest_step:
+                self.latest, self.latest_step = msg.x_m, msg.step
 
     @property
     def emu(self) -> EmulatedTransport:
@@ -98,11 +106,17 @@ class AgentProcess(ProcessBase):
             clock="stamp" if lockstep else "arrival",
             listen_commands=True,
             sources=self.neighbours,
+            # Realtime: nobody waits for an arrival, so none wakes anything; the loop reads
+            # what came once per tick (pump, drain).
+            poll=not lockstep,
         )
         for j in self.neighbours:
             emu.subscribe(keys.yhat(spec.team, j), self.inbox.put)
-        emu.add_arrival_listener(self._on_arrival)
-        transport.subscribe(keys.meas(spec.team, i), self._on_meas)
+        if lockstep:
+            emu.add_arrival_listener(self._on_arrival)
+            transport.subscribe(keys.meas(spec.team, i), self._on_meas)
+        else:
+            self._meas_box = transport.mailbox(keys.meas(spec.team, i), 1)
 
     def teardown(self) -> None:
         if self._emu is not None:
@@ -116,8 +130,14 @@ class AgentProcess(ProcessBase):
         if self.lockstep:
             await self.waker.wait(lambda: 0 in self.meas or self.stop)
             return None if self.stop else self.meas[0]
-        await self.waker.wait(lambda: self.latest is not None or self.stop)
-        return None if self.stop else self.latest
+        # Realtime: the plant's first measurement comes at its first tick; look for it at a
+        # tenth of a tick (the loop's own timer: nothing else wakes it in realtime).
+        pause = self.spec.scenario.dt / self.spec.speed / 10
+        while True:
+            self._take_meas()
+            if self.latest is not None or self.stopping():
+                return None if self.stopping() else self.latest
+            await asyncio.sleep(pause)
 
     async def body(self, transport: Transport) -> None:
         spec, sc = self.spec, self.spec.scenario
@@ -150,15 +170,17 @@ class AgentProcess(ProcessBase):
             if self.stopping():
                 break
             t = k * dt
+            if not lockstep:
+                emu.pump()
             clock.run_until(t)
             if lockstep:
                 x_m = meas.pop(k)
                 received = estimates
             else:
+                self._take_meas()
                 assert self.latest is not None
                 x_m = self.latest
-                # A snapshot: zenoh's thread may write a slot meanwhile (dict() is atomic).
-                received = dict(estimates)
+                received = estimates
             if self.gone:
                 for rid in list(self.gone):
                     if rid not in dead_handled and rid in brain.members:

@@ -21,7 +21,7 @@ from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.build import Streams, make_plant
 from fdir.netem import keys
-from fdir.netem.transport import Transport
+from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
     Control,
     FaultAck,
@@ -53,16 +53,21 @@ class PlantProcess(ProcessBase):
         self.u = np.zeros((len(self.ids), sc.dim))  # realtime: the latest u of each robot
         self.t = 0.0
         self._announced = False
+        self._inputs_box: Mailbox | None = None
         # Fault commands come on zenoh's thread; the plant steps on the loop's.
         self._lock = threading.Lock()
 
-    def _on_input(self, _key: str, msg: Message) -> None:
+    def _on_input(self, _key: str, msg: Message) -> None:  # lockstep
         if isinstance(msg, Input) and msg.sender in self.row:
-            if self.lockstep:
-                self.inputs.setdefault(msg.step, {})[msg.sender] = msg.u
-                self.poke()
-            else:
-                self.u[self.row[msg.sender]] = msg.u  # zero-order hold: no wake-up
+            self.inputs.setdefault(msg.step, {})[msg.sender] = msg.u
+            self.poke()
+
+    def _take_inputs(self) -> None:  # realtime: the latest u of each robot (zero-order hold)
+        assert self._inputs_box is not None
+        row, u = self.row, self.u
+        for _key, msg in self._inputs_box.drain():
+            if isinstance(msg, Input) and msg.sender in row:
+                u[row[msg.sender]] = msg.u
 
     def on_gone(self, robot: int) -> None:
         _log.warning("robot %d went away at t=%.2f", robot, self.t)
@@ -98,7 +103,12 @@ class PlantProcess(ProcessBase):
 
     def setup(self, transport: Transport) -> None:
         team = self.spec.team
-        transport.subscribe(keys.all_robots(team, keys.Channel.INPUT), self._on_input)
+        inputs = keys.all_robots(team, keys.Channel.INPUT)
+        if self.lockstep:
+            transport.subscribe(inputs, self._on_input)
+        else:
+            # Read once per tick; room for a few ticks of every robot's input.
+            self._inputs_box = transport.mailbox(inputs, 4 * len(self.ids))
         transport.declare_queryable(keys.fault(team), self._on_fault)
 
     def may_announce(self) -> bool:
@@ -195,6 +205,7 @@ class PlantProcess(ProcessBase):
         k = 0
         while (forever or k < steps) and not self.stop:
             await clock.wait_step(k, _always, self.waker)
+            self._take_inputs()
             with lock:
                 self.t = k * dt
                 xm = self.plant.measure(self.t)
