@@ -195,23 +195,37 @@ def _hot_arrays() -> st.SearchStrategy[list[Any]]:
             o[2 + i % (len(o) - 2)] = v
         return o
 
-    return st.tuples(st.sampled_from(good),
-                     st.lists(st.tuples(st.integers(0, 10), junk), min_size=1, max_size=3)
-                     ).map(replace)
+    def big(t: tuple[int, int, float, int]) -> list[Any]:
+        # A 40-robot y_hat (80 values: the numpy finiteness check) with one value set.
+        n, at, value, sender = t
+        y = np.arange(2.0 * n)
+        y[at % (2 * n)] = value
+        return [1, 1, sender, 0, 0.0, 0, list(range(1, n + 1)), [[n, 2], y.tobytes()]]
+
+    large = st.tuples(st.integers(33, 40), st.integers(0, 79),
+                      st.sampled_from([1e300, -0.0, math.nan, math.inf, -math.inf]),
+                      st.integers(0, 41)).map(big)
+    return st.one_of(
+        st.tuples(st.sampled_from(good),
+                  st.lists(st.tuples(st.integers(0, 10), junk), min_size=1, max_size=3)
+                  ).map(replace),
+        large)
 
 
-@settings(max_examples=3000, deadline=None, derandomize=True,
+@settings(max_examples=2000, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(o=_hot_arrays())
 def test_fast_path_accepts_exactly_what_pydantic_accepts(o: list[Any]) -> None:
     """The hot kinds' predicate and the models' validators agree, message for message: the
-    predicate never lets through what pydantic rejects, nor sends pydantic what it accepts."""
-    fast = _FAST[o[1]](o, LIM)
-    try:
-        ref: Message | None = decode_generic(o, LIM)
-    except WireError:
-        ref = None
-    assert fast == ref
+    predicate never lets through what pydantic rejects, nor sends pydantic what it accepts
+    (under the small test limits and under a 40-robot team without a fixed dimension)."""
+    for lim in (LIM, Limits(max_robot=40)):
+        fast = _FAST[o[1]](o, lim)
+        try:
+            ref: Message | None = decode_generic(o, lim)
+        except WireError:
+            ref = None
+        assert fast == ref, lim
 
 
 def test_reject_counter_logs_once_per_reason(caplog: pytest.LogCaptureFixture) -> None:
