@@ -29,6 +29,7 @@ class Channel(StrEnum):
     YHAT = "yhat"
     INPUT = "input"
     MEAS = "meas"
+    MEAS_ALL = "measurements"
     STATUS = "status"
     TRUTH = "truth"
     FAULT = "fault"
@@ -107,6 +108,11 @@ def truth(team: str) -> str:
     return f"{prefix(team)}/plant/truth"
 
 
+def measurements(team: str) -> str:
+    """Every robot's measurement of one step, in one message (the plant's one put a step)."""
+    return f"{prefix(team)}/plant/measurements"
+
+
 def fault(team: str) -> str:
     return f"{prefix(team)}/plant/fault"
 
@@ -156,7 +162,7 @@ def parse(key: str) -> KeyInfo | None:
         except ValueError:
             return None
         return KeyInfo(team, channel, int(ident)) if channel in _PER_ROBOT else None
-    if kind == "plant" and len(parts) == 4 and parts[3] in ("truth", "fault"):
+    if kind == "plant" and len(parts) == 4 and parts[3] in ("truth", "fault", "measurements"):
         return KeyInfo(team, Channel(parts[3]))
     if kind == "plant" and len(parts) == 4 and parts[3] == "report":
         return KeyInfo(team, Channel.PLANT_REPORT)

@@ -255,6 +255,27 @@ class Measurement(Message):
         _check_vector(self.x_m, "x_m", lim)
 
 
+class Measurements(Message):
+    """Every robot's x_{i,m} = x_i + eta_i, eq. (3), of one step in one message from the
+    plant (sender 0): row p of ``x_m`` is robot ``ids[p]``'s. One put a step instead of N
+    (each robot reads its own row)."""
+
+    KIND: ClassVar[int] = 13
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.MEAS_ALL
+
+    sender: int = 0
+    step: int = Field(ge=0, lt=_U63)
+    ids: tuple[int, ...]
+    x_m: Array
+
+    def _check(self, lim: Limits) -> None:
+        if self.sender != 0:
+            raise WireError("sender_mismatch", f"sender = {self.sender}: measurements come "
+                            "from 0")
+        _check_ids(self.ids, "ids", lim)
+        _check_rows(self.x_m, "x_m", len(self.ids), lim)
+
+
 class Input(Message):
     """u_i, eq. (14)/(15), from robot ``sender`` to the plant."""
 
@@ -464,7 +485,7 @@ KINDS: dict[int, type[Message]] = {
     cls.KIND: cls
     for cls in (
         YHat, Measurement, Input, Truth, FaultCommand, FaultAck, NetCommand, Status,
-        Control, Event, Report, PlantReport,
+        Control, Event, Report, PlantReport, Measurements,
     )
 }
 _FIELDS: dict[type[Message], tuple[str, ...]] = {
@@ -644,6 +665,44 @@ def _fast_measurement(o: list[Any], lim: Limits) -> Message | None:
                                 "stamp": stamp, "step": step, "robot": robot, "x_m": x_m})
 
 
+def _fast_measurements(o: list[Any], lim: Limits) -> Message | None:
+    head = _fast_header(o, 8)
+    if head is None or head[0] != 0:
+        return None
+    ids, x = o[6], o[7]
+    if type(ids) is not list or not ids:
+        return None
+    prev = 0
+    for v in ids:
+        if type(v) is not int or v <= prev:
+            return None
+        prev = v
+    if prev > lim.max_robot or type(x) is not list or len(x) != 2:
+        return None
+    shape, data = x
+    if type(shape) is not list or len(shape) != 2 or type(data) is not bytes:
+        return None
+    r, c = shape
+    if not (r == len(ids) and type(c) is int and 1 <= c <= _MAX_DIM
+            and (lim.dim is None or c == lim.dim) and len(data) == 8 * r * c
+            and _finite(data, r * c)):
+        return None
+    _, seq, stamp, step = head
+    return _build(Measurements, {"version": WIRE_VERSION, "sender": 0, "seq": seq,
+                                 "stamp": stamp, "step": step, "ids": tuple(ids),
+                                 "x_m": np.frombuffer(data, dtype="<f8").reshape(r, c)})
+
+
+def trusted_measurements(seq: int, stamp: float, step: int, ids: tuple[int, ...],
+                         x_m: FloatArray) -> Measurements:
+    """Measurements from values the plant made itself (no validation; the receivers
+    validate)."""
+    m = _build(Measurements, {"version": WIRE_VERSION, "sender": 0, "seq": seq, "stamp": stamp,
+                              "step": step, "ids": ids, "x_m": x_m})
+    assert isinstance(m, Measurements)
+    return m
+
+
 def _fast_input(o: list[Any], lim: Limits) -> Message | None:
     head = _fast_header(o, 7)
     if head is None or not 1 <= head[0] <= lim.max_robot:
@@ -657,7 +716,7 @@ def _fast_input(o: list[Any], lim: Limits) -> Message | None:
 
 
 _FAST: dict[int, Callable[[list[Any], Limits], Message | None]] = {
-    1: _fast_yhat, 2: _fast_measurement, 3: _fast_input,
+    1: _fast_yhat, 2: _fast_measurement, 3: _fast_input, 13: _fast_measurements,
 }
 
 

@@ -29,7 +29,7 @@ from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
     Event,
     Input,
-    Measurement,
+    Measurements,
     Message,
     Report,
     Status,
@@ -66,24 +66,35 @@ class AgentProcess(ProcessBase):
         self.seq = 0
         self._emu: EmulatedTransport | None = None
         self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
+        self._ids: tuple[int, ...] = ()  # the ids of the last Measurements, and our row in them
+        self._at = -1
 
     # ------------------------------------------------------------------ callbacks
-    def _on_meas(self, _key: str, msg: Message) -> None:
-        if isinstance(msg, Measurement):
-            if self.lockstep:
-                self.meas[msg.step] = msg.x_m
-            if msg.step >= self.latest_step:
-                self.latest, self.latest_step = msg.x_m, msg.step
-            self.poke()
+    def _row(self, msg: Measurements) -> FloatArray | None:
+        """This robot's row of the team's measurements (None if it is not in them)."""
+        ids = msg.ids
+        if ids is not self._ids:
+            self._ids = ids
+            self._at = ids.index(self.robot) if self.robot in ids else -1
+        return None if self._at < 0 else msg.x_m[self._at]
+
+    def _on_meas(self, _key: str, msg: Message) -> None:  # lockstep
+        if isinstance(msg, Measurements):
+            x_m = self._row(msg)
+            if x_m is not None:
+                self.meas[msg.step] = x_m
+                self.poke()
 
     def _on_arrival(self, _src: int, _msg: Message) -> None:
         self.poke()
 
-    def _take_meas(self) -> None:
+    def _take_meas(self) -> None:  # realtime
         assert self._meas_box is not None
         for _key, msg in self._meas_box.drain():
-            if isinstance(msg, Measurement) and msg.step >= self.latest_step:
-                self.latest, self.latest_step = msg.x_m, msg.step
+            if isinstance(msg, Measurements) and msg.step >= self.latest_step:
+                x_m = self._row(msg)
+                if x_m is not None:
+                    self.latest, self.latest_step = x_m, msg.step
 
     @property
     def emu(self) -> EmulatedTransport:
@@ -114,9 +125,9 @@ class AgentProcess(ProcessBase):
             emu.subscribe(keys.yhat(spec.team, j), self.inbox.put)
         if lockstep:
             emu.add_arrival_listener(self._on_arrival)
-            transport.subscribe(keys.meas(spec.team, i), self._on_meas)
+            transport.subscribe(keys.measurements(spec.team), self._on_meas)
         else:
-            self._meas_box = transport.mailbox(keys.meas(spec.team, i), 1)
+            self._meas_box = transport.mailbox(keys.measurements(spec.team), 1)
 
     def teardown(self) -> None:
         if self._emu is not None:

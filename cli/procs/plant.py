@@ -27,10 +27,10 @@ from fdir.netem.wire import (
     FaultAck,
     FaultCommand,
     Input,
-    Measurement,
     Message,
     PlantReport,
     Truth,
+    trusted_measurements,
 )
 from fdir.plant.faults import FaultError, fault_from_fields
 from numpy.typing import NDArray
@@ -54,6 +54,7 @@ class PlantProcess(ProcessBase):
         self.t = 0.0
         self._announced = False
         self._inputs_box: Mailbox | None = None
+        self._meas_key = keys.measurements(spec.team)
         # Fault commands come on zenoh's thread; the plant steps on the loop's.
         self._lock = threading.Lock()
 
@@ -129,11 +130,9 @@ class PlantProcess(ProcessBase):
             await self._realtime(transport)
 
     def _publish_meas(self, transport: Transport, k: int, xm: FloatArray) -> None:
-        team, t = self.spec.team, k * self.spec.scenario.dt
-        for p, r in enumerate(self.ids):
-            transport.publish(
-                keys.meas(team, r), Measurement(seq=k, stamp=t, step=k, robot=r, x_m=xm[p])
-            )
+        # One put a step for the whole team (each robot reads its row), not one per robot.
+        transport.publish(self._meas_key, trusted_measurements(
+            k, k * self.spec.scenario.dt, k, self.ids, xm))
 
     def _truth(self, transport: Transport, k: int) -> None:
         transport.publish(
