@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 from pathlib import Path
 
@@ -39,11 +40,14 @@ def main() -> None:
     th = resolve_thresholds(sc)
     ids = sc.ids
     table = tuple(tuple(th[i].constant[k] for k in ids) for i in ids)
+    load0 = os.getloadavg()[0]
     inproc = run_inprocess(sc, th, seed=args.seed)
+    load1 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as work:
         dist = run_distributed(
             sc, table, mode=Mode.LOCKSTEP, seed=args.seed, port=free_port(), workdir=Path(work)
         )
+    load2 = os.getloadavg()[0]
     a, b = summarise(sc, inproc), summarise(sc, dist, mode="lockstep")
     out = {
         "scenario": sc.name,
@@ -53,13 +57,17 @@ def main() -> None:
         "lockstep_rtf": round(sc.duration / dist.wall_s, 1),
         "ratio": round(inproc.wall_s / dist.wall_s, 3),
         "same_decisions": all(a[k] == b[k] for k in SAME),
+        "load": {"before": round(load0, 2), "after_inprocess": round(load1, 2),
+                 "after_lockstep": round(load2, 2)},
     }
     if args.json:
         print(json.dumps(out))
     else:
         print(f"{sc.name}: {len(ids)} robots, {sc.duration:g} s simulated, seed {args.seed}")
-        print(f"  in-process          {out['inprocess_rtf']:8.1f} x real time")
-        print(f"  lockstep processes  {out['lockstep_rtf']:8.1f} x real time")
+        print(f"  in-process          {out['inprocess_rtf']:8.1f} x real time"
+              f"   (load {load0:.1f} -> {load1:.1f})")
+        print(f"  lockstep processes  {out['lockstep_rtf']:8.1f} x real time"
+              f"   (load {load1:.1f} -> {load2:.1f})")
         print(
             f"  lockstep / in-process speed {out['ratio']:.3f}; same decisions: "
             f"{out['same_decisions']}"
