@@ -22,7 +22,13 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 SOURCES = ("pyproject.toml", "README.md", "agents", "plant", "netem", "cli", "scenarios")
-SUBPACKAGES = ("agents", "plant", "netem", "cli", "cli/commands", "cli/runners", "scenarios")
+PACKAGE_DIRS = ("agents", "plant", "netem", "cli", "scenarios")  # fdir.<name>
+
+
+def source_modules() -> list[str]:
+    """Every module of the checkout, as its path inside the wheel (fdir/cli/runners/x.py)."""
+    return sorted(f"fdir/{p.relative_to(ROOT).as_posix()}" for d in PACKAGE_DIRS
+                  for p in (ROOT / d).rglob("*.py") if "__pycache__" not in p.parts)
 
 
 def _run(*cmd: str | Path, cwd: Path, env: dict[str, str] | None = None,
@@ -56,8 +62,11 @@ def test_the_wheel_holds_only_the_fdir_package(wheel: Path) -> None:
     (info,) = [t for t in tops if t.endswith(".dist-info")]
     assert tops == {"fdir", info}, tops
     assert info.startswith("fdir-")
-    for sub in SUBPACKAGES:
-        assert f"fdir/{sub}/__init__.py" in names, sub
+    # Every module of the checkout is in the wheel: a sub-package left out of
+    # [tool.setuptools] packages in pyproject.toml would be missing here.
+    missing = [m for m in source_modules() if m not in names]
+    assert not missing, f"not in the wheel (add the sub-package to pyproject.toml): {missing}"
+    assert "fdir/cli/runners/result.py" in names and "fdir/netem/wire.py" in names
     assert "fdir/__init__.py" not in names  # a namespace package: no code of its own
     for scenario in ("paper_experiment", "paper_sim", "team"):
         assert f"fdir/scenarios/{scenario}.toml" in names, scenario
