@@ -113,9 +113,10 @@ def test_lockstep_with_impairments_equals_inprocess(tmp_path: Path) -> None:
 
 # Realtime against in-process, same seed: robots on their own timers act on estimates a tick
 # or more stale, so decisions come a little later and the task error differs. Tolerances,
-# for a run that kept up (p99 tick lateness within one step, as the summary reports):
-DECISION_S = 1.0  # each isolation / resize / detection latency within 1 s of in-process
-TASK_M = 0.1  # centroid and formation RMS within 0.1 m (the formation radius is 0.5 m)
+# for a run that kept up (p99 tick lateness within one step, as the summary reports); seen
+# here in such a run (p99 4.5 ms): isolations 0.00-0.01 s later, task errors 0.0003 m apart.
+DECISION_S = 0.5  # each isolation / resize / detection latency within 0.5 s of in-process
+TASK_M = 0.02  # centroid and formation RMS within 2 cm (the formation radius is 0.5 m)
 DELIVERED = 0.95  # each link delivers at least 95 % of what in-process delivers (no loss set)
 SETUP = ("robots", "seed", "duration_s", "dt_s", "faults", "thresholds", "topology", "dim")
 OUTCOME = ("final_members", "false_alarms", "missed", "phi_hat_rms")
