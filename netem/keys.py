@@ -12,6 +12,8 @@
     fdir/<team>/plant/report         PlantReport plant -> launcher, at the end of a run
     fdir/<team>/ctl                  Control     launcher -> every process (start, stop)
     fdir/<team>/alive/<role>/<id>    liveliness tokens (readiness)
+    fdir/<team>/proc/<role>/<id>     queryable: ProcCommand -> ProcInfo (every process:
+                                     what it runs, or stop; `fdir status|down --connect`)
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ class Channel(StrEnum):
     REPORT = "report"
     PLANT_REPORT = "plant_report"
     CONTROL = "ctl"
+    PROC = "proc"
 
 
 def _team(team: str) -> str:
@@ -125,6 +128,18 @@ def alive_all(team: str, role: str | None = None) -> str:
     return f"{prefix(team)}/alive/{role}/*" if role else f"{prefix(team)}/alive/**"
 
 
+def proc(team: str, role: str, ident: int | str) -> str:
+    """The queryable of one process (``role`` plant or robot) of the team."""
+    if not _TEAM.match(role) or not _TEAM.match(str(ident)):
+        raise ValueError(f"process role/id {role!r}/{ident!r}: no '/', '*', '$' or spaces")
+    return f"{prefix(team)}/proc/{role}/{ident}"
+
+
+def proc_all(team: str, role: str | None = None) -> str:
+    """Key expression matching the queryable of every process of the team (of ``role``)."""
+    return f"{prefix(team)}/proc/{role}/*" if role else f"{prefix(team)}/proc/**"
+
+
 @dataclass(frozen=True, slots=True)
 class KeyInfo:
     """A parsed fdir key. ``robot`` is None on plant and net keys; for liveliness keys
@@ -164,6 +179,8 @@ def parse(key: str) -> KeyInfo | None:
         return KeyInfo(team, Channel.NET_CMD)
     if kind == "alive" and len(parts) == 5:
         return KeyInfo(team, None, role=parts[3], ident=parts[4])
+    if kind == "proc" and len(parts) == 5:
+        return KeyInfo(team, Channel.PROC, role=parts[3], ident=parts[4])
     return None
 
 

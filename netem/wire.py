@@ -408,12 +408,15 @@ class Control(Message):
 class Event(Message):
     """A decision of robot ``sender`` at simulated time ``t``: it isolated ``subject``
     (``kind="isolate"``), dropped it from its vectors (``"resize"``, ``members`` left), or
-    noticed a local fault on itself and started compensating (``"local_fault"``)."""
+    noticed a local fault on itself and started compensating (``"local_fault"``). Across
+    hosts: ``"cut_off"`` (``sender`` lost the plant and its teammates: its own link is down),
+    and once the link is back, ``"refused"`` (the team had excluded it and the rejoin rule
+    keeps it out) or ``"rejoined"`` (it is a member again); ``subject`` is ``sender``."""
 
     KIND: ClassVar[int] = 10
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.EVENT
 
-    kind: Literal["isolate", "resize", "local_fault"]
+    kind: Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off"]
     subject: int
     t: float
     members: tuple[int, ...] = ()
@@ -467,18 +470,73 @@ class PlantReport(Message):
         _check_finite(self.phi, "phi")
 
 
+class ProcCommand(Message):
+    """CLI -> one process, or every process of a team through a wildcard query
+    (``fdir status|down --connect``): ``info`` asks what it runs, ``stop`` asks it to stop
+    (it answers first, then stops)."""
+
+    KIND: ClassVar[int] = 13
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.PROC
+
+    sender: int = 0
+    action: Literal["info", "stop"]
+
+
+class ProcInfo(Message):
+    """A process's answer to a ProcCommand: who it is (``role``, ``robot``: 0 for the plant;
+    ``sender`` is the robot id, 0 for the plant), where it runs (``host``, ``pid``), what it
+    runs (the team's ids, ``dim``, ``dt``, ``mode``, ``speed``, ``status_hz``), now: its
+    simulated time ``t``, its ``members`` and whom it ``isolated`` (robots), its link emulation settings as
+    NetworkConfig JSON (robots), whether it is ``stopping``, and its ``rejoin`` rule."""
+
+    KIND: ClassVar[int] = 14
+    CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.PROC
+
+    role: Literal["plant", "robot"]
+    robot: int = Field(ge=0, le=MAX_ROBOT_ID)
+    pid: int = Field(ge=0, lt=_U63)
+    host: str = Field("", max_length=255)
+    mode: str = Field("", max_length=32)
+    speed: float = 1.0
+    robots: tuple[int, ...]
+    dim: int = Field(ge=1, le=64)
+    dt: float = Field(gt=0)
+    status_hz: float = Field(gt=0)
+    t: float = 0.0
+    members: tuple[int, ...] = ()
+    isolated: tuple[int, ...] = ()
+    network: str = Field("", max_length=65536)
+    stopping: bool = False
+    rejoin: str = Field("refuse", max_length=32)
+
+    def _check(self, lim: Limits) -> None:
+        if self.robot != self.sender:
+            raise WireError("sender_mismatch", f"sender {self.sender} != robot {self.robot}")
+        if (self.role == "plant") != (self.robot == 0):
+            raise WireError("bad_field", f"role {self.role!r} with robot {self.robot}")
+        _check_ids(self.robots, "robots", lim)
+        if self.members:
+            _check_ids(self.members, "members", lim)
+        if self.isolated:
+            _check_ids(self.isolated, "isolated", lim)
+        for name in ("speed", "dt", "status_hz", "t"):
+            if not math.isfinite(getattr(self, name)):
+                raise WireError("not_finite", f"{name} is not finite")
+
+
 KINDS: dict[int, type[Message]] = {
     cls.KIND: cls
     for cls in (
         YHat, Measurement, Input, Truth, FaultCommand, FaultAck, NetCommand, Status,
-        Control, Event, Report, PlantReport,
+        Control, Event, Report, PlantReport, ProcCommand, ProcInfo,
     )
 }
 _FIELDS: dict[type[Message], tuple[str, ...]] = {
     cls: tuple(n for n in cls.model_fields if n not in ("version", "sender", "seq", "stamp"))
     for cls in KINDS.values()
 }
-_TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes"}
+_TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes",
+                 "robots"}
 _ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
 
 

@@ -20,10 +20,13 @@ from typing import Any
 
 import zenoh
 from fdir.netem.errors import ZenohConfigError
-from pydantic import BaseModel, ConfigDict, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/(\[[0-9a-fA-F:]+\]|[^:/\[\]]+):(\d+)(#.*)?$")
 _LOOPBACK = {"127.0.0.1", "localhost", "[::1]"}
+
+
+LEASE_KEY = "transport/link/tx/lease"  # ms, zenoh 1.x
 
 
 class Mode(StrEnum):
@@ -55,6 +58,10 @@ class ZenohSettings(BaseModel):
     multicast_scouting: bool = False
     config_file: Path | None = None
     allow_remote: bool = False
+    # Seconds without a message after which this session drops a link (zenoh 1.x
+    # ``transport/link/tx/lease``, 10 s by default): how soon a router notices a host whose
+    # cable was pulled and withdraws its liveliness tokens. None: zenoh's (or the file's).
+    lease: float | None = Field(None, gt=0.05, le=3600.0)
     extra: dict[str, Any] = {}
 
     @field_validator("listen", "connect")
@@ -101,6 +108,8 @@ class ZenohSettings(BaseModel):
             explicit["listen/endpoints"] = list(self.listen)
         if self.connect:
             explicit["connect/endpoints"] = list(self.connect)
+        if self.lease is not None:
+            explicit[LEASE_KEY] = round(self.lease * 1000)
         explicit.update(self.extra)
         try:
             for key, value in defaults.items():

@@ -249,9 +249,10 @@ class ZenohTransport:
         rejects, limits, dispatch = self._rejects, self.limits, self._dispatch
 
         def on_query(query: zenoh.Query) -> None:
-            qkey = str(query.key_expr)
+            # A wildcard query (every process of a team at once) reaches this queryable
+            # too: the request is checked against, and answered on, the key declared here.
             payload = query.payload
-            request = None if payload is None else rejects.decode(payload.to_bytes(), qkey,
+            request = None if payload is None else rejects.decode(payload.to_bytes(), key,
                                                                   limits)
 
             def answer() -> None:
@@ -259,9 +260,9 @@ class ZenohTransport:
                     if request is None:
                         query.reply_err(b"bad request")
                     else:
-                        query.reply(qkey, encode(handler(qkey, request)))
+                        query.reply(key, encode(handler(key, request)))
                 except Exception as exc:
-                    _log.exception("query handler on %s raised", qkey)
+                    _log.exception("query handler on %s raised", key)
                     query.reply_err(f"{type(exc).__name__}: {exc}".encode())
                 finally:
                     query.drop()  # type: ignore[no-untyped-call]  # finalises the reply stream now, not at garbage collection
@@ -292,6 +293,33 @@ class ZenohTransport:
         except zenoh.ZError as exc:
             raise TransportError(f"query {key!r}: {exc}") from exc
         raise QueryTimeoutError(f"query {key!r}: no reply within {timeout} s")
+
+    def query_all(self, keyexpr: str, msg: Message, timeout: float = 5.0
+                  ) -> tuple[list[tuple[str, Message]], list[str]]:
+        """Send ``msg`` to every queryable matching ``keyexpr`` (no consolidation) and
+        collect the replies until each has answered or ``timeout`` passed: ``(key, reply)``
+        pairs and the error replies' texts (a bad reply is one of those)."""
+        self._open()
+        ok: list[tuple[str, Message]] = []
+        errors: list[str] = []
+        try:
+            replies = self._session.get(keyexpr, payload=encode(msg), timeout=timeout,
+                                        target=zenoh.QueryTarget.ALL,
+                                        consolidation=zenoh.ConsolidationMode.NONE)
+            for reply in replies:
+                sample = reply.ok
+                if sample is not None:
+                    key = str(sample.key_expr)
+                    try:
+                        ok.append((key, decode(sample.payload.to_bytes(), None, self.limits)))
+                    except WireError as exc:
+                        errors.append(f"{key}: bad reply: {exc}")
+                    continue
+                err = reply.err
+                errors.append(err.payload.to_string() if err is not None else "?")
+        except zenoh.ZError as exc:
+            raise TransportError(f"query {keyexpr!r}: {exc}") from exc
+        return ok, errors
 
     # ---- liveliness ---------------------------------------------------------------------
 

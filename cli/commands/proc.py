@@ -38,6 +38,10 @@ TopoOpt = Annotated[TopologyKind | None, typer.Option("--topology", help="commun
 ZConfOpt = Annotated[Path | None, typer.Option("--zenoh-config", help="zenoh JSON5 config file")]
 RemoteOpt = Annotated[bool, typer.Option("--allow-remote", help="allow non-loopback endpoints")]
 ForeverOpt = Annotated[bool, typer.Option("--until-stopped", help="realtime: run until stopped")]
+LeaseOpt = Annotated[float | None, typer.Option(
+    "--lease", min=0.1, max=3600,
+    help="seconds of silence after which a link counts as down (zenoh's lease, 10 s by "
+         "default): a router with --lease 2 withdraws a cut-off host's tokens within 2 s")]
 
 
 def _spec(
@@ -54,6 +58,7 @@ def _spec(
     zenoh_config: Path | None,
     allow_remote: bool,
     until_stopped: bool,
+    lease: float | None,
 ) -> RunSpec:
     if spec is not None:
         try:
@@ -74,6 +79,7 @@ def _spec(
             connect=tuple(connect or ()),
             config_file=zenoh_config,
             allow_remote=allow_remote,
+            lease=lease,
         )
     except (ScenarioError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -110,8 +116,10 @@ def agent(
     zenoh_config: ZConfOpt = None,
     allow_remote: RemoteOpt = False,
     until_stopped: ForeverOpt = False,
+    lease: LeaseOpt = None,
 ) -> None:
-    """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped."""
+    """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped.
+    Exit code 3: its link was down, the team excluded it meanwhile and refused it back."""
     options = dict(locals())
     del options["robot"]
     rs = _spec(**options)
@@ -139,6 +147,7 @@ def plant(
     zenoh_config: ZConfOpt = None,
     allow_remote: RemoteOpt = False,
     until_stopped: ForeverOpt = False,
+    lease: LeaseOpt = None,
 ) -> None:
     """Run the plant (dynamics, measurement noise, faults) until the run ends or it is stopped."""
     rs = _spec(**locals())
@@ -156,6 +165,9 @@ def router(
     ] = None,
     allow_remote: RemoteOpt = False,
     zenoh_config: ZConfOpt = None,
+    connect: Annotated[list[str] | None, typer.Option(
+        "--connect", help="another router to join (repeatable): a team over two sites")] = None,
+    lease: LeaseOpt = None,
 ) -> None:
     """Run a Zenoh router (embedded, no other binary) for processes on several machines."""
     import signal
@@ -167,7 +179,8 @@ def router(
     try:
         zs = ZenohSettings(
             mode=ZMode.ROUTER, listen=tuple(listen or ("tcp/127.0.0.1:7447",)),
-            config_file=zenoh_config, allow_remote=allow_remote,
+            connect=tuple(connect or ()), config_file=zenoh_config,
+            allow_remote=allow_remote, lease=lease,
         )
         transport = ZenohTransport.open(zs, name="router")
     except (ValueError, ZenohConfigError, TransportError) as exc:
@@ -176,7 +189,9 @@ def router(
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    typer.echo(f"zenoh router listening on {', '.join(zs.listen)}; Ctrl-C stops it")
+    joined = f", joined to {', '.join(zs.connect)}" if zs.connect else ""
+    typer.echo(f"zenoh router listening on {', '.join(zs.listen)}{joined}; Ctrl-C stops it",
+               )
     try:
         done.wait()
     finally:

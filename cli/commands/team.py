@@ -2,8 +2,10 @@
 
 `up` starts the router, the plant and the robots (cli/launcher.py) and shows the live view
 (cli/view.py); the other commands find the team through its state file (cli/state.py) and
-talk to it over its router as zenoh clients. Exit codes: 0 done, 1 no team / the team
-refused or failed, 2 bad arguments, 3 (status) some process of the team is down.
+talk to it over its router as zenoh clients; with ``--connect ENDPOINT --team NAME`` they
+find it by name through any router it is on, wherever its processes run (each answers on a
+queryable, cli/launch/remote.py). Exit codes: 0 done, 1 no team / the team refused or
+failed, 2 bad arguments, 3 (status) some process of the team is down.
 """
 
 from __future__ import annotations
@@ -13,12 +15,14 @@ import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
 import typer
 from fdir.agents.topology import TopologyKind
 from fdir.cli.launch import launcher as ln
+from fdir.cli.launch import remote as rm
 from fdir.cli.launch import state as st
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.model import (
@@ -31,9 +35,11 @@ from fdir.cli.scenario.model import (
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.view.live import LINK_FIELDS, Snapshot, TeamMonitor, links_table, render, robots_table
 from fdir.netem import keys
-from fdir.netem.config import combine
-from fdir.netem.errors import NetSpecError, TransportError
+from fdir.netem.config import NetworkConfig, combine
+from fdir.netem.errors import NetSpecError, TransportError, ZenohConfigError
 from fdir.netem.wire import FaultAck, FaultCommand, NetCommand, Truth
+from fdir.netem.zconfig import Mode as ZMode
+from fdir.netem.zconfig import ZenohSettings
 from fdir.netem.zenoh_transport import ZenohTransport
 from fdir.plant.faults import FaultError, fault_from_params
 from rich.console import Console
@@ -50,6 +56,11 @@ DEFAULT_SCENARIO = packaged_scenario("team")
 TeamOpt = Annotated[str, typer.Option("--team", envvar="FDIR_TEAM",
                                       help="team name (several teams can run at once)")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="one JSON object on stdout")]
+ConnectOpt = Annotated[list[str] | None, typer.Option(
+    "--connect", help="reach the team by name through this Zenoh router (repeatable), e.g. "
+    "tcp/10.0.0.1:7447, instead of the state file of `fdir up`")]
+RemoteOpt = Annotated[bool, typer.Option(
+    "--allow-remote", help="allow a --connect endpoint that is not on loopback")]
 
 
 def _fail(message: str, code: int = 1) -> typer.Exit:
@@ -78,6 +89,58 @@ def _spec(state: st.TeamState) -> RunSpec:
     except (OSError, ValueError) as exc:
         raise _fail(f"team {state.team!r}: cannot read its spec {state.spec_path}: "
                     f"{exc}") from None
+
+
+@dataclass(frozen=True)
+class _Target:
+    """A running team as the commands need it: from the state file of ``fdir up`` (``state``)
+    or found by name through a router (``remote``)."""
+
+    team: str
+    endpoint: str
+    robots: tuple[int, ...]
+    dim: int
+    dt: float
+    status_hz: float
+    network: NetworkConfig
+    state: st.TeamState | None = None
+    remote: rm.RemoteTeam | None = None
+
+
+def _target(team: str, connect: list[str] | None, allow_remote: bool, timeout: float = 2.0
+            ) -> tuple[_Target, ZenohTransport]:
+    """The team and an open client session on its router (the caller closes it)."""
+    if not connect:
+        state = _state(team)
+        spec = _spec(state)
+        sc = spec.scenario
+        return (_Target(team, state.endpoint, state.robots, sc.dim, sc.dt, spec.status_hz,
+                        state.network, state=state), _connect(state))
+    try:
+        keys.prefix(team)
+        settings = ZenohSettings(mode=ZMode.CLIENT, connect=tuple(connect),
+                                 allow_remote=allow_remote)
+        settings.to_config()
+    except (ValueError, ZenohConfigError) as exc:
+        hint = "" if allow_remote else " (add --allow-remote for another host)"
+        raise _fail(f"{exc}{hint}", 2) from None
+    where = ", ".join(connect)
+    try:
+        transport = ZenohTransport.open(settings, name="fdir-cli")
+    except TransportError as exc:
+        raise _fail(f"cannot reach the router at {where}: {exc}") from None
+    try:
+        found = rm.find_team(transport, team, where, timeout)
+    except (rm.TeamNotFoundError, TransportError) as exc:
+        transport.close()
+        raise _fail(str(exc)) from None
+    odd = found.inconsistent()
+    if odd:
+        err.print(f"warning: team {team!r}: {', '.join(odd)} run a different team shape "
+                  f"than {rm.proc_name(found.first)}", highlight=False)
+    f = found.first
+    return (_Target(team, where, f.robots, f.dim, f.dt, f.status_hz, found.network,
+                    remote=found), transport)
 
 
 # ---- up ----------------------------------------------------------------------------------
@@ -276,25 +339,27 @@ def inject(
     team: TeamOpt = "default",
     timeout: Annotated[float, typer.Option("--timeout", min=0.1,
                                            help="seconds to wait for the plant")] = 5.0,
+    connect: ConnectOpt = None,
+    allow_remote: RemoteOpt = False,
 ) -> None:
     """Inject a fault on a robot of the running team (the plant acknowledges it)."""
-    state = _state(team)
-    if robot not in state.robots:
-        raise _fail(f"robot {robot}: team {team!r} has robots {state.robots[0]}.."
-                    f"{state.robots[-1]}", 2)
     if not clear and kind is None:
         raise _fail("give a fault KIND (e.g. `fdir inject 3 stop`) or --clear", 2)
-    spec = _spec(state)
-    dim, dt = spec.scenario.dim, spec.scenario.dt
     pairs: dict[str, str] = {}
     for p in params or ():
         if "=" not in p:
             raise _fail(f"parameter {p!r}: expected key=value, e.g. value=0.1,0", 2)
         k, v = p.split("=", 1)
         pairs[k.strip()] = v.strip()
+    target, transport = _target(team, connect, allow_remote)
     fault: dict[str, Any] = {}
-    transport = _connect(state)
     try:
+        if robot not in target.robots:
+            raise _fail(f"robot {robot}: team {team!r} has robots {target.robots[0]}.."
+                        f"{target.robots[-1]}", 2)
+        if target.remote is not None and target.remote.plant is None:
+            raise _fail(f"team {team!r}: its plant did not answer through {target.endpoint}")
+        dim, dt = target.dim, target.dt
         if not clear:
             assert kind is not None
             needs_now = at is None and (for_ is not None or "for" in pairs)
@@ -327,22 +392,21 @@ def inject(
 # ---- status / net --------------------------------------------------------------------------
 
 
-def _observe(state: st.TeamState, transport: ZenohTransport, timeout: float
+def _observe(target: _Target, transport: ZenohTransport, timeout: float
              ) -> tuple[Snapshot, list[str]]:
     """A snapshot once every live robot has sent a Status (or ``timeout`` passed), and the
     liveliness keys alive now."""
-    spec = _spec(state)
     # The liveliness get first: issued right after declaring subscribers on the same fresh
     # client session, zenoh 1.10 answers it with no tokens at all.
-    alive = transport.alive(keys.alive_all(state.team), timeout=min(timeout, 2.0))
-    monitor = TeamMonitor(transport, state.team, state.robots, spec.scenario.dt)
+    alive = transport.alive(keys.alive_all(target.team), timeout=min(timeout, 2.0))
+    monitor = TeamMonitor(transport, target.team, target.robots, target.dt)
     try:
         robots = {keys.robot_id(k) for k in alive if "/alive/robot/" in k}
 
         def complete(s: Snapshot) -> bool:
             return all(s.robots[i].status is not None for i in robots if i in s.robots)
 
-        monitor.wait_for(complete, timeout + 2.0 / spec.status_hz)
+        monitor.wait_for(complete, timeout + 2.0 / target.status_hz)
         return monitor.snapshot(), alive
     finally:
         monitor.close()
@@ -353,37 +417,50 @@ def status(
     team: TeamOpt = "default",
     json_out: JsonOpt = False,
     timeout: Annotated[float, typer.Option("--timeout", min=0.1)] = 3.0,
-    watch: Annotated[bool, typer.Option("--watch", help="the live view until Ctrl-C")] = False,
+    watch: Annotated[bool, typer.Option(
+        "--watch", help="the live view until Ctrl-C (with --json: one JSON snapshot a line, "
+        "at most 4 a second, whenever something changed)")] = False,
+    connect: ConnectOpt = None,
+    allow_remote: RemoteOpt = False,
 ) -> None:
     """Each process of the team alive or not, members, isolations, link counters."""
-    state = _state(team)
-    transport = _connect(state)
+    target, transport = _target(team, connect, allow_remote)
     if watch:
         try:
-            _watch(state, transport)
+            _watch(target, transport, json_out)
         finally:
             transport.close()
         return
     try:
-        snap, alive = _observe(state, transport, timeout)
+        snap, alive = _observe(target, transport, timeout)
     finally:
         transport.close()
     procs = {"plant": keys.alive(team, "plant", 0) in alive}
-    procs |= {f"robot {i}": keys.alive(team, "robot", i) in alive for i in state.robots}
+    procs |= {f"robot {i}": keys.alive(team, "robot", i) in alive for i in target.robots}
     all_up = all(procs.values())
+    state, remote = target.state, target.remote
+    exits = state.exits if state is not None else {}
     if json_out:
-        doc = snap.to_json() | {
-            "endpoint": state.endpoint, "supervisor_pid": state.supervisor_pid,
-            "detached": state.detached, "processes": procs,
-            "pids": {c.name: c.pid for c in state.children}, "all_alive": all_up,
-            "exits": state.exits,
-        }
+        doc = snap.to_json() | {"endpoint": target.endpoint, "processes": procs,
+                                "all_alive": all_up, "exits": exits}
+        if state is not None:
+            doc |= {"supervisor_pid": state.supervisor_pid, "detached": state.detached,
+                    "pids": {c.name: c.pid for c in state.children}}
+        if remote is not None:
+            doc |= {"pids": {n: p.pid for n, p in remote.procs.items()},
+                    "hosts": {n: p.host for n, p in remote.procs.items()}}
         sys.stdout.write(json.dumps(doc) + "\n")
     else:
-        down = [n + (f" (exit code {state.exits[n]})" if n in state.exits else "")
+        down = [n + (f" (exit code {exits[n]})" if n in exits else "")
                 for n, a in procs.items() if not a]
-        out.print(f"team {team!r} on {state.endpoint}, supervisor pid {state.supervisor_pid}"
-                  f" ({'detached' if state.detached else 'attached'}): "
+        if state is not None:
+            where = (f"on {state.endpoint}, supervisor pid {state.supervisor_pid}"
+                     f" ({'detached' if state.detached else 'attached'})")
+        else:
+            assert remote is not None
+            hosts = sorted({p.host for p in remote.procs.values()})
+            where = f"through {target.endpoint}, on hosts {', '.join(hosts)}"
+        out.print(f"team {team!r} {where}: "
                   f"{sum(procs.values())}/{len(procs)} processes alive"
                   + (f"; DOWN: {', '.join(down)}" if down else ""), highlight=False)
         out.print(robots_table(snap))
@@ -392,13 +469,22 @@ def status(
         raise typer.Exit(code=3)
 
 
-def _watch(state: st.TeamState, transport: ZenohTransport) -> None:
-    spec = _spec(state)
-    monitor = TeamMonitor(transport, state.team, state.robots, spec.scenario.dt)
-    hint = "Ctrl-C leaves the view (the team keeps running).   " + _hints(state.team)
+def _watch(target: _Target, transport: ZenohTransport, json_out: bool = False) -> None:
+    monitor = TeamMonitor(transport, target.team, target.robots, target.dt)
+    hint = "Ctrl-C leaves the view (the team keeps running).   " + _hints(target.team)
     restore = ln.install_stop_signals()
     try:
-        if sys.stdout.isatty():
+        if json_out:
+            last = ""
+            while True:
+                monitor.wait(0.25)
+                snap = monitor.snapshot().to_json()
+                line = json.dumps(snap)
+                if line != last:  # the same snapshot is not repeated
+                    last = line
+                    sys.stdout.write(json.dumps(snap | {"wall": time.time()}) + "\n")
+                    sys.stdout.flush()
+        elif sys.stdout.isatty():
             with Live(render(monitor.snapshot(), hint=hint), console=out,
                       refresh_per_second=4) as live:
                 while True:
@@ -416,8 +502,7 @@ def _watch(state: st.TeamState, transport: ZenohTransport) -> None:
         monitor.close()
 
 
-def _settings_table(state: st.TeamState) -> Table:
-    net = state.network
+def _settings_table(net: NetworkConfig) -> Table:
     t = Table(title="link settings (as set by up --net / fdir net)", title_justify="left")
     t.add_column("links")
     t.add_column("settings")
@@ -443,6 +528,8 @@ def net(
     team: TeamOpt = "default",
     json_out: JsonOpt = False,
     timeout: Annotated[float, typer.Option("--timeout", min=0.1)] = 5.0,
+    connect: ConnectOpt = None,
+    allow_remote: RemoteOpt = False,
 ) -> None:
     """Change the link emulation of the running team (every robot applies it), or --show."""
     if not specs and not show:
@@ -451,33 +538,32 @@ def net(
         commands = [NetCommand.from_spec(s, stamp=time.time()) for s in specs or ()]
     except (NetSpecError, ValueError) as exc:
         raise _fail(str(exc), 2) from None
-    state = _state(team)
+    target, transport = _target(team, connect, allow_remote)
     try:
-        config = combine(state.network, specs or ())
-    except NetSpecError as exc:
-        raise _fail(str(exc), 2) from None
-    transport = _connect(state)
-    try:
+        try:
+            config = combine(target.network, specs or ())
+        except NetSpecError as exc:
+            raise _fail(str(exc), 2) from None
         if commands:
             key = keys.net_cmd(team)
             if not transport.wait_matching(key, timeout):
                 raise _fail(f"team {team!r}: no robot listens on {key} (within {timeout:g} s)")
             for c in commands:
                 transport.publish(key, c)
-            state = state.model_copy(update={"network": config})
-            st.write_state(state)
+            if target.state is not None:
+                st.write_state(target.state.model_copy(update={"network": config}))
             if not show and not json_out:
                 out.print(f"team {team!r}: sent {len(commands)} net command(s): "
                           f"{'  '.join(specs or ())}", highlight=False)
         if show:
-            snap, _alive = _observe(state, transport, timeout)
+            snap, _alive = _observe(target, transport, timeout)
             if json_out:
                 sys.stdout.write(json.dumps({
                     "team": team, "links": snap.link_counters(),
-                    "settings": state.network.model_dump(mode="json"),
+                    "settings": config.model_dump(mode="json"),
                     "fields": list(LINK_FIELDS)}) + "\n")
             else:
-                out.print(_settings_table(state))
+                out.print(_settings_table(config))
                 out.print(links_table(snap, limit=10_000))
     finally:
         transport.close()
@@ -490,8 +576,15 @@ def net(
 def down(
     team: TeamOpt = "default",
     timeout: Annotated[float, typer.Option("--timeout", min=1)] = 20.0,
+    connect: ConnectOpt = None,
+    allow_remote: RemoteOpt = False,
 ) -> None:
-    """Stop the team: every process, nothing left behind; removes its state file."""
+    """Stop the team: every process, nothing left behind; removes its state file. With
+    --connect: asks each process of the team (found by name) to stop, and waits until each
+    has (the routers keep running)."""
+    if connect:
+        _down_remote(team, connect, allow_remote, timeout)
+        return
     state = _state(team)
     n = 1 + len(state.children)
     killed = ln.stop_detached(state, timeout)
@@ -502,3 +595,34 @@ def down(
         raise _fail(f"team {team!r}: still running after SIGKILL: {', '.join(left)}")
     extra = f" ({', '.join(killed)} had to be killed)" if killed else ""
     out.print(f"team {team!r} stopped: {n} processes, none left{extra}", highlight=False)
+
+
+def _down_remote(team: str, connect: list[str], allow_remote: bool, timeout: float) -> None:
+    target, transport = _target(team, connect, allow_remote)
+    try:
+        try:
+            res = rm.stop_team(transport, team, timeout)
+        except TransportError as exc:
+            raise _fail(f"team {team!r}: {exc}") from None
+    finally:
+        transport.close()
+    assert target.remote is not None
+    known = target.remote.procs | res.asked
+    names = sorted(known, key=lambda n: (n != "plant", int(n.split()[-1]) if " " in n else 0))
+    left = []
+    for key in res.left:
+        info = keys.parse(key)
+        name = "plant" if info is not None and info.role == "plant" else (
+            f"robot {keys.robot_id(key)}")
+        p = known.get(name)
+        left.append(name + (f" (host {p.host}, pid {p.pid})" if p is not None else ""))
+    silent = [n for n in names if n not in res.asked]
+    if silent:
+        err.print(f"warning: {', '.join(silent)} did not acknowledge the stop", highlight=False)
+    for e in res.errors:
+        err.print(f"warning: {e}", highlight=False)
+    if left:
+        raise _fail(f"team {team!r}: still running after {timeout:g} s: {', '.join(left)}")
+    hosts = sorted({p.host for p in known.values()})
+    out.print(f"team {team!r} stopped: {len(names)} processes ({', '.join(names)}) on "
+              f"{', '.join(hosts)}, none left (its routers keep running)", highlight=False)

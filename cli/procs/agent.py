@@ -18,16 +18,17 @@ import logging
 import signal
 import time
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from fdir.agents.brain import Brain, Isolation, Resize
 from fdir.cli.procs.clock import Clock, LockstepClock, RealtimeClock, wait_until
+from fdir.cli.procs.remote import REJOIN_RULE, declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.runners.exchange import Inbox
 from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
-from fdir.netem.aio import loop_dispatch
+from fdir.netem.aio import in_thread, loop_dispatch
 from fdir.netem.emulator import EmulatedTransport
 from fdir.netem.scheduler import AsyncioScheduler, Scheduler, VirtualScheduler
 from fdir.netem.wire import (
@@ -37,6 +38,8 @@ from fdir.netem.wire import (
     Limits,
     Measurement,
     Message,
+    ProcCommand,
+    ProcInfo,
     Report,
     Status,
     YHat,
@@ -58,6 +61,9 @@ class _Shared:
     start: Control | None = None
     stop: bool = False
     dead: dict[int, float] = field(default_factory=dict)  # robot -> wall time it vanished
+    back: dict[int, float] = field(default_factory=dict)  # vanished, then its token returned
+    plant_gone: float | None = None  # wall time the plant's token went (None: it is there)
+    refused: bool = False  # excluded while cut off: the rejoin rule keeps this robot out
 
 
 def open_transport(spec: RunSpec, loop: asyncio.AbstractEventLoop, name: str) -> ZenohTransport:
@@ -91,6 +97,9 @@ class AgentProcess:
         self.isolations: list[Isolation] = []
         self.resizes: list[Resize] = []
         self.seq = 0
+        self.brain: Brain | None = None
+        self.emu: EmulatedTransport | None = None
+        self.t = 0.0
 
     # ------------------------------------------------------------------ callbacks
     def _on_meas(self, _key: str, msg: Message) -> None:
@@ -114,10 +123,33 @@ class AgentProcess:
         if rid is None or rid == self.robot:
             return
         if alive:
-            self.shared.dead.pop(rid, None)
+            if self.shared.dead.pop(rid, None) is not None:
+                self.shared.back[rid] = time.time()
         else:
             self.shared.dead.setdefault(rid, time.time())
         self.clock_notify()
+
+    def _on_plant(self, _key: str, alive: bool) -> None:
+        # Every teammate and the plant going at once means this robot's own link is down:
+        # the plant's token tells the two apart (see _hold_while_cut_off).
+        if alive:
+            self.shared.plant_gone = None
+        elif self.shared.plant_gone is None:
+            self.shared.plant_gone = time.time()
+        self.clock_notify()
+
+    def _stop_asked(self) -> None:
+        self.shared.stop = True
+        self.clock_notify()
+
+    def _proc_state(self) -> dict[str, Any]:
+        b, emu = self.brain, self.emu
+        return {
+            "t": round(self.t, 6),
+            "members": b.members if b is not None else self.spec.scenario.ids,
+            "isolated": tuple(sorted(b.isolated)) if b is not None else (),
+            "network": emu.config.model_dump_json(exclude_unset=True) if emu else "",
+        }
 
     def _stopping(self) -> bool:
         return self.shared.stop
@@ -151,6 +183,7 @@ class AgentProcess:
             listen_commands=True,
             sources=self.neighbours,
         )
+        self.emu = emu
         inbox = Inbox()
         try:
             for j in self.neighbours:
@@ -159,6 +192,8 @@ class AgentProcess:
             transport.subscribe(keys.meas(team, i), self._on_meas)
             transport.subscribe(keys.control(team), self._on_control)
             transport.subscribe_liveliness(keys.alive_all(team, "robot"), self._on_alive)
+            transport.subscribe_liveliness(keys.alive(team, "plant", 0), self._on_plant)
+            declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked)
             transport.declare_token(keys.alive(team, "robot", i))
             _log.info("robot %d ready (%s, team %s)", i, spec.mode, team)
             while self.shared.start is None and not self.shared.stop:
@@ -200,7 +235,7 @@ class AgentProcess:
         steps = round(sc.duration / dt)
         forever = spec.until_stopped and not lockstep
         x0 = await self._first_measurement()
-        brain = make_brain(sc, self.topology, i, self.thresholds, x0)
+        brain = self.brain = make_brain(sc, self.topology, i, self.thresholds, x0)
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
         transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
@@ -225,7 +260,13 @@ class AgentProcess:
             await self.clock.wait_step(k, ready)
             if self._stopping():
                 break
-            t = k * dt
+            t = self.t = k * dt
+            if not lockstep and self.shared.plant_gone is not None:
+                if not await self._hold_while_cut_off(transport, brain, event_key, t):
+                    break
+                assert isinstance(self.clock, RealtimeClock)
+                k = max(k, int(self.clock.sim_now() / dt))  # no burst of catch-up ticks
+                t = self.t = k * dt
             if lockstep:
                 assert isinstance(scheduler, VirtualScheduler)
                 scheduler.run_until(t)
@@ -242,6 +283,15 @@ class AgentProcess:
                     brain.exclude(rid, t)
                     self.isolations.append(Isolation(i, rid, t))
                     self._event(transport, event_key, "isolate", rid, t, brain.members)
+            for rid in list(self.shared.back):
+                del self.shared.back[rid]
+                if rid in brain.isolated and rid not in self.shared.dead:
+                    _log.warning(
+                        "robot %d: robot %d is back (its liveliness token returned) but was "
+                        "excluded at t=%.2f: refused (rejoin rule %r)",
+                        i, rid, brain.isolated[rid], REJOIN_RULE,
+                    )
+                    self._event(transport, event_key, "refused", rid, t, brain.members)
             res = brain.step(t, x_m, inbox.estimates)
             transport.publish(input_key, Input(sender=i, seq=k, stamp=t, step=k, u=res.u))
             transport.publish(yhat_key, self._yhat(brain, k + 1, t + dt))
@@ -308,6 +358,62 @@ class AgentProcess:
             # until the launcher, which has it then, says stop (or a minute has passed).
             await wait_until(lambda: self.shared.stop, self._wake, REPORT_GRACE_S)
 
+    async def _hold_while_cut_off(
+        self, transport: ZenohTransport, brain: Brain, event_key: str, t: float
+    ) -> bool:
+        """The plant's token went: this host is cut off (its teammates' tokens went with
+        it, which is no reason to exclude them) or the plant stopped. Hold (no step) until
+        it is back; then ask the teammates whether they excluded this robot meanwhile.
+        False: leave the team (refused, or stopped)."""
+        i, team = self.robot, self.spec.team
+        _log.warning(
+            "robot %d: lost the plant (and %d teammates) at t=%.2f: this host is cut off, "
+            "or the plant stopped; holding until it is back",
+            i, len(self.shared.dead), t,
+        )
+        self._event(transport, event_key, "cut_off", i, t, brain.members)
+        while not self.shared.stop and self.shared.plant_gone is not None:
+            await wait_until(
+                lambda: self.shared.stop or self.shared.plant_gone is None, self._wake, 3600.0
+            )
+        if self.shared.stop:
+            return False
+        excluded_by: list[int] = []
+        answered: list[int] = []
+        for _attempt in range(3):  # the teammates' queryables may reach us a moment later
+            replies, _errors = await in_thread(
+                transport.query_all, keys.proc_all(team, "robot"), ProcCommand(action="info"),
+                2.0,
+            )
+            infos = [m for _k, m in replies if isinstance(m, ProcInfo) and m.robot != i]
+            answered = sorted(m.robot for m in infos)
+            excluded_by = sorted(m.robot for m in infos if i in m.isolated)
+            if answered:
+                break
+        # Who is really alive now (tokens that went with the link and came back).
+        alive = await in_thread(transport.alive, keys.alive_all(team, "robot"), 2.0)
+        now_alive = {keys.robot_id(k) for k in alive}
+        for rid in list(self.shared.dead):
+            if rid in now_alive:
+                del self.shared.dead[rid]
+        self.shared.back.clear()
+        if excluded_by or not answered:
+            why = (f"robots {excluded_by} excluded it while it was cut off" if excluded_by
+                   else "no teammate answered")
+            _log.warning(
+                "robot %d: the link is back, but %s: refused (rejoin rule %r); leaving the team",
+                i, why, REJOIN_RULE,
+            )
+            self._event(transport, event_key, "refused", i, t, brain.members)
+            self.shared.refused = True
+            return False
+        _log.warning(
+            "robot %d: the link is back and no teammate excluded it (%s answered): rejoined",
+            i, answered,
+        )
+        self._event(transport, event_key, "rejoined", i, t, brain.members)
+        return True
+
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
         return YHat(
@@ -323,7 +429,7 @@ class AgentProcess:
         self,
         transport: ZenohTransport,
         key: str,
-        kind: Literal["isolate", "resize", "local_fault"],
+        kind: Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off"],
         subject: int,
         t: float,
         members: tuple[int, ...],
@@ -374,8 +480,14 @@ class AgentProcess:
 REPORT_GRACE_S = 60.0
 
 
+EXIT_REFUSED = 3
+
+
 def main(spec: RunSpec, robot: int) -> int:
-    """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT."""
+    """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT. Exit code
+    0, or :data:`EXIT_REFUSED` when the team refused this robot back after its link was
+    down."""
+    proc = AgentProcess(spec, robot)
 
     async def runner() -> None:
         loop = asyncio.get_running_loop()
@@ -384,8 +496,8 @@ def main(spec: RunSpec, robot: int) -> int:
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError):
                 loop.add_signal_handler(sig, task.cancel)
-        await AgentProcess(spec, robot).run()
+        await proc.run()
 
     with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
         asyncio.run(runner())
-    return 0
+    return EXIT_REFUSED if proc.shared.refused else 0

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from fdir.cli.procs.agent import REPORT_GRACE_S, open_transport
 from fdir.cli.procs.clock import Clock, LockstepClock, RealtimeClock, wait_until
+from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.build import Streams, initial_positions
 from fdir.netem import keys
@@ -102,6 +103,10 @@ class PlantProcess:
             _log.warning("robot %d went away at t=%.2f", rid, self.t)
         self._notify()
 
+    def _stop_asked(self) -> None:
+        self.stop = True
+        self._notify()
+
     def _on_fault(self, _key: str, msg: Message) -> Message:
         if not isinstance(msg, FaultCommand):
             return FaultAck(ok=False, message=f"expected a FaultCommand, got {type(msg).__name__}")
@@ -138,6 +143,8 @@ class PlantProcess:
             transport.subscribe(keys.control(team), self._on_control)
             transport.subscribe_liveliness(keys.alive_all(team, "robot"), self._on_alive)
             transport.declare_queryable(keys.fault(team), self._on_fault)
+            declare_proc_queryable(transport, spec, 0, lambda: {"t": round(self.t, 6)},
+                                   self._stop_asked)
             transport.declare_token(keys.alive(team, "plant", 0))
             _log.info("plant ready (%s, team %s, %d robots)", spec.mode, team, len(self.ids))
             announced = False
