@@ -210,3 +210,105 @@ class Lab:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
+
+
+# ---- processes on the lab's hosts ------------------------------------------------------------
+
+
+@dataclass
+class Proc:
+    name: str
+    host: str
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+
+    def log(self) -> str:
+        try:
+            return self.log_path.read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            return ""
+
+    def tail(self, lines: int = 15) -> str:
+        return "\n".join(self.log().strip().splitlines()[-lines:])
+
+
+class LineReader:
+    """The stdout lines of a process, read on a thread of their own, so a caller can wait
+    for the next one with a deadline (the readiness signal of a test or a bench)."""
+
+    def __init__(self, popen: subprocess.Popen[bytes]) -> None:
+        import queue
+        import threading
+
+        assert popen.stdout is not None
+        self._q: queue.Queue[str | None] = queue.Queue()
+        self._stream = popen.stdout
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        for raw in self._stream:
+            self._q.put(raw.decode("utf-8", errors="replace"))
+        self._q.put(None)
+
+    def next(self, timeout: float) -> str | None:
+        """The next line; None at the end of the stream or when ``timeout`` passed."""
+        import queue
+
+        try:
+            return self._q.get(timeout=max(0.0, timeout))
+        except queue.Empty:
+            return None
+
+
+@dataclass
+class Procs:
+    """Processes started in a lab's hosts, each in a process group of its own with its log
+    in ``log_dir``; :meth:`reap` (always call it, e.g. from a ``finally``) kills the groups
+    of those still running and waits for every one."""
+
+    lab: Lab
+    log_dir: Path
+    procs: list[Proc] = field(default_factory=list)
+
+    def start(self, name: str, host: str, command: Sequence[str], *, pipe: bool = False,
+              env: dict[str, str] | None = None) -> Proc:
+        """Start ``command`` on ``host`` (``pipe``: its stdout is a pipe, for a
+        :class:`LineReader`; otherwise it goes to the log with stderr)."""
+        log_path = self.log_dir / f"{name.replace(' ', '-')}.log"
+        with log_path.open("ab") as log:
+            p = subprocess.Popen(
+                self.lab.argv(host, command), stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE if pipe else log, stderr=log,
+                start_new_session=True, env=env,
+            )
+        proc = Proc(name, host, p, log_path)
+        self.procs.append(proc)
+        return proc
+
+    def running(self) -> list[Proc]:
+        return [p for p in self.procs if p.popen.poll() is None]
+
+    def reap(self, grace: float = 5.0) -> list[str]:
+        """SIGTERM to every group still running, SIGKILL after ``grace`` s, wait for all;
+        returns the names of those that had to be killed."""
+        import signal
+
+        killed: list[str] = []
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            for p in self.running():
+                with contextlib.suppress(ProcessLookupError, PermissionError):
+                    os.killpg(p.popen.pid, sig)  # a group of its own: start_new_session
+                if sig is signal.SIGKILL:
+                    killed.append(p.name)
+            for p in self.procs:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    p.popen.wait(grace if sig is signal.SIGTERM else None)
+        for p in self.procs:
+            if p.popen.stdout is not None:
+                p.popen.stdout.close()
+        return killed
+
+    def logs(self, lines: int = 15) -> str:
+        return "\n".join(f"--- {p.name} on {p.host} (exit {p.popen.poll()}):\n{p.tail(lines)}"
+                         for p in self.procs)

@@ -6,8 +6,9 @@ default inline on zenoh's thread (they must then be quick and must not call zeno
 counted per reason (:meth:`ZenohTransport.rejected`), never raised into zenoh.
 
 Congestion control per key: ``Delivery.LOCKSTEP`` (block, reliable: nothing is lost, a slow
-receiver slows the sender) or ``Delivery.REALTIME`` (drop, best effort: for y_hat in real
-time, where a stale estimate is worth less than a fresh one).
+receiver slows the sender), ``Delivery.REALTIME`` (drop, best effort: for y_hat in real
+time, where a stale estimate is worth less than a fresh one) or ``Delivery.NONBLOCKING``
+(drop, reliable: the rest of a realtime run, which must never wait on a dead link).
 """
 
 from __future__ import annotations
@@ -44,11 +45,16 @@ LivelinessCallback = Callable[[str, bool], None]
 class Delivery(Enum):
     LOCKSTEP = "lockstep"  # congestion BLOCK, reliable
     REALTIME = "realtime"  # congestion DROP, best effort
+    # congestion DROP, reliable: never waits on a full queue. A router applies the same
+    # rule when it forwards, so one unreachable receiver (a host whose cable was pulled,
+    # until its lease expires) cannot stall the router and, through it, everybody else.
+    NONBLOCKING = "nonblocking"
 
 
 _QOS: dict[Delivery, tuple[zenoh.CongestionControl, zenoh.Reliability]] = {
     Delivery.LOCKSTEP: (zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE),
     Delivery.REALTIME: (zenoh.CongestionControl.DROP, zenoh.Reliability.BEST_EFFORT),
+    Delivery.NONBLOCKING: (zenoh.CongestionControl.DROP, zenoh.Reliability.RELIABLE),
 }
 
 

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.netns import ns_lab  # noqa: F401  (a fixture: network namespaces as hosts)
+
 
 @pytest.fixture(scope="session", autouse=True)
 def fdir_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:

@@ -107,9 +107,10 @@ class _Target:
     remote: rm.RemoteTeam | None = None
 
 
-def _target(team: str, connect: list[str] | None, allow_remote: bool, timeout: float = 2.0
-            ) -> tuple[_Target, ZenohTransport]:
-    """The team and an open client session on its router (the caller closes it)."""
+def _target(team: str, connect: list[str] | None, allow_remote: bool, timeout: float = 2.0,
+            *, wait: bool = False) -> tuple[_Target, ZenohTransport]:
+    """The team and an open client session on its router (the caller closes it). ``wait``
+    (with ``connect``): until the router and the team are there (Ctrl-C gives up)."""
     if not connect:
         state = _state(team)
         spec = _spec(state)
@@ -125,15 +126,29 @@ def _target(team: str, connect: list[str] | None, allow_remote: bool, timeout: f
         hint = "" if allow_remote else " (add --allow-remote for another host)"
         raise _fail(f"{exc}{hint}", 2) from None
     where = ", ".join(connect)
-    try:
-        transport = ZenohTransport.open(settings, name="fdir-cli")
-    except TransportError as exc:
-        raise _fail(f"cannot reach the router at {where}: {exc}") from None
-    try:
-        found = rm.find_team(transport, team, where, timeout)
-    except (rm.TeamNotFoundError, TransportError) as exc:
-        transport.close()
-        raise _fail(str(exc)) from None
+    said = False
+    while True:
+        try:
+            transport = ZenohTransport.open(settings, name="fdir-cli")
+        except TransportError as exc:
+            if not wait:
+                raise _fail(f"cannot reach the router at {where}: {exc}") from None
+            problem = f"no router at {where} yet"
+            transport = None
+        if transport is not None:
+            try:
+                found = rm.find_team(transport, team, where, timeout)
+                break
+            except (rm.TeamNotFoundError, TransportError) as exc:
+                transport.close()
+                if not wait:
+                    raise _fail(str(exc)) from None
+                problem = f"no process of team {team!r} answers yet"
+        if not said:
+            said = True
+            err.print(f"waiting for team {team!r} through {where} ({problem}) ...",
+                      highlight=False)
+        time.sleep(0.5)  # retry pace while nothing is there, not a readiness signal
     odd = found.inconsistent()
     if odd:
         err.print(f"warning: team {team!r}: {', '.join(odd)} run a different team shape "
@@ -424,7 +439,7 @@ def status(
     allow_remote: RemoteOpt = False,
 ) -> None:
     """Each process of the team alive or not, members, isolations, link counters."""
-    target, transport = _target(team, connect, allow_remote)
+    target, transport = _target(team, connect, allow_remote, wait=watch)
     if watch:
         try:
             _watch(target, transport, json_out)

@@ -66,17 +66,33 @@ class _Shared:
     refused: bool = False  # excluded while cut off: the rejoin rule keeps this robot out
 
 
+DROP_WAIT_KEY = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+DROP_WAIT_US = 20_000  # a queue full for 20 ms means a dead link, not a busy machine
+
+
 def open_transport(spec: RunSpec, loop: asyncio.AbstractEventLoop, name: str) -> ZenohTransport:
     sc = spec.scenario
     per_key = {}
+    delivery = Delivery.LOCKSTEP
     if spec.mode == "realtime":
         # A stale estimate is worth less than a fresh one: y_hat is best effort in real time.
         per_key[keys.all_robots(spec.team, keys.Channel.YHAT)] = Delivery.REALTIME
+        # The end-of-run reports are large and wanted whole; nothing else may wait on a
+        # full queue in real time (a host that lost its link would stall its router).
+        per_key[keys.all_robots(spec.team, keys.Channel.REPORT)] = Delivery.LOCKSTEP
+        per_key[keys.plant_report(spec.team)] = Delivery.LOCKSTEP
+        delivery = Delivery.NONBLOCKING
+    zs = spec.zenoh
+    if spec.mode == "realtime" and DROP_WAIT_KEY not in zs.extra:
+        # Dropping after zenoh's 1 ms wait would lose messages whenever this process's
+        # own sending thread is briefly starved of CPU; a router keeps its 1 ms, so a dead
+        # receiver still costs nobody more than that.
+        zs = zs.model_copy(update={"extra": {**zs.extra, DROP_WAIT_KEY: DROP_WAIT_US}})
     return ZenohTransport.open(
-        spec.zenoh,
+        zs,
         limits=Limits(max_robot=sc.team.robots, dim=sc.dim),
         dispatch=loop_dispatch(loop),
-        delivery=Delivery.LOCKSTEP,
+        delivery=delivery,
         per_key=per_key,
         name=name,
     )
@@ -285,7 +301,7 @@ class AgentProcess:
                     self._event(transport, event_key, "isolate", rid, t, brain.members)
             for rid in list(self.shared.back):
                 del self.shared.back[rid]
-                if rid in brain.isolated and rid not in self.shared.dead:
+                if rid in brain.isolated:
                     _log.warning(
                         "robot %d: robot %d is back (its liveliness token returned) but was "
                         "excluded at t=%.2f: refused (rejoin rule %r)",

@@ -161,8 +161,20 @@ class TeamMonitor:
                 members = ",".join(map(str, msg.members))
                 line = (f"robot {msg.sender} resized without robot {msg.subject}: members "
                         f"{members} (at t={msg.t:.2f})")
-            else:
+            elif msg.kind == "local_fault":
                 line = (f"robot {msg.sender} noticed a local fault and compensates "
+                        f"(at t={msg.t:.2f})")
+            elif msg.kind == "cut_off":
+                line = (f"robot {msg.sender} lost the plant and its teammates: its link is "
+                        f"down, holding (at t={msg.t:.2f})")
+            elif msg.kind == "refused" and msg.subject == msg.sender:
+                line = (f"robot {msg.sender} is back but was excluded: refused, it leaves "
+                        f"the team (at t={msg.t:.2f})")
+            elif msg.kind == "refused":
+                line = (f"robot {msg.sender} refuses robot {msg.subject}, back after its "
+                        f"exclusion (at t={msg.t:.2f})")
+            else:
+                line = (f"robot {msg.sender} is back and was never excluded: carries on "
                         f"(at t={msg.t:.2f})")
             self._add(line)
 
