@@ -23,10 +23,13 @@ from __future__ import annotations
 
 import contextlib
 import os
+import queue
 import re
 import secrets
 import shutil
+import signal
 import subprocess
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -237,11 +240,9 @@ class LineReader:
     for the next one with a deadline (the readiness signal of a test or a bench)."""
 
     def __init__(self, popen: subprocess.Popen[bytes]) -> None:
-        import queue
-        import threading
-
         assert popen.stdout is not None
         self._q: queue.Queue[str | None] = queue.Queue()
+        self._ended = False
         self._stream = popen.stdout
         self._t = threading.Thread(target=self._read, daemon=True)
         self._t.start()
@@ -253,12 +254,14 @@ class LineReader:
 
     def next(self, timeout: float) -> str | None:
         """The next line; None at the end of the stream or when ``timeout`` passed."""
-        import queue
-
+        if self._ended:
+            return None
         try:
-            return self._q.get(timeout=max(0.0, timeout))
+            line = self._q.get(timeout=max(0.0, timeout))
         except queue.Empty:
             return None
+        self._ended = line is None
+        return line
 
 
 @dataclass
@@ -292,8 +295,6 @@ class Procs:
     def reap(self, grace: float = 5.0) -> list[str]:
         """SIGTERM to every group still running, SIGKILL after ``grace`` s, wait for all;
         returns the names of those that had to be killed."""
-        import signal
-
         killed: list[str] = []
         for sig in (signal.SIGTERM, signal.SIGKILL):
             for p in self.running():

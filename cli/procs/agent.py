@@ -63,6 +63,7 @@ class _Shared:
     dead: dict[int, float] = field(default_factory=dict)  # robot -> wall time it vanished
     back: dict[int, float] = field(default_factory=dict)  # vanished, then its token returned
     plant_gone: float | None = None  # wall time the plant's token went (None: it is there)
+    plant_losses: int = 0  # times it went (a loss and a return between two ticks count)
     refused: bool = False  # excluded while cut off: the rejoin rule keeps this robot out
 
 
@@ -152,6 +153,7 @@ class AgentProcess:
             self.shared.plant_gone = None
         elif self.shared.plant_gone is None:
             self.shared.plant_gone = time.time()
+            self.shared.plant_losses += 1
         self.clock_notify()
 
     def _stop_asked(self) -> None:
@@ -261,6 +263,7 @@ class AgentProcess:
         next_status = time.monotonic()
         meas = self.shared.meas
         dead_handled: set[int] = set()
+        losses_handled = 0
         k = 0
         wall0, cpu0 = time.perf_counter(), time.process_time()
         while (forever or k < steps) and not self.shared.stop:
@@ -277,7 +280,10 @@ class AgentProcess:
             if self._stopping():
                 break
             t = self.t = k * dt
-            if not lockstep and self.shared.plant_gone is not None:
+            if not lockstep and self.shared.plant_losses > losses_handled:
+                # Also when the link came back before this tick: the team may have
+                # excluded this robot meanwhile, so it asks.
+                losses_handled = self.shared.plant_losses
                 if not await self._hold_while_cut_off(transport, brain, event_key, t):
                     break
                 assert isinstance(self.clock, RealtimeClock)
@@ -384,8 +390,8 @@ class AgentProcess:
         i, team = self.robot, self.spec.team
         _log.warning(
             "robot %d: lost the plant (and %d teammates) at t=%.2f: this host is cut off, "
-            "or the plant stopped; holding until it is back",
-            i, len(self.shared.dead), t,
+            "or the plant stopped; holding until it is back%s",
+            i, len(self.shared.dead), t, "" if self.shared.plant_gone else " (it is)",
         )
         self._event(transport, event_key, "cut_off", i, t, brain.members)
         while not self.shared.stop and self.shared.plant_gone is not None:

@@ -1,0 +1,166 @@
+"""Across hosts: how soon a robot whose cable is pulled is excluded, per Zenoh lease.
+
+For each lease L it makes a lab of network namespaces (fdir.netem.netns: a router host, a
+plant host and five robot hosts on a bridge; root only), starts the router (lease 2 L) and
+the team (`scenarios/team.toml`, realtime, every process with lease L) exactly as the
+README's *Across machines* section does, waits until every robot reports, sets robot 4's
+interface down, and reads from the robots' own logs (same machine clock) when each
+teammate excluded it (its liveliness token gone), then sets the link up again and times
+until robot 4 is refused (its process exits with code 3). Every process is reaped and every
+namespace deleted, whatever happens.
+
+    sudo .venv/bin/python bench/bench_netns.py                 # leases 1, 2, 4 s
+    sudo .venv/bin/python bench/bench_netns.py --leases 2,10 --json
+
+Each row prints the load average: a busy machine delays every figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from datetime import datetime
+from pathlib import Path
+
+from fdir.cli.scenario.model import packaged_scenario
+from fdir.netem import netns
+from fdir.netem.netns import Lab, LineReader, Procs
+
+FDIR = [sys.executable, "-m", "fdir.cli"]
+_SILENT = re.compile(r"^(\S+ \S+) fdir\.agent WARNING robot (\d+): robot 4 went silent")
+
+
+@dataclass
+class Row:
+    lease_s: float
+    excluded_after_s: dict[int, float]  # teammate -> s from the cut to its exclusion
+    refused_after_s: float | None  # s from the link back up to robot 4's exit (code 3)
+    robot4_exit: int | None
+    load: str
+
+
+def _stamp(text: str) -> float:
+    return datetime.strptime(text, "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+
+def _wait_line(reader: LineReader, pred: object, timeout: float) -> dict[str, object] | None:
+    deadline = time.monotonic() + timeout
+    while (left := deadline - time.monotonic()) > 0:
+        line = reader.next(left)
+        if line is None:
+            return None
+        try:
+            doc = json.loads(line)
+        except ValueError:
+            continue
+        if callable(pred) and pred(doc):
+            return dict(doc)
+    return None
+
+
+def _running(doc: dict[str, object]) -> bool:
+    robots = doc.get("robots")
+    return isinstance(robots, dict) and bool(doc.get("plant_alive")) and all(
+        (robots.get(str(i)) or {}).get("members") for i in range(1, 6))
+
+
+def run_one(lease: float, workdir: Path) -> Row:
+    sc = str(packaged_scenario("team"))
+    lab = Lab.create(["router", "plant", "r1", "r2", "r3", "r4", "r5"], subnet="10.47.90")
+    procs = Procs(lab, workdir)
+    try:
+        addr = lab.addr("router")
+        ep = f"tcp/{addr}:7447"
+        common = ["--team", "lab", "--connect", ep, "--allow-remote", "--lease", f"{lease:g}"]
+        router = procs.start("router", "router", [*FDIR, "router", "--listen", ep,
+                                                  "--allow-remote", "--lease", f"{2 * lease:g}"],
+                             pipe=True)
+        line = LineReader(router.popen).next(30)
+        if line is None or "listening" not in line:
+            raise RuntimeError(f"router: {line!r}\n{router.tail()}")
+        procs.start("plant", "plant", [*FDIR, "plant", "--scenario", sc, *common,
+                                       "--until-stopped"])
+        for i in range(1, 6):
+            procs.start(f"robot {i}", f"r{i}", [*FDIR, "agent", "--id", str(i), "--scenario", sc,
+                                                *common, "--until-stopped"])
+        watch = procs.start("watch", "router", [*FDIR, "status", "--connect", ep,
+                                                "--allow-remote", "--team", "lab", "--watch",
+                                                "--json"], pipe=True)
+        if _wait_line(LineReader(watch.popen), _running, 90) is None:
+            raise RuntimeError("the team did not come up\n" + procs.logs())
+        cut = time.time()
+        lab.link("r4", up=False)
+        by_robot = {p.name: p for p in procs.procs}
+        excluded: dict[int, float] = {}
+        deadline = time.monotonic() + 10 * lease + 20
+        while len(excluded) < 4 and time.monotonic() < deadline:
+            for i in (1, 2, 3, 5):
+                for ln in by_robot[f"robot {i}"].log().splitlines():
+                    m = _SILENT.match(ln)
+                    if m and i not in excluded:
+                        excluded[i] = round(_stamp(m.group(1)) - cut, 3)
+            time.sleep(0.1)  # polling log files the processes write; not a readiness signal
+        back = time.time()
+        lab.link("r4", up=True)
+        r4 = by_robot["robot 4"].popen
+        try:
+            code: int | None = r4.wait(30 + 4 * lease)
+            refused: float | None = round(time.time() - back, 3)
+        except subprocess.TimeoutExpired:
+            code, refused = None, None
+            print(f"lease {lease:g} s: robot 4 did not leave after its link came back:\n"
+                  f"{by_robot['robot 4'].tail(8)}", file=sys.stderr)
+        return Row(lease, excluded, refused, code, _load())
+    finally:
+        procs.reap()
+        lab.close()
+
+
+def _load() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--leases", default="1,2,4", help="client leases in s, comma-separated")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    why = netns.unavailable()
+    if why is not None:
+        print(f"bench_netns: cannot make network namespaces: {why}", file=sys.stderr)
+        return 2
+    netns.remove_leftovers()
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="fdir-bench-netns-") as tmp:
+        for n, lease in enumerate(float(x) for x in args.leases.split(",")):
+            d = Path(tmp) / f"run{n}"
+            d.mkdir()
+            row = run_one(lease, d)
+            rows.append(row)
+            if not args.json:
+                ex = row.excluded_after_s
+                worst = max(ex.values()) if ex else float("nan")
+                print(f"lease {lease:4g} s: robot 4 excluded by {sorted(ex)} after "
+                      f"{min(ex.values()) if ex else float('nan'):.2f}..{worst:.2f} s "
+                      f"({worst / lease:.2f} leases); link back -> refused after "
+                      f"{row.refused_after_s} s (exit {row.robot4_exit})   load {row.load}",
+                      flush=True)
+    if args.json:
+        print(json.dumps([asdict(r) for r in rows]))
+    ok = all(len(r.excluded_after_s) == 4 and r.robot4_exit == 3 for r in rows)
+    if not ok:
+        print("bench_netns: some run did not exclude and refuse robot 4 (see rows)",
+              file=sys.stderr)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    raise SystemExit(main())
