@@ -7,35 +7,33 @@ y_hat of step k); realtime: it steps on its own timer with whatever has arrived.
 
 It also closes a gap of the paper: a teammate whose process dies (its liveliness token
 goes) is invisible to the residuals (only robot l corrects block l), so it is excluded as
-if isolated at that instant.
+if isolated at that instant. Across hosts, a robot whose own link goes down sees the plant
+and every teammate go at once: it holds instead (it excludes nobody) and, once the link is
+back, asks its teammates whether they excluded it meanwhile; if they did it is refused (the
+rejoin rule, ``REJOIN_RULE``), says so and leaves the team (exit code 3).
 """
 
 from __future__ import annotations
 
-import asyncio
-import contextlib
 import logging
-import signal
 import time
-from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 from fdir.agents.brain import Brain, Isolation, Resize
-from fdir.cli.procs.clock import Clock, LockstepClock, RealtimeClock, wait_until
+from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
 from fdir.cli.procs.remote import REJOIN_RULE, declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.runners.exchange import Inbox
 from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
-from fdir.netem.aio import in_thread, loop_dispatch
+from fdir.netem.aio import in_thread
+from fdir.netem.clock import RealtimeClock
 from fdir.netem.emulator import EmulatedTransport
-from fdir.netem.scheduler import AsyncioScheduler, Scheduler, VirtualScheduler
+from fdir.netem.transport import Transport
 from fdir.netem.wire import (
-    Control,
     Event,
     Input,
-    Limits,
     Measurement,
     Message,
     ProcCommand,
@@ -44,156 +42,102 @@ from fdir.netem.wire import (
     Status,
     YHat,
 )
-from fdir.netem.zenoh_transport import Delivery, ZenohTransport
+from fdir.netem.zenoh_transport import ZenohTransport
 from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.agent")
 FloatArray = NDArray[np.float64]
+EventKind = Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off"]
+EXIT_REFUSED = 3
 
 
-@dataclass
-class _Shared:
-    """What the callbacks (on the loop thread) hand to the step loop."""
+class AgentProcess(ProcessBase):
+    role = "robot"
 
-    meas: dict[int, FloatArray] = field(default_factory=dict)
-    latest: FloatArray | None = None
-    latest_step: int = -1
-    start: Control | None = None
-    stop: bool = False
-    dead: dict[int, float] = field(default_factory=dict)  # robot -> wall time it vanished
-    back: dict[int, float] = field(default_factory=dict)  # vanished, then its token returned
-    plant_gone: float | None = None  # wall time the plant's token went (None: it is there)
-    plant_losses: int = 0  # times it went (a loss and a return between two ticks count)
-    refused: bool = False  # excluded while cut off: the rejoin rule keeps this robot out
-
-
-DROP_WAIT_KEY = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
-DROP_WAIT_US = 20_000  # a queue full for 20 ms means a dead link, not a busy machine
-
-
-def open_transport(spec: RunSpec, loop: asyncio.AbstractEventLoop, name: str) -> ZenohTransport:
-    sc = spec.scenario
-    per_key = {}
-    delivery = Delivery.LOCKSTEP
-    if spec.mode == "realtime":
-        # A stale estimate is worth less than a fresh one: y_hat is best effort in real time.
-        per_key[keys.all_robots(spec.team, keys.Channel.YHAT)] = Delivery.REALTIME
-        # The end-of-run reports are large and wanted whole; nothing else may wait on a
-        # full queue in real time (a host that lost its link would stall its router).
-        per_key[keys.all_robots(spec.team, keys.Channel.REPORT)] = Delivery.LOCKSTEP
-        per_key[keys.plant_report(spec.team)] = Delivery.LOCKSTEP
-        delivery = Delivery.NONBLOCKING
-    zs = spec.zenoh
-    if spec.mode == "realtime" and DROP_WAIT_KEY not in zs.extra:
-        # Dropping after zenoh's 1 ms wait would lose messages whenever this process's
-        # own sending thread is briefly starved of CPU; a router keeps its 1 ms, so a dead
-        # receiver still costs nobody more than that.
-        zs = zs.model_copy(update={"extra": {**zs.extra, DROP_WAIT_KEY: DROP_WAIT_US}})
-    return ZenohTransport.open(
-        zs,
-        limits=Limits(max_robot=sc.team.robots, dim=sc.dim),
-        dispatch=loop_dispatch(loop),
-        delivery=delivery,
-        per_key=per_key,
-        name=name,
-    )
-
-
-class AgentProcess:
-    def __init__(self, spec: RunSpec, robot: int) -> None:
+    def __init__(self, spec: RunSpec, robot: int,
+                 transport: TransportFactory | None = None) -> None:
+        super().__init__(spec, transport)
         sc = spec.scenario
         if robot not in sc.ids:
             raise ValueError(f"--id {robot}: the team has robots 1..{sc.team.robots}")
-        self.spec = spec
-        self.robot = robot
+        self.robot = self.ident = robot
+        self.name = f"robot{robot}"
         self.topology = sc.topology()
         self.neighbours = self.topology.neighbours(robot)
         self.thresholds = spec.resolved_thresholds()[robot]
         self.streams = Streams.from_seed(spec.seed)
-        self.shared = _Shared()
+        self.meas: dict[int, FloatArray] = {}  # lockstep: step -> measurement
+        self.latest: FloatArray | None = None  # realtime: the newest measurement
+        self.latest_step = -1
+        self.inbox = Inbox()
         self.isolations: list[Isolation] = []
         self.resizes: list[Resize] = []
         self.seq = 0
+        self._emu: EmulatedTransport | None = None
         self.brain: Brain | None = None
-        self.emu: EmulatedTransport | None = None
         self.t = 0.0
+        self.back: dict[int, float] = {}  # robot -> wall time its token returned after going
+        self.plant_gone: float | None = None  # wall time the plant's token went
+        self.plant_losses = 0  # times it went (a loss and a return between two ticks count)
+        self.refused = False  # excluded while cut off: the rejoin rule keeps this robot out
 
     # ------------------------------------------------------------------ callbacks
     def _on_meas(self, _key: str, msg: Message) -> None:
         if isinstance(msg, Measurement):
-            if self.spec.mode == "lockstep":
-                self.shared.meas[msg.step] = msg.x_m
-            if msg.step >= self.shared.latest_step:
-                self.shared.latest, self.shared.latest_step = msg.x_m, msg.step
-            self.clock_notify()
+            if self.lockstep:
+                self.meas[msg.step] = msg.x_m
+            if msg.step >= self.latest_step:
+                self.latest, self.latest_step = msg.x_m, msg.step
+            self.poke()
 
-    def _on_control(self, _key: str, msg: Message) -> None:
-        if isinstance(msg, Control):
-            if msg.action == "start" and self.shared.start is None:
-                self.shared.start = msg
-            elif msg.action == "stop":
-                self.shared.stop = True
-            self.clock_notify()
+    def _on_arrival(self, _src: int, _msg: Message) -> None:
+        self.poke()
 
     def _on_alive(self, key: str, alive: bool) -> None:
         rid = keys.robot_id(key)
-        if rid is None or rid == self.robot:
-            return
-        if alive:
-            if self.shared.dead.pop(rid, None) is not None:
-                self.shared.back[rid] = time.time()
-        else:
-            self.shared.dead.setdefault(rid, time.time())
-        self.clock_notify()
+        was_gone = rid in self.gone
+        super()._on_alive(key, alive)
+        if alive and was_gone and rid is not None:
+            self.back[rid] = time.time()
 
     def _on_plant(self, _key: str, alive: bool) -> None:
         # Every teammate and the plant going at once means this robot's own link is down:
         # the plant's token tells the two apart (see _hold_while_cut_off).
         if alive:
-            self.shared.plant_gone = None
-        elif self.shared.plant_gone is None:
-            self.shared.plant_gone = time.time()
-            self.shared.plant_losses += 1
-        self.clock_notify()
+            self.plant_gone = None
+        elif self.plant_gone is None:
+            self.plant_gone = time.time()
+            self.plant_losses += 1
+        self.poke()
 
     def _stop_asked(self) -> None:
-        self.shared.stop = True
-        self.clock_notify()
+        self.stop = True
+        self.poke()
 
     def _proc_state(self) -> dict[str, Any]:
-        b, emu = self.brain, self.emu
+        b, emu = self.brain, self._emu
         return {
             "t": round(self.t, 6),
             "members": b.members if b is not None else self.spec.scenario.ids,
-            "isolated": tuple(sorted(b.isolated)) if b is not None else (),
+            "isolated": tuple(sorted(list(b.isolated))) if b is not None else (),
             "network": emu.config.model_dump_json(exclude_unset=True) if emu else "",
         }
 
-    def _stopping(self) -> bool:
-        return self.shared.stop
+    @property
+    def emu(self) -> EmulatedTransport:
+        assert self._emu is not None
+        return self._emu
 
-    def clock_notify(self) -> None:
-        clock = getattr(self, "clock", None)
-        if clock is not None:
-            clock.notify()
-        self._wake.set()
-
-    # ------------------------------------------------------------------ main
-    async def run(self) -> None:
-        spec, sc = self.spec, self.spec.scenario
-        loop = asyncio.get_running_loop()
-        self._wake = asyncio.Event()
-        team, i = spec.team, self.robot
-        transport = open_transport(spec, loop, f"robot{i}")
-        lockstep = spec.mode == "lockstep"
-        scheduler: Scheduler = (
-            VirtualScheduler() if lockstep else AsyncioScheduler(loop, speed=spec.speed)
-        )
-        emu = EmulatedTransport(
+    # ------------------------------------------------------------------ lifecycle
+    def setup(self, transport: Transport) -> None:
+        spec, sc, i = self.spec, self.spec.scenario, self.robot
+        lockstep = self.lockstep
+        # The emulator shares the process's transport (close() is ours, in teardown).
+        self._emu = emu = EmulatedTransport(
             transport,
-            team=team,
+            team=spec.team,
             robot=i,
-            scheduler=scheduler,
+            scheduler=self.clock,
             config=sc.network,
             seed=self.streams.net_seed,
             quantum=sc.dt if lockstep else None,
@@ -201,58 +145,37 @@ class AgentProcess:
             listen_commands=True,
             sources=self.neighbours,
         )
-        self.emu = emu
-        inbox = Inbox()
-        try:
-            for j in self.neighbours:
-                emu.subscribe(keys.yhat(team, j), inbox.put)
-            emu.add_arrival_listener(lambda _src, _msg: self.clock_notify())
-            transport.subscribe(keys.meas(team, i), self._on_meas)
-            transport.subscribe(keys.control(team), self._on_control)
-            transport.subscribe_liveliness(keys.alive_all(team, "robot"), self._on_alive)
-            transport.subscribe_liveliness(keys.alive(team, "plant", 0), self._on_plant)
-            declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked)
-            transport.declare_token(keys.alive(team, "robot", i))
-            _log.info("robot %d ready (%s, team %s)", i, spec.mode, team)
-            while self.shared.start is None and not self.shared.stop:
-                self._wake.clear()
-                await self._wake.wait()
-            if self.shared.stop or self.shared.start is None:
-                return
-            if lockstep:
-                self.clock: Clock = LockstepClock(sc.dt)
-            else:
-                self.clock = RealtimeClock(sc.dt, self.shared.start.epoch, spec.speed)
-            await self._loop(transport, emu, inbox, scheduler)
-        finally:
-            emu.close()
-            transport.close()
+        for j in self.neighbours:
+            emu.subscribe(keys.yhat(spec.team, j), self.inbox.put)
+        emu.add_arrival_listener(self._on_arrival)
+        transport.subscribe(keys.meas(spec.team, i), self._on_meas)
+        transport.subscribe_liveliness(keys.alive(spec.team, "plant", 0), self._on_plant)
+        declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked)
 
-    async def _first_measurement(self) -> FloatArray:
-        while True:
-            if self.spec.mode == "lockstep":
-                if 0 in self.shared.meas:
-                    return self.shared.meas[0]
-            elif self.shared.latest is not None:
-                return self.shared.latest
-            if self.shared.stop:
-                raise asyncio.CancelledError
-            self._wake.clear()
-            await self._wake.wait()
+    def teardown(self) -> None:
+        if self._emu is not None:
+            self._emu.close()
 
-    async def _loop(
-        self,
-        transport: ZenohTransport,
-        emu: EmulatedTransport,
-        inbox: Inbox,
-        scheduler: Scheduler,
-    ) -> None:
+    def _waiting(self, brain_neighbours: tuple[int, ...] | list[int]) -> list[int]:
+        gone = self.gone
+        return [j for j in brain_neighbours if j not in gone]
+
+    async def _first_measurement(self) -> FloatArray | None:
+        if self.lockstep:
+            await self.waker.wait(lambda: 0 in self.meas or self.stop)
+            return None if self.stop else self.meas[0]
+        await self.waker.wait(lambda: self.latest is not None or self.stop)
+        return None if self.stop else self.latest
+
+    async def body(self, transport: Transport) -> None:
         spec, sc = self.spec, self.spec.scenario
         team, i, dt = spec.team, self.robot, sc.dt
-        lockstep = spec.mode == "lockstep"
+        lockstep, clock, emu = self.lockstep, self.clock, self.emu
         steps = round(sc.duration / dt)
         forever = spec.until_stopped and not lockstep
         x0 = await self._first_measurement()
+        if x0 is None:
+            return
         brain = self.brain = make_brain(sc, self.topology, i, self.thresholds, x0)
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
@@ -261,52 +184,52 @@ class AgentProcess:
         phi_hat = np.zeros((steps if record else 0, sc.dim))
         status_every = 1.0 / spec.status_hz
         next_status = time.monotonic()
-        meas = self.shared.meas
+        meas, estimates = self.meas, self.inbox.estimates
         dead_handled: set[int] = set()
         losses_handled = 0
         k = 0
         wall0, cpu0 = time.perf_counter(), time.process_time()
-        while (forever or k < steps) and not self.shared.stop:
+        while (forever or k < steps) and not self.stop:
 
             def ready(k: int = k) -> bool:
-                if self.shared.stop:
-                    return True
-                if k not in meas:
-                    return False
-                waiting = [j for j in brain.neighbours if j not in self.shared.dead]
-                return emu.has_step(k, waiting)
+                return self.stop or (k in meas
+                                     and emu.has_step(k, self._waiting(brain.neighbours)))
 
-            await self.clock.wait_step(k, ready)
-            if self._stopping():
+            await clock.wait_step(k, ready, self.waker)
+            if self.stopping():
                 break
             t = self.t = k * dt
-            if not lockstep and self.shared.plant_losses > losses_handled:
+            if not lockstep and self.plant_losses > losses_handled:
                 # Also when the link came back before this tick: the team may have
                 # excluded this robot meanwhile, so it asks.
-                losses_handled = self.shared.plant_losses
+                losses_handled = self.plant_losses
                 if not await self._hold_while_cut_off(transport, brain, event_key, t):
                     break
-                assert isinstance(self.clock, RealtimeClock)
-                k = max(k, int(self.clock.sim_now() / dt))  # no burst of catch-up ticks
+                assert isinstance(clock, RealtimeClock)
+                k = max(k, int(clock.now() / dt))  # no burst of catch-up ticks
                 t = self.t = k * dt
+            clock.run_until(t)
             if lockstep:
-                assert isinstance(scheduler, VirtualScheduler)
-                scheduler.run_until(t)
                 x_m = meas.pop(k)
+                received = estimates
             else:
-                assert self.shared.latest is not None
-                x_m = self.shared.latest
-            for rid, _when in list(self.shared.dead.items()):
-                if rid not in dead_handled and rid in brain.members:
-                    dead_handled.add(rid)
-                    _log.warning(
-                        "robot %d: robot %d went silent (liveliness lost) at t=%.2f", i, rid, t
-                    )
-                    brain.exclude(rid, t)
-                    self.isolations.append(Isolation(i, rid, t))
-                    self._event(transport, event_key, "isolate", rid, t, brain.members)
-            for rid in list(self.shared.back):
-                del self.shared.back[rid]
+                assert self.latest is not None
+                x_m = self.latest
+                # A snapshot: zenoh's thread may write a slot meanwhile (dict() is atomic).
+                received = dict(estimates)
+            if self.gone:
+                for rid in list(self.gone):
+                    if rid not in dead_handled and rid in brain.members:
+                        dead_handled.add(rid)
+                        _log.warning(
+                            "robot %d: robot %d went silent (liveliness lost) at t=%.2f",
+                            i, rid, t,
+                        )
+                        brain.exclude(rid, t)
+                        self.isolations.append(Isolation(i, rid, t))
+                        self._event(transport, event_key, "isolate", rid, t, brain.members)
+            for rid in list(self.back):
+                del self.back[rid]
                 if rid in brain.isolated:
                     _log.warning(
                         "robot %d: robot %d is back (its liveliness token returned) but was "
@@ -314,7 +237,7 @@ class AgentProcess:
                         i, rid, brain.isolated[rid], REJOIN_RULE,
                     )
                     self._event(transport, event_key, "refused", rid, t, brain.members)
-            res = brain.step(t, x_m, inbox.estimates)
+            res = brain.step(t, x_m, received)
             transport.publish(input_key, Input(sender=i, seq=k, stamp=t, step=k, u=res.u))
             transport.publish(yhat_key, self._yhat(brain, k + 1, t + dt))
             if record:
@@ -336,17 +259,16 @@ class AgentProcess:
             now = time.monotonic()
             if now >= next_status:
                 next_status = now + status_every
-                transport.publish(status_key, self._status(brain, emu, transport, k, t))
+                transport.publish(status_key, self._status(brain, transport, k, t))
             k += 1
         t_end = k * dt
-        if lockstep and not self._stopping():
+        if lockstep and not self.stopping():
             # The neighbours' last y_hat (of step ``steps``) still counts as an arrival, as in
             # the in-process run: wait for it, so the link counters do not depend on timing.
             def last_in(k: int = k) -> bool:
-                waiting = [j for j in self.neighbours if j not in self.shared.dead]
-                return self._stopping() or emu.has_step(k, waiting)
+                return self.stop or emu.has_step(k, self._waiting(self.neighbours))
 
-            await self.clock.wait_step(k, last_in)
+            await clock.wait_step(k, last_in, self.waker)
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
         _log.info(
             "robot %d: %d steps in %.2f s wall, %.2f s cpu (%.0f us cpu/step)",
@@ -356,7 +278,7 @@ class AgentProcess:
             cpu,
             1e6 * cpu / max(k, 1),
         )
-        transport.publish(status_key, self._status(brain, emu, transport, k, t_end))
+        transport.publish(status_key, self._status(brain, transport, k, t_end))
         if record:
             report = Report(
                 sender=i,
@@ -367,7 +289,7 @@ class AgentProcess:
                 isolations=tuple((d.robot, d.t) for d in self.isolations),
                 resizes=tuple((r.removed, r.t) for r in self.resizes),
                 phi_hat=phi_hat[:k],
-                lateness=self.clock.lateness(),
+                lateness=clock.lateness(),
                 rejected=transport.rejected(),
                 links={
                     f"{link}.{name}": int(v)
@@ -376,12 +298,10 @@ class AgentProcess:
                 },
             )
             transport.publish(keys.report(team, i), report)
-            # A report is large and the session's close does not wait for it to leave: stay
-            # until the launcher, which has it then, says stop (or a minute has passed).
-            await wait_until(lambda: self.shared.stop, self._wake, REPORT_GRACE_S)
+            await self.linger()
 
     async def _hold_while_cut_off(
-        self, transport: ZenohTransport, brain: Brain, event_key: str, t: float
+        self, transport: Transport, brain: Brain, event_key: str, t: float
     ) -> bool:
         """The plant's token went: this host is cut off (its teammates' tokens went with
         it, which is no reason to exclude them) or the plant stopped. Hold (no step) until
@@ -391,34 +311,32 @@ class AgentProcess:
         _log.warning(
             "robot %d: lost the plant (and %d teammates) at t=%.2f: this host is cut off, "
             "or the plant stopped; holding until it is back%s",
-            i, len(self.shared.dead), t, "" if self.shared.plant_gone else " (it is)",
+            i, len(self.gone), t, "" if self.plant_gone is not None else " (it is)",
         )
         self._event(transport, event_key, "cut_off", i, t, brain.members)
-        while not self.shared.stop and self.shared.plant_gone is not None:
-            await wait_until(
-                lambda: self.shared.stop or self.shared.plant_gone is None, self._wake, 3600.0
-            )
-        if self.shared.stop:
+        await self.waker.wait(lambda: self.stop or self.plant_gone is None)
+        if self.stop:
             return False
         excluded_by: list[int] = []
         answered: list[int] = []
-        for _attempt in range(3):  # the teammates' queryables may reach us a moment later
-            replies, _errors = await in_thread(
-                transport.query_all, keys.proc_all(team, "robot"), ProcCommand(action="info"),
-                2.0,
-            )
-            infos = [m for _k, m in replies if isinstance(m, ProcInfo) and m.robot != i]
-            answered = sorted(m.robot for m in infos)
-            excluded_by = sorted(m.robot for m in infos if i in m.isolated)
-            if answered:
-                break
-        # Who is really alive now (tokens that went with the link and came back).
-        alive = await in_thread(transport.alive, keys.alive_all(team, "robot"), 2.0)
-        now_alive = {keys.robot_id(k) for k in alive}
-        for rid in list(self.shared.dead):
-            if rid in now_alive:
-                del self.shared.dead[rid]
-        self.shared.back.clear()
+        if isinstance(transport, ZenohTransport):
+            for _attempt in range(3):  # the teammates' queryables may reach us a moment later
+                replies, _errors = await in_thread(
+                    transport.query_all, keys.proc_all(team, "robot"),
+                    ProcCommand(action="info"), 2.0,
+                )
+                infos = [m for _k, m in replies if isinstance(m, ProcInfo) and m.robot != i]
+                answered = sorted(m.robot for m in infos)
+                excluded_by = sorted(m.robot for m in infos if i in m.isolated)
+                if answered:
+                    break
+            # Who is really alive now (tokens that went with the link and came back).
+            alive = await in_thread(transport.alive, keys.alive_all(team, "robot"), 2.0)
+            now_alive = {keys.robot_id(k) for k in alive}
+            for rid in list(self.gone):
+                if rid in now_alive:
+                    self.gone.pop(rid, None)
+        self.back.clear()
         if excluded_by or not answered:
             why = (f"robots {excluded_by} excluded it while it was cut off" if excluded_by
                    else "no teammate answered")
@@ -427,7 +345,7 @@ class AgentProcess:
                 i, why, REJOIN_RULE,
             )
             self._event(transport, event_key, "refused", i, t, brain.members)
-            self.shared.refused = True
+            self.refused = True
             return False
         _log.warning(
             "robot %d: the link is back and no teammate excluded it (%s answered): rejoined",
@@ -449,9 +367,9 @@ class AgentProcess:
 
     def _event(
         self,
-        transport: ZenohTransport,
+        transport: Transport,
         key: str,
-        kind: Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off"],
+        kind: EventKind,
         subject: int,
         t: float,
         members: tuple[int, ...],
@@ -469,9 +387,7 @@ class AgentProcess:
             ),
         )
 
-    def _status(
-        self, brain: Brain, emu: EmulatedTransport, transport: ZenohTransport, k: int, t: float
-    ) -> Status:
+    def _status(self, brain: Brain, transport: Transport, k: int, t: float) -> Status:
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.nan_to_num(brain.residual_norms() / brain.threshold(t), nan=0.0, posinf=1e9)
         p50, p99, _ = self.clock.lateness()
@@ -483,7 +399,7 @@ class AgentProcess:
             "ticks": k,
             "rejected": sum(transport.rejected().values()),
         }
-        for link, stats in emu.counters_dict().items():
+        for link, stats in self.emu.counters_dict().items():
             for name in ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered"):
                 counters[f"{link}.{name}"] = stats.get(name, 0)
         return Status(
@@ -499,27 +415,10 @@ class AgentProcess:
         )
 
 
-REPORT_GRACE_S = 60.0
-
-
-EXIT_REFUSED = 3
-
-
 def main(spec: RunSpec, robot: int) -> int:
     """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT. Exit code
     0, or :data:`EXIT_REFUSED` when the team refused this robot back after its link was
     down."""
     proc = AgentProcess(spec, robot)
-
-    async def runner() -> None:
-        loop = asyncio.get_running_loop()
-        task = asyncio.current_task()
-        assert task is not None
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            with contextlib.suppress(NotImplementedError):
-                loop.add_signal_handler(sig, task.cancel)
-        await proc.run()
-
-    with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
-        asyncio.run(runner())
-    return EXIT_REFUSED if proc.shared.refused else 0
+    code = run_process(proc)
+    return EXIT_REFUSED if proc.refused else code

@@ -17,9 +17,8 @@ from typing import Any
 
 from fdir.cli.procs.runspec import RunSpec
 from fdir.netem import keys
-from fdir.netem.transport import Subscription
+from fdir.netem.transport import Subscription, Transport
 from fdir.netem.wire import FaultAck, Message, ProcCommand, ProcInfo
-from fdir.netem.zenoh_transport import ZenohTransport
 
 _log = logging.getLogger("fdir.proc")
 
@@ -27,7 +26,7 @@ REJOIN_RULE = "refuse"  # a robot excluded while cut off stays out (see cli/proc
 
 
 def declare_proc_queryable(
-    transport: ZenohTransport,
+    transport: Transport,
     spec: RunSpec,
     robot: int,
     state: Callable[[], dict[str, Any]],
@@ -52,7 +51,7 @@ def declare_proc_queryable(
             on_stop()
         return ProcInfo(
             sender=robot, role=role, robot=robot, pid=os.getpid(), host=host,
-            mode=spec.mode, speed=spec.speed, robots=sc.ids, dim=sc.dim, dt=sc.dt,
+            mode=spec.mode.value, speed=spec.speed, robots=sc.ids, dim=sc.dim, dt=sc.dt,
             status_hz=spec.status_hz, stopping=stopping, rejoin=REJOIN_RULE, **state(),
         )
 
