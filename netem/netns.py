@@ -94,7 +94,7 @@ def remove_leftovers(prefix: str = PREFIX) -> list[str]:
         if m is None:
             continue
         pid = int(m.group(1))
-        if pid != os.getpid() and Path(f"/proc/{pid}").exists():
+        if Path(f"/proc/{pid}").exists():  # its creator still runs (this process too)
             continue
         with contextlib.suppress(NetnsError):
             _ip("netns", "delete", ns)

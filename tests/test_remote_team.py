@@ -1,0 +1,115 @@
+"""A team found by name: the proc queryables, one wildcard query, the wire and key pieces,
+and the namespace lab itself (its own namespaces made and removed; root only)."""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Iterator
+
+import pytest
+from fdir.cli.launch import remote as rm
+from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.scenario.model import load_scenario
+from fdir.netem import keys, netns
+from fdir.netem.errors import WireError
+from fdir.netem.wire import ProcCommand, ProcInfo, decode, encode
+from fdir.netem.zconfig import ZenohSettings, peer_pair
+from fdir.netem.zenoh_transport import ZenohTransport
+
+T = "lab"
+
+
+def _info(robot: int, **kw: object) -> ProcInfo:
+    fields: dict[str, object] = dict(
+        sender=robot, role="robot" if robot else "plant", robot=robot, pid=7, host="h",
+        robots=(1, 2, 3), dim=2, dt=0.01, status_hz=5.0)
+    fields.update(kw)
+    return ProcInfo.model_validate(fields)
+
+
+def test_proc_messages_and_keys() -> None:
+    info = _info(2, members=(1, 2, 3), isolated=(3,), network="{}")
+    assert decode(encode(info)) == info
+    cmd = decode(encode(ProcCommand(action="stop")), keys.proc(T, "robot", 2))
+    assert isinstance(cmd, ProcCommand) and cmd.action == "stop"
+    with pytest.raises(WireError, match="sender_mismatch"):
+        decode(encode(ProcCommand(action="info", sender=3)), keys.proc(T, "robot", 3))
+    with pytest.raises(ValueError, match="sender"):
+        _info(2, sender=3)
+    with pytest.raises(ValueError, match="role"):
+        _info(0, role="robot")
+    info_key = keys.parse(keys.proc(T, "plant", 0))
+    assert info_key is not None and info_key.channel is keys.Channel.PROC
+    assert keys.proc_all(T) == "fdir/lab/proc/**"
+    assert keys.proc_all(T, "robot") == "fdir/lab/proc/robot/*"
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[ZenohTransport, ZenohTransport]]:
+    a_conf, b_conf = peer_pair()
+    a = ZenohTransport.open(a_conf, name="a")
+    b = ZenohTransport.open(b_conf, name="b")
+    try:
+        yield a, b
+    finally:
+        b.close()
+        a.close()
+
+
+@pytest.mark.timeout(60)
+def test_one_wildcard_query_reaches_every_process_and_stop_is_answered(
+        pair: tuple[ZenohTransport, ZenohTransport]) -> None:
+    from fdir.cli.procs.remote import declare_proc_queryable
+
+    a, b = pair
+    spec = RunSpec(scenario=load_scenario("team"), team=T)
+    stopped: list[int] = []
+    for robot in (0, 1, 2):
+        declare_proc_queryable(a, spec, robot, lambda: {"t": 1.5},
+                               functools.partial(stopped.append, robot))
+    # Ready means declared: a token declared after the queryables (as every process does).
+    a.declare_token(keys.alive(T, "plant", 0))
+    assert b.wait_alive([keys.alive(T, "plant", 0)], 10)
+    found = rm.find_team(b, T, "peer", timeout=3.0)
+    assert sorted(found.procs) == ["plant", "robot 1", "robot 2"]
+    assert found.robots == (1, 2, 3, 4, 5) and found.plant is not None
+    assert all(p.pid == os.getpid() and p.t == 1.5 for p in found.procs.values())
+    assert found.inconsistent() == []
+    procs, errors = rm.ask_all(b, T, "stop", 3.0)
+    assert errors == [] and all(p.stopping for p in procs.values())
+    assert sorted(stopped) == [0, 1, 2]
+    with pytest.raises(rm.TeamNotFoundError, match="no process of team 'other'"):
+        rm.find_team(b, "other", "peer", timeout=0.5)
+
+
+def test_lease_setting_reaches_the_zenoh_config() -> None:
+    conf = ZenohSettings(lease=2.0).to_config()
+    assert conf.get_json("transport/link/tx/lease") == "2000"
+    with pytest.raises(ValueError):
+        ZenohSettings(lease=0.0)
+
+
+@pytest.mark.timeout(60)
+def test_lab_makes_hosts_on_a_bridge_and_removes_everything() -> None:
+    why = netns.unavailable()
+    if why is not None:
+        pytest.skip(f"no network namespaces here: {why}")
+    with pytest.raises(ValueError, match="distinct"):
+        netns.Lab.create(["a", "a"])
+    lab = netns.Lab.create(["ha", "hb"], subnet="10.47.99")
+    try:
+        names = set(netns.namespaces())
+        made = {lab.bridge_ns, lab.host("ha").netns, lab.host("hb").netns}
+        assert made <= names
+        assert (lab.addr("ha"), lab.addr("hb")) == ("10.47.99.1", "10.47.99.2")
+        assert lab.link_up("ha")
+        lab.link("ha", up=False)
+        assert not lab.link_up("ha")
+        lab.link("ha", up=True)
+        assert lab.link_up("ha")
+        # A live lab (this process runs) is no leftover.
+        assert not set(netns.remove_leftovers()) & made
+    finally:
+        assert lab.close() == []
+    assert not made & set(netns.namespaces())
