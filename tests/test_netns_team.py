@@ -118,9 +118,12 @@ def test_paper_experiment_across_seven_hosts_status_inject_down(
     _experiment(t, w)
 
     # Side by side (the realtime team does not wait for us): the status, and a fault.
-    (rc, out, err), (irc, iout, ierr) = t.run(
+    (rc, out, err), (irc, iout, ierr), (nrc, nout, nerr) = t.run(
         "router", [*command("fdir status", ROUTER=router), "--json"],
-        command("fdir inject", ROUTER=router))
+        command("fdir inject", ROUTER=router), [*command("fdir net", ROUTER=router), "--json"])
+    assert nrc == 0, nout + nerr
+    net = json.loads(nout)
+    assert net["settings"]["links"] == [] and len(net["links"]) == 10, net  # ring: 2 x 5
     assert rc == 0, out + err
     doc = json.loads(out)
     assert doc["all_alive"] is True
