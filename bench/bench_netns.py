@@ -29,7 +29,8 @@ from dataclasses import asdict, dataclass
 from datetime import datetime
 from pathlib import Path
 
-from fdir.cli.scenario.model import packaged_scenario
+from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.model import load_scenario, packaged_scenario
 from fdir.netem import netns
 from fdir.netem.netns import Lab, LineReader, Procs
 
@@ -137,6 +138,8 @@ def main() -> int:
         print(f"bench_netns: cannot make network namespaces: {why}", file=sys.stderr)
         return 2
     netns.remove_leftovers()
+    # Once here, not in each of the seven processes (they find it in the same cache).
+    resolve_thresholds(load_scenario(packaged_scenario("team")))
     rows = []
     with tempfile.TemporaryDirectory(prefix="fdir-bench-netns-") as tmp:
         for n, lease in enumerate(float(x) for x in args.leases.split(",")):

@@ -32,6 +32,7 @@ from fdir.netem.errors import (
 from fdir.netem.transport import (
     Callback,
     LivelinessCallback,
+    Mailbox,
     QueryHandler,
     Subscription,
     TransportState,
@@ -95,12 +96,46 @@ class _Handle:
         self.close()
 
 
+class _ZenohMailbox:
+    """A zenoh subscriber on a ring channel: zenoh's thread only pushes the sample (no
+    Python, no GIL); :meth:`drain` decodes on the reader's thread."""
+
+    __slots__ = ("_handle", "_limits", "_rejects", "_sub")
+
+    def __init__(self, owner: ZenohTransport, sub: zenoh.Subscriber[zenoh.handlers.Handler[
+            zenoh.Sample]]) -> None:
+        self._sub = sub
+        self._handle = owner._keep(sub)
+        self._rejects = owner._rejects
+        self._limits = owner.limits
+
+    def drain(self) -> list[tuple[str, Message]]:
+        out: list[tuple[str, Message]] = []
+        recv, decode_, limits = self._sub.try_recv, self._rejects.decode, self._limits
+        while True:
+            try:
+                sample = recv()
+            except zenoh.ZError:  # undeclared under us (closing)
+                return out
+            if sample is None:
+                return out
+            key = str(sample.key_expr)
+            msg = decode_(sample.payload.to_bytes(), key, limits)
+            if msg is not None:
+                out.append((key, msg))
+
+    def close(self) -> None:
+        self._handle.close()
+
+
 class ZenohTransport:
     """A :class:`~fdir.netem.transport.Transport` on one zenoh session.
 
     ``session``: an open session (closed by :meth:`close` only if ``owns_session``), or use
     :meth:`open`. ``delivery``: the default QoS; ``per_key``: key expression -> QoS for the
-    keys that differ (first match wins).
+    keys that differ (first match wins). ``quick``: the callbacks given here only store what
+    they get and return (never block, never call zenoh), so with inline dispatch they run on
+    zenoh's network thread itself, sparing a thread hand-off (a wake-up) per message.
     """
 
     def __init__(
@@ -113,6 +148,7 @@ class ZenohTransport:
         per_key: Mapping[str, Delivery] | None = None,
         owns_session: bool = False,
         name: str = "",
+        quick: bool = False,
     ) -> None:
         self._session = session
         self.limits = limits
@@ -126,6 +162,7 @@ class ZenohTransport:
         self._state = TransportState.OPEN
         self._rejects = RejectCounter(name or "zenoh")
         self._callback_errors = 0
+        self._quick = quick
 
     @classmethod
     def open(cls, settings: ZenohSettings | zenoh.Config, **kwargs: Any) -> ZenohTransport:
@@ -222,13 +259,23 @@ class ZenohTransport:
         # With a loop dispatch our part on zenoh's side only decodes and queues: it can run
         # on zenoh's own network thread (indirect=False), which spares a thread hand-off (a
         # wake-up) per message. Inline dispatch runs user code there, so it keeps zenoh's
-        # separate Python thread.
-        return zenoh.handlers.Callback(fn, indirect=self._dispatch is inline)
+        # separate Python thread, unless that code is ``quick``.
+        return zenoh.handlers.Callback(fn, indirect=self._dispatch is inline and not self._quick)
 
     def stream(self, keyexpr: str) -> MessageStream:
         from fdir.netem.aio import MessageStream
 
         return MessageStream(self, keyexpr)
+
+    def mailbox(self, keyexpr: str, capacity: int = 1) -> Mailbox:
+        self._open()
+        if capacity < 1:
+            raise ValueError(f"capacity = {capacity!r}: must be >= 1")
+        try:
+            sub = self._session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(capacity))
+        except zenoh.ZError as exc:
+            raise TransportError(f"declare_subscriber({keyexpr!r}): {exc}") from exc
+        return _ZenohMailbox(self, sub)
 
     def rejected(self) -> dict[str, int]:
         return self._rejects.counts()

@@ -15,6 +15,7 @@ rejoin rule, ``REJOIN_RULE``), says so and leaves the team (exit code 3).
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from typing import Any, Literal
@@ -30,7 +31,7 @@ from fdir.netem import keys
 from fdir.netem.aio import in_thread
 from fdir.netem.clock import RealtimeClock
 from fdir.netem.emulator import EmulatedTransport
-from fdir.netem.transport import Transport
+from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
     Event,
     Input,
@@ -41,6 +42,7 @@ from fdir.netem.wire import (
     Report,
     Status,
     YHat,
+    trusted_yhat,
 )
 from fdir.netem.zenoh_transport import ZenohTransport
 from numpy.typing import NDArray
@@ -80,6 +82,7 @@ class AgentProcess(ProcessBase):
         self.plant_gone: float | None = None  # wall time the plant's token went
         self.plant_losses = 0  # times it went (a loss and a return between two ticks count)
         self.refused = False  # excluded while cut off: the rejoin rule keeps this robot out
+        self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
 
     # ------------------------------------------------------------------ callbacks
     def _on_meas(self, _key: str, msg: Message) -> None:
@@ -123,6 +126,12 @@ class AgentProcess(ProcessBase):
             "network": emu.config.model_dump_json(exclude_unset=True) if emu else "",
         }
 
+    def _take_meas(self) -> None:
+        assert self._meas_box is not None
+        for _key, msg in self._meas_box.drain():
+            if isinstance(msg, Measurement) and msg.step >= self.latest_step:
+                self.latest, self.latest_step = msg.x_m, msg.step
+
     @property
     def emu(self) -> EmulatedTransport:
         assert self._emu is not None
@@ -144,11 +153,17 @@ class AgentProcess(ProcessBase):
             clock="stamp" if lockstep else "arrival",
             listen_commands=True,
             sources=self.neighbours,
+            # Realtime: nobody waits for an arrival, so none wakes anything; the loop reads
+            # what came once per tick (pump, drain).
+            poll=not lockstep,
         )
         for j in self.neighbours:
             emu.subscribe(keys.yhat(spec.team, j), self.inbox.put)
-        emu.add_arrival_listener(self._on_arrival)
-        transport.subscribe(keys.meas(spec.team, i), self._on_meas)
+        if lockstep:
+            emu.add_arrival_listener(self._on_arrival)
+            transport.subscribe(keys.meas(spec.team, i), self._on_meas)
+        else:
+            self._meas_box = transport.mailbox(keys.meas(spec.team, i), 1)
         transport.subscribe_liveliness(keys.alive(spec.team, "plant", 0), self._on_plant)
         declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked)
 
@@ -164,8 +179,14 @@ class AgentProcess(ProcessBase):
         if self.lockstep:
             await self.waker.wait(lambda: 0 in self.meas or self.stop)
             return None if self.stop else self.meas[0]
-        await self.waker.wait(lambda: self.latest is not None or self.stop)
-        return None if self.stop else self.latest
+        # Realtime: the plant's first measurement comes at its first tick; look for it at a
+        # tenth of a tick (the loop's own timer: nothing else wakes it in realtime).
+        pause = self.spec.scenario.dt / self.spec.speed / 10
+        while True:
+            self._take_meas()
+            if self.latest is not None or self.stopping():
+                return None if self.stopping() else self.latest
+            await asyncio.sleep(pause)
 
     async def body(self, transport: Transport) -> None:
         spec, sc = self.spec, self.spec.scenario
@@ -208,15 +229,17 @@ class AgentProcess(ProcessBase):
                 assert isinstance(clock, RealtimeClock)
                 k = max(k, int(clock.now() / dt))  # no burst of catch-up ticks
                 t = self.t = k * dt
+            if not lockstep:
+                emu.pump()
             clock.run_until(t)
             if lockstep:
                 x_m = meas.pop(k)
                 received = estimates
             else:
+                self._take_meas()
                 assert self.latest is not None
                 x_m = self.latest
-                # A snapshot: zenoh's thread may write a slot meanwhile (dict() is atomic).
-                received = dict(estimates)
+                received = estimates
             if self.gone:
                 for rid in list(self.gone):
                     if rid not in dead_handled and rid in brain.members:
@@ -238,7 +261,9 @@ class AgentProcess(ProcessBase):
                     )
                     self._event(transport, event_key, "refused", rid, t, brain.members)
             res = brain.step(t, x_m, received)
-            transport.publish(input_key, Input(sender=i, seq=k, stamp=t, step=k, u=res.u))
+            # Our own values: built without pydantic's validation (the receiver validates).
+            transport.publish(input_key, Input.model_construct(sender=i, seq=k, stamp=t,
+                                                               step=k, u=res.u))
             transport.publish(yhat_key, self._yhat(brain, k + 1, t + dt))
             if record:
                 phi_hat[k] = brain.phi_hat
@@ -356,14 +381,7 @@ class AgentProcess(ProcessBase):
 
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
-        return YHat(
-            sender=self.robot,
-            seq=step,
-            stamp=stamp,
-            step=step,
-            members=brain.members,
-            y_hat=brain.y_hat,
-        )
+        return trusted_yhat(self.robot, step, stamp, step, brain.members, brain.y_hat)
 
     def _event(
         self,
@@ -412,6 +430,8 @@ class AgentProcess(ProcessBase):
             isolated=tuple(sorted(brain.isolated)),
             ratio=np.asarray(ratio, dtype=np.float64),
             counters=counters,
+            isolations=tuple((d.robot, d.t) for d in self.isolations),
+            resizes=tuple((r.removed, r.t) for r in self.resizes),
         )
 
 

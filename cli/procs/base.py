@@ -66,6 +66,7 @@ def zenoh_factory(spec: RunSpec) -> TransportFactory:
             zs,
             limits=Limits(max_robot=sc.team.robots, dim=sc.dim),
             dispatch=inline,  # callbacks only store and poke the Waker; see the module doc
+            quick=True,
             delivery=delivery,
             per_key=per_key,
             name=name,
