@@ -7,7 +7,10 @@ y_hat of step k); realtime: it steps on its own timer with whatever has arrived.
 
 It also closes a gap of the paper: a teammate whose process dies (its liveliness token
 goes) is invisible to the residuals (only robot l corrects block l), so it is excluded as
-if isolated at that instant.
+if isolated at that instant. Across hosts, a robot whose own link goes down sees the plant
+and every teammate go at once: it holds instead (it excludes nobody) and, once the link is
+back, asks its teammates whether they excluded it meanwhile; if they did it is refused (the
+rejoin rule, ``REJOIN_RULE``), says so and leaves the team (exit code 3).
 """
 
 from __future__ import annotations
@@ -15,15 +18,18 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from fdir.agents.brain import Brain, Isolation, Resize
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
+from fdir.cli.procs.remote import REJOIN_RULE, declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.runners.exchange import Inbox
 from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
+from fdir.netem.aio import in_thread
+from fdir.netem.clock import RealtimeClock
 from fdir.netem.emulator import EmulatedTransport
 from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
@@ -31,15 +37,20 @@ from fdir.netem.wire import (
     Input,
     Measurements,
     Message,
+    ProcCommand,
+    ProcInfo,
     Report,
     Status,
     YHat,
     trusted_yhat,
 )
+from fdir.netem.zenoh_transport import ZenohTransport
 from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.agent")
 FloatArray = NDArray[np.float64]
+EventKind = Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off"]
+EXIT_REFUSED = 3
 
 
 class AgentProcess(ProcessBase):
@@ -65,6 +76,12 @@ class AgentProcess(ProcessBase):
         self.resizes: list[Resize] = []
         self.seq = 0
         self._emu: EmulatedTransport | None = None
+        self.brain: Brain | None = None
+        self.t = 0.0
+        self.back: dict[int, float] = {}  # robot -> wall time its token returned after going
+        self.plant_gone: float | None = None  # wall time the plant's token went
+        self.plant_losses = 0  # times it went (a loss and a return between two ticks count)
+        self.refused = False  # excluded while cut off: the rejoin rule keeps this robot out
         self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
         self._ids: tuple[int, ...] = ()  # the ids of the last Measurements, and our row in them
         self._at = -1
@@ -87,6 +104,36 @@ class AgentProcess(ProcessBase):
 
     def _on_arrival(self, _src: int, _msg: Message) -> None:
         self.poke()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        rid = keys.robot_id(key)
+        was_gone = rid in self.gone
+        super()._on_alive(key, alive)
+        if alive and was_gone and rid is not None:
+            self.back[rid] = time.time()
+
+    def _on_plant(self, _key: str, alive: bool) -> None:
+        # Every teammate and the plant going at once means this robot's own link is down:
+        # the plant's token tells the two apart (see _hold_while_cut_off).
+        if alive:
+            self.plant_gone = None
+        elif self.plant_gone is None:
+            self.plant_gone = time.time()
+            self.plant_losses += 1
+        self.poke()
+
+    def _stop_asked(self) -> None:
+        self.stop = True
+        self.poke()
+
+    def _proc_state(self) -> dict[str, Any]:
+        b, emu = self.brain, self._emu
+        return {
+            "t": round(self.t, 6),
+            "members": b.members if b is not None else self.spec.scenario.ids,
+            "isolated": tuple(sorted(list(b.isolated))) if b is not None else (),
+            "network": emu.config.model_dump_json(exclude_unset=True) if emu else "",
+        }
 
     def _take_meas(self) -> None:  # realtime
         assert self._meas_box is not None
@@ -128,6 +175,8 @@ class AgentProcess(ProcessBase):
             transport.subscribe(keys.measurements(spec.team), self._on_meas)
         else:
             self._meas_box = transport.mailbox(keys.measurements(spec.team), 1)
+        transport.subscribe_liveliness(keys.alive(spec.team, "plant", 0), self._on_plant)
+        declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked)
 
     def teardown(self) -> None:
         if self._emu is not None:
@@ -159,7 +208,7 @@ class AgentProcess(ProcessBase):
         x0 = await self._first_measurement()
         if x0 is None:
             return
-        brain = make_brain(sc, self.topology, i, self.thresholds, x0)
+        brain = self.brain = make_brain(sc, self.topology, i, self.thresholds, x0)
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
         transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
@@ -169,6 +218,7 @@ class AgentProcess(ProcessBase):
         next_status = time.monotonic()
         meas, estimates = self.meas, self.inbox.estimates
         dead_handled: set[int] = set()
+        losses_handled = 0
         k = 0
         wall0, cpu0 = time.perf_counter(), time.process_time()
         while (forever or k < steps) and not self.stop:
@@ -180,7 +230,16 @@ class AgentProcess(ProcessBase):
             await clock.wait_step(k, ready, self.waker)
             if self.stopping():
                 break
-            t = k * dt
+            t = self.t = k * dt
+            if not lockstep and self.plant_losses > losses_handled:
+                # Also when the link came back before this tick: the team may have
+                # excluded this robot meanwhile, so it asks.
+                losses_handled = self.plant_losses
+                if not await self._hold_while_cut_off(transport, brain, event_key, t):
+                    break
+                assert isinstance(clock, RealtimeClock)
+                k = max(k, int(clock.now() / dt))  # no burst of catch-up ticks
+                t = self.t = k * dt
             if not lockstep:
                 emu.pump()
             clock.run_until(t)
@@ -203,6 +262,15 @@ class AgentProcess(ProcessBase):
                         brain.exclude(rid, t)
                         self.isolations.append(Isolation(i, rid, t))
                         self._event(transport, event_key, "isolate", rid, t, brain.members)
+            for rid in list(self.back):
+                del self.back[rid]
+                if rid in brain.isolated:
+                    _log.warning(
+                        "robot %d: robot %d is back (its liveliness token returned) but was "
+                        "excluded at t=%.2f: refused (rejoin rule %r)",
+                        i, rid, brain.isolated[rid], REJOIN_RULE,
+                    )
+                    self._event(transport, event_key, "refused", rid, t, brain.members)
             res = brain.step(t, x_m, received)
             # Our own values: built without pydantic's validation (the receiver validates).
             transport.publish(input_key, Input.model_construct(sender=i, seq=k, stamp=t,
@@ -267,6 +335,61 @@ class AgentProcess(ProcessBase):
             )
             transport.publish(keys.report(team, i), report)
             await self.linger()
+
+    async def _hold_while_cut_off(
+        self, transport: Transport, brain: Brain, event_key: str, t: float
+    ) -> bool:
+        """The plant's token went: this host is cut off (its teammates' tokens went with
+        it, which is no reason to exclude them) or the plant stopped. Hold (no step) until
+        it is back; then ask the teammates whether they excluded this robot meanwhile.
+        False: leave the team (refused, or stopped)."""
+        i, team = self.robot, self.spec.team
+        _log.warning(
+            "robot %d: lost the plant (and %d teammates) at t=%.2f: this host is cut off, "
+            "or the plant stopped; holding until it is back%s",
+            i, len(self.gone), t, "" if self.plant_gone is not None else " (it is)",
+        )
+        self._event(transport, event_key, "cut_off", i, t, brain.members)
+        await self.waker.wait(lambda: self.stop or self.plant_gone is None)
+        if self.stop:
+            return False
+        excluded_by: list[int] = []
+        answered: list[int] = []
+        if isinstance(transport, ZenohTransport):
+            for _attempt in range(3):  # the teammates' queryables may reach us a moment later
+                replies, _errors = await in_thread(
+                    transport.query_all, keys.proc_all(team, "robot"),
+                    ProcCommand(action="info"), 2.0,
+                )
+                infos = [m for _k, m in replies if isinstance(m, ProcInfo) and m.robot != i]
+                answered = sorted(m.robot for m in infos)
+                excluded_by = sorted(m.robot for m in infos if i in m.isolated)
+                if answered:
+                    break
+            # Who is really alive now (tokens that went with the link and came back).
+            alive = await in_thread(transport.alive, keys.alive_all(team, "robot"), 2.0)
+            now_alive = {keys.robot_id(k) for k in alive}
+            for rid in list(self.gone):
+                if rid in now_alive:
+                    self.gone.pop(rid, None)
+        self.back.clear()
+        if excluded_by or not answered:
+            why = (f"robots {excluded_by} excluded it while it was cut off" if excluded_by
+                   else "no teammate answered")
+            _log.warning(
+                "robot %d: the link is back, but %s: refused (rejoin rule %r); leaving the team",
+                i, why, REJOIN_RULE,
+            )
+            self._event(transport, event_key, "refused", i, t, brain.members)
+            self.refused = True
+            return False
+        _log.warning(
+            "robot %d: the link is back and no teammate excluded it (%s answered): rejoined",
+            i, answered,
+        )
+        self._event(transport, event_key, "rejoined", i, t, brain.members)
+        return True
+
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
         return trusted_yhat(self.robot, step, stamp, step, brain.members, brain.y_hat)
@@ -275,7 +398,7 @@ class AgentProcess(ProcessBase):
         self,
         transport: Transport,
         key: str,
-        kind: Literal["isolate", "resize", "local_fault"],
+        kind: EventKind,
         subject: int,
         t: float,
         members: tuple[int, ...],
@@ -324,5 +447,9 @@ class AgentProcess(ProcessBase):
 
 
 def main(spec: RunSpec, robot: int) -> int:
-    """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT."""
-    return run_process(AgentProcess(spec, robot))
+    """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT. Exit code
+    0, or :data:`EXIT_REFUSED` when the team refused this robot back after its link was
+    down."""
+    proc = AgentProcess(spec, robot)
+    code = run_process(proc)
+    return EXIT_REFUSED if proc.refused else code

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
+from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.build import Streams, make_plant
 from fdir.netem import keys
@@ -111,6 +112,12 @@ class PlantProcess(ProcessBase):
             # Read once per tick; room for a few ticks of every robot's input.
             self._inputs_box = transport.mailbox(inputs, 4 * len(self.ids))
         transport.declare_queryable(keys.fault(team), self._on_fault)
+        declare_proc_queryable(transport, self.spec, 0, lambda: {"t": round(self.t, 6)},
+                               self._stop_asked)
+
+    def _stop_asked(self) -> None:
+        self.stop = True
+        self.poke()
 
     def may_announce(self) -> bool:
         return self.spec.autostart and not self._announced and self.alive >= set(self.ids)
