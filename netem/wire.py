@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import struct
 import sys
 import threading
@@ -480,15 +481,26 @@ _ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
 _packb = msgpack.Packer(use_bin_type=True, autoreset=True).pack  # packs tuples as arrays
 
 
+def _plan(cls: type[Message]) -> tuple[Callable[[dict[str, Any]], tuple[Any, ...]],
+                                          tuple[int, ...]]:
+    names = ("version", "sender", "seq", "stamp", *_FIELDS[cls])
+    arrays = tuple(5 + i for i, n in enumerate(_FIELDS[cls]) if n in _ARRAY_FIELDS)
+    get = operator.itemgetter(*names)
+    return get, arrays
+
+
+# Per kind: the header and fields in wire order from the instance dict, and where arrays sit.
+_PLANS = {cls: _plan(cls) for cls in KINDS.values()}
+
+
 def encode(msg: Message) -> bytes:
     """The bytes of ``msg`` (one schema-driven encoder for every kind)."""
-    d = msg.__dict__
-    out: list[object] = [d["version"], msg.KIND, d["sender"], d["seq"], d["stamp"]]
-    for name in _FIELDS[type(msg)]:
-        v = d[name]
-        if isinstance(v, np.ndarray):
-            v = [list(v.shape), v.tobytes() if _LITTLE else v.astype("<f8").tobytes()]
-        out.append(v)
+    get, arrays = _PLANS[type(msg)]
+    out: list[Any] = list(get(msg.__dict__))
+    out.insert(1, msg.KIND)
+    for i in arrays:
+        a = out[i]
+        out[i] = [list(a.shape), a.tobytes() if _LITTLE else a.astype("<f8").tobytes()]
     try:
         return _packb(out)
     except (TypeError, ValueError, OverflowError) as exc:
