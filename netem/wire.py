@@ -552,7 +552,17 @@ _FIELDS: dict[type[Message], tuple[str, ...]] = {
 }
 _TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes",
                  "robots"}
-_ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
+
+
+def _is_array(field: Any) -> bool:
+    return any(isinstance(m, PlainValidator) and m.func is _to_array for m in field.metadata)
+
+
+# Per kind, the fields declared as Array (read from the models, so a new one cannot be missed).
+_ARRAYS: dict[type[Message], frozenset[str]] = {
+    cls: frozenset(n for n, f in cls.model_fields.items() if _is_array(f))
+    for cls in KINDS.values()
+}
 
 
 # ---- encoding ----------------------------------------------------------------------------
@@ -563,7 +573,7 @@ _packb = msgpack.Packer(use_bin_type=True, autoreset=True).pack  # packs tuples 
 def _plan(cls: type[Message]) -> tuple[Callable[[dict[str, Any]], tuple[Any, ...]],
                                           tuple[int, ...]]:
     names = ("version", "sender", "seq", "stamp", *_FIELDS[cls])
-    arrays = tuple(5 + i for i, n in enumerate(_FIELDS[cls]) if n in _ARRAY_FIELDS)
+    arrays = tuple(5 + i for i, n in enumerate(_FIELDS[cls]) if n in _ARRAYS[cls])
     get = operator.itemgetter(*names)
     return get, arrays
 
@@ -808,8 +818,9 @@ def decode_generic(o: list[Any], lim: Limits) -> Message:
         raise WireError("bad_field", f"{cls.__name__} has {5 + len(names)} items, got {len(o)}")
     data: dict[str, Any] = {"version": o[0], "sender": o[2], "seq": o[3],
                             "stamp": _check_stamp(o[4])}
+    arrays = _ARRAYS[cls]
     for name, v in zip(names, o[5:], strict=True):
-        if name in _ARRAY_FIELDS:
+        if name in arrays:
             v = _array(v, name)
         elif name in _TUPLE_FIELDS and type(v) is list:
             v = tuple(tuple(x) if type(x) is list else x for x in v)
