@@ -19,8 +19,34 @@ Equations (SPEC.md numbering):
 - (28) mu_k = (2 d_i + delta_ik) ||y~*_k(0)|| e^{-lambda t} + c_ik (c_ik analytic or calibrated)
 - (24) isolate l when ||r_l|| > mu_l while ||r_k|| <= mu_k for every other k, held for
        ``persistence_s`` (the persistence rule), after ``warmup_s``
-- IV.D exclusion: drop block l and re-plan from t_d + Delta_{d,max} ('paper') or at t_d
-       ('immediate'); neighbours' blocks are aligned by the member ids each estimate carries.
+- IV.D exclusion: drop block l and re-plan from t_d + Delta_{d,max} ('paper'), at t_d
+       ('immediate'), or ('agreement') once this robot has isolated l and knows that every
+       other member it can still hear of has isolated l too; neighbours' blocks are aligned
+       by the member ids each estimate carries.
+
+What the paper does not model, closed here (SPEC 7, "known gaps"):
+
+- Verdicts. Each estimate carries, for every robot l some member isolated, the ids known
+  to have isolated l (merged from the neighbours' estimates, so the knowledge spreads past
+  them). Under 'agreement' nobody drops l on someone else's word: a robot needs its own
+  evidence (an isolation, or an ambiguous detection that names l), and Delta_{d,max} is only
+  a bound for a member that never confirms: at t_d + Delta_{d,max} l is dropped if a strict
+  majority of the members still heard of has confirmed, otherwise the isolation is reported
+  as unconfirmed and l stays.
+- Ambiguity. Two faults at once put two residuals over their thresholds, which (24) cannot
+  separate: a set that stays over for ``persistence_s`` is reported as ambiguous, and counts
+  as this robot's evidence about each robot in it.
+- Silence. Each estimate carries heartbeats (the newest time its sender has heard of each
+  member, directly or through its own neighbours). A member not heard of for
+  ``silence_s`` is isolated as a communication fault when this robot is its neighbour or
+  it is the only silent member; several silent non-neighbours are ambiguous (they may be
+  cut off behind the silent one).
+- Exclusion of oneself. A robot that learns it was excluded (every other member confirmed
+  it, or every neighbour's estimate has dropped its block) stops acting on the formation,
+  parks (u = 0) and reports it.
+- Healing. With ``heal``, the neighbours of a dropped robot connect to each other (each
+  estimate carries its sender's neighbour list); a robot left with no neighbour reports
+  that the graph is cut.
 """
 
 from __future__ import annotations
@@ -28,7 +54,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 from fdir.agents.formation import CentroidPath, Formation, Reference
@@ -42,12 +68,23 @@ class BrainError(ValueError):
     """A brain built or fed with inconsistent data (sizes, ids)."""
 
 
+Verdicts = tuple[tuple[int, tuple[int, ...]], ...]
+"""(l, ids known to have isolated l), sorted by l; each id tuple sorted."""
+
+
 @dataclass(frozen=True, slots=True)
 class Estimate:
-    """A robot's published estimate ^j y_hat: one row per member id (sorted)."""
+    """A robot's published estimate ^j y_hat: one row per member id (sorted).
+
+    ``verdicts``: who is known to have isolated whom; ``heard``: per member (same order),
+    the newest time the sender has heard of it; ``links``: the sender's neighbours.
+    """
 
     members: tuple[int, ...]
     y_hat: FloatArray
+    verdicts: Verdicts = ()
+    heard: tuple[float, ...] = ()
+    links: tuple[int, ...] = ()
 
 
 class EstimateLike(Protocol):
@@ -59,6 +96,23 @@ class EstimateLike(Protocol):
     @property
     def y_hat(self) -> FloatArray: ...
 
+    @property
+    def verdicts(self) -> Verdicts: ...
+
+    @property
+    def heard(self) -> tuple[float, ...]: ...
+
+    @property
+    def links(self) -> tuple[int, ...]: ...
+
+
+#: Why a robot isolated another: its residual (24); an ambiguous detection confirmed by
+#: every other member ("agreement"); silence past ``silence_s``; its liveliness token gone.
+Cause = Literal["residual", "agreement", "silence", "liveliness"]
+
+#: Communication faults: the residuals cannot see them (only robot l corrects block l).
+COMM_CAUSES: frozenset[str] = frozenset({"silence", "liveliness"})
+
 
 @dataclass(frozen=True, slots=True)
 class Isolation:
@@ -66,6 +120,27 @@ class Isolation:
 
     by: int
     robot: int
+    t: float
+    cause: Cause = "residual"
+
+
+NoteKind = Literal["ambiguous", "unconfirmed", "excluded", "cut", "healed"]
+
+
+@dataclass(frozen=True, slots=True)
+class Note:
+    """Something robot ``by`` found at ``t`` that is not an isolation or a resize.
+
+    ``ambiguous``: residuals (or silences) about all of ``robots`` over at once, which (24)
+    cannot separate; ``unconfirmed``: Delta_{d,max} passed without a majority confirming
+    this robot's isolation of ``robots[0]``, which it keeps; ``excluded``: this robot learnt
+    it was excluded (it parks); ``cut``: no neighbour left; ``healed``: new neighbours
+    ``robots`` after a removal.
+    """
+
+    by: int
+    kind: NoteKind
+    robots: tuple[int, ...]
     t: float
 
 
@@ -101,9 +176,13 @@ class StepResult:
     estimate: Estimate
     isolations: list[Isolation] = field(default_factory=list)
     resizes: list[Resize] = field(default_factory=list)
+    notes: list[Note] = field(default_factory=list)
+    #: The neighbour set changed this step (healing): the caller must listen to the new ones.
+    neighbours_changed: bool = False
 
 
 _NO_ESTIMATE = Estimate((), np.zeros((0, 0)))
+_ZERO = np.zeros(0)
 
 
 class Brain:
@@ -123,6 +202,7 @@ class Brain:
         first_measurement: FloatArray,
         prior: FloatArray,
         reference: Reference | None = None,
+        heal: bool = False,
     ) -> None:
         if list(members) != sorted(set(members)):
             raise BrainError(f"members must be sorted distinct ids, got {list(members)}")
@@ -186,9 +266,26 @@ class Brain:
         self.t_fault: float | None = None
         # Isolation (24) and exclusion (IV.D).
         self.isolated: dict[int, float] = {}
+        self.cause: dict[int, Cause] = {}
         self._pending: dict[int, float] = {}  # robot -> time its block is dropped
         self._streak: dict[int, int] = {}
+        self._multi: frozenset[int] = frozenset()
+        self._multi_streak = 0
         self.last_residual: FloatArray = np.zeros((m, self.dim))
+        # Verdicts, ambiguity, silence, healing, own exclusion (module docstring).
+        self.heal = heal
+        self.known: dict[int, set[int]] = {}  # l -> ids known to have isolated l
+        self._verdicts: Verdicts = ()
+        self.suspects: dict[int, float] = {}  # l -> first ambiguous detection naming l
+        self._reported_ambiguous: set[frozenset[int]] = set()
+        self.unconfirmed: dict[int, float] = {}
+        self.dropped: dict[int, float] = {}
+        self.heard: dict[int, float] = dict.fromkeys(members, 0.0)
+        self.links: dict[int, tuple[int, ...]] = {}
+        self.excluded_at: float | None = None
+        self.cut = False
+        self._agreement = detection.resize == "agreement"
+        self._silence = detection.silence_s
         self._set_members(tuple(members))
 
     # ----------------------------------------------------------------- bookkeeping
@@ -232,7 +329,8 @@ class Brain:
         return self.y_hat + self.U
 
     def estimate(self) -> Estimate:
-        return Estimate(self.members, self.y_hat)
+        return Estimate(self.members, self.y_hat, self._verdicts,
+                        tuple(self.heard[k] for k in self.members), self.neighbours)
 
     # ----------------------------------------------------------------- the step
     def step(self, t: float, x_m: FloatArray, received: Mapping[int, EstimateLike]) -> StepResult:
@@ -242,6 +340,15 @@ class Brain:
         absent entries are the network's business; an absent neighbour is left out of the
         consensus sum). Returns u_i(t) and the estimate to publish for ``t + dt``.
         """
+        if self.excluded_at is not None:
+            # Excluded: park, and stop acting on the team's formation.
+            return StepResult(np.zeros(self.dim), self.estimate())
+        self.heard[self.id] = t + self.dt
+        result = StepResult(_ZERO, _NO_ESTIMATE)
+        if self._listen(t, received, result):
+            result.u = np.zeros(self.dim)
+            result.estimate = self.estimate()
+            return result
         s = self._self
         y = self.y_hat
         kc = self._kc
@@ -277,9 +384,13 @@ class Brain:
         r[s] += x_m - x_hat[s]
         self.last_residual = r
 
-        result = StepResult(u, _NO_ESTIMATE)
+        result.u = u
         if t >= self._warmup:
             self._isolate(t, r, result)
+            if self._silence > 0:
+                self._check_silence(t, result)
+            if self._agreement and (self.isolated or self.suspects):
+                self._agree(t, result)
 
         # Euler updates of (6) and of U = int u_hat.
         self.y_hat = y + self._kodt * r
@@ -287,8 +398,124 @@ class Brain:
 
         if self._pending:
             self._apply_resizes(t + self.dt, result)
-        result.estimate = Estimate(self.members, self.y_hat)
+        result.estimate = Estimate(self.members, self.y_hat, self._verdicts,
+                                   tuple(self.heard[k] for k in self.members), self.neighbours)
         return result
+
+    def _listen(self, t: float, received: Mapping[int, EstimateLike], result: StepResult) -> bool:
+        """Merge the neighbours' heartbeats, verdicts and links; True once this robot learns
+        it was excluded."""
+        heard = self.heard
+        known = self.known
+        changed = False
+        dropped_me = 0
+        present = 0
+        for j in self.neighbours:
+            est = received.get(j)
+            if est is None:
+                continue
+            present += 1
+            if self.id not in est.members:
+                dropped_me += 1
+            hb = est.heard
+            if len(hb) == len(est.members):
+                for k, h in zip(est.members, hb, strict=True):
+                    if h > heard.get(k, math.inf):
+                        heard[k] = h
+            elif t > heard[j]:
+                heard[j] = t  # an estimate without heartbeats (hand-made): heard of now
+            for l, conf in est.verdicts:
+                mine = known.get(l)
+                if mine is None:
+                    known[l] = set(conf)
+                    changed = True
+                elif not mine.issuperset(conf):
+                    mine.update(conf)
+                    changed = True
+            if est.links:
+                self.links[j] = est.links
+        if changed:
+            self._publish_verdicts()
+        me = known.get(self.id)
+        told = me is not None and me >= self._needed(self.id, t)
+        # Every neighbour that still talks to this robot has dropped its block.
+        if told or (present and dropped_me == present):
+            self.excluded_at = t
+            result.notes.append(Note(self.id, "excluded", (self.id,), t))
+            return True
+        return False
+
+    def _publish_verdicts(self) -> None:
+        self._verdicts = tuple((l, tuple(sorted(c))) for l, c in sorted(self.known.items()))
+
+    def _reachable(self, k: int, t: float) -> bool:
+        return self._silence <= 0 or t - self.heard.get(k, -math.inf) <= self._silence
+
+    def _needed(self, l: int, t: float) -> set[int]:
+        """The members whose confirmation dropping l waits for: all but l, this robot, the
+        robots this robot isolated itself, and those it no longer hears of (cut off)."""
+        return {
+            k for k in self.members
+            if k != l and k != self.id and k not in self.isolated and self._reachable(k, t)
+        }
+
+    def _check_silence(self, t: float, result: StepResult) -> None:
+        """Members not heard of for ``silence_s``: a communication fault (module docstring)."""
+        limit = t - self._silence
+        silent = [
+            k for k in self.members
+            if k != self.id and self.heard[k] < limit and k not in self.isolated
+        ]
+        if not silent:
+            return
+        # A silent neighbour is direct evidence; silent robots further away may be alive
+        # behind it (cut off), so they are isolated only when nothing else explains them.
+        direct = [k for k in silent if k in self.neighbours]
+        for k in direct:
+            self._decide(k, t, result, "silence")
+        rest = [k for k in silent if k not in self.neighbours]
+        if not rest:
+            return
+        fresh_neighbour = any(j not in silent for j in self.neighbours)
+        if len(rest) == 1 and fresh_neighbour and not direct:
+            self._decide(rest[0], t, result, "silence")
+        else:
+            self._suspect(frozenset(rest), t, result)
+
+    def _suspect(self, robots: frozenset[int], t: float, result: StepResult) -> None:
+        for k in robots:
+            self.suspects.setdefault(k, t)
+        if robots not in self._reported_ambiguous:
+            self._reported_ambiguous.add(robots)
+            result.notes.append(Note(self.id, "ambiguous", tuple(sorted(robots)), t))
+
+    def _agree(self, t: float, result: StepResult) -> None:
+        """'agreement': drop l once every member still heard of is known to have isolated l."""
+        bound = self.detection.delta_d_max
+        for l in sorted(set(self.isolated) | set(self.suspects)):
+            if l == self.id or l not in self._index or l in self._pending:
+                continue
+            if l in self.unconfirmed:
+                continue
+            conf = self.known.get(l, set())
+            needed = self._needed(l, t)
+            own = l in self.isolated
+            if needed <= conf and (own or needed):
+                if not own:
+                    # Ambiguous evidence of its own, confirmed by every other member.
+                    self._decide(l, t, result, "agreement")
+                self._pending[l] = t
+                continue
+            if not own or t < self.isolated[l] + bound:
+                continue
+            # Delta_{d,max} passed: a strict majority of the members heard of (this robot
+            # included) decides; otherwise the isolation stays unconfirmed, and l stays.
+            voters = needed | {self.id}
+            if 2 * len(voters & (conf | {self.id})) > len(voters):
+                self._pending[l] = t
+            else:
+                self.unconfirmed[l] = t
+                result.notes.append(Note(self.id, "unconfirmed", (l,), t))
 
     def _consensus(self, y: FloatArray, received: Mapping[int, EstimateLike]) -> FloatArray:
         """sum_{j in N_i} (^j y_hat - ^i y_hat), block by block over the blocks j holds."""
@@ -330,11 +557,21 @@ class Brain:
         if not over.any():
             if self._streaking:
                 self._reset_streaks()
+            self._multi_streak = 0
             return
         hits = np.flatnonzero(over)
         if len(hits) > 1:
             self._reset_streaks()
+            group = frozenset(self.members[int(h)] for h in hits)
+            if group == self._multi:
+                self._multi_streak += 1
+                if self._multi_streak == self._persist_steps:
+                    self._suspect(group - {self.id}, t, result)
+            else:
+                self._multi = group
+                self._multi_streak = 1
             return
+        self._multi_streak = 0
         k = self.members[int(hits[0])]
         streak = self._streak[k] + 1
         self._reset_streaks()
@@ -348,15 +585,19 @@ class Brain:
             self._streak[q] = 0
         self._streaking = False
 
-    def _decide(self, k: int, t: float, result: StepResult) -> None:
+    def _decide(self, k: int, t: float, result: StepResult, cause: Cause = "residual") -> None:
         self.isolated[k] = t
+        self.cause[k] = cause
         self._watch[self._index[k]] = False
         self._refresh_watch()
-        result.isolations.append(Isolation(self.id, k, t))
+        result.isolations.append(Isolation(self.id, k, t, cause))
+        self.known.setdefault(k, set()).add(self.id)
+        self._publish_verdicts()
         if k == self.id:
             return  # a robot that finds itself faulty reports it; it cannot drop its own block
-        delay = 0.0 if self.detection.resize == "immediate" else self.detection.delta_d_max
-        self._pending[k] = t + delay
+        if not self._agreement:
+            delay = 0.0 if self.detection.resize == "immediate" else self.detection.delta_d_max
+            self._pending[k] = t + delay
 
     def _apply_resizes(self, t_next: float, result: StepResult) -> None:
         due = sorted(k for k, when in self._pending.items() if when <= t_next + 1e-12)
@@ -368,16 +609,40 @@ class Brain:
             self.y_hat = self.y_hat[keep]
             self.U = self.U[keep]
             self.last_residual = self.last_residual[keep]
-            self.neighbours = tuple(j for j in self.neighbours if j != k)
-            self._set_members(tuple(q for q in self.members if q != k))
+            was_neighbour = k in self.neighbours
+            left = tuple(q for q in self.members if q != k)
+            nbrs = {j for j in self.neighbours if j != k}
+            if was_neighbour and self.heal:
+                new = {j for j in self.links.get(k, ()) if j in left and j != self.id} - nbrs
+                if new:
+                    nbrs |= new
+                    result.notes.append(Note(self.id, "healed", tuple(sorted(new)), t_next))
+            self.neighbours = tuple(sorted(nbrs))
+            result.neighbours_changed = result.neighbours_changed or was_neighbour
+            self.dropped[k] = t_next
+            self.heard.pop(k, None)
+            self.suspects.pop(k, None)
+            self._set_members(left)
             result.resizes.append(Resize(self.id, k, t_next, self.members))
+            if not self.neighbours and len(self.members) > 1 and not self.cut:
+                self.cut = True
+                result.notes.append(Note(self.id, "cut", tuple(q for q in left if q != self.id),
+                                         t_next))
 
     # ----------------------------------------------------------------- external events
-    def exclude(self, robot: int, t: float) -> None:
-        """Schedule ``robot``'s exclusion as if isolated at ``t`` (e.g. its process died)."""
-        if robot in self._index and robot != self.id and robot not in self._pending:
-            self.isolated.setdefault(robot, t)
-            self._watch[self._index[robot]] = False
-            self._refresh_watch()
-            delay = 0.0 if self.detection.resize == "immediate" else self.detection.delta_d_max
-            self._pending[robot] = t + delay
+    def exclude(self, robot: int, t: float) -> list[Isolation]:
+        """Isolate ``robot`` at ``t`` as a communication fault (its process died: its
+        liveliness token is gone); the resize policy then applies as to any isolation."""
+        if robot not in self._index or robot == self.id or robot in self._pending:
+            return []
+        if robot in self.isolated:
+            return []
+        res = StepResult(_ZERO, _NO_ESTIMATE)
+        self._decide(robot, t, res, "liveliness")
+        return res.isolations
+
+    def force_isolation(self, robot: int, t: float) -> Isolation:
+        """Isolate ``robot`` as if (24) had held (tests and fault drills: a mistaken verdict)."""
+        res = StepResult(_ZERO, _NO_ESTIMATE)
+        self._decide(robot, t, res, "residual")
+        return res.isolations[0]

@@ -53,6 +53,16 @@ class Detection(_Frozen):
             "observers' initial transients"
         ),
     )
+    silence_s: float = Field(
+        3.0,
+        ge=0,
+        description=(
+            "a member not heard of for longer than this (s) is excluded as a communication "
+            "fault: a hung process keeps its liveliness token, so the residuals and the "
+            "token cannot see it. Heard of = directly or through the heartbeats each y_hat "
+            "message carries; 0 disables it"
+        ),
+    )
     delta_d_max: float = Field(
         18.0, ge=0, description="Delta_{d,max}: robot i sends the reduced vector from t_d + this"
     )

@@ -229,9 +229,54 @@ class YHat(Message):
     step: int = Field(ge=0, lt=_U63)
     members: tuple[int, ...]
     y_hat: Array
+    #: (l, ids known to have isolated l), see fdir.agents.brain (verdicts, agreement).
+    verdicts: tuple[tuple[int, tuple[int, ...]], ...] = ()
+    #: Per member (same order), the newest time the sender has heard of it (silence).
+    heard: tuple[float, ...] = ()
+    #: The sender's neighbours (healing).
+    links: tuple[int, ...] = ()
 
     def _check(self, lim: Limits) -> None:
         _check_yhat(self.sender, self.members, self.y_hat, lim)
+        _check_team_info(self.sender, self.members, self.verdicts, self.heard, self.links, lim)
+
+
+def _check_team_info(sender: int, members: tuple[int, ...], verdicts: Any, heard: Any,
+                     links: Any, lim: Limits) -> tuple[Any, tuple[float, ...], tuple[int, ...]]:
+    """The verdicts, heartbeats and links a YHat carries; returns them as tuples."""
+    if type(verdicts) not in (list, tuple):
+        raise WireError("bad_field", f"verdicts = {verdicts!r}")
+    out_v = []
+    prev = 0
+    for item in verdicts:
+        if type(item) not in (list, tuple) or len(item) != 2:
+            raise WireError("bad_field", f"verdicts: item {item!r} is not [robot, [ids]]")
+        robot, ids = item
+        _check_robot(robot, "verdicts robot", lim)
+        if robot <= prev:
+            raise WireError("bad_field", f"verdicts: robots not sorted at {robot}")
+        prev = robot
+        if type(ids) not in (list, tuple):
+            raise WireError("bad_field", f"verdicts: ids {ids!r} for robot {robot}")
+        if len(ids) > 0:
+            _check_ids(ids, "verdicts ids", lim)
+        out_v.append((robot, tuple(ids)))
+    if type(heard) not in (list, tuple):
+        raise WireError("bad_field", f"heard = {heard!r}")
+    hb: tuple[float, ...] = tuple(heard)
+    if hb and len(hb) != len(members):
+        raise WireError("size_mismatch", f"heard has {len(hb)} entries for {len(members)} members")
+    for h in hb:
+        if type(h) is not float or not math.isfinite(h):
+            raise WireError("bad_field", f"heard holds {h!r}")
+    if type(links) not in (list, tuple):
+        raise WireError("bad_field", f"links = {links!r}")
+    ln: tuple[int, ...] = tuple(links)
+    if ln:
+        _check_ids(ln, "links", lim)
+        if sender in ln:
+            raise WireError("bad_field", f"links {list(ln)} name the sender {sender}")
+    return tuple(out_v), hb, ln
 
 
 def _check_yhat(sender: int, members: tuple[int, ...], y_hat: FloatArray, lim: Limits) -> None:
@@ -478,7 +523,7 @@ _FIELDS: dict[type[Message], tuple[str, ...]] = {
     cls: tuple(n for n in cls.model_fields if n not in ("version", "sender", "seq", "stamp"))
     for cls in KINDS.values()
 }
-_TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes"}
+_TUPLE_FIELDS = {"members", "ids", "isolated", "links", "heard", "lateness", "isolations", "resizes"}
 _ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
 
 
@@ -507,7 +552,8 @@ def encode(msg: Message) -> bytes:
         m: Any = msg
         y = m.y_hat
         return _packb([WIRE_VERSION, 1, m.sender, m.seq, m.stamp, m.step, list(m.members),
-                       [list(y.shape), _le_bytes(y)]])
+                       [list(y.shape), _le_bytes(y)],
+                       [[v[0], list(v[1])] for v in m.verdicts], list(m.heard), list(m.links)])
     if t is Measurement:
         m = msg
         x = m.x_m
@@ -591,11 +637,13 @@ def _build(cls: type[Message], fields: dict[str, Any]) -> Message:
 
 
 def trusted_yhat(sender: int, seq: int, stamp: float, step: int, members: tuple[int, ...],
-                 y_hat: FloatArray) -> YHat:
+                 y_hat: FloatArray, verdicts: tuple[tuple[int, tuple[int, ...]], ...] = (),
+                 heard: tuple[float, ...] = (), links: tuple[int, ...] = ()) -> YHat:
     """A YHat from values this process made itself (no validation: the in-process runner's
     hot path; anything that crosses a process boundary is validated by :func:`decode`)."""
     m = _build(YHat, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
-                      "step": step, "members": members, "y_hat": y_hat})
+                      "step": step, "members": members, "y_hat": y_hat, "verdicts": verdicts,
+                      "heard": heard, "links": links})
     assert isinstance(m, YHat)
     return m
 
@@ -618,30 +666,50 @@ def _ok_ids(ids: list[Any], lim: Limits) -> bool:
 # Both rest on the same checks; tests/test_netem_wire.py proves they agree.
 
 
+def _plain_team_info(o: list[Any], members: list[Any], sender: int, lim: Limits) -> bool:
+    """The common case of a YHat's verdicts, heartbeats and links: no verdict, finite float
+    heartbeats one per member (or none), links valid ids without the sender."""
+    v, hb, ln = o[8], o[9], o[10]
+    return (type(v) is list and not v and type(hb) is list
+            and (not hb or (len(hb) == len(members)
+                            and all(type(h) is float and math.isfinite(h) for h in hb)))
+            and type(ln) is list and (not ln or (_ok_ids(ln, lim) and sender not in ln)))
+
+
 def _decode_yhat(o: list[Any], lim: Limits) -> Message:
-    if len(o) == 8:
+    if len(o) == 11:
+        _, _, sender, seq, stamp, step, members, y = o[:8]
+        if not (type(members) is list and _plain_team_info(o, members, sender, lim)):
+            return _careful_yhat(o, lim)
+        extra: tuple[Any, Any, Any] = ((), tuple(o[9]), tuple(o[10]))
+    elif len(o) == 8:
         _, _, sender, seq, stamp, step, members, y = o
-        if (type(sender) is int and type(seq) is int and type(step) is int
-                and type(stamp) is float and type(members) is list and type(y) is list
-                and len(y) == 2 and 0 <= seq < _U63 and 0 <= step < _U63
-                and math.isfinite(stamp) and _ok_ids(members, lim) and sender in members):
-            shape, data = y
-            if type(shape) is list and len(shape) == 2 and type(data) is bytes:
-                r, c = shape
-                if (r == len(members) and type(c) is int and c >= 1
-                        and (lim.dim is None or c == lim.dim) and len(data) == 8 * r * c
-                        and _small_finite(data, r * c)):
-                    return _build(YHat, {
-                        "version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
-                        "step": step, "members": tuple(members),
-                        "y_hat": np.frombuffer(data, dtype="<f8").reshape(r, c)})
+        extra = ((), (), ())
+    else:
+        return _careful_yhat(o, lim)
+    if (type(sender) is int and type(seq) is int and type(step) is int
+            and type(stamp) is float and type(members) is list and type(y) is list
+            and len(y) == 2 and 0 <= seq < _U63 and 0 <= step < _U63
+            and math.isfinite(stamp) and _ok_ids(members, lim) and sender in members):
+        shape, data = y
+        if type(shape) is list and len(shape) == 2 and type(data) is bytes:
+            r, c = shape
+            if (r == len(members) and type(c) is int and c >= 1
+                    and (lim.dim is None or c == lim.dim) and len(data) == 8 * r * c
+                    and _small_finite(data, r * c)):
+                return _build(YHat, {
+                    "version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
+                    "step": step, "members": tuple(members),
+                    "y_hat": np.frombuffer(data, dtype="<f8").reshape(r, c),
+                    "verdicts": extra[0], "heard": extra[1], "links": extra[2]})
     return _careful_yhat(o, lim)
 
 
 def _careful_yhat(o: list[Any], lim: Limits) -> Message:
-    if len(o) != 8:
-        raise WireError("bad_field", f"YHat has 8 items, got {len(o)}")
-    _, _, sender, seq, stamp, step, members, y = o
+    if len(o) not in (8, 11):
+        raise WireError("bad_field", f"YHat has 8 or 11 items, got {len(o)}")
+    _, _, sender, seq, stamp, step, members, y = o[:8]
+    extra: list[Any] = o[8:] if len(o) == 11 else [[], [], []]
     _check_int(seq, "seq")
     _check_int(step, "step")
     stamp = _check_stamp(stamp)
@@ -650,8 +718,11 @@ def _careful_yhat(o: list[Any], lim: Limits) -> Message:
     members = tuple(members)
     y_hat = _array(y, "y_hat")
     _check_yhat(sender, members, y_hat, lim)
+    verdicts, heard, links = _check_team_info(sender, members, extra[0], extra[1], extra[2],
+                                              lim)
     return _build(YHat, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
-                         "step": step, "members": members, "y_hat": y_hat})
+                         "step": step, "members": members, "y_hat": y_hat,
+                         "verdicts": verdicts, "heard": heard, "links": links})
 
 
 def _decode_vector(o: list[Any], lim: Limits, n_items: int) -> tuple[int, int, int, float,
@@ -739,6 +810,9 @@ def decode_generic(o: list[Any], lim: Limits) -> Message:
     for name, v in zip(names, o[5:], strict=True):
         if name in _ARRAY_FIELDS:
             v = _array(v, name)
+        elif name == "verdicts" and type(v) is list:
+            v = tuple(tuple(tuple(y) if type(y) is list else y for y in x)
+                      if type(x) is list else x for x in v)
         elif name in _TUPLE_FIELDS and type(v) is list:
             v = tuple(tuple(x) if type(x) is list else x for x in v)
         data[name] = v

@@ -22,7 +22,7 @@ IDS = (1, 2, 3, 4, 5)
 def robot1(thresholds: Thresholds | None = None, **detection: float | str) -> Brain:
     topo = make_topology("ring", 5)
     x0 = np.array([[0.5, 0.0], [0.15, 0.48], [-0.4, 0.3], [-0.4, -0.3], [0.15, -0.48]])
-    det = Detection(**{"persistence_s": 0.5, "warmup_s": 2.0, **detection})
+    det = Detection(**{"persistence_s": 0.5, "warmup_s": 2.0, "silence_s": 0.0, **detection})
     return team(topo, x0, detection=det, thresholds=thresholds or flat(IDS, 1.0))[1]
 
 

@@ -32,7 +32,7 @@ def _approx(expected: float, tol: float | None = None) -> float:
 
 def robot(i: int = 1, **detection: float | str) -> Brain:
     topo = make_topology("ring", 5)
-    det = Detection(**{"persistence_s": 0.2, "warmup_s": 1.0, **detection})
+    det = Detection(**{"persistence_s": 0.2, "warmup_s": 1.0, "silence_s": 0.0, **detection})
     return team(topo, X0, detection=det, thresholds=flat(IDS, 1.0))[i]
 
 

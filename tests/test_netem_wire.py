@@ -39,6 +39,14 @@ def _y(sender: int = 2, members: tuple[int, ...] = (1, 2, 3, 4, 5), seq: int = 7
     return YHat(sender=sender, seq=seq, stamp=0.25, step=25, members=members, y_hat=y)
 
 
+def _y_team() -> YHat:
+    """A YHat carrying verdicts (agreement), heartbeats (silence) and links (healing)."""
+    y = np.arange(8.0).reshape(4, 2)
+    return YHat(sender=2, seq=9, stamp=41.0, step=4100, members=(1, 2, 3, 4), y_hat=y,
+                verdicts=((3, (1, 2)), (5, (2, 3, 4))), heard=(40.9, 41.0, 40.95, 40.8),
+                links=(1, 3))
+
+
 SAMPLES: list[tuple[str, Message]] = [
     (keys.yhat(T, 2), _y()),
     (keys.meas(T, 4), Measurement(seq=3, stamp=0.1, step=10, robot=4, x_m=[0.5, -1.0])),
@@ -50,6 +58,7 @@ SAMPLES: list[tuple[str, Message]] = [
     (keys.net_cmd(T), NetCommand.from_spec("1>2:loss=5%,delay=20ms")),
     (keys.status(T, 1), Status(sender=1, robot=1, step=3, members=(1, 2, 3), isolated=(3,),
                                ratio=[0.1, 0.2, 1.5], counters={"rejected": 0, "mode": "rt"})),
+    (keys.yhat(T, 2), _y_team()),
 ]
 
 
@@ -66,9 +75,29 @@ def test_round_trip_and_fast_path_agree(key: str, msg: Message) -> None:
             assert not v.flags.writeable
 
 
+@pytest.mark.parametrize(
+    ("index", "value"),
+    [
+        (8, [[3, [2, 1]]]),  # confirmers not sorted
+        (8, [[5, [1]], [3, [1]]]),  # verdicts not sorted by robot
+        (8, [[9, [1]]]),  # robot out of range
+        (8, [3]),  # not [robot, [ids]]
+        (9, [1.0, 2.0]),  # one heartbeat per member
+        (9, [1.0, 2.0, float("nan"), 4.0]),
+        (10, [2, 3]),  # links name the sender
+        (10, [3, 1]),
+    ],
+)
+def test_bad_team_info_is_rejected(index: int, value: object) -> None:
+    o = msgpack.unpackb(encode(_y_team()))
+    o[index] = value
+    with pytest.raises(WireError):
+        decode(msgpack.packb(o), keys.yhat(T, 2), LIM)
+
+
 def test_arrays_are_raw_little_endian_float64() -> None:
     o = msgpack.unpackb(encode(_y()))
-    shape, data = o[-1]
+    shape, data = o[7]
     assert shape == [5, 2] and data == np.arange(10.0).astype("<f8").tobytes()
 
 

@@ -75,7 +75,8 @@ class TransportExchange:
             self._inbox[i] = box
 
     def publish(self, sender: int, step: int, stamp: float, estimate: Estimate) -> None:
-        msg = trusted_yhat(sender, step, stamp, step, estimate.members, estimate.y_hat)
+        msg = trusted_yhat(sender, step, stamp, step, estimate.members, estimate.y_hat,
+                           estimate.verdicts, estimate.heard, estimate.links)
         self._pub[sender].publish(self._key[sender], msg)
 
     def deliver_until(self, t: float) -> None:
