@@ -46,7 +46,7 @@ What the paper does not model, closed here (SPEC 7, "known gaps"):
   parks (u = 0) and reports it.
 - Healing. With ``heal``, the neighbours of a dropped robot connect to each other (each
   estimate carries its sender's neighbour list); a robot left with no neighbour reports
-  that the graph is cut.
+  that the graph is cut, and parks.
 """
 
 from __future__ import annotations
@@ -340,8 +340,9 @@ class Brain:
         absent entries are the network's business; an absent neighbour is left out of the
         consensus sum). Returns u_i(t) and the estimate to publish for ``t + dt``.
         """
-        if self.excluded_at is not None:
-            # Excluded: park, and stop acting on the team's formation.
+        if self.excluded_at is not None or self.cut:
+            # Excluded, or cut off from every teammate: park, and stop acting on the
+            # team's formation (nothing it would do could be coordinated any more).
             return StepResult(np.zeros(self.dim), self.estimate())
         self.heard[self.id] = t + self.dt
         result = StepResult(_ZERO, _NO_ESTIMATE)

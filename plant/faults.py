@@ -67,7 +67,10 @@ class FaultKind(StrEnum):
     SENSOR_BIAS = "sensor_bias"
 
 
-Expect = Literal["isolate", "compensate"]
+#: "undetectable": no scheme that sees only x_{i,m} and u_i can tell the fault from a
+#: healthy robot (a constant sensor bias b: x' = x + b obeys dx'/dt = u and is measured
+#: exactly, so the robot settles b away from its slot and nothing in the team notices).
+Expect = Literal["isolate", "compensate", "undetectable"]
 
 #: The parameters each kind needs (all of them required; any other one is rejected).
 KIND_PARAMS: Mapping[FaultKind, tuple[str, ...]] = {
@@ -175,10 +178,13 @@ class FaultSpec(BaseModel):
         """``expect`` if set, else the kind's default.
 
         stop, stuck, and gain with a = 1 (the robot no longer moves): "isolate"; gain with
-        a < 1 and every additive or sensor fault: "compensate".
+        a < 1 and every additive fault: "compensate"; sensor_bias: "undetectable" (see
+        :data:`Expect`).
         """
         if self.expect is not None:
             return self.expect
+        if self.kind is FaultKind.SENSOR_BIAS:
+            return "undetectable"
         if self.kind in (FaultKind.STOP, FaultKind.STUCK):
             return "isolate"
         if self.kind is FaultKind.GAIN:

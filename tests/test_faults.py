@@ -68,7 +68,7 @@ def test_check_fault_compares_vector_lengths_with_dim() -> None:
         ({"kind": "onset", "value": (0.1, 0.0), "tau": 1.0}, "compensate"),
         ({"kind": "ramp", "rate": (0.1, 0.0)}, "compensate"),
         ({"kind": "intermittent", "value": (1.0, 0.0), "period": 1.0, "duty": 0.5}, "compensate"),
-        ({"kind": "sensor_bias", "value": (0.1, 0.0)}, "compensate"),
+        ({"kind": "sensor_bias", "value": (0.1, 0.0)}, "undetectable"),
         ({"kind": "stop", "expect": "compensate"}, "compensate"),
         ({"kind": "bias", "value": (0.1, 0.0), "expect": "isolate"}, "isolate"),
     ],

@@ -56,6 +56,20 @@ NetOpt = Annotated[
         help="link emulation, e.g. delay=50ms,jitter=10ms,loss=10% (all links) or 1-2:down (repeatable)",
     ),
 ]
+class ResizePolicy(StrEnum):
+    PAPER = "paper"
+    IMMEDIATE = "immediate"
+    AGREEMENT = "agreement"
+
+
+ResizeOpt = Annotated[
+    ResizePolicy | None,
+    typer.Option("--resize", help="resize policy (default: the file's [detection] resize)"),
+]
+HealOpt = Annotated[
+    bool | None,
+    typer.Option("--heal/--no-heal", help="neighbours of a removed robot connect to each other"),
+]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="print one JSON object on stdout, nothing else")
 ]
@@ -71,6 +85,8 @@ def _load(
     clear_faults: bool = False,
     faults: list[str] | None = None,
     net: list[str] | None = None,
+    resize: ResizePolicy | None = None,
+    heal: bool | None = None,
 ) -> Scenario:
     try:
         sc = load_scenario(path)
@@ -84,6 +100,8 @@ def _load(
             clear_faults=clear_faults,
             faults=faults or (),
             net=net or (),
+            resize=None if resize is None else resize.value,
+            heal=heal,
         )
     except ScenarioError as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
@@ -105,6 +123,8 @@ def run(
     clear_faults: ClearOpt = False,
     fault: FaultOpt = None,
     net: NetOpt = None,
+    resize: ResizeOpt = None,
+    heal: HealOpt = None,
     mode: Annotated[
         RunMode,
         typer.Option(
@@ -122,7 +142,8 @@ def run(
     json_out: JsonOpt = False,
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
-    sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net)
+    sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net,
+               resize, heal)
     show = _progress_wanted(json_out)
     try:
         with Progress(
@@ -185,6 +206,10 @@ def run(
         sys.stdout.write(json.dumps(summary) + "\n")
     else:
         typer.echo(render(summary))
+    # 3: the healthy robots disagree on the members; 4: they agree, but the run was not
+    # clean (false alarm, missed isolation, cut graph, undetectable fault): see "problems".
+    if summary["exit_code"]:
+        raise typer.Exit(code=summary["exit_code"])
 
 
 @app.command("calibrate")

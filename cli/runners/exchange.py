@@ -54,6 +54,7 @@ class TransportExchange:
         self._emu: dict[int, EmulatedTransport] = {}
         self._inbox: dict[int, Inbox] = {}
         self._key = {i: keys.yhat(TEAM, i) for i in topology.ids}
+        self._sources: dict[int, set[int]] = {}
         for i in topology.ids:
             self._pub[i] = self.bus.transport(wire=wire, name=f"robot{i}")
             emu = EmulatedTransport(
@@ -73,11 +74,20 @@ class TransportExchange:
                 emu.subscribe(self._key[j], partial(Inbox.put, box))
             self._emu[i] = emu
             self._inbox[i] = box
+            self._sources[i] = set(topology.neighbours(i))
 
     def publish(self, sender: int, step: int, stamp: float, estimate: Estimate) -> None:
         msg = trusted_yhat(sender, step, stamp, step, estimate.members, estimate.y_hat,
                            estimate.verdicts, estimate.heard, estimate.links)
         self._pub[sender].publish(self._key[sender], msg)
+
+    def listen(self, robot: int, neighbours: tuple[int, ...]) -> None:
+        """Healing: ``robot`` starts receiving the y_hat of the ``neighbours`` it is new to."""
+        for j in neighbours:
+            if j not in self._sources[robot]:
+                self._sources[robot].add(j)
+                self._emu[robot].add_source(j)
+                self._emu[robot].subscribe(self._key[j], partial(Inbox.put, self._inbox[robot]))
 
     def deliver_until(self, t: float) -> None:
         self.scheduler.run_until(t)

@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from fdir.agents.brain import Brain, Estimate, Isolation, Resize, Thresholds
+from fdir.agents.brain import Brain, Estimate, Isolation, Note, Resize, Thresholds
 from fdir.agents.formation import CentroidPath
 from fdir.cli.runners.exchange import TransportExchange, make_exchange
 from fdir.cli.scenario.build import Streams, initial_positions, make_brain, make_reference
@@ -54,6 +54,10 @@ class RunResult:
     thresholds_source: str = "calibrated"
     # Realtime runs: each robot's tick lateness (p50, p99, max) in seconds.
     lateness: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    # Ambiguous detections, unconfirmed isolations, exclusions, cuts, healing (Note kinds).
+    notes: list[Note] = field(default_factory=list)
+    # Each robot's neighbours at the end (healing changes them).
+    final_neighbours: dict[int, tuple[int, ...]] = field(default_factory=dict)
 
 
 def run_inprocess(
@@ -92,7 +96,7 @@ def run_inprocess(
     comp = {
         f.robot: f.t_start + 5.0
         for f in sc.faults
-        if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
+        if f.expected_with(sc.speed_limit) == "compensate"
     }
     phi_err = {r: np.full((steps, dim), np.nan) for r in comp}
     xs = np.empty((steps + 1, n_rob, dim)) if record_truth else np.empty((0, n_rob, dim))
@@ -100,6 +104,7 @@ def run_inprocess(
         xs[0] = plant.x
     isolations: list[Isolation] = []
     resizes: list[Resize] = []
+    notes: list[Note] = []
     team_members: list[tuple[float, tuple[int, ...]]] = [(0.0, ids)]
     u = np.zeros((n_rob, dim))
     order = list(enumerate(ids))
@@ -120,6 +125,10 @@ def run_inprocess(
                 resizes.extend(res.resizes)
                 if i == ref:
                     team_members.append((res.resizes[-1].t, b.members))
+            if res.notes:
+                notes.extend(res.notes)
+            if res.neighbours_changed:
+                ex.listen(i, b.neighbours)
             ex.publish(i, k + 1, t + dt, res.estimate)
         plant.step(t, dt, u)
         for r, arr in phi_err.items():
@@ -147,6 +156,8 @@ def run_inprocess(
         wall_s=wall,
         link_counters=ex.counters(),
         thresholds_source=next(iter(thresholds.values())).source,
+        notes=notes,
+        final_neighbours={i: brains[i].neighbours for i in ids},
     )
 
 

@@ -5,8 +5,24 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from fdir.agents.brain import COMM_CAUSES
+from fdir.agents.topology import Topology
 from fdir.cli.runners.inprocess import RunResult, expected_faulty, healthy_ids, task_errors
 from fdir.cli.scenario.model import Scenario
+
+#: ``fdir run``'s exit codes (also ``exit_code`` in the summary). 1 and 2 are errors (the run
+#: could not be done, bad input).
+EXIT_CLEAN = 0
+EXIT_DISAGREE = 3  # the healthy robots ended with different member lists
+EXIT_NOT_CLEAN = 4  # they agree, but something went wrong (see ``problems``)
+
+_UNDETECTABLE_WHY = {
+    "sensor_bias": (
+        "a constant sensor bias b cannot be told from a healthy robot b away: x + b obeys "
+        "dx/dt = u and is measured exactly, so no residual and no local observer sees it; "
+        "the robot settles b away from its slot"
+    ),
+}
 
 
 def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str, Any]:
@@ -14,10 +30,21 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
     started = {f.robot for f in sc.faults if f.t_start < sc.duration}
     faulty = [r for r in expected_faulty(sc) if r in started]
     healthy = sorted(set(healthy_ids(sc)) | (set(expected_faulty(sc)) - started))
-    isolations = [{"by": d.by, "robot": d.robot, "t": round(d.t, 6)} for d in res.isolations]
-    false_alarms = [d for d in isolations if d["robot"] not in faulty]
+    isolations = [
+        {"by": d.by, "robot": d.robot, "t": round(d.t, 6), "cause": d.cause,
+         "fault": "communication" if d.cause in COMM_CAUSES else "motion"}
+        for d in res.isolations
+    ]
+    # Robots left without any neighbour (the graph was cut around them): they park, and the
+    # others lose them as a communication fault, which is neither a false alarm nor a wrong
+    # exclusion but a cut (reported below).
+    cut_off = sorted({n.by for n in res.notes if n.kind == "cut"})
+    false_alarms = [d for d in isolations if d["robot"] not in faulty
+                    and not (d["robot"] in cut_off and d["fault"] == "communication")]
     found = {(d.by, d.robot) for d in res.isolations}
-    missed = [[h, f] for h in healthy for f in faulty if h != f and (h, f) not in found]
+    cut_early = {n.by: n.t for n in res.notes if n.kind == "cut"}
+    missed = [[h, f] for h in healthy for f in faulty if h != f and (h, f) not in found
+              and h not in cut_early]
     centroid_rms, formation_rms = task_errors(sc, res)
     phi_rms: dict[str, list[float]] = {}
     for robot, (t_from, err) in res.phi_err.items():
@@ -26,16 +53,76 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         seg = seg[~np.isnan(seg).any(axis=1)]
         if len(seg):
             phi_rms[str(robot)] = [round(float(v), 6) for v in np.sqrt(np.mean(seg**2, axis=0))]
-    detection = {}
+    detection: dict[str, dict[str, Any]] = {}
+    hset = set(healthy)
     for f in faulty:
         t0 = min(x.t_start for x in sc.faults if x.robot == f)
-        times = [d.t - t0 for d in res.isolations if d.robot == f and d.by in healthy]
+        times = [d.t - t0 for d in res.isolations if d.robot == f and d.by in hset]
         if times:
             detection[str(f)] = {
                 "first_s": round(min(times), 3),
                 "last_s": round(max(times), 3),
                 "by": len(times),
             }
+        drops = [r.t - t0 for r in res.resizes if r.removed == f and r.by in hset]
+        if drops and str(f) in detection:
+            detection[str(f)] |= {
+                "resized_first_s": round(min(drops), 3),
+                "resized_last_s": round(max(drops), 3),
+                "resized_by": len(drops),
+                # From the last healthy robot's own isolation to the last healthy resize.
+                "resize_after_last_isolation_s": round(max(drops) - max(times), 3),
+            }
+    # Communication faults (silence, liveliness), whoever they hit.
+    comm: dict[str, dict[str, Any]] = {}
+    for d in res.isolations:
+        if d.cause in COMM_CAUSES:
+            c = comm.setdefault(str(d.robot), {"by": [], "causes": []})
+            c["by"].append(d.by)
+            if d.cause not in c["causes"]:
+                c["causes"].append(d.cause)
+    finals = {i: tuple(res.final_members[i]) for i in healthy if i not in cut_off}
+    sets = sorted({m for m in finals.values()})
+    agree = len(sets) <= 1
+    # A healthy robot dropped by a healthy one: a wrong exclusion.
+    wrong = sorted({(r.by, r.removed) for r in res.resizes
+                    if r.removed in hset and r.by in hset and r.removed not in cut_off})
+    notes = [{"by": n.by, "kind": n.kind, "robots": list(n.robots), "t": round(n.t, 6)}
+             for n in res.notes]
+    excluded_told = sorted({n.by for n in res.notes if n.kind == "excluded"})
+    graph = _graph(sc, res, healthy)
+    started_faults = [f for f in sc.faults if f.t_start < sc.duration]
+    undetectable = [
+        {"robot": f.robot, "kind": f.kind.value, "t_start": f.t_start,
+         "why": _UNDETECTABLE_WHY.get(f.kind.value, "the scheme cannot see this fault")}
+        for f in started_faults if f.expected_with(sc.speed_limit) == "undetectable"
+    ]
+    problems: list[str] = []
+    if not agree:
+        problems.append("healthy robots disagree on the members: "
+                        + " vs ".join(str(list(m)) for m in sets))
+    if wrong:
+        problems.append("healthy robots excluded: "
+                        + ", ".join(f"{b} dropped {r}" for b, r in wrong))
+    if false_alarms:
+        problems.append(f"{len(false_alarms)} false alarms")
+    if missed:
+        problems.append(f"{len(missed)} missed isolations")
+    unresolved = [h for h in healthy for f in faulty
+                  if h != f and f in finals.get(h, ()) and h not in excluded_told]
+    if unresolved:
+        problems.append("faulty robots still members at healthy robots "
+                        + str(sorted(set(unresolved))))
+    if cut_off:
+        problems.append(f"robots {cut_off} were cut off from the team (no neighbour left)")
+    if not graph["connected"]:
+        problems.append("the communication graph is cut: components "
+                        + ", ".join(str(c) for c in graph["components"]))
+    for u in undetectable:
+        problems.append(f"robot {u['robot']}: {u['kind']} is undetectable by this scheme")
+    if any(n["kind"] == "ambiguous" for n in notes) and (missed or not agree):
+        problems.append("ambiguous detections left unresolved (see notes)")
+    code = EXIT_DISAGREE if not agree else (EXIT_NOT_CLEAN if problems else EXIT_CLEAN)
     return {
         "scenario": sc.name,
         "mode": mode,
@@ -64,7 +151,20 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "false_alarms": false_alarms,
         "missed": missed,
         "detection_latency": detection,
+        "resize_policy": sc.detection.resize,
         "final_members": {str(i): list(res.final_members[i]) for i in healthy},
+        "members_agree": agree,
+        "member_sets": [list(m) for m in sets],
+        "wrong_exclusions": [[b, r] for b, r in wrong],
+        "communication_faults": comm,
+        "excluded_told": excluded_told,
+        "cut_off": cut_off,
+        "notes": notes,
+        "graph": graph,
+        "undetectable": undetectable,
+        "outcome": "disagree" if not agree else ("not_clean" if problems else "clean"),
+        "problems": problems,
+        "exit_code": code,
         "task_error": {
             "window_s": 20.0,
             "centroid_rms": round(centroid_rms, 6),
@@ -75,6 +175,26 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         **_lateness(sc, res),
         "wall_s": round(res.wall_s, 4),
         "rtf": round(sc.duration / res.wall_s, 2) if res.wall_s > 0 else None,
+    }
+
+
+def _graph(sc: Scenario, res: RunResult, healthy: list[int]) -> dict[str, Any]:
+    """The communication graph left among the final members (of the first healthy robot),
+    with the links each robot ended with (healing adds some): connected or cut."""
+    ref = healthy[0] if healthy else res.ids[0]
+    members = tuple(res.final_members.get(ref, res.ids))
+    nbrs = res.final_neighbours or {i: sc.topology().neighbours(i) for i in res.ids}
+    edges = frozenset(
+        (min(a, b), max(a, b)) for a in members for b in nbrs.get(a, ())
+        if b in members and a != b
+    )
+    comps = Topology(tuple(sorted(members)), edges).components()
+    return {
+        "heal": sc.team.heal,
+        "members": list(members),
+        "connected": len(comps) <= 1,
+        "components": [list(c) for c in comps],
+        "edges": [list(e) for e in sorted(edges)],
     }
 
 
@@ -113,7 +233,11 @@ def render(summary: dict[str, Any]) -> str:
     if s["isolations"]:
         lines.append("isolations:")
         for d in s["isolations"]:
-            lines.append(f"  t={d['t']:8.2f} s  robot {d['by']} isolates robot {d['robot']}")
+            why = {"silence": "  (communication fault: silent)",
+                   "liveliness": "  (communication fault: process gone)",
+                   "agreement": "  (ambiguous detection, confirmed by the team)"}
+            lines.append(f"  t={d['t']:8.2f} s  robot {d['by']} isolates robot {d['robot']}"
+                         + why.get(d.get("cause", "residual"), ""))
     else:
         lines.append("isolations: none")
     if s["resizes"]:
@@ -124,13 +248,37 @@ def render(summary: dict[str, Any]) -> str:
         lines.append(
             f"robot {f} isolated by {lat['by']} healthy robots, "
             f"{lat['first_s']:.2f} to {lat['last_s']:.2f} s after its fault"
+            + (f"; dropped by {lat['resized_by']}, {lat['resized_first_s']:.2f} to "
+               f"{lat['resized_last_s']:.2f} s after it ({s['resize_policy']})"
+               if "resized_by" in lat else "")
         )
-    lines.append(
-        f"false alarms: {len(s['false_alarms'])}   missed: {len(s['missed'])}"
-        + (f" {s['missed']}" if s["missed"] else "")
-    )
+    for n in s["notes"]:
+        text = {
+            "ambiguous": "residuals about robots {r} over at once: ambiguous",
+            "unconfirmed": "its isolation of robot {r} was not confirmed by a majority: kept",
+            "excluded": "learnt it was excluded: parked",
+            "cut": "has no neighbour left: the graph is cut",
+            "healed": "connected to robots {r} (healing)",
+        }[n["kind"]]
+        lines.append(f"  t={n['t']:8.2f} s  robot {n['by']} " + text.format(r=n["robots"]))
+    undet = s["undetectable"]
+    if s["detection_latency"] or s["missed"] or not undet:
+        lines.append(
+            f"false alarms: {len(s['false_alarms'])}   missed: {len(s['missed'])}"
+            + (f" {s['missed']}" if s["missed"] else "")
+        )
+    else:
+        lines.append(f"false alarms: {len(s['false_alarms'])}")
+    for u in undet:
+        lines.append(f"undetectable: robot {u['robot']} {u['kind']} from {u['t_start']:g} s, "
+                     f"not isolated by design: {u['why']}")
     members = {tuple(v) for v in s["final_members"].values()}
-    lines.append("final members: " + ", ".join(str(list(m)) for m in sorted(members)))
+    lines.append("final members: " + ", ".join(str(list(m)) for m in sorted(members))
+                 + ("" if s["members_agree"] else "   (THE HEALTHY ROBOTS DISAGREE)"))
+    if not s["graph"]["connected"]:
+        lines.append("communication graph cut: components "
+                     + ", ".join(str(c) for c in s["graph"]["components"])
+                     + ("" if s["graph"]["heal"] else "  ([team] heal = true reconnects it)"))
     te = s["task_error"]
     lines.append(
         f"task error (last {te['window_s']:g} s): centroid {te['centroid_rms']:.4f} m, "
@@ -149,4 +297,9 @@ def render(summary: dict[str, Any]) -> str:
         )
     if s["rtf"] is not None:
         lines.append(f"wall {s['wall_s']:.2f} s, {s['rtf']:.0f}x real time")
+    if s["problems"]:
+        lines.append(f"outcome: {s['outcome'].upper()} (exit {s['exit_code']}): "
+                     + "; ".join(s["problems"]))
+    else:
+        lines.append("outcome: clean")
     return "\n".join(lines)

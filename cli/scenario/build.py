@@ -128,6 +128,7 @@ def make_brain(
         first_measurement=first_measurement,
         prior=prior,
         reference=reference,
+        heal=sc.team.heal,
     )
 
 

@@ -32,6 +32,13 @@ class Team(_Frozen):
     topology: TopologyKind = TopologyKind.RING
     edges: tuple[tuple[int, int], ...] = ()
     hub: int = Field(1, ge=1, description="centre of a star")
+    heal: bool = Field(
+        False,
+        description=(
+            "when a robot is removed, its neighbours connect to each other (as a ring "
+            "closes), so removing a hub or an inner robot does not cut the graph"
+        ),
+    )
 
     @model_validator(mode="after")
     def _graph(self) -> Team:

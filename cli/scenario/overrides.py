@@ -23,6 +23,8 @@ def apply_overrides(
     clear_faults: bool = False,
     faults: Sequence[str] = (),
     net: Sequence[str] = (),
+    resize: str | None = None,
+    heal: bool | None = None,
 ) -> Scenario:
     """The scenario with the command line's changes, validated as a whole."""
     if net:
@@ -43,6 +45,10 @@ def apply_overrides(
         data["duration"] = duration
     if seed is not None:
         data["seed"] = seed
+    if resize is not None:
+        data["detection"]["resize"] = resize
+    if heal is not None:
+        data["team"]["heal"] = heal
     if clear_faults:
         data["faults"] = []
     target_dim = int(data["dim"])
