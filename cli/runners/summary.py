@@ -42,9 +42,7 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
     false_alarms = [d for d in isolations if d["robot"] not in faulty
                     and not (d["robot"] in cut_off and d["fault"] == "communication")]
     found = {(d.by, d.robot) for d in res.isolations}
-    cut_early = {n.by: n.t for n in res.notes if n.kind == "cut"}
-    missed = [[h, f] for h in healthy for f in faulty if h != f and (h, f) not in found
-              and h not in cut_early]
+    missed = [[h, f] for h in healthy for f in faulty if h != f and (h, f) not in found]
     centroid_rms, formation_rms = task_errors(sc, res)
     phi_rms: dict[str, list[float]] = {}
     for robot, (t_from, err) in res.phi_err.items():

@@ -1,0 +1,139 @@
+"""Recovery (issue 8), in-process: the 'agreement' resize, silence, several faults, healing.
+
+Short runs of the paper's experiment with the thresholds calibrated for it (resolved once
+for the module and handed to shortened copies, as tests/test_brain_residuals.py does).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fdir.agents.brain import Brain, Estimate, Thresholds
+from fdir.agents.topology import TopologyKind
+from fdir.cli.runners.exchange import TransportExchange
+from fdir.cli.runners.inprocess import Recorder, RunResult, run_inprocess
+from fdir.cli.runners.summary import EXIT_CLEAN, EXIT_NOT_CLEAN, summarise
+from fdir.cli.scenario.build import Streams
+from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.model import Scenario, load_scenario
+from fdir.cli.scenario.overrides import apply_overrides
+
+SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
+# The module calibrates the experiment (shared with other tests in a full session) and a
+# short star; on a loaded 2-core machine that alone can pass the default timeout.
+pytestmark = pytest.mark.timeout(600)
+
+
+@pytest.fixture(scope="module")
+def base() -> tuple[Scenario, dict[int, Thresholds]]:
+    sc = load_scenario(SCENARIOS / "paper_experiment.toml")
+    return sc, resolve_thresholds(sc)
+
+
+def _run(
+    base: tuple[Scenario, dict[int, Thresholds]],
+    faults: list[str],
+    duration: float,
+    *,
+    recorder: Recorder | None = None,
+    exchange_cls: type[TransportExchange] | None = None,
+    **over: Any,
+) -> tuple[dict[str, Any], RunResult]:
+    sc0, th = base
+    sc = apply_overrides(sc0, clear_faults=True, faults=faults, duration=duration,
+                         resize="agreement", **over)
+    ex = None
+    if exchange_cls is not None:
+        ex = exchange_cls(sc, sc.topology(), Streams.from_seed(sc.seed).net_seed)
+    res = run_inprocess(sc, th, recorder=recorder, exchange=ex)
+    return summarise(sc, res), res
+
+
+def test_two_near_simultaneous_stops_are_both_isolated_and_the_ring_heals(
+    base: tuple[Scenario, dict[int, Thresholds]],
+) -> None:
+    """The issue's first case: robot 1 sees 2 and 4 over at once (ambiguous), the team's
+    verdicts resolve it; with healing robot 3 (between 2 and 4) stays in the team."""
+    s, res = _run(base, ["2:stop@20", "4:stop@20.5"], 40.0, heal=True)
+    assert s["members_agree"] and s["member_sets"] == [[1, 3, 5]]
+    assert not s["false_alarms"] and not s["missed"] and not s["wrong_exclusions"]
+    assert any(n["kind"] == "ambiguous" and n["by"] == 1 for n in s["notes"])
+    assert s["excluded_told"] == [2, 4]
+    assert s["outcome"] == "clean" and s["exit_code"] == EXIT_CLEAN
+    assert s["graph"]["connected"]
+
+
+def test_without_healing_the_cut_is_reported(base: tuple[Scenario, dict[int, Thresholds]]) -> None:
+    s, _ = _run(base, ["2:stop@20", "4:stop@20.5"], 40.0)
+    assert s["cut_off"] == [3]
+    assert s["exit_code"] == EXIT_NOT_CLEAN and s["outcome"] == "not_clean"
+    assert any("cut off" in p for p in s["problems"])
+    assert not s["wrong_exclusions"] and not s["false_alarms"]
+
+
+def test_two_sequential_stops_leave_a_team_of_three_in_formation(
+    base: tuple[Scenario, dict[int, Thresholds]],
+) -> None:
+    s, res = _run(base, ["5:stop@15", "4:stop@35"], 60.0)
+    assert s["member_sets"] == [[1, 2, 3]] and s["exit_code"] == EXIT_CLEAN
+    for f in ("4", "5"):
+        lat = s["detection_latency"][f]
+        assert lat["by"] == 3 and lat["resized_by"] == 3
+    assert s["task_error"]["formation_rms"] < 0.01
+
+
+def test_a_mistaken_isolation_does_not_get_a_teammate_dropped(
+    base: tuple[Scenario, dict[int, Thresholds]],
+) -> None:
+    """Robot 1 is forced to isolate healthy robot 3: nobody else has evidence, so nobody
+    drops 3, robot 1 included (no majority at t_d + delta_d_max: 'unconfirmed')."""
+    forced: list[float] = []
+
+    def force(t: float, brains: dict[int, Brain]) -> None:
+        if not forced and t >= 10.0:
+            forced.append(t)
+            brains[1].force_isolation(3, t)
+
+    s, res = _run(base, [], 20.0, recorder=Recorder(force))
+    assert forced and not res.resizes
+    assert s["member_sets"] == [[1, 2, 3, 4, 5]]
+    assert [(n["by"], n["kind"], n["robots"]) for n in s["notes"]] == [(1, "unconfirmed", [3])]
+
+
+class _Hangs(TransportExchange):
+    """Robot 3's process hangs at 10 s: it publishes nothing from then on."""
+
+    def publish(self, sender: int, step: int, stamp: float, estimate: Estimate) -> None:
+        if sender == 3 and stamp > 10.0:
+            return
+        super().publish(sender, step, stamp, estimate)
+
+
+def test_a_silent_robot_is_excluded_as_a_communication_fault(
+    base: tuple[Scenario, dict[int, Thresholds]],
+) -> None:
+    s, res = _run(base, [], 20.0, exchange_cls=_Hangs)
+    silence = base[0].detection.silence_s
+    iso = [d for d in s["isolations"] if d["robot"] == 3]
+    assert {d["by"] for d in iso} == {1, 2, 4, 5}
+    assert all(d["cause"] == "silence" and d["fault"] == "communication" for d in iso)
+    assert all(10.0 + silence <= d["t"] <= 10.0 + silence + 1.0 for d in iso)
+    assert s["communication_faults"]["3"]["causes"] == ["silence"]
+    assert {tuple(m) for i, m in s["final_members"].items() if i != "3"} == {(1, 2, 4, 5)}
+
+
+def test_star_hub_then_leaf_with_healing(base: tuple[Scenario, dict[int, Thresholds]]) -> None:
+    """The hub stops, the leaves drop it and connect to each other; a leaf stops later and
+    the others still isolate it and re-form (without healing they could not hear it)."""
+    sc0, _ = base
+    star = apply_overrides(sc0, robots=6, topology=TopologyKind.STAR).with_overrides(
+        **{"thresholds.seeds": 3, "thresholds.duration": 40.0}
+    )
+    th = resolve_thresholds(star)
+    s, res = _run((star, th), ["1:stop@15", "3:stop@35"], 55.0, heal=True)
+    assert s["member_sets"] == [[2, 4, 5, 6]]
+    assert s["detection_latency"]["3"]["resized_by"] == 4
+    assert s["exit_code"] == EXIT_CLEAN and s["graph"]["connected"]
+    assert any(n["kind"] == "healed" for n in s["notes"])
