@@ -56,7 +56,7 @@ def test_two_near_simultaneous_stops_are_both_isolated_and_the_ring_heals(
 ) -> None:
     """The issue's first case: robot 1 sees 2 and 4 over at once (ambiguous), the team's
     verdicts resolve it; with healing robot 3 (between 2 and 4) stays in the team."""
-    s, res = _run(base, ["2:stop@20", "4:stop@20.5"], 40.0, heal=True)
+    s, _ = _run(base, ["2:stop@20", "4:stop@20.5"], 40.0, heal=True)
     assert s["members_agree"] and s["member_sets"] == [[1, 3, 5]]
     assert not s["false_alarms"] and not s["missed"] and not s["wrong_exclusions"]
     assert any(n["kind"] == "ambiguous" and n["by"] == 1 for n in s["notes"])
@@ -76,7 +76,7 @@ def test_without_healing_the_cut_is_reported(base: tuple[Scenario, dict[int, Thr
 def test_two_sequential_stops_leave_a_team_of_three_in_formation(
     base: tuple[Scenario, dict[int, Thresholds]],
 ) -> None:
-    s, res = _run(base, ["5:stop@15", "4:stop@35"], 60.0)
+    s, _ = _run(base, ["5:stop@15", "4:stop@35"], 60.0)
     assert s["member_sets"] == [[1, 2, 3]] and s["exit_code"] == EXIT_CLEAN
     for f in ("4", "5"):
         lat = s["detection_latency"][f]
@@ -114,7 +114,7 @@ class _Hangs(TransportExchange):
 def test_a_silent_robot_is_excluded_as_a_communication_fault(
     base: tuple[Scenario, dict[int, Thresholds]],
 ) -> None:
-    s, res = _run(base, [], 20.0, exchange_cls=_Hangs)
+    s, _ = _run(base, [], 20.0, exchange_cls=_Hangs)
     silence = base[0].detection.silence_s
     iso = [d for d in s["isolations"] if d["robot"] == 3]
     assert {d["by"] for d in iso} == {1, 2, 4, 5}
@@ -132,7 +132,7 @@ def test_star_hub_then_leaf_with_healing(base: tuple[Scenario, dict[int, Thresho
         **{"thresholds.seeds": 3, "thresholds.duration": 40.0}
     )
     th = resolve_thresholds(star)
-    s, res = _run((star, th), ["1:stop@15", "3:stop@35"], 55.0, heal=True)
+    s, _ = _run((star, th), ["1:stop@15", "3:stop@35"], 55.0, heal=True)
     assert s["member_sets"] == [[2, 4, 5, 6]]
     assert s["detection_latency"]["3"]["resized_by"] == 4
     assert s["exit_code"] == EXIT_CLEAN and s["graph"]["connected"]
