@@ -416,16 +416,21 @@ class Control(Message):
 
 class Event(Message):
     """A decision of robot ``sender`` at simulated time ``t``: it isolated ``subject``
-    (``kind="isolate"``), dropped it from its vectors (``"resize"``, ``members`` left), or
-    noticed a local fault on itself and started compensating (``"local_fault"``)."""
+    (``kind="isolate"``; ``cause`` residual, agreement, or the communication faults silence
+    and liveliness), dropped it from its vectors (``"resize"``, ``members`` left), noticed
+    a local fault on itself and started compensating (``"local_fault"``), or one of the
+    brain's notes (``members`` = the robots it names): ``"ambiguous"``, ``"unconfirmed"``,
+    ``"excluded"`` (it learnt it was excluded and parks), ``"cut"``, ``"healed"``."""
 
     KIND: ClassVar[int] = 10
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.EVENT
 
-    kind: Literal["isolate", "resize", "local_fault"]
+    kind: Literal["isolate", "resize", "local_fault", "ambiguous", "unconfirmed", "excluded",
+                  "cut", "healed"]
     subject: int
     t: float
     members: tuple[int, ...] = ()
+    cause: str = ""
 
     def _check(self, lim: Limits) -> None:
         _check_robot(self.sender, "sender", lim)
@@ -447,6 +452,12 @@ class Report(Message):
     members: tuple[int, ...]
     isolations: tuple[tuple[int, float], ...] = ()
     resizes: tuple[tuple[int, float], ...] = ()
+    #: One per isolation: why (residual, agreement, silence, liveliness).
+    causes: tuple[str, ...] = ()
+    #: The brain's notes as (kind, t, robots).
+    notes: tuple[tuple[str, float, tuple[int, ...]], ...] = ()
+    #: The robot's neighbours at the end (healing adds some).
+    neighbours: tuple[int, ...] = ()
     phi_hat: Array
     lateness: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rejected: dict[str, int] = {}
@@ -488,7 +499,12 @@ _FIELDS: dict[type[Message], tuple[str, ...]] = {
     for cls in KINDS.values()
 }
 _TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes",
-                 "heard"}
+                 "heard", "causes", "neighbours"}
+_DEEP_TUPLE_FIELDS = {"verdicts", "notes"}
+
+
+def _deep_tuple(v: object) -> object:
+    return tuple(_deep_tuple(x) for x in v) if type(v) is list else v
 _ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
 
 
@@ -719,9 +735,8 @@ def decode_generic(o: list[Any], lim: Limits) -> Message:
     for name, v in zip(names, o[5:], strict=True):
         if name in _ARRAY_FIELDS:
             v = _array(v, name)
-        elif name == "verdicts" and type(v) is list:
-            v = tuple(tuple(tuple(y) if type(y) is list else y for y in x)
-                      if type(x) is list else x for x in v)
+        elif name in _DEEP_TUPLE_FIELDS:
+            v = _deep_tuple(v)
         elif name in _TUPLE_FIELDS and type(v) is list:
             v = tuple(tuple(x) if type(x) is list else x for x in v)
         data[name] = v

@@ -17,7 +17,7 @@ import time
 from typing import Literal
 
 import numpy as np
-from fdir.agents.brain import Brain, Isolation, Resize
+from fdir.agents.brain import Brain, Isolation, Note, Resize
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.runners.exchange import Inbox
@@ -53,6 +53,8 @@ class AgentProcess(ProcessBase):
         self.inbox = Inbox()
         self.isolations: list[Isolation] = []
         self.resizes: list[Resize] = []
+        self.notes: list[Note] = []
+        self.sources: set[int] = set(self.neighbours)
         self.seq = 0
         self._emu: EmulatedTransport | None = None
 
@@ -101,7 +103,23 @@ class AgentProcess(ProcessBase):
 
     def _waiting(self, brain_neighbours: tuple[int, ...] | list[int]) -> list[int]:
         gone = self.gone
-        return [j for j in brain_neighbours if j not in gone]
+        # A neighbour gained by healing is waited for once its first y_hat is in: the one
+        # it published before this robot subscribed is never coming.
+        return [j for j in brain_neighbours if j not in gone
+                and (j in self.topology_neighbours or self.emu.arrived_step(j) >= 0)]
+
+    @property
+    def topology_neighbours(self) -> tuple[int, ...]:
+        return self.neighbours
+
+    def _heal(self, brain: Brain) -> None:
+        """Subscribe, at run time, to the neighbours healing gave the brain."""
+        for j in brain.neighbours:
+            if j not in self.sources:
+                self.sources.add(j)
+                self.emu.add_source(j)
+                self.emu.subscribe(keys.yhat(self.spec.team, j), self.inbox.put)
+                _log.info("robot %d now listens to robot %d (healing)", self.robot, j)
 
     async def _first_measurement(self) -> FloatArray | None:
         if self.lockstep:
@@ -158,9 +176,10 @@ class AgentProcess(ProcessBase):
                             "robot %d: robot %d went silent (liveliness lost) at t=%.2f",
                             i, rid, t,
                         )
-                        brain.exclude(rid, t)
-                        self.isolations.append(Isolation(i, rid, t))
-                        self._event(transport, event_key, "isolate", rid, t, brain.members)
+                        for iso in brain.exclude(rid, t):
+                            self.isolations.append(iso)
+                            self._event(transport, event_key, "isolate", rid, t,
+                                        brain.members, iso.cause)
             res = brain.step(t, x_m, received)
             transport.publish(input_key, Input(sender=i, seq=k, stamp=t, step=k, u=res.u))
             transport.publish(yhat_key, self._yhat(brain, k + 1, t + dt))
@@ -171,7 +190,15 @@ class AgentProcess(ProcessBase):
             for iso in res.isolations:
                 self.isolations.append(iso)
                 _log.info("robot %d isolates robot %d at t=%.2f", i, iso.robot, iso.t)
-                self._event(transport, event_key, "isolate", iso.robot, iso.t, brain.members)
+                self._event(transport, event_key, "isolate", iso.robot, iso.t, brain.members,
+                            iso.cause)
+            for note in res.notes:
+                self.notes.append(note)
+                _log.info("robot %d: %s %s at t=%.2f", i, note.kind, list(note.robots), note.t)
+                self._event(transport, event_key, note.kind,
+                            note.robots[0] if note.robots else i, note.t, note.robots)
+            if res.neighbours_changed:
+                self._heal(brain)
             for rz in res.resizes:
                 self.resizes.append(rz)
                 # The brain no longer reads rz.removed; its y_hat still arrives (and is
@@ -212,6 +239,9 @@ class AgentProcess(ProcessBase):
                 members=brain.members,
                 isolations=tuple((d.robot, d.t) for d in self.isolations),
                 resizes=tuple((r.removed, r.t) for r in self.resizes),
+                causes=tuple(d.cause for d in self.isolations),
+                notes=tuple((n.kind, n.t, n.robots) for n in self.notes),
+                neighbours=brain.neighbours,
                 phi_hat=phi_hat[:k],
                 lateness=clock.lateness(),
                 rejected=transport.rejected(),
@@ -225,23 +255,29 @@ class AgentProcess(ProcessBase):
             await self.linger()
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
+        est = brain.estimate()
         return YHat(
             sender=self.robot,
             seq=step,
             stamp=stamp,
             step=step,
-            members=brain.members,
-            y_hat=brain.y_hat,
+            members=est.members,
+            y_hat=est.y_hat,
+            verdicts=est.verdicts,
+            heard=est.heard,
+            links=est.links,
         )
 
     def _event(
         self,
         transport: Transport,
         key: str,
-        kind: Literal["isolate", "resize", "local_fault"],
+        kind: Literal["isolate", "resize", "local_fault", "ambiguous", "unconfirmed",
+                      "excluded", "cut", "healed"],
         subject: int,
         t: float,
         members: tuple[int, ...],
+        cause: str = "",
     ) -> None:
         transport.publish(
             key,
@@ -253,6 +289,7 @@ class AgentProcess(ProcessBase):
                 subject=subject,
                 t=t,
                 members=members,
+                cause=cause,
             ),
         )
 

@@ -14,7 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from fdir.agents.brain import Isolation, Resize
+from fdir.agents.brain import Cause, Isolation, Note, NoteKind, Resize
 from fdir.cli.launch.launcher import start_team
 from fdir.cli.procs.runspec import Mode, RunSpec
 from fdir.cli.runners.inprocess import RunResult, healthy_ids
@@ -111,8 +111,14 @@ def run_distributed(
     x = np.asarray(pr.x, dtype=np.float64).reshape(pr.x.shape[0], len(ids), sc.dim)
     phi = np.asarray(pr.phi, dtype=np.float64).reshape(steps, len(ids), sc.dim)
     isolations = sorted(
-        (Isolation(i, int(r), float(t)) for i, rep in reports.items() for r, t in rep.isolations),
+        (Isolation(i, int(r), float(t), _cause(rep.causes, n))
+         for i, rep in reports.items() for n, (r, t) in enumerate(rep.isolations)),
         key=lambda d: (d.t, d.by),
+    )
+    notes = sorted(
+        (Note(i, _note_kind(kind), tuple(robots), float(t))
+         for i, rep in reports.items() for kind, t, robots in rep.notes),
+        key=lambda n: (n.t, n.by),
     )
     resizes: list[Resize] = []
     members_after: dict[int, list[int]] = {i: list(ids) for i in ids}
@@ -128,7 +134,7 @@ def run_distributed(
     comp = {
         f.robot: f.t_start + 5.0
         for f in sc.faults
-        if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
+        if f.expected_with(sc.speed_limit) == "compensate"
     }
     row = {r: p for p, r in enumerate(ids)}
     phi_err = {}
@@ -151,6 +157,8 @@ def run_distributed(
         isolations=isolations,
         resizes=resizes,
         final_members={i: reports[i].members for i in ids},
+        notes=notes,
+        final_neighbours={i: reports[i].neighbours for i in ids},
         phi_err=phi_err,
         team_members=team_members,
         wall_s=wall,
@@ -162,3 +170,19 @@ def run_distributed(
             else {}
         ),
     )
+
+
+_CAUSES: tuple[Cause, ...] = ("residual", "agreement", "silence", "liveliness")
+_NOTE_KINDS: tuple[NoteKind, ...] = ("ambiguous", "unconfirmed", "excluded", "cut", "healed")
+
+
+def _cause(causes: tuple[str, ...], n: int) -> Cause:
+    c = causes[n] if n < len(causes) else "residual"
+    return next((k for k in _CAUSES if k == c), "residual")
+
+
+def _note_kind(kind: str) -> NoteKind:
+    k = next((k for k in _NOTE_KINDS if k == kind), None)
+    if k is None:
+        raise DistributedRunError(f"a robot reported an unknown note kind {kind!r}")
+    return k

@@ -95,6 +95,20 @@ def _link_order(link: str) -> tuple[int, int]:
         return (1 << 30, 0)
 
 
+_CAUSE_TEXT = {
+    "silence": ": communication fault (silent too long)",
+    "liveliness": ": communication fault (its process is gone)",
+    "agreement": " (ambiguous detection, confirmed by the team)",
+}
+_NOTE_TEXT = {
+    "ambiguous": "sees robots {r} over their thresholds at once: ambiguous",
+    "unconfirmed": "kept robot {r}: its isolation was not confirmed by a majority",
+    "excluded": "learnt it was excluded: parked",
+    "cut": "has no neighbour left: the communication graph is cut",
+    "healed": "connected to robots {r} (healing)",
+}
+
+
 class TeamMonitor:
     """Follows one team over ``transport`` (any session on the team's router)."""
 
@@ -153,17 +167,22 @@ class TeamMonitor:
         if not isinstance(msg, Event):
             return
         with self._changed:
+            names = ",".join(map(str, msg.members))
             if msg.kind == "isolate":
                 self._robot(msg.sender).isolations.append((msg.subject, msg.t))
-                line = f"robot {msg.sender} isolated robot {msg.subject} (at t={msg.t:.2f})"
+                why = _CAUSE_TEXT.get(msg.cause, "")
+                line = (f"robot {msg.sender} isolated robot {msg.subject}{why} "
+                        f"(at t={msg.t:.2f})")
             elif msg.kind == "resize":
                 self._robot(msg.sender).resizes.append((msg.subject, msg.t, msg.members))
-                members = ",".join(map(str, msg.members))
                 line = (f"robot {msg.sender} resized without robot {msg.subject}: members "
-                        f"{members} (at t={msg.t:.2f})")
-            else:
+                        f"{names} (at t={msg.t:.2f})")
+            elif msg.kind == "local_fault":
                 line = (f"robot {msg.sender} noticed a local fault and compensates "
                         f"(at t={msg.t:.2f})")
+            else:
+                line = (f"robot {msg.sender} " + _NOTE_TEXT[msg.kind].format(r=names)
+                        + f" (at t={msg.t:.2f})")
             self._add(line)
 
     def _on_truth(self, _key: str, msg: Message) -> None:
