@@ -133,12 +133,12 @@ def main() -> None:
     print(f"{'condition':17s} {'policy':9s} {'resize p50':>10s} {'p95':>7s} "
           f"{'after-iso p95':>13s} {'max':>6s} {'FA':>3s} {'correct':>7s} {'agree':>5s} "
           f"{'headroom':>8s}  load")
-    for c in cells:
-        print(f"{c['condition']:17s} {c['policy']:9s} {c['resize_last_p50_s']:10.2f} "
-              f"{c['resize_last_p95_s']:7.2f} {c['resize_after_iso_p95_s']:13.2f} "
-              f"{c['resize_after_iso_max_s']:6.2f} {c['false_alarms']:3d} "
-              f"{c['correct_rate']:7.0%} {c['agree_rate']:5.0%} {c['headroom_max']:8.3f}  "
-              f"{c['load_avg']}")
+    for cell in cells:
+        print(f"{cell['condition']:17s} {cell['policy']:9s} {cell['resize_last_p50_s']:10.2f} "
+              f"{cell['resize_last_p95_s']:7.2f} {cell['resize_after_iso_p95_s']:13.2f} "
+              f"{cell['resize_after_iso_max_s']:6.2f} {cell['false_alarms']:3d} "
+              f"{cell['correct_rate']:7.0%} {cell['agree_rate']:5.0%} {cell['headroom_max']:8.3f}  "
+              f"{cell['load_avg']}")
 
 
 if __name__ == "__main__":

@@ -88,6 +88,9 @@ def code_version() -> str:
     return h.hexdigest()[:12]
 
 
+_NOT_IN_FINGERPRINT = ("resize", "delta_d_max", "silence_s")
+
+
 def fingerprint(sc: Scenario) -> str:
     """Hash of what shapes fault-free residuals: the scenario less its faults, seed and
     names, the calibration settings, and the code (:func:`code_version`)."""
@@ -96,6 +99,12 @@ def fingerprint(sc: Scenario) -> str:
     data = sc.model_dump(
         mode="json", exclude={"name", "description", "seed", "faults", "thresholds"}
     )
+    # What happens after an isolation (resize policy, its bound, healing) and the silence
+    # rule (off in calibration runs) cannot shape a fault-free run's residuals: one
+    # calibration serves every policy.
+    for name in _NOT_IN_FINGERPRINT:
+        data["detection"].pop(name, None)
+    data["team"].pop("heal", None)
     data["calibration"] = {
         "margin": th.margin,
         "seeds": th.seeds,
@@ -122,7 +131,11 @@ def calibrate(sc: Scenario, progress: Any = None) -> Calibration:
     trans, lam = transient_and_decay(sc, topo)
     never = {i: Thresholds(dict.fromkeys(ids, math.inf), trans[i], lam) for i in ids}
     duration = th.duration if th.duration is not None else sc.duration
-    free = sc.model_copy(update={"faults": (), "duration": duration})
+    # No silence rule: a calibration network with a link down must not exclude anybody.
+    free = sc.model_copy(update={
+        "faults": (), "duration": duration,
+        "detection": sc.detection.model_copy(update={"silence_s": 0.0}),
+    })
     worst = np.zeros((len(ids), len(ids)))
     a = np.array([[trans[i][k] for k in ids] for i in ids])
     warm = sc.detection.warmup_s
