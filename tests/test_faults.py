@@ -92,7 +92,7 @@ def test_expected_with_speed_limit() -> None:
     assert f(kind="ramp", rate=(0.1,), t_end=11.0).expected_with(0.5) == "isolate"
     assert f(kind="bias", value=(5.0,), expect="compensate").expected_with(1.0) == "compensate"
     assert f(kind="stop").expected_with(1.0) == "isolate"
-    assert f(kind="sensor_bias", value=(5.0,)).expected_with(1.0) == "compensate"
+    assert f(kind="sensor_bias", value=(5.0,)).expected_with(1.0) == "undetectable"
     assert f(kind="gain", gain=0.5).expected_with(0.1) == "compensate"
 
 
