@@ -639,20 +639,21 @@ def _fast_vector(v: object, lim: Limits) -> FloatArray | None:
 
 
 def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
-    head = _fast_header(o, 11)
+    head = _fast_header(o, 11) if len(o) != 8 else _fast_header(o, 8)
     if head is None:
         return None
     sender, seq, stamp, step = head
-    members, y, verdicts, heard, links = o[6], o[7], o[8], o[9], o[10]
+    members, y = o[6], o[7]
+    verdicts, heard, links = (o[8], o[9], o[10]) if len(o) == 11 else ([], [], [])
     if type(members) is not list or not members or sender not in members:
         return None
     # The common case of the team info: no verdict yet, one finite float heartbeat per
-    # member, links valid ids without the sender; anything else goes to pydantic.
+    # member (or none), links valid ids without the sender; anything else goes to pydantic.
     if (type(verdicts) is not list or verdicts or type(heard) is not list
-            or len(heard) != len(members) or type(links) is not list):
+            or (heard and len(heard) != len(members)) or type(links) is not list):
         return None
     for h in heard:
-        if type(h) is not float or not math.isfinite(h):
+        if not (type(h) is float or type(h) is int) or not math.isfinite(h):
             return None
     prev = 0
     for x in links:
@@ -679,7 +680,8 @@ def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
     return _build(YHat, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
                          "step": step, "members": tuple(members),
                          "y_hat": np.frombuffer(data, dtype="<f8").reshape(r, c),
-                         "verdicts": (), "heard": tuple(heard), "links": tuple(links)})
+                         "verdicts": (), "heard": tuple(map(float, heard)),
+                         "links": tuple(links)})
 
 
 def _fast_measurement(o: list[Any], lim: Limits) -> Message | None:
