@@ -12,6 +12,8 @@
     fdir/<team>/plant/report         PlantReport plant -> launcher, at the end of a run
     fdir/<team>/ctl                  Control     launcher -> every process (start, stop)
     fdir/<team>/alive/<role>/<id>    liveliness tokens (readiness)
+    fdir/<team>/proc/<role>/<id>     queryable: ProcCommand -> ProcInfo (every process:
+                                     what it runs, or stop; `fdir status|down --connect`)
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ class Channel(StrEnum):
     YHAT = "yhat"
     INPUT = "input"
     MEAS = "meas"
+    MEAS_ALL = "measurements"
     STATUS = "status"
     TRUTH = "truth"
     FAULT = "fault"
@@ -37,6 +40,7 @@ class Channel(StrEnum):
     REPORT = "report"
     PLANT_REPORT = "plant_report"
     CONTROL = "ctl"
+    PROC = "proc"
 
 
 def _team(team: str) -> str:
@@ -107,6 +111,11 @@ def truth(team: str) -> str:
     return f"{prefix(team)}/plant/truth"
 
 
+def measurements(team: str) -> str:
+    """Every robot's measurement of one step, in one message (the plant's one put a step)."""
+    return f"{prefix(team)}/plant/measurements"
+
+
 def fault(team: str) -> str:
     return f"{prefix(team)}/plant/fault"
 
@@ -123,6 +132,18 @@ def alive(team: str, role: str, ident: int | str) -> str:
 
 def alive_all(team: str, role: str | None = None) -> str:
     return f"{prefix(team)}/alive/{role}/*" if role else f"{prefix(team)}/alive/**"
+
+
+def proc(team: str, role: str, ident: int | str) -> str:
+    """The queryable of one process (``role`` plant or robot) of the team."""
+    if not _TEAM.match(role) or not _TEAM.match(str(ident)):
+        raise ValueError(f"process role/id {role!r}/{ident!r}: no '/', '*', '$' or spaces")
+    return f"{prefix(team)}/proc/{role}/{ident}"
+
+
+def proc_all(team: str, role: str | None = None) -> str:
+    """Key expression matching the queryable of every process of the team (of ``role``)."""
+    return f"{prefix(team)}/proc/{role}/*" if role else f"{prefix(team)}/proc/**"
 
 
 @dataclass(frozen=True, slots=True)
@@ -156,7 +177,7 @@ def parse(key: str) -> KeyInfo | None:
         except ValueError:
             return None
         return KeyInfo(team, channel, int(ident)) if channel in _PER_ROBOT else None
-    if kind == "plant" and len(parts) == 4 and parts[3] in ("truth", "fault"):
+    if kind == "plant" and len(parts) == 4 and parts[3] in ("truth", "fault", "measurements"):
         return KeyInfo(team, Channel(parts[3]))
     if kind == "plant" and len(parts) == 4 and parts[3] == "report":
         return KeyInfo(team, Channel.PLANT_REPORT)
@@ -164,6 +185,8 @@ def parse(key: str) -> KeyInfo | None:
         return KeyInfo(team, Channel.NET_CMD)
     if kind == "alive" and len(parts) == 5:
         return KeyInfo(team, None, role=parts[3], ident=parts[4])
+    if kind == "proc" and len(parts) == 5:
+        return KeyInfo(team, Channel.PROC, role=parts[3], ident=parts[4])
     return None
 
 

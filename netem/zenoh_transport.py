@@ -6,8 +6,9 @@ default inline on zenoh's thread (they must then be quick and must not call zeno
 counted per reason (:meth:`ZenohTransport.rejected`), never raised into zenoh.
 
 Congestion control per key: ``Delivery.LOCKSTEP`` (block, reliable: nothing is lost, a slow
-receiver slows the sender) or ``Delivery.REALTIME`` (drop, best effort: for y_hat in real
-time, where a stale estimate is worth less than a fresh one).
+receiver slows the sender), ``Delivery.REALTIME`` (drop, best effort: for y_hat in real
+time, where a stale estimate is worth less than a fresh one) or ``Delivery.NONBLOCKING``
+(drop, reliable: the rest of a realtime run, which must never wait on a dead link).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from fdir.netem.errors import (
 from fdir.netem.transport import (
     Callback,
     LivelinessCallback,
+    Mailbox,
     QueryHandler,
     Subscription,
     TransportState,
@@ -48,11 +50,16 @@ _log = logging.getLogger(__name__)
 class Delivery(Enum):
     LOCKSTEP = "lockstep"  # congestion BLOCK, reliable
     REALTIME = "realtime"  # congestion DROP, best effort
+    # congestion DROP, reliable: never waits on a full queue. A router applies the same
+    # rule when it forwards, so one unreachable receiver (a host whose cable was pulled,
+    # until its lease expires) cannot stall the router and, through it, everybody else.
+    NONBLOCKING = "nonblocking"
 
 
 _QOS: dict[Delivery, tuple[zenoh.CongestionControl, zenoh.Reliability]] = {
     Delivery.LOCKSTEP: (zenoh.CongestionControl.BLOCK, zenoh.Reliability.RELIABLE),
     Delivery.REALTIME: (zenoh.CongestionControl.DROP, zenoh.Reliability.BEST_EFFORT),
+    Delivery.NONBLOCKING: (zenoh.CongestionControl.DROP, zenoh.Reliability.RELIABLE),
 }
 
 
@@ -89,12 +96,46 @@ class _Handle:
         self.close()
 
 
+class _ZenohMailbox:
+    """A zenoh subscriber on a ring channel: zenoh's thread only pushes the sample (no
+    Python, no GIL); :meth:`drain` decodes on the reader's thread."""
+
+    __slots__ = ("_handle", "_limits", "_rejects", "_sub")
+
+    def __init__(self, owner: ZenohTransport, sub: zenoh.Subscriber[zenoh.handlers.Handler[
+            zenoh.Sample]]) -> None:
+        self._sub = sub
+        self._handle = owner._keep(sub)
+        self._rejects = owner._rejects
+        self._limits = owner.limits
+
+    def drain(self) -> list[tuple[str, Message]]:
+        out: list[tuple[str, Message]] = []
+        recv, decode_, limits = self._sub.try_recv, self._rejects.decode, self._limits
+        while True:
+            try:
+                sample = recv()
+            except zenoh.ZError:  # undeclared under us (closing)
+                return out
+            if sample is None:
+                return out
+            key = str(sample.key_expr)
+            msg = decode_(sample.payload.to_bytes(), key, limits)
+            if msg is not None:
+                out.append((key, msg))
+
+    def close(self) -> None:
+        self._handle.close()
+
+
 class ZenohTransport:
     """A :class:`~fdir.netem.transport.Transport` on one zenoh session.
 
     ``session``: an open session (closed by :meth:`close` only if ``owns_session``), or use
     :meth:`open`. ``delivery``: the default QoS; ``per_key``: key expression -> QoS for the
-    keys that differ (first match wins).
+    keys that differ (first match wins). ``quick``: the callbacks given here only store what
+    they get and return (never block, never call zenoh), so with inline dispatch they run on
+    zenoh's network thread itself, sparing a thread hand-off (a wake-up) per message.
     """
 
     def __init__(
@@ -107,6 +148,7 @@ class ZenohTransport:
         per_key: Mapping[str, Delivery] | None = None,
         owns_session: bool = False,
         name: str = "",
+        quick: bool = False,
     ) -> None:
         self._session = session
         self.limits = limits
@@ -120,6 +162,7 @@ class ZenohTransport:
         self._state = TransportState.OPEN
         self._rejects = RejectCounter(name or "zenoh")
         self._callback_errors = 0
+        self._quick = quick
 
     @classmethod
     def open(cls, settings: ZenohSettings | zenoh.Config, **kwargs: Any) -> ZenohTransport:
@@ -216,13 +259,23 @@ class ZenohTransport:
         # With a loop dispatch our part on zenoh's side only decodes and queues: it can run
         # on zenoh's own network thread (indirect=False), which spares a thread hand-off (a
         # wake-up) per message. Inline dispatch runs user code there, so it keeps zenoh's
-        # separate Python thread.
-        return zenoh.handlers.Callback(fn, indirect=self._dispatch is inline)
+        # separate Python thread, unless that code is ``quick``.
+        return zenoh.handlers.Callback(fn, indirect=self._dispatch is inline and not self._quick)
 
     def stream(self, keyexpr: str) -> MessageStream:
         from fdir.netem.aio import MessageStream
 
         return MessageStream(self, keyexpr)
+
+    def mailbox(self, keyexpr: str, capacity: int = 1) -> Mailbox:
+        self._open()
+        if capacity < 1:
+            raise ValueError(f"capacity = {capacity!r}: must be >= 1")
+        try:
+            sub = self._session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(capacity))
+        except zenoh.ZError as exc:
+            raise TransportError(f"declare_subscriber({keyexpr!r}): {exc}") from exc
+        return _ZenohMailbox(self, sub)
 
     def rejected(self) -> dict[str, int]:
         return self._rejects.counts()
@@ -253,9 +306,10 @@ class ZenohTransport:
         rejects, limits, dispatch = self._rejects, self.limits, self._dispatch
 
         def on_query(query: zenoh.Query) -> None:
-            qkey = str(query.key_expr)
+            # A wildcard query (every process of a team at once) reaches this queryable
+            # too: the request is checked against, and answered on, the key declared here.
             payload = query.payload
-            request = None if payload is None else rejects.decode(payload.to_bytes(), qkey,
+            request = None if payload is None else rejects.decode(payload.to_bytes(), key,
                                                                   limits)
 
             def answer() -> None:
@@ -263,9 +317,9 @@ class ZenohTransport:
                     if request is None:
                         query.reply_err(b"bad request")
                     else:
-                        query.reply(qkey, encode(handler(qkey, request)))
+                        query.reply(key, encode(handler(key, request)))
                 except Exception as exc:
-                    _log.exception("query handler on %s raised", qkey)
+                    _log.exception("query handler on %s raised", key)
                     query.reply_err(f"{type(exc).__name__}: {exc}".encode())
                 finally:
                     query.drop()  # type: ignore[no-untyped-call]  # finalises the reply stream now, not at garbage collection
@@ -296,6 +350,33 @@ class ZenohTransport:
         except zenoh.ZError as exc:
             raise TransportError(f"query {key!r}: {exc}") from exc
         raise QueryTimeoutError(f"query {key!r}: no reply within {timeout} s")
+
+    def query_all(self, keyexpr: str, msg: Message, timeout: float = 5.0
+                  ) -> tuple[list[tuple[str, Message]], list[str]]:
+        """Send ``msg`` to every queryable matching ``keyexpr`` (no consolidation) and
+        collect the replies until each has answered or ``timeout`` passed: ``(key, reply)``
+        pairs and the error replies' texts (a bad reply is one of those)."""
+        self._open()
+        ok: list[tuple[str, Message]] = []
+        errors: list[str] = []
+        try:
+            replies = self._session.get(keyexpr, payload=encode(msg), timeout=timeout,
+                                        target=zenoh.QueryTarget.ALL,
+                                        consolidation=zenoh.ConsolidationMode.NONE)
+            for reply in replies:
+                sample = reply.ok
+                if sample is not None:
+                    key = str(sample.key_expr)
+                    try:
+                        ok.append((key, decode(sample.payload.to_bytes(), None, self.limits)))
+                    except WireError as exc:
+                        errors.append(f"{key}: bad reply: {exc}")
+                    continue
+                err = reply.err
+                errors.append(err.payload.to_string() if err is not None else "?")
+        except zenoh.ZError as exc:
+            raise TransportError(f"query {keyexpr!r}: {exc}") from exc
+        return ok, errors
 
     # ---- liveliness ---------------------------------------------------------------------
 

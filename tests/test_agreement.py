@@ -56,17 +56,18 @@ def test_two_near_simultaneous_stops_are_both_isolated_and_the_ring_heals(
 ) -> None:
     """The issue's first case: robot 1 sees 2 and 4 over at once (ambiguous), the team's
     verdicts resolve it; with healing robot 3 (between 2 and 4) stays in the team."""
-    s, _ = _run(base, ["2:stop@20", "4:stop@20.5"], 40.0, heal=True)
+    s, _ = _run(base, ["2:stop@40", "4:stop@40.5"], 60.0, heal=True)
     assert s["members_agree"] and s["member_sets"] == [[1, 3, 5]]
     assert not s["false_alarms"] and not s["missed"] and not s["wrong_exclusions"]
     assert any(n["kind"] == "ambiguous" and n["by"] == 1 for n in s["notes"])
+    assert any(d["cause"] == "agreement" and d["by"] == 1 for d in s["isolations"])
     assert s["excluded_told"] == [2, 4]
     assert s["outcome"] == "clean" and s["exit_code"] == EXIT_CLEAN
     assert s["graph"]["connected"]
 
 
 def test_without_healing_the_cut_is_reported(base: tuple[Scenario, dict[int, Thresholds]]) -> None:
-    s, _ = _run(base, ["2:stop@20", "4:stop@20.5"], 40.0)
+    s, _ = _run(base, ["2:stop@40", "4:stop@40.5"], 60.0)
     assert s["cut_off"] == [3]
     assert s["exit_code"] == EXIT_NOT_CLEAN and s["outcome"] == "not_clean"
     assert any("cut off" in p for p in s["problems"])
@@ -96,7 +97,8 @@ def test_a_mistaken_isolation_does_not_get_a_teammate_dropped(
             forced.append(t)
             brains[1].force_isolation(3, t)
 
-    s, res = _run(base, [], 20.0, recorder=Recorder(force))
+    # delta_d_max = 18 s: the bound passes at 28 s.
+    s, res = _run(base, [], 30.0, recorder=Recorder(force))
     assert forced and not res.resizes
     assert s["member_sets"] == [[1, 2, 3, 4, 5]]
     assert [(n["by"], n["kind"], n["robots"]) for n in s["notes"]] == [(1, "unconfirmed", [3])]

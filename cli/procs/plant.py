@@ -18,19 +18,20 @@ from typing import Any
 
 import numpy as np
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
+from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.build import Streams, make_plant
 from fdir.netem import keys
-from fdir.netem.transport import Transport
+from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
     Control,
     FaultAck,
     FaultCommand,
     Input,
-    Measurement,
     Message,
     PlantReport,
     Truth,
+    trusted_measurements,
 )
 from fdir.plant.faults import FaultError, fault_from_fields
 from numpy.typing import NDArray
@@ -53,16 +54,22 @@ class PlantProcess(ProcessBase):
         self.u = np.zeros((len(self.ids), sc.dim))  # realtime: the latest u of each robot
         self.t = 0.0
         self._announced = False
+        self._inputs_box: Mailbox | None = None
+        self._meas_key = keys.measurements(spec.team)
         # Fault commands come on zenoh's thread; the plant steps on the loop's.
         self._lock = threading.Lock()
 
-    def _on_input(self, _key: str, msg: Message) -> None:
+    def _on_input(self, _key: str, msg: Message) -> None:  # lockstep
         if isinstance(msg, Input) and msg.sender in self.row:
-            if self.lockstep:
-                self.inputs.setdefault(msg.step, {})[msg.sender] = msg.u
-                self.poke()
-            else:
-                self.u[self.row[msg.sender]] = msg.u  # zero-order hold: no wake-up
+            self.inputs.setdefault(msg.step, {})[msg.sender] = msg.u
+            self.poke()
+
+    def _take_inputs(self) -> None:  # realtime: the latest u of each robot (zero-order hold)
+        assert self._inputs_box is not None
+        row, u = self.row, self.u
+        for _key, msg in self._inputs_box.drain():
+            if isinstance(msg, Input) and msg.sender in row:
+                u[row[msg.sender]] = msg.u
 
     def on_gone(self, robot: int) -> None:
         _log.warning("robot %d went away at t=%.2f", robot, self.t)
@@ -98,8 +105,19 @@ class PlantProcess(ProcessBase):
 
     def setup(self, transport: Transport) -> None:
         team = self.spec.team
-        transport.subscribe(keys.all_robots(team, keys.Channel.INPUT), self._on_input)
+        inputs = keys.all_robots(team, keys.Channel.INPUT)
+        if self.lockstep:
+            transport.subscribe(inputs, self._on_input)
+        else:
+            # Read once per tick; room for a few ticks of every robot's input.
+            self._inputs_box = transport.mailbox(inputs, 4 * len(self.ids))
         transport.declare_queryable(keys.fault(team), self._on_fault)
+        declare_proc_queryable(transport, self.spec, 0, lambda: {"t": round(self.t, 6)},
+                               self._stop_asked)
+
+    def _stop_asked(self) -> None:
+        self.stop = True
+        self.poke()
 
     def may_announce(self) -> bool:
         return self.spec.autostart and not self._announced and self.alive >= set(self.ids)
@@ -119,11 +137,9 @@ class PlantProcess(ProcessBase):
             await self._realtime(transport)
 
     def _publish_meas(self, transport: Transport, k: int, xm: FloatArray) -> None:
-        team, t = self.spec.team, k * self.spec.scenario.dt
-        for p, r in enumerate(self.ids):
-            transport.publish(
-                keys.meas(team, r), Measurement(seq=k, stamp=t, step=k, robot=r, x_m=xm[p])
-            )
+        # One put a step for the whole team (each robot reads its row), not one per robot.
+        transport.publish(self._meas_key, trusted_measurements(
+            k, k * self.spec.scenario.dt, k, self.ids, xm))
 
     def _truth(self, transport: Transport, k: int) -> None:
         transport.publish(
@@ -195,6 +211,7 @@ class PlantProcess(ProcessBase):
         k = 0
         while (forever or k < steps) and not self.stop:
             await clock.wait_step(k, _always, self.waker)
+            self._take_inputs()
             with lock:
                 self.t = k * dt
                 xm = self.plant.measure(self.t)

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 from fdir.agents.brain import COMM_CAUSES
 from fdir.agents.topology import Topology
-from fdir.cli.runners.inprocess import RunResult, expected_faulty, healthy_ids, task_errors
+from fdir.cli.runners.result import RunResult, expected_faulty, healthy_ids, task_errors
 from fdir.cli.scenario.model import Scenario
 
 #: ``fdir run``'s exit codes (also ``exit_code`` in the summary). 1 and 2 are errors (the run
