@@ -14,7 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-from fdir.agents.brain import Isolation, Resize
+from fdir.agents.brain import Cause, Isolation, Note, NoteKind, Resize
 from fdir.cli.launch.launcher import start_team
 from fdir.cli.procs.runspec import Mode, RunSpec
 from fdir.cli.runners.result import RunResult, build_result, compensated
@@ -127,8 +127,8 @@ def run_distributed(
         seed=seed,
         steps=steps,
         x=x,
-        isolations=[Isolation(i, int(r), float(t)) for i, rep in reports.items()
-                    for r, t in rep.isolations],
+        isolations=[Isolation(i, int(r), float(t), _cause(rep.causes, n))
+                    for i, rep in reports.items() for n, (r, t) in enumerate(rep.isolations)],
         resizes=resizes,
         final_members={i: reports[i].members for i in ids},
         phi_hat={r: np.asarray(reports[r].phi_hat, dtype=np.float64) for r in comp},
@@ -138,4 +138,23 @@ def run_distributed(
         thresholds_source=thresholds_source,
         lateness=({i: (rep.lateness[0], rep.lateness[1], rep.lateness[2])
                    for i, rep in reports.items()} if mode == "realtime" else None),
+        notes=[Note(i, _note_kind(kind), tuple(robots), float(t))
+               for i, rep in reports.items() for kind, t, robots in rep.notes],
+        final_neighbours={i: reports[i].neighbours for i in ids},
     )
+
+
+_CAUSES: tuple[Cause, ...] = ("residual", "agreement", "silence", "liveliness")
+_NOTE_KINDS: tuple[NoteKind, ...] = ("ambiguous", "unconfirmed", "excluded", "cut", "healed")
+
+
+def _cause(causes: tuple[str, ...], n: int) -> Cause:
+    c = causes[n] if n < len(causes) else "residual"
+    return next((k for k in _CAUSES if k == c), "residual")
+
+
+def _note_kind(kind: str) -> NoteKind:
+    k = next((k for k in _NOTE_KINDS if k == kind), None)
+    if k is None:
+        raise DistributedRunError(f"a robot reported an unknown note kind {kind!r}")
+    return k
