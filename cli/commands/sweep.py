@@ -1,0 +1,146 @@
+"""`fdir sweep`: a scenario over a grid of delays, losses, resize policies and margins."""
+
+from __future__ import annotations
+
+import sys
+import typing
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from fdir.agents.params import Detection
+from fdir.cli.report.sweep_figures import draw
+from fdir.cli.runners.sweep import Grid, Settings, SweepError, parse_list, sweep
+from fdir.cli.scenario.model import ScenarioError, load_scenario
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
+
+app = typer.Typer(help="Parameter sweeps.")
+err = Console(stderr=True)
+
+
+def known_policies() -> tuple[str, ...]:
+    ann = Detection.model_fields["resize"].annotation
+    return tuple(str(a) for a in typing.get_args(ann))
+
+
+def default_policies() -> str:
+    have = known_policies()
+    return "paper,agreement" if "agreement" in have else ",".join(have)
+
+
+def _fail(msg: str, code: int = 2) -> typer.Exit:
+    err.print(f"[red]error:[/red] {msg}", markup=True, highlight=False)
+    return typer.Exit(code=code)
+
+
+@app.command("sweep")
+def sweep_cmd(
+    scenario: Annotated[Path, typer.Argument(help="scenario TOML file, e.g. scenarios/paper_experiment.toml")],
+    delay: Annotated[str, typer.Option("--delay", help="one-way delays on every link, e.g. 0,50,100,200ms")] = "0,50,100,200ms",
+    loss: Annotated[str, typer.Option("--loss", help="loss rates on every link, e.g. 0,10,20,30%")] = "0,10,20,30%",
+    jitter: Annotated[str, typer.Option("--jitter", help="jitter values, e.g. 0,10ms")] = "0ms",
+    burst: Annotated[
+        str | None,
+        typer.Option("--burst", help="Gilbert-Elliott burst loss, the --net ge= value p/r[/1-h[/1-k]]; several separated by ';', 'none' for no burst"),
+    ] = None,
+    policy: Annotated[
+        str | None, typer.Option("--policy", help="resize policies, e.g. paper,agreement (default: paper and agreement)")
+    ] = None,
+    margin: Annotated[
+        str | None, typer.Option("--margin", help="threshold margins, e.g. 2,2.5,3 (default: the file's); several also draw the trade-off curve")
+    ] = None,
+    seeds: Annotated[int, typer.Option("--seeds", min=1, help="seeded runs per grid point (seeds S..S+n-1, S the file's seed)")] = 10,
+    jobs: Annotated[int | None, typer.Option("--jobs", min=1, help="local worker processes (default: every core)")] = None,
+    cluster: Annotated[str | None, typer.Option("--cluster", help="address of a running Dask distributed scheduler, e.g. tcp://host:8786")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="output directory (default: sweep-SCENARIO); a re-run resumes it")] = None,
+    full: Annotated[bool, typer.Option("--full", help="run every run to the scenario's end instead of stopping once its outcome is decided")] = False,
+    settle: Annotated[float, typer.Option("--settle", min=0.0, help="seconds after recovery before the task error window")] = 5.0,
+    window: Annotated[float, typer.Option("--window", min=0.1, help="task error window after recovery (s)")] = 10.0,
+    tail: Annotated[float | None, typer.Option("--tail", min=1.0, help="longest run after the fault when it does not recover (s; default delta_d_max + 30 + settle + window)")] = None,
+    no_figures: Annotated[bool, typer.Option("--no-figures", help="tables only")] = False,
+) -> None:
+    """Run SCENARIO over a grid of network conditions x resize policies x margins x seeds
+    (in-process, deterministic), resumable; write runs and cells (CSV, JSON) and heat maps."""
+    try:
+        sc = load_scenario(scenario)
+        delays = parse_list(delay, "ms", "--delay")
+        losses = parse_list(loss, "%", "--loss")
+        jitters = parse_list(jitter, "ms", "--jitter")
+        margins = parse_list(margin, "", "--margin") if margin else ()
+        bursts = ("",) if burst is None else tuple(
+            "" if b.strip().lower() in ("", "none", "0") else b.strip() for b in burst.split(";")
+        )
+        pols = tuple(p.strip() for p in (policy or default_policies()).split(",") if p.strip())
+        if not pols or len(set(pols)) != len(pols):
+            raise SweepError(f"--policy {policy!r}: give distinct policies ({', '.join(known_policies())})")
+        unknown = [p for p in pols if p not in known_policies()]
+        if unknown:
+            raise SweepError(f"--policy: unknown {unknown}; this fdir has {', '.join(known_policies())}")
+        grid = Grid(delays, losses, jitters, bursts, pols, margins, seeds)
+    except (ScenarioError, SweepError) as exc:
+        raise _fail(str(exc)) from None
+    dest = out if out is not None else Path(f"sweep-{sc.name}")
+    settings = Settings(full=full, settle_s=settle, window_s=window, tail_s=tail)
+    show = sys.stderr.isatty()
+    with Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+        TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+        console=err, disable=not show, transient=False,
+    ) as bar:
+        task = bar.add_task("sweep", total=None, info="")
+        cals = {"n": 0}
+
+        def progress(kind: str, done: int, total: int) -> None:
+            if kind == "cal":
+                cals["n"] += 1
+            bar.update(task, total=total, completed=done,
+                       info=f"(calibrations done {cals['n']})" if cals["n"] else "")
+
+        try:
+            res = sweep(sc, grid, dest, settings, jobs=jobs, cluster=cluster, progress=progress)
+        except (ScenarioError, SweepError) as exc:
+            raise _fail(str(exc)) from None
+    figs: list[Path] = []
+    if not no_figures:
+        note = "" if full else f"runs stopped {settle:g}+{window:g} s after recovery"
+        figs = draw(dest, res.cells, sc.name, note)
+    _report(res.cells, res.meta)
+    typer.echo(
+        f"{len(res.rows)} runs in {dest} ({res.ran} now, {res.skipped} already there, "
+        f"{res.calibrated} calibrations now), wall {res.wall_s:.1f} s"
+        + (f", {60 * res.ran / res.wall_s:.1f} runs/min" if res.ran and res.wall_s > 0 else "")
+    )
+    typer.echo(f"tables: {dest}/runs.csv runs.json cells.csv cells.json sweep.json")
+    if figs:
+        typer.echo(f"figures: {', '.join(p.name for p in figs)}")
+    if res.failed:
+        err.print(f"[red]{len(res.failed)} runs failed:[/red]", markup=True, highlight=False)
+        for f in res.failed[:20]:
+            err.print(f"  {f}", highlight=False, markup=False)
+        raise typer.Exit(code=1)
+
+
+def _report(cells: list[dict[str, Any]], meta: dict[str, Any]) -> None:
+    """A short text table per policy and margin: false alarms, correct isolation, resize p95."""
+    by: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for c in cells:
+        by.setdefault((c["policy"], c["margin"], c["jitter_ms"], c["burst"]), []).append(c)
+    for (pol, m, j, b), cs in by.items():
+        head = f"{pol}" + (f", margin {m:g}" if m == m else "") + (f", jitter {j:g} ms" if j else "") + (f", GE {b}" if b else "")
+        typer.echo(f"{head}: delay / loss -> false alarms, correct isolation, resized p95 (s), consistent")
+        for c in sorted(cs, key=lambda c: (c["delay_ms"], c["loss_pct"])):
+            p95 = "never" if c["resized_all_p95_never"] else (
+                "n/a" if c["resized_all_p95"] is None else f"{c['resized_all_p95']:.2f}")
+            typer.echo(
+                f"  {c['delay_ms']:>5g} ms {c['loss_pct']:>4g}%   FA {100 * c['false_alarm_rate']:3.0f}%  "
+                f"iso {100 * c['correct_isolation_rate']:3.0f}%  resized p95 {p95:>6}  "
+                f"consistent {100 * c['consistency_rate']:3.0f}%  ({c['runs']} runs)"
+            )
