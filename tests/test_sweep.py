@@ -71,12 +71,12 @@ def test_forked_runs_are_the_runs_fdir_run_does(short: Scenario) -> None:
     paper, immediate = both
     assert paper["stopped_early"] and paper["recovered"] and paper["consistent"]
     assert paper["mixed_steps"] > 0 and paper["misaligned_steps"] == 0
-    assert paper["resized_all_s"] == pytest.approx(paper["last_isolation_s"] + 4.0, abs=0.02)  # type: ignore[operator]
+    assert paper["resized_all_s"] == pytest.approx(paper["last_isolation_s"] + 4.0, abs=0.02)
     # Under immediate, a robot can be left without the evidence (its teammates drop robot
     # 5 at once): the row must say so rather than look clean.
     if not immediate["recovered"]:
         assert not immediate["consistent"] and not immediate["stopped_early"]
-        assert len(immediate["final_members"]) > 1  # type: ignore[arg-type]
+        assert len(immediate["final_members"]) > 1
     # Stopping early only truncates: the same states and decisions up to the stop.
     full_sc = cell_scenario(short, cell)
     th = thresholds_for(full_sc, cal, 2.5)
@@ -134,14 +134,14 @@ def test_sweep_command_grid_tables_figures_and_resume(tmp_path: Path) -> None:
     assert {(c["delay_ms"], c["loss_pct"], c["policy"]) for c in cells} == {
         (d, lo, p) for d in (0.0, 100.0) for lo in (0.0, 20.0) for p in ("paper", "immediate")
     }
-    by_key = {r["group"]: r for r in runs}
+    by_key = {row["group"]: row for row in runs}
     for c in cells:  # each cell is its run (1 seed): the aggregate says what the run says
         assert c["runs"] == 1
-        r = by_key[c["group"]]
-        assert c["false_alarm_rate"] == (int(r["false_alarms"]) > 0)
-        assert c["correct_isolation_rate"] == (r["isolated_by_all"] == "True")
-        assert c["consistency_rate"] == (r["consistent"] == "True")
-        assert (c["resized_all_p95"] is None) == (r["resized_all_s"] == "")
+        row = by_key[c["group"]]
+        assert c["false_alarm_rate"] == (int(row["false_alarms"]) > 0)
+        assert c["correct_isolation_rate"] == (row["isolated_by_all"] == "True")
+        assert c["consistency_rate"] == (row["consistent"] == "True")
+        assert (c["resized_all_p95"] is None) == (row["resized_all_s"] == "")
     by = {(c["delay_ms"], c["loss_pct"], c["policy"]): c for c in cells}
     ideal = by[(0.0, 0.0, "paper")]
     assert ideal["false_alarm_rate"] == 0.0 and ideal["correct_isolation_rate"] == 1.0
