@@ -108,6 +108,10 @@ def sweep_cmd(
             res = sweep(sc, grid, dest, settings, jobs=jobs, cluster=cluster, progress=progress)
         except (ScenarioError, SweepError) as exc:
             raise _fail(str(exc)) from None
+        except KeyboardInterrupt:
+            err.print(f"interrupted: the finished runs are in {dest}/runs.jsonl; the same "
+                      "command resumes", highlight=False)
+            raise typer.Exit(code=130) from None
     figs: list[Path] = []
     if not no_figures:
         note = "" if full else f"runs stopped {settle:g}+{window:g} s after recovery"
@@ -128,6 +132,10 @@ def sweep_cmd(
         raise typer.Exit(code=1)
 
 
+def _pc(v: float | None) -> str:
+    return " n/a" if v is None else f"{100 * v:3.0f}%"
+
+
 def _report(cells: list[dict[str, Any]], meta: dict[str, Any]) -> None:
     """A short text table per policy and margin: false alarms, correct isolation, resize p95."""
     by: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
@@ -141,6 +149,6 @@ def _report(cells: list[dict[str, Any]], meta: dict[str, Any]) -> None:
                 "n/a" if c["resized_all_p95"] is None else f"{c['resized_all_p95']:.2f}")
             typer.echo(
                 f"  {c['delay_ms']:>5g} ms {c['loss_pct']:>4g}%   FA {100 * c['false_alarm_rate']:3.0f}%  "
-                f"iso {100 * c['correct_isolation_rate']:3.0f}%  resized p95 {p95:>6}  "
+                f"iso {_pc(c['correct_isolation_rate'])}  resized p95 {p95:>6}  "
                 f"consistent {100 * c['consistency_rate']:3.0f}%  ({c['runs']} runs)"
             )

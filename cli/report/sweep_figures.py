@@ -72,19 +72,18 @@ def draw(out: Path, cells: list[dict[str, Any]], scenario: str, note: str = "") 
     nrow = math.ceil(len(panels) / ncol)
     for metric, title, unit in HEATMAPS:
         fig, axes = plt.subplots(
-            nrow, ncol, figsize=(1.2 + 0.95 * len(losses) * ncol + 0.6, 0.9 + 0.75 * len(delays) * nrow + 0.4),
-            squeeze=False,
+            nrow, ncol, squeeze=False, layout="constrained",
+            figsize=(1.6 + ncol * (1.3 + 1.0 * len(losses)), 1.2 + nrow * (0.9 + 0.55 * len(delays))),
         )
-        cmap = "viridis_r" if unit != "rate" or metric == "false_alarm_rate" else "viridis"
-        if metric == "false_alarm_rate":
-            cmap = "viridis_r"
-        im = None
+        # Good is dark everywhere: low false alarms and times, high success rates.
+        cmap = "viridis_r" if metric in ("correct_isolation_rate", "consistency_rate") else "viridis"
         vals_all = [_text(c, metric, unit)[0] for c in cells]
         finite = [v for v in vals_all if math.isfinite(v)]
         vmin = 0.0 if unit == "rate" else (min(finite) if finite else 0.0)
         vmax = 1.0 if unit == "rate" else (max(finite) if finite else 1.0)
         if vmax <= vmin:
             vmax = vmin + 1e-9
+        im = None
         for n, (key, group) in enumerate(panels):
             ax = axes[n // ncol][n % ncol]
             grid = np.full((len(delays), len(losses)), np.nan)
@@ -93,21 +92,24 @@ def draw(out: Path, cells: list[dict[str, Any]], scenario: str, note: str = "") 
                 r, k = delays.index(c["delay_ms"]), losses.index(c["loss_pct"])
                 grid[r, k], labels[(r, k)] = _text(c, metric, unit)
             im = ax.imshow(grid, cmap=cmap, vmin=vmin, vmax=vmax, aspect="auto")
-            for (r, k), s in labels.items():
+            for (r, k), text in labels.items():
                 v = grid[r, k]
-                dark = math.isfinite(v) and (v - vmin) / (vmax - vmin) > 0.5
-                if cmap.endswith("_r"):
-                    dark = not dark
-                ax.text(k, r, s, ha="center", va="center", fontsize=8,
-                        color="white" if not dark else "black")
+                if math.isfinite(v):
+                    rgb = im.cmap(im.norm(v))[:3]
+                    light = 0.299 * rgb[0] + 0.587 * rgb[1] + 0.114 * rgb[2] > 0.5
+                else:
+                    light = True  # NaN cells are drawn white
+                ax.text(k, r, text, ha="center", va="center", fontsize=8,
+                        color="black" if light else "white")
             ax.set_xticks(range(len(losses)), [f"{v:g}%" for v in losses])
             ax.set_yticks(range(len(delays)), [f"{v:g} ms" for v in delays])
-            ax.set_xlabel("loss")
-            ax.set_ylabel("delay")
+            ax.set_xlabel("loss (every link)")
+            ax.set_ylabel("delay (every link)")
             ax.set_title(_panel_title(key), fontsize=9)
         for n in range(len(panels), nrow * ncol):
             axes[n // ncol][n % ncol].axis("off")
-        fig.suptitle(f"{scenario}: {title}" + (f"\n{note}" if note else ""), fontsize=10)
+        unit_txt = {"rate": "", "s": " (s)", "m": ""}[unit]
+        fig.suptitle(f"{scenario}: {title}{unit_txt}" + (f"\n{note}" if note else ""), fontsize=10)
         if im is not None:
             fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.8)
         path = out / f"heat_{metric}.png"

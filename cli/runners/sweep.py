@@ -413,7 +413,8 @@ def _row(
         "healthy": healthy,
         "false_alarms": len(false_alarms),
         "false_alarm_list": [[by, r, round(t, 3)] for by, r, t in false_alarms],
-        "isolated_by_all": isolated_all and not false_alarms,
+        # None: nothing to isolate in this scenario (then neither rate means anything).
+        "isolated_by_all": (isolated_all and not false_alarms) if faulty else None,
         "first_isolation_s": rel(first),
         "last_isolation_s": rel(last),
         "resized_all_s": rel(None if watch.t_recovered is None or t_fault is None
@@ -424,7 +425,7 @@ def _row(
         "mixed_steps": watch.mixed_steps,
         "misaligned_steps": watch.misaligned_steps,
         "consistent": agree and watch.misaligned_steps == 0,
-        "recovered": recovered,
+        "recovered": recovered if faulty else None,
         "centroid_rms": round(centroid, 6),
         "formation_rms": round(formation, 6),
         "observed_s": round(end, 3),
@@ -437,6 +438,11 @@ def _row(
 # ----------------------------------------------------------------------------- aggregation
 RATE_METRICS = ("false_alarm_rate", "correct_isolation_rate", "consistency_rate")
 TIME_METRICS = ("first_isolation", "last_isolation", "resized_all")
+
+
+def _rate(rows: list[dict[str, Any]], key: str) -> float | None:
+    vals = [r[key] for r in rows if r[key] is not None]
+    return sum(bool(v) for v in vals) / len(vals) if vals else None
 
 
 def aggregate(group: Group, rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -453,11 +459,11 @@ def aggregate(group: Group, rows: list[dict[str, Any]]) -> dict[str, Any]:
         "runs": n,
         "false_alarm_rate": sum(r["false_alarms"] > 0 for r in rows) / n,
         "false_alarms": sum(r["false_alarms"] for r in rows),
-        "correct_isolation_rate": sum(bool(r["isolated_by_all"]) for r in rows) / n,
+        "correct_isolation_rate": _rate(rows, "isolated_by_all"),
         "consistency_rate": sum(bool(r["consistent"]) for r in rows) / n,
         "members_expected_rate": sum(bool(r["members_expected"]) for r in rows) / n,
         "misaligned_runs": sum(r["misaligned_steps"] > 0 for r in rows),
-        "recovered_rate": sum(bool(r["recovered"]) for r in rows) / n,
+        "recovered_rate": _rate(rows, "recovered"),
     }
     for m in TIME_METRICS:
         vals = [r[f"{m}_s"] for r in rows]
@@ -466,8 +472,9 @@ def aggregate(group: Group, rows: list[dict[str, Any]]) -> dict[str, Any]:
             v = _pct(vals, q)
             out[f"{m}_p{q}"] = None if v is None or not math.isfinite(v) else round(v, 4)
             out[f"{m}_p{q}_never"] = v is not None and not math.isfinite(v)
-    form = [r["formation_rms"] for r in rows if r["recovered"]]
-    cent = [r["centroid_rms"] for r in rows if r["recovered"]]
+    # After recovery; a scenario with nothing to isolate: its last window.
+    form = [r["formation_rms"] for r in rows if r["recovered"] is not False]
+    cent = [r["centroid_rms"] for r in rows if r["recovered"] is not False]
     out["formation_rms_p50"] = round(float(np.median(form)), 6) if form else None
     out["formation_rms_max"] = round(float(np.max(form)), 6) if form else None
     out["centroid_rms_p50"] = round(float(np.median(cent)), 6) if cent else None
