@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from fdir.agents.brain import Brain, EstimateLike
 from fdir.cli.commands import app
+from fdir.cli.commands.sweep import known_policies
 from fdir.cli.runners.inprocess import run_inprocess
 from fdir.cli.runners.sweep import (
     Cell,
@@ -62,13 +63,15 @@ def test_forked_runs_are_the_runs_fdir_run_does(short: Scenario) -> None:
     of that policy run alone from the start, and the early stop only truncates the run."""
     cell = Cell(50.0, 10.0)
     cal = calibrate_cell(short, cell)
-    both = run_point(short, cell, 2.5, 3, ("paper", "immediate"), cal, SETTINGS)
-    assert all(r["shared_prefix_s"] == pytest.approx(8.0) for r in both)
-    for row in both:
+    policies = known_policies()  # every policy this fdir has
+    assert policies[:2] == ("paper", "immediate")
+    rows = run_point(short, cell, 2.5, 3, policies, cal, SETTINGS)
+    assert all(r["shared_prefix_s"] == pytest.approx(8.0) for r in rows)
+    for row in rows:
         alone = run_point(short, cell, 2.5, 3, (str(row["policy"]),), cal, SETTINGS)[0]
         assert alone["shared_prefix_s"] == 0.0
         assert _strip(alone) == _strip(row)
-    paper, immediate = both
+    paper, immediate = rows[:2]
     assert paper["stopped_early"] and paper["recovered"] and paper["consistent"]
     assert paper["mixed_steps"] > 0 and paper["misaligned_steps"] == 0
     assert paper["resized_all_s"] == pytest.approx(paper["last_isolation_s"] + 4.0, abs=0.02)

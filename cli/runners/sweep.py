@@ -48,7 +48,12 @@ from fdir.cli.runners.inprocess import (
     healthy_ids,
     task_errors,
 )
-from fdir.cli.scenario.build import analytic_thresholds, thresholds_from_table
+from fdir.cli.scenario.build import (
+    analytic_thresholds,
+    make_brain,
+    make_reference,
+    thresholds_from_table,
+)
 from fdir.cli.scenario.calibrate import (
     Calibration,
     cached_calibration,
@@ -286,11 +291,56 @@ def _capped(cs: Scenario, settings: Settings) -> tuple[Scenario, float | None]:
     return cs.model_copy(update={"duration": cap}), cap
 
 
-def _set_policy(run: InProcessRun, sc: Scenario) -> None:
-    """Give a forked run's brains the detection settings of ``sc`` (its resize policy)."""
+def _same(a: Any, b: Any) -> bool:
+    """Deep equality of two attribute values (arrays, containers, models, anything)."""
+    if a is b:
+        return True
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, np.ndarray):
+        return a.shape == b.shape and a.dtype == b.dtype and bool(
+            np.array_equal(a, b, equal_nan=a.dtype.kind in "fc")
+        )
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    try:
+        return bool(a == b)
+    except (ValueError, TypeError):
+        return False
+
+
+def _state(obj: Any) -> dict[str, Any]:
+    names = list(getattr(obj, "__dict__", {}))
+    for cls in type(obj).__mro__:
+        names += [n for n in getattr(cls, "__slots__", ()) if n not in names]
+    return {n: getattr(obj, n) for n in names if hasattr(obj, n)}
+
+
+def _set_policy(
+    run: InProcessRun, old_sc: Scenario, sc: Scenario, thresholds: dict[int, Any]
+) -> None:
+    """Switch a forked run's brains from the detection settings of ``old_sc`` (what they
+    were built with) to those of ``sc`` (its resize policy).
+
+    Without reaching into the brain's internals: two fresh brains are built, one with the
+    run's settings and one with ``sc``'s, and every attribute in which they differ (the
+    settings and whatever the brain derives from them at construction) is taken from the
+    new one; all the rest (the state the run has built up) is kept.
+    """
     run.sc = sc
-    for b in run.brains.values():
-        b.detection = sc.detection
+    if _same(old_sc.detection, sc.detection):
+        return
+    topo = sc.topology()
+    ref = make_reference(old_sc)
+    for p, (i, b) in enumerate(run.brains.items()):
+        x0 = np.zeros(sc.dim) + p  # any first measurement, the same for both
+        was = _state(make_brain(old_sc, topo, i, thresholds[i], x0, ref))
+        new = _state(make_brain(sc, topo, i, thresholds[i], x0, ref))
+        for name, value in new.items():
+            if name not in was or not _same(was[name], value):
+                setattr(b, name, value)
 
 
 def run_point(
@@ -343,7 +393,7 @@ def run_point(
             w = copy.deepcopy(watch)
             run = base.fork(psc, Recorder(w))
             w.ex = run.exchange
-            _set_policy(run, psc)
+            _set_policy(run, first, psc, thresholds)
         else:
             w = _Watch(psc, faulty, healthy)
             run = InProcessRun(psc, thresholds, seed=seed, recorder=Recorder(w))
