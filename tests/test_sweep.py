@@ -10,8 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fdir.agents.brain import Brain, EstimateLike
+from fdir.agents.params import CalibratedThresholds
 from fdir.cli.commands import app
 from fdir.cli.commands.sweep import known_policies
+from fdir.cli.report.sweep_figures import draw
 from fdir.cli.runners.inprocess import run_inprocess
 from fdir.cli.runners.sweep import (
     Cell,
@@ -25,6 +27,7 @@ from fdir.cli.runners.sweep import (
     sweep,
     thresholds_for,
 )
+from fdir.cli.scenario.calibrate import resolve_thresholds
 from fdir.cli.scenario.model import Scenario, load_scenario
 from numpy.typing import NDArray
 from typer.testing import CliRunner
@@ -187,11 +190,24 @@ def test_cluster_path_on_a_real_local_cluster(short: Scenario, tmp_path: Path) -
     """The grid on a real distributed scheduler (a worker process): the same rows as
     the local run, bit for bit."""
     distributed = pytest.importorskip("distributed")
-    grid = Grid((0.0,), (20.0,), policies=("paper", "immediate"), seeds=1)
+    grid = Grid((0.0,), (20.0,), policies=("paper", "immediate"), margins=(2.5, 3.0), seeds=1)
     local = sweep(short, grid, tmp_path / "local", SETTINGS, jobs=1)
     with distributed.LocalCluster(
         n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None
     ) as cluster:
         remote = sweep(short, grid, tmp_path / "dask", SETTINGS, cluster=cluster.scheduler_address)
-    assert remote.ran == 2 and remote.calibrated == 1 and not remote.failed
+    assert remote.ran == 4 and remote.calibrated == 1 and not remote.failed
     assert [_strip(r) for r in remote.rows] == [_strip(r) for r in local.rows]
+    # Two margins: the trade-off curve is drawn, next to the heat maps.
+    drawn = draw(tmp_path / "dask", remote.cells, short.name)
+    assert (tmp_path / "dask" / "tradeoff.png") in drawn
+
+
+def test_a_margin_rescales_the_calibration_as_the_file_would(short: Scenario) -> None:
+    cell = Cell(0.0, 0.0)
+    cal = calibrate_cell(short, cell)
+    sc = cell_scenario(short, cell)
+    th = sc.thresholds
+    assert isinstance(th, CalibratedThresholds)
+    as_file = sc.model_copy(update={"thresholds": th.model_copy(update={"margin": 3.0})})
+    assert thresholds_for(sc, cal, 3.0) == resolve_thresholds(as_file)
