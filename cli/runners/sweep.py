@@ -27,6 +27,7 @@ import concurrent.futures as cf
 import copy
 import csv
 import hashlib
+import heapq
 import json
 import math
 import multiprocessing
@@ -534,6 +535,7 @@ def aggregate(group: Group, rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 # ----------------------------------------------------------------------------- executors
 class _Pool(Protocol):
+    def width(self, local: int) -> int: ...
     def submit(self, fn: Callable[..., Any], *args: Any) -> Any: ...
     def wait_any(self, futures: set[Any]) -> tuple[set[Any], set[Any]]: ...
     def close(self) -> None: ...
@@ -541,6 +543,9 @@ class _Pool(Protocol):
 
 class _Inline:
     """jobs=1: everything in this process, in order (no pickling, no children)."""
+
+    def width(self, local: int) -> int:
+        return 1
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Any:
         f: cf.Future[Any] = cf.Future()
@@ -558,6 +563,9 @@ class _Inline:
 
 
 class _Local:
+    def width(self, local: int) -> int:
+        return local
+
     def __init__(self, jobs: int) -> None:
         # spawn: the parent runs rich's refresh thread; forking a threaded process is unsafe.
         self._ex = cf.ProcessPoolExecutor(
@@ -588,6 +596,10 @@ class _Dask:
             self._client = distributed.Client(address, timeout="10s")  # type: ignore[no-untyped-call]
         except (OSError, TimeoutError) as exc:
             raise SweepError(f"--cluster {address}: cannot reach the scheduler ({exc})") from None
+
+    def width(self, local: int) -> int:
+        threads = self._client.nthreads()  # type: ignore[no-untyped-call]
+        return max(1, sum(int(v) for v in threads.values()))
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> Any:
         return self._client.submit(fn, *args, pure=False)
@@ -731,11 +743,26 @@ def sweep(
     def point_keys(cell: Cell, m: float, s: int, pols: tuple[str, ...]) -> list[str]:
         return [f"{Group(cell, p, m).key}_s{s}" for p in pols]
 
+    # Runs wait in a queue, seed by seed across the cells (the first seed of every cell,
+    # then the second...), with a few in flight: a sweep cut short has every cell it
+    # reached with some seeds rather than some cells with all of them.
+    order = {c: n for n, c in enumerate(grid.cells())}
+    seed_rank = {s: n for n, s in enumerate(seeds)}
+    ready: list[tuple[int, int, float, Cell, int, tuple[str, ...]]] = []
+    in_flight = max(2, 2 * pool.width(workers))
+
     try:
         def launch(cell: Cell) -> None:
             for m, s, pols in todo[cell]:
+                heapq.heappush(ready, (seed_rank[s], order[cell], m, cell, s, pols))
+
+        def fill() -> None:
+            running = sum(1 for v in pending.values() if v[0] == "run")
+            while ready and running < in_flight:
+                _, _, m, cell, s, pols = heapq.heappop(ready)
                 f = pool.submit(run_point, sc, cell, m, s, pols, cals[cell], settings)
                 pending[f] = ("run", cell, m, s, pols)
+                running += 1
 
         # Calibrations first (each unblocks its cell's runs), then runs as cells are ready.
         for cell in need_cal:
@@ -743,6 +770,7 @@ def sweep(
         for cell in todo:
             if cell in cals:
                 launch(cell)
+        fill()
         with runs_path.open("a", encoding="utf-8") as sink:
             while pending:
                 finished, _ = pool.wait_any(set(pending))
@@ -772,6 +800,7 @@ def sweep(
                             sink.flush()
                     if progress is not None:
                         progress(kind, done_runs + done_cal, total + n_cal)
+                fill()
     finally:
         pool.close()
 
