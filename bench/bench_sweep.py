@@ -11,7 +11,8 @@
    share the run up to the fault) and once with ``--full`` (every run to the scenario's end,
    each policy from the start), one after the other on one worker, calibration cached. The
    ratio of their CPU times is the gain, and the detection and resize times of both must be
-   the same.
+   the same. It also gives the CPU seconds of one cell's calibration and of one run, from
+   which the grid's CPU time can be estimated on a machine too busy to time it.
 
     python bench/bench_sweep.py [--policy paper,agreement] [--jobs N] [--compare] [--seeds 3] [--json]
 
@@ -84,7 +85,9 @@ def compare(policy: str, seeds: int, work: Path) -> dict[str, Any]:
     env = dict(os.environ, FDIR_CACHE=str(work / "cache"))
     base = ["sweep", "scenarios/paper_experiment.toml", "--policy", policy, "--delay", "100ms",
             "--loss", "20%", "--seeds", str(seeds), "--jobs", "1", "--no-figures"]
-    _run([*base, "--out", str(work / "warm")], env)  # calibrates (cached for both below)
+    # The first run calibrates the cell (then cached for the others): its extra CPU time
+    # over the second, identical run is the calibration's.
+    _, cold_cpu, _ = _run([*base, "--out", str(work / "cold")], env)
     fast_wall, fast_cpu, _ = _run([*base, "--out", str(work / "fast")], env)
     full_wall, full_cpu, _ = _run([*base, "--full", "--out", str(work / "full")], env)
     fast = json.loads((work / "fast" / "runs.json").read_text())
@@ -100,6 +103,8 @@ def compare(policy: str, seeds: int, work: Path) -> dict[str, Any]:
         "sweep_wall_s": round(fast_wall, 2),
         "full_wall_s": round(full_wall, 2),
         "cpu_ratio_full_over_sweep": round(full_cpu / fast_cpu, 2),
+        "calibration_cpu_s": round(cold_cpu - fast_cpu, 2),
+        "cpu_s_per_run_sweep": round(fast_cpu / len(fast), 2),
         "observed_s_sweep": [r["observed_s"] for r in fast],
         "same_detection_and_resize": same,
         "load": [round(v, 2) for v in os.getloadavg()],

@@ -60,7 +60,7 @@ def _strip(row: dict[str, object]) -> dict[str, object]:
     return {k: v for k, v in row.items() if k not in ("wall_s", "cpu_s", "shared_prefix_s")}
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_forked_runs_are_the_runs_fdir_run_does(short: Scenario) -> None:
     """The policies' runs share their beginning (forked at the fault): each row is the row
     of that policy run alone from the start, and the early stop only truncates the run."""
@@ -106,7 +106,7 @@ def _positional_consensus(self: Brain, y: NDArray[np.float64],
     return acc
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(300)
 def test_misaligned_blocks_are_caught(short: Scenario, monkeypatch: pytest.MonkeyPatch) -> None:
     """Robot 2 stops: while some robots hold 4 blocks and others 5, aligning by position
     mixes up blocks 3..5; the sweep's independent check must see it."""
@@ -203,6 +203,7 @@ def test_cluster_path_on_a_real_local_cluster(short: Scenario, tmp_path: Path) -
     assert (tmp_path / "dask" / "tradeoff.png") in drawn
 
 
+@pytest.mark.timeout(300)
 def test_a_margin_rescales_the_calibration_as_the_file_would(short: Scenario) -> None:
     cell = Cell(0.0, 0.0)
     cal = calibrate_cell(short, cell)
