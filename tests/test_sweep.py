@@ -183,6 +183,8 @@ def test_bad_grid_values_are_named() -> None:
     assert r.exit_code == 2 and "at most 100%" in r.output
     r = CliRunner().invoke(app, ["sweep", "paper_experiment", "--policy", "paper,nope"])
     assert r.exit_code == 2 and "nope" in r.output
+    r = CliRunner().invoke(app, ["sweep", "paper_experiment", "--burst", "5%/zz"])
+    assert r.exit_code == 2 and "ge_r" in r.output and "zz" in r.output
 
 
 @pytest.mark.timeout(300)
