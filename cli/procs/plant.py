@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
+from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.build import Streams, make_plant
 from fdir.netem import keys
@@ -27,10 +28,10 @@ from fdir.netem.wire import (
     FaultAck,
     FaultCommand,
     Input,
-    Measurement,
     Message,
     PlantReport,
     Truth,
+    trusted_measurements,
 )
 from fdir.plant.faults import FaultError, fault_from_fields
 from numpy.typing import NDArray
@@ -54,6 +55,7 @@ class PlantProcess(ProcessBase):
         self.t = 0.0
         self._announced = False
         self._inputs_box: Mailbox | None = None
+        self._meas_key = keys.measurements(spec.team)
         # Fault commands come on zenoh's thread; the plant steps on the loop's.
         self._lock = threading.Lock()
 
@@ -110,6 +112,12 @@ class PlantProcess(ProcessBase):
             # Read once per tick; room for a few ticks of every robot's input.
             self._inputs_box = transport.mailbox(inputs, 4 * len(self.ids))
         transport.declare_queryable(keys.fault(team), self._on_fault)
+        declare_proc_queryable(transport, self.spec, 0, lambda: {"t": round(self.t, 6)},
+                               self._stop_asked)
+
+    def _stop_asked(self) -> None:
+        self.stop = True
+        self.poke()
 
     def may_announce(self) -> bool:
         return self.spec.autostart and not self._announced and self.alive >= set(self.ids)
@@ -129,11 +137,9 @@ class PlantProcess(ProcessBase):
             await self._realtime(transport)
 
     def _publish_meas(self, transport: Transport, k: int, xm: FloatArray) -> None:
-        team, t = self.spec.team, k * self.spec.scenario.dt
-        for p, r in enumerate(self.ids):
-            transport.publish(
-                keys.meas(team, r), Measurement(seq=k, stamp=t, step=k, robot=r, x_m=xm[p])
-            )
+        # One put a step for the whole team (each robot reads its row), not one per robot.
+        transport.publish(self._meas_key, trusted_measurements(
+            k, k * self.spec.scenario.dt, k, self.ids, xm))
 
     def _truth(self, transport: Transport, k: int) -> None:
         transport.publish(
