@@ -13,12 +13,16 @@ Seeded (one SeedSequence split per concern) and bit-for-bit reproducible.
 
 from __future__ import annotations
 
+import copy
+import copyreg
+import functools
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from fdir.agents.brain import Brain, Estimate, Isolation, Resize, Thresholds
+from fdir.agents.brain import Brain, Estimate, Isolation, Note, Resize, Thresholds
 from fdir.cli.runners.exchange import TransportExchange, make_exchange
 from fdir.cli.runners.result import (
     RunResult,
@@ -52,82 +56,209 @@ def run_inprocess(
     recorder: Recorder | None = None,
     record_truth: bool = True,
     exchange: TransportExchange | None = None,
+    stop: Callable[[float], bool] | None = None,
 ) -> RunResult:
-    seed = sc.seed if seed is None else seed
-    topo = sc.topology()
-    ids = topo.ids
-    n_rob, dim, dt = len(ids), sc.dim, sc.dt
-    streams = Streams.from_seed(seed)
-    plant = Plant(
-        ids,
-        initial_positions(sc, streams.start),
-        sc.noise.sigma,
-        streams.noise,
-        sc.faults,
-        sc.speed_limit,
-    )
-    steps = round(sc.duration / dt)
-    ex = exchange if exchange is not None else make_exchange(sc, topo, streams.net_seed)
+    """Run ``sc`` with ``thresholds``.
 
-    xm = plant.measure(0.0)
-    shared = make_reference(sc)
-    brains = {i: make_brain(sc, topo, i, thresholds[i], xm[p], shared) for p, i in enumerate(ids)}
-    for i, b in brains.items():
-        ex.publish(i, 0, 0.0, b.estimate())
+    ``stop(t)``, when given, is asked after each step (``t`` the time reached, after the
+    recorder saw that step): True ends the run there, and the result holds the steps done
+    (``stopped_at`` says when); everything up to ``t`` is exactly what the full run has.
+    """
+    run = InProcessRun(sc, thresholds, seed, recorder, record_truth, exchange)
+    run.advance(progress=progress, stop=stop)
+    return run.result()
 
-    comp = compensated(sc)
-    phi_hat = {r: np.empty((steps, dim)) for r in comp}
-    phi = {r: np.empty((steps, dim)) for r in comp}
-    xs = np.empty((steps + 1, n_rob, dim)) if record_truth else np.empty((0, n_rob, dim))
-    if record_truth:
-        xs[0] = plant.x
-    isolations: list[Isolation] = []
-    resizes: list[Resize] = []
-    u = np.zeros((n_rob, dim))
-    order = list(enumerate(ids))
-    tick = max(1, steps // 200)
-    t0 = time.perf_counter()
-    for k in range(steps):
-        t = k * dt
-        if k:
-            xm = plant.measure(t)
-        ex.deliver_until(t)
-        for p, i in order:
-            res = brains[i].step(t, xm[p], ex.inbox(i))
-            u[p] = res.u
-            if res.isolations:
-                isolations.extend(res.isolations)
-            if res.resizes:
-                resizes.extend(res.resizes)
-            ex.publish(i, k + 1, t + dt, res.estimate)
-        plant.step(t, dt, u)
-        for r in comp:
-            phi_hat[r][k] = brains[r].phi_hat
-            phi[r][k] = plant.phi[plant.row(r)]
+
+class InProcessRun:
+    """One in-process run as an object: :meth:`advance` steps it (to the end, to a given
+    step, or until ``stop`` says so), :meth:`fork` copies it whole (brains, plant, links,
+    generators) so that a sweep can share the common beginning of several runs."""
+
+    def __init__(
+        self,
+        sc: Scenario,
+        thresholds: dict[int, Thresholds],
+        seed: int | None = None,
+        recorder: Recorder | None = None,
+        record_truth: bool = True,
+        exchange: TransportExchange | None = None,
+    ) -> None:
+        self.sc = sc
+        self.seed = sc.seed if seed is None else seed
+        topo = sc.topology()
+        self.ids = ids = topo.ids
+        n_rob, dim = len(ids), sc.dim
+        streams = Streams.from_seed(self.seed)
+        self.plant = plant = Plant(
+            ids,
+            initial_positions(sc, streams.start),
+            sc.noise.sigma,
+            streams.noise,
+            sc.faults,
+            sc.speed_limit,
+        )
+        self.steps = steps = round(sc.duration / sc.dt)
+        self.exchange = ex = (
+            exchange if exchange is not None else make_exchange(sc, topo, streams.net_seed)
+        )
+        self._xm = xm = plant.measure(0.0)
+        shared = make_reference(sc)
+        self.brains = {
+            i: make_brain(sc, topo, i, thresholds[i], xm[p], shared) for p, i in enumerate(ids)
+        }
+        for i, b in self.brains.items():
+            ex.publish(i, 0, 0.0, b.estimate())
+        self._comp = comp = compensated(sc)
+        self.phi_hat = {r: np.empty((steps, dim)) for r in comp}
+        self.phi = {r: np.empty((steps, dim)) for r in comp}
+        self.record_truth = record_truth
+        self.xs = np.empty((steps + 1, n_rob, dim)) if record_truth else np.empty((0, n_rob, dim))
         if record_truth:
-            xs[k + 1] = plant.x
-        if recorder is not None and k % recorder.every == 0:
-            recorder.callback(t, brains)
-        if progress is not None and k % tick == 0:
-            progress(t)
-    wall = time.perf_counter() - t0
-    if progress is not None:
-        progress(sc.duration)
-    return build_result(
-        sc,
-        seed=seed,
-        steps=steps,
-        x=xs,
-        isolations=isolations,
-        resizes=resizes,
-        final_members={i: brains[i].members for i in ids},
-        phi_hat=phi_hat,
-        phi=phi,
-        wall_s=wall,
-        link_counters=ex.counters(),
-        thresholds_source=next(iter(thresholds.values())).source,
-    )
+            self.xs[0] = plant.x
+        self.isolations: list[Isolation] = []
+        self.resizes: list[Resize] = []
+        self.notes: list[Note] = []
+        self._u = np.zeros((n_rob, dim))
+        self.recorder = recorder
+        self.k = 0  # steps done
+        self.stopped_at: float | None = None
+        self.wall_s = 0.0
+        self._source = next(iter(thresholds.values())).source
+
+    @property
+    def t(self) -> float:
+        return self.k * self.sc.dt
+
+    def advance(
+        self,
+        until: int | None = None,
+        progress: Callable[[float], None] | None = None,
+        stop: Callable[[float], bool] | None = None,
+    ) -> None:
+        """Step up to step ``until`` (default: the end), or until ``stop(t)`` is True."""
+        sc, plant, ex, brains = self.sc, self.plant, self.exchange, self.brains
+        dt = sc.dt
+        end = self.steps if until is None else min(until, self.steps)
+        xs, u, recorder = self.xs, self._u, self.recorder
+        phi_hat, phi, comp = self.phi_hat, self.phi, self._comp
+        isolations, resizes, notes = self.isolations, self.resizes, self.notes
+        record_truth = self.record_truth
+        order = list(enumerate(self.ids))
+        tick = max(1, self.steps // 200)
+        xm = self._xm
+        t0 = time.perf_counter()
+        for k in range(self.k, end):
+            t = k * dt
+            if k:
+                xm = plant.measure(t)
+            ex.deliver_until(t)
+            for p, i in order:
+                res = brains[i].step(t, xm[p], ex.inbox(i))
+                u[p] = res.u
+                if res.isolations:
+                    isolations.extend(res.isolations)
+                if res.resizes:
+                    resizes.extend(res.resizes)
+                if res.notes:
+                    notes.extend(res.notes)
+                if res.neighbours_changed:
+                    ex.listen(i, brains[i].neighbours)
+                ex.publish(i, k + 1, t + dt, res.estimate)
+            plant.step(t, dt, u)
+            for r in comp:
+                phi_hat[r][k] = brains[r].phi_hat
+                phi[r][k] = plant.phi[plant.row(r)]
+            if record_truth:
+                xs[k + 1] = plant.x
+            if recorder is not None and k % recorder.every == 0:
+                recorder.callback(t, brains)
+            if progress is not None and k % tick == 0:
+                progress(t)
+            self.k = k + 1
+            if stop is not None and k + 1 < self.steps and stop(t + dt):
+                self.stopped_at = (k + 1) * dt
+                self._resize_arrays(k + 1)
+                break
+        self._xm = xm
+        self.wall_s += time.perf_counter() - t0
+        if progress is not None:
+            progress(self.t)
+
+    def _resize_arrays(self, steps: int) -> None:
+        """Cut (or grow) the recorded arrays to ``steps`` steps, keeping the steps done."""
+        k, dim, n_rob = self.k, self.sc.dim, len(self.ids)
+        if self.record_truth:
+            xs = np.empty((steps + 1, n_rob, dim))
+            xs[: k + 1] = self.xs[: k + 1]
+            self.xs = xs
+        for arrays in (self.phi_hat, self.phi):
+            for r, arr in arrays.items():
+                grown = np.empty((steps, dim))
+                grown[:k] = arr[:k]
+                arrays[r] = grown
+        self.steps = steps
+
+    def fork(self, sc: Scenario | None = None, recorder: Recorder | None = None) -> InProcessRun:
+        """A deep copy that continues independently (``sc``: a scenario of another duration
+        or detection settings for the rest, same team, faults and network; ``recorder``:
+        the copy's own, the original's is not copied)."""
+        rec, self.recorder = self.recorder, None
+        try:
+            twin = _deepcopy_with_fresh_locks(self)
+        finally:
+            self.recorder = rec
+        twin.recorder = recorder
+        if sc is not None:
+            twin.sc = sc
+            steps = round(sc.duration / sc.dt)
+            if steps < twin.k:
+                raise ValueError(f"fork: duration {sc.duration} s is before t = {twin.t} s")
+            twin._resize_arrays(steps)
+        return twin
+
+    def result(self) -> RunResult:
+        res = build_result(
+            self.sc,
+            seed=self.seed,
+            steps=self.steps,
+            x=self.xs,
+            isolations=self.isolations,
+            resizes=self.resizes,
+            final_members={i: self.brains[i].members for i in self.ids},
+            phi_hat=self.phi_hat,
+            phi=self.phi,
+            wall_s=self.wall_s,
+            link_counters=self.exchange.counters(),
+            thresholds_source=self._source,
+            notes=self.notes,
+            final_neighbours={i: self.brains[i].neighbours for i in self.ids},
+        )
+        res.stopped_at = self.stopped_at
+        return res
 
 
-__all__ = ["Estimate", "Recorder", "RunResult", "expected_faulty", "healthy_ids", "run_inprocess",
-           "task_errors"]
+_LOCK_TYPES = {type(threading.Lock()): threading.Lock, type(threading.RLock()): threading.RLock}
+
+
+def _fresh_lock(make: Callable[[], object], lock: object) -> tuple[Callable[[], object], tuple[()]]:
+    return make, ()
+
+
+def _deepcopy_with_fresh_locks(obj: InProcessRun) -> InProcessRun:
+    """``copy.deepcopy`` where each lock (the link emulators and the clock guard their
+    state with one) becomes a new, free lock: the run is single-threaded, none is held."""
+    saved = {t: copyreg.dispatch_table.get(t) for t in _LOCK_TYPES}
+    for t, make in _LOCK_TYPES.items():
+        copyreg.dispatch_table[t] = functools.partial(_fresh_lock, make)
+    try:
+        return copy.deepcopy(obj)
+    finally:
+        for t, old in saved.items():
+            if old is None:
+                del copyreg.dispatch_table[t]
+            else:
+                copyreg.dispatch_table[t] = old
+
+
+__all__ = ["Estimate", "InProcessRun", "Recorder", "RunResult", "expected_faulty", "healthy_ids",
+           "run_inprocess", "task_errors"]

@@ -15,7 +15,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
-from fdir.agents.brain import Isolation, Resize
+from fdir.agents.brain import Isolation, Note, Resize
 from fdir.agents.formation import CentroidPath
 from fdir.cli.scenario.model import Scenario
 from numpy.typing import NDArray
@@ -43,6 +43,12 @@ class RunResult:
     thresholds_source: str = "calibrated"
     # Realtime runs: each robot's tick lateness (p50, p99, max) in seconds.
     lateness: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    # Ambiguous detections, unconfirmed isolations, exclusions, cuts, healing (Note kinds).
+    notes: list[Note] = field(default_factory=list)
+    # Each robot's neighbours at the end (healing changes them).
+    final_neighbours: dict[int, tuple[int, ...]] = field(default_factory=dict)
+    # In-process runs ended by a ``stop`` hook before ``scenario.duration``: the time reached.
+    stopped_at: float | None = None
 
 
 def expected_faulty(sc: Scenario) -> list[int]:
@@ -86,6 +92,8 @@ def build_result(
     link_counters: Mapping[str, Mapping[str, int]],
     thresholds_source: str,
     lateness: Mapping[int, tuple[float, float, float]] | None = None,
+    notes: Iterable[Note] = (),
+    final_neighbours: Mapping[int, tuple[int, ...]] | None = None,
 ) -> RunResult:
     """The RunResult of a run of ``steps`` steps.
 
@@ -118,6 +126,8 @@ def build_result(
         link_counters={k: dict(v) for k, v in sorted(link_counters.items())},
         thresholds_source=thresholds_source,
         lateness=dict(sorted((lateness or {}).items())),
+        notes=sorted(notes, key=lambda n: (n.t, n.by)),
+        final_neighbours=dict(final_neighbours or {}),
     )
 
 

@@ -94,6 +94,20 @@ def _link_order(link: str) -> tuple[int, int]:
         return (1 << 30, 0)
 
 
+_CAUSE_TEXT = {
+    "silence": ": communication fault (silent too long)",
+    "liveliness": ": communication fault (its process is gone)",
+    "agreement": " (ambiguous detection, confirmed by the team)",
+}
+_NOTE_TEXT = {
+    "ambiguous": "sees robots {r} over their thresholds at once: ambiguous",
+    "unconfirmed": "kept robot {r}: its isolation was not confirmed by a majority",
+    "excluded": "learnt it was excluded: parked",
+    "cut": "has no neighbour left: the communication graph is cut",
+    "healed": "connected to robots {r} (healing)",
+}
+
+
 def _merge_decisions(rv: RobotView, msg: Status) -> None:
     """Add the decisions a Status carries that no Event brought (a monitor that joined after
     them, or an Event lost): the Status holds every decision of the robot, with its time."""
@@ -177,7 +191,9 @@ class TeamMonitor:
                 rv = self._robot(msg.sender)
                 if (msg.subject, msg.t) not in rv.isolations:  # a Status may have brought it
                     rv.isolations.append((msg.subject, msg.t))
-                line = f"robot {msg.sender} isolated robot {msg.subject} (at t={msg.t:.2f})"
+                why = _CAUSE_TEXT.get(msg.cause, "")
+                line = (f"robot {msg.sender} isolated robot {msg.subject}{why} "
+                        f"(at t={msg.t:.2f})")
             elif msg.kind == "resize":
                 rv = self._robot(msg.sender)
                 rv.resizes = [r for r in rv.resizes if r[:2] != (msg.subject, msg.t)]
@@ -189,6 +205,10 @@ class TeamMonitor:
             elif msg.kind == "local_fault":
                 line = (f"robot {msg.sender} noticed a local fault and compensates "
                         f"(at t={msg.t:.2f})")
+            elif msg.kind in _NOTE_TEXT:
+                names = ",".join(map(str, msg.members))
+                line = (f"robot {msg.sender} " + _NOTE_TEXT[msg.kind].format(r=names)
+                        + f" (at t={msg.t:.2f})")
             elif msg.kind == "cut_off":
                 line = (f"robot {msg.sender} lost the plant and its teammates: its link is "
                         f"down, holding (at t={msg.t:.2f})")
