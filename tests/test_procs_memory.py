@@ -13,12 +13,12 @@ import time
 
 import numpy as np
 import pytest
+from fdir.agents.params import CalibratedThresholds
 from fdir.cli.procs.agent import AgentProcess
 from fdir.cli.procs.base import ProcessBase
 from fdir.cli.procs.plant import PlantProcess
 from fdir.cli.procs.runspec import Mode, RunSpec
 from fdir.cli.runners.inprocess import run_inprocess
-from fdir.cli.scenario.calibrate import resolve_thresholds
 from fdir.cli.scenario.model import Scenario, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.netem import keys
@@ -29,10 +29,12 @@ TEAM = "mem"
 
 
 def _spec(mode: Mode, speed: float = 1.0, **overrides: object) -> RunSpec:
-    base = load_scenario("paper_experiment")
-    th = resolve_thresholds(base)  # the suite's cached calibration of the full experiment
-    ids = base.ids
-    table = tuple(tuple(th[i].constant[k] for k in ids) for i in ids)
+    base = load_scenario("team")
+    # The thresholds stored in the file, as a constant table: no calibration in this test
+    # (on a loaded machine one would outlast its timeout), the same numbers in both runs.
+    th = base.thresholds
+    assert isinstance(th, CalibratedThresholds) and th.values is not None
+    table = tuple(tuple(row) for row in th.values)
     sc: Scenario = apply_overrides(base, **overrides)  # type: ignore[arg-type]
     return RunSpec(scenario=sc, thresholds=table, team=TEAM, mode=mode, speed=speed, seed=4)
 
