@@ -284,6 +284,12 @@ class Brain:
         self.links: dict[int, tuple[int, ...]] = {}
         self.excluded_at: float | None = None
         self.cut = False
+        # Healing changes d_i: (28) scales with 2 d_i (+ 1 for the own block), so the
+        # constants about the others scale with the degree; and no isolation for warmup_s
+        # while the new neighbours' estimates are merged in (a consensus transient).
+        self._degree0 = max(1, len(neighbours))
+        self._scale = 1.0
+        self._quiet_until = 0.0
         self._agreement = detection.resize == "agreement"
         self._silence = detection.silence_s
         self._set_members(tuple(members))
@@ -293,7 +299,8 @@ class Brain:
         self.members = members
         self._index = {k: p for p, k in enumerate(members)}
         self._self = self._index[self.id]
-        self._mu_c = np.array([self.thresholds.constant[k] for k in members])
+        self._mu_c = np.array([self.thresholds.constant[k] * (1.0 if k == self.id else
+                                                              self._scale) for k in members])
         self._mu_a = np.array([self.thresholds.transient.get(k, 0.0) for k in members])
         # Only members not yet isolated by this robot compete in (24).
         self._watch = np.array([k not in self.isolated for k in members])
@@ -386,7 +393,7 @@ class Brain:
         self.last_residual = r
 
         result.u = u
-        if t >= self._warmup:
+        if t >= self._warmup and t >= self._quiet_until:
             self._isolate(t, r, result)
             if self._silence > 0:
                 self._check_silence(t, result)
@@ -620,6 +627,9 @@ class Brain:
                     result.notes.append(Note(self.id, "healed", tuple(sorted(new)), t_next))
             self.neighbours = tuple(sorted(nbrs))
             result.neighbours_changed = result.neighbours_changed or was_neighbour
+            if self.heal and was_neighbour and self.neighbours:
+                self._scale = max(1.0, len(self.neighbours) / self._degree0)
+                self._quiet_until = t_next + self._warmup
             self.dropped[k] = t_next
             self.heard.pop(k, None)
             self.suspects.pop(k, None)

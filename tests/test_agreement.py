@@ -131,10 +131,10 @@ def test_star_hub_then_leaf_with_healing(base: tuple[Scenario, dict[int, Thresho
     the others still isolate it and re-form (without healing they could not hear it)."""
     sc0, _ = base
     star = apply_overrides(sc0, robots=6, topology=TopologyKind.STAR).with_overrides(
-        **{"thresholds.seeds": 3, "thresholds.duration": 40.0}
+        **{"thresholds.seeds": 2}
     )
     th = resolve_thresholds(star)
-    s, _ = _run((star, th), ["1:stop@15", "3:stop@35"], 55.0, heal=True)
+    s, _ = _run((star, th), ["1:stop@40", "3:stop@100"], 120.0, heal=True)
     assert s["member_sets"] == [[2, 4, 5, 6]]
     assert s["detection_latency"]["3"]["resized_by"] == 4
     assert s["exit_code"] == EXIT_CLEAN and s["graph"]["connected"]

@@ -103,7 +103,7 @@ def run_inprocess(
             if res.notes:
                 notes.extend(res.notes)
             if res.neighbours_changed:
-                ex.listen(i, b.neighbours)
+                ex.listen(i, brains[i].neighbours)
             ex.publish(i, k + 1, t + dt, res.estimate)
         plant.step(t, dt, u)
         for r in comp:
