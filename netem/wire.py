@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import struct
 import sys
 import threading
@@ -590,7 +591,17 @@ _DEEP_TUPLE_FIELDS = {"verdicts", "notes"}
 
 def _deep_tuple(v: object) -> object:
     return tuple(_deep_tuple(x) for x in v) if type(v) is list else v
-_ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
+
+
+def _is_array(field: Any) -> bool:
+    return any(isinstance(m, PlainValidator) and m.func is _to_array for m in field.metadata)
+
+
+# Per kind, the fields declared as Array (read from the models, so a new one cannot be missed).
+_ARRAYS: dict[type[Message], frozenset[str]] = {
+    cls: frozenset(n for n, f in cls.model_fields.items() if _is_array(f))
+    for cls in KINDS.values()
+}
 
 
 # ---- encoding ----------------------------------------------------------------------------
@@ -598,15 +609,26 @@ _ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
 _packb = msgpack.Packer(use_bin_type=True, autoreset=True).pack  # packs tuples as arrays
 
 
+def _plan(cls: type[Message]) -> tuple[Callable[[dict[str, Any]], tuple[Any, ...]],
+                                          tuple[int, ...]]:
+    names = ("version", "sender", "seq", "stamp", *_FIELDS[cls])
+    arrays = tuple(5 + i for i, n in enumerate(_FIELDS[cls]) if n in _ARRAYS[cls])
+    get = operator.itemgetter(*names)
+    return get, arrays
+
+
+# Per kind: the header and fields in wire order from the instance dict, and where arrays sit.
+_PLANS = {cls: _plan(cls) for cls in KINDS.values()}
+
+
 def encode(msg: Message) -> bytes:
     """The bytes of ``msg`` (one schema-driven encoder for every kind)."""
-    d = msg.__dict__
-    out: list[object] = [d["version"], msg.KIND, d["sender"], d["seq"], d["stamp"]]
-    for name in _FIELDS[type(msg)]:
-        v = d[name]
-        if isinstance(v, np.ndarray):
-            v = [list(v.shape), v.tobytes() if _LITTLE else v.astype("<f8").tobytes()]
-        out.append(v)
+    get, arrays = _PLANS[type(msg)]
+    out: list[Any] = list(get(msg.__dict__))
+    out.insert(1, msg.KIND)
+    for i in arrays:
+        a = out[i]
+        out[i] = [list(a.shape), a.tobytes() if _LITTLE else a.astype("<f8").tobytes()]
     try:
         return _packb(out)
     except (TypeError, ValueError, OverflowError) as exc:
@@ -857,8 +879,9 @@ def decode_generic(o: list[Any], lim: Limits) -> Message:
         raise WireError("bad_field", f"{cls.__name__} has {5 + len(names)} items, got {len(o)}")
     data: dict[str, Any] = {"version": o[0], "sender": o[2], "seq": o[3],
                             "stamp": _check_stamp(o[4])}
+    arrays = _ARRAYS[cls]
     for name, v in zip(names, o[5:], strict=True):
-        if name in _ARRAY_FIELDS:
+        if name in arrays:
             v = _array(v, name)
         elif name in _DEEP_TUPLE_FIELDS:
             v = _deep_tuple(v)
