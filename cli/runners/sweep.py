@@ -244,7 +244,10 @@ class _Watch:
             not (self.faulty & set(brains[h].members)) for h in self.healthy
         ):
             self.t_recovered = t
-        for i, b in brains.items():
+        # The healthy robots only: an excluded robot is told and parks (it stops its
+        # consensus), which is not a misalignment.
+        for i in self.healthy:
+            b = brains[i]
             prev = self._prev.get(i)
             if prev is not None and prev[0] == b.members:
                 self._check(i, b, prev[1])
