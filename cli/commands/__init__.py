@@ -4,7 +4,7 @@ with ``add_typer``. This package is the only place typer is imported."""
 from __future__ import annotations
 
 import typer
-from fdir.cli.commands import proc, run, team
+from fdir.cli.commands import proc, record, run, team
 
 app = typer.Typer(
     name="fdir",
@@ -16,3 +16,4 @@ app = typer.Typer(
 app.add_typer(run.app)
 app.add_typer(team.app)
 app.add_typer(proc.app)
+app.add_typer(record.app)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import re
 import sys
+import tempfile
 from enum import StrEnum
 from pathlib import Path
 from typing import Annotated, Any
@@ -13,6 +14,9 @@ import typer
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import TopologyKind
 from fdir.cli.launch.launcher import LauncherError
+from fdir.cli.record.parts import from_parts
+from fdir.cli.record.recording import RecordingError, from_inprocess, write_mcap
+from fdir.cli.record.trace import RunTrace
 from fdir.cli.runners.distributed import DistributedRunError, run_distributed
 from fdir.cli.runners.inprocess import run_inprocess
 from fdir.cli.runners.summary import render, summarise
@@ -120,10 +124,16 @@ def run(
         typer.Option("--port", help="router port for lockstep/realtime (default: a free one)"),
     ] = None,
     json_out: JsonOpt = False,
+    record: Annotated[
+        Path | None,
+        typer.Option("--record", help="record the run to this MCAP file (fdir score/replay/plot/report read it)"),
+    ] = None,
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
     sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net)
     show = _progress_wanted(json_out)
+    record_dir = (tempfile.TemporaryDirectory(prefix="fdir-record-")
+                  if record is not None and mode is not RunMode.INPROCESS else None)
     try:
         with Progress(
             TextColumn("{task.description}"),
@@ -152,8 +162,10 @@ def run(
             def progress(t: float) -> None:
                 bar.update(task, completed=t, info=f"t = {t:6.1f} s")
 
+            trace = None
             if mode is RunMode.INPROCESS:
-                res = run_inprocess(sc, thresholds, progress=progress)
+                trace = RunTrace(sc.ids, sc.dim, sc.dt, round(sc.duration / sc.dt)) if record else None
+                res = run_inprocess(sc, thresholds, progress=progress, sink=trace)
             else:
                 ids = sc.ids
                 table = tuple(tuple(thresholds[i].constant[k] for k in ids) for i in ids)
@@ -166,6 +178,7 @@ def run(
                     port=port or free_port(),
                     thresholds_source=next(iter(thresholds.values())).source,
                     progress=progress,
+                    record_dir=Path(record_dir.name) if record_dir is not None else None,
                 )
     except ScenarioError as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
@@ -174,6 +187,25 @@ def run(
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
         raise typer.Exit(code=1) from None
     summary = summarise(sc, res, mode=mode.value)
+    if record is not None:
+        try:
+            if trace is not None:
+                rec = from_inprocess(sc, res, trace, thresholds)
+            else:
+                assert record_dir is not None
+                rec = from_parts(sc, res, Path(record_dir.name), thresholds, mode.value)
+            rec.summary = summary
+            write_mcap(record, rec)
+        except (OSError, RecordingError) as exc:
+            err.print(f"[red]error:[/red] cannot write the recording {record}: {exc}",
+                      markup=True, highlight=False)
+            raise typer.Exit(code=1) from None
+        finally:
+            if record_dir is not None:
+                record_dir.cleanup()
+        if not rec.complete:
+            err.print(f"[yellow]warning:[/yellow] the recording is incomplete: "
+                      f"{'; '.join(rec.notes)}", markup=True, highlight=False)
     if summary.get("kept_up") is False:
         err.print(
             "[yellow]warning:[/yellow] the robots' ticks ran more than one step late (p99, see "

@@ -45,6 +45,9 @@ class RunSpec(BaseModel):
             "(processes started by hand, without a launcher)"
         ),
     )
+    record_dir: str | None = Field(
+        None, description="each process saves its part of the recording in this folder"
+    )
     status_hz: float = Field(5.0, gt=0, description="Status messages per wall second")
     truth_hz: float = Field(10.0, gt=0, description="Truth messages per wall second (realtime)")
 

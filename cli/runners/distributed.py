@@ -40,7 +40,9 @@ def run_distributed(
     workdir: Path | None = None,
     timeout: float | None = None,
     progress: Callable[[float], None] | None = None,
+    record_dir: Path | None = None,
 ) -> RunResult:
+    """``record_dir``: every process saves its part of the recording there (cli/record/parts.py)."""
     team = team or f"run{port}"
     spec = RunSpec(
         scenario=sc,
@@ -51,6 +53,7 @@ def run_distributed(
         speed=speed,
         seed=seed,
         until_stopped=False,
+        record_dir=None if record_dir is None else str(record_dir),
     )
     ids = sc.ids
     reports: dict[int, Report] = {}

@@ -84,6 +84,10 @@ class TransportExchange:
     def inbox(self, robot: int) -> Mapping[int, EstimateLike]:
         return self._inbox[robot].estimates
 
+    def used(self, robot: int) -> Mapping[int, int]:
+        """The step of each neighbour's estimate in ``robot``'s inbox (what it uses)."""
+        return self._inbox[robot].newest
+
     def counters(self) -> dict[str, dict[str, int]]:
         out: dict[str, dict[str, int]] = {}
         for emu in self._emu.values():

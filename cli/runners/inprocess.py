@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from fdir.agents.brain import Brain, Estimate, Isolation, Resize, Thresholds
 from fdir.agents.formation import CentroidPath
+from fdir.cli.record.trace import RunTrace
 from fdir.cli.runners.exchange import TransportExchange, make_exchange
 from fdir.cli.scenario.build import Streams, initial_positions, make_brain, make_reference
 from fdir.cli.scenario.model import Scenario
@@ -64,7 +65,9 @@ def run_inprocess(
     recorder: Recorder | None = None,
     record_truth: bool = True,
     exchange: TransportExchange | None = None,
+    sink: RunTrace | None = None,
 ) -> RunResult:
+    """One seeded run; ``sink`` (optional) records every robot step for ``--record``."""
     seed = sc.seed if seed is None else seed
     topo = sc.topology()
     ids = topo.ids
@@ -86,6 +89,10 @@ def run_inprocess(
     brains = {i: make_brain(sc, topo, i, thresholds[i], xm[p], shared) for p, i in enumerate(ids)}
     for i, b in brains.items():
         ex.publish(i, 0, 0.0, b.estimate())
+    traces = sink.robots if sink is not None else None
+    if traces is not None:
+        for p, i in enumerate(ids):
+            traces[i].start(xm[p])
 
     healthy = healthy_ids(sc)
     ref = min(healthy) if healthy else ids[0]
@@ -104,6 +111,7 @@ def run_inprocess(
     u = np.zeros((n_rob, dim))
     order = list(enumerate(ids))
     tick = max(1, steps // 200)
+    sample_links = max(1, round(1.0 / dt))
     t0 = time.perf_counter()
     for k in range(steps):
         t = k * dt
@@ -114,6 +122,8 @@ def run_inprocess(
             b = brains[i]
             res = b.step(t, xm[p], ex.inbox(i))
             u[p] = res.u
+            if traces is not None:
+                traces[i].step(k, xm[p], ex.used(i), b, res.u)
             if res.isolations:
                 isolations.extend(res.isolations)
             if res.resizes:
@@ -122,6 +132,10 @@ def run_inprocess(
                     team_members.append((res.resizes[-1].t, b.members))
             ex.publish(i, k + 1, t + dt, res.estimate)
         plant.step(t, dt, u)
+        if sink is not None:
+            sink.plant_step(k, plant.phi)
+            if k % sample_links == 0:
+                sink.link_sample(t, ex.counters())
         for r, arr in phi_err.items():
             arr[k] = brains[r].phi_hat - plant.phi[plant.row(r)]
         if record_truth:

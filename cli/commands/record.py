@@ -1,0 +1,101 @@
+"""`fdir score | replay | plot | report | record`: what a recording (MCAP) gives back.
+
+Exit codes: 0 done, 1 the recording disagrees with itself (score differs from the printed
+summary, replay does not reproduce the run) or cannot be read, 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from fdir.cli.record.recording import Recording, RecordingError, read_mcap
+from fdir.cli.record.replay import ReplayError, replay
+from fdir.cli.runners.summary import render, summarise
+from rich.console import Console
+
+app = typer.Typer(help="Recordings: score, replay, figures, report.")
+err = Console(stderr=True)
+
+FileArg = Annotated[Path, typer.Argument(help="a recording made with --record FILE.mcap")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="print one JSON object on stdout")]
+
+
+def _fail(message: str, code: int = 1) -> typer.Exit:
+    err.print(f"[red]error:[/red] {message}", markup=True, highlight=False)
+    return typer.Exit(code=code)
+
+
+def _read(path: Path) -> Recording:
+    if not path.is_file():
+        raise _fail(f"{path}: no such file", 2)
+    try:
+        return read_mcap(path)
+    except RecordingError as exc:
+        raise _fail(str(exc)) from None
+
+
+def score_of(rec: Recording) -> dict[str, Any]:
+    return summarise(rec.scenario, rec.to_result(), mode=rec.mode)
+
+
+@app.command("score")
+def score(path: FileArg, json_out: JsonOpt = False) -> None:
+    """Recompute the run's JSON summary from the recording (it must equal the printed one)."""
+    rec = _read(path)
+    summary = score_of(rec)
+    if json_out:
+        sys.stdout.write(json.dumps(summary) + "\n")
+    else:
+        typer.echo(render(summary))
+    if not rec.complete:
+        err.print(f"[yellow]warning:[/yellow] incomplete recording: {'; '.join(rec.notes)}",
+                  markup=True, highlight=False)
+    if rec.summary is not None and summary != rec.summary:
+        diff = sorted(k for k in set(summary) | set(rec.summary)
+                      if summary.get(k) != rec.summary.get(k))
+        raise _fail(f"the recomputed summary differs from the one the run printed in: "
+                    f"{', '.join(diff)}")
+
+
+@app.command("replay")
+def replay_cmd(path: FileArg, json_out: JsonOpt = False) -> None:
+    """Re-run every brain on exactly the measurements and messages each robot used; check
+    that the run's inputs, isolations and resizes come out bit for bit."""
+    rec = _read(path)
+    try:
+        res = replay(rec)
+    except ReplayError as exc:
+        raise _fail(f"{path}: {exc}") from None
+    out = {
+        "mode": rec.mode,
+        "steps": {str(i): k for i, k in sorted(res.steps.items())},
+        "isolations": [{"by": d.by, "robot": d.robot, "t": round(d.t, 6)}
+                       for d in res.isolations],
+        "resizes": [{"robot": z.by, "removed": z.removed, "t": round(z.t, 6),
+                     "members": list(z.members)} for z in res.resizes],
+        "isolations_match": res.isolations_match,
+        "resizes_match": res.resizes_match,
+        "inputs_match": not res.first_u_mismatch,
+        "first_input_mismatch": {str(i): k for i, k in sorted(res.first_u_mismatch.items())},
+        "reproduced": res.reproduced,
+    }
+    if json_out:
+        sys.stdout.write(json.dumps(out) + "\n")
+    else:
+        typer.echo(f"replayed {rec.mode} run of {rec.scenario.name}: "
+                   + ", ".join(f"robot {i} {k} steps" for i, k in sorted(res.steps.items())))
+        for d in res.isolations:
+            typer.echo(f"  t={d.t:8.2f} s  robot {d.by} isolates robot {d.robot}")
+        for z in res.resizes:
+            typer.echo(f"  t={z.t:8.2f} s  robot {z.by} drops robot {z.removed}")
+        typer.echo(f"isolations {'match' if res.isolations_match else 'DIFFER'}, resizes "
+                   f"{'match' if res.resizes_match else 'DIFFER'}, inputs "
+                   + ("match bit for bit" if not res.first_u_mismatch else "DIFFER from "
+                      + ", ".join(f"robot {i} step {k}"
+                                  for i, k in sorted(res.first_u_mismatch.items()))))
+    if not res.reproduced:
+        raise typer.Exit(code=1)

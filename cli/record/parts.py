@@ -1,0 +1,86 @@
+"""A distributed run's recording: each process writes its own part, the launcher merges them.
+
+Every robot process keeps its :class:`~fdir.cli.record.trace.RobotTrace` in memory while it
+runs and saves it (``robot<i>.npz``) to the run's record folder before it sends its report;
+the plant saves its truth and faults (``plant.npz``). Nothing per step crosses the network
+for the recording, so recording does not load the links it measures. A part that is missing
+makes the recording say it is incomplete (and which one).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from fdir.agents.brain import Thresholds
+from fdir.cli.record.recording import Recording, scenario_faults, table_of
+from fdir.cli.record.trace import RobotTrace
+from fdir.cli.runners.inprocess import RunResult
+from fdir.cli.scenario.model import Scenario
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+
+def robot_part(folder: Path, robot: int) -> Path:
+    return folder / f"robot{robot}.npz"
+
+
+def plant_part(folder: Path) -> Path:
+    return folder / "plant.npz"
+
+
+def save_robot(folder: Path, trace: RobotTrace) -> None:
+    tmp = folder / f"robot{trace.robot}.tmp.npz"
+    np.savez(tmp, allow_pickle=False, **trace.to_npz())
+    tmp.replace(robot_part(folder, trace.robot))
+
+
+def save_plant(folder: Path, x: FloatArray, phi: FloatArray, faults: list[dict[str, Any]],
+               epoch: float) -> None:
+    tmp = folder / "plant.tmp.npz"
+    np.savez(tmp, x=x, phi=phi, faults=np.array(json.dumps(faults)), epoch=np.array([epoch]))
+    tmp.replace(plant_part(folder))
+
+
+def from_parts(sc: Scenario, res: RunResult, folder: Path, thresholds: dict[int, Thresholds],
+               mode: str) -> Recording:
+    ids, dim = sc.ids, sc.dim
+    notes: list[str] = []
+    robots: dict[int, RobotTrace] = {}
+    for i in ids:
+        p = robot_part(folder, i)
+        if not p.is_file():
+            notes.append(f"robot {i}'s part is missing")
+            continue
+        with np.load(p) as z:
+            robots[i] = RobotTrace.from_npz(z)
+    faults = scenario_faults(sc)
+    epoch_ns = 0
+    pp = plant_part(folder)
+    if pp.is_file():
+        with np.load(pp) as z:
+            x = np.asarray(z["x"], dtype=np.float64).reshape(-1, len(ids), dim)
+            phi = np.asarray(z["phi"], dtype=np.float64).reshape(-1, len(ids), dim)
+            live = json.loads(str(z["faults"]))
+            epoch_ns = round(float(z["epoch"][0]) * 1e9)
+        known = {(f["robot"], f["label"]) for f in faults}
+        faults += [f for f in live if (f["robot"], f["label"]) not in known]
+    else:
+        notes.append("the plant's part is missing")
+        x, phi = res.x, np.full((res.x.shape[0] - 1, len(ids), dim), np.nan)
+    steps = round(sc.duration / sc.dt)
+    short = [i for i, t in robots.items() if t.count < steps]
+    if short and not sc.duration <= 0:
+        notes += [f"robot {i} stepped {robots[i].count} of {steps} steps" for i in short]
+    return Recording(
+        scenario=sc, mode=mode, seed=res.seed, thresholds=table_of(thresholds, ids),
+        thresholds_source=res.thresholds_source, x=x, phi=phi, robots=robots,
+        isolations=list(res.isolations), resizes=list(res.resizes),
+        final_members=dict(res.final_members), team_members=list(res.team_members),
+        links=res.link_counters, wall_s=res.wall_s, lateness=dict(res.lateness),
+        faults=faults, network=[(0.0, sc.network.model_dump(mode="json"))],
+        epoch_ns=epoch_ns, complete=not notes, notes=notes,
+    )

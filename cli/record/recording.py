@@ -1,0 +1,493 @@
+"""A run's recording: one object in memory (:class:`Recording`), one MCAP file on disk.
+
+``write_mcap(path, rec)`` writes it with the ``mcap`` library (zstd chunks, indexed, every
+channel with its JSON schema); ``read_mcap(path)`` gives it back as arrays, bit for bit
+(``fdir score``, ``fdir replay``, ``fdir plot``); ``read_channels(path)`` gives any channel as
+arrays per field (the small reading API for users' own analysis).
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from fdir.agents.brain import Isolation, Resize, Thresholds
+from fdir.agents.formation import CentroidPath
+from fdir.cli.record import schema as sch
+from fdir.cli.record.trace import RobotTrace, RunTrace
+from fdir.cli.runners.inprocess import RunResult
+from fdir.cli.scenario.build import thresholds_from_table
+from fdir.cli.scenario.model import Scenario, validate_scenario
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+AnyArray = NDArray[Any]
+FORMAT_VERSION = 1
+
+
+class RecordingError(ValueError):
+    """A file that is not an fdir recording, or one that is damaged or incomplete."""
+
+
+@dataclass
+class Recording:
+    scenario: Scenario
+    mode: str
+    seed: int
+    thresholds: tuple[tuple[float, ...], ...]
+    thresholds_source: str
+    x: FloatArray  # (steps + 1, N, n) truth
+    phi: FloatArray  # (steps, N, n) the plant's fault after step k
+    robots: dict[int, RobotTrace]
+    isolations: list[Isolation]
+    resizes: list[Resize]
+    final_members: dict[int, tuple[int, ...]]
+    team_members: list[tuple[float, tuple[int, ...]]]
+    links: dict[str, dict[str, int]]
+    wall_s: float
+    lateness: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    link_samples: list[tuple[float, dict[str, dict[str, int]]]] = field(default_factory=list)
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    network: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
+    summary: dict[str, Any] | None = None
+    epoch_ns: int = 0
+    complete: bool = True  # False: a run stopped early or a part was missing (see notes)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return self.scenario.ids
+
+    @property
+    def dt(self) -> float:
+        return self.scenario.dt
+
+    @property
+    def steps(self) -> int:
+        return int(self.phi.shape[0])
+
+    def thresholds_by_robot(self) -> dict[int, Thresholds]:
+        sc = self.scenario
+        out = thresholds_from_table(sc, sc.topology(), self.thresholds)
+        return {i: Thresholds(t.constant, t.transient, t.decay, self.thresholds_source)
+                for i, t in out.items()}
+
+    def threshold_series(self, robot: int, times: FloatArray) -> FloatArray:
+        """mu_k(t) of (28) for robot ``robot`` about every team member, (len(times), N)."""
+        th = self.thresholds_by_robot()[robot]
+        c = np.array([th.constant[k] for k in self.ids])
+        a = np.array([th.transient.get(k, 0.0) for k in self.ids])
+        out: FloatArray = c[None, :] + a[None, :] * np.exp(-th.decay * times)[:, None]
+        return out
+
+    def team_at(self, t: float) -> tuple[int, ...]:
+        team = self.team_members[0][1]
+        for when, members in self.team_members:
+            if when <= t + 1e-9:
+                team = members
+        return team
+
+    def to_result(self) -> RunResult:
+        """The RunResult the run's summary was made from (for ``fdir score``)."""
+        sc = self.scenario
+        comp = {
+            f.robot: f.t_start + 5.0
+            for f in sc.faults
+            if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
+        }
+        row = {r: p for p, r in enumerate(self.ids)}
+        phi_err = {}
+        for r, t_from in comp.items():
+            est = self.robots[r].phi_hat
+            m = min(len(est), self.steps)
+            phi_err[r] = (t_from, est[:m] - self.phi[:m, row[r]])
+        return RunResult(
+            scenario=sc, seed=self.seed, ids=self.ids,
+            times=np.arange(self.x.shape[0], dtype=np.float64) * sc.dt, x=self.x,
+            isolations=list(self.isolations), resizes=list(self.resizes),
+            final_members=dict(self.final_members), phi_err=phi_err,
+            team_members=list(self.team_members), wall_s=self.wall_s,
+            link_counters=self.links, thresholds_source=self.thresholds_source,
+            lateness=dict(self.lateness),
+        )
+
+
+def table_of(thresholds: dict[int, Thresholds], ids: tuple[int, ...]) -> tuple[
+        tuple[float, ...], ...]:
+    return tuple(tuple(thresholds[i].constant[k] for k in ids) for i in ids)
+
+
+def scenario_faults(sc: Scenario) -> list[dict[str, Any]]:
+    return [
+        {"t": f.t_start, "robot": f.robot, "kind": f.kind.value, "label": f.label,
+         "t_start": f.t_start, "t_end": f.t_end, "expect": f.expected_with(sc.speed_limit)}
+        for f in sc.faults
+    ]
+
+
+def from_inprocess(sc: Scenario, res: RunResult, trace: RunTrace,
+                   thresholds: dict[int, Thresholds]) -> Recording:
+    return Recording(
+        scenario=sc, mode="inprocess", seed=res.seed, thresholds=table_of(thresholds, res.ids),
+        thresholds_source=res.thresholds_source, x=res.x, phi=trace.phi,
+        robots={i: t.trimmed() for i, t in trace.robots.items()},
+        isolations=list(res.isolations), resizes=list(res.resizes),
+        final_members=dict(res.final_members), team_members=list(res.team_members),
+        links=res.link_counters, wall_s=res.wall_s, lateness=dict(res.lateness),
+        link_samples=list(trace.links), faults=scenario_faults(sc),
+        network=[(0.0, sc.network.model_dump(mode="json"))], epoch_ns=time.time_ns(),
+    )
+
+
+# ------------------------------------------------------------------------------- writing
+def _b64(a: AnyArray) -> str:
+    return base64.b64encode(np.ascontiguousarray(a).astype("<f8" if a.dtype.kind == "f"
+                                                         else "<i8").tobytes()).decode()
+
+
+def _unb64(s: str, dtype: str, shape: tuple[int, ...]) -> AnyArray:
+    raw = base64.b64decode(s)
+    return np.frombuffer(raw, dtype=dtype).reshape(shape).astype(
+        np.float64 if dtype == "<f8" else np.int64)
+
+
+def _vec3(v: Iterable[float]) -> dict[str, float]:
+    xs = [float(a) for a in v][:3]
+    xs += [0.0] * (3 - len(xs))
+    return {"x": xs[0], "y": xs[1], "z": xs[2]}
+
+
+_IDENT = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def _pose(v: Iterable[float]) -> dict[str, Any]:
+    return {"position": _vec3(v), "orientation": _IDENT}
+
+
+def _color(r: float, g: float, b: float, a: float = 1.0) -> dict[str, float]:
+    return {"r": r, "g": g, "b": b, "a": a}
+
+
+def _nums(a: AnyArray) -> list[float | None]:
+    return [None if not math.isfinite(v) else float(v) for v in a.tolist()]
+
+
+HEALTHY = _color(0.12, 0.47, 0.71)
+FAULTY = _color(0.84, 0.15, 0.16)
+EXCLUDED = _color(0.5, 0.5, 0.5, 0.6)
+DESIRED = _color(0.17, 0.63, 0.17, 0.5)
+
+
+class _Out:
+    def __init__(self, w: Writer) -> None:
+        self.w = w
+        self.ids: dict[str, int] = {}
+        self.schemas: dict[str, int] = {}
+        self.seq: dict[int, int] = {}
+
+    def channel(self, topic: str, schema: dict[str, Any]) -> int:
+        ch = self.ids.get(topic)
+        if ch is None:
+            name = schema["title"]
+            sid = self.schemas.get(name)
+            if sid is None:
+                sid = self.w.register_schema(name, "jsonschema", sch.schema_bytes(schema))
+                self.schemas[name] = sid
+            ch = self.w.register_channel(topic, "json", sid)
+            self.ids[topic] = ch
+        return ch
+
+    def put(self, topic: str, schema: dict[str, Any], t_ns: int, msg: dict[str, Any]) -> None:
+        ch = self.channel(topic, schema)
+        n = self.seq.get(ch, 0)
+        self.seq[ch] = n + 1
+        self.w.add_message(ch, t_ns, json.dumps(msg, separators=(",", ":")).encode(), t_ns, n)
+
+
+def _meta(rec: Recording) -> dict[str, Any]:
+    return {
+        "format": FORMAT_VERSION,
+        "scenario": rec.scenario.model_dump(mode="json"),
+        "mode": rec.mode, "seed": rec.seed,
+        "thresholds": [list(r) for r in rec.thresholds],
+        "thresholds_source": rec.thresholds_source,
+        "isolations": [[d.by, d.robot, d.t] for d in rec.isolations],
+        "resizes": [[z.by, z.removed, z.t, list(z.members)] for z in rec.resizes],
+        "final_members": {str(i): list(m) for i, m in rec.final_members.items()},
+        "team_members": [[t, list(m)] for t, m in rec.team_members],
+        "links": rec.links, "wall_s": rec.wall_s,
+        "lateness": {str(i): list(v) for i, v in rec.lateness.items()},
+        "summary": rec.summary, "epoch_ns": rec.epoch_ns, "steps": rec.steps,
+        "complete": rec.complete, "notes": rec.notes,
+    }
+
+
+def write_mcap(path: Path | str, rec: Recording, display_hz: float = sch.DISPLAY_HZ) -> None:
+    """Write ``rec`` as one MCAP file (written to a temporary name, then moved)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".part")
+    with open(tmp, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile=sch.PROFILE, library="fdir")
+        out = _Out(w)
+        _write_all(out, rec, display_hz)
+        w.add_metadata("fdir.run", {"run": json.dumps(_meta(rec))})
+        w.finish()  # type: ignore[no-untyped-call]
+    tmp.replace(path)
+
+
+def _write_all(out: _Out, rec: Recording, display_hz: float) -> None:
+    ids, dt, dim = rec.ids, rec.dt, rec.scenario.dim
+    e0 = rec.epoch_ns
+
+    def ns(t: float) -> int:
+        return e0 + round(t * 1e9)
+
+    steps = rec.steps
+    # Bulk blocks: exactly the arrays, for score and replay.
+    for b0 in range(0, steps + 1, sch.BLOCK):
+        xs = rec.x[b0: b0 + sch.BLOCK]
+        ph = rec.phi[b0: b0 + sch.BLOCK]
+        out.put(sch.T_TRUTH, sch.TRUTH_BLOCK, ns(b0 * dt), {
+            "step0": b0, "x_rows": len(xs), "phi_rows": len(ph), "robots": list(ids),
+            "dim": dim, "x": _b64(xs), "phi": _b64(ph)})
+    for i, tr in rec.robots.items():
+        out.put(sch.t_init(i), sch.ROBOT_INIT, ns(0.0), {
+            "robot": i, "x_m0": [float(v) for v in tr.x_m0], "steps": tr.count,
+            "est_every": tr.est_every, "t_fault": tr.t_fault,
+            "silent": [list(s) for s in tr.silent]})
+        for b0 in range(0, tr.count, sch.BLOCK):
+            sl = slice(b0, min(b0 + sch.BLOCK, tr.count))
+            out.put(sch.t_trace(i), sch.TRACE_BLOCK, ns(b0 * dt), {
+                "robot": i, "step0": b0, "steps": sl.stop - b0, "robots": list(ids), "dim": dim,
+                "x_m": _b64(tr.x_m[sl]), "u": _b64(tr.u[sl]), "phi_hat": _b64(tr.phi_hat[sl]),
+                "residual": _b64(tr.residual[sl]), "used": _b64(tr.used[sl])})
+    # Events, faults, network, links.
+    for d in rec.isolations:
+        out.put(sch.T_EVENTS, sch.EVENT, ns(d.t), {"t": d.t, "kind": "isolate", "by": d.by,
+                                              "subject": d.robot, "members": []})
+    for z in rec.resizes:
+        out.put(sch.T_EVENTS, sch.EVENT, ns(z.t), {"t": z.t, "kind": "resize", "by": z.by,
+                                              "subject": z.removed, "members": list(z.members)})
+    for i, tr in rec.robots.items():
+        if tr.t_fault is not None:
+            out.put(sch.T_EVENTS, sch.EVENT, ns(tr.t_fault), {
+                "t": tr.t_fault, "kind": "local_fault", "by": i, "subject": i, "members": []})
+    for f in rec.faults:
+        out.put(sch.T_FAULTS, sch.FAULT, ns(float(f["t"])), f)
+    for t, cfg in rec.network:
+        out.put(sch.T_NETWORK, sch.NETWORK, ns(t), {"t": t, "config": cfg})
+    for t, links in rec.link_samples:
+        out.put(sch.T_LINKS, sch.LINKS, ns(t), {"t": t, "links": links})
+    out.put(sch.T_LINKS, sch.LINKS, ns(steps * dt), {"t": steps * dt, "links": rec.links})
+    _write_display(out, rec, display_hz, ns)
+
+
+def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> None:
+    """The readable channels, decimated: what Foxglove shows (and ``read_channels`` gives)."""
+    sc, ids, dt = rec.scenario, rec.ids, rec.dt
+    every = max(1, round(1.0 / (display_hz * dt)))
+    ks = np.arange(0, rec.steps, every)
+    if not len(ks):
+        return
+    times = ks.astype(np.float64) * dt
+    path = CentroidPath(sc.path, sc.dim)
+    col = {r: p for p, r in enumerate(ids)}
+    mu = {i: rec.threshold_series(i, times) for i in rec.robots}
+    isolated_at: dict[int, float] = {}
+    for d in rec.isolations:
+        isolated_at[d.robot] = min(d.t, isolated_at.get(d.robot, math.inf))
+    for n, k in enumerate(ks.tolist()):
+        t = k * dt
+        stamp = sch.stamp(ns(t))
+        team = rec.team_at(t)
+        centre = path(t)[0]
+        desired = centre + sc.formation.offsets(len(team), sc.dim)
+        xk = rec.x[k]
+        out.put(sch.T_POSES, sch.POSES_IN_FRAME, ns(t), {
+            "timestamp": stamp, "frame_id": sch.FRAME, "poses": [_pose(v) for v in xk]})
+        out.put(sch.T_DESIRED, sch.POSES_IN_FRAME, ns(t), {
+            "timestamp": stamp, "frame_id": sch.FRAME, "poses": [_pose(v) for v in desired]})
+        spheres, texts = [], []
+        for p, r in enumerate(ids):
+            colour = (EXCLUDED if r not in team else FAULTY if isolated_at.get(r, math.inf) <= t
+                      else HEALTHY)
+            spheres.append({"pose": _pose(xk[p]), "size": _vec3((0.08, 0.08, 0.08)),
+                            "color": colour})
+            texts.append({"pose": _pose(xk[p] + 0.07), "billboard": True, "font_size": 14.0,
+                          "scale_invariant": True, "color": _color(0, 0, 0), "text": str(r)})
+        cubes = [{"pose": _pose(v), "size": _vec3((0.04, 0.04, 0.04)), "color": DESIRED}
+                 for v in desired]
+        out.put(sch.T_SCENE, sch.SCENE_UPDATE, ns(t), {"deletions": [], "entities": [{
+            "timestamp": stamp, "frame_id": sch.FRAME, "id": "team", "lifetime": {"sec": 0,
+                                                                                "nsec": 0},
+            "frame_locked": False, "metadata": [], "arrows": [], "cubes": cubes,
+            "spheres": spheres, "cylinders": [], "lines": [{
+                "type": 1, "pose": _pose((0, 0, 0)), "thickness": 2.0, "scale_invariant": True,
+                "points": [_vec3(v) for v in desired], "color": DESIRED, "colors": [],
+                "indices": []}], "triangles": [], "texts": texts, "models": []}]})
+        for i, tr in rec.robots.items():
+            if k >= tr.count:
+                continue
+            r = tr.residual[k]
+            norm = np.sqrt((r * r).sum(axis=1))
+            m = mu[i][n]
+            out.put(sch.t_residuals(i), sch.RESIDUALS, ns(t), {
+                "t": t, "robot": i, "robots": list(ids), "norm": _nums(norm),
+                "threshold": _nums(m), "ratio": _nums(norm / m)})
+            p = col[i]
+            out.put(sch.t_state(i), sch.ROBOT_STATE, ns(t), {
+                "t": t, "robot": i, "x": _nums(xk[p]), "x_m": _nums(tr.x_m[k]),
+                "u": _nums(tr.u[k]), "phi": _nums(rec.phi[k, p]),
+                "phi_hat": _nums(tr.phi_hat[k]), "members": list(rec.team_at(t))})
+    for i, tr in rec.robots.items():
+        for q in range(tr.x_hat.shape[0]):
+            k = q * tr.est_every
+            if k >= tr.count or k >= rec.x.shape[0]:
+                break
+            xh = tr.x_hat[q]
+            err = np.sqrt(((xh - rec.x[k]) ** 2).sum(axis=1))
+            out.put(sch.t_estimate(i), sch.ESTIMATE, ns(k * dt), {
+                "t": k * dt, "robot": i, "robots": list(ids),
+                "x_hat": [_nums(v) for v in xh], "error": _nums(err)})
+
+
+# ------------------------------------------------------------------------------- reading
+def _iter(path: Path, topics: list[str] | None = None) -> Iterator[tuple[str, dict[str, Any]]]:
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages(topics=topics):
+            yield channel.topic, json.loads(message.data)
+
+
+def read_meta(path: Path | str) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            for m in reader.iter_metadata():
+                if m.name == "fdir.run":
+                    meta: dict[str, Any] = json.loads(m.metadata["run"])
+                    return meta
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read: {exc}") from None
+    except Exception as exc:  # the mcap library raises several kinds on a damaged file
+        raise RecordingError(f"{path}: not a readable MCAP file ({exc})") from None
+    raise RecordingError(f"{path}: an MCAP file, but not an fdir recording (no fdir.run metadata)")
+
+
+def read_mcap(path: Path | str) -> Recording:
+    path = Path(path)
+    meta = read_meta(path)
+    if meta.get("format") != FORMAT_VERSION:
+        raise RecordingError(f"{path}: recording format {meta.get('format')}, this fdir reads "
+                             f"{FORMAT_VERSION}")
+    sc = validate_scenario(meta["scenario"], source=f"{path} (scenario)")
+    ids, dim, steps = sc.ids, sc.dim, int(meta["steps"])
+    n = len(ids)
+    x = np.full((steps + 1, n, dim), np.nan)
+    phi = np.full((steps, n, dim), np.nan)
+    robots: dict[int, RobotTrace] = {}
+    inits: dict[int, dict[str, Any]] = {}
+    blocks: dict[int, list[dict[str, Any]]] = {}
+    try:
+        for topic, msg in _iter(path):
+            if topic == sch.T_TRUTH:
+                b0 = msg["step0"]
+                x[b0: b0 + msg["x_rows"]] = _unb64(msg["x"], "<f8", (msg["x_rows"], n, dim))
+                phi[b0: b0 + msg["phi_rows"]] = _unb64(msg["phi"], "<f8",
+                                                       (msg["phi_rows"], n, dim))
+            elif topic.endswith("/init") and topic.startswith("/fdir/robot/"):
+                inits[int(msg["robot"])] = msg
+            elif topic.endswith("/trace_block"):
+                blocks.setdefault(int(msg["robot"]), []).append(msg)
+    except (KeyError, ValueError, TypeError) as exc:
+        raise RecordingError(f"{path}: a damaged message ({exc})") from None
+    for i, init in inits.items():
+        tr = RobotTrace(i, ids, dim, int(init["steps"]), int(init["est_every"]))
+        tr.x_m0 = np.asarray(init["x_m0"], dtype=np.float64)
+        tr.t_fault = init["t_fault"]
+        tr.silent = [(int(a), int(b)) for a, b in init["silent"]]
+        for b in blocks.get(i, []):
+            sl = slice(b["step0"], b["step0"] + b["steps"])
+            k = b["steps"]
+            tr.x_m[sl] = _unb64(b["x_m"], "<f8", (k, dim))
+            tr.u[sl] = _unb64(b["u"], "<f8", (k, dim))
+            tr.phi_hat[sl] = _unb64(b["phi_hat"], "<f8", (k, dim))
+            tr.residual[sl] = _unb64(b["residual"], "<f8", (k, n, dim))
+            tr.used[sl] = _unb64(b["used"], "<i8", (k, n))
+        tr.count = int(init["steps"])
+        robots[i] = tr
+    for _topic, msg in _iter(path, [sch.t_estimate(i) for i in ids]):
+        held = robots.get(int(msg["robot"]))
+        if held is not None:
+            q = round(msg["t"] / sc.dt) // held.est_every
+            if q < held.x_hat.shape[0]:
+                held.x_hat[q] = np.array([[np.nan if v is None else v for v in row]
+                                        for row in msg["x_hat"]], dtype=np.float64)
+    net = [(float(m["t"]), m["config"]) for _t, m in _iter(path, [sch.T_NETWORK])]
+    faults = [m for _t, m in _iter(path, [sch.T_FAULTS])]
+    samples = [(float(m["t"]), m["links"]) for _t, m in _iter(path, [sch.T_LINKS])][:-1]
+    return Recording(
+        scenario=sc, mode=meta["mode"], seed=int(meta["seed"]),
+        thresholds=tuple(tuple(float(v) for v in r) for r in meta["thresholds"]),
+        thresholds_source=meta["thresholds_source"], x=x, phi=phi, robots=robots,
+        isolations=[Isolation(int(a), int(b), float(t)) for a, b, t in meta["isolations"]],
+        resizes=[Resize(int(a), int(b), float(t), tuple(int(v) for v in m))
+                 for a, b, t, m in meta["resizes"]],
+        final_members={int(i): tuple(m) for i, m in meta["final_members"].items()},
+        team_members=[(float(t), tuple(m)) for t, m in meta["team_members"]],
+        links=meta["links"], wall_s=float(meta["wall_s"]),
+        lateness={int(i): (v[0], v[1], v[2]) for i, v in meta["lateness"].items()},
+        link_samples=samples, faults=faults, network=net, summary=meta["summary"],
+        epoch_ns=int(meta["epoch_ns"]), complete=bool(meta["complete"]),
+        notes=list(meta["notes"]),
+    )
+
+
+@dataclass
+class ChannelArrays:
+    """One channel as arrays: ``t`` (s since the run's start) and one array per field."""
+
+    topic: str
+    t: FloatArray
+    fields: dict[str, AnyArray]
+
+
+def read_channels(path: Path | str, topics: list[str] | None = None) -> dict[str, ChannelArrays]:
+    """Every (or the named) readable channel of a recording as arrays per field.
+
+    Numeric fields (numbers, lists of numbers, nested lists) become float arrays, stacked
+    along the first axis; other fields become object arrays.
+    """
+    path = Path(path)
+    meta = read_meta(path)
+    e0 = int(meta["epoch_ns"])
+    rows: dict[str, list[dict[str, Any]]] = {}
+    times: dict[str, list[float]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages(topics=topics):
+            rows.setdefault(channel.topic, []).append(json.loads(message.data))
+            times.setdefault(channel.topic, []).append((message.log_time - e0) / 1e9)
+    out = {}
+    for topic, msgs in rows.items():
+        fields: dict[str, AnyArray] = {}
+        for name in msgs[0]:
+            vals = [m.get(name) for m in msgs]
+            try:
+                arr = np.array([np.nan if v is None else v for v in vals], dtype=np.float64)
+            except (ValueError, TypeError):
+                arr = np.array(vals, dtype=object)
+            fields[name] = arr
+        out[topic] = ChannelArrays(topic, np.array(times[topic]), fields)
+    return out
