@@ -99,3 +99,42 @@ def replay_cmd(path: FileArg, json_out: JsonOpt = False) -> None:
                                   for i, k in sorted(res.first_u_mismatch.items()))))
     if not res.reproduced:
         raise typer.Exit(code=1)
+
+
+@app.command("plot")
+def plot_cmd(
+    path: FileArg,
+    out: Annotated[Path, typer.Option("--out", help="folder for the PNGs")] = Path("figures"),
+) -> None:
+    """Write the paper's figures (PNG) from a recording: paths, phi, task errors, residuals."""
+    from fdir.cli.report.figures import plot_all
+
+    rec = _read(path)
+    try:
+        made = plot_all(rec, out)
+    except OSError as exc:
+        raise _fail(f"cannot write figures to {out}: {exc}") from None
+    for p in made:
+        typer.echo(str(p))
+
+
+@app.command("report")
+def report_cmd(
+    path: FileArg,
+    html_out: Annotated[Path | None, typer.Option(
+        "--html", help="write one self-contained HTML page (figures embedded) to this file")
+    ] = None,
+) -> None:
+    """What happened, when, who isolated whom and how long recovery took (text, or --html)."""
+    from fdir.cli.report.report import html_report, text_report
+
+    rec = _read(path)
+    summary = rec.summary if rec.summary is not None else score_of(rec)
+    if html_out is None:
+        typer.echo(text_report(rec, summary))
+        return
+    try:
+        html_out.write_text(html_report(rec, summary), encoding="utf-8")
+    except OSError as exc:
+        raise _fail(f"cannot write {html_out}: {exc}") from None
+    typer.echo(str(html_out))
