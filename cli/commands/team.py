@@ -21,6 +21,7 @@ from fdir.agents.topology import TopologyKind
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch import state as st
 from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.record.live import FoxgloveBridge, FoxgloveError
 from fdir.cli.scenario.model import (
     Scenario,
     ScenarioError,
@@ -117,6 +118,10 @@ def up(
         "--net", help="link emulation from the start, e.g. delay=50ms,loss=10%")] = None,
     ready_timeout: Annotated[float, typer.Option(
         "--ready-timeout", min=1, help="seconds to wait for every process to be up")] = 60.0,
+    foxglove: Annotated[int | None, typer.Option(
+        "--foxglove", min=0, max=65535, metavar="PORT",
+        help="also serve the team live over the Foxglove WebSocket protocol on "
+             "127.0.0.1:PORT (8765 is Foxglove's default; 0: any free port)")] = None,
 ) -> None:
     """Start a team (router, plant, robots) that runs until stopped, with a live view."""
     sc = _scenario(scenario, robots, topology, seed, net)
@@ -139,9 +144,12 @@ def up(
     except ScenarioError as exc:
         raise _fail(str(exc), 2) from None
     if detach:
+        if foxglove is not None:
+            raise _fail("--foxglove serves from the `fdir up` process: use it without --detach",
+                        2)
         _up_detached(spec, port, ready_timeout)
     else:
-        _up_attached(spec, port, ready_timeout)
+        _up_attached(spec, port, ready_timeout, foxglove)
 
 
 def _hints(team: str) -> str:
@@ -160,7 +168,8 @@ def _up_detached(spec: RunSpec, port: int, ready_timeout: float) -> None:
     out.print(_hints(s.team), highlight=False)
 
 
-def _up_attached(spec: RunSpec, port: int, ready_timeout: float) -> None:
+def _up_attached(spec: RunSpec, port: int, ready_timeout: float,
+                 foxglove: int | None = None) -> None:
     restore = ln.install_stop_signals()
     code = 0
     try:
@@ -176,6 +185,15 @@ def _up_attached(spec: RunSpec, port: int, ready_timeout: float) -> None:
                 raise _fail(str(exc)) from None
             monitor = TeamMonitor(handle.transport, spec.team, spec.scenario.ids,
                                   spec.scenario.dt)
+            bridge = None
+            if foxglove is not None:
+                try:
+                    bridge = FoxgloveBridge(handle.transport, spec, foxglove)
+                except FoxgloveError as exc:
+                    raise _fail(str(exc)) from None
+                # One line a script (or a test) can wait for: where to point Foxglove.
+                err.print(f"foxglove: serving on ws://127.0.0.1:{bridge.port}",
+                          highlight=False)
             handle.start()
             monitor.note(f"team {spec.team!r} started: plant + {len(spec.scenario.ids)} "
                          f"robots on {handle.endpoint}, speed x{spec.speed:g}")
@@ -183,6 +201,8 @@ def _up_attached(spec: RunSpec, port: int, ready_timeout: float) -> None:
                 code = _follow(handle, monitor)
             finally:
                 monitor.close()
+                if bridge is not None:
+                    bridge.close()
     except KeyboardInterrupt:
         pass
     finally:

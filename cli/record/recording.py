@@ -292,6 +292,39 @@ def _write_all(out: _Out, rec: Recording, display_hz: float) -> None:
     _write_display(out, rec, display_hz, ns)
 
 
+def team_messages(
+    t_ns: int, ids: tuple[int, ...], x: FloatArray, desired: FloatArray, team: tuple[int, ...],
+    isolated_at: dict[int, float], t: float,
+) -> list[tuple[str, dict[str, Any], dict[str, Any]]]:
+    """The team's readable messages at one instant: true poses, desired poses, the 3D scene
+    (robots coloured healthy / isolated / excluded, their ids, the desired polygon)."""
+    stamp = sch.stamp(t_ns)
+    spheres, texts = [], []
+    for p, r in enumerate(ids):
+        colour = (EXCLUDED if r not in team else FAULTY if isolated_at.get(r, math.inf) <= t
+                  else HEALTHY)
+        spheres.append({"pose": _pose(x[p]), "size": _vec3((0.08, 0.08, 0.08)),
+                        "color": colour})
+        texts.append({"pose": _pose(x[p] + 0.07), "billboard": True, "font_size": 14.0,
+                      "scale_invariant": True, "color": _color(0, 0, 0), "text": str(r)})
+    cubes = [{"pose": _pose(v), "size": _vec3((0.04, 0.04, 0.04)), "color": DESIRED}
+             for v in desired]
+    line = {"type": 1, "pose": _pose((0, 0, 0)), "thickness": 2.0, "scale_invariant": True,
+            "points": [_vec3(v) for v in desired], "color": DESIRED, "colors": [],
+            "indices": []}
+    entity = {"timestamp": stamp, "frame_id": sch.FRAME, "id": "team",
+              "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [],
+              "arrows": [], "cubes": cubes, "spheres": spheres, "cylinders": [],
+              "lines": [line], "triangles": [], "texts": texts, "models": []}
+    return [
+        (sch.T_POSES, sch.POSES_IN_FRAME, {"timestamp": stamp, "frame_id": sch.FRAME,
+                                           "poses": [_pose(v) for v in x]}),
+        (sch.T_DESIRED, sch.POSES_IN_FRAME, {"timestamp": stamp, "frame_id": sch.FRAME,
+                                             "poses": [_pose(v) for v in desired]}),
+        (sch.T_SCENE, sch.SCENE_UPDATE, {"deletions": [], "entities": [entity]}),
+    ]
+
+
 def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> None:
     """The readable channels, decimated: what Foxglove shows (and ``read_channels`` gives)."""
     sc, ids, dt = rec.scenario, rec.ids, rec.dt
@@ -308,33 +341,12 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
         isolated_at[d.robot] = min(d.t, isolated_at.get(d.robot, math.inf))
     for n, k in enumerate(ks.tolist()):
         t = k * dt
-        stamp = sch.stamp(ns(t))
         team = rec.team_at(t)
         centre = path(t)[0]
         desired = centre + sc.formation.offsets(len(team), sc.dim)
         xk = rec.x[k]
-        out.put(sch.T_POSES, sch.POSES_IN_FRAME, ns(t), {
-            "timestamp": stamp, "frame_id": sch.FRAME, "poses": [_pose(v) for v in xk]})
-        out.put(sch.T_DESIRED, sch.POSES_IN_FRAME, ns(t), {
-            "timestamp": stamp, "frame_id": sch.FRAME, "poses": [_pose(v) for v in desired]})
-        spheres, texts = [], []
-        for p, r in enumerate(ids):
-            colour = (EXCLUDED if r not in team else FAULTY if isolated_at.get(r, math.inf) <= t
-                      else HEALTHY)
-            spheres.append({"pose": _pose(xk[p]), "size": _vec3((0.08, 0.08, 0.08)),
-                            "color": colour})
-            texts.append({"pose": _pose(xk[p] + 0.07), "billboard": True, "font_size": 14.0,
-                          "scale_invariant": True, "color": _color(0, 0, 0), "text": str(r)})
-        cubes = [{"pose": _pose(v), "size": _vec3((0.04, 0.04, 0.04)), "color": DESIRED}
-                 for v in desired]
-        out.put(sch.T_SCENE, sch.SCENE_UPDATE, ns(t), {"deletions": [], "entities": [{
-            "timestamp": stamp, "frame_id": sch.FRAME, "id": "team", "lifetime": {"sec": 0,
-                                                                                "nsec": 0},
-            "frame_locked": False, "metadata": [], "arrows": [], "cubes": cubes,
-            "spheres": spheres, "cylinders": [], "lines": [{
-                "type": 1, "pose": _pose((0, 0, 0)), "thickness": 2.0, "scale_invariant": True,
-                "points": [_vec3(v) for v in desired], "color": DESIRED, "colors": [],
-                "indices": []}], "triangles": [], "texts": texts, "models": []}]})
+        for topic, schema, msg in team_messages(ns(t), ids, xk, desired, team, isolated_at, t):
+            out.put(topic, schema, ns(t), msg)
         for i, tr in rec.robots.items():
             if k >= tr.count:
                 continue

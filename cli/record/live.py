@@ -1,0 +1,151 @@
+"""`fdir up --foxglove PORT`: the team's channels, live, over the Foxglove WebSocket protocol.
+
+A :class:`FoxgloveBridge` follows a team over any Zenoh session on its router (the one `fdir
+up` holds) and logs, on the recording's topics and schemas (cli/record/schema.py):
+
+- from the plant's Truth (``truth_hz``): ``/fdir/team/poses``, ``/fdir/team/desired``,
+  ``/fdir/team/scene``;
+- from each robot's Status (``status_hz``): ``/fdir/robot/<i>/residuals`` (the norms are the
+  status's residual/threshold ratios times the thresholds (28) the bridge computes from the
+  run's spec), and ``/fdir/links``;
+- from each robot's Events: ``/fdir/events``.
+
+The server is foxglove-sdk's (on 127.0.0.1 only). Zenoh callbacks only build a small dict and
+hand it to the SDK's channel, which queues it for the clients: nothing blocks them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from typing import Any
+
+import foxglove
+import numpy as np
+from fdir.agents.formation import CentroidPath
+from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.record import schema as sch
+from fdir.cli.record.recording import team_messages
+from fdir.netem import keys
+from fdir.netem.wire import Event, Message, Status, Truth
+from fdir.netem.zenoh_transport import ZenohTransport
+
+
+class FoxgloveError(RuntimeError):
+    """The Foxglove server could not start (e.g. its port is taken)."""
+
+
+class FoxgloveBridge:
+    def __init__(self, transport: ZenohTransport, spec: RunSpec, port: int,
+                 host: str = "127.0.0.1") -> None:
+        sc = spec.scenario
+        self.spec = spec
+        self.ids = sc.ids
+        self.dt = sc.dt
+        self._path = CentroidPath(sc.path, sc.dim)
+        self._formation = sc.formation
+        self._dim = sc.dim
+        th = spec.resolved_thresholds()
+        self._mu = {i: (np.array([th[i].constant[k] for k in self.ids]),
+                        np.array([th[i].transient.get(k, 0.0) for k in self.ids]),
+                        th[i].decay) for i in self.ids}
+        self._lock = threading.Lock()
+        self._team: tuple[int, ...] = self.ids
+        self._members: dict[int, tuple[int, ...]] = {i: self.ids for i in self.ids}
+        self._isolated_at: dict[int, float] = {}
+        self._epoch_ns: int | None = None
+        self._ctx = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(name=f"fdir team {spec.team}", host=host,
+                                                port=port, context=self._ctx)
+        except Exception as exc:  # the SDK raises its own error type for a taken port
+            raise FoxgloveError(f"cannot serve Foxglove on {host}:{port}: {exc}") from None
+        self.port = self.server.port
+        self._channels: dict[str, foxglove.Channel] = {}
+        for topic, schema in [(sch.T_POSES, sch.POSES_IN_FRAME), (sch.T_DESIRED,
+                              sch.POSES_IN_FRAME), (sch.T_SCENE, sch.SCENE_UPDATE),
+                              (sch.T_EVENTS, sch.EVENT), (sch.T_LINKS, sch.LINKS)]:
+            self._channel(topic, schema)
+        for i in self.ids:
+            self._channel(sch.t_residuals(i), sch.RESIDUALS)
+        team = spec.team
+        self._subs = [
+            transport.subscribe(keys.truth(team), self._on_truth),
+            transport.subscribe(keys.all_robots(team, keys.Channel.STATUS), self._on_status),
+            transport.subscribe(keys.all_robots(team, keys.Channel.EVENT), self._on_event),
+        ]
+
+    def _channel(self, topic: str, schema: dict[str, Any]) -> foxglove.Channel:
+        ch = self._channels.get(topic)
+        if ch is None:
+            ch = foxglove.Channel(topic, schema=schema, context=self._ctx)
+            self._channels[topic] = ch
+        return ch
+
+    def _ns(self, t: float) -> int:
+        if self._epoch_ns is None:
+            import time
+
+            self._epoch_ns = time.time_ns() - round(t * 1e9)
+        return self._epoch_ns + round(t * 1e9)
+
+    def _log(self, topic: str, t: float, msg: dict[str, Any]) -> None:
+        self._channels[topic].log(json.dumps(msg, separators=(",", ":")).encode(),
+                                  log_time=self._ns(t))
+
+    # ---- zenoh-thread callbacks
+    def _on_truth(self, _key: str, msg: Message) -> None:
+        if not isinstance(msg, Truth) or tuple(msg.ids) != self.ids:
+            return
+        t = msg.step * self.dt
+        x = np.asarray(msg.x, dtype=np.float64).reshape(len(self.ids), self._dim)
+        with self._lock:
+            team, iso = self._team, dict(self._isolated_at)
+        desired = self._path(t)[0] + self._formation.offsets(len(team), self._dim)
+        for topic, _schema, m in team_messages(self._ns(t), self.ids, x, desired, team, iso, t):
+            self._log(topic, t, m)
+
+    def _on_status(self, _key: str, msg: Message) -> None:
+        if not isinstance(msg, Status) or msg.robot not in self._mu:
+            return
+        t_raw = msg.counters.get("t")
+        t = float(t_raw) if isinstance(t_raw, int | float) else msg.step * self.dt
+        c, a, decay = self._mu[msg.robot]
+        mu_all = c + a * math.exp(-decay * t)
+        col = {r: p for p, r in enumerate(self.ids)}
+        norm: list[float | None] = [None] * len(self.ids)
+        thr: list[float | None] = [None] * len(self.ids)
+        ratio: list[float | None] = [None] * len(self.ids)
+        for q, k in enumerate(msg.members):
+            p = col.get(k)
+            if p is None or q >= len(msg.ratio):
+                continue
+            rv = float(msg.ratio[q])
+            ratio[p], thr[p], norm[p] = rv, float(mu_all[p]), rv * float(mu_all[p])
+        with self._lock:
+            self._members[msg.robot] = tuple(msg.members)
+            healthy = [i for i in self.ids if i not in self._isolated_at]
+            ref = min(healthy) if healthy else self.ids[0]
+            self._team = self._members.get(ref, self.ids)
+        self._log(sch.t_residuals(msg.robot), t, {
+            "t": t, "robot": msg.robot, "robots": list(self.ids), "norm": norm,
+            "threshold": thr, "ratio": ratio})
+        links = {k: v for k, v in msg.counters.items() if ">" in k}
+        if links:
+            self._log(sch.T_LINKS, t, {"t": t, "links": links})
+
+    def _on_event(self, _key: str, msg: Message) -> None:
+        if not isinstance(msg, Event):
+            return
+        if msg.kind == "isolate":
+            with self._lock:
+                self._isolated_at[msg.subject] = min(msg.t, self._isolated_at.get(
+                    msg.subject, math.inf))
+        self._log(sch.T_EVENTS, msg.t, {"t": msg.t, "kind": msg.kind, "by": msg.sender,
+                                        "subject": msg.subject, "members": list(msg.members)})
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.close()
+        self.server.stop()

@@ -1,0 +1,115 @@
+"""Multi-process: a Foxglove WebSocket client subscribes to `fdir up --foxglove` and receives
+the robots' poses and residuals.
+
+Readiness is the line `fdir up` prints once the server listens; the client then waits for
+the server's advertisements and for a message on each subscribed channel (never a sleep).
+Every process is reaped (the team's state file names them) even when the test fails.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import select
+import signal
+import struct
+import subprocess
+import sys
+import time
+from typing import Any
+
+import pytest
+import websockets
+from fdir.cli.record import schema as sch
+
+from tests.test_team_cli import TeamEnv, _kill_everything, team_env  # noqa: F401
+
+pytestmark = pytest.mark.multiprocess
+
+
+def _wait_line(p: subprocess.Popen[bytes], needle: bytes, timeout: float) -> bytes:
+    assert p.stderr is not None
+    fd = p.stderr.fileno()
+    buf = b""
+    deadline = time.monotonic() + timeout
+    while needle not in buf:
+        left = deadline - time.monotonic()
+        if left <= 0 or p.poll() is not None:
+            raise AssertionError(f"no {needle!r} from fdir up: {buf.decode(errors='replace')}")
+        ready, _, _ = select.select([fd], [], [], left)
+        if ready:
+            chunk = os.read(fd, 65536)
+            if not chunk:
+                raise AssertionError(f"fdir up closed stderr: {buf.decode(errors='replace')}")
+            buf += chunk
+    return buf
+
+
+async def _client(port: int, want: list[str], timeout: float) -> dict[str, dict[str, Any]]:
+    got: dict[str, dict[str, Any]] = {}
+    async with websockets.connect(
+        f"ws://127.0.0.1:{port}", subprotocols=[websockets.Subprotocol("foxglove.sdk.v1"),
+                                                websockets.Subprotocol("foxglove.websocket.v1")],
+        open_timeout=timeout,
+    ) as ws:
+        channels: dict[str, dict[str, Any]] = {}
+        by_sub: dict[int, str] = {}
+        subscribed = False
+        async with asyncio.timeout(timeout):
+            while len(got) < len(want):
+                raw = await ws.recv()
+                if isinstance(raw, str):
+                    op = json.loads(raw)
+                    if op.get("op") == "advertise":
+                        for ch in op["channels"]:
+                            channels[ch["topic"]] = ch
+                    if not subscribed and all(t in channels for t in want):
+                        subs = [{"id": n + 1, "channelId": channels[t]["id"]}
+                                for n, t in enumerate(want)]
+                        by_sub = {s["id"]: t for s, t in zip(subs, want, strict=True)}
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
+                        subscribed = True
+                elif raw[0] == 1:  # MessageData: opcode, subscription id, log time, payload
+                    sub_id, _log_time = struct.unpack_from("<IQ", raw, 1)
+                    topic = by_sub.get(sub_id)
+                    if topic is not None:
+                        got.setdefault(topic, json.loads(raw[13:]) | {
+                            "_schema": channels[topic]["schemaName"]})
+    return got
+
+
+@pytest.mark.timeout(150)
+def test_foxglove_client_receives_poses_and_residuals(team_env: TeamEnv) -> None:  # noqa: F811
+    p = subprocess.Popen(
+        [sys.executable, "-m", "fdir.cli", "up", "--port", str(team_env.port), "--team",
+         team_env.team, "--foxglove", "0"],
+        env=team_env.env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE, start_new_session=True,
+    )
+    try:
+        line = _wait_line(p, b"foxglove: serving on ws://127.0.0.1:", 90.0)
+        port = int(line.split(b"ws://127.0.0.1:")[1].split()[0])
+        want = [sch.T_POSES, sch.t_residuals(1), sch.T_SCENE]
+        got = asyncio.run(_client(port, want, 60.0))
+        poses = got[sch.T_POSES]
+        assert poses["_schema"] == "foxglove.PosesInFrame"
+        assert len(poses["poses"]) == 5
+        assert {"x", "y", "z"} <= set(poses["poses"][0]["position"])
+        res = got[sch.t_residuals(1)]
+        assert res["_schema"] == "fdir.Residuals"
+        assert res["robots"] == [1, 2, 3, 4, 5]
+        assert all(v is not None and v >= 0 for v in res["norm"])
+        assert all(v is not None and v > 0 for v in res["threshold"])
+        assert got[sch.T_SCENE]["_schema"] == "foxglove.SceneUpdate"
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGINT)  # fdir up stops its team in order on Ctrl-C
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+        _kill_everything(team_env.state_dir)
+        assert p.stderr is not None
+        p.stderr.close()
