@@ -1,0 +1,183 @@
+"""Recordings of in-process runs: round trip, MCAP's own reader, replay, figures, report."""
+
+from __future__ import annotations
+
+import base64
+import html.parser
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fdir.cli.commands import app
+from fdir.cli.record import schema as sch
+from fdir.cli.record.recording import read_channels, read_mcap
+from fdir.cli.record.replay import replay
+from mcap.reader import make_reader
+from typer.testing import CliRunner
+
+from tests._short import short_experiment, short_sim
+
+runner = CliRunner()
+
+
+def _run(args: list[str]) -> str:
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.stdout + res.stderr
+    return res.stdout
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Path, dict[str, Any]]]:
+    """Both short paper scenarios, run in-process with --record; their printed summaries."""
+    d = tmp_path_factory.mktemp("rec")
+    out = {}
+    for name, path in [("experiment", short_experiment(d)), ("sim", short_sim(d))]:
+        mcap = d / f"{name}.mcap"
+        printed = json.loads(_run(["run", str(path), "--record", str(mcap), "--json"]))
+        out[name] = (mcap, printed)
+    return out
+
+
+@pytest.mark.parametrize("name", ["experiment", "sim"])
+def test_score_equals_the_printed_summary(
+        recorded: dict[str, tuple[Path, dict[str, Any]]], name: str) -> None:
+    mcap, printed = recorded[name]
+    assert json.loads(_run(["score", str(mcap), "--json"])) == printed
+
+
+def test_the_experiment_recording_holds_the_isolation_and_resize(
+        recorded: dict[str, tuple[Path, dict[str, Any]]]) -> None:
+    mcap, printed = recorded["experiment"]
+    # The short experiment does what the paper's does: every other robot isolates robot 5,
+    # the team resizes; so the recording (and its figures) have something to show.
+    assert {d["by"] for d in printed["isolations"] if d["robot"] == 5} == {1, 2, 3, 4}
+    assert {r["robot"] for r in printed["resizes"] if r["removed"] == 5} == {1, 2, 3, 4}
+    rec = read_mcap(mcap)
+    assert [(d.by, d.robot) for d in rec.isolations] == [
+        (d["by"], d["robot"]) for d in printed["isolations"]]
+    events = read_channels(mcap, [sch.T_EVENTS])[sch.T_EVENTS]
+    kinds = list(events.fields["kind"])
+    assert kinds.count("isolate") == len(printed["isolations"])
+    assert kinds.count("resize") == len(printed["resizes"])
+
+
+def test_mcaps_own_reader_reads_every_message_with_its_schema(
+        recorded: dict[str, tuple[Path, dict[str, Any]]]) -> None:
+    mcap, printed = recorded["experiment"]
+    with open(mcap, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        counts = summary.statistics.channel_message_counts if summary.statistics else {}
+        seen: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages():
+            assert schema is not None and schema.encoding == "jsonschema", channel.topic
+            assert channel.message_encoding == "json"
+            assert json.loads(schema.data)["type"] == "object"
+            json.loads(message.data)
+            seen[channel.id] = seen.get(channel.id, 0) + 1
+    assert seen == dict(counts)
+    topics = {c.topic for c in summary.channels.values()}
+    for i in printed["robots"]:
+        assert {sch.t_trace(i), sch.t_init(i), sch.t_residuals(i), sch.t_state(i),
+                sch.t_estimate(i)} <= topics
+    assert {sch.T_TRUTH, sch.T_SCENE, sch.T_POSES, sch.T_DESIRED, sch.T_EVENTS,
+            sch.T_FAULTS, sch.T_NETWORK, sch.T_LINKS} <= topics
+    names = {s.name for s in summary.schemas.values()}
+    assert {"foxglove.SceneUpdate", "foxglove.PosesInFrame"} <= names
+
+
+def test_replay_of_an_inprocess_run_reproduces_it(
+        recorded: dict[str, tuple[Path, dict[str, Any]]]) -> None:
+    mcap, _printed = recorded["experiment"]
+    res = replay(read_mcap(mcap))
+    assert res.reproduced, (res.first_u_mismatch, res.isolations_match, res.resizes_match)
+    out = json.loads(_run(["replay", str(mcap), "--json"]))
+    assert out["reproduced"] and out["inputs_match"]
+
+
+def test_a_changed_recording_does_not_replay(
+        recorded: dict[str, tuple[Path, dict[str, Any]]]) -> None:
+    mcap, _printed = recorded["experiment"]
+    rec = read_mcap(mcap)
+    rec.robots[2].x_m[500:] += 1e-9  # one robot's measurements, slightly off
+    res = replay(rec)
+    # x_m(k) enters u through the estimate y_hat(k + 1): the first input off is step 501.
+    assert not res.reproduced and res.first_u_mismatch == {2: 501}
+
+
+def test_not_a_recording(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"not an mcap file")
+    res = runner.invoke(app, ["score", str(bad)])
+    assert res.exit_code == 1 and "not a readable MCAP file" in " ".join(res.stderr.split())
+
+
+EXPECTED_FIGURES = {
+    "experiment": {"paths.png", "task_errors.png", "residuals_faulty_robot5.png",
+                   "residuals_healthy_robot3.png"},
+    "sim": {"paths.png", "phi.png", "task_errors.png", "residuals_faulty_robot1.png",
+            "residuals_healthy_robot3.png"},
+}
+
+
+@pytest.mark.parametrize("name", ["experiment", "sim"])
+def test_plot_writes_every_figure(recorded: dict[str, tuple[Path, dict[str, Any]]],
+                                  name: str, tmp_path: Path) -> None:
+    mcap, _ = recorded[name]
+    out = _run(["plot", str(mcap), "--out", str(tmp_path)])
+    made = {Path(line).name for line in out.split()}
+    assert made == EXPECTED_FIGURES[name]
+    for f in made:
+        data = (tmp_path / f).read_bytes()
+        assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 10_000
+
+
+class _Checker(html.parser.HTMLParser):
+    """Tags must nest and close (void elements aside); collects every URL-bearing attribute."""
+
+    VOID = frozenset({"meta", "img", "br", "hr", "link", "input"})
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stack: list[str] = []
+        self.urls: list[str] = []
+        self.errors: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        for k, v in attrs:
+            if k in ("src", "href") and v is not None:
+                self.urls.append(v)
+        if tag not in self.VOID:
+            self.stack.append(tag)
+
+    def handle_endtag(self, tag: str) -> None:
+        if not self.stack or self.stack[-1] != tag:
+            self.errors.append(f"</{tag}> closes {self.stack[-1:] or 'nothing'}")
+        else:
+            self.stack.pop()
+
+
+def test_report_text_and_html(recorded: dict[str, tuple[Path, dict[str, Any]]],
+                              tmp_path: Path) -> None:
+    mcap, _ = recorded["experiment"]
+    text = _run(["report", str(mcap)])
+    assert re.search(r"robot 5 \(5:stop@10\): first isolated [\d.]+ s after the fault", text)
+    assert "team resized" in text
+    page = tmp_path / "report.html"
+    _run(["report", str(mcap), "--html", str(page)])
+    doc = page.read_text(encoding="utf-8")
+    assert doc.startswith("<!DOCTYPE html>")
+    chk = _Checker()
+    chk.feed(doc)
+    chk.close()
+    assert not chk.errors and not chk.stack, (chk.errors, chk.stack)
+    rest = re.sub(r"data:image/png;base64,[A-Za-z0-9+/=]+", "", doc)
+    assert "//" not in rest and "url(" not in rest  # nothing from outside the page
+    assert len(chk.urls) == len(EXPECTED_FIGURES["experiment"])
+    for url in chk.urls:
+        assert url.startswith("data:image/png;base64,")
+        png = base64.b64decode(url.split(",", 1)[1], validate=True)
+        assert png.startswith(b"\x89PNG\r\n\x1a\n")
