@@ -12,7 +12,7 @@ from typing import Any
 import pytest
 from fdir.cli.commands import app
 from fdir.cli.record import schema as sch
-from fdir.cli.record.recording import read_channels, read_mcap
+from fdir.cli.record.recording import ARRAYS, read_channels, read_mcap
 from fdir.cli.record.replay import replay
 from mcap.reader import make_reader
 from typer.testing import CliRunner
@@ -81,10 +81,10 @@ def test_mcaps_own_reader_reads_every_message_with_its_schema(
     assert seen == dict(counts)
     topics = {c.topic for c in summary.channels.values()}
     for i in printed["robots"]:
-        assert {sch.t_trace(i), sch.t_init(i), sch.t_residuals(i), sch.t_state(i),
-                sch.t_estimate(i)} <= topics
-    assert {sch.T_TRUTH, sch.T_SCENE, sch.T_POSES, sch.T_DESIRED, sch.T_EVENTS,
+        assert {sch.t_residuals(i), sch.t_state(i), sch.t_estimate(i)} <= topics
+    assert {sch.T_SCENE, sch.T_POSES, sch.T_DESIRED, sch.T_EVENTS,
             sch.T_FAULTS, sch.T_NETWORK, sch.T_LINKS} <= topics
+    assert [a.name for a in summary.attachment_indexes] == [ARRAYS]
     names = {s.name for s in summary.schemas.values()}
     assert {"foxglove.SceneUpdate", "foxglove.PosesInFrame"} <= names
 

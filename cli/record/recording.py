@@ -8,7 +8,7 @@ arrays per field (the small reading API for users' own analysis).
 
 from __future__ import annotations
 
-import base64
+import io
 import json
 import math
 import time
@@ -149,15 +149,29 @@ def from_inprocess(sc: Scenario, res: RunResult, trace: RunTrace,
 
 
 # ------------------------------------------------------------------------------- writing
-def _b64(a: AnyArray) -> str:
-    return base64.b64encode(np.ascontiguousarray(a).astype("<f8" if a.dtype.kind == "f"
-                                                         else "<i8").tobytes()).decode()
+ARRAYS = "fdir/arrays.npz"
 
 
-def _unb64(s: str, dtype: str, shape: tuple[int, ...]) -> AnyArray:
-    raw = base64.b64decode(s)
-    return np.frombuffer(raw, dtype=dtype).reshape(shape).astype(
-        np.float64 if dtype == "<f8" else np.int64)
+def _arrays(rec: Recording) -> bytes:
+    arrays: dict[str, AnyArray] = {"x": rec.x, "phi": rec.phi}
+    for i, tr in rec.robots.items():
+        for name, a in tr.to_npz().items():
+            arrays[f"robot{i}/{name}"] = a
+    buf = io.BytesIO()
+    np.savez(buf, allow_pickle=False, **arrays)
+    return buf.getvalue()
+
+
+def _unarrays(data: bytes) -> tuple[FloatArray, FloatArray, dict[int, RobotTrace]]:
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        x = np.asarray(z["x"], dtype=np.float64)
+        phi = np.asarray(z["phi"], dtype=np.float64)
+        per: dict[int, dict[str, AnyArray]] = {}
+        for name in z.files:
+            if name.startswith("robot"):
+                head, field_name = name.split("/", 1)
+                per.setdefault(int(head[5:]), {})[field_name] = z[name]
+    return x, phi, {i: RobotTrace.from_npz(d) for i, d in sorted(per.items())}
 
 
 def _vec3(v: Iterable[float]) -> dict[str, float]:
@@ -178,7 +192,10 @@ def _color(r: float, g: float, b: float, a: float = 1.0) -> dict[str, float]:
 
 
 def _nums(a: AnyArray) -> list[float | None]:
-    return [None if not math.isfinite(v) else float(v) for v in a.tolist()]
+    out: list[float | None] = a.tolist()
+    if not np.isfinite(a).all():  # JSON has no NaN: a non-member's entry is null
+        out = [v if v is not None and math.isfinite(v) else None for v in out]
+    return out
 
 
 HEALTHY = _color(0.12, 0.47, 0.71)
@@ -207,10 +224,25 @@ class _Out:
         return ch
 
     def put(self, topic: str, schema: dict[str, Any], t_ns: int, msg: dict[str, Any]) -> None:
+        self.put_raw(topic, schema, t_ns, json.dumps(msg, separators=(",", ":")).encode())
+
+    def put_raw(self, topic: str, schema: dict[str, Any], t_ns: int, data: bytes) -> None:
         ch = self.channel(topic, schema)
         n = self.seq.get(ch, 0)
         self.seq[ch] = n + 1
-        self.w.add_message(ch, t_ns, json.dumps(msg, separators=(",", ":")).encode(), t_ns, n)
+        self.w.add_message(ch, t_ns, data, t_ns, n)
+
+
+def _rows_json(a: AnyArray) -> list[str]:
+    """Each row of ``a`` (any shape past the first axis) as a JSON array; NaN becomes null."""
+    flat = a.reshape(a.shape[0], -1)
+    bad = [not bool(v) for v in np.asarray(np.isfinite(flat).all(axis=1))]
+    out = []
+    for row, b in zip(flat.tolist(), bad, strict=True):
+        if b:
+            row = [v if math.isfinite(v) else None for v in row]
+        out.append(json.dumps(row, separators=(",", ":")))
+    return out
 
 
 def _meta(rec: Recording) -> dict[str, Any]:
@@ -246,31 +278,17 @@ def write_mcap(path: Path | str, rec: Recording, display_hz: float = sch.DISPLAY
 
 
 def _write_all(out: _Out, rec: Recording, display_hz: float) -> None:
-    ids, dt, dim = rec.ids, rec.dt, rec.scenario.dim
+    dt = rec.dt
     e0 = rec.epoch_ns
 
     def ns(t: float) -> int:
         return e0 + round(t * 1e9)
 
     steps = rec.steps
-    # Bulk blocks: exactly the arrays, for score and replay.
-    for b0 in range(0, steps + 1, sch.BLOCK):
-        xs = rec.x[b0: b0 + sch.BLOCK]
-        ph = rec.phi[b0: b0 + sch.BLOCK]
-        out.put(sch.T_TRUTH, sch.TRUTH_BLOCK, ns(b0 * dt), {
-            "step0": b0, "x_rows": len(xs), "phi_rows": len(ph), "robots": list(ids),
-            "dim": dim, "x": _b64(xs), "phi": _b64(ph)})
-    for i, tr in rec.robots.items():
-        out.put(sch.t_init(i), sch.ROBOT_INIT, ns(0.0), {
-            "robot": i, "x_m0": [float(v) for v in tr.x_m0], "steps": tr.count,
-            "est_every": tr.est_every, "t_fault": tr.t_fault,
-            "silent": [list(s) for s in tr.silent]})
-        for b0 in range(0, tr.count, sch.BLOCK):
-            sl = slice(b0, min(b0 + sch.BLOCK, tr.count))
-            out.put(sch.t_trace(i), sch.TRACE_BLOCK, ns(b0 * dt), {
-                "robot": i, "step0": b0, "steps": sl.stop - b0, "robots": list(ids), "dim": dim,
-                "x_m": _b64(tr.x_m[sl]), "u": _b64(tr.u[sl]), "phi_hat": _b64(tr.phi_hat[sl]),
-                "residual": _b64(tr.residual[sl]), "used": _b64(tr.used[sl])})
+    # The per-step arrays, exact (score and replay need them bit for bit): one attachment,
+    # an uncompressed .npz (little-endian float64 / int64), not a channel: Foxglove has no
+    # use for them and a JSON message per step would cost more than the run itself.
+    out.w.add_attachment(rec.epoch_ns, ns(0.0), ARRAYS, "application/x-npz", _arrays(rec))
     # Events, faults, network, links.
     for d in rec.isolations:
         out.put(sch.T_EVENTS, sch.EVENT, ns(d.t), {"t": d.t, "kind": "isolate", "by": d.by,
@@ -339,7 +357,7 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
     isolated_at: dict[int, float] = {}
     for d in rec.isolations:
         isolated_at[d.robot] = min(d.t, isolated_at.get(d.robot, math.inf))
-    for n, k in enumerate(ks.tolist()):
+    for k in ks.tolist():
         t = k * dt
         team = rec.team_at(t)
         centre = path(t)[0]
@@ -347,30 +365,50 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
         xk = rec.x[k]
         for topic, schema, msg in team_messages(ns(t), ids, xk, desired, team, isolated_at, t):
             out.put(topic, schema, ns(t), msg)
-        for i, tr in rec.robots.items():
-            if k >= tr.count:
-                continue
-            r = tr.residual[k]
-            norm = np.sqrt((r * r).sum(axis=1))
-            m = mu[i][n]
-            out.put(sch.t_residuals(i), sch.RESIDUALS, ns(t), {
-                "t": t, "robot": i, "robots": list(ids), "norm": _nums(norm),
-                "threshold": _nums(m), "ratio": _nums(norm / m)})
-            p = col[i]
-            out.put(sch.t_state(i), sch.ROBOT_STATE, ns(t), {
-                "t": t, "robot": i, "x": _nums(xk[p]), "x_m": _nums(tr.x_m[k]),
-                "u": _nums(tr.u[k]), "phi": _nums(rec.phi[k, p]),
-                "phi_hat": _nums(tr.phi_hat[k]), "members": list(rec.team_at(t))})
+    # Per robot: every field of every tick as ready JSON fragments (numpy does the maths
+    # once; one json.dumps per row, not per message field).
+    ids_json = json.dumps(list(ids), separators=(",", ":"))
     for i, tr in rec.robots.items():
-        for q in range(tr.x_hat.shape[0]):
-            k = q * tr.est_every
-            if k >= tr.count or k >= rec.x.shape[0]:
-                break
-            xh = tr.x_hat[q]
-            err = np.sqrt(((xh - rec.x[k]) ** 2).sum(axis=1))
-            out.put(sch.t_estimate(i), sch.ESTIMATE, ns(k * dt), {
-                "t": k * dt, "robot": i, "robots": list(ids),
-                "x_hat": [_nums(v) for v in xh], "error": _nums(err)})
+        p = col[i]
+        kk = ks[ks < tr.count]
+        if not len(kk):
+            continue
+        r = tr.residual[kk]
+        norm = np.sqrt((r * r).sum(axis=2))
+        m = mu[i][: len(kk)]
+        cols = [_rows_json(a) for a in (norm, m, norm / m)]
+        state = [_rows_json(a) for a in (rec.x[kk, p], tr.x_m[kk], tr.u[kk], rec.phi[kk, p],
+                                         tr.phi_hat[kk])]
+        t_res, t_state = sch.t_residuals(i), sch.t_state(i)
+        for n, k in enumerate(kk.tolist()):
+            t = k * dt
+            t_ns = ns(t)
+            out.put_raw(t_res, sch.RESIDUALS, t_ns, (
+                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"norm":{cols[0][n]},'
+                f'"threshold":{cols[1][n]},"ratio":{cols[2][n]}}}').encode())
+            members = json.dumps(list(rec.team_at(t)), separators=(",", ":"))
+            out.put_raw(t_state, sch.ROBOT_STATE, t_ns, (
+                f'{{"t":{t!r},"robot":{i},"x":{state[0][n]},"x_m":{state[1][n]},'
+                f'"u":{state[2][n]},"phi":{state[3][n]},"phi_hat":{state[4][n]},'
+                f'"members":{members}}}').encode())
+    est_stride = max(1, round(1.0 / (sch.ESTIMATE_HZ * dt)))
+    for i, tr in rec.robots.items():
+        stride = max(1, est_stride // tr.est_every)
+        qs = np.arange(0, tr.x_hat.shape[0], stride)
+        qs = qs[(qs * tr.est_every < tr.count) & (qs * tr.est_every < rec.x.shape[0])]
+        if not len(qs):
+            continue
+        kk = qs * tr.est_every
+        xh = tr.x_hat[qs]
+        err = np.sqrt(((xh - rec.x[kk]) ** 2).sum(axis=2))
+        es = _rows_json(err)
+        for n, k in enumerate(kk.tolist()):
+            t = k * dt
+            # x_hat is (members, n) in the JSON: nested rows; a non-member's row is null.
+            rows = json.dumps(xh[n].tolist(), separators=(",", ":")).replace("NaN", "null")
+            out.put_raw(sch.t_estimate(i), sch.ESTIMATE, ns(t), (
+                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"x_hat":{rows},'
+                f'"error":{es[n]}}}').encode())
 
 
 # ------------------------------------------------------------------------------- reading
@@ -404,48 +442,21 @@ def read_mcap(path: Path | str) -> Recording:
         raise RecordingError(f"{path}: recording format {meta.get('format')}, this fdir reads "
                              f"{FORMAT_VERSION}")
     sc = validate_scenario(meta["scenario"], source=f"{path} (scenario)")
-    ids, dim, steps = sc.ids, sc.dim, int(meta["steps"])
-    n = len(ids)
-    x = np.full((steps + 1, n, dim), np.nan)
-    phi = np.full((steps, n, dim), np.nan)
-    robots: dict[int, RobotTrace] = {}
-    inits: dict[int, dict[str, Any]] = {}
-    blocks: dict[int, list[dict[str, Any]]] = {}
+    data = None
     try:
-        for topic, msg in _iter(path):
-            if topic == sch.T_TRUTH:
-                b0 = msg["step0"]
-                x[b0: b0 + msg["x_rows"]] = _unb64(msg["x"], "<f8", (msg["x_rows"], n, dim))
-                phi[b0: b0 + msg["phi_rows"]] = _unb64(msg["phi"], "<f8",
-                                                       (msg["phi_rows"], n, dim))
-            elif topic.endswith("/init") and topic.startswith("/fdir/robot/"):
-                inits[int(msg["robot"])] = msg
-            elif topic.endswith("/trace_block"):
-                blocks.setdefault(int(msg["robot"]), []).append(msg)
-    except (KeyError, ValueError, TypeError) as exc:
-        raise RecordingError(f"{path}: a damaged message ({exc})") from None
-    for i, init in inits.items():
-        tr = RobotTrace(i, ids, dim, int(init["steps"]), int(init["est_every"]))
-        tr.x_m0 = np.asarray(init["x_m0"], dtype=np.float64)
-        tr.t_fault = init["t_fault"]
-        tr.silent = [(int(a), int(b)) for a, b in init["silent"]]
-        for b in blocks.get(i, []):
-            sl = slice(b["step0"], b["step0"] + b["steps"])
-            k = b["steps"]
-            tr.x_m[sl] = _unb64(b["x_m"], "<f8", (k, dim))
-            tr.u[sl] = _unb64(b["u"], "<f8", (k, dim))
-            tr.phi_hat[sl] = _unb64(b["phi_hat"], "<f8", (k, dim))
-            tr.residual[sl] = _unb64(b["residual"], "<f8", (k, n, dim))
-            tr.used[sl] = _unb64(b["used"], "<i8", (k, n))
-        tr.count = int(init["steps"])
-        robots[i] = tr
-    for _topic, msg in _iter(path, [sch.t_estimate(i) for i in ids]):
-        held = robots.get(int(msg["robot"]))
-        if held is not None:
-            q = round(msg["t"] / sc.dt) // held.est_every
-            if q < held.x_hat.shape[0]:
-                held.x_hat[q] = np.array([[np.nan if v is None else v for v in row]
-                                        for row in msg["x_hat"]], dtype=np.float64)
+        with open(path, "rb") as f:
+            for att in make_reader(f).iter_attachments():
+                if att.name == ARRAYS:
+                    data = att.data
+        if data is None:
+            raise RecordingError(f"{path}: no {ARRAYS} attachment (a recording made by `fdir "
+                                 "record` holds the live channels only; score, replay and plot "
+                                 "need one made with --record)")
+        x, phi, robots = _unarrays(data)
+    except (KeyError, ValueError, OSError) as exc:
+        raise RecordingError(f"{path}: damaged per-step arrays ({exc})") from None
+    if x.shape[1:] != (len(sc.ids), sc.dim) or phi.shape[0] != int(meta["steps"]):
+        raise RecordingError(f"{path}: arrays of shape {x.shape} do not fit the scenario")
     net = [(float(m["t"]), m["config"]) for _t, m in _iter(path, [sch.T_NETWORK])]
     faults = [m for _t, m in _iter(path, [sch.T_FAULTS])]
     samples = [(float(m["t"]), m["links"]) for _t, m in _iter(path, [sch.T_LINKS])][:-1]

@@ -2,9 +2,10 @@
 they fit: ``foxglove.SceneUpdate`` and ``foxglove.PosesInFrame`` for the team, the rest
 ``fdir.*``). The same channels are served live by ``fdir up --foxglove``.
 
-Bulk per-step arrays (what replay and score need, bit for bit) travel as base64 float64
-(little-endian) blocks of :data:`BLOCK` steps in JSON messages; the human-readable channels
-(poses, residual norms, states) are decimated to :data:`DISPLAY_HZ`.
+The per-step arrays (what replay and score need, bit for bit) are one attachment of the
+file (cli/record/recording.py), not channels; the human-readable channels
+(poses, residual norms, states) are decimated to :data:`DISPLAY_HZ`, the estimates to
+:data:`ESTIMATE_HZ`: a 160 s run is then about 12,000 readable messages.
 """
 
 from __future__ import annotations
@@ -12,12 +13,11 @@ from __future__ import annotations
 import json
 from typing import Any
 
-BLOCK = 100  # steps per bulk block message
-DISPLAY_HZ = 10.0
+DISPLAY_HZ = 5.0
+ESTIMATE_HZ = 2.0  # the estimate error channel (the trace keeps x_hat at 10 Hz)
 FRAME = "world"
 PROFILE = "fdir"
 
-T_TRUTH = "/fdir/plant/truth_block"
 T_SCENE = "/fdir/team/scene"
 T_POSES = "/fdir/team/poses"
 T_DESIRED = "/fdir/team/desired"
@@ -25,14 +25,6 @@ T_EVENTS = "/fdir/events"
 T_FAULTS = "/fdir/faults"
 T_NETWORK = "/fdir/network"
 T_LINKS = "/fdir/links"
-
-
-def t_trace(i: int) -> str:
-    return f"/fdir/robot/{i}/trace_block"
-
-
-def t_init(i: int) -> str:
-    return f"/fdir/robot/{i}/init"
 
 
 def t_residuals(i: int) -> str:
@@ -67,8 +59,6 @@ _VEC3 = _obj(None, x=_num(), y=_num(), z=_num())
 _QUAT = _obj(None, x=_num(), y=_num(), z=_num(), w=_num())
 _POSE = _obj(None, position=_VEC3, orientation=_QUAT)
 _COLOR = _obj(None, r=_num(), g=_num(), b=_num(), a=_num())
-_B64 = {"type": "string", "contentEncoding": "base64",
-        "description": "little-endian float64 (int64 for used), row-major, see shape"}
 
 POSES_IN_FRAME = _obj("foxglove.PosesInFrame", timestamp=_TIME, frame_id={"type": "string"},
                       poses=_arr(_POSE))
@@ -98,20 +88,6 @@ SCENE_UPDATE = _obj(
 _IDS = _arr({"type": "integer"})
 _NUMS = _arr(_num())
 
-TRUTH_BLOCK = _obj(
-    "fdir.TruthBlock", step0={"type": "integer"}, x_rows={"type": "integer"},
-    phi_rows={"type": "integer"}, robots=_IDS, dim={"type": "integer"}, x=_B64, phi=_B64,
-)
-TRACE_BLOCK = _obj(
-    "fdir.RobotTraceBlock", robot={"type": "integer"}, step0={"type": "integer"},
-    steps={"type": "integer"}, robots=_IDS, dim={"type": "integer"},
-    x_m=_B64, u=_B64, phi_hat=_B64, residual=_B64, used=_B64,
-)
-ROBOT_INIT = _obj(
-    "fdir.RobotInit", robot={"type": "integer"}, x_m0=_NUMS, steps={"type": "integer"},
-    est_every={"type": "integer"}, t_fault={"type": ["number", "null"]},
-    silent=_arr(_IDS),
-)
 RESIDUALS = _obj(
     "fdir.Residuals", t=_num(), robot={"type": "integer"}, robots=_IDS,
     norm=_NUMS, threshold=_NUMS, ratio=_NUMS,
