@@ -14,6 +14,7 @@ import typer
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import TopologyKind
 from fdir.cli.launch.launcher import LauncherError
+from fdir.cli.procs.runspec import Mode
 from fdir.cli.record.parts import from_parts
 from fdir.cli.record.recording import RecordingError, from_inprocess, write_mcap
 from fdir.cli.record.trace import RunTrace
@@ -172,7 +173,7 @@ def run(
                 res = run_distributed(
                     sc,
                     table,
-                    mode="lockstep" if mode is RunMode.LOCKSTEP else "realtime",
+                    mode=Mode(mode.value),
                     seed=sc.seed,
                     speed=speed,
                     port=port or free_port(),

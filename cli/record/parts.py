@@ -10,6 +10,7 @@ makes the recording say it is incomplete (and which one).
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,7 @@ from fdir.cli.record.recording import Recording, scenario_faults, table_of
 from fdir.cli.record.trace import RobotTrace
 from fdir.cli.runners.inprocess import RunResult
 from fdir.cli.scenario.model import Scenario
+from fdir.plant.faults import FaultSpec
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -45,6 +47,14 @@ def save_plant(folder: Path, x: FloatArray, phi: FloatArray, faults: list[dict[s
     tmp.replace(plant_part(folder))
 
 
+def fault_rows(faults: Iterable[FaultSpec], speed_limit: float | None) -> list[dict[str, Any]]:
+    return [
+        {"t": f.t_start, "robot": f.robot, "kind": f.kind.value, "label": f.label,
+         "t_start": f.t_start, "t_end": f.t_end, "expect": f.expected_with(speed_limit)}
+        for f in faults
+    ]
+
+
 def from_parts(sc: Scenario, res: RunResult, folder: Path, thresholds: dict[int, Thresholds],
                mode: str) -> Recording:
     ids, dim = sc.ids, sc.dim
@@ -64,7 +74,7 @@ def from_parts(sc: Scenario, res: RunResult, folder: Path, thresholds: dict[int,
         with np.load(pp) as z:
             x = np.asarray(z["x"], dtype=np.float64).reshape(-1, len(ids), dim)
             phi = np.asarray(z["phi"], dtype=np.float64).reshape(-1, len(ids), dim)
-            live = json.loads(str(z["faults"]))
+            live = json.loads(str(z["faults"][()]))
             epoch_ns = round(float(z["epoch"][0]) * 1e9)
         known = {(f["robot"], f["label"]) for f in faults}
         faults += [f for f in live if (f["robot"], f["label"]) not in known]

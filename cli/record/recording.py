@@ -131,7 +131,7 @@ def scenario_faults(sc: Scenario) -> list[dict[str, Any]]:
         {"t": f.t_start, "robot": f.robot, "kind": f.kind.value, "label": f.label,
          "t_start": f.t_start, "t_end": f.t_end, "expect": f.expected_with(sc.speed_limit)}
         for f in sc.faults
-    ]
+    ]  # the same rows as cli/record/parts.py's fault_rows
 
 
 def from_inprocess(sc: Scenario, res: RunResult, trace: RunTrace,

@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from fdir.agents.brain import Brain
+from fdir.agents.brain import Brain, EstimateLike, Isolation, Resize
+from fdir.netem.wire import YHat
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -52,6 +53,9 @@ class RobotTrace:
     silent: list[tuple[int, int]] = field(default_factory=list)  # (step, robot) excluded
     count: int = 0
     t_fault: float | None = None  # when the robot noticed a local fault (compensation)
+    # A process's own decisions (the in-process runner's are in its RunResult).
+    isolations: list[Isolation] = field(default_factory=list)
+    resizes: list[Resize] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         n, s, d = len(self.ids), self.steps, self.dim
@@ -138,6 +142,10 @@ class RobotTrace:
             "residual": t.residual, "used": t.used, "x_hat": t.x_hat,
             "silent": np.array(t.silent, dtype=np.int64).reshape(-1, 2),
             "t_fault": np.array([np.nan if t.t_fault is None else t.t_fault]),
+            "isolations": np.array([[d.robot, d.t] for d in self.isolations],
+                                   dtype=np.float64).reshape(-1, 2),
+            "resizes": np.array([[z.removed, z.t] for z in self.resizes],
+                                dtype=np.float64).reshape(-1, 2),
         }
 
     @classmethod
@@ -155,7 +163,18 @@ class RobotTrace:
         out.steps = out.count = x_m.shape[0]
         tf = float(z["t_fault"][0])
         out.t_fault = None if np.isnan(tf) else tf
+        if "isolations" in z:
+            out.isolations = [Isolation(out.robot, int(r), float(t)) for r, t in z["isolations"]]
+            members = list(ids)
+            for r, t in z["resizes"]:
+                members.remove(int(r))
+                out.resizes.append(Resize(out.robot, int(r), float(t), tuple(members)))
         return out
+
+
+def used_steps(received: Mapping[int, EstimateLike]) -> dict[int, int]:
+    """The wire step of each estimate a robot is about to use (a process's snapshot)."""
+    return {j: e.step for j, e in received.items() if isinstance(e, YHat)}
 
 
 def est_every(dt: float) -> int:
