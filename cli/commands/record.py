@@ -138,3 +138,23 @@ def report_cmd(
     except OSError as exc:
         raise _fail(f"cannot write {html_out}: {exc}") from None
     typer.echo(str(html_out))
+
+
+@app.command("layout")
+def layout_cmd(
+    out: Annotated[Path | None, typer.Option("--out", help="write the layout to this file")
+                   ] = None,
+) -> None:
+    """The Foxglove layout for fdir's channels (3D team, residual plots, members, events):
+    import it in Foxglove (Layouts > Import) with a recording or `fdir up --foxglove`."""
+    from importlib import resources
+
+    text = (resources.files("fdir.cli.record") / "foxglove_layout.json").read_text("utf-8")
+    if out is None:
+        sys.stdout.write(text)
+        return
+    try:
+        out.write_text(text, encoding="utf-8")
+    except OSError as exc:
+        raise _fail(f"cannot write {out}: {exc}") from None
+    typer.echo(str(out))

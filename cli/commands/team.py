@@ -21,7 +21,8 @@ from fdir.agents.topology import TopologyKind
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch import state as st
 from fdir.cli.procs.runspec import RunSpec
-from fdir.cli.record.live import FoxgloveBridge, FoxgloveError
+from fdir.cli.record.live import FoxgloveBridge, FoxgloveError, FoxgloveSink, McapSink
+from fdir.cli.record.recording import FORMAT_VERSION
 from fdir.cli.scenario.model import (
     Scenario,
     ScenarioError,
@@ -188,11 +189,12 @@ def _up_attached(spec: RunSpec, port: int, ready_timeout: float,
             bridge = None
             if foxglove is not None:
                 try:
-                    bridge = FoxgloveBridge(handle.transport, spec, foxglove)
+                    sink = FoxgloveSink(f"fdir team {spec.team}", foxglove)
                 except FoxgloveError as exc:
                     raise _fail(str(exc)) from None
+                bridge = FoxgloveBridge(handle.transport, spec, sink)
                 # One line a script (or a test) can wait for: where to point Foxglove.
-                err.print(f"foxglove: serving on ws://127.0.0.1:{bridge.port}",
+                err.print(f"foxglove: serving on ws://127.0.0.1:{sink.port}",
                           highlight=False)
             handle.start()
             monitor.note(f"team {spec.team!r} started: plant + {len(spec.scenario.ids)} "
@@ -342,6 +344,47 @@ def inject(
     what = "cleared the faults of" if clear else f"injected {kind} on"
     out.print(f"plant {what} robot {robot}" + (f": {reply.message}" if reply.message else ""),
               highlight=False)
+
+
+# ---- record (attach) ----------------------------------------------------------------------
+
+
+@app.command("record")
+def record_cmd(
+    path: Annotated[Path, typer.Argument(help="the MCAP file to write")],
+    team: TeamOpt = "default",
+    duration: Annotated[float | None, typer.Option(
+        "--duration", min=0.1, help="wall seconds to record (default: until Ctrl-C or the "
+                                    "team stops)")] = None,
+) -> None:
+    """Attach to a running team and record its live channels (poses, scene, residuals,
+    events, link counters) to an MCAP file, until Ctrl-C. For score, replay and plot, record
+    the run itself instead (fdir run/up --record)."""
+    state = _state(team)
+    spec = _spec(state)
+    transport = _connect(state)
+    meta = {"format": FORMAT_VERSION, "kind": "live", "team": team, "mode": "realtime",
+            "scenario": spec.scenario.model_dump(mode="json"), "started": time.time()}
+    try:
+        sink = McapSink(path, meta)
+    except OSError as exc:
+        transport.close()
+        raise _fail(f"cannot write {path}: {exc}") from None
+    bridge = FoxgloveBridge(transport, spec, sink)
+    err.print(f"recording team {team!r} to {path}; Ctrl-C stops", highlight=False)
+    end = None if duration is None else time.monotonic() + duration
+    try:
+        while end is None or time.monotonic() < end:
+            time.sleep(0.2)  # a CLI waiting for Ctrl-C, the clock or the team's end
+            if not st.state_path(team).is_file():
+                err.print(f"team {team!r} has stopped", highlight=False)
+                break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bridge.close()
+        transport.close()
+    out.print(f"recorded {sink.count} messages to {path}", highlight=False)
 
 
 # ---- status / net --------------------------------------------------------------------------

@@ -19,26 +19,99 @@ from __future__ import annotations
 import json
 import math
 import threading
-from typing import Any
+import time
+from pathlib import Path
+from typing import Any, Protocol
 
 import foxglove
 import numpy as np
 from fdir.agents.formation import CentroidPath
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.record import schema as sch
-from fdir.cli.record.recording import team_messages
+from fdir.cli.record.recording import _Out, team_messages
 from fdir.netem import keys
 from fdir.netem.wire import Event, Message, Status, Truth
 from fdir.netem.zenoh_transport import ZenohTransport
+from mcap.writer import CompressionType, Writer
 
 
 class FoxgloveError(RuntimeError):
     """The Foxglove server could not start (e.g. its port is taken)."""
 
 
+class LiveSink(Protocol):
+    """Where the tap's messages go (any thread may call ``log``)."""
+
+    def log(self, topic: str, schema: dict[str, Any], t_ns: int, data: bytes) -> None: ...
+
+    def close(self) -> None: ...
+
+
+class FoxgloveSink:
+    """foxglove-sdk's WebSocket server on ``host:port`` (0: any free port)."""
+
+    def __init__(self, name: str, port: int, host: str = "127.0.0.1") -> None:
+        self._ctx = foxglove.Context()
+        try:
+            self.server = foxglove.start_server(name=name, host=host, port=port,
+                                                context=self._ctx)
+        except Exception as exc:  # the SDK raises its own error type for a taken port
+            raise FoxgloveError(f"cannot serve Foxglove on {host}:{port}: {exc}") from None
+        self.port = self.server.port
+        self._channels: dict[str, foxglove.Channel] = {}
+        self._lock = threading.Lock()
+
+    def channel(self, topic: str, schema: dict[str, Any]) -> foxglove.Channel:
+        with self._lock:
+            ch = self._channels.get(topic)
+            if ch is None:
+                ch = foxglove.Channel(topic, schema=schema, context=self._ctx)
+                self._channels[topic] = ch
+            return ch
+
+    def log(self, topic: str, schema: dict[str, Any], t_ns: int, data: bytes) -> None:
+        self.channel(topic, schema).log(data, log_time=t_ns)
+
+    def close(self) -> None:
+        self.server.stop()
+
+
+class McapSink:
+    """An MCAP file of the live channels (``fdir record``): what a team showed, not what
+    each robot used (score and replay need ``--record``)."""
+
+    def __init__(self, path: Path, meta: dict[str, Any]) -> None:
+        self.path = path
+        self._tmp = path.with_name(path.name + ".part")
+        self._f = open(self._tmp, "wb")  # noqa: SIM115 (closed in close())
+        self._w = Writer(self._f, compression=CompressionType.ZSTD)
+        self._w.start(profile=sch.PROFILE, library="fdir")
+        self._out = _Out(self._w)
+        self._meta = meta
+        self._lock = threading.Lock()
+        self.count = 0
+
+    def log(self, topic: str, schema: dict[str, Any], t_ns: int, data: bytes) -> None:
+        with self._lock:
+            if self._f.closed:
+                return
+            self._out.put_raw(topic, schema, t_ns, data)
+            self.count += 1
+
+    def close(self) -> None:
+        with self._lock:
+            if self._f.closed:
+                return
+            self._w.add_metadata("fdir.run", {"run": json.dumps(self._meta)})
+            self._w.finish()  # type: ignore[no-untyped-call]
+            self._f.close()
+            self._tmp.replace(self.path)
+
+
 class FoxgloveBridge:
-    def __init__(self, transport: ZenohTransport, spec: RunSpec, port: int,
-                 host: str = "127.0.0.1") -> None:
+    """Follows a team over Zenoh and logs its channels to a :class:`LiveSink`."""
+
+    def __init__(self, transport: ZenohTransport, spec: RunSpec, sink: LiveSink) -> None:
         sc = spec.scenario
         self.spec = spec
         self.ids = sc.ids
@@ -55,20 +128,19 @@ class FoxgloveBridge:
         self._members: dict[int, tuple[int, ...]] = {i: self.ids for i in self.ids}
         self._isolated_at: dict[int, float] = {}
         self._epoch_ns: int | None = None
-        self._ctx = foxglove.Context()
-        try:
-            self.server = foxglove.start_server(name=f"fdir team {spec.team}", host=host,
-                                                port=port, context=self._ctx)
-        except Exception as exc:  # the SDK raises its own error type for a taken port
-            raise FoxgloveError(f"cannot serve Foxglove on {host}:{port}: {exc}") from None
-        self.port = self.server.port
-        self._channels: dict[str, foxglove.Channel] = {}
-        for topic, schema in [(sch.T_POSES, sch.POSES_IN_FRAME), (sch.T_DESIRED,
-                              sch.POSES_IN_FRAME), (sch.T_SCENE, sch.SCENE_UPDATE),
-                              (sch.T_EVENTS, sch.EVENT), (sch.T_LINKS, sch.LINKS)]:
-            self._channel(topic, schema)
-        for i in self.ids:
-            self._channel(sch.t_residuals(i), sch.RESIDUALS)
+        self.sink = sink
+        if isinstance(sink, FoxgloveSink):  # advertise every channel from the start
+            for topic, schema in [(sch.T_POSES, sch.POSES_IN_FRAME), (sch.T_DESIRED,
+                                  sch.POSES_IN_FRAME), (sch.T_SCENE, sch.SCENE_UPDATE),
+                                  (sch.T_EVENTS, sch.EVENT), (sch.T_LINKS, sch.LINKS)]:
+                sink.channel(topic, schema)
+            for i in self.ids:
+                sink.channel(sch.t_residuals(i), sch.RESIDUALS)
+        self._schemas: dict[str, dict[str, Any]] = {
+            sch.T_POSES: sch.POSES_IN_FRAME, sch.T_DESIRED: sch.POSES_IN_FRAME,
+            sch.T_SCENE: sch.SCENE_UPDATE, sch.T_EVENTS: sch.EVENT, sch.T_LINKS: sch.LINKS,
+            **{sch.t_residuals(i): sch.RESIDUALS for i in self.ids},
+        }
         team = spec.team
         self._subs = [
             transport.subscribe(keys.truth(team), self._on_truth),
@@ -76,23 +148,14 @@ class FoxgloveBridge:
             transport.subscribe(keys.all_robots(team, keys.Channel.EVENT), self._on_event),
         ]
 
-    def _channel(self, topic: str, schema: dict[str, Any]) -> foxglove.Channel:
-        ch = self._channels.get(topic)
-        if ch is None:
-            ch = foxglove.Channel(topic, schema=schema, context=self._ctx)
-            self._channels[topic] = ch
-        return ch
-
     def _ns(self, t: float) -> int:
         if self._epoch_ns is None:
-            import time
-
             self._epoch_ns = time.time_ns() - round(t * 1e9)
         return self._epoch_ns + round(t * 1e9)
 
     def _log(self, topic: str, t: float, msg: dict[str, Any]) -> None:
-        self._channels[topic].log(json.dumps(msg, separators=(",", ":")).encode(),
-                                  log_time=self._ns(t))
+        self.sink.log(topic, self._schemas[topic], self._ns(t),
+                      json.dumps(msg, separators=(",", ":")).encode())
 
     # ---- zenoh-thread callbacks
     def _on_truth(self, _key: str, msg: Message) -> None:
@@ -148,4 +211,4 @@ class FoxgloveBridge:
     def close(self) -> None:
         for s in self._subs:
             s.close()
-        self.server.stop()
+        self.sink.close()

@@ -448,10 +448,13 @@ def read_mcap(path: Path | str) -> Recording:
             for att in make_reader(f).iter_attachments():
                 if att.name == ARRAYS:
                     data = att.data
-        if data is None:
-            raise RecordingError(f"{path}: no {ARRAYS} attachment (a recording made by `fdir "
-                                 "record` holds the live channels only; score, replay and plot "
-                                 "need one made with --record)")
+    except (ValueError, OSError) as exc:
+        raise RecordingError(f"{path}: cannot read its attachments ({exc})") from None
+    if data is None:
+        raise RecordingError(f"{path}: no {ARRAYS} attachment (a recording made by `fdir "
+                             "record` holds the live channels only; score, replay and plot "
+                             "need one made with --record)")
+    try:
         x, phi, robots = _unarrays(data)
     except (KeyError, ValueError, OSError) as exc:
         raise RecordingError(f"{path}: damaged per-step arrays ({exc})") from None
@@ -494,12 +497,14 @@ def read_channels(path: Path | str, topics: list[str] | None = None) -> dict[str
     """
     path = Path(path)
     meta = read_meta(path)
-    e0 = int(meta["epoch_ns"])
+    e0: int | None = meta.get("epoch_ns")  # None (fdir record): times from the first message
     rows: dict[str, list[dict[str, Any]]] = {}
     times: dict[str, list[float]] = {}
     with open(path, "rb") as f:
         reader = make_reader(f)
         for _schema, channel, message in reader.iter_messages(topics=topics):
+            if e0 is None:
+                e0 = message.log_time
             rows.setdefault(channel.topic, []).append(json.loads(message.data))
             times.setdefault(channel.topic, []).append((message.log_time - e0) / 1e9)
     out = {}
