@@ -71,8 +71,9 @@ def _mark_faults(ax: Axes, rec: Recording, label: bool = True) -> None:
     for n, (t, r) in enumerate(_fault_times(rec)):
         ax.axvline(t, color="k", ls="--", lw=1.0,
                    label="fault times" if label and n == 0 else None)
+        # Staggered, so that close fault times do not print over each other.
         ax.annotate(f"fault on robot {r}", (t, 1.0), xycoords=("data", "axes fraction"),
-                    xytext=(3, -12), textcoords="offset points", fontsize=8)
+                    xytext=(3, -12 - 11 * n), textcoords="offset points", fontsize=8)
 
 
 def _save(fig: Figure, out: Path) -> Path:
@@ -90,17 +91,18 @@ def plot_paths(rec: Recording, out: Path) -> Path:
     c = np.array([path(float(t))[0] for t in times[:: max(1, len(times) // 2000)]])
     ax.plot(c[:, 0], c[:, 1] if dim > 1 else np.zeros(len(c)), color="tab:blue", ls="--",
             lw=1.6, label="desired centroid path")
-    faulty = {int(f["robot"]) for f in rec.faults}
+    faulty = {int(f["robot"]): str(f.get("expect")) for f in rec.faults}
     for p, i in enumerate(rec.ids):
         xy = rec.x[:, p, :]
         y = xy[:, 1] if dim > 1 else np.zeros(len(xy))
+        note = {"isolate": " (faulty: to isolate)", "compensate": " (fault: compensated)"}
         ax.plot(xy[:, 0], y, color=robot_colour(i), lw=1.1, ls="--" if i in faulty else "-",
-                label=f"robot {i}" + (" (faulty)" if i in faulty else ""))
-    snaps = [(t, f"fault on robot {r}, t = {t:g} s") for t, r in _fault_times(rec)]
+                label=f"robot {i}" + note.get(faulty.get(i, ""), ""))
+    snaps = [(t, f"the fault on robot {r} (t = {t:g} s)") for t, r in _fault_times(rec)]
     if rec.resizes:
         t_r = max(z.t for z in rec.resizes)
-        snaps.append((t_r, f"team resized, t = {t_r:.1f} s"))
-    snaps.append((t_end, f"end, t = {t_end:g} s"))
+        snaps.append((t_r, f"the resize (t = {t_r:.1f} s)"))
+    snaps.append((t_end, f"the end (t = {t_end:g} s)"))
     styles = ["-", "-.", ":", (0, (5, 1)), (0, (3, 1, 1, 1))]
     for n, (t, text) in enumerate(snaps):
         k = min(rec.x.shape[0] - 1, round(t / rec.dt))
@@ -111,8 +113,8 @@ def plot_paths(rec: Recording, out: Path) -> Path:
                 lw=0.9, ls=styles[n % len(styles)], label=f"team at {text}")
         for r in rec.ids:
             v = rec.x[k, rec.ids.index(r)]
-            ax.plot(v[0], v[1] if dim > 1 else 0.0, "o", ms=5, color=robot_colour(r),
-                    mec="k", mew=0.5)
+            ax.plot(v[0], v[1] if dim > 1 else 0.0, "o" if r in team else "X",
+                    ms=5 if r in team else 7, color=robot_colour(r), mec="k", mew=0.5)
     for r in rec.ids:
         v = rec.x[0, rec.ids.index(r)]
         ax.annotate(str(r), (v[0], v[1] if dim > 1 else 0.0), xytext=(4, 4),
@@ -192,9 +194,17 @@ def plot_task_errors(rec: Recording, out: Path) -> Path:
         ax.axvline(t_r, color="tab:red", ls="-.", lw=1.0, label=f"team resized ({t_r:.1f} s)")
     ax.set_xlabel("t [s]")
     ax.set_ylabel("task error [m]")
-    ax.set_ylim(0, max(0.05, float(np.nanpercentile(np.r_[e1, e2], 99.5)) * 1.15))
+    # Scaled to the run after its start-up transient (the robots converging from their
+    # start positions), which would otherwise flatten everything the faults do.
+    settled = t > min(10.0, t[-1] / 4)
+    top = max(0.05, float(np.nanmax(np.r_[e1[settled], e2[settled]])) * 1.3)
+    peak = float(np.nanmax(np.r_[e1, e2]))
+    ax.set_ylim(0, top)
+    if peak > top:
+        ax.annotate(f"start-up transient off scale (peak {peak:.2f} m)", (0.01, 0.97),
+                    xycoords="axes fraction", va="top", fontsize=8)
     ax.set_title(f"{rec.scenario.name}: task errors")
-    ax.legend(loc="upper right")
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), ncol=4)
     return _save(fig, out)
 
 
@@ -223,6 +233,10 @@ def plot_residuals(rec: Recording, about: int, out: Path, healthy: bool) -> Path
         iso = [d.t for d in rec.isolations if d.by == i and d.robot == about]
         for t_iso in iso:
             ax.axvline(t_iso, color="tab:red", lw=1.0, label=f"isolated at {t_iso:.2f} s")
+        for z in rec.resizes:
+            if z.by == i and z.removed == about:
+                ax.axvline(z.t, color="tab:red", ls="-.", lw=1.0,
+                           label=f"dropped from the team at {z.t:.2f} s")
         for t_f, r in _fault_times(rec):
             ax.axvline(t_f, color="0.4", ls=":", lw=1.0,
                        label=f"fault on robot {r} ({t_f:g} s)")
@@ -234,7 +248,9 @@ def plot_residuals(rec: Recording, about: int, out: Path, healthy: bool) -> Path
         ax.set_ylabel("norm [m]")
         ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
     axes[-1, 0].set_xlabel("t [s]")
-    kind = "healthy" if healthy else "faulty"
+    expect = {str(f.get("expect")) for f in rec.faults if int(f["robot"]) == about}
+    kind = ("healthy" if healthy else "faulty" if "isolate" in expect
+            else "faulty (fault compensated)")
     fig.suptitle(f"{rec.scenario.name}: residual norms about the {kind} robot {about}, "
                  "as each robot computed them", fontsize=11)
     fig.tight_layout()
