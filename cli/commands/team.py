@@ -12,6 +12,7 @@ import contextlib
 import json
 import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Annotated, Any
@@ -119,6 +120,9 @@ def up(
         "--net", help="link emulation from the start, e.g. delay=50ms,loss=10%")] = None,
     ready_timeout: Annotated[float, typer.Option(
         "--ready-timeout", min=1, help="seconds to wait for every process to be up")] = 60.0,
+    record: Annotated[Path | None, typer.Option(
+        "--record", help="record the session to this MCAP file when the team stops "
+                         "(score, replay, plot, report read it)")] = None,
     foxglove: Annotated[int | None, typer.Option(
         "--foxglove", min=0, max=65535, metavar="PORT",
         help="also serve the team live over the Foxglove WebSocket protocol on "
@@ -145,12 +149,20 @@ def up(
     except ScenarioError as exc:
         raise _fail(str(exc), 2) from None
     if detach:
-        if foxglove is not None:
-            raise _fail("--foxglove serves from the `fdir up` process: use it without --detach",
-                        2)
+        if foxglove is not None or record is not None:
+            raise _fail("--foxglove and --record work from the `fdir up` process: use them "
+                        "without --detach (or `fdir record` to attach to a detached team)", 2)
         _up_detached(spec, port, ready_timeout)
-    else:
+    elif record is None:
         _up_attached(spec, port, ready_timeout, foxglove)
+    else:
+        with tempfile.TemporaryDirectory(prefix="fdir-record-") as parts:
+            spec = spec.model_copy(update={"record_dir": parts})
+            t0 = time.perf_counter()
+            try:
+                _up_attached(spec, port, ready_timeout, foxglove)
+            finally:
+                _write_session(spec, Path(parts), record, time.perf_counter() - t0)
 
 
 def _hints(team: str) -> str:
@@ -212,6 +224,27 @@ def _up_attached(spec: RunSpec, port: int, ready_timeout: float,
         restore()
     if code:
         raise typer.Exit(code=code)
+
+
+def _write_session(spec: RunSpec, parts: Path, path: Path, wall_s: float) -> None:
+    """``fdir up --record``: merge the processes' parts (saved as they stopped) into one file."""
+    from fdir.cli.record.parts import from_parts, result_from_parts
+    from fdir.cli.record.recording import RecordingError, write_mcap
+    from fdir.cli.runners.summary import summarise
+
+    try:
+        sc, res = result_from_parts(spec.scenario, parts, spec.thresholds_source, wall_s,
+                                    spec.seed)
+        rec = from_parts(sc, res, parts, spec.resolved_thresholds(), "up")
+        rec.summary = summarise(rec.scenario, rec.to_result(), mode="up")
+        write_mcap(path, rec)
+    except (OSError, ValueError, RecordingError) as exc:
+        err.print(f"[red]error:[/red] the session was not recorded to {path}: {exc}",
+                  markup=True, highlight=False)
+        return
+    note = "" if rec.complete else f" (incomplete: {'; '.join(rec.notes)})"
+    err.print(f"recorded {rec.steps * rec.dt:.1f} s of the session to {path}{note}",
+              highlight=False)
 
 
 def _remove_own_state(team: str) -> None:

@@ -192,6 +192,10 @@ class PlantProcess(ProcessBase):
         phis = np.empty((0 if forever else steps, n * sc.dim))
         if not forever:
             xs[0] = self.plant.x.ravel()
+        # `fdir up --record`: a team that runs until stopped keeps its rows in lists.
+        keep = forever and self.spec.record_dir is not None
+        x_rows: list[FloatArray] = [self.plant.x.ravel().copy()] if keep else []
+        phi_rows: list[FloatArray] = []
         truth_every = 1.0 / self.spec.truth_hz
         next_truth = time.monotonic()
         clock, lock = self.clock, self._lock
@@ -207,11 +211,18 @@ class PlantProcess(ProcessBase):
                 if not forever:
                     xs[k + 1] = self.plant.x.ravel()
                     phis[k] = self.plant.phi.ravel()
+                elif keep:
+                    x_rows.append(self.plant.x.ravel().copy())
+                    phi_rows.append(self.plant.phi.ravel().copy())
             now = time.monotonic()
             if now >= next_truth:
                 next_truth = now + truth_every
                 self._truth(transport, k)
             k += 1
+        if keep:
+            width = n * sc.dim
+            self._save_part(np.array(x_rows).reshape(-1, width),
+                            np.array(phi_rows).reshape(-1, width))
         if not forever:
             self._save_part(xs[: k + 1], phis[:k])
             transport.publish(

@@ -18,7 +18,7 @@ import numpy as np
 from fdir.agents.brain import Thresholds
 from fdir.cli.record.recording import Recording, scenario_faults, table_of
 from fdir.cli.record.trace import RobotTrace
-from fdir.cli.runners.inprocess import RunResult
+from fdir.cli.runners.inprocess import RunResult, healthy_ids
 from fdir.cli.scenario.model import Scenario
 from fdir.plant.faults import FaultSpec
 from numpy.typing import NDArray
@@ -94,3 +94,41 @@ def from_parts(sc: Scenario, res: RunResult, folder: Path, thresholds: dict[int,
         faults=faults, network=[(0.0, sc.network.model_dump(mode="json"))],
         epoch_ns=epoch_ns, complete=not notes, notes=notes,
     )
+
+
+def result_from_parts(sc: Scenario, folder: Path, thresholds_source: str, wall_s: float,
+                      seed: int) -> tuple[Scenario, RunResult]:
+    """A team run until stopped (``fdir up --record``) has no report: its result from the
+    parts alone (the scenario's duration becomes the time the team ran)."""
+    ids, dim = sc.ids, sc.dim
+    robots: dict[int, RobotTrace] = {}
+    for i in ids:
+        p = robot_part(folder, i)
+        if p.is_file():
+            with np.load(p) as z:
+                robots[i] = RobotTrace.from_npz(z)
+    steps = min((t.count for t in robots.values()), default=0)
+    pp = plant_part(folder)
+    if pp.is_file():
+        with np.load(pp) as z:
+            x = np.asarray(z["x"], dtype=np.float64).reshape(-1, len(ids), dim)
+        steps = min(steps, x.shape[0] - 1)
+    else:
+        x = np.full((steps + 1, len(ids), dim), np.nan)
+    if steps <= 0:
+        raise ValueError("the team stopped before its first step: nothing to record")
+    sc = sc.model_copy(update={"duration": steps * sc.dt})
+    isolations = sorted((d for t in robots.values() for d in t.isolations),
+                        key=lambda d: (d.t, d.by))
+    resizes = sorted((z for t in robots.values() for z in t.resizes), key=lambda z: (z.t, z.by))
+    final = {i: (t.resizes[-1].members if t.resizes else ids) for i, t in robots.items()}
+    healthy = healthy_ids(sc)
+    ref = min(healthy) if healthy else ids[0]
+    team = [(0.0, ids), *((z.t, z.members) for z in resizes if z.by == ref)]
+    res = RunResult(
+        scenario=sc, seed=seed, ids=ids, times=np.arange(steps + 1, dtype=np.float64) * sc.dt,
+        x=x[: steps + 1],
+        isolations=isolations, resizes=resizes, final_members=final, phi_err={},
+        team_members=team, wall_s=wall_s, thresholds_source=thresholds_source,
+    )
+    return sc, res
