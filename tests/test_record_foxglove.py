@@ -1,5 +1,5 @@
 """Multi-process: a Foxglove WebSocket client subscribes to `fdir up --foxglove` and receives
-the robots' poses and residuals.
+the robots' poses and residuals; the same session, recorded with `--record`, replays.
 
 Readiness is the line `fdir up` prints once the server listens; the client then waits for
 the server's advertisements and for a message on each subscribed channel (never a sleep).
@@ -17,11 +17,14 @@ import struct
 import subprocess
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import pytest
 import websockets
 from fdir.cli.record import schema as sch
+from fdir.cli.record.recording import read_mcap
+from fdir.cli.record.replay import replay
 
 from tests.test_team_cli import TeamEnv, _kill_everything, team_env  # noqa: F401
 
@@ -79,11 +82,13 @@ async def _client(port: int, want: list[str], timeout: float) -> dict[str, dict[
     return got
 
 
-@pytest.mark.timeout(150)
-def test_foxglove_client_receives_poses_and_residuals(team_env: TeamEnv) -> None:  # noqa: F811
+@pytest.mark.timeout(180)
+def test_foxglove_client_receives_poses_and_residuals(team_env: TeamEnv,  # noqa: F811
+                                                      tmp_path: Path) -> None:
+    session = tmp_path / "session.mcap"
     p = subprocess.Popen(
         [sys.executable, "-m", "fdir.cli", "up", "--port", str(team_env.port), "--team",
-         team_env.team, "--foxglove", "0"],
+         team_env.team, "--foxglove", "0", "--record", str(session)],
         env=team_env.env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE, start_new_session=True,
     )
@@ -102,6 +107,13 @@ def test_foxglove_client_receives_poses_and_residuals(team_env: TeamEnv) -> None
         assert all(v is not None and v >= 0 for v in res["norm"])
         assert all(v is not None and v > 0 for v in res["threshold"])
         assert got[sch.T_SCENE]["_schema"] == "foxglove.SceneUpdate"
+        os.killpg(p.pid, signal.SIGINT)  # Ctrl-C: the team stops, the session is written
+        p.wait(timeout=60)
+        rec = read_mcap(session)
+        assert rec.complete, rec.notes
+        assert sorted(rec.robots) == [1, 2, 3, 4, 5] and rec.steps > 0
+        again = replay(rec)
+        assert again.reproduced, (again.first_u_mismatch, again.isolations, rec.isolations)
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGINT)  # fdir up stops its team in order on Ctrl-C

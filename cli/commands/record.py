@@ -9,13 +9,13 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from fdir.cli.record.recording import Recording, RecordingError, read_mcap
-from fdir.cli.record.replay import ReplayError, replay
-from fdir.cli.runners.summary import render, summarise
 from rich.console import Console
+
+if TYPE_CHECKING:  # imported when a command runs: `python -m fdir.cli agent` needs none
+    from fdir.cli.record.recording import Recording
 
 app = typer.Typer(help="Recordings: score, replay, figures, report.")
 err = Console(stderr=True)
@@ -30,6 +30,8 @@ def _fail(message: str, code: int = 1) -> typer.Exit:
 
 
 def _read(path: Path) -> Recording:
+    from fdir.cli.record.recording import RecordingError, read_mcap
+
     if not path.is_file():
         raise _fail(f"{path}: no such file", 2)
     try:
@@ -39,12 +41,16 @@ def _read(path: Path) -> Recording:
 
 
 def score_of(rec: Recording) -> dict[str, Any]:
+    from fdir.cli.runners.summary import summarise
+
     return summarise(rec.scenario, rec.to_result(), mode=rec.mode)
 
 
 @app.command("score")
 def score(path: FileArg, json_out: JsonOpt = False) -> None:
     """Recompute the run's JSON summary from the recording (it must equal the printed one)."""
+    from fdir.cli.runners.summary import render
+
     rec = _read(path)
     summary = score_of(rec)
     if json_out:
@@ -65,6 +71,8 @@ def score(path: FileArg, json_out: JsonOpt = False) -> None:
 def replay_cmd(path: FileArg, json_out: JsonOpt = False) -> None:
     """Re-run every brain on exactly the measurements and messages each robot used; check
     that the run's inputs, isolations and resizes come out bit for bit."""
+    from fdir.cli.record.replay import ReplayError, replay
+
     rec = _read(path)
     try:
         res = replay(rec)

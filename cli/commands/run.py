@@ -15,8 +15,6 @@ from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import TopologyKind
 from fdir.cli.launch.launcher import LauncherError
 from fdir.cli.procs.runspec import Mode
-from fdir.cli.record.parts import from_parts
-from fdir.cli.record.recording import RecordingError, from_inprocess, write_mcap
 from fdir.cli.record.trace import RunTrace
 from fdir.cli.runners.distributed import DistributedRunError, run_distributed
 from fdir.cli.runners.inprocess import run_inprocess
@@ -189,6 +187,9 @@ def run(
         raise typer.Exit(code=1) from None
     summary = summarise(sc, res, mode=mode.value)
     if record is not None:
+        from fdir.cli.record.parts import from_parts
+        from fdir.cli.record.recording import RecordingError, from_inprocess, write_mcap
+
         try:
             if trace is not None:
                 rec = from_inprocess(sc, res, trace, thresholds)

@@ -22,8 +22,6 @@ from fdir.agents.topology import TopologyKind
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch import state as st
 from fdir.cli.procs.runspec import RunSpec
-from fdir.cli.record.live import FoxgloveBridge, FoxgloveError, FoxgloveSink, McapSink
-from fdir.cli.record.recording import FORMAT_VERSION
 from fdir.cli.scenario.model import (
     Scenario,
     ScenarioError,
@@ -200,6 +198,8 @@ def _up_attached(spec: RunSpec, port: int, ready_timeout: float,
                                   spec.scenario.dt)
             bridge = None
             if foxglove is not None:
+                from fdir.cli.record.live import FoxgloveBridge, FoxgloveError, FoxgloveSink
+
                 try:
                     sink = FoxgloveSink(f"fdir team {spec.team}", foxglove)
                 except FoxgloveError as exc:
@@ -393,6 +393,9 @@ def record_cmd(
     """Attach to a running team and record its live channels (poses, scene, residuals,
     events, link counters) to an MCAP file, until Ctrl-C. For score, replay and plot, record
     the run itself instead (fdir run/up --record)."""
+    from fdir.cli.record.live import FoxgloveBridge, McapSink
+    from fdir.cli.record.recording import FORMAT_VERSION
+
     state = _state(team)
     spec = _spec(state)
     transport = _connect(state)

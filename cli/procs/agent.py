@@ -21,7 +21,6 @@ import numpy as np
 from fdir.agents.brain import Brain, Isolation, Resize
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
 from fdir.cli.procs.runspec import RunSpec
-from fdir.cli.record.parts import save_robot
 from fdir.cli.record.trace import RobotTrace, est_every, used_steps
 from fdir.cli.runners.exchange import Inbox
 from fdir.cli.scenario.build import Streams, make_brain
@@ -215,6 +214,8 @@ class AgentProcess(ProcessBase):
             # Before the report: when the launcher has every report, every part is saved.
             trace.isolations = list(self.isolations)
             trace.resizes = list(self.resizes)
+            from fdir.cli.record.parts import save_robot  # only a recorded run needs it
+
             save_robot(Path(spec.record_dir), trace)
         if record:
             report = Report(

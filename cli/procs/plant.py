@@ -20,7 +20,6 @@ from typing import Any
 import numpy as np
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
 from fdir.cli.procs.runspec import RunSpec
-from fdir.cli.record.parts import fault_rows, save_plant
 from fdir.cli.scenario.build import Streams, make_plant
 from fdir.netem import keys
 from fdir.netem.transport import Transport
@@ -237,6 +236,8 @@ class PlantProcess(ProcessBase):
         folder = self.spec.record_dir
         if folder is None:
             return
+        from fdir.cli.record.parts import fault_rows, save_plant  # only a recorded run
+
         sc = self.spec.scenario
         with self._lock:
             faults = fault_rows(self.plant.faults, sc.speed_limit)

@@ -82,7 +82,7 @@ def replay(rec: Recording) -> ReplayResult:
                 row = tr.used[k]
                 received: dict[int, Estimate] = {}
                 blocked = False
-                for j in topo.neighbours(i):
+                for j in b.neighbours:  # what the brain reads (a dropped robot no longer)
                     s = int(row[col[j]])
                     if s < 0:
                         continue
