@@ -166,8 +166,9 @@ class FoxgloveBridge:
         with self._lock:
             team, iso = self._team, dict(self._isolated_at)
         desired = self._path(t)[0] + self._formation.offsets(len(team), self._dim)
-        for topic, _schema, m in team_messages(self._ns(t), self.ids, x, desired, team, iso, t):
-            self._log(topic, t, m)
+        t_ns = self._ns(t)
+        for topic, schema, data in team_messages(t_ns, self.ids, x, desired, team, iso, t):
+            self.sink.log(topic, schema, t_ns, data)
 
     def _on_status(self, _key: str, msg: Message) -> None:
         if not isinstance(msg, Status) or msg.robot not in self._mu:

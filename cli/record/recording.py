@@ -310,36 +310,68 @@ def _write_all(out: _Out, rec: Recording, display_hz: float) -> None:
     _write_display(out, rec, display_hz, ns)
 
 
+_Q = '"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}'
+
+
+def _p3(v: list[float]) -> str:
+    x = v[0]
+    y = v[1] if len(v) > 1 else 0.0
+    z = v[2] if len(v) > 2 else 0.0
+    return f'{{"x":{x!r},"y":{y!r},"z":{z!r}}}'
+
+
+def _pose_json(v: list[float]) -> str:
+    return f'{{"position":{_p3(v)},{_Q}}}'
+
+
+def _color_json(c: dict[str, float]) -> str:
+    return f'{{"r":{c["r"]!r},"g":{c["g"]!r},"b":{c["b"]!r},"a":{c["a"]!r}}}'
+
+
+_COLOURS = {"healthy": _color_json(HEALTHY), "faulty": _color_json(FAULTY),
+            "excluded": _color_json(EXCLUDED), "desired": _color_json(DESIRED),
+            "text": _color_json(_color(0, 0, 0))}
+_SIZE_ROBOT = '{"x":0.08,"y":0.08,"z":0.08}'
+_SIZE_SLOT = '{"x":0.04,"y":0.04,"z":0.04}'
+
+
 def team_messages(
     t_ns: int, ids: tuple[int, ...], x: FloatArray, desired: FloatArray, team: tuple[int, ...],
     isolated_at: dict[int, float], t: float,
-) -> list[tuple[str, dict[str, Any], dict[str, Any]]]:
-    """The team's readable messages at one instant: true poses, desired poses, the 3D scene
-    (robots coloured healthy / isolated / excluded, their ids, the desired polygon)."""
+) -> list[tuple[str, dict[str, Any], bytes]]:
+    """The team's readable messages at one instant, as JSON: true poses, desired poses, the
+    3D scene (robots coloured healthy / isolated / excluded, their ids, the desired polygon).
+    Written as text templates: these are the most numerous large messages of a recording."""
     stamp = sch.stamp(t_ns)
+    ts = f'{{"sec":{stamp["sec"]},"nsec":{stamp["nsec"]}}}'
+    xs = x.tolist()
+    ds = desired.tolist()
+    poses = ",".join(_pose_json(v) for v in xs)
+    dposes = ",".join(_pose_json(v) for v in ds)
     spheres, texts = [], []
-    for p, r in enumerate(ids):
-        colour = (EXCLUDED if r not in team else FAULTY if isolated_at.get(r, math.inf) <= t
-                  else HEALTHY)
-        spheres.append({"pose": _pose(x[p]), "size": _vec3((0.08, 0.08, 0.08)),
-                        "color": colour})
-        texts.append({"pose": _pose(x[p] + 0.07), "billboard": True, "font_size": 14.0,
-                      "scale_invariant": True, "color": _color(0, 0, 0), "text": str(r)})
-    cubes = [{"pose": _pose(v), "size": _vec3((0.04, 0.04, 0.04)), "color": DESIRED}
-             for v in desired]
-    line = {"type": 1, "pose": _pose((0, 0, 0)), "thickness": 2.0, "scale_invariant": True,
-            "points": [_vec3(v) for v in desired], "color": DESIRED, "colors": [],
-            "indices": []}
-    entity = {"timestamp": stamp, "frame_id": sch.FRAME, "id": "team",
-              "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [],
-              "arrows": [], "cubes": cubes, "spheres": spheres, "cylinders": [],
-              "lines": [line], "triangles": [], "texts": texts, "models": []}
+    for r, v in zip(ids, xs, strict=True):
+        colour = ("excluded" if r not in team else
+                  "faulty" if isolated_at.get(r, math.inf) <= t else "healthy")
+        spheres.append(f'{{"pose":{_pose_json(v)},"size":{_SIZE_ROBOT},'
+                       f'"color":{_COLOURS[colour]}}}')
+        label = [a + 0.07 for a in v]
+        texts.append(f'{{"pose":{_pose_json(label)},"billboard":true,"font_size":14.0,'
+                     f'"scale_invariant":true,"color":{_COLOURS["text"]},"text":"{r}"}}')
+    cubes = ",".join(f'{{"pose":{_pose_json(v)},"size":{_SIZE_SLOT},'
+                     f'"color":{_COLOURS["desired"]}}}' for v in ds)
+    points = ",".join(_p3(v) for v in ds)
+    line = (f'{{"type":1,"pose":{_pose_json([0.0, 0.0, 0.0])},"thickness":2.0,'
+            f'"scale_invariant":true,"points":[{points}],"color":{_COLOURS["desired"]},'
+            '"colors":[],"indices":[]}')
+    entity = (f'{{"timestamp":{ts},"frame_id":"{sch.FRAME}","id":"team",'
+              '"lifetime":{"sec":0,"nsec":0},"frame_locked":false,"metadata":[],"arrows":[],'
+              f'"cubes":[{cubes}],"spheres":[{",".join(spheres)}],"cylinders":[],'
+              f'"lines":[{line}],"triangles":[],"texts":[{",".join(texts)}],"models":[]}}')
+    head = f'{{"timestamp":{ts},"frame_id":"{sch.FRAME}","poses":['
     return [
-        (sch.T_POSES, sch.POSES_IN_FRAME, {"timestamp": stamp, "frame_id": sch.FRAME,
-                                           "poses": [_pose(v) for v in x]}),
-        (sch.T_DESIRED, sch.POSES_IN_FRAME, {"timestamp": stamp, "frame_id": sch.FRAME,
-                                             "poses": [_pose(v) for v in desired]}),
-        (sch.T_SCENE, sch.SCENE_UPDATE, {"deletions": [], "entities": [entity]}),
+        (sch.T_POSES, sch.POSES_IN_FRAME, (head + poses + "]}").encode()),
+        (sch.T_DESIRED, sch.POSES_IN_FRAME, (head + dposes + "]}").encode()),
+        (sch.T_SCENE, sch.SCENE_UPDATE, f'{{"deletions":[],"entities":[{entity}]}}'.encode()),
     ]
 
 
@@ -350,10 +382,8 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
     ks = np.arange(0, rec.steps, every)
     if not len(ks):
         return
-    times = ks.astype(np.float64) * dt
     path = CentroidPath(sc.path, sc.dim)
     col = {r: p for p, r in enumerate(ids)}
-    mu = {i: rec.threshold_series(i, times) for i in rec.robots}
     isolated_at: dict[int, float] = {}
     for d in rec.isolations:
         isolated_at[d.robot] = min(d.t, isolated_at.get(d.robot, math.inf))
@@ -363,19 +393,20 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
         centre = path(t)[0]
         desired = centre + sc.formation.offsets(len(team), sc.dim)
         xk = rec.x[k]
-        for topic, schema, msg in team_messages(ns(t), ids, xk, desired, team, isolated_at, t):
-            out.put(topic, schema, ns(t), msg)
+        for topic, schema, data in team_messages(ns(t), ids, xk, desired, team, isolated_at, t):
+            out.put_raw(topic, schema, ns(t), data)
     # Per robot: every field of every tick as ready JSON fragments (numpy does the maths
     # once; one json.dumps per row, not per message field).
     ids_json = json.dumps(list(ids), separators=(",", ":"))
+    rstride = max(1, round(1.0 / (sch.ROBOT_HZ * dt)))
     for i, tr in rec.robots.items():
         p = col[i]
-        kk = ks[ks < tr.count]
+        kk = np.arange(0, min(tr.count, rec.steps), rstride)
         if not len(kk):
             continue
         r = tr.residual[kk]
         norm = np.sqrt((r * r).sum(axis=2))
-        m = mu[i][: len(kk)]
+        m = rec.threshold_series(i, kk.astype(np.float64) * dt)
         cols = [_rows_json(a) for a in (norm, m, norm / m)]
         state = [_rows_json(a) for a in (rec.x[kk, p], tr.x_m[kk], tr.u[kk], rec.phi[kk, p],
                                          tr.phi_hat[kk])]

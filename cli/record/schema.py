@@ -4,8 +4,9 @@ they fit: ``foxglove.SceneUpdate`` and ``foxglove.PosesInFrame`` for the team, t
 
 The per-step arrays (what replay and score need, bit for bit) are one attachment of the
 file (cli/record/recording.py), not channels; the human-readable channels
-(poses, residual norms, states) are decimated to :data:`DISPLAY_HZ`, the estimates to
-:data:`ESTIMATE_HZ`: a 160 s run is then about 12,000 readable messages.
+(poses, residual norms, states) are decimated to :data:`DISPLAY_HZ` (team) and
+:data:`ROBOT_HZ` (robots), the estimates to :data:`ESTIMATE_HZ`: a 160 s run of five robots
+is then about 5,600 readable messages (every figure is drawn from the exact arrays).
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ from __future__ import annotations
 import json
 from typing import Any
 
-DISPLAY_HZ = 5.0
-ESTIMATE_HZ = 2.0  # the estimate error channel (the trace keeps x_hat at 10 Hz)
+DISPLAY_HZ = 5.0  # the team channels (scene, poses, desired)
+ROBOT_HZ = 2.0  # each robot's residuals and state
+ESTIMATE_HZ = 1.0  # each robot's estimate and its error (the arrays keep x_hat at 10 Hz)
 FRAME = "world"
 PROFILE = "fdir"
 
