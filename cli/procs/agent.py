@@ -7,31 +7,52 @@ y_hat of step k); realtime: it steps on its own timer with whatever has arrived.
 
 It also closes a gap of the paper: a teammate whose process dies (its liveliness token
 goes) is invisible to the residuals (only robot l corrects block l), so it is excluded as
-if isolated at that instant.
+if isolated at that instant. Across hosts, a robot whose own link goes down sees the plant
+and every teammate go at once: it holds instead (it excludes nobody) and, once the link is
+back, asks its teammates whether they excluded it meanwhile; if they did it is refused (the
+rejoin rule, ``REJOIN_RULE``), says so and leaves the team (exit code 3).
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from fdir.agents.brain import Brain, Isolation, Resize
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
+from fdir.cli.procs.remote import REJOIN_RULE, declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.record.trace import RobotTrace, est_every, used_steps
 from fdir.cli.runners.exchange import Inbox
 from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
+from fdir.netem.aio import in_thread
+from fdir.netem.clock import RealtimeClock
 from fdir.netem.emulator import EmulatedTransport
-from fdir.netem.transport import Transport
-from fdir.netem.wire import Event, Input, Measurement, Message, Report, Status, YHat
+from fdir.netem.transport import Mailbox, Transport
+from fdir.netem.wire import (
+    Event,
+    Input,
+    Measurements,
+    Message,
+    ProcCommand,
+    ProcInfo,
+    Report,
+    Status,
+    YHat,
+    trusted_yhat,
+)
+from fdir.netem.zenoh_transport import ZenohTransport
 from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.agent")
 FloatArray = NDArray[np.float64]
+EventKind = Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off"]
+EXIT_REFUSED = 3
 
 
 class AgentProcess(ProcessBase):
@@ -57,18 +78,72 @@ class AgentProcess(ProcessBase):
         self.resizes: list[Resize] = []
         self.seq = 0
         self._emu: EmulatedTransport | None = None
+        self.brain: Brain | None = None
+        self.t = 0.0
+        self.back: dict[int, float] = {}  # robot -> wall time its token returned after going
+        self.plant_gone: float | None = None  # wall time the plant's token went
+        self.plant_losses = 0  # times it went (a loss and a return between two ticks count)
+        self.refused = False  # excluded while cut off: the rejoin rule keeps this robot out
+        self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
+        self._ids: tuple[int, ...] = ()  # the ids of the last Measurements, and our row in them
+        self._at = -1
 
     # ------------------------------------------------------------------ callbacks
-    def _on_meas(self, _key: str, msg: Message) -> None:
-        if isinstance(msg, Measurement):
-            if self.lockstep:
-                self.meas[msg.step] = msg.x_m
-            if msg.step >= self.latest_step:
-                self.latest, self.latest_step = msg.x_m, msg.step
-            self.poke()
+    def _row(self, msg: Measurements) -> FloatArray | None:
+        """This robot's row of the team's measurements (None if it is not in them)."""
+        ids = msg.ids
+        if ids is not self._ids:
+            self._ids = ids
+            self._at = ids.index(self.robot) if self.robot in ids else -1
+        return None if self._at < 0 else msg.x_m[self._at]
+
+    def _on_meas(self, _key: str, msg: Message) -> None:  # lockstep
+        if isinstance(msg, Measurements):
+            x_m = self._row(msg)
+            if x_m is not None:
+                self.meas[msg.step] = x_m
+                self.poke()
 
     def _on_arrival(self, _src: int, _msg: Message) -> None:
         self.poke()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        rid = keys.robot_id(key)
+        was_gone = rid in self.gone
+        super()._on_alive(key, alive)
+        if alive and was_gone and rid is not None:
+            self.back[rid] = time.time()
+
+    def _on_plant(self, _key: str, alive: bool) -> None:
+        # Every teammate and the plant going at once means this robot's own link is down:
+        # the plant's token tells the two apart (see _hold_while_cut_off).
+        if alive:
+            self.plant_gone = None
+        elif self.plant_gone is None:
+            self.plant_gone = time.time()
+            self.plant_losses += 1
+        self.poke()
+
+    def _stop_asked(self) -> None:
+        self.stop = True
+        self.poke()
+
+    def _proc_state(self) -> dict[str, Any]:
+        b, emu = self.brain, self._emu
+        return {
+            "t": round(self.t, 6),
+            "members": b.members if b is not None else self.spec.scenario.ids,
+            "isolated": tuple(sorted(list(b.isolated))) if b is not None else (),
+            "network": emu.config.model_dump_json(exclude_unset=True) if emu else "",
+        }
+
+    def _take_meas(self) -> None:  # realtime
+        assert self._meas_box is not None
+        for _key, msg in self._meas_box.drain():
+            if isinstance(msg, Measurements) and msg.step >= self.latest_step:
+                x_m = self._row(msg)
+                if x_m is not None:
+                    self.latest, self.latest_step = x_m, msg.step
 
     @property
     def emu(self) -> EmulatedTransport:
@@ -91,11 +166,19 @@ class AgentProcess(ProcessBase):
             clock="stamp" if lockstep else "arrival",
             listen_commands=True,
             sources=self.neighbours,
+            # Realtime: nobody waits for an arrival, so none wakes anything; the loop reads
+            # what came once per tick (pump, drain).
+            poll=not lockstep,
         )
         for j in self.neighbours:
             emu.subscribe(keys.yhat(spec.team, j), self.inbox.put)
-        emu.add_arrival_listener(self._on_arrival)
-        transport.subscribe(keys.meas(spec.team, i), self._on_meas)
+        if lockstep:
+            emu.add_arrival_listener(self._on_arrival)
+            transport.subscribe(keys.measurements(spec.team), self._on_meas)
+        else:
+            self._meas_box = transport.mailbox(keys.measurements(spec.team), 1)
+        transport.subscribe_liveliness(keys.alive(spec.team, "plant", 0), self._on_plant)
+        declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked)
 
     def teardown(self) -> None:
         if self._emu is not None:
@@ -109,8 +192,14 @@ class AgentProcess(ProcessBase):
         if self.lockstep:
             await self.waker.wait(lambda: 0 in self.meas or self.stop)
             return None if self.stop else self.meas[0]
-        await self.waker.wait(lambda: self.latest is not None or self.stop)
-        return None if self.stop else self.latest
+        # Realtime: the plant's first measurement comes at its first tick; look for it at a
+        # tenth of a tick (the loop's own timer: nothing else wakes it in realtime).
+        pause = self.spec.scenario.dt / self.spec.speed / 10
+        while True:
+            self._take_meas()
+            if self.latest is not None or self.stopping():
+                return None if self.stopping() else self.latest
+            await asyncio.sleep(pause)
 
     async def body(self, transport: Transport) -> None:
         spec, sc = self.spec, self.spec.scenario
@@ -121,7 +210,7 @@ class AgentProcess(ProcessBase):
         x0 = await self._first_measurement()
         if x0 is None:
             return
-        brain = make_brain(sc, self.topology, i, self.thresholds, x0)
+        brain = self.brain = make_brain(sc, self.topology, i, self.thresholds, x0)
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
         transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
@@ -132,6 +221,7 @@ class AgentProcess(ProcessBase):
         next_status = time.monotonic()
         meas, estimates = self.meas, self.inbox.estimates
         dead_handled: set[int] = set()
+        losses_handled = 0
         k = 0
         wall0, cpu0 = time.perf_counter(), time.process_time()
         while (forever or k < steps) and not self.stop:
@@ -143,16 +233,27 @@ class AgentProcess(ProcessBase):
             await clock.wait_step(k, ready, self.waker)
             if self.stopping():
                 break
-            t = k * dt
+            t = self.t = k * dt
+            if not lockstep and self.plant_losses > losses_handled:
+                # Also when the link came back before this tick: the team may have
+                # excluded this robot meanwhile, so it asks.
+                losses_handled = self.plant_losses
+                if not await self._hold_while_cut_off(transport, brain, event_key, t):
+                    break
+                assert isinstance(clock, RealtimeClock)
+                k = max(k, int(clock.now() / dt))  # no burst of catch-up ticks
+                t = self.t = k * dt
+            if not lockstep:
+                emu.pump()
             clock.run_until(t)
             if lockstep:
                 x_m = meas.pop(k)
                 received = estimates
             else:
+                self._take_meas()
                 assert self.latest is not None
                 x_m = self.latest
-                # A snapshot: zenoh's thread may write a slot meanwhile (dict() is atomic).
-                received = dict(estimates)
+                received = estimates
             if self.gone:
                 for rid in list(self.gone):
                     if rid not in dead_handled and rid in brain.members:
@@ -166,10 +267,21 @@ class AgentProcess(ProcessBase):
                         if trace is not None:
                             trace.exclude(k, rid)
                         self._event(transport, event_key, "isolate", rid, t, brain.members)
+            for rid in list(self.back):
+                del self.back[rid]
+                if rid in brain.isolated:
+                    _log.warning(
+                        "robot %d: robot %d is back (its liveliness token returned) but was "
+                        "excluded at t=%.2f: refused (rejoin rule %r)",
+                        i, rid, brain.isolated[rid], REJOIN_RULE,
+                    )
+                    self._event(transport, event_key, "refused", rid, t, brain.members)
             res = brain.step(t, x_m, received)
             if trace is not None:
                 trace.step(k, x_m, used_steps(received), brain, res.u)
-            transport.publish(input_key, Input(sender=i, seq=k, stamp=t, step=k, u=res.u))
+            # Our own values: built without pydantic's validation (the receiver validates).
+            transport.publish(input_key, Input.model_construct(sender=i, seq=k, stamp=t,
+                                                               step=k, u=res.u))
             transport.publish(yhat_key, self._yhat(brain, k + 1, t + dt))
             if record:
                 phi_hat[k] = brain.phi_hat
@@ -237,6 +349,7 @@ class AgentProcess(ProcessBase):
             )
             transport.publish(keys.report(team, i), report)
             await self.linger()
+
     def _trace(self, x0: FloatArray) -> RobotTrace | None:
         """``--record``: this robot's per-step record (cli/record/trace.py), else None."""
         sc = self.spec.scenario
@@ -247,22 +360,69 @@ class AgentProcess(ProcessBase):
         trace.start(x0)
         return trace
 
+    async def _hold_while_cut_off(
+        self, transport: Transport, brain: Brain, event_key: str, t: float
+    ) -> bool:
+        """The plant's token went: this host is cut off (its teammates' tokens went with
+        it, which is no reason to exclude them) or the plant stopped. Hold (no step) until
+        it is back; then ask the teammates whether they excluded this robot meanwhile.
+        False: leave the team (refused, or stopped)."""
+        i, team = self.robot, self.spec.team
+        _log.warning(
+            "robot %d: lost the plant (and %d teammates) at t=%.2f: this host is cut off, "
+            "or the plant stopped; holding until it is back%s",
+            i, len(self.gone), t, "" if self.plant_gone is not None else " (it is)",
+        )
+        self._event(transport, event_key, "cut_off", i, t, brain.members)
+        await self.waker.wait(lambda: self.stop or self.plant_gone is None)
+        if self.stop:
+            return False
+        excluded_by: list[int] = []
+        answered: list[int] = []
+        if isinstance(transport, ZenohTransport):
+            for _attempt in range(3):  # the teammates' queryables may reach us a moment later
+                replies, _errors = await in_thread(
+                    transport.query_all, keys.proc_all(team, "robot"),
+                    ProcCommand(action="info"), 2.0,
+                )
+                infos = [m for _k, m in replies if isinstance(m, ProcInfo) and m.robot != i]
+                answered = sorted(m.robot for m in infos)
+                excluded_by = sorted(m.robot for m in infos if i in m.isolated)
+                if answered:
+                    break
+            # Who is really alive now (tokens that went with the link and came back).
+            alive = await in_thread(transport.alive, keys.alive_all(team, "robot"), 2.0)
+            now_alive = {keys.robot_id(k) for k in alive}
+            for rid in list(self.gone):
+                if rid in now_alive:
+                    self.gone.pop(rid, None)
+        self.back.clear()
+        if excluded_by or not answered:
+            why = (f"robots {excluded_by} excluded it while it was cut off" if excluded_by
+                   else "no teammate answered")
+            _log.warning(
+                "robot %d: the link is back, but %s: refused (rejoin rule %r); leaving the team",
+                i, why, REJOIN_RULE,
+            )
+            self._event(transport, event_key, "refused", i, t, brain.members)
+            self.refused = True
+            return False
+        _log.warning(
+            "robot %d: the link is back and no teammate excluded it (%s answered): rejoined",
+            i, answered,
+        )
+        self._event(transport, event_key, "rejoined", i, t, brain.members)
+        return True
+
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
-        return YHat(
-            sender=self.robot,
-            seq=step,
-            stamp=stamp,
-            step=step,
-            members=brain.members,
-            y_hat=brain.y_hat,
-        )
+        return trusted_yhat(self.robot, step, stamp, step, brain.members, brain.y_hat)
 
     def _event(
         self,
         transport: Transport,
         key: str,
-        kind: Literal["isolate", "resize", "local_fault"],
+        kind: EventKind,
         subject: int,
         t: float,
         members: tuple[int, ...],
@@ -305,9 +465,15 @@ class AgentProcess(ProcessBase):
             isolated=tuple(sorted(brain.isolated)),
             ratio=np.asarray(ratio, dtype=np.float64),
             counters=counters,
+            isolations=tuple((d.robot, d.t) for d in self.isolations),
+            resizes=tuple((r.removed, r.t) for r in self.resizes),
         )
 
 
 def main(spec: RunSpec, robot: int) -> int:
-    """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT."""
-    return run_process(AgentProcess(spec, robot))
+    """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT. Exit code
+    0, or :data:`EXIT_REFUSED` when the team refused this robot back after its link was
+    down."""
+    proc = AgentProcess(spec, robot)
+    code = run_process(proc)
+    return EXIT_REFUSED if proc.refused else code

@@ -37,20 +37,37 @@ REPORT_GRACE_S = 60.0
 TransportFactory = Callable[[str], Transport]
 
 
+DROP_WAIT_KEY = "transport/link/tx/queue/congestion_control/drop/wait_before_drop"
+DROP_WAIT_US = 20_000  # a queue full for 20 ms means a dead link, not a busy machine
+
+
 def zenoh_factory(spec: RunSpec) -> TransportFactory:
-    """Open a process's Zenoh session: lockstep QoS (block, reliable) for everything but,
-    in real time, y_hat (best effort: a stale estimate is worth less than a fresh one)."""
+    """Open a process's Zenoh session. Lockstep: block, reliable (nothing is lost, a slow
+    receiver slows the sender). Real time: y_hat best effort (a stale estimate is worth less
+    than a fresh one), the end-of-run reports blocking (large, wanted whole), everything
+    else reliable but never blocking: a host that lost its link must not stall its router,
+    and through it everybody else, until its lease runs out."""
     sc = spec.scenario
     per_key = {}
+    delivery = Delivery.LOCKSTEP
+    zs = spec.zenoh
     if spec.mode is Mode.REALTIME:
         per_key[keys.all_robots(spec.team, keys.Channel.YHAT)] = Delivery.REALTIME
+        per_key[keys.all_robots(spec.team, keys.Channel.REPORT)] = Delivery.LOCKSTEP
+        per_key[keys.plant_report(spec.team)] = Delivery.LOCKSTEP
+        delivery = Delivery.NONBLOCKING
+        if DROP_WAIT_KEY not in zs.extra:
+            # zenoh drops after 1 ms on a full queue, which loses messages whenever this
+            # process's sending thread is briefly starved of CPU; routers keep the 1 ms.
+            zs = zs.model_copy(update={"extra": {**zs.extra, DROP_WAIT_KEY: DROP_WAIT_US}})
 
     def open_(name: str) -> Transport:
         return ZenohTransport.open(
-            spec.zenoh,
+            zs,
             limits=Limits(max_robot=sc.team.robots, dim=sc.dim),
             dispatch=inline,  # callbacks only store and poke the Waker; see the module doc
-            delivery=Delivery.LOCKSTEP,
+            quick=True,
+            delivery=delivery,
             per_key=per_key,
             name=name,
         )

@@ -18,7 +18,7 @@ import numpy as np
 from fdir.agents.brain import Thresholds
 from fdir.cli.record.recording import Recording, scenario_faults, table_of
 from fdir.cli.record.trace import RobotTrace
-from fdir.cli.runners.inprocess import RunResult, healthy_ids
+from fdir.cli.runners.result import RunResult, healthy_ids
 from fdir.cli.scenario.model import Scenario
 from fdir.plant.faults import FaultSpec
 from numpy.typing import NDArray

@@ -22,7 +22,7 @@ from fdir.agents.brain import Isolation, Resize, Thresholds
 from fdir.agents.formation import CentroidPath
 from fdir.cli.record import schema as sch
 from fdir.cli.record.trace import RobotTrace, RunTrace
-from fdir.cli.runners.inprocess import RunResult
+from fdir.cli.runners.result import RunResult
 from fdir.cli.scenario.build import thresholds_from_table
 from fdir.cli.scenario.model import Scenario, validate_scenario
 from mcap.reader import make_reader
