@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import struct
 import sys
 import threading
@@ -226,6 +227,12 @@ class YHat(Message):
     step: int = Field(ge=0, lt=_U63)
     members: tuple[int, ...]
     y_hat: Array
+    #: (l, ids known to have isolated l), sorted by l (fdir.agents.brain: agreement).
+    verdicts: tuple[tuple[int, tuple[int, ...]], ...] = ()
+    #: Per member (same order), the newest time the sender has heard of it (silence).
+    heard: tuple[float, ...] = ()
+    #: The sender's neighbours (healing).
+    links: tuple[int, ...] = ()
 
     def _check(self, lim: Limits) -> None:
         _check_robot(self.sender, "sender", lim)
@@ -234,6 +241,23 @@ class YHat(Message):
             raise WireError("sender_mismatch", f"sender {self.sender} is not in members "
                             f"{list(self.members)}")
         _check_rows(self.y_hat, "y_hat", len(self.members), lim)
+        prev = 0
+        for robot, ids in self.verdicts:
+            _check_robot(robot, "verdicts robot", lim)
+            if robot <= prev:
+                raise WireError("bad_field", f"verdicts: robots not sorted at {robot}")
+            prev = robot
+            if ids:
+                _check_ids(ids, "verdicts ids", lim)
+        if self.heard and len(self.heard) != len(self.members):
+            raise WireError("size_mismatch", f"heard has {len(self.heard)} entries for "
+                            f"{len(self.members)} members")
+        if not all(map(math.isfinite, self.heard)):
+            raise WireError("not_finite", "heard holds NaN or inf")
+        if self.links:
+            _check_ids(self.links, "links", lim)
+            if self.sender in self.links:
+                raise WireError("bad_field", f"links {list(self.links)} name the sender")
 
 
 class Measurement(Message):
@@ -421,8 +445,11 @@ class Control(Message):
 
 class Event(Message):
     """A decision of robot ``sender`` at simulated time ``t``: it isolated ``subject``
-    (``kind="isolate"``), dropped it from its vectors (``"resize"``, ``members`` left), or
-    noticed a local fault on itself and started compensating (``"local_fault"``). Across
+    (``kind="isolate"``; ``cause`` residual, agreement, or the communication faults silence
+    and liveliness), dropped it from its vectors (``"resize"``, ``members`` left), noticed
+    a local fault on itself and started compensating (``"local_fault"``), or one of the
+    brain's notes (``members`` = the robots it names): ``"ambiguous"``, ``"unconfirmed"``,
+    ``"excluded"`` (it learnt it was excluded and parks), ``"cut"``, ``"healed"``. Across
     hosts: ``"cut_off"`` (``sender`` lost the plant and its teammates: its own link is down),
     and once the link is back, ``"refused"`` (the team had excluded it and the rejoin rule
     keeps it out) or ``"rejoined"`` (it is a member again); ``subject`` is ``sender``."""
@@ -430,10 +457,12 @@ class Event(Message):
     KIND: ClassVar[int] = 10
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.EVENT
 
-    kind: Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off"]
+    kind: Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off",
+                  "ambiguous", "unconfirmed", "excluded", "cut", "healed"]
     subject: int
     t: float
     members: tuple[int, ...] = ()
+    cause: str = ""
 
     def _check(self, lim: Limits) -> None:
         _check_robot(self.sender, "sender", lim)
@@ -455,6 +484,12 @@ class Report(Message):
     members: tuple[int, ...]
     isolations: tuple[tuple[int, float], ...] = ()
     resizes: tuple[tuple[int, float], ...] = ()
+    #: One per isolation: why (residual, agreement, silence, liveliness).
+    causes: tuple[str, ...] = ()
+    #: The brain's notes as (kind, t, robots).
+    notes: tuple[tuple[str, float, tuple[int, ...]], ...] = ()
+    #: The robot's neighbours at the end (healing adds some).
+    neighbours: tuple[int, ...] = ()
     phi_hat: Array
     lateness: tuple[float, float, float] = (0.0, 0.0, 0.0)
     rejected: dict[str, int] = {}
@@ -550,8 +585,23 @@ _FIELDS: dict[type[Message], tuple[str, ...]] = {
     for cls in KINDS.values()
 }
 _TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes",
-                 "robots"}
-_ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
+                 "robots", "heard", "causes", "neighbours"}
+_DEEP_TUPLE_FIELDS = {"verdicts", "notes"}
+
+
+def _deep_tuple(v: object) -> object:
+    return tuple(_deep_tuple(x) for x in v) if type(v) is list else v
+
+
+def _is_array(field: Any) -> bool:
+    return any(isinstance(m, PlainValidator) and m.func is _to_array for m in field.metadata)
+
+
+# Per kind, the fields declared as Array (read from the models, so a new one cannot be missed).
+_ARRAYS: dict[type[Message], frozenset[str]] = {
+    cls: frozenset(n for n, f in cls.model_fields.items() if _is_array(f))
+    for cls in KINDS.values()
+}
 
 
 # ---- encoding ----------------------------------------------------------------------------
@@ -559,15 +609,26 @@ _ARRAY_FIELDS = {"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"}
 _packb = msgpack.Packer(use_bin_type=True, autoreset=True).pack  # packs tuples as arrays
 
 
+def _plan(cls: type[Message]) -> tuple[Callable[[dict[str, Any]], tuple[Any, ...]],
+                                          tuple[int, ...]]:
+    names = ("version", "sender", "seq", "stamp", *_FIELDS[cls])
+    arrays = tuple(5 + i for i, n in enumerate(_FIELDS[cls]) if n in _ARRAYS[cls])
+    get = operator.itemgetter(*names)
+    return get, arrays
+
+
+# Per kind: the header and fields in wire order from the instance dict, and where arrays sit.
+_PLANS = {cls: _plan(cls) for cls in KINDS.values()}
+
+
 def encode(msg: Message) -> bytes:
     """The bytes of ``msg`` (one schema-driven encoder for every kind)."""
-    d = msg.__dict__
-    out: list[object] = [d["version"], msg.KIND, d["sender"], d["seq"], d["stamp"]]
-    for name in _FIELDS[type(msg)]:
-        v = d[name]
-        if isinstance(v, np.ndarray):
-            v = [list(v.shape), v.tobytes() if _LITTLE else v.astype("<f8").tobytes()]
-        out.append(v)
+    get, arrays = _PLANS[type(msg)]
+    out: list[Any] = list(get(msg.__dict__))
+    out.insert(1, msg.KIND)
+    for i in arrays:
+        a = out[i]
+        out[i] = [list(a.shape), a.tobytes() if _LITTLE else a.astype("<f8").tobytes()]
     try:
         return _packb(out)
     except (TypeError, ValueError, OverflowError) as exc:
@@ -640,11 +701,13 @@ def _build(cls: type[Message], fields: dict[str, Any]) -> Message:
 
 
 def trusted_yhat(sender: int, seq: int, stamp: float, step: int, members: tuple[int, ...],
-                 y_hat: FloatArray) -> YHat:
+                 y_hat: FloatArray, verdicts: tuple[tuple[int, tuple[int, ...]], ...] = (),
+                 heard: tuple[float, ...] = (), links: tuple[int, ...] = ()) -> YHat:
     """A YHat from values this process made itself (no validation: the in-process runner's
     hot path; anything that crosses a process boundary is validated by :func:`decode`)."""
     m = _build(YHat, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
-                      "step": step, "members": members, "y_hat": y_hat})
+                      "step": step, "members": members, "y_hat": y_hat, "verdicts": verdicts,
+                      "heard": heard, "links": links})
     assert isinstance(m, YHat)
     return m
 
@@ -683,12 +746,28 @@ def _fast_vector(v: object, lim: Limits) -> FloatArray | None:
 
 
 def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
-    head = _fast_header(o, 8)
+    head = _fast_header(o, 11) if len(o) != 8 else _fast_header(o, 8)
     if head is None:
         return None
     sender, seq, stamp, step = head
     members, y = o[6], o[7]
+    verdicts, heard, links = (o[8], o[9], o[10]) if len(o) == 11 else ([], [], [])
     if type(members) is not list or not members or sender not in members:
+        return None
+    # The common case of the team info: no verdict yet, one finite float heartbeat per
+    # member (or none), links valid ids without the sender; anything else goes to pydantic.
+    if (type(verdicts) is not list or verdicts or type(heard) is not list
+            or (heard and len(heard) != len(members)) or type(links) is not list):
+        return None
+    for h in heard:
+        if not (type(h) is float or type(h) is int) or not math.isfinite(h):
+            return None
+    prev = 0
+    for x in links:
+        if type(x) is not int or x <= prev or x == sender:
+            return None
+        prev = x
+    if prev > lim.max_robot:
         return None
     prev = 0
     for x in members:
@@ -707,7 +786,9 @@ def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
         return None
     return _build(YHat, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
                          "step": step, "members": tuple(members),
-                         "y_hat": np.frombuffer(data, dtype="<f8").reshape(r, c)})
+                         "y_hat": np.frombuffer(data, dtype="<f8").reshape(r, c),
+                         "verdicts": (), "heard": tuple(map(float, heard)),
+                         "links": tuple(links)})
 
 
 def _fast_measurement(o: list[Any], lim: Limits) -> Message | None:
@@ -792,13 +873,18 @@ def decode_generic(o: list[Any], lim: Limits) -> Message:
     """The schema-driven decoder (pydantic validation) for an unpacked message array."""
     cls = KINDS[o[1]]
     names = _FIELDS[cls]
+    if cls is YHat and len(o) == 8:
+        o = [*o, [], [], []]  # a YHat without team info (verdicts, heartbeats, links)
     if len(o) != 5 + len(names):
         raise WireError("bad_field", f"{cls.__name__} has {5 + len(names)} items, got {len(o)}")
     data: dict[str, Any] = {"version": o[0], "sender": o[2], "seq": o[3],
                             "stamp": _check_stamp(o[4])}
+    arrays = _ARRAYS[cls]
     for name, v in zip(names, o[5:], strict=True):
-        if name in _ARRAY_FIELDS:
+        if name in arrays:
             v = _array(v, name)
+        elif name in _DEEP_TUPLE_FIELDS:
+            v = _deep_tuple(v)
         elif name in _TUPLE_FIELDS and type(v) is list:
             v = tuple(tuple(x) if type(x) is list else x for x in v)
         data[name] = v

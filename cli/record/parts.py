@@ -92,7 +92,8 @@ def from_parts(sc: Scenario, res: RunResult, folder: Path, thresholds: dict[int,
         final_members=dict(res.final_members), team_members=list(res.team_members),
         links=res.link_counters, wall_s=res.wall_s, lateness=dict(res.lateness),
         faults=faults, network=[(0.0, sc.network.model_dump(mode="json"))],
-        epoch_ns=epoch_ns, complete=not notes, notes=notes,
+        epoch_ns=epoch_ns, complete=not notes, notes=notes, brain_notes=list(res.notes),
+        final_neighbours=dict(res.final_neighbours), stopped_at=res.stopped_at,
     )
 
 

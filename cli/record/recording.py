@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from fdir.agents.brain import Isolation, Resize, Thresholds
+from fdir.agents.brain import Isolation, Note, Resize, Thresholds
 from fdir.agents.formation import CentroidPath
 from fdir.cli.record import schema as sch
 from fdir.cli.record.trace import RobotTrace, RunTrace
@@ -62,6 +62,9 @@ class Recording:
     epoch_ns: int = 0
     complete: bool = True  # False: a run stopped early or a part was missing (see notes)
     notes: list[str] = field(default_factory=list)
+    brain_notes: list[Note] = field(default_factory=list)  # the run's Notes (RunResult.notes)
+    final_neighbours: dict[int, tuple[int, ...]] = field(default_factory=dict)
+    stopped_at: float | None = None
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -117,7 +120,8 @@ class Recording:
             final_members=dict(self.final_members), phi_err=phi_err,
             team_members=list(self.team_members), wall_s=self.wall_s,
             link_counters=self.links, thresholds_source=self.thresholds_source,
-            lateness=dict(self.lateness),
+            lateness=dict(self.lateness), notes=list(self.brain_notes),
+            final_neighbours=dict(self.final_neighbours), stopped_at=self.stopped_at,
         )
 
 
@@ -145,6 +149,8 @@ def from_inprocess(sc: Scenario, res: RunResult, trace: RunTrace,
         links=res.link_counters, wall_s=res.wall_s, lateness=dict(res.lateness),
         link_samples=list(trace.links), faults=scenario_faults(sc),
         network=[(0.0, sc.network.model_dump(mode="json"))], epoch_ns=time.time_ns(),
+        brain_notes=list(res.notes), final_neighbours=dict(res.final_neighbours),
+        stopped_at=res.stopped_at,
     )
 
 
@@ -252,7 +258,10 @@ def _meta(rec: Recording) -> dict[str, Any]:
         "mode": rec.mode, "seed": rec.seed,
         "thresholds": [list(r) for r in rec.thresholds],
         "thresholds_source": rec.thresholds_source,
-        "isolations": [[d.by, d.robot, d.t] for d in rec.isolations],
+        "isolations": [[d.by, d.robot, d.t, d.cause] for d in rec.isolations],
+        "brain_notes": [[n.by, n.kind, list(n.robots), n.t] for n in rec.brain_notes],
+        "final_neighbours": {str(i): list(v) for i, v in rec.final_neighbours.items()},
+        "stopped_at": rec.stopped_at,
         "resizes": [[z.by, z.removed, z.t, list(z.members)] for z in rec.resizes],
         "final_members": {str(i): list(m) for i, m in rec.final_members.items()},
         "team_members": [[t, list(m)] for t, m in rec.team_members],
@@ -498,7 +507,11 @@ def read_mcap(path: Path | str) -> Recording:
         scenario=sc, mode=meta["mode"], seed=int(meta["seed"]),
         thresholds=tuple(tuple(float(v) for v in r) for r in meta["thresholds"]),
         thresholds_source=meta["thresholds_source"], x=x, phi=phi, robots=robots,
-        isolations=[Isolation(int(a), int(b), float(t)) for a, b, t in meta["isolations"]],
+        isolations=[Isolation(int(a), int(b), float(t), c) for a, b, t, c in meta["isolations"]],
+        brain_notes=[Note(int(a), k, tuple(int(v) for v in r), float(t))
+                     for a, k, r, t in meta["brain_notes"]],
+        final_neighbours={int(i): tuple(v) for i, v in meta["final_neighbours"].items()},
+        stopped_at=meta["stopped_at"],
         resizes=[Resize(int(a), int(b), float(t), tuple(int(v) for v in m))
                  for a, b, t, m in meta["resizes"]],
         final_members={int(i): tuple(m) for i, m in meta["final_members"].items()},

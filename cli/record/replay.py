@@ -41,8 +41,8 @@ class ReplayResult:
         return self.isolations_match and self.resizes_match and not self.first_u_mismatch
 
 
-def _key_iso(d: Isolation) -> tuple[float, int, int]:
-    return (d.t, d.by, d.robot)
+def _key_iso(d: Isolation) -> tuple[float, int, int, str]:
+    return (d.t, d.by, d.robot, d.cause)
 
 
 def _key_rz(z: Resize) -> tuple[float, int, int]:
@@ -99,8 +99,7 @@ def replay(rec: Recording) -> ReplayResult:
                     break
                 t = k * dt
                 for r in silent[i].get(k, ()):
-                    b.exclude(r, t)
-                    isolations.append(Isolation(i, r, t))
+                    isolations.extend(b.exclude(r, t))
                 res = b.step(t, tr.x_m[k], received)
                 if i not in mismatch and not np.array_equal(res.u, tr.u[k]):
                     mismatch[i] = k
