@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from fdir.agents.brain import Brain, Estimate, Isolation, Note, Resize, Thresholds
+from fdir.cli.record.trace import RunTrace
 from fdir.cli.runners.exchange import TransportExchange, make_exchange
 from fdir.cli.runners.result import (
     RunResult,
@@ -57,6 +58,7 @@ def run_inprocess(
     record_truth: bool = True,
     exchange: TransportExchange | None = None,
     stop: Callable[[float], bool] | None = None,
+    sink: RunTrace | None = None,
 ) -> RunResult:
     """Run ``sc`` with ``thresholds``.
 
@@ -64,7 +66,7 @@ def run_inprocess(
     recorder saw that step): True ends the run there, and the result holds the steps done
     (``stopped_at`` says when); everything up to ``t`` is exactly what the full run has.
     """
-    run = InProcessRun(sc, thresholds, seed, recorder, record_truth, exchange)
+    run = InProcessRun(sc, thresholds, seed, recorder, record_truth, exchange, sink)
     run.advance(progress=progress, stop=stop)
     return run.result()
 
@@ -82,7 +84,9 @@ class InProcessRun:
         recorder: Recorder | None = None,
         record_truth: bool = True,
         exchange: TransportExchange | None = None,
+        sink: RunTrace | None = None,
     ) -> None:
+        """``sink`` (optional) records every robot step for ``--record`` (cli/record/)."""
         self.sc = sc
         self.seed = sc.seed if seed is None else seed
         topo = sc.topology()
@@ -108,6 +112,10 @@ class InProcessRun:
         }
         for i, b in self.brains.items():
             ex.publish(i, 0, 0.0, b.estimate())
+        self.sink = sink
+        if sink is not None:
+            for p, i in enumerate(ids):
+                sink.robots[i].start(xm[p])
         self._comp = comp = compensated(sc)
         self.phi_hat = {r: np.empty((steps, dim)) for r in comp}
         self.phi = {r: np.empty((steps, dim)) for r in comp}
@@ -146,6 +154,9 @@ class InProcessRun:
         order = list(enumerate(self.ids))
         tick = max(1, self.steps // 200)
         xm = self._xm
+        sink = self.sink
+        traces = sink.robots if sink is not None else None
+        sample_links = max(1, round(1.0 / dt))
         t0 = time.perf_counter()
         for k in range(self.k, end):
             t = k * dt
@@ -155,6 +166,8 @@ class InProcessRun:
             for p, i in order:
                 res = brains[i].step(t, xm[p], ex.inbox(i))
                 u[p] = res.u
+                if traces is not None:
+                    traces[i].step(k, xm[p], ex.used(i), brains[i], res.u)
                 if res.isolations:
                     isolations.extend(res.isolations)
                 if res.resizes:
@@ -165,6 +178,10 @@ class InProcessRun:
                     ex.listen(i, brains[i].neighbours)
                 ex.publish(i, k + 1, t + dt, res.estimate)
             plant.step(t, dt, u)
+            if sink is not None:
+                sink.plant_step(k, plant.phi)
+                if k % sample_links == 0:
+                    sink.link_sample(t, ex.counters())
             for r in comp:
                 phi_hat[r][k] = brains[r].phi_hat
                 phi[r][k] = plant.phi[plant.row(r)]

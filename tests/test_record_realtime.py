@@ -1,0 +1,86 @@
+"""Multi-process: a recorded realtime run under delay and loss is complete, scores to its
+printed summary, and replays to the same decisions, bit for bit.
+
+One run (`fdir run --mode realtime --net delay=50ms,loss=10% --record`), a plant and five
+robot processes over Zenoh on 127.0.0.1; the launcher reaps every process, even on failure.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fdir.cli.record import schema as sch
+from fdir.cli.record.recording import read_mcap
+from fdir.cli.record.replay import replay
+from mcap.reader import make_reader
+
+from tests._short import short_experiment
+
+pytestmark = pytest.mark.multiprocess
+
+
+@pytest.fixture(scope="module")
+def realtime_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    d = tmp_path_factory.mktemp("rt")
+    scenario = short_experiment(d, duration=15.0)
+    mcap = d / "rt.mcap"
+    r = subprocess.run(
+        [sys.executable, "-m", "fdir.cli", "run", str(scenario), "--mode", "realtime",
+         "--net", "delay=50ms,loss=10%", "--record", str(mcap), "--json"],
+        capture_output=True, text=True, timeout=150, check=False,
+    )
+    assert r.returncode == 0, r.stderr
+    return mcap, json.loads(r.stdout)
+
+
+@pytest.mark.timeout(200)
+def test_realtime_recording_is_complete(realtime_run: tuple[Path, dict[str, Any]]) -> None:
+    mcap, printed = realtime_run
+    rec = read_mcap(mcap)
+    assert rec.complete, rec.notes
+    assert sorted(rec.robots) == [1, 2, 3, 4, 5]
+    for i, tr in rec.robots.items():
+        assert tr.count == 1500, (i, tr.count)
+        for j in rec.scenario.topology().neighbours(i):
+            # Which message of each neighbour it used, at (nearly) every step.
+            assert (tr.used[:, j - 1] >= 0).mean() > 0.9, (i, j)
+    with open(mcap, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    topics = {c.topic for c in summary.channels.values()}
+    counts = summary.statistics.channel_message_counts if summary.statistics else {}
+    by_topic = {c.topic: counts.get(cid, 0) for cid, c in summary.channels.items()}
+    for i in printed["robots"]:
+        for topic in (sch.t_residuals(i), sch.t_state(i), sch.t_estimate(i)):
+            assert topic in topics and by_topic[topic] > 0, topic
+    # The link emulation really ran: robots held back some of the estimates they used.
+    lost = sum(v.get("dropped", 0) for v in printed["links"].values())
+    assert lost > 0
+
+
+@pytest.mark.timeout(200)
+def test_realtime_recording_scores_and_replays(
+        realtime_run: tuple[Path, dict[str, Any]]) -> None:
+    mcap, printed = realtime_run
+    rec = read_mcap(mcap)
+    from fdir.cli.commands.record import score_of
+
+    assert score_of(rec) == printed
+    res = replay(rec)
+    assert res.isolations_match and res.resizes_match, (res.isolations, rec.isolations)
+    assert not res.first_u_mismatch
+    # In real time robots step on whatever has arrived: the estimates they used were not
+    # all of the step before (else this would be a lockstep run in disguise).
+    stale = sum(int(((tr.used >= 0) & (tr.used < np.arange(tr.count)[:, None])).sum())
+                for tr in rec.robots.values())
+    assert stale > 0
+    if printed.get("kept_up"):
+        # A machine that kept up gives the paper's outcome; under load it may not, and the
+        # replay must then reproduce whatever happened (checked above).
+        assert {d["by"] for d in printed["isolations"] if d["robot"] == 5} == {1, 2, 3, 4}
