@@ -14,6 +14,7 @@ import contextlib
 import json
 import os
 import sys
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -195,6 +196,13 @@ def up(
         "--net", help="link emulation from the start, e.g. delay=50ms,loss=10%")] = None,
     ready_timeout: Annotated[float, typer.Option(
         "--ready-timeout", min=1, help="seconds to wait for every process to be up")] = 60.0,
+    record: Annotated[Path | None, typer.Option(
+        "--record", help="record the session to this MCAP file when the team stops "
+                         "(score, replay, plot, report read it)")] = None,
+    foxglove: Annotated[int | None, typer.Option(
+        "--foxglove", min=0, max=65535, metavar="PORT",
+        help="also serve the team live over the Foxglove WebSocket protocol on "
+             "127.0.0.1:PORT (8765 is Foxglove's default; 0: any free port)")] = None,
 ) -> None:
     """Start a team (router, plant, robots) that runs until stopped, with a live view."""
     sc = _scenario(scenario, robots, topology, seed, net)
@@ -217,9 +225,20 @@ def up(
     except ScenarioError as exc:
         raise _fail(str(exc), 2) from None
     if detach:
+        if foxglove is not None or record is not None:
+            raise _fail("--foxglove and --record work from the `fdir up` process: use them "
+                        "without --detach (or `fdir record` to attach to a detached team)", 2)
         _up_detached(spec, port, ready_timeout)
+    elif record is None:
+        _up_attached(spec, port, ready_timeout, foxglove)
     else:
-        _up_attached(spec, port, ready_timeout)
+        with tempfile.TemporaryDirectory(prefix="fdir-record-") as parts:
+            spec = spec.model_copy(update={"record_dir": parts})
+            t0 = time.perf_counter()
+            try:
+                _up_attached(spec, port, ready_timeout, foxglove)
+            finally:
+                _write_session(spec, Path(parts), record, time.perf_counter() - t0)
 
 
 def _hints(team: str) -> str:
@@ -238,7 +257,8 @@ def _up_detached(spec: RunSpec, port: int, ready_timeout: float) -> None:
     out.print(_hints(s.team), highlight=False)
 
 
-def _up_attached(spec: RunSpec, port: int, ready_timeout: float) -> None:
+def _up_attached(spec: RunSpec, port: int, ready_timeout: float,
+                 foxglove: int | None = None) -> None:
     restore = ln.install_stop_signals()
     code = 0
     try:
@@ -254,6 +274,18 @@ def _up_attached(spec: RunSpec, port: int, ready_timeout: float) -> None:
                 raise _fail(str(exc)) from None
             monitor = TeamMonitor(handle.transport, spec.team, spec.scenario.ids,
                                   spec.scenario.dt)
+            bridge = None
+            if foxglove is not None:
+                from fdir.cli.record.live import FoxgloveBridge, FoxgloveError, FoxgloveSink
+
+                try:
+                    sink = FoxgloveSink(f"fdir team {spec.team}", foxglove)
+                except FoxgloveError as exc:
+                    raise _fail(str(exc)) from None
+                bridge = FoxgloveBridge(handle.transport, spec, sink)
+                # One line a script (or a test) can wait for: where to point Foxglove.
+                err.print(f"foxglove: serving on ws://127.0.0.1:{sink.port}",
+                          highlight=False)
             handle.start()
             monitor.note(f"team {spec.team!r} started: plant + {len(spec.scenario.ids)} "
                          f"robots on {handle.endpoint}, speed x{spec.speed:g}")
@@ -261,6 +293,8 @@ def _up_attached(spec: RunSpec, port: int, ready_timeout: float) -> None:
                 code = _follow(handle, monitor)
             finally:
                 monitor.close()
+                if bridge is not None:
+                    bridge.close()
     except KeyboardInterrupt:
         pass
     finally:
@@ -268,6 +302,27 @@ def _up_attached(spec: RunSpec, port: int, ready_timeout: float) -> None:
         restore()
     if code:
         raise typer.Exit(code=code)
+
+
+def _write_session(spec: RunSpec, parts: Path, path: Path, wall_s: float) -> None:
+    """``fdir up --record``: merge the processes' parts (saved as they stopped) into one file."""
+    from fdir.cli.record.parts import from_parts, result_from_parts
+    from fdir.cli.record.recording import RecordingError, write_mcap
+    from fdir.cli.runners.summary import summarise
+
+    try:
+        sc, res = result_from_parts(spec.scenario, parts, spec.thresholds_source, wall_s,
+                                    spec.seed)
+        rec = from_parts(sc, res, parts, spec.resolved_thresholds(), "up")
+        rec.summary = summarise(rec.scenario, rec.to_result(), mode="up")
+        write_mcap(path, rec)
+    except (OSError, ValueError, RecordingError) as exc:
+        err.print(f"[red]error:[/red] the session was not recorded to {path}: {exc}",
+                  markup=True, highlight=False)
+        return
+    note = "" if rec.complete else f" (incomplete: {'; '.join(rec.notes)})"
+    err.print(f"recorded {rec.steps * rec.dt:.1f} s of the session to {path}{note}",
+              highlight=False)
 
 
 def _remove_own_state(team: str) -> None:
@@ -402,6 +457,50 @@ def inject(
     what = "cleared the faults of" if clear else f"injected {kind} on"
     out.print(f"plant {what} robot {robot}" + (f": {reply.message}" if reply.message else ""),
               highlight=False)
+
+
+# ---- record (attach) ----------------------------------------------------------------------
+
+
+@app.command("record")
+def record_cmd(
+    path: Annotated[Path, typer.Argument(help="the MCAP file to write")],
+    team: TeamOpt = "default",
+    duration: Annotated[float | None, typer.Option(
+        "--duration", min=0.1, help="wall seconds to record (default: until Ctrl-C or the "
+                                    "team stops)")] = None,
+) -> None:
+    """Attach to a running team and record its live channels (poses, scene, residuals,
+    events, link counters) to an MCAP file, until Ctrl-C. For score, replay and plot, record
+    the run itself instead (fdir run/up --record)."""
+    from fdir.cli.record.live import FoxgloveBridge, McapSink
+    from fdir.cli.record.recording import FORMAT_VERSION
+
+    state = _state(team)
+    spec = _spec(state)
+    transport = _connect(state)
+    meta = {"format": FORMAT_VERSION, "kind": "live", "team": team, "mode": "realtime",
+            "scenario": spec.scenario.model_dump(mode="json"), "started": time.time()}
+    try:
+        sink = McapSink(path, meta)
+    except OSError as exc:
+        transport.close()
+        raise _fail(f"cannot write {path}: {exc}") from None
+    bridge = FoxgloveBridge(transport, spec, sink)
+    err.print(f"recording team {team!r} to {path}; Ctrl-C stops", highlight=False)
+    end = None if duration is None else time.monotonic() + duration
+    try:
+        while end is None or time.monotonic() < end:
+            time.sleep(0.2)  # a CLI waiting for Ctrl-C, the clock or the team's end
+            if not st.state_path(team).is_file():
+                err.print(f"team {team!r} has stopped", highlight=False)
+                break
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bridge.close()
+        transport.close()
+    out.print(f"recorded {sink.count} messages to {path}", highlight=False)
 
 
 # ---- status / net --------------------------------------------------------------------------

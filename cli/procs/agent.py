@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -25,6 +26,7 @@ from fdir.agents.brain import Brain, Isolation, Note, Resize
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
 from fdir.cli.procs.remote import REJOIN_RULE, declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.record.trace import RobotTrace, est_every, used_steps
 from fdir.cli.runners.exchange import Inbox
 from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
@@ -231,6 +233,7 @@ class AgentProcess(ProcessBase):
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
         transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
+        trace = self._trace(x0)
         record = not forever
         phi_hat = np.zeros((steps if record else 0, sc.dim))
         status_every = 1.0 / spec.status_hz
@@ -278,6 +281,8 @@ class AgentProcess(ProcessBase):
                             "robot %d: robot %d went silent (liveliness lost) at t=%.2f",
                             i, rid, t,
                         )
+                        if trace is not None:
+                            trace.exclude(k, rid)
                         for iso in brain.exclude(rid, t):
                             self.isolations.append(iso)
                             self._event(transport, event_key, "isolate", rid, t,
@@ -292,6 +297,8 @@ class AgentProcess(ProcessBase):
                     )
                     self._event(transport, event_key, "refused", rid, t, brain.members)
             res = brain.step(t, x_m, received)
+            if trace is not None:
+                trace.step(k, x_m, used_steps(received), brain, res.u)
             # Our own values: built without pydantic's validation (the receiver validates).
             transport.publish(input_key, Input.model_construct(sender=i, seq=k, stamp=t,
                                                                step=k, u=res.u))
@@ -343,6 +350,13 @@ class AgentProcess(ProcessBase):
             1e6 * cpu / max(k, 1),
         )
         transport.publish(status_key, self._status(brain, transport, k, t_end))
+        if trace is not None and spec.record_dir is not None:
+            # Before the report: when the launcher has every report, every part is saved.
+            trace.isolations = list(self.isolations)
+            trace.resizes = list(self.resizes)
+            from fdir.cli.record.parts import save_robot  # only a recorded run needs it
+
+            save_robot(Path(spec.record_dir), trace)
         if record:
             report = Report(
                 sender=i,
@@ -366,6 +380,16 @@ class AgentProcess(ProcessBase):
             )
             transport.publish(keys.report(team, i), report)
             await self.linger()
+
+    def _trace(self, x0: FloatArray) -> RobotTrace | None:
+        """``--record``: this robot's per-step record (cli/record/trace.py), else None."""
+        sc = self.spec.scenario
+        if self.spec.record_dir is None:
+            return None
+        steps = round(sc.duration / sc.dt) if not self.spec.until_stopped else 4096
+        trace = RobotTrace(self.robot, sc.ids, sc.dim, steps, est_every(sc.dt))
+        trace.start(x0)
+        return trace
 
     async def _hold_while_cut_off(
         self, transport: Transport, brain: Brain, event_key: str, t: float
