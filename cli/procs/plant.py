@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -189,6 +190,7 @@ class PlantProcess(ProcessBase):
         else:
             k = steps
         done = k if self.stopping() else steps
+        self._save_part(xs[: done + 1], phis[:done])
         transport.publish(
             keys.plant_report(self.spec.team),
             PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: done + 1], phi=phis[:done]),
@@ -205,6 +207,10 @@ class PlantProcess(ProcessBase):
         phis = np.empty((0 if forever else steps, n * sc.dim))
         if not forever:
             xs[0] = self.plant.x.ravel()
+        # `fdir up --record`: a team that runs until stopped keeps its rows in lists.
+        keep = forever and self.spec.record_dir is not None
+        x_rows: list[FloatArray] = [self.plant.x.ravel().copy()] if keep else []
+        phi_rows: list[FloatArray] = []
         truth_every = 1.0 / self.spec.truth_hz
         next_truth = time.monotonic()
         clock, lock = self.clock, self._lock
@@ -221,17 +227,39 @@ class PlantProcess(ProcessBase):
                 if not forever:
                     xs[k + 1] = self.plant.x.ravel()
                     phis[k] = self.plant.phi.ravel()
+                elif keep:
+                    x_rows.append(self.plant.x.ravel().copy())
+                    phi_rows.append(self.plant.phi.ravel().copy())
             now = time.monotonic()
             if now >= next_truth:
                 next_truth = now + truth_every
                 self._truth(transport, k)
             k += 1
+        if keep:
+            width = n * sc.dim
+            self._save_part(np.array(x_rows).reshape(-1, width),
+                            np.array(phi_rows).reshape(-1, width))
         if not forever:
+            self._save_part(xs[: k + 1], phis[:k])
             transport.publish(
                 keys.plant_report(self.spec.team),
                 PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: k + 1], phi=phis[:k]),
             )
             await self.linger()
+
+
+    def _save_part(self, xs: FloatArray, phis: FloatArray) -> None:
+        """``--record``: the plant's part of the recording (truth, faults incl. live ones)."""
+        folder = self.spec.record_dir
+        if folder is None:
+            return
+        from fdir.cli.record.parts import fault_rows, save_plant  # only a recorded run
+
+        sc = self.spec.scenario
+        with self._lock:
+            faults = fault_rows(self.plant.faults, sc.speed_limit)
+        epoch = self.start.epoch if self.start is not None else time.time()
+        save_plant(Path(folder), xs, phis, faults, epoch)
 
 
 def _always() -> bool:

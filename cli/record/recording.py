@@ -1,0 +1,565 @@
+"""A run's recording: one object in memory (:class:`Recording`), one MCAP file on disk.
+
+``write_mcap(path, rec)`` writes it with the ``mcap`` library (zstd chunks, indexed, every
+channel with its JSON schema); ``read_mcap(path)`` gives it back as arrays, bit for bit
+(``fdir score``, ``fdir replay``, ``fdir plot``); ``read_channels(path)`` gives any channel as
+arrays per field (the small reading API for users' own analysis).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from fdir.agents.brain import Isolation, Note, Resize, Thresholds
+from fdir.agents.formation import CentroidPath
+from fdir.cli.record import schema as sch
+from fdir.cli.record.trace import RobotTrace, RunTrace
+from fdir.cli.runners.result import RunResult
+from fdir.cli.scenario.build import thresholds_from_table
+from fdir.cli.scenario.model import Scenario, validate_scenario
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+AnyArray = NDArray[Any]
+FORMAT_VERSION = 1
+
+
+class RecordingError(ValueError):
+    """A file that is not an fdir recording, or one that is damaged or incomplete."""
+
+
+@dataclass
+class Recording:
+    scenario: Scenario
+    mode: str
+    seed: int
+    thresholds: tuple[tuple[float, ...], ...]
+    thresholds_source: str
+    x: FloatArray  # (steps + 1, N, n) truth
+    phi: FloatArray  # (steps, N, n) the plant's fault after step k
+    robots: dict[int, RobotTrace]
+    isolations: list[Isolation]
+    resizes: list[Resize]
+    final_members: dict[int, tuple[int, ...]]
+    team_members: list[tuple[float, tuple[int, ...]]]
+    links: dict[str, dict[str, int]]
+    wall_s: float
+    lateness: dict[int, tuple[float, float, float]] = field(default_factory=dict)
+    link_samples: list[tuple[float, dict[str, dict[str, int]]]] = field(default_factory=list)
+    faults: list[dict[str, Any]] = field(default_factory=list)
+    network: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
+    summary: dict[str, Any] | None = None
+    epoch_ns: int = 0
+    complete: bool = True  # False: a run stopped early or a part was missing (see notes)
+    notes: list[str] = field(default_factory=list)
+    brain_notes: list[Note] = field(default_factory=list)  # the run's Notes (RunResult.notes)
+    final_neighbours: dict[int, tuple[int, ...]] = field(default_factory=dict)
+    stopped_at: float | None = None
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return self.scenario.ids
+
+    @property
+    def dt(self) -> float:
+        return self.scenario.dt
+
+    @property
+    def steps(self) -> int:
+        return int(self.phi.shape[0])
+
+    def thresholds_by_robot(self) -> dict[int, Thresholds]:
+        sc = self.scenario
+        out = thresholds_from_table(sc, sc.topology(), self.thresholds)
+        return {i: Thresholds(t.constant, t.transient, t.decay, self.thresholds_source)
+                for i, t in out.items()}
+
+    def threshold_series(self, robot: int, times: FloatArray) -> FloatArray:
+        """mu_k(t) of (28) for robot ``robot`` about every team member, (len(times), N)."""
+        th = self.thresholds_by_robot()[robot]
+        c = np.array([th.constant[k] for k in self.ids])
+        a = np.array([th.transient.get(k, 0.0) for k in self.ids])
+        out: FloatArray = c[None, :] + a[None, :] * np.exp(-th.decay * times)[:, None]
+        return out
+
+    def team_at(self, t: float) -> tuple[int, ...]:
+        team = self.team_members[0][1]
+        for when, members in self.team_members:
+            if when <= t + 1e-9:
+                team = members
+        return team
+
+    def to_result(self) -> RunResult:
+        """The RunResult the run's summary was made from (for ``fdir score``)."""
+        sc = self.scenario
+        comp = {
+            f.robot: f.t_start + 5.0
+            for f in sc.faults
+            if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
+        }
+        row = {r: p for p, r in enumerate(self.ids)}
+        phi_err = {}
+        for r, t_from in comp.items():
+            est = self.robots[r].phi_hat
+            m = min(len(est), self.steps)
+            phi_err[r] = (t_from, est[:m] - self.phi[:m, row[r]])
+        return RunResult(
+            scenario=sc, seed=self.seed, ids=self.ids,
+            times=np.arange(self.x.shape[0], dtype=np.float64) * sc.dt, x=self.x,
+            isolations=list(self.isolations), resizes=list(self.resizes),
+            final_members=dict(self.final_members), phi_err=phi_err,
+            team_members=list(self.team_members), wall_s=self.wall_s,
+            link_counters=self.links, thresholds_source=self.thresholds_source,
+            lateness=dict(self.lateness), notes=list(self.brain_notes),
+            final_neighbours=dict(self.final_neighbours), stopped_at=self.stopped_at,
+        )
+
+
+def table_of(thresholds: dict[int, Thresholds], ids: tuple[int, ...]) -> tuple[
+        tuple[float, ...], ...]:
+    return tuple(tuple(thresholds[i].constant[k] for k in ids) for i in ids)
+
+
+def scenario_faults(sc: Scenario) -> list[dict[str, Any]]:
+    return [
+        {"t": f.t_start, "robot": f.robot, "kind": f.kind.value, "label": f.label,
+         "t_start": f.t_start, "t_end": f.t_end, "expect": f.expected_with(sc.speed_limit)}
+        for f in sc.faults
+    ]  # the same rows as cli/record/parts.py's fault_rows
+
+
+def from_inprocess(sc: Scenario, res: RunResult, trace: RunTrace,
+                   thresholds: dict[int, Thresholds]) -> Recording:
+    return Recording(
+        scenario=sc, mode="inprocess", seed=res.seed, thresholds=table_of(thresholds, res.ids),
+        thresholds_source=res.thresholds_source, x=res.x, phi=trace.phi,
+        robots={i: t.trimmed() for i, t in trace.robots.items()},
+        isolations=list(res.isolations), resizes=list(res.resizes),
+        final_members=dict(res.final_members), team_members=list(res.team_members),
+        links=res.link_counters, wall_s=res.wall_s, lateness=dict(res.lateness),
+        link_samples=list(trace.links), faults=scenario_faults(sc),
+        network=[(0.0, sc.network.model_dump(mode="json"))], epoch_ns=time.time_ns(),
+        brain_notes=list(res.notes), final_neighbours=dict(res.final_neighbours),
+        stopped_at=res.stopped_at,
+    )
+
+
+# ------------------------------------------------------------------------------- writing
+ARRAYS = "fdir/arrays.npz"
+
+
+def _arrays(rec: Recording) -> bytes:
+    arrays: dict[str, AnyArray] = {"x": rec.x, "phi": rec.phi}
+    for i, tr in rec.robots.items():
+        for name, a in tr.to_npz().items():
+            arrays[f"robot{i}/{name}"] = a
+    buf = io.BytesIO()
+    np.savez(buf, allow_pickle=False, **arrays)
+    return buf.getvalue()
+
+
+def _unarrays(data: bytes) -> tuple[FloatArray, FloatArray, dict[int, RobotTrace]]:
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        x = np.asarray(z["x"], dtype=np.float64)
+        phi = np.asarray(z["phi"], dtype=np.float64)
+        per: dict[int, dict[str, AnyArray]] = {}
+        for name in z.files:
+            if name.startswith("robot"):
+                head, field_name = name.split("/", 1)
+                per.setdefault(int(head[5:]), {})[field_name] = z[name]
+    return x, phi, {i: RobotTrace.from_npz(d) for i, d in sorted(per.items())}
+
+
+def _vec3(v: Iterable[float]) -> dict[str, float]:
+    xs = [float(a) for a in v][:3]
+    xs += [0.0] * (3 - len(xs))
+    return {"x": xs[0], "y": xs[1], "z": xs[2]}
+
+
+_IDENT = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def _pose(v: Iterable[float]) -> dict[str, Any]:
+    return {"position": _vec3(v), "orientation": _IDENT}
+
+
+def _color(r: float, g: float, b: float, a: float = 1.0) -> dict[str, float]:
+    return {"r": r, "g": g, "b": b, "a": a}
+
+
+def _nums(a: AnyArray) -> list[float | None]:
+    out: list[float | None] = a.tolist()
+    if not np.isfinite(a).all():  # JSON has no NaN: a non-member's entry is null
+        out = [v if v is not None and math.isfinite(v) else None for v in out]
+    return out
+
+
+HEALTHY = _color(0.12, 0.47, 0.71)
+FAULTY = _color(0.84, 0.15, 0.16)
+EXCLUDED = _color(0.5, 0.5, 0.5, 0.6)
+DESIRED = _color(0.17, 0.63, 0.17, 0.5)
+
+
+class _Out:
+    def __init__(self, w: Writer) -> None:
+        self.w = w
+        self.ids: dict[str, int] = {}
+        self.schemas: dict[str, int] = {}
+        self.seq: dict[int, int] = {}
+
+    def channel(self, topic: str, schema: dict[str, Any]) -> int:
+        ch = self.ids.get(topic)
+        if ch is None:
+            name = schema["title"]
+            sid = self.schemas.get(name)
+            if sid is None:
+                sid = self.w.register_schema(name, "jsonschema", sch.schema_bytes(schema))
+                self.schemas[name] = sid
+            ch = self.w.register_channel(topic, "json", sid)
+            self.ids[topic] = ch
+        return ch
+
+    def put(self, topic: str, schema: dict[str, Any], t_ns: int, msg: dict[str, Any]) -> None:
+        self.put_raw(topic, schema, t_ns, json.dumps(msg, separators=(",", ":")).encode())
+
+    def put_raw(self, topic: str, schema: dict[str, Any], t_ns: int, data: bytes) -> None:
+        ch = self.channel(topic, schema)
+        n = self.seq.get(ch, 0)
+        self.seq[ch] = n + 1
+        self.w.add_message(ch, t_ns, data, t_ns, n)
+
+
+def _rows_json(a: AnyArray) -> list[str]:
+    """Each row of ``a`` (any shape past the first axis) as a JSON array; NaN becomes null."""
+    flat = a.reshape(a.shape[0], -1)
+    bad = [not bool(v) for v in np.asarray(np.isfinite(flat).all(axis=1))]
+    out = []
+    for row, b in zip(flat.tolist(), bad, strict=True):
+        if b:
+            row = [v if math.isfinite(v) else None for v in row]
+        out.append(json.dumps(row, separators=(",", ":")))
+    return out
+
+
+def _meta(rec: Recording) -> dict[str, Any]:
+    return {
+        "format": FORMAT_VERSION,
+        "scenario": rec.scenario.model_dump(mode="json"),
+        "mode": rec.mode, "seed": rec.seed,
+        "thresholds": [list(r) for r in rec.thresholds],
+        "thresholds_source": rec.thresholds_source,
+        "isolations": [[d.by, d.robot, d.t, d.cause] for d in rec.isolations],
+        "brain_notes": [[n.by, n.kind, list(n.robots), n.t] for n in rec.brain_notes],
+        "final_neighbours": {str(i): list(v) for i, v in rec.final_neighbours.items()},
+        "stopped_at": rec.stopped_at,
+        "resizes": [[z.by, z.removed, z.t, list(z.members)] for z in rec.resizes],
+        "final_members": {str(i): list(m) for i, m in rec.final_members.items()},
+        "team_members": [[t, list(m)] for t, m in rec.team_members],
+        "links": rec.links, "wall_s": rec.wall_s,
+        "lateness": {str(i): list(v) for i, v in rec.lateness.items()},
+        "summary": rec.summary, "epoch_ns": rec.epoch_ns, "steps": rec.steps,
+        "complete": rec.complete, "notes": rec.notes,
+    }
+
+
+def write_mcap(path: Path | str, rec: Recording, display_hz: float = sch.DISPLAY_HZ) -> None:
+    """Write ``rec`` as one MCAP file (written to a temporary name, then moved)."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".part")
+    with open(tmp, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile=sch.PROFILE, library="fdir")
+        out = _Out(w)
+        _write_all(out, rec, display_hz)
+        w.add_metadata("fdir.run", {"run": json.dumps(_meta(rec))})
+        w.finish()  # type: ignore[no-untyped-call]
+    tmp.replace(path)
+
+
+def _write_all(out: _Out, rec: Recording, display_hz: float) -> None:
+    dt = rec.dt
+    e0 = rec.epoch_ns
+
+    def ns(t: float) -> int:
+        return e0 + round(t * 1e9)
+
+    steps = rec.steps
+    # The per-step arrays, exact (score and replay need them bit for bit): one attachment,
+    # an uncompressed .npz (little-endian float64 / int64), not a channel: Foxglove has no
+    # use for them and a JSON message per step would cost more than the run itself.
+    out.w.add_attachment(rec.epoch_ns, ns(0.0), ARRAYS, "application/x-npz", _arrays(rec))
+    # Events, faults, network, links.
+    for d in rec.isolations:
+        out.put(sch.T_EVENTS, sch.EVENT, ns(d.t), {"t": d.t, "kind": "isolate", "by": d.by,
+                                              "subject": d.robot, "members": []})
+    for z in rec.resizes:
+        out.put(sch.T_EVENTS, sch.EVENT, ns(z.t), {"t": z.t, "kind": "resize", "by": z.by,
+                                              "subject": z.removed, "members": list(z.members)})
+    for i, tr in rec.robots.items():
+        if tr.t_fault is not None:
+            out.put(sch.T_EVENTS, sch.EVENT, ns(tr.t_fault), {
+                "t": tr.t_fault, "kind": "local_fault", "by": i, "subject": i, "members": []})
+    for f in rec.faults:
+        out.put(sch.T_FAULTS, sch.FAULT, ns(float(f["t"])), f)
+    for t, cfg in rec.network:
+        out.put(sch.T_NETWORK, sch.NETWORK, ns(t), {"t": t, "config": cfg})
+    for t, links in rec.link_samples:
+        out.put(sch.T_LINKS, sch.LINKS, ns(t), {"t": t, "links": links})
+    out.put(sch.T_LINKS, sch.LINKS, ns(steps * dt), {"t": steps * dt, "links": rec.links})
+    _write_display(out, rec, display_hz, ns)
+
+
+_Q = '"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}'
+
+
+def _p3(v: list[float]) -> str:
+    x = v[0]
+    y = v[1] if len(v) > 1 else 0.0
+    z = v[2] if len(v) > 2 else 0.0
+    return f'{{"x":{x!r},"y":{y!r},"z":{z!r}}}'
+
+
+def _pose_json(v: list[float]) -> str:
+    return f'{{"position":{_p3(v)},{_Q}}}'
+
+
+def _color_json(c: dict[str, float]) -> str:
+    return f'{{"r":{c["r"]!r},"g":{c["g"]!r},"b":{c["b"]!r},"a":{c["a"]!r}}}'
+
+
+_COLOURS = {"healthy": _color_json(HEALTHY), "faulty": _color_json(FAULTY),
+            "excluded": _color_json(EXCLUDED), "desired": _color_json(DESIRED),
+            "text": _color_json(_color(0, 0, 0))}
+_SIZE_ROBOT = '{"x":0.08,"y":0.08,"z":0.08}'
+_SIZE_SLOT = '{"x":0.04,"y":0.04,"z":0.04}'
+
+
+def team_messages(
+    t_ns: int, ids: tuple[int, ...], x: FloatArray, desired: FloatArray, team: tuple[int, ...],
+    isolated_at: dict[int, float], t: float,
+) -> list[tuple[str, dict[str, Any], bytes]]:
+    """The team's readable messages at one instant, as JSON: true poses, desired poses, the
+    3D scene (robots coloured healthy / isolated / excluded, their ids, the desired polygon).
+    Written as text templates: these are the most numerous large messages of a recording."""
+    stamp = sch.stamp(t_ns)
+    ts = f'{{"sec":{stamp["sec"]},"nsec":{stamp["nsec"]}}}'
+    xs = x.tolist()
+    ds = desired.tolist()
+    poses = ",".join(_pose_json(v) for v in xs)
+    dposes = ",".join(_pose_json(v) for v in ds)
+    spheres, texts = [], []
+    for r, v in zip(ids, xs, strict=True):
+        colour = ("excluded" if r not in team else
+                  "faulty" if isolated_at.get(r, math.inf) <= t else "healthy")
+        spheres.append(f'{{"pose":{_pose_json(v)},"size":{_SIZE_ROBOT},'
+                       f'"color":{_COLOURS[colour]}}}')
+        label = [a + 0.07 for a in v]
+        texts.append(f'{{"pose":{_pose_json(label)},"billboard":true,"font_size":14.0,'
+                     f'"scale_invariant":true,"color":{_COLOURS["text"]},"text":"{r}"}}')
+    cubes = ",".join(f'{{"pose":{_pose_json(v)},"size":{_SIZE_SLOT},'
+                     f'"color":{_COLOURS["desired"]}}}' for v in ds)
+    points = ",".join(_p3(v) for v in ds)
+    line = (f'{{"type":1,"pose":{_pose_json([0.0, 0.0, 0.0])},"thickness":2.0,'
+            f'"scale_invariant":true,"points":[{points}],"color":{_COLOURS["desired"]},'
+            '"colors":[],"indices":[]}')
+    entity = (f'{{"timestamp":{ts},"frame_id":"{sch.FRAME}","id":"team",'
+              '"lifetime":{"sec":0,"nsec":0},"frame_locked":false,"metadata":[],"arrows":[],'
+              f'"cubes":[{cubes}],"spheres":[{",".join(spheres)}],"cylinders":[],'
+              f'"lines":[{line}],"triangles":[],"texts":[{",".join(texts)}],"models":[]}}')
+    head = f'{{"timestamp":{ts},"frame_id":"{sch.FRAME}","poses":['
+    return [
+        (sch.T_POSES, sch.POSES_IN_FRAME, (head + poses + "]}").encode()),
+        (sch.T_DESIRED, sch.POSES_IN_FRAME, (head + dposes + "]}").encode()),
+        (sch.T_SCENE, sch.SCENE_UPDATE, f'{{"deletions":[],"entities":[{entity}]}}'.encode()),
+    ]
+
+
+def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> None:
+    """The readable channels, decimated: what Foxglove shows (and ``read_channels`` gives)."""
+    sc, ids, dt = rec.scenario, rec.ids, rec.dt
+    every = max(1, round(1.0 / (display_hz * dt)))
+    ks = np.arange(0, rec.steps, every)
+    if not len(ks):
+        return
+    path = CentroidPath(sc.path, sc.dim)
+    col = {r: p for p, r in enumerate(ids)}
+    isolated_at: dict[int, float] = {}
+    for d in rec.isolations:
+        isolated_at[d.robot] = min(d.t, isolated_at.get(d.robot, math.inf))
+    for k in ks.tolist():
+        t = k * dt
+        team = rec.team_at(t)
+        centre = path(t)[0]
+        desired = centre + sc.formation.offsets(len(team), sc.dim)
+        xk = rec.x[k]
+        for topic, schema, data in team_messages(ns(t), ids, xk, desired, team, isolated_at, t):
+            out.put_raw(topic, schema, ns(t), data)
+    # Per robot: every field of every tick as ready JSON fragments (numpy does the maths
+    # once; one json.dumps per row, not per message field).
+    ids_json = json.dumps(list(ids), separators=(",", ":"))
+    rstride = max(1, round(1.0 / (sch.ROBOT_HZ * dt)))
+    for i, tr in rec.robots.items():
+        p = col[i]
+        kk = np.arange(0, min(tr.count, rec.steps), rstride)
+        if not len(kk):
+            continue
+        r = tr.residual[kk]
+        norm = np.sqrt((r * r).sum(axis=2))
+        m = rec.threshold_series(i, kk.astype(np.float64) * dt)
+        cols = [_rows_json(a) for a in (norm, m, norm / m)]
+        state = [_rows_json(a) for a in (rec.x[kk, p], tr.x_m[kk], tr.u[kk], rec.phi[kk, p],
+                                         tr.phi_hat[kk])]
+        t_res, t_state = sch.t_residuals(i), sch.t_state(i)
+        for n, k in enumerate(kk.tolist()):
+            t = k * dt
+            t_ns = ns(t)
+            out.put_raw(t_res, sch.RESIDUALS, t_ns, (
+                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"norm":{cols[0][n]},'
+                f'"threshold":{cols[1][n]},"ratio":{cols[2][n]}}}').encode())
+            members = json.dumps(list(rec.team_at(t)), separators=(",", ":"))
+            out.put_raw(t_state, sch.ROBOT_STATE, t_ns, (
+                f'{{"t":{t!r},"robot":{i},"x":{state[0][n]},"x_m":{state[1][n]},'
+                f'"u":{state[2][n]},"phi":{state[3][n]},"phi_hat":{state[4][n]},'
+                f'"members":{members}}}').encode())
+    est_stride = max(1, round(1.0 / (sch.ESTIMATE_HZ * dt)))
+    for i, tr in rec.robots.items():
+        stride = max(1, est_stride // tr.est_every)
+        qs = np.arange(0, tr.x_hat.shape[0], stride)
+        qs = qs[(qs * tr.est_every < tr.count) & (qs * tr.est_every < rec.x.shape[0])]
+        if not len(qs):
+            continue
+        kk = qs * tr.est_every
+        xh = tr.x_hat[qs]
+        err = np.sqrt(((xh - rec.x[kk]) ** 2).sum(axis=2))
+        es = _rows_json(err)
+        for n, k in enumerate(kk.tolist()):
+            t = k * dt
+            # x_hat is (members, n) in the JSON: nested rows; a non-member's row is null.
+            rows = json.dumps(xh[n].tolist(), separators=(",", ":")).replace("NaN", "null")
+            out.put_raw(sch.t_estimate(i), sch.ESTIMATE, ns(t), (
+                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"x_hat":{rows},'
+                f'"error":{es[n]}}}').encode())
+
+
+# ------------------------------------------------------------------------------- reading
+def _iter(path: Path, topics: list[str] | None = None) -> Iterator[tuple[str, dict[str, Any]]]:
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages(topics=topics):
+            yield channel.topic, json.loads(message.data)
+
+
+def read_meta(path: Path | str) -> dict[str, Any]:
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            for m in reader.iter_metadata():
+                if m.name == "fdir.run":
+                    meta: dict[str, Any] = json.loads(m.metadata["run"])
+                    return meta
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read: {exc}") from None
+    except Exception as exc:  # the mcap library raises several kinds on a damaged file
+        raise RecordingError(f"{path}: not a readable MCAP file ({exc})") from None
+    raise RecordingError(f"{path}: an MCAP file, but not an fdir recording (no fdir.run metadata)")
+
+
+def read_mcap(path: Path | str) -> Recording:
+    path = Path(path)
+    meta = read_meta(path)
+    if meta.get("format") != FORMAT_VERSION:
+        raise RecordingError(f"{path}: recording format {meta.get('format')}, this fdir reads "
+                             f"{FORMAT_VERSION}")
+    sc = validate_scenario(meta["scenario"], source=f"{path} (scenario)")
+    data = None
+    try:
+        with open(path, "rb") as f:
+            for att in make_reader(f).iter_attachments():
+                if att.name == ARRAYS:
+                    data = att.data
+    except (ValueError, OSError) as exc:
+        raise RecordingError(f"{path}: cannot read its attachments ({exc})") from None
+    if data is None:
+        raise RecordingError(f"{path}: no {ARRAYS} attachment (a recording made by `fdir "
+                             "record` holds the live channels only; score, replay and plot "
+                             "need one made with --record)")
+    try:
+        x, phi, robots = _unarrays(data)
+    except (KeyError, ValueError, OSError) as exc:
+        raise RecordingError(f"{path}: damaged per-step arrays ({exc})") from None
+    if x.shape[1:] != (len(sc.ids), sc.dim) or phi.shape[0] != int(meta["steps"]):
+        raise RecordingError(f"{path}: arrays of shape {x.shape} do not fit the scenario")
+    net = [(float(m["t"]), m["config"]) for _t, m in _iter(path, [sch.T_NETWORK])]
+    faults = [m for _t, m in _iter(path, [sch.T_FAULTS])]
+    samples = [(float(m["t"]), m["links"]) for _t, m in _iter(path, [sch.T_LINKS])][:-1]
+    return Recording(
+        scenario=sc, mode=meta["mode"], seed=int(meta["seed"]),
+        thresholds=tuple(tuple(float(v) for v in r) for r in meta["thresholds"]),
+        thresholds_source=meta["thresholds_source"], x=x, phi=phi, robots=robots,
+        isolations=[Isolation(int(a), int(b), float(t), c) for a, b, t, c in meta["isolations"]],
+        brain_notes=[Note(int(a), k, tuple(int(v) for v in r), float(t))
+                     for a, k, r, t in meta["brain_notes"]],
+        final_neighbours={int(i): tuple(v) for i, v in meta["final_neighbours"].items()},
+        stopped_at=meta["stopped_at"],
+        resizes=[Resize(int(a), int(b), float(t), tuple(int(v) for v in m))
+                 for a, b, t, m in meta["resizes"]],
+        final_members={int(i): tuple(m) for i, m in meta["final_members"].items()},
+        team_members=[(float(t), tuple(m)) for t, m in meta["team_members"]],
+        links=meta["links"], wall_s=float(meta["wall_s"]),
+        lateness={int(i): (v[0], v[1], v[2]) for i, v in meta["lateness"].items()},
+        link_samples=samples, faults=faults, network=net, summary=meta["summary"],
+        epoch_ns=int(meta["epoch_ns"]), complete=bool(meta["complete"]),
+        notes=list(meta["notes"]),
+    )
+
+
+@dataclass
+class ChannelArrays:
+    """One channel as arrays: ``t`` (s since the run's start) and one array per field."""
+
+    topic: str
+    t: FloatArray
+    fields: dict[str, AnyArray]
+
+
+def read_channels(path: Path | str, topics: list[str] | None = None) -> dict[str, ChannelArrays]:
+    """Every (or the named) readable channel of a recording as arrays per field.
+
+    Numeric fields (numbers, lists of numbers, nested lists) become float arrays, stacked
+    along the first axis; other fields become object arrays.
+    """
+    path = Path(path)
+    meta = read_meta(path)
+    e0: int | None = meta.get("epoch_ns")  # None (fdir record): times from the first message
+    rows: dict[str, list[dict[str, Any]]] = {}
+    times: dict[str, list[float]] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for _schema, channel, message in reader.iter_messages(topics=topics):
+            if e0 is None:
+                e0 = message.log_time
+            rows.setdefault(channel.topic, []).append(json.loads(message.data))
+            times.setdefault(channel.topic, []).append((message.log_time - e0) / 1e9)
+    out = {}
+    for topic, msgs in rows.items():
+        fields: dict[str, AnyArray] = {}
+        for name in msgs[0]:
+            vals = [m.get(name) for m in msgs]
+            try:
+                arr = np.array([np.nan if v is None else v for v in vals], dtype=np.float64)
+            except (ValueError, TypeError):
+                arr = np.array(vals, dtype=object)
+            fields[name] = arr
+        out[topic] = ChannelArrays(topic, np.array(times[topic]), fields)
+    return out
