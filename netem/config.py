@@ -10,11 +10,16 @@ TOML::
     link = "1-2"         # both directions; "1>2" one direction; "*>3" every link into 3
     down = true
 
+A selector must name robots of the team and, with two ids, an edge of the topology (only
+edges carry y_hat, so a setting on a non-edge would change nothing): ``pair:1-3`` says the
+pair is meant even though it is no edge (see :func:`check_links`).
+
 ``--net`` (repeatable, applied in order)::
 
     delay=50ms,jitter=10ms,loss=10%      all links
     1-2:down                             selector ":" settings
     1>2:loss=5%
+    pair:1-3:down                        a pair of robots that is not an edge (on purpose)
     ge=p/r/bad/good   ge_p=..,ge_r=..    Gilbert-Elliott (netem order: p r 1-h 1-k)
     reorder=25%  duplicate=1%  rate=100kbit  jitter_dist=normal  up  reset
 
@@ -33,7 +38,9 @@ from fdir.netem.errors import NetSpecError
 from fdir.netem.links import IDEAL, LinkSettings
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
-_SELECTOR = re.compile(r"^\s*(\d+|\*)\s*([->])\s*(\d+|\*)\s*$")
+_SELECTOR = re.compile(r"^\s*(?:(pair)\s*:\s*)?(\d+|\*)\s*([->])\s*(\d+|\*)\s*$",
+                       re.IGNORECASE)
+PAIR_PREFIX = "pair:"
 _SETTING_NAMES = frozenset(LinkSettings.model_fields)
 
 
@@ -44,6 +51,7 @@ class LinkSelector:
     src: int | None
     dst: int | None
     both: bool
+    pair: bool = False  # "pair:1-3": meant even if 1-3 is not an edge
 
     def matches(self, src: int, dst: int) -> bool:
         def one(a: int | None, b: int | None) -> bool:
@@ -53,13 +61,15 @@ class LinkSelector:
 
 
 def parse_selector(text: str) -> LinkSelector:
-    """``"1-2"`` (both directions), ``"1>2"`` (one), ``*`` for any robot."""
+    """``"1-2"`` (both directions), ``"1>2"`` (one), ``*`` for any robot; ``pair:`` in front
+    for a pair of robots that is not an edge."""
     m = _SELECTOR.match(text)
     if m is None:
         raise NetSpecError(f"link {text!r}: expected 'A-B' (both directions) or 'A>B', "
-                           "A and B robot ids or '*'")
+                           "A and B robot ids or '*' (or 'pair:A-B' for robots that are "
+                           "not neighbours)")
     ids: list[int | None] = []
-    for g in (m.group(1), m.group(3)):
+    for g in (m.group(2), m.group(4)):
         if g == "*":
             ids.append(None)
         elif int(g) < 1:
@@ -68,7 +78,42 @@ def parse_selector(text: str) -> LinkSelector:
             ids.append(int(g))
     if ids[0] is not None and ids[0] == ids[1]:
         raise NetSpecError(f"link {text!r}: a link joins two different robots")
-    return LinkSelector(ids[0], ids[1], both=m.group(2) == "-")
+    pair = m.group(1) is not None
+    if pair and None in ids:
+        raise NetSpecError(f"link {text!r}: 'pair:' names two robots, not '*'")
+    return LinkSelector(ids[0], ids[1], both=m.group(3) == "-", pair=pair)
+
+
+def check_links(config: NetworkConfig, ids: Iterable[int],
+                edges: Iterable[tuple[int, int]]) -> None:
+    """:func:`check_selectors` on every override of ``config``."""
+    check_selectors([o.link for o in config.links], ids, edges)
+
+
+def check_selectors(selectors: Iterable[str], ids: Iterable[int],
+                    edges: Iterable[tuple[int, int]]) -> None:
+    """Refuse a selector that names a robot outside the team, or two robots that are not
+    neighbours (no message crosses such a link, so the setting would silently change
+    nothing) unless it says ``pair:``. Raises :class:`NetSpecError` naming the link. The
+    CLI, the scenario file and a robot receiving a NetCommand all check with this."""
+    team = sorted(set(ids))
+    known = set(team)
+    pairs = {(min(a, b), max(a, b)) for a, b in edges}
+    for link in selectors:
+        sel = parse_selector(link)
+        for r in (sel.src, sel.dst):
+            if r is not None and r not in known:
+                raise NetSpecError(f"link {link!r}: robot {r} is not in the team "
+                                   f"{team[0]}..{team[-1]}")
+        if sel.src is None or sel.dst is None or sel.pair:
+            continue
+        if (min(sel.src, sel.dst), max(sel.src, sel.dst)) not in pairs:
+            near = ", ".join(f"{a}-{b}" for a, b in sorted(pairs)
+                             if sel.src in (a, b) or sel.dst in (a, b))
+            raise NetSpecError(
+                f"link {link!r}: robots {sel.src} and {sel.dst} are not neighbours (their "
+                f"links: {near}), so no message crosses it and the setting would change "
+                f"nothing; write '{PAIR_PREFIX}{link}' if you mean the pair anyway")
 
 
 class LinkOverride(LinkSettings):
@@ -157,7 +202,7 @@ def _describe(exc: ValidationError) -> str:
     parts = []
     for e in exc.errors():
         where = ".".join(str(p) for p in e["loc"]) or "value"
-        parts.append(f"{where} = {e.get('input')!r}: {e['msg']}")
+        parts.append(f"{where} = {e.get('input')!r}: {e['msg'].removeprefix('Value error, ')}")
     return "; ".join(parts)
 
 
@@ -191,6 +236,9 @@ def parse_net_spec(spec: str) -> NetSpec:
     link: str | None = None
     if ":" in text:
         head, text = text.split(":", 1)
+        if head.strip().lower() == PAIR_PREFIX[:-1] and ":" in text:
+            second, text = text.split(":", 1)
+            head = PAIR_PREFIX + second.strip()
         try:
             link = head.strip()
             parse_selector(link)

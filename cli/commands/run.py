@@ -12,11 +12,16 @@ from typing import Annotated, Any
 import typer
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import TopologyKind
-from fdir.cli.launch.launcher import LauncherError
+from fdir.cli.launch.launcher import LauncherError, needs_calibration
 from fdir.cli.runners.distributed import DistributedRunError, run_distributed
 from fdir.cli.runners.inprocess import run_inprocess
 from fdir.cli.runners.summary import render, summarise
-from fdir.cli.scenario.calibrate import calibrate, fingerprint, resolve_thresholds
+from fdir.cli.scenario.calibrate import (
+    CalibrationProgress,
+    calibrate,
+    fingerprint,
+    resolve_thresholds,
+)
 from fdir.cli.scenario.model import Scenario, ScenarioError, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.netem.zconfig import free_port
@@ -32,7 +37,7 @@ class RunMode(StrEnum):
     REALTIME = "realtime"
 
 
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True)
 
 ScenarioArg = Annotated[
     Path, typer.Argument(help="scenario TOML file, e.g. scenarios/paper_experiment.toml")
@@ -94,6 +99,15 @@ def _progress_wanted(json_out: bool) -> bool:
     return sys.stderr.isatty()
 
 
+def _say(line: str) -> None:
+    err.print(line, highlight=False)
+
+
+def _cal_runs(sc: Scenario) -> int:
+    th = sc.thresholds
+    return th.seeds if isinstance(th, CalibratedThresholds) else 0
+
+
 @app.command("run")
 def run(
     scenario: ScenarioArg,
@@ -117,7 +131,8 @@ def run(
     ] = 1.0,
     port: Annotated[
         int | None,
-        typer.Option("--port", help="router port for lockstep/realtime (default: a free one)"),
+        typer.Option("--port", min=1, max=65535,
+                     help="router port for lockstep/realtime (default: a free one)"),
     ] = None,
     json_out: JsonOpt = False,
 ) -> None:
@@ -135,8 +150,11 @@ def run(
             transient=True,
         ) as bar:
             cal_task = bar.add_task("calibrating", total=None, info="", visible=False)
+            # Without a terminal (a pipe, a CI log) one plain line per calibration run.
+            cal = CalibrationProgress(None if show else _say)
 
             def cal_progress(done: int, total: int) -> None:
+                cal(done, total)
                 bar.update(
                     cal_task,
                     visible=True,
@@ -145,6 +163,10 @@ def run(
                     info=f"{done}/{total} fault-free runs",
                 )
 
+            if not show and needs_calibration(sc):
+                _say(f"calibrating thresholds for this scenario shape (new network or team; "
+                     f"{_cal_runs(sc)} fault-free runs) ...")
+            cal.start()
             thresholds = resolve_thresholds(sc, cal_progress)
             bar.update(cal_task, visible=False)
             task = bar.add_task("simulating", total=sc.duration, info="")
@@ -174,6 +196,8 @@ def run(
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
         raise typer.Exit(code=1) from None
     summary = summarise(sc, res, mode=mode.value)
+    # wall_s and rtf are the run's; the thresholds' calibration before it is stated apart.
+    summary["calibration_s"] = round(cal.seconds, 3)
     if summary.get("kept_up") is False:
         err.print(
             "[yellow]warning:[/yellow] the robots' ticks ran more than one step late (p99, see "
@@ -217,13 +241,8 @@ def calibrate_cmd(
     if seeds is not None:
         update["seeds"] = seeds
     sc = sc.model_copy(update={"thresholds": th.model_copy(update=update)})
-    done = {"n": 0}
-
-    def progress(n: int, total: int) -> None:
-        done["n"] = n
-        if sys.stderr.isatty():
-            err.print(f"  fault-free run {n}/{total}", highlight=False)
-
+    progress = CalibrationProgress(_say, "calibrating")
+    progress.start()
     cal = calibrate(sc, progress)
     out = cal.to_json() | {"scenario": sc.name, "robots": list(sc.ids)}
     if json_out:

@@ -21,6 +21,7 @@ from fdir.agents.topology import TopologyKind
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch import state as st
 from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.scenario.calibrate import CalibrationProgress
 from fdir.cli.scenario.model import (
     Scenario,
     ScenarioError,
@@ -31,7 +32,7 @@ from fdir.cli.scenario.model import (
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.view.live import LINK_FIELDS, Snapshot, TeamMonitor, links_table, render, robots_table
 from fdir.netem import keys
-from fdir.netem.config import combine
+from fdir.netem.config import check_selectors, combine
 from fdir.netem.errors import NetSpecError, TransportError
 from fdir.netem.wire import FaultAck, FaultCommand, NetCommand, Truth
 from fdir.netem.zenoh_transport import ZenohTransport
@@ -43,7 +44,7 @@ from rich.table import Table
 app = typer.Typer(help="A live team of processes.")
 
 out = Console(width=None if sys.stdout.isatty() else 160)
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True)
 
 DEFAULT_SCENARIO = packaged_scenario("team")
 
@@ -57,10 +58,15 @@ def _fail(message: str, code: int = 1) -> typer.Exit:
     return typer.Exit(code=code)
 
 
-def _state(team: str) -> st.TeamState:
+def _state(team: str, json_out: bool = False) -> st.TeamState:
+    """The team's state, or exit 1 saying why (with ``json_out`` also one JSON object on
+    stdout, so a script reading it gets an answer)."""
     try:
         return st.read_state(team)
     except st.StateError as exc:
+        if json_out:
+            sys.stdout.write(json.dumps({"team": team, "running": False,
+                                         "error": str(exc)}) + "\n")
         raise _fail(str(exc)) from None
 
 
@@ -135,7 +141,9 @@ def up(
                   f"{sc.team.topology.value}); the first time takes about 10 s ...",
                   highlight=False)
     try:
-        spec = spec.with_thresholds()
+        progress = CalibrationProgress(lambda line: err.print(line, highlight=False))
+        progress.start()
+        spec = spec.with_thresholds(progress)
     except ScenarioError as exc:
         raise _fail(str(exc), 2) from None
     if detach:
@@ -356,7 +364,7 @@ def status(
     watch: Annotated[bool, typer.Option("--watch", help="the live view until Ctrl-C")] = False,
 ) -> None:
     """Each process of the team alive or not, members, isolations, link counters."""
-    state = _state(team)
+    state = _state(team, json_out)
     transport = _connect(state)
     if watch:
         try:
@@ -451,11 +459,14 @@ def net(
         commands = [NetCommand.from_spec(s, stamp=time.time()) for s in specs or ()]
     except (NetSpecError, ValueError) as exc:
         raise _fail(str(exc), 2) from None
-    state = _state(team)
+    state = _state(team, json_out)
+    topo = _spec(state).scenario.topology()
     try:
+        for c in commands:
+            check_selectors(c.links or (), topo.ids, topo.edges)
         config = combine(state.network, specs or ())
     except NetSpecError as exc:
-        raise _fail(str(exc), 2) from None
+        raise _fail(f"team {team!r}: {exc}", 2) from None
     transport = _connect(state)
     try:
         if commands:

@@ -28,7 +28,9 @@ from fdir.cli.runners.exchange import Inbox
 from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
 from fdir.netem.aio import loop_dispatch
+from fdir.netem.commands import CommandGate, net_command_error
 from fdir.netem.emulator import EmulatedTransport
+from fdir.netem.errors import NetSpecError
 from fdir.netem.scheduler import AsyncioScheduler, Scheduler, VirtualScheduler
 from fdir.netem.wire import (
     Control,
@@ -37,6 +39,7 @@ from fdir.netem.wire import (
     Limits,
     Measurement,
     Message,
+    NetCommand,
     Report,
     Status,
     YHat,
@@ -91,6 +94,7 @@ class AgentProcess:
         self.isolations: list[Isolation] = []
         self.resizes: list[Resize] = []
         self.seq = 0
+        self.gate = CommandGate(f"robot {robot}", _log)
 
     # ------------------------------------------------------------------ callbacks
     def _on_meas(self, _key: str, msg: Message) -> None:
@@ -118,6 +122,21 @@ class AgentProcess:
         else:
             self.shared.dead.setdefault(rid, time.time())
         self.clock_notify()
+
+    def _on_net(self, key: str, msg: Message) -> None:
+        """A link-emulation command: the checks of ``fdir net`` (robots of the team, edges),
+        then applied; a refused one is counted and logged, nothing else."""
+        if not isinstance(msg, NetCommand):
+            return
+        topo = self.topology
+        why = net_command_error(msg, topo.ids, topo.edges)
+        if why is None:
+            try:
+                self.emu.apply(msg.changes, msg.links, replace=msg.replace)
+                return
+            except (NetSpecError, ValueError, TypeError) as exc:
+                why = str(exc)
+        self.gate.refuse(key, why)
 
     def _stopping(self) -> bool:
         return self.shared.stop
@@ -148,9 +167,10 @@ class AgentProcess:
             seed=self.streams.net_seed,
             quantum=sc.dt if lockstep else None,
             clock="stamp" if lockstep else "arrival",
-            listen_commands=True,
+            listen_commands=False,  # self._on_net: checked against the team first
             sources=self.neighbours,
         )
+        self.emu = emu
         inbox = Inbox()
         try:
             for j in self.neighbours:
@@ -158,6 +178,7 @@ class AgentProcess:
             emu.add_arrival_listener(lambda _src, _msg: self.clock_notify())
             transport.subscribe(keys.meas(team, i), self._on_meas)
             transport.subscribe(keys.control(team), self._on_control)
+            transport.subscribe(keys.net_cmd(team), self._on_net)
             transport.subscribe_liveliness(keys.alive_all(team, "robot"), self._on_alive)
             transport.declare_token(keys.alive(team, "robot", i))
             _log.info("robot %d ready (%s, team %s)", i, spec.mode, team)
@@ -354,6 +375,7 @@ class AgentProcess:
             "lateness_p99_ms": round(p99 * 1e3, 3),
             "ticks": k,
             "rejected": sum(transport.rejected().values()),
+            "refused_commands": sum(self.gate.counts().values()),
         }
         for link, stats in emu.counters_dict().items():
             for name in ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered"):

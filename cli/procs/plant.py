@@ -16,7 +16,6 @@ import contextlib
 import logging
 import signal
 import time
-from typing import Any
 
 import numpy as np
 from fdir.cli.procs.agent import REPORT_GRACE_S, open_transport
@@ -24,6 +23,7 @@ from fdir.cli.procs.clock import Clock, LockstepClock, RealtimeClock, wait_until
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.build import Streams, initial_positions
 from fdir.netem import keys
+from fdir.netem.commands import CommandGate, fault_command_spec
 from fdir.netem.wire import (
     Control,
     FaultAck,
@@ -36,7 +36,7 @@ from fdir.netem.wire import (
 )
 from fdir.netem.zenoh_transport import ZenohTransport
 from fdir.plant.dynamics import Plant
-from fdir.plant.faults import FaultError, fault_from_fields
+from fdir.plant.faults import FaultError
 from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.plant")
@@ -67,6 +67,7 @@ class PlantProcess:
         self.t = 0.0
         self._wake: asyncio.Event | None = None
         self.clock: Clock | None = None
+        self.gate = CommandGate("plant", _log)
 
     def _notify(self) -> None:
         if self.clock is not None:
@@ -102,27 +103,26 @@ class PlantProcess:
             _log.warning("robot %d went away at t=%.2f", rid, self.t)
         self._notify()
 
-    def _on_fault(self, _key: str, msg: Message) -> Message:
+    def _on_fault(self, key: str, msg: Message) -> Message:
+        """A fault command from the network: the same checks as ``fdir inject``; a refused
+        one is answered ok=False with the reason, counted and logged."""
         if not isinstance(msg, FaultCommand):
-            return FaultAck(ok=False, message=f"expected a FaultCommand, got {type(msg).__name__}")
+            text = f"expected a FaultCommand, got {type(msg).__name__}"
+            self.gate.refuse(key, text)
+            return FaultAck(ok=False, message=text)
         try:
             if msg.action == "clear":
+                if msg.robot not in self.row:
+                    raise FaultError(f"robot {msg.robot}: the team has robots "
+                                     f"{self.ids[0]}..{self.ids[-1]}")
                 n = self.plant.clear(msg.robot, self.t)
                 text = f"robot {msg.robot}: {n} fault(s) ended at t={self.t:.2f} s"
             else:
-                fields: dict[str, Any] = dict(msg.fault)
-                fields["robot"] = msg.robot
-                if fields.get("t_start") is None:
-                    now = round(self.t, 6)  # k * dt, without its float residue in messages
-                    fields["t_start"] = now
-                    if fields.get("t_end") is None and fields.get("duration") is not None:
-                        fields["t_end"] = now + float(fields["duration"])
-                fields.pop("duration", None)
-                fault = fault_from_fields(fields, self.spec.scenario.dim)
+                fault = fault_command_spec(msg, self.ids, self.spec.scenario.dim, self.t)
                 self.plant.inject(fault)
                 text = f"injected {fault.label} (now t={self.t:.2f} s)"
         except (FaultError, ValueError, TypeError) as exc:
-            _log.info("fault command refused: %s", exc)
+            self.gate.refuse(key, str(exc))
             return FaultAck(ok=False, message=str(exc)[:4000])
         _log.info(text)
         return FaultAck(ok=True, message=text)

@@ -9,6 +9,7 @@ thresholds.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
@@ -58,11 +59,12 @@ class RunSpec(BaseModel):
             for i, t in out.items()
         }
 
-    def with_thresholds(self) -> RunSpec:
-        """A copy with the threshold table filled in (what the launcher hands out)."""
+    def with_thresholds(self, progress: Callable[[int, int], None] | None = None) -> RunSpec:
+        """A copy with the threshold table filled in (what the launcher hands out);
+        ``progress(done, total)`` after each calibration run, if one is needed."""
         if self.thresholds is not None:
             return self
-        th = resolve_thresholds(self.scenario)
+        th = resolve_thresholds(self.scenario, progress)
         ids = self.scenario.ids
         table = tuple(tuple(th[i].constant[k] for k in ids) for i in ids)
         source = next(iter(th.values())).source

@@ -149,4 +149,7 @@ def render(summary: dict[str, Any]) -> str:
         )
     if s["rtf"] is not None:
         lines.append(f"wall {s['wall_s']:.2f} s, {s['rtf']:.0f}x real time")
+    if s.get("calibration_s"):
+        lines.append(f"calibrating the thresholds took {s['calibration_s']:.1f} s before the run "
+                     "(not in wall_s)")
     return "\n".join(lines)

@@ -174,3 +174,40 @@ def resolve_thresholds(sc: Scenario, progress: Any = None) -> dict[int, Threshol
     if th.values is not None and th.fingerprint == fingerprint(sc):
         return thresholds_from_table(sc, topo, th.values)
     return thresholds_from_table(sc, topo, cached_calibration(sc, progress).values)
+
+
+class CalibrationProgress:
+    """``progress(done, total)`` for :func:`resolve_thresholds` that writes one plain line per
+    fault-free run to ``write`` (stderr), so a run that calibrates never waits in silence,
+    terminal or not; ``seconds`` is the time calibration took (0.0: none was needed)."""
+
+    def __init__(self, write: Any, what: str = "calibrating thresholds") -> None:
+        import time
+
+        self._clock = time.perf_counter
+        self._write = write
+        self._what = what
+        self._t0: float | None = None
+        self._t1: float | None = None
+
+    def start(self) -> None:
+        self._t0 = self._clock()
+
+    def __call__(self, done: int, total: int) -> None:
+        now = self._clock()
+        if self._t0 is None:
+            self._t0 = now
+        self._t1 = now
+        if self._write is not None:
+            self._write(f"{self._what}: fault-free run {done}/{total} done "
+                    f"({now - self._t0:.1f} s so far)")
+
+    @property
+    def ran(self) -> bool:
+        return self._t1 is not None
+
+    @property
+    def seconds(self) -> float:
+        if self._t0 is None or self._t1 is None:
+            return 0.0
+        return self._t1 - self._t0

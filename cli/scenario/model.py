@@ -6,6 +6,7 @@ formation, centroid path, thresholds, faults, network, seed.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -14,9 +15,28 @@ from typing import Annotated, Any
 from fdir.agents.formation import Formation, HoldPath, PathSpec
 from fdir.agents.params import AnalyticThresholds, CalibratedThresholds, Detection, Gains
 from fdir.agents.topology import Topology, TopologyKind, make_topology
-from fdir.netem.config import NetworkConfig
+from fdir.netem.config import NetworkConfig, check_links
+from fdir.netem.errors import NetSpecError
 from fdir.plant.faults import FaultSpec
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+MAX_STEPS = 10_000_000
+
+
+def _first_non_finite(node: object, where: str) -> tuple[str, float] | None:
+    """The first float in a dumped model that is inf or nan, with its dotted path."""
+    if isinstance(node, float):
+        return None if math.isfinite(node) else (where, node)
+    items: list[tuple[str, object]] = []
+    if isinstance(node, dict):
+        items = [(f"{where}.{k}" if where else str(k), v) for k, v in node.items()]
+    elif isinstance(node, list | tuple):
+        items = [(f"{where}[{k}]", v) for k, v in enumerate(node)]
+    for path, v in items:
+        found = _first_non_finite(v, path)
+        if found is not None:
+            return found
+    return None
 
 
 class ScenarioError(ValueError):
@@ -58,7 +78,7 @@ Thresholds = Annotated[AnalyticThresholds | CalibratedThresholds, Field(discrimi
 class Scenario(_Frozen):
     name: str = "scenario"
     description: str = ""
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=2**63 - 1, description="seed of the run's generators")
     dim: int = Field(2, ge=1, le=6, description="state dimension n")
     dt: float = Field(0.01, gt=0, le=0.1)
     duration: float = Field(120.0, gt=0)
@@ -78,6 +98,14 @@ class Scenario(_Frozen):
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
+        bad = _first_non_finite(self.model_dump(mode="python"), "")
+        if bad is not None:
+            raise ValueError(f"{bad[0]} = {bad[1]!r}: must be a finite number")
+        steps = self.duration / self.dt
+        if steps > MAX_STEPS:
+            raise ValueError(
+                f"duration = {self.duration:g}: {steps:.3g} steps of dt = {self.dt:g} s; at most "
+                f"{MAX_STEPS:.0e} steps per run (a run keeps its trajectory in memory)")
         n = self.team.robots
         for k, f in enumerate(self.faults):
             if f.robot > n:
@@ -88,6 +116,10 @@ class Scenario(_Frozen):
                     raise ValueError(
                         f"faults[{k}].{name} = {list(v)}: needs {self.dim} components (dim = {self.dim})"
                     )
+        try:
+            check_links(self.network, self.ids, self.topology().edges)
+        except NetSpecError as exc:
+            raise ValueError(f"network.links: {exc}") from None
         return self
 
     def topology(self) -> Topology:
@@ -113,11 +145,12 @@ class Scenario(_Frozen):
 def _describe(exc: ValidationError, source: str) -> str:
     lines = [f"{source}: invalid scenario"]
     for err in exc.errors():
-        where = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        where = ".".join(str(p) for p in err["loc"])
         msg = err["msg"].removeprefix("Value error, ")
         got = err.get("input")
         shown = "" if isinstance(got, dict) else f" (got {got!r})"
-        lines.append(f"  {where}: {msg}{shown}")
+        # A whole-scenario check names its field in the message itself.
+        lines.append(f"  {where}: {msg}{shown}" if where else f"  {msg}{shown}")
     return "\n".join(lines)
 
 
