@@ -1,5 +1,9 @@
 """`python -m fdir.cli`: the `fdir` command (the launcher spawns its children this way)."""
 
-from fdir.cli.commands import app
+from fdir.cli.launch.lifeline import arm
+
+arm()  # before anything slow: a child of a launcher dies with it (see lifeline.py)
+
+from fdir.cli.commands import app  # noqa: E402
 
 app()

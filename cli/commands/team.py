@@ -130,10 +130,7 @@ def up(
         keys.prefix(team)
     except ValueError as exc:
         raise _fail(str(exc), 2) from None
-    with contextlib.suppress(st.StateError):
-        s = st.read_state(team)
-        raise _fail(f"team {team!r} is already running (supervisor pid {s.supervisor_pid}, "
-                    f"{s.endpoint}); stop it with `fdir down --team {team}` or use --team")
+    _refuse_beside(team)
     spec = RunSpec(scenario=sc, team=team, mode="realtime", speed=speed,
                    seed=sc.seed, until_stopped=True)
     if ln.needs_calibration(sc):
@@ -150,6 +147,24 @@ def up(
         _up_detached(spec, port, ready_timeout)
     else:
         _up_attached(spec, port, ready_timeout)
+
+
+def _refuse_beside(team: str) -> None:
+    """Exit 1 when team ``team`` runs, or when processes of an earlier one survived it
+    (named, with the way to end them): a new team would mix with them."""
+    try:
+        s = st.read_state(team)
+    except st.SurvivorsError as exc:
+        raise _fail(f"{exc}; not starting a new team beside them") from None
+    except st.StateError:
+        left = st.survivors(team)
+        if left:
+            raise _fail(f"team {team!r}: {st.describe(left)} of an earlier team still run "
+                        f"(its supervisor is gone); end them with `fdir down --team {team}`; "
+                        "not starting a new team beside them") from None
+        return
+    raise _fail(f"team {team!r} is already running (supervisor pid {s.supervisor_pid}, "
+                f"{s.endpoint}); stop it with `fdir down --team {team}` or use --team")
 
 
 def _hints(team: str) -> str:
@@ -216,12 +231,16 @@ def _follow(handle: ln.TeamHandle, monitor: TeamMonitor) -> int:
             while handle.running():
                 for ex in handle.exited():
                     monitor.note(ex.describe())
+                if handle.restart_if_plant_back():
+                    monitor.note("a plant is back: the team starts again")
                 monitor.wait(0.25)
                 live.update(render(monitor.snapshot(), hint=hint))
     else:
         while handle.running():
             for ex in handle.exited():
                 monitor.note(ex.describe())
+            if handle.restart_if_plant_back():
+                monitor.note("a plant is back: the team starts again")
             monitor.wait(0.25)
             for line in monitor.drain():
                 print(line, flush=True)
@@ -497,13 +516,34 @@ def net(
 # ---- down ----------------------------------------------------------------------------------
 
 
+def _end_survivors(team: str, procs: list[tuple[str, int]]) -> None:
+    """End processes of a team whose supervisor is gone (SIGTERM, then SIGKILL)."""
+    gone = ln.end_processes([pid for _name, pid in procs])
+    st.remove_state(team)
+    left = [(n, p) for n, p in procs if p not in gone]
+    if left:
+        raise _fail(f"team {team!r}: still running after SIGKILL: {st.describe(left)}")
+    out.print(f"team {team!r}: its supervisor was gone; ended {st.describe(procs)}",
+              highlight=False)
+
+
 @app.command("down")
 def down(
     team: TeamOpt = "default",
     timeout: Annotated[float, typer.Option("--timeout", min=1)] = 20.0,
 ) -> None:
     """Stop the team: every process, nothing left behind; removes its state file."""
-    state = _state(team)
+    try:
+        state = st.read_state(team)
+    except st.SurvivorsError as exc:
+        _end_survivors(team, exc.survivors)
+        return
+    except st.StateError as exc:
+        found = st.survivors(team)
+        if not found:
+            raise _fail(str(exc)) from None
+        _end_survivors(team, found)
+        return
     n = 1 + len(state.children)
     killed = ln.stop_detached(state, timeout)
     left = [c.name for c in state.children if st.pid_alive(c.pid)]

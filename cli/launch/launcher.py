@@ -38,6 +38,7 @@ from pathlib import Path
 from types import TracebackType
 
 from fdir.agents.params import CalibratedThresholds
+from fdir.cli.launch import lifeline
 from fdir.cli.launch import state as st
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.calibrate import _cache_dir, fingerprint
@@ -144,6 +145,7 @@ class ChildExit:
 
 def _child_env(extra: Mapping[str, str] | None) -> dict[str, str]:
     env = dict(os.environ)
+    env.pop(lifeline.PARENT_ENV, None)  # set per spawn, only where the child must follow us
     env["PYTHONUNBUFFERED"] = "1"
     env.update(extra or {})
     return env
@@ -163,6 +165,8 @@ class TeamHandle:
     _alive: set[str] = field(default_factory=set)
     _cond: threading.Condition = field(default_factory=threading.Condition)
     _stopped: bool = False
+    _plant_lost: bool = False
+    _plant_back: bool = False
 
     @property
     def endpoint(self) -> str:
@@ -179,10 +183,31 @@ class TeamHandle:
     def _on_liveliness(self, key: str, alive: bool) -> None:
         with self._cond:
             if alive:
+                if key == self.plant_key and self._plant_lost:
+                    self._plant_back = True
                 self._alive.add(key)
             else:
+                if key == self.plant_key and self.epoch is not None:
+                    self._plant_lost = True
                 self._alive.discard(key)
             self._cond.notify_all()
+
+    @property
+    def plant_key(self) -> str:
+        return keys.alive(self.team, "plant", 0)
+
+    def restart_if_plant_back(self) -> bool:
+        """When the plant process died and a plant is back (started again, by hand or by a
+        test), start the team again: a new Control(start), which the plant and the robots
+        holding still since the plant went take as a fresh start. True if it did."""
+        with self._cond:
+            back = self._plant_back
+            if back:
+                self._plant_back = self._plant_lost = False
+        if back:
+            _log.warning("team %r: a plant is back: starting the team again", self.team)
+            self.start()
+        return back
 
     def alive_keys(self) -> set[str]:
         with self._cond:
@@ -332,6 +357,12 @@ def start_team(
     try:
         transport.subscribe_liveliness(keys.alive_all(team), handle._on_liveliness)
         cenv = _child_env(env)
+        # Every child dies with this process, even on SIGKILL (lifeline.py); the signal
+        # follows the thread that forks, so that thread must be the one that stays.
+        cenv[lifeline.PARENT_ENV] = str(os.getpid())
+        if threading.current_thread() is not threading.main_thread():
+            _log.warning("start_team from a thread other than the main one: the team dies "
+                         "when that thread ends (PR_SET_PDEATHSIG follows the forking thread)")
         base = [sys.executable, "-m", "fdir.cli"]
         jobs: list[tuple[str, str, list[str]]] = [
             ("plant", keys.alive(team, "plant", 0),
@@ -433,6 +464,7 @@ def serve(spec_path: Path, port: int, ready_timeout: float = 60.0,
 
             while handle.running():
                 record()
+                handle.restart_if_plant_back()
                 time.sleep(0.2)  # supervision poll, not a readiness signal
             record()
             _log.warning("every process of team %r has exited", handle.team)
@@ -546,3 +578,23 @@ def stop_detached(state: st.TeamState, timeout: float = 15.0) -> list[str]:
             time.sleep(0.05)
     st.remove_state(state.team)
     return killed
+
+
+def end_processes(pids: Sequence[int], grace: float = 5.0) -> set[int]:
+    """SIGTERM each pid that still runs fdir, SIGKILL what is left after ``grace`` s; the
+    pids that are gone at the end. For survivors of a dead supervisor (not our children,
+    so they cannot be waited for: their end is observed through /proc)."""
+    for pid in pids:
+        if st.is_ours(pid):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(pid, signal.SIGTERM)
+    for sig in (signal.SIGKILL, None):
+        end = time.monotonic() + grace
+        while time.monotonic() < end and any(st.pid_alive(p) for p in pids):
+            time.sleep(0.05)  # not our children: nothing to wait() on
+        if sig is not None:
+            for pid in pids:
+                if st.is_ours(pid):
+                    with contextlib.suppress(ProcessLookupError, PermissionError):
+                        os.kill(pid, sig)
+    return {p for p in pids if not st.pid_alive(p)}

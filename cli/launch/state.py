@@ -21,6 +21,15 @@ class StateError(RuntimeError):
     """No usable state for a team (none running, or a stale file); the message says which."""
 
 
+class SurvivorsError(StateError):
+    """The team's supervisor is gone but processes it started still run (``survivors``:
+    name and pid of each)."""
+
+    def __init__(self, message: str, survivors: list[tuple[str, int]]) -> None:
+        super().__init__(message)
+        self.survivors = survivors
+
+
 class ChildInfo(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -119,10 +128,57 @@ def read_state(team: str) -> TeamState:
         raise StateError(f"{path}: unreadable team state ({exc.error_count()} errors); "
                          "remove it by hand") from None
     if not pid_alive(state.supervisor_pid):
+        left = survivors(team, state)
+        if left:
+            raise SurvivorsError(
+                f"team {team!r}: its supervisor (pid {state.supervisor_pid}) is gone but "
+                f"{describe(left)} still run; end them with `fdir down --team {team}`", left)
         remove_state(team)
         raise StateError(f"no team {team!r} is running (its supervisor, pid "
                          f"{state.supervisor_pid}, is gone; removed the stale {path})")
     return state
+
+
+def describe(procs: list[tuple[str, int]]) -> str:
+    return ", ".join(f"{name} (pid {pid})" for name, pid in procs)
+
+
+def _cmdline(pid: int) -> list[str]:
+    try:
+        raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return []
+    return raw.decode(errors="replace").split("\0")
+
+
+def _proc_name(argv: list[str]) -> str:
+    if "agent" in argv and "--id" in argv:
+        k = argv.index("--id")
+        if k + 1 < len(argv):
+            return f"robot {argv[k + 1]}"
+    return "plant" if "plant" in argv else "process"
+
+
+def survivors(team: str, state: TeamState | None = None) -> list[tuple[str, int]]:
+    """Processes of team ``team`` still running without their supervisor: the children the
+    state file names (if their pid still runs fdir), and any ``fdir.cli agent|plant`` whose
+    command line reads this team's spec file. Empty while the supervisor lives."""
+    if state is not None and pid_alive(state.supervisor_pid):
+        return []
+    found: dict[int, str] = {}
+    for c in state.children if state is not None else ():
+        if is_ours(c.pid):
+            found[c.pid] = c.name
+    spec = str(spec_path(team))
+    me = os.getpid()
+    with contextlib.suppress(OSError):
+        for entry in Path("/proc").iterdir():
+            if not entry.name.isdigit() or int(entry.name) == me:
+                continue
+            argv = _cmdline(int(entry.name))
+            if "fdir.cli" in argv and spec in argv and pid_alive(int(entry.name)):
+                found.setdefault(int(entry.name), _proc_name(argv))
+    return sorted(((name, pid) for pid, name in found.items()), key=lambda x: x[1])
 
 
 def remove_state(team: str) -> None:

@@ -22,6 +22,7 @@ from typing import Literal
 
 import numpy as np
 from fdir.agents.brain import Brain, Isolation, Resize
+from fdir.cli.launch import lifeline
 from fdir.cli.procs.clock import Clock, LockstepClock, RealtimeClock, wait_until
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.runners.exchange import Inbox
@@ -61,6 +62,8 @@ class _Shared:
     start: Control | None = None
     stop: bool = False
     dead: dict[int, float] = field(default_factory=dict)  # robot -> wall time it vanished
+    plant_alive: bool | None = None  # the plant's liveliness token (None: not seen yet)
+    restart: Control | None = None  # a new start while holding: a new plant restarts the run
 
 
 def open_transport(spec: RunSpec, loop: asyncio.AbstractEventLoop, name: str) -> ZenohTransport:
@@ -94,6 +97,8 @@ class AgentProcess:
         self.isolations: list[Isolation] = []
         self.resizes: list[Resize] = []
         self.seq = 0
+        self.holding = False  # no trusted measurement: the brain does not step
+        self.restarts = 0
         self.gate = CommandGate(f"robot {robot}", _log)
 
     # ------------------------------------------------------------------ callbacks
@@ -109,9 +114,16 @@ class AgentProcess:
         if isinstance(msg, Control):
             if msg.action == "start" and self.shared.start is None:
                 self.shared.start = msg
+            elif (msg.action == "start" and self.holding and self.shared.start is not None
+                  and msg.epoch != self.shared.start.epoch):
+                self.shared.restart = msg  # a plant is back and the team starts again
             elif msg.action == "stop":
                 self.shared.stop = True
             self.clock_notify()
+
+    def _on_plant(self, _key: str, alive: bool) -> None:
+        self.shared.plant_alive = alive
+        self.clock_notify()
 
     def _on_alive(self, key: str, alive: bool) -> None:
         rid = keys.robot_id(key)
@@ -180,6 +192,7 @@ class AgentProcess:
             transport.subscribe(keys.control(team), self._on_control)
             transport.subscribe(keys.net_cmd(team), self._on_net)
             transport.subscribe_liveliness(keys.alive_all(team, "robot"), self._on_alive)
+            transport.subscribe_liveliness(keys.alive(team, "plant", 0), self._on_plant)
             transport.declare_token(keys.alive(team, "robot", i))
             _log.info("robot %d ready (%s, team %s)", i, spec.mode, team)
             while self.shared.start is None and not self.shared.stop:
@@ -187,11 +200,24 @@ class AgentProcess:
                 await self._wake.wait()
             if self.shared.stop or self.shared.start is None:
                 return
-            if lockstep:
-                self.clock: Clock = LockstepClock(sc.dt)
-            else:
-                self.clock = RealtimeClock(sc.dt, self.shared.start.epoch, spec.speed)
-            await self._loop(transport, emu, inbox, scheduler)
+            start, excluded = self.shared.start, frozenset[int]()
+            while True:
+                if lockstep:
+                    self.clock: Clock = LockstepClock(sc.dt)
+                else:
+                    self.clock = RealtimeClock(sc.dt, start.epoch, spec.speed)
+                again = await self._loop(transport, emu, inbox, scheduler, excluded)
+                if again is None or self._stopping():
+                    break
+                # A plant is back after the plant process died: the run starts again from
+                # the scenario's start, with the members this robot still has.
+                start, excluded = again
+                self.restarts += 1
+                self.shared.restart = None
+                self.shared.latest, self.shared.latest_step = None, -1
+                _log.warning("robot %d: a plant is back: starting again from the scenario's "
+                             "start (restart %d), without robots %s", i, self.restarts,
+                             sorted(excluded) or "none")
         finally:
             emu.close()
             transport.close()
@@ -214,14 +240,23 @@ class AgentProcess:
         emu: EmulatedTransport,
         inbox: Inbox,
         scheduler: Scheduler,
-    ) -> None:
+        excluded: frozenset[int] = frozenset(),
+    ) -> tuple[Control, frozenset[int]] | None:
+        """Step until the run ends (None), or until a new start comes while the plant was
+        gone: then that start and the robots excluded so far, to start again with."""
         spec, sc = self.spec, self.spec.scenario
         team, i, dt = spec.team, self.robot, sc.dt
         lockstep = spec.mode == "lockstep"
         steps = round(sc.duration / dt)
         forever = spec.until_stopped and not lockstep
         x0 = await self._first_measurement()
-        brain = make_brain(sc, self.topology, i, self.thresholds, x0)
+        topo = self.topology.without(excluded) if excluded else self.topology
+        brain = make_brain(sc, topo, i, self.thresholds, x0)
+        self.holding = False
+        # Realtime: without a new measurement for this long the brain holds still (an input
+        # computed from stale measurements is not trusted).
+        stale_after = max(10, round(0.5 / dt))
+        seen_step, unchanged = self.shared.latest_step, 0
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
         transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
@@ -236,7 +271,7 @@ class AgentProcess:
         while (forever or k < steps) and not self.shared.stop:
 
             def ready(k: int = k) -> bool:
-                if self.shared.stop:
+                if self.shared.stop or self.shared.plant_alive is False:
                     return True
                 if k not in meas:
                     return False
@@ -247,6 +282,41 @@ class AgentProcess:
             if self._stopping():
                 break
             t = k * dt
+            if lockstep and self.shared.plant_alive is False and k not in meas:
+                _log.error("robot %d: the plant is gone at t=%.2f; a lockstep run cannot go "
+                           "on without it", i, t)
+                self.shared.stop = True
+                break
+            if not lockstep:
+                if self.shared.latest_step != seen_step:
+                    seen_step, unchanged = self.shared.latest_step, 0
+                else:
+                    unchanged += 1
+                lost = self.shared.plant_alive is False or unchanged > stale_after
+                if lost != self.holding:
+                    self.holding = lost
+                    if lost:
+                        why = ("the plant is gone (liveliness lost)"
+                               if self.shared.plant_alive is False else
+                               f"no measurement for {unchanged} ticks")
+                        _log.warning("robot %d: %s at t=%.2f: holding still (no input "
+                                     "without measurements)", i, why, t)
+                        # The plant, if it still runs, must not drive on our last input.
+                        transport.publish(input_key, Input(sender=i, seq=k, stamp=t, step=k,
+                                                           u=np.zeros(sc.dim)))
+                    else:
+                        _log.warning("robot %d: measurements again at t=%.2f: going on", i, t)
+                if self.holding:
+                    if self.shared.restart is not None:
+                        gone = set(self.topology.ids) - set(brain.members)
+                        return self.shared.restart, frozenset(gone | set(brain.isolated))
+                    now = time.monotonic()
+                    if now >= next_status:
+                        next_status = now + status_every
+                        transport.publish(status_key,
+                                          self._status(brain, emu, transport, k, t))
+                    k += 1
+                    continue
             if lockstep:
                 assert isinstance(scheduler, VirtualScheduler)
                 scheduler.run_until(t)
@@ -328,6 +398,7 @@ class AgentProcess:
             # A report is large and the session's close does not wait for it to leave: stay
             # until the launcher, which has it then, says stop (or a minute has passed).
             await wait_until(lambda: self.shared.stop, self._wake, REPORT_GRACE_S)
+        return None
 
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
@@ -376,6 +447,9 @@ class AgentProcess:
             "ticks": k,
             "rejected": sum(transport.rejected().values()),
             "refused_commands": sum(self.gate.counts().values()),
+            "plant_down": self.shared.plant_alive is False,
+            "holding": self.holding,
+            "restarts": self.restarts,
         }
         for link, stats in emu.counters_dict().items():
             for name in ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered"):
@@ -396,6 +470,15 @@ class AgentProcess:
 REPORT_GRACE_S = 60.0
 
 
+def _stop_on(sig: signal.Signals, task: asyncio.Task[None], who: str) -> None:
+    """SIGTERM / SIGINT: say so (a launcher that died sends SIGTERM, see
+    fdir.cli.launch.lifeline), then leave through the normal shutdown path."""
+    gone = lifeline.parent_gone()
+    _log.warning("%s: %s%s: stopping", who, sig.name,
+                 " (the launcher that started it is gone)" if gone else "")
+    task.cancel()
+
+
 def main(spec: RunSpec, robot: int) -> int:
     """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT."""
 
@@ -405,7 +488,7 @@ def main(spec: RunSpec, robot: int) -> int:
         assert task is not None
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError):
-                loop.add_signal_handler(sig, task.cancel)
+                loop.add_signal_handler(sig, _stop_on, sig, task, f"robot {robot}")
         await AgentProcess(spec, robot).run()
 
     with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):

@@ -18,7 +18,7 @@ import signal
 import time
 
 import numpy as np
-from fdir.cli.procs.agent import REPORT_GRACE_S, open_transport
+from fdir.cli.procs.agent import REPORT_GRACE_S, _stop_on, open_transport
 from fdir.cli.procs.clock import Clock, LockstepClock, RealtimeClock, wait_until
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.build import Streams, initial_positions
@@ -100,7 +100,9 @@ class PlantProcess:
             self.ever_alive.add(rid)
         else:
             self.alive.discard(rid)
-            _log.warning("robot %d went away at t=%.2f", rid, self.t)
+            # A dead robot does not drive on its last input: its body stops.
+            self.u[self.row[rid]] = 0.0
+            _log.warning("robot %d went away at t=%.2f: its body stops", rid, self.t)
         self._notify()
 
     def _on_fault(self, key: str, msg: Message) -> Message:
@@ -202,6 +204,8 @@ class PlantProcess:
             got = self.inputs.pop(k, {})
             for r, v in got.items():
                 u[self.row[r]] = v
+            for r in self.ever_alive - self.alive - set(got):
+                u[self.row[r]] = 0.0  # a dead robot's body stops
             self.plant.step(self.t, dt, u)
             xs[k + 1] = self.plant.x.ravel()
             phis[k] = self.plant.phi.ravel()
@@ -267,7 +271,7 @@ def main(spec: RunSpec) -> int:
         assert task is not None
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError):
-                loop.add_signal_handler(sig, task.cancel)
+                loop.add_signal_handler(sig, _stop_on, sig, task, "plant")
         await PlantProcess(spec).run()
 
     with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
