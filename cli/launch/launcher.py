@@ -93,19 +93,26 @@ def needs_calibration(sc: Scenario) -> bool:
     return not (_cache_dir() / f"{fp}.json").is_file()
 
 
-def child_settings(endpoint: str) -> ZenohSettings:
-    """How every child reaches the launcher's router."""
-    return ZenohSettings(mode=Mode.CLIENT, connect=(endpoint,), multicast_scouting=False)
+LEASE_KEY = "transport/link/tx/lease"
+
+
+def child_settings(endpoint: str, lease_ms: int | None = None) -> ZenohSettings:
+    """How every child reaches the launcher's router. ``lease_ms``: zenoh's session lease
+    (default 10 s): how long a silent process (stopped, hung) keeps its liveliness token."""
+    extra: dict[str, object] = {} if lease_ms is None else {LEASE_KEY: int(lease_ms)}
+    return ZenohSettings(mode=Mode.CLIENT, connect=(endpoint,), multicast_scouting=False,
+                         extra=extra)
 
 
 def router_settings(port: int) -> ZenohSettings:
     return ZenohSettings(mode=Mode.ROUTER, listen=(loopback(port),), multicast_scouting=False)
 
 
-def prepare_spec(spec: RunSpec, endpoint: str) -> RunSpec:
+def prepare_spec(spec: RunSpec, endpoint: str, lease_ms: int | None = None) -> RunSpec:
     """The spec handed to every child: thresholds resolved once, zenoh pointed at the
     router."""
-    return spec.with_thresholds().model_copy(update={"zenoh": child_settings(endpoint)})
+    return spec.with_thresholds().model_copy(
+        update={"zenoh": child_settings(endpoint, lease_ms)})
 
 
 @dataclass
@@ -216,6 +223,20 @@ class TeamHandle:
     def missing(self) -> list[Child]:
         alive = self.alive_keys()
         return [c for c in self.children if c.alive_key not in alive]
+
+    def restart_router(self, down_for: float = 0.0) -> None:
+        """Close the team's router and open it again on the same port after ``down_for``
+        seconds (the children reconnect by themselves): how a test, or an operator's
+        tooling, exercises a router restart without stopping the team."""
+        self.transport.close()
+        if down_for > 0:
+            time.sleep(down_for)  # the outage itself, not a wait for readiness
+        try:
+            self.transport = ZenohTransport.open(router_settings(self.port), name="launcher")
+        except TransportError as exc:
+            raise LauncherError(f"cannot reopen the zenoh router on {self.endpoint}: "
+                                f"{exc}") from None
+        self.transport.subscribe_liveliness(keys.alive_all(self.team), self._on_liveliness)
 
     def wait_ready(self, timeout: float = 30.0) -> None:
         """Return once every child's liveliness token is seen. On a timeout, or when a
@@ -335,13 +356,14 @@ def start_team(
     workdir: Path | None = None,
     env: Mapping[str, str] | None = None,
     extra_args: Sequence[str] = (),
+    lease_ms: int | None = None,
 ) -> TeamHandle:
     """Open the router on ``port``, write the child spec into ``workdir`` (default: the
     state directory) and spawn the plant and every robot. Raises :class:`PortBusyError` or
     :class:`LauncherError`; on any failure nothing is left running."""
     check_port(port)
     endpoint = loopback(port)
-    child_spec = prepare_spec(spec, endpoint)
+    child_spec = prepare_spec(spec, endpoint, lease_ms)
     team = child_spec.team
     workdir = workdir or st.state_dir()
     workdir.mkdir(parents=True, exist_ok=True)

@@ -98,6 +98,7 @@ class AgentProcess:
         self.resizes: list[Resize] = []
         self.seq = 0
         self.holding = False  # no trusted measurement: the brain does not step
+        self.excluded_by: tuple[int, ...] = ()  # neighbours whose y_hat no longer has us
         self.restarts = 0
         self.gate = CommandGate(f"robot {robot}", _log)
 
@@ -287,16 +288,20 @@ class AgentProcess:
                            "on without it", i, t)
                 self.shared.stop = True
                 break
+            if not self.excluded_by:
+                self._check_excluded(inbox, t)
             if not lockstep:
                 if self.shared.latest_step != seen_step:
                     seen_step, unchanged = self.shared.latest_step, 0
                 else:
                     unchanged += 1
-                lost = self.shared.plant_alive is False or unchanged > stale_after
+                lost = (self.shared.plant_alive is False or unchanged > stale_after
+                        or bool(self.excluded_by))
                 if lost != self.holding:
                     self.holding = lost
                     if lost:
-                        why = ("the plant is gone (liveliness lost)"
+                        why = ("the team excluded it" if self.excluded_by else
+                               "the plant is gone (liveliness lost)"
                                if self.shared.plant_alive is False else
                                f"no measurement for {unchanged} ticks")
                         _log.warning("robot %d: %s at t=%.2f: holding still (no input "
@@ -400,6 +405,22 @@ class AgentProcess:
             await wait_until(lambda: self.shared.stop, self._wake, REPORT_GRACE_S)
         return None
 
+    def _check_excluded(self, inbox: Inbox, t: float) -> None:
+        """A robot whose teammates dropped it (it was isolated, or silent: stopped, crashed
+        and restarted) learns it from their y_hat, whose members no longer hold it. It says
+        so (log, status) and does not rejoin: fdir has no protocol to re-admit a member, so
+        the team's decision stands; in real time it also holds still."""
+        i = self.robot
+        by = tuple(sorted(j for j, e in inbox.estimates.items()
+                          if i not in e.members and j not in self.shared.dead))
+        if not by:
+            return
+        self.excluded_by = by
+        _log.warning("robot %d: excluded by the team at t=%.2f (robots %s no longer count it "
+                     "as a member); rejoining is refused: a member the team excluded stays "
+                     "out%s", i, t, ", ".join(map(str, by)),
+                     "; holding still" if self.spec.mode == "realtime" else "")
+
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
         return YHat(
@@ -450,6 +471,8 @@ class AgentProcess:
             "plant_down": self.shared.plant_alive is False,
             "holding": self.holding,
             "restarts": self.restarts,
+            "excluded": bool(self.excluded_by),
+            "excluded_by": ",".join(map(str, self.excluded_by)),
         }
         for link, stats in emu.counters_dict().items():
             for name in ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered"):

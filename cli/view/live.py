@@ -142,6 +142,12 @@ class TeamMonitor:
             return
         with self._changed:
             rv = self._robot(msg.robot)
+            before = rv.status
+            for flag, on, off in _FLAG_NOTES:
+                was = bool(before.counters.get(flag)) if before is not None else False
+                now = bool(msg.counters.get(flag))
+                if now != was and (now or before is not None):
+                    self._add(f"robot {msg.robot}: {on if now else off}")
             rv.status = msg
             rv.status_wall = time.monotonic()
             t = msg.counters.get("t")
@@ -257,6 +263,20 @@ def _fmt_pos(p: tuple[float, ...] | None) -> str:
     return "-" if p is None else "(" + ", ".join(f"{v:+.2f}" for v in p[:3]) + ")"
 
 
+# Status flags a robot raises, and what the view says when one goes on / off.
+_FLAG_NOTES = (
+    ("holding", "holds still: no measurements (plant gone?)", "measurements again"),
+    ("excluded", "learned that the team excluded it", "is a member again"),
+)
+
+
+def _proc_cell(alive: bool, ever: bool, s: Status | None) -> Text:
+    if not alive:
+        return Text("DOWN" if ever else "-", "bold red")
+    flags = [name for name in ("holding", "excluded") if s is not None and s.counters.get(name)]
+    return Text("up" + "".join(f" {f.upper()}" for f in flags), "yellow" if flags else "green")
+
+
 def robots_table(snap: Snapshot) -> Table:
     ids = sorted(snap.robots)
     t = Table(title=f"team {snap.team}   t = "
@@ -278,8 +298,7 @@ def robots_table(snap: Snapshot) -> Table:
     for i in ids:
         rv = snap.robots[i]
         s = rv.status
-        proc = Text("up", "green") if rv.alive else Text("DOWN" if rv.ever_alive else "-",
-                                                           "bold red")
+        proc = _proc_cell(rv.alive, rv.ever_alive, s)
         members = ",".join(map(str, s.members)) if s else "-"
         ratios: dict[int, float] = ({m: float(r) for m, r in zip(s.members, s.ratio,
                                                                  strict=True)} if s else {})

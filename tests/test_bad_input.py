@@ -1,0 +1,93 @@
+"""Every out-of-range command or scenario value: refused with the field and the value, exit 2,
+no traceback, and with --json still a clear stderr (and nothing half-written on stdout)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from fdir.cli.commands import app
+from typer.testing import CliRunner
+
+runner = CliRunner()
+EXPERIMENT = "paper_experiment"
+
+
+def flat(text: str) -> str:
+    return " ".join(text.split())
+
+
+@pytest.mark.parametrize(
+    ("args", "part"),
+    [
+        (["--seed", "-1"], "-1"),
+        (["--net", "1-9:down"], "link '1-9': robot 9 is not in the team 1..5"),
+        (["--net", "9>1:loss=5%"], "link '9>1': robot 9 is not in the team 1..5"),
+        (["--net", "1-3:down"], "robots 1 and 3 are not neighbours"),
+        (["--net", "loss=2"], "loss"),
+        (["--port", "0", "--mode", "lockstep"], "--port"),
+        (["--duration", "1e9"], "duration"),
+    ],
+)
+def test_run_refuses_bad_values(args: list[str], part: str) -> None:
+    for extra in ([], ["--json"]):
+        res = runner.invoke(app, ["run", EXPERIMENT, "--duration", "1", *args, *extra])
+        assert res.exit_code == 2, (res.stdout, res.stderr)
+        assert res.stdout == ""
+        assert part in flat(res.stderr)
+        assert "Traceback" not in res.stderr and "Value error," not in res.stderr
+        assert res.exception is None or isinstance(res.exception, SystemExit)
+
+
+@pytest.mark.parametrize(
+    ("body", "part"),
+    [
+        ("seed = -1\n", "seed: Input should be greater than or equal to 0 (got -1)"),
+        ('[[network.links]]\nlink = "1-9"\ndown = true\n', "robot 9 is not in the team"),
+        ('[[network.links]]\nlink = "1-3"\ndown = true\n', "write 'pair:1-3'"),
+        ("duration = inf\n", "duration = inf: must be a finite number"),
+        ("[gains]\nk_o = inf\n", "gains.k_o = inf"),
+    ],
+)
+def test_scenario_file_refuses_bad_values(tmp_path: Path, body: str, part: str) -> None:
+    p = tmp_path / "bad.toml"
+    p.write_text(body)
+    res = runner.invoke(app, ["run", str(p), "--json"])
+    assert res.exit_code == 2, (res.stdout, res.stderr)
+    assert res.stdout == "" and part in flat(res.stderr)
+    assert "Traceback" not in res.stderr
+
+
+def test_pair_on_a_non_edge_is_accepted(tmp_path: Path) -> None:
+    p = tmp_path / "pair.toml"
+    p.write_text('duration = 0.5\n[[network.links]]\nlink = "pair:1-3"\ndown = true\n')
+    res = runner.invoke(app, ["run", str(p), "--json"])
+    assert res.exit_code == 0, res.stderr
+    doc = json.loads(res.stdout)
+    assert doc["calibration_s"] >= 0.0
+
+
+def test_status_json_without_a_team_prints_an_object(tmp_path: Path,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FDIR_STATE", str(tmp_path))
+    res = runner.invoke(app, ["status", "--json", "--team", "nobody"])
+    assert res.exit_code == 1
+    doc = json.loads(res.stdout)
+    assert doc["running"] is False and doc["team"] == "nobody" and "no team" in doc["error"]
+    assert "no team 'nobody'" in flat(res.stderr)
+
+
+def test_calibration_shows_progress_without_a_terminal_and_states_its_time(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FDIR_CACHE", str(tmp_path / "cache"))  # a fresh cache: it calibrates
+    res = runner.invoke(app, ["run", "paper_sim", "--duration", "1", "--json"])
+    assert res.exit_code == 0, res.stderr
+    lines = [ln for ln in res.stderr.splitlines() if "fault-free run " in ln]
+    assert len(lines) == 6 and "6/6 done" in lines[-1]
+    doc = json.loads(res.stdout)
+    assert doc["calibration_s"] > 0.0
+    # wall_s is the run's own time; the calibration before it is stated apart.
+    again = runner.invoke(app, ["run", "paper_sim", "--duration", "1", "--json"])
+    assert json.loads(again.stdout)["calibration_s"] == 0.0
+    assert "fault-free run" not in again.stderr
