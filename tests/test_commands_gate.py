@@ -66,7 +66,7 @@ def test_pair_says_a_non_edge_is_meant() -> None:
     assert net_command_error(cmd, RING.ids, RING.edges) is None
     with pytest.raises(NetSpecError, match="pair"):
         parse_net_spec("pair:*-3:down")
-    with pytest.raises(NetSpecError, match="not neighbours.*pair:1-3"):
+    with pytest.raises(NetSpecError, match=r"not neighbours.*pair:1-3"):
         check_selectors(["1-3"], RING.ids, RING.edges)
 
 

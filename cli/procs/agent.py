@@ -98,6 +98,8 @@ class AgentProcess:
         self.resizes: list[Resize] = []
         self.seq = 0
         self.holding = False  # no trusted measurement: the brain does not step
+        self._vanished: dict[int, float] = {}  # teammate -> when its token went (unconfirmed)
+        self._connected_since: float | None = 0.0  # 0.0: connected from the start
         self.excluded_by: tuple[int, ...] = ()  # neighbours whose y_hat no longer has us
         self.restarts = 0
         self.gate = CommandGate(f"robot {robot}", _log)
@@ -132,8 +134,39 @@ class AgentProcess:
             return
         if alive:
             self.shared.dead.pop(rid, None)
-        else:
-            self.shared.dead.setdefault(rid, time.time())
+            self._vanished.pop(rid, None)
+            self.clock_notify()
+        elif rid not in self.shared.dead and rid not in self._vanished:
+            # Not yet dead: every token vanishes at once when *our* link to the router goes
+            # (a router restart). Confirmed once we are connected and it is still gone.
+            self._vanished[rid] = time.time()
+            asyncio.get_running_loop().call_later(LOSS_GRACE_S, self._confirm_losses)
+
+    def _connected(self) -> bool:
+        """Our session reaches a router (client) or a peer: liveliness losses are real."""
+        try:
+            info = self._transport.session.info
+            return bool(info.routers_zid()) or bool(info.peers_zid())
+        except Exception:  # a closed session: nothing is trusted any more
+            return False
+
+    def _confirm_losses(self) -> None:
+        """A teammate whose token vanished is dead if it is still gone after the grace, while
+        we have been connected for the grace too (else: look again later)."""
+        if not self._vanished:
+            return
+        now = time.time()
+        if not self._connected():
+            self._connected_since = None
+        elif self._connected_since is None:
+            self._connected_since = now
+        ok = self._connected_since is not None and now - self._connected_since >= LOSS_GRACE_S
+        for rid, when in list(self._vanished.items()):
+            if ok and now - when >= LOSS_GRACE_S:
+                del self._vanished[rid]
+                self.shared.dead.setdefault(rid, when)
+        if self._vanished:
+            asyncio.get_running_loop().call_later(LOSS_GRACE_S / 4, self._confirm_losses)
         self.clock_notify()
 
     def _on_net(self, key: str, msg: Message) -> None:
@@ -167,6 +200,7 @@ class AgentProcess:
         self._wake = asyncio.Event()
         team, i = spec.team, self.robot
         transport = open_transport(spec, loop, f"robot{i}")
+        self._transport = transport
         lockstep = spec.mode == "lockstep"
         scheduler: Scheduler = (
             VirtualScheduler() if lockstep else AsyncioScheduler(loop, speed=spec.speed)
@@ -491,6 +525,9 @@ class AgentProcess:
 
 
 REPORT_GRACE_S = 60.0
+# A teammate's liveliness token must stay gone this long, while we are connected, before it
+# counts as dead (a router restart makes every token vanish at once for a moment).
+LOSS_GRACE_S = 0.5
 
 
 def _stop_on(sig: signal.Signals, task: asyncio.Task[None], who: str) -> None:

@@ -1,0 +1,224 @@
+"""Multi-process: the emulator survives its own faults.
+
+One team (launcher in this process, so the test can restart its router) goes through a
+router restart, a robot stopped with SIGSTOP and resumed, the plant killed and started again,
+and a robot killed; a detached team's supervisor is killed with SIGKILL. Readiness and
+every outcome come from signals (Status, Truth, liveliness tokens, exit codes), never a
+sleep; every process a test starts is reaped, even when it fails.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+from fdir.cli.launch import launcher as ln
+from fdir.cli.launch import state as st
+from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.scenario.model import load_scenario, packaged_scenario
+from fdir.cli.view.live import Snapshot, TeamMonitor
+from fdir.netem.zconfig import free_port
+from fdir.netem.zenoh_transport import ZenohTransport
+
+pytestmark = pytest.mark.multiprocess
+
+LEASE_MS = 2000  # a stopped process loses its liveliness token after this
+
+
+def _counters(s: Snapshot, i: int) -> dict[str, object]:
+    rv = s.robots[i]
+    return dict(rv.status.counters) if rv.status is not None else {}
+
+
+def _why(s: Snapshot) -> str:
+    members = {i: (rv.status.members, rv.status.counters.get("t")) if rv.status else None
+               for i, rv in s.robots.items()}
+    return f"sim t {s.sim_t}; members (and t) per robot {members}; events {s.events}"
+
+
+def _links_sum(s: Snapshot, field: str) -> int:
+    return sum(c.get(field, 0) for c in s.link_counters().values())
+
+
+@contextlib.contextmanager
+def _reaped(procs: list[subprocess.Popen[bytes]]) -> Iterator[None]:
+    try:
+        yield
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+
+
+@pytest.mark.timeout(180)
+def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path) -> None:
+    sc = load_scenario(packaged_scenario("team"))
+    team = f"h{uuid.uuid4().hex[:6]}"
+    spec = RunSpec(scenario=sc, team=team, mode="realtime", seed=sc.seed, until_stopped=True)
+    extra: list[subprocess.Popen[bytes]] = []
+    with _reaped(extra), ln.start_team(spec, port=free_port(), workdir=tmp_path,
+                                       lease_ms=LEASE_MS) as h:
+        h.wait_ready(90)
+        h.start()
+        tr = ZenohTransport.open(ln.child_settings(h.endpoint, LEASE_MS), name="test")
+        m = TeamMonitor(tr, team, sc.ids, sc.dt)
+        wait: Callable[[Callable[[Snapshot], bool], float], bool] = m.wait_for
+        try:
+            def running(after: float) -> Callable[[Snapshot], bool]:
+                return lambda s: (s.sim_t is not None and s.sim_t > after and all(
+                    rv.status is not None for rv in s.robots.values()))
+
+            assert wait(running(1.0), 40), _why(m.snapshot())
+
+            # -- the router restarts: everyone reconnects, the gap is transport loss ----------
+            gaps0 = _links_sum(m.snapshot(), "seq_gaps")
+            h.restart_router(down_for=1.0)
+            t_back = m.snapshot().sim_t or 0.0
+
+            def reconnected(s: Snapshot) -> bool:
+                return (running(t_back + 2.0)(s) and _links_sum(s, "seq_gaps") > gaps0
+                        and all(not _counters(s, i).get("holding") for i in sc.ids))
+
+            assert wait(reconnected, 40), (m.snapshot().link_counters(), _why(m.snapshot()))
+            s = m.snapshot()
+            assert _links_sum(s, "dropped") == 0, "an outage is not emulated loss"
+            assert all(rv.status is not None and rv.status.members == sc.ids
+                       for rv in s.robots.values()), "nobody excluded over a router restart"
+
+            # -- SIGSTOP robot 3: excluded; SIGCONT: it learns it and says so --------------
+            r3 = next(c for c in h.children if c.name == "robot 3")
+            os.kill(r3.pid, signal.SIGSTOP)
+            try:
+                others = (1, 2, 4, 5)
+                assert wait(lambda s: all(
+                    (x := s.robots[i].status) is not None and 3 not in x.members
+                    for i in others), 40), _why(m.snapshot())
+            finally:
+                os.kill(r3.pid, signal.SIGCONT)
+            assert wait(lambda s: bool(_counters(s, 3).get("excluded")), 30), _counters(
+                m.snapshot(), 3)
+            assert "rejoining is refused" in r3.log_path.read_text()
+
+            # -- the plant dies: robots hold still; a plant is back: they go on ------------
+            plant = next(c for c in h.children if c.name == "plant")
+            os.kill(plant.pid, signal.SIGKILL)
+            assert wait(lambda s: all(_counters(s, i).get("holding")
+                                      and _counters(s, i).get("plant_down")
+                                      for i in others), 30), _why(m.snapshot())
+            extra.append(subprocess.Popen(
+                [sys.executable, "-m", "fdir.cli", "plant", "--spec", str(h.spec_path)],
+                stdout=(tmp_path / "plant2.log").open("wb"), stderr=subprocess.STDOUT,
+                start_new_session=True))
+            with h._cond:
+                assert h._cond.wait_for(lambda: h.plant_key in h._alive, 60)
+            assert h.restart_if_plant_back()
+            assert wait(lambda s: all(_counters(s, i).get("restarts") == 1
+                                      and not _counters(s, i).get("holding")
+                                      for i in others), 40), _why(m.snapshot())
+            s = m.snapshot()
+            for i in others:
+                x = s.robots[i].status
+                assert x is not None and x.members == others, (i, x)  # exclusions kept
+            assert "holding still" in (tmp_path / f"{team}.logs" / "robot-1.log").read_text()
+
+            # -- a robot dies: the plant stops its body ------------------------------------
+            r5 = next(c for c in h.children if c.name == "robot 5")
+            os.kill(r5.pid, signal.SIGKILL)
+            assert wait(lambda s: not s.robots[5].alive, 30)
+            t_dead = m.snapshot().sim_t or 0.0
+            assert wait(running(t_dead + 0.5), 30)
+            p1 = m.snapshot().robots[5].position
+            assert wait(running(t_dead + 1.5), 30)
+            p2 = m.snapshot().robots[5].position
+            assert p1 is not None and p1 == p2, (p1, p2)
+            assert "its body stops" in (tmp_path / "plant2.log").read_text()
+        finally:
+            m.close()
+            tr.close()
+
+
+# ---- the supervisor killed with SIGKILL ---------------------------------------------------------
+
+
+def _fdir(env: dict[str, str], *args: str, timeout: float = 120.0
+          ) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "fdir.cli", *args], env=env,
+                          capture_output=True, text=True, timeout=timeout, check=False)
+
+
+def _gone_within(pids: list[int], seconds: float) -> list[int]:
+    """The pids still running after ``seconds`` (they are not our children: observed)."""
+    end = time.monotonic() + seconds
+    while time.monotonic() < end and any(st.pid_alive(p) for p in pids):
+        time.sleep(0.05)
+    return [p for p in pids if st.pid_alive(p)]
+
+
+@pytest.mark.timeout(240)
+def test_kill_9_supervisor_leaves_no_survivors_and_a_new_team_starts(tmp_path: Path) -> None:
+    state_dir = tmp_path / "state"
+    env = dict(os.environ, FDIR_STATE=str(state_dir))
+    env.pop("FDIR_TEAM", None)
+    team, port = f"k{uuid.uuid4().hex[:6]}", free_port()
+    fake: list[subprocess.Popen[bytes]] = []
+    started: list[st.TeamState] = []
+
+    def up() -> st.TeamState:
+        r = _fdir(env, "up", "--detach", "--team", team, "--port", str(port))
+        assert r.returncode == 0, r.stdout + r.stderr
+        s = st.TeamState.model_validate_json((state_dir / f"{team}.json").read_text())
+        started.append(s)
+        return s
+
+    try:
+        with _reaped(fake):
+            s = up()
+            children = [c.pid for c in s.children]
+            os.kill(s.supervisor_pid, signal.SIGKILL)
+            assert _gone_within(children, 5.0) == [], "children outlived their supervisor"
+            log = Path(s.log_dir, "robot-1.log").read_text()
+            assert "the launcher that started it is gone" in log
+
+            # A survivor of an earlier team (as a hand-started or older process would be):
+            # a new `up` refuses to start beside it and names it; `down` ends it.
+            spec = str(state_dir / f"{team}.spec.json")
+            fake.append(subprocess.Popen(
+                [sys.executable, "-c", "import time; time.sleep(120)", "fdir.cli", "agent",
+                 "--spec", spec, "--id", "2"], start_new_session=True))
+            r = _fdir(env, "up", "--detach", "--team", team, "--port", str(port))
+            assert r.returncode == 1
+            assert f"robot 2 (pid {fake[0].pid})" in r.stderr and "fdir down" in r.stderr
+            r = _fdir(env, "down", "--team", team)
+            assert r.returncode == 0, r.stderr
+            assert fake[0].wait(10) is not None
+
+            s = up()  # the same name and port: a clean new team
+            # Bad link selectors on the live team: refused, nothing sent.
+            for bad, part in (("1-9:down", "robot 9 is not in the team"),
+                              ("1-3:down", "not neighbours")):
+                r = _fdir(env, "net", bad, "--team", team)
+                assert r.returncode == 2 and part in " ".join(r.stderr.split()), r.stderr
+            r = _fdir(env, "net", "pair:1-3:down", "--team", team)
+            assert r.returncode == 0, r.stderr
+            r = _fdir(env, "status", "--json", "--team", team)
+            doc = json.loads(r.stdout)
+            assert r.returncode == 0 and doc["all_alive"], r.stdout + r.stderr
+            r = _fdir(env, "down", "--team", team)
+            assert r.returncode == 0 and "none left" in r.stdout, r.stderr
+    finally:
+        for s in started:
+            for pid in [s.supervisor_pid, *(c.pid for c in s.children)]:
+                if st.is_ours(pid):
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(pid, signal.SIGKILL)
