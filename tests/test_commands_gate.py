@@ -4,7 +4,7 @@ the y_hat messages (tests/test_netem_wire.py)."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 import pytest
 from fdir.cli.procs.agent import AgentProcess
@@ -153,8 +153,8 @@ _fault_fields = st.dictionaries(
           suppress_health_check=[HealthCheck.too_slow])
 @given(robot=st.integers(-3, 9), fault=_fault_fields,
        action=st.sampled_from(["inject", "clear"]))
-def test_fuzzed_fault_commands_are_answered_never_raised(robot: int, fault: dict[str, Any],
-                                                         action: str) -> None:
+def test_fuzzed_fault_commands_are_answered_never_raised(
+        robot: int, fault: dict[str, Any], action: Literal["inject", "clear"]) -> None:
     try:
         payload = encode(FaultCommand.model_construct(action=action, robot=robot, fault=fault,
                                                       sender=0, seq=0, stamp=0.0))
