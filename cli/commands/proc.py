@@ -38,6 +38,23 @@ TopoOpt = Annotated[TopologyKind | None, typer.Option("--topology", help="commun
 ZConfOpt = Annotated[Path | None, typer.Option("--zenoh-config", help="zenoh JSON5 config file")]
 RemoteOpt = Annotated[bool, typer.Option("--allow-remote", help="allow non-loopback endpoints")]
 ForeverOpt = Annotated[bool, typer.Option("--until-stopped", help="realtime: run until stopped")]
+CredsOpt = Annotated[Path | None, typer.Option(
+    "--credentials", help="this process's credentials file (a secure team: fdir router --secure)")]
+
+
+def _with_credentials(rs: RunSpec, path: Path | None) -> RunSpec:
+    """The spec with this process's zenoh user and password (a --secure team)."""
+    if path is None:
+        return rs
+    from fdir.cli.launch.secure import Credential
+
+    try:
+        cred = Credential.read(path)
+    except ValueError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(code=2) from None
+    zs = rs.zenoh.model_copy(update={"extra": {**rs.zenoh.extra, **cred.zenoh_extra()}})
+    return rs.model_copy(update={"zenoh": zs})
 
 
 def _spec(
@@ -110,11 +127,12 @@ def agent(
     zenoh_config: ZConfOpt = None,
     allow_remote: RemoteOpt = False,
     until_stopped: ForeverOpt = False,
+    credentials: CredsOpt = None,
 ) -> None:
     """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped."""
     options = dict(locals())
-    del options["robot"]
-    rs = _spec(**options)
+    del options["robot"], options["credentials"]
+    rs = _with_credentials(_spec(**options), credentials)
     _logging()
     from fdir.cli.procs.agent import main
 
@@ -139,9 +157,12 @@ def plant(
     zenoh_config: ZConfOpt = None,
     allow_remote: RemoteOpt = False,
     until_stopped: ForeverOpt = False,
+    credentials: CredsOpt = None,
 ) -> None:
     """Run the plant (dynamics, measurement noise, faults) until the run ends or it is stopped."""
-    rs = _spec(**locals())
+    options = dict(locals())
+    del options["credentials"]
+    rs = _with_credentials(_spec(**options), credentials)
     _logging()
     from fdir.cli.procs.plant import main
 
@@ -156,18 +177,57 @@ def router(
     ] = None,
     allow_remote: RemoteOpt = False,
     zenoh_config: ZConfOpt = None,
+    secure: Annotated[bool, typer.Option(
+        "--secure", help="authenticate every process and apply the team's access control")
+    ] = False,
+    credentials: Annotated[Path | None, typer.Option(
+        "--credentials", help="--secure: the team's credentials directory (created with "
+        "--team and --robots when it does not exist yet)")] = None,
+    team: Annotated[str | None, typer.Option("--team", help="--secure: the team's name")] = None,
+    robots: Annotated[int | None, typer.Option("--robots", min=1, help="--secure: team size")
+                      ] = None,
 ) -> None:
     """Run a Zenoh router (embedded, no other binary) for processes on several machines."""
     import signal
     import threading
 
+    from fdir.cli.launch.secure import TeamCredentials
     from fdir.netem.errors import TransportError, ZenohConfigError
     from fdir.netem.zenoh_transport import ZenohTransport
 
+    extra: dict[str, object] = {}
+    if secure:
+        if credentials is None:
+            typer.echo("error: --secure needs --credentials DIR", err=True)
+            raise typer.Exit(code=2)
+        try:
+            if (credentials / "team.json").is_file():
+                tc = TeamCredentials.open(credentials)
+                if team is not None and team != tc.team:
+                    typer.echo(f"error: {credentials} holds the credentials of team "
+                               f"{tc.team!r}, not {team!r}", err=True)
+                    raise typer.Exit(code=2)
+            else:
+                if team is None or robots is None:
+                    typer.echo(f"error: {credentials} holds no credentials yet: give --team "
+                               "and --robots to create them", err=True)
+                    raise typer.Exit(code=2)
+                tc = TeamCredentials.create(team, range(1, robots + 1), credentials)
+                typer.echo(f"credentials for team {team!r} written to {credentials}: give "
+                           "each process only its own file (--credentials):")
+                for user in tc.users:
+                    typer.echo(f"  {user:>10}: {tc.path(user)}")
+        except ValueError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(code=2) from None
+        extra = tc.router_extra()
+    elif credentials is not None:
+        typer.echo("error: --credentials is for --secure", err=True)
+        raise typer.Exit(code=2)
     try:
         zs = ZenohSettings(
             mode=ZMode.ROUTER, listen=tuple(listen or ("tcp/127.0.0.1:7447",)),
-            config_file=zenoh_config, allow_remote=allow_remote,
+            config_file=zenoh_config, allow_remote=allow_remote, extra=extra,
         )
         transport = ZenohTransport.open(zs, name="router")
     except (ValueError, ZenohConfigError, TransportError) as exc:

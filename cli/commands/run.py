@@ -135,9 +135,17 @@ def run(
                      help="router port for lockstep/realtime (default: a free one)"),
     ] = None,
     json_out: JsonOpt = False,
+    secure: Annotated[bool, typer.Option(
+        "--secure", help="lockstep/realtime: credentials per process and access control "
+        "(see fdir up --secure)")] = False,
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
     sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net)
+    if secure and mode is RunMode.INPROCESS:
+        err.print("[red]error:[/red] --secure is for --mode lockstep or realtime (processes "
+                  "over zenoh); an in-process run has no network to secure",
+                  markup=True, highlight=False)
+        raise typer.Exit(code=2)
     show = _progress_wanted(json_out)
     try:
         with Progress(
@@ -188,6 +196,7 @@ def run(
                     port=port or free_port(),
                     thresholds_source=next(iter(thresholds.values())).source,
                     progress=progress,
+                    secure=secure,
                 )
     except ScenarioError as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)

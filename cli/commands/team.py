@@ -20,6 +20,7 @@ import typer
 from fdir.agents.topology import TopologyKind
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch import state as st
+from fdir.cli.launch.secure import OPERATOR, TeamCredentials
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.calibrate import CalibrationProgress
 from fdir.cli.scenario.model import (
@@ -71,8 +72,15 @@ def _state(team: str, json_out: bool = False) -> st.TeamState:
 
 
 def _connect(state: st.TeamState) -> ZenohTransport:
+    settings = ln.child_settings(state.endpoint)
+    if state.credentials_dir is not None:  # --secure: the operator's credentials
+        try:
+            cred = TeamCredentials.open(Path(state.credentials_dir)).credential(OPERATOR)
+        except ValueError as exc:
+            raise _fail(f"team {state.team!r} is secure: {exc}") from None
+        settings = settings.model_copy(update={"extra": cred.zenoh_extra()})
     try:
-        return ZenohTransport.open(ln.child_settings(state.endpoint), name="fdir-cli")
+        return ZenohTransport.open(settings, name="fdir-cli")
     except TransportError as exc:
         raise _fail(f"team {state.team!r}: cannot reach its router at {state.endpoint}: "
                     f"{exc}") from None
@@ -123,6 +131,10 @@ def up(
         "--net", help="link emulation from the start, e.g. delay=50ms,loss=10%")] = None,
     ready_timeout: Annotated[float, typer.Option(
         "--ready-timeout", min=1, help="seconds to wait for every process to be up")] = 60.0,
+    secure: Annotated[bool, typer.Option(
+        "--secure", help="credentials per process and access control: robot i may publish "
+        "only its own keys, only the plant measurements, only the operator faults and "
+        "network changes")] = False,
 ) -> None:
     """Start a team (router, plant, robots) that runs until stopped, with a live view."""
     sc = _scenario(scenario, robots, topology, seed, net)
@@ -144,9 +156,9 @@ def up(
     except ScenarioError as exc:
         raise _fail(str(exc), 2) from None
     if detach:
-        _up_detached(spec, port, ready_timeout)
+        _up_detached(spec, port, ready_timeout, secure)
     else:
-        _up_attached(spec, port, ready_timeout)
+        _up_attached(spec, port, ready_timeout, secure)
 
 
 def _refuse_beside(team: str) -> None:
@@ -173,9 +185,9 @@ def _hints(team: str) -> str:
             f"status: fdir status{t}   stop: fdir down{t}")
 
 
-def _up_detached(spec: RunSpec, port: int, ready_timeout: float) -> None:
+def _up_detached(spec: RunSpec, port: int, ready_timeout: float, secure: bool) -> None:
     try:
-        s = ln.start_detached(spec, port, ready_timeout)
+        s = ln.start_detached(spec, port, ready_timeout, secure)
     except ln.LauncherError as exc:
         raise _fail(str(exc)) from None
     out.print(f"team {s.team!r} is up: plant + {len(s.robots)} robots on {s.endpoint} "
@@ -183,12 +195,12 @@ def _up_detached(spec: RunSpec, port: int, ready_timeout: float) -> None:
     out.print(_hints(s.team), highlight=False)
 
 
-def _up_attached(spec: RunSpec, port: int, ready_timeout: float) -> None:
+def _up_attached(spec: RunSpec, port: int, ready_timeout: float, secure: bool) -> None:
     restore = ln.install_stop_signals()
     code = 0
     try:
         try:
-            handle = ln.start_team(spec, port=port)
+            handle = ln.start_team(spec, port=port, secure=secure)
         except ln.LauncherError as exc:
             raise _fail(str(exc)) from None
         with handle:
@@ -257,9 +269,10 @@ def serve_cmd(
     spec: Annotated[Path, typer.Option("--spec", help="RunSpec JSON")],
     port: Annotated[int, typer.Option("--port")] = ln.DEFAULT_PORT,
     ready_timeout: Annotated[float, typer.Option("--ready-timeout")] = 60.0,
+    secure: Annotated[bool, typer.Option("--secure")] = False,
 ) -> None:
     """(internal) The supervisor of a detached team."""
-    raise typer.Exit(code=ln.serve_main(spec, port, ready_timeout))
+    raise typer.Exit(code=ln.serve_main(spec, port, ready_timeout, secure))
 
 
 # ---- inject --------------------------------------------------------------------------------

@@ -40,6 +40,7 @@ from types import TracebackType
 from fdir.agents.params import CalibratedThresholds
 from fdir.cli.launch import lifeline
 from fdir.cli.launch import state as st
+from fdir.cli.launch.secure import PLANT, TeamCredentials, robot_user
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.calibrate import _cache_dir, fingerprint
 from fdir.cli.scenario.model import Scenario
@@ -104,8 +105,12 @@ def child_settings(endpoint: str, lease_ms: int | None = None) -> ZenohSettings:
                          extra=extra)
 
 
-def router_settings(port: int) -> ZenohSettings:
-    return ZenohSettings(mode=Mode.ROUTER, listen=(loopback(port),), multicast_scouting=False)
+def router_settings(port: int, credentials: TeamCredentials | None = None) -> ZenohSettings:
+    """The launcher's router; with ``credentials`` (``--secure``) it authenticates every
+    session and applies the team's access control (cli/launch/secure.py)."""
+    extra = {} if credentials is None else credentials.router_extra()
+    return ZenohSettings(mode=Mode.ROUTER, listen=(loopback(port),), multicast_scouting=False,
+                         extra=extra)
 
 
 def prepare_spec(spec: RunSpec, endpoint: str, lease_ms: int | None = None) -> RunSpec:
@@ -168,6 +173,7 @@ class TeamHandle:
     transport: ZenohTransport
     log_dir: Path
     children: list[Child] = field(default_factory=list)
+    credentials: TeamCredentials | None = None  # --secure
     epoch: float | None = None
     _alive: set[str] = field(default_factory=set)
     _cond: threading.Condition = field(default_factory=threading.Condition)
@@ -232,7 +238,8 @@ class TeamHandle:
         if down_for > 0:
             time.sleep(down_for)  # the outage itself, not a wait for readiness
         try:
-            self.transport = ZenohTransport.open(router_settings(self.port), name="launcher")
+            self.transport = ZenohTransport.open(router_settings(self.port, self.credentials),
+                                                 name="launcher")
         except TransportError as exc:
             raise LauncherError(f"cannot reopen the zenoh router on {self.endpoint}: "
                                 f"{exc}") from None
@@ -357,6 +364,7 @@ def start_team(
     env: Mapping[str, str] | None = None,
     extra_args: Sequence[str] = (),
     lease_ms: int | None = None,
+    secure: bool = False,
 ) -> TeamHandle:
     """Open the router on ``port``, write the child spec into ``workdir`` (default: the
     state directory) and spawn the plant and every robot. Raises :class:`PortBusyError` or
@@ -371,11 +379,13 @@ def start_team(
     child_spec.write(spec_file)
     logs = workdir / f"{team}.logs"
     logs.mkdir(parents=True, exist_ok=True)
+    creds = (TeamCredentials.create(team, child_spec.scenario.ids, workdir / f"{team}.creds")
+             if secure else None)
     try:
-        transport = ZenohTransport.open(router_settings(port), name="launcher")
+        transport = ZenohTransport.open(router_settings(port, creds), name="launcher")
     except TransportError as exc:
         raise LauncherError(f"cannot start the zenoh router on {endpoint}: {exc}") from None
-    handle = TeamHandle(child_spec, spec_file, port, transport, logs)
+    handle = TeamHandle(child_spec, spec_file, port, transport, logs, credentials=creds)
     try:
         transport.subscribe_liveliness(keys.alive_all(team), handle._on_liveliness)
         cenv = _child_env(env)
@@ -386,11 +396,16 @@ def start_team(
             _log.warning("start_team from a thread other than the main one: the team dies "
                          "when that thread ends (PR_SET_PDEATHSIG follows the forking thread)")
         base = [sys.executable, "-m", "fdir.cli"]
+
+        def creds_of(user: str) -> list[str]:
+            return [] if creds is None else ["--credentials", str(creds.path(user))]
+
         jobs: list[tuple[str, str, list[str]]] = [
             ("plant", keys.alive(team, "plant", 0),
-             [*base, "plant", "--spec", str(spec_file), *extra_args])]
+             [*base, "plant", "--spec", str(spec_file), *creds_of(PLANT), *extra_args])]
         jobs += [(f"robot {i}", keys.alive(team, "robot", i),
-                  [*base, "agent", "--spec", str(spec_file), "--id", str(i), *extra_args])
+                  [*base, "agent", "--spec", str(spec_file), "--id", str(i),
+                   *creds_of(robot_user(i)), *extra_args])
                  for i in child_spec.scenario.ids]
         leader = 0
         for name, alive_key, argv in jobs:
@@ -424,6 +439,8 @@ def state_of(handle: TeamHandle, *, detached: bool) -> st.TeamState:
                        for c in handle.children),
         spec_path=str(handle.spec_path), log_dir=str(handle.log_dir), detached=detached,
         started=time.time(), network=handle.spec.scenario.network,
+        credentials_dir=(None if handle.credentials is None
+                         else str(handle.credentials.directory)),
     )
 
 
@@ -446,14 +463,15 @@ def install_stop_signals() -> Callable[[], None]:
 
 
 def serve(spec_path: Path, port: int, ready_timeout: float = 60.0,
-          report: Callable[[dict[str, object]], None] | None = None) -> int:
+          report: Callable[[dict[str, object]], None] | None = None,
+          secure: bool = False) -> int:
     """The supervisor (``fdir _serve``): start the team, report readiness once through
     ``report``, then supervise until SIGTERM / SIGINT / SIGHUP; always stops and reaps."""
     install_stop_signals()
     spec = RunSpec.read(spec_path)
     say = report or (lambda _d: None)
     try:
-        handle = start_team(spec, port=port)
+        handle = start_team(spec, port=port, secure=secure)
     except LauncherError as exc:
         say({"ready": False, "error": str(exc)})
         return 1
@@ -504,7 +522,7 @@ def serve(spec_path: Path, port: int, ready_timeout: float = 60.0,
     return 0
 
 
-def serve_main(spec_path: Path, port: int, ready_timeout: float) -> int:
+def serve_main(spec_path: Path, port: int, ready_timeout: float, secure: bool = False) -> int:
     """``fdir _serve`` entry: the readiness line goes to stdout (a pipe to ``fdir up
     --detach``), which is then pointed at /dev/null so a parent that has gone cannot
     break us with EPIPE."""
@@ -521,10 +539,11 @@ def serve_main(spec_path: Path, port: int, ready_timeout: float) -> int:
         os.dup2(devnull, 1)
         os.close(devnull)
 
-    return serve(spec_path, port, ready_timeout, report)
+    return serve(spec_path, port, ready_timeout, report, secure)
 
 
-def start_detached(spec: RunSpec, port: int, ready_timeout: float = 60.0) -> st.TeamState:
+def start_detached(spec: RunSpec, port: int, ready_timeout: float = 60.0,
+                   secure: bool = False) -> st.TeamState:
     """Start ``fdir _serve`` in a session of its own and return its state once the team is
     ready; raise :class:`LauncherError` with the supervisor's reason otherwise."""
     check_port(port)
@@ -536,7 +555,7 @@ def start_detached(spec: RunSpec, port: int, ready_timeout: float = 60.0) -> st.
     with log_path.open("ab") as log:
         p = subprocess.Popen(
             [sys.executable, "-m", "fdir.cli", "_serve", "--spec", str(path), "--port",
-             str(port), "--ready-timeout", str(ready_timeout)],
+             str(port), "--ready-timeout", str(ready_timeout), *(["--secure"] if secure else [])],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log,
             env=_child_env(None), start_new_session=True,
         )

@@ -56,6 +56,7 @@ class TeamState(BaseModel):
     started: float = 0.0
     network: NetworkConfig = NetworkConfig()
     exits: dict[str, int] = {}  # child name -> exit code, as the supervisor saw it
+    credentials_dir: str | None = None  # --secure: the team's credentials (secure.py)
 
 
 def state_dir() -> Path:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 from fdir.agents.brain import Isolation, Resize
-from fdir.cli.launch.launcher import start_team
+from fdir.cli.launch.launcher import TeamHandle, start_team
 from fdir.cli.procs.runspec import Mode, RunSpec
 from fdir.cli.runners.inprocess import RunResult, healthy_ids
 from fdir.cli.scenario.model import Scenario
@@ -40,7 +40,11 @@ def run_distributed(
     workdir: Path | None = None,
     timeout: float | None = None,
     progress: Callable[[float], None] | None = None,
+    secure: bool = False,
+    before_start: Callable[[TeamHandle], None] | None = None,
 ) -> RunResult:
+    """``secure``: credentials per process and the team's access control (``--secure``);
+    ``before_start(handle)``: called once every process is up, before the start."""
     team = team or f"run{port}"
     spec = RunSpec(
         scenario=sc,
@@ -73,12 +77,14 @@ def run_distributed(
                 progress(float(t))
 
     budget = timeout if timeout is not None else max(120.0, 4 * sc.duration / speed + 60.0)
-    with start_team(spec, port=port, workdir=workdir) as handle:
+    with start_team(spec, port=port, workdir=workdir, secure=secure) as handle:
         tr = handle.transport
         tr.subscribe(keys.all_robots(team, keys.Channel.REPORT), on_report)
         tr.subscribe(keys.plant_report(team), on_report)
         tr.subscribe(keys.all_robots(team, keys.Channel.STATUS), on_status)
         handle.wait_ready(timeout=60.0)
+        if before_start is not None:
+            before_start(handle)
         t0 = time.perf_counter()
         handle.start()
         deadline = time.monotonic() + budget
