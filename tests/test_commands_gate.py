@@ -13,11 +13,11 @@ from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.model import ScenarioError, load_scenario, packaged_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.netem import keys
+from fdir.netem.clock import Clock
 from fdir.netem.commands import REFUSED, fault_command_spec, net_command_error
 from fdir.netem.config import NetworkConfig, check_selectors, parse_net_spec
 from fdir.netem.emulator import EmulatedTransport
 from fdir.netem.errors import NetSpecError, WireError
-from fdir.netem.scheduler import VirtualScheduler
 from fdir.netem.transport import MemoryBus
 from fdir.netem.wire import FaultAck, FaultCommand, Limits, NetCommand, decode, encode
 from fdir.plant.faults import FaultError
@@ -33,9 +33,9 @@ RING = SC.topology()
 
 def _agent() -> AgentProcess:
     a = AgentProcess(SPEC, 1)
-    a.emu = EmulatedTransport(MemoryBus().transport(), team=TEAM, robot=1,
-                              scheduler=VirtualScheduler(), listen_commands=False,
-                              sources=a.neighbours)
+    a._emu = EmulatedTransport(MemoryBus().transport(), team=TEAM, robot=1,
+                               scheduler=Clock(SC.dt), listen_commands=False,
+                               sources=a.neighbours)
     return a
 
 

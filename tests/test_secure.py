@@ -12,6 +12,7 @@ import pytest
 from fdir.agents.params import Detection
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch.secure import OPERATOR, access_control, robot_user
+from fdir.cli.procs.runspec import Mode
 from fdir.cli.runners.distributed import run_distributed
 from fdir.cli.runners.inprocess import run_inprocess
 from fdir.cli.scenario.calibrate import resolve_thresholds
@@ -105,7 +106,7 @@ def test_secure_team_refuses_intruders_and_runs_undisturbed(tmp_path: Path) -> N
         threads.append(t)
 
     try:
-        res = run_distributed(sc, table, mode="lockstep", seed=sc.seed, port=free_port(),
+        res = run_distributed(sc, table, mode=Mode.LOCKSTEP, seed=sc.seed, port=free_port(),
                               workdir=tmp_path, secure=True, before_start=intrude,
                               timeout=150.0)
     finally:
