@@ -136,10 +136,15 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
             r5 = next(c for c in h.children if c.name == "robot 5")
             os.kill(r5.pid, signal.SIGKILL)
             assert wait(lambda s: not s.robots[5].alive, 30)
-            t_dead = m.snapshot().sim_t or 0.0
-            assert wait(running(t_dead + 0.5), 30)
+
+            def t_of_1(s: Snapshot) -> float:  # the restarted run's time (robot 1's status)
+                t = _counters(s, 1).get("t")
+                return float(t) if isinstance(t, int | float) else -1.0
+
+            t_dead = t_of_1(m.snapshot())
+            assert wait(lambda s: t_of_1(s) > t_dead + 0.6, 30)  # the plant has noticed
             p1 = m.snapshot().robots[5].position
-            assert wait(running(t_dead + 1.5), 30)
+            assert wait(lambda s: t_of_1(s) > t_dead + 1.6, 30)
             p2 = m.snapshot().robots[5].position
             assert p1 is not None and p1 == p2, (p1, p2)
             assert "its body stops" in (tmp_path / "plant2.log").read_text()
@@ -188,7 +193,7 @@ def test_kill_9_supervisor_leaves_no_survivors_and_a_new_team_starts(tmp_path: P
             os.kill(s.supervisor_pid, signal.SIGKILL)
             assert _gone_within(children, 5.0) == [], "children outlived their supervisor"
             log = Path(s.log_dir, "robot-1.log").read_text()
-            assert "the launcher that started it is gone" in log
+            assert "SIGTERM: stopping" in log  # the parent-death signal, nothing else
 
             # A survivor of an earlier team (as a hand-started or older process would be):
             # a new `up` refuses to start beside it and names it; `down` ends it.

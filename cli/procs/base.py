@@ -228,11 +228,9 @@ class ProcessBase:
 
 
 def _stop_on(sig: signal.Signals, task: asyncio.Task[None], who: str) -> None:
-    """SIGTERM / SIGINT: say so (a launcher that died sends SIGTERM, see
+    """SIGTERM / SIGINT: say so (a launcher that dies sends SIGTERM, see
     fdir.cli.launch.lifeline), then leave through the normal shutdown path."""
-    gone = lifeline.parent_gone()
-    _log.warning("%s: %s%s: stopping", who, sig.name,
-                 " (the launcher that started it is gone)" if gone else "")
+    _log.warning("%s: %s: stopping", who, sig.name)
     task.cancel()
 
 
@@ -250,4 +248,6 @@ def run_process(proc: ProcessBase) -> int:
 
     with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
         asyncio.run(runner())
+    if lifeline.parent_gone():  # checked last: the kernel signals while the parent is dying
+        _log.warning("%s: the launcher that started it is gone; exiting with it", proc.name)
     return 0
