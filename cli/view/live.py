@@ -148,6 +148,9 @@ class TeamMonitor:
                 now = bool(msg.counters.get(flag))
                 if now != was and (now or before is not None):
                     self._add(f"robot {msg.robot}: {on if now else off}")
+            if before is not None and (msg.counters.get("restarts")
+                                       != before.counters.get("restarts")):
+                self._sim_t = None  # the team started again (a new plant): time from 0
             rv.status = msg
             rv.status_wall = time.monotonic()
             t = msg.counters.get("t")
