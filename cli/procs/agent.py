@@ -180,10 +180,6 @@ class AgentProcess(ProcessBase):
         topo = self.topology.without(excluded) if excluded else self.topology
         brain = make_brain(sc, topo, i, self.thresholds, x0)
         self.holding = False
-        # Real time: without a new measurement for this long the brain holds still (an
-        # input computed from stale measurements is not trusted).
-        stale_after = max(10, round(0.5 / dt))
-        seen_step, unchanged = self.latest_step, 0
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
         transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
@@ -214,14 +210,12 @@ class AgentProcess(ProcessBase):
             if not self.excluded_by:
                 self._check_excluded(t)
             if not lockstep:
-                if self.latest_step != seen_step:
-                    seen_step, unchanged = self.latest_step, 0
-                else:
-                    unchanged += 1
-                lost = (self.plant_alive is False or unchanged > stale_after
-                        or bool(self.excluded_by))
+                # No input is trusted without measurements: with the plant gone (or this
+                # robot excluded) the brain holds still. A plant that is merely late is
+                # not a reason: the robot steps on the newest measurement, as always.
+                lost = self.plant_alive is False or bool(self.excluded_by)
                 if lost != self.holding:
-                    self._hold(transport, lost, k, t, unchanged)
+                    self._hold(transport, lost, k, t)
                 if self.holding:
                     if self.restart is not None:
                         gone = set(self.topology.ids) - set(brain.members)
@@ -315,7 +309,7 @@ class AgentProcess(ProcessBase):
             await self.linger()
         return None
 
-    def _hold(self, transport: Transport, hold: bool, k: int, t: float, unchanged: int) -> None:
+    def _hold(self, transport: Transport, hold: bool, k: int, t: float) -> None:
         """Start or end holding still (real time): no brain step, a zero input, said so."""
         self.holding = hold
         i = self.robot
@@ -323,8 +317,7 @@ class AgentProcess(ProcessBase):
             _log.warning("robot %d: measurements again at t=%.2f: going on", i, t)
             return
         why = ("the team excluded it" if self.excluded_by else
-               "the plant is gone (liveliness lost)" if self.plant_alive is False else
-               f"no measurement for {unchanged} ticks")
+               "the plant is gone (liveliness lost)")
         _log.warning("robot %d: %s at t=%.2f: holding still (no input it can trust)", i, why, t)
         # A plant that still runs must not drive on our last input.
         transport.publish(keys.input_(self.spec.team, i),
