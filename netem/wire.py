@@ -8,12 +8,13 @@ Arrays travel as ``[shape, raw little-endian float64 bytes]``, tuples as arrays,
 maps. Sender id 0 is infrastructure (plant, launcher, CLI); robots are 1..N.
 
 :func:`decode` validates everything and raises :class:`~fdir.netem.errors.WireError` (and nothing
-else) with a stable ``reason`` code from :data:`REASONS`. One set of checks (the functions
-below), two callers: pydantic's validators for every kind, and one straight-line decoder for
-each hot kind (YHat, Measurement, Input: several a tick per robot), which skips pydantic's
-per-message overhead. tests/test_netem_wire.py proves both accept the same payloads and build
-equal messages. Receivers count rejections with a :class:`RejectCounter`, which logs once per
-reason.
+else) with a stable ``reason`` code from :data:`REASONS`. The rules live in the models'
+validators. The hot kinds (YHat, Measurement, Input: several a tick per robot) first meet a
+fast predicate that builds the message without pydantic's per-message overhead; whatever it
+does not accept goes through pydantic, which names the reason (or accepts it after all: the
+predicate is an optimisation, never the judge). tests/test_netem_wire.py proves the two
+accept exactly the same payloads and build equal messages. Receivers count rejections with a
+:class:`RejectCounter`, which logs once per reason.
 """
 
 from __future__ import annotations
@@ -353,7 +354,9 @@ class NetCommand(Message):
 
 
 class Status(Message):
-    """A robot's periodic report: members, whom it isolated, ||r_k|| / mu_k per member."""
+    """A robot's periodic report: members, whom it isolated, ||r_k|| / mu_k per member,
+    and its decisions so far with their times (``isolations`` as [robot, t] pairs,
+    ``resizes`` as [removed, t] pairs), so a monitor that joins late still sees them."""
 
     KIND: ClassVar[int] = 8
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.STATUS
@@ -364,9 +367,13 @@ class Status(Message):
     isolated: tuple[int, ...] = ()
     ratio: Array
     counters: dict[str, Scalar] = {}
+    isolations: tuple[tuple[int, float], ...] = ()
+    resizes: tuple[tuple[int, float], ...] = ()
 
     def _check(self, lim: Limits) -> None:
         _check_robot(self.robot, "robot", lim)
+        for k, _t in (*self.isolations, *self.resizes):
+            _check_robot(k, "isolations/resizes robot", lim)
         if self.sender != self.robot:
             raise WireError("sender_mismatch", f"sender {self.sender} != robot {self.robot}")
         _check_ids(self.members, "members", lim)
@@ -564,8 +571,8 @@ def trusted_yhat(sender: int, seq: int, stamp: float, step: int, members: tuple[
 
 
 # The hot decoders: one predicate over the whole message, no call per field. A message it
-# does not accept goes to pydantic, which accepts it after all (the fuzz test proves it never
-# does) or names the reason. So the reasons and the rules live in one place, the models.
+# does not accept goes to pydantic, which names the reason (and which, the agreement test
+# shows, never accepts what the predicate refused). The rules live in one place, the models.
 
 
 def _finite(data: bytes, count: int) -> bool:

@@ -12,6 +12,7 @@ if isolated at that instant.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import time
 from typing import Literal
@@ -26,7 +27,7 @@ from fdir.netem import keys
 from fdir.netem.commands import CommandGate, net_command_error
 from fdir.netem.emulator import EmulatedTransport
 from fdir.netem.errors import NetSpecError
-from fdir.netem.transport import Transport
+from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
     Control,
     Event,
@@ -37,6 +38,7 @@ from fdir.netem.wire import (
     Report,
     Status,
     YHat,
+    trusted_yhat,
 )
 from numpy.typing import NDArray
 
@@ -71,6 +73,7 @@ class AgentProcess(ProcessBase):
         self.plant_alive: bool | None = None  # the plant's liveliness token (None: not seen)
         self.excluded_by: tuple[int, ...] = ()  # neighbours whose y_hat no longer has us
         self.restarts = 0  # times the team started again after the plant was gone
+        self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
 
     # ------------------------------------------------------------------ callbacks
     def _on_meas(self, _key: str, msg: Message) -> None:
@@ -103,6 +106,12 @@ class AgentProcess(ProcessBase):
                 why = str(exc)
         self.gate.refuse(key, why)
 
+    def _take_meas(self) -> None:
+        assert self._meas_box is not None
+        for _key, msg in self._meas_box.drain():
+            if isinstance(msg, Measurement) and msg.step >= self.latest_step:
+                self.latest, self.latest_step = msg.x_m, msg.step
+
     @property
     def emu(self) -> EmulatedTransport:
         assert self._emu is not None
@@ -124,13 +133,19 @@ class AgentProcess(ProcessBase):
             clock="stamp" if lockstep else "arrival",
             listen_commands=False,  # self._on_net: checked against the team first
             sources=self.neighbours,
+            # Realtime: nobody waits for an arrival, so none wakes anything; the loop reads
+            # what came once per tick (pump, drain).
+            poll=not lockstep,
         )
         for j in self.neighbours:
             emu.subscribe(keys.yhat(spec.team, j), self.inbox.put)
-        emu.add_arrival_listener(self._on_arrival)
-        transport.subscribe(keys.meas(spec.team, i), self._on_meas)
         transport.subscribe(keys.net_cmd(spec.team), self._on_net)
         transport.subscribe_liveliness(keys.alive(spec.team, "plant", 0), self._on_plant)
+        if lockstep:
+            emu.add_arrival_listener(self._on_arrival)
+            transport.subscribe(keys.meas(spec.team, i), self._on_meas)
+        else:
+            self._meas_box = transport.mailbox(keys.meas(spec.team, i), 1)
 
     def teardown(self) -> None:
         if self._emu is not None:
@@ -144,8 +159,14 @@ class AgentProcess(ProcessBase):
         if self.lockstep:
             await self.waker.wait(lambda: 0 in self.meas or self.stop)
             return None if self.stop else self.meas[0]
-        await self.waker.wait(lambda: self.latest is not None or self.stop)
-        return None if self.stop else self.latest
+        # Realtime: the plant's first measurement comes at its first tick; look for it at a
+        # tenth of a tick (the loop's own timer: nothing else wakes it in realtime).
+        pause = self.spec.scenario.dt / self.spec.speed / 10
+        while True:
+            self._take_meas()
+            if self.latest is not None or self.stopping():
+                return None if self.stopping() else self.latest
+            await asyncio.sleep(pause)
 
     async def body(self, transport: Transport) -> None:
         excluded: frozenset[int] = frozenset()
@@ -159,6 +180,8 @@ class AgentProcess(ProcessBase):
             self.restarts += 1
             self.restart = None
             self.start = start
+            if self._meas_box is not None:
+                self._meas_box.drain()  # the old plant's last measurement: not the new one's
             self.latest, self.latest_step = None, -1
             self.clock.start(start.epoch)
             _log.warning("robot %d: a plant is back: starting again from the scenario's start "
@@ -201,6 +224,8 @@ class AgentProcess(ProcessBase):
             if self.stopping():
                 break
             t = k * dt
+            if not lockstep:
+                emu.pump()
             clock.run_until(t)
             if lockstep and self.plant_alive is False and k not in meas:
                 _log.error("robot %d: the plant is gone at t=%.2f; a lockstep run cannot go "
@@ -230,10 +255,10 @@ class AgentProcess(ProcessBase):
                 x_m = meas.pop(k)
                 received = estimates
             else:
+                self._take_meas()
                 assert self.latest is not None
                 x_m = self.latest
-                # A snapshot: zenoh's thread may write a slot meanwhile (dict() is atomic).
-                received = dict(estimates)
+                received = estimates
             if self.gone:
                 for rid in list(self.gone):
                     if rid not in dead_handled and rid in brain.members:
@@ -246,7 +271,9 @@ class AgentProcess(ProcessBase):
                         self.isolations.append(Isolation(i, rid, t))
                         self._event(transport, event_key, "isolate", rid, t, brain.members)
             res = brain.step(t, x_m, received)
-            transport.publish(input_key, Input(sender=i, seq=k, stamp=t, step=k, u=res.u))
+            # Our own values: built without pydantic's validation (the receiver validates).
+            transport.publish(input_key, Input.model_construct(sender=i, seq=k, stamp=t,
+                                                               step=k, u=res.u))
             transport.publish(yhat_key, self._yhat(brain, k + 1, t + dt))
             if record:
                 phi_hat[k] = brain.phi_hat
@@ -340,14 +367,7 @@ class AgentProcess(ProcessBase):
                      "" if self.lockstep else "; holding still")
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
-        return YHat(
-            sender=self.robot,
-            seq=step,
-            stamp=stamp,
-            step=step,
-            members=brain.members,
-            y_hat=brain.y_hat,
-        )
+        return trusted_yhat(self.robot, step, stamp, step, brain.members, brain.y_hat)
 
     def _event(
         self,
@@ -402,6 +422,8 @@ class AgentProcess(ProcessBase):
             isolated=tuple(sorted(brain.isolated)),
             ratio=np.asarray(ratio, dtype=np.float64),
             counters=counters,
+            isolations=tuple((d.robot, d.t) for d in self.isolations),
+            resizes=tuple((r.removed, r.t) for r in self.resizes),
         )
 
 
