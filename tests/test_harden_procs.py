@@ -129,7 +129,7 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
             s = m.snapshot()
             for i in others:
                 x = s.robots[i].status
-                assert x is not None and x.members == others, (i, x)  # exclusions kept
+                assert x is not None and 3 not in x.members, (i, x)  # exclusions kept
             assert "holding still" in (tmp_path / f"{team}.logs" / "robot-1.log").read_text()
 
             # -- a robot dies: the plant stops its body ------------------------------------

@@ -73,6 +73,7 @@ class AgentProcess(ProcessBase):
         self.plant_alive: bool | None = None  # the plant's liveliness token (None: not seen)
         self.excluded_by: tuple[int, ...] = ()  # neighbours whose y_hat no longer has us
         self.restarts = 0  # times the team started again after the plant was gone
+        self._plant_wait: int | None = None  # holding since the plant went at this step
         self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
 
     # ------------------------------------------------------------------ callbacks
@@ -203,6 +204,7 @@ class AgentProcess(ProcessBase):
         topo = self.topology.without(excluded) if excluded else self.topology
         brain = make_brain(sc, topo, i, self.thresholds, x0)
         self.holding = False
+        self._plant_wait = None
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
         transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
@@ -238,7 +240,12 @@ class AgentProcess(ProcessBase):
                 # No input is trusted without measurements: with the plant gone (or this
                 # robot excluded) the brain holds still. A plant that is merely late is
                 # not a reason: the robot steps on the newest measurement, as always.
-                lost = self.plant_alive is False or bool(self.excluded_by)
+                # After the plant went, only the same plant's measurements carrying on (a
+                # router restart) end the hold; a new plant restarts the team instead.
+                if self.holding:
+                    self._take_meas()
+                lost = (self.plant_alive is False or self._waiting_for_plant()
+                        or bool(self.excluded_by))
                 if lost != self.holding:
                     self._hold(transport, lost, k, t)
                 if self.holding:
@@ -336,10 +343,16 @@ class AgentProcess(ProcessBase):
             await self.linger()
         return None
 
+    def _waiting_for_plant(self) -> bool:
+        """Held since the plant went, and no newer measurement of that plant since."""
+        return self._plant_wait is not None and self.latest_step <= self._plant_wait
+
     def _hold(self, transport: Transport, hold: bool, k: int, t: float) -> None:
         """Start or end holding still (real time): no brain step, a zero input, said so."""
         self.holding = hold
         i = self.robot
+        self._plant_wait = (self.latest_step if hold and self.plant_alive is False
+                            else None)
         if not hold:
             _log.warning("robot %d: measurements again at t=%.2f: going on", i, t)
             return

@@ -37,6 +37,9 @@ REPORT_GRACE_S = 60.0
 # A teammate's liveliness token must stay gone this long, while this process is connected,
 # before it counts as gone: a router restart makes every token vanish at once for a moment.
 LOSS_GRACE_S = 0.5
+# After this process's session (re)connects to a router, teammates reconnect on their own
+# schedule (zenoh retries up to every 4 s): no token loss is confirmed for this long.
+RECONNECT_GRACE_S = 5.0
 
 TransportFactory = Callable[[str], Transport]
 
@@ -83,6 +86,7 @@ class ProcessBase:
         self.holding = False  # (robots) not stepping: no trusted measurements
         self._vanished: dict[int, float] = {}  # token went, not yet confirmed (LOSS_GRACE_S)
         self._connected_since: float | None = 0.0  # 0.0: connected from the start
+        self._links: tuple[str, ...] | None = None  # the routers (or peers) we reach
         self._loop: asyncio.AbstractEventLoop | None = None
         self._transport: Transport | None = None
         self._waker: Waker | None = None
@@ -135,17 +139,32 @@ class ProcessBase:
                 loop.call_soon_threadsafe(loop.call_later, LOSS_GRACE_S, self._confirm_losses)
         self.poke()
 
-    def connected(self) -> bool:
-        """This process's session reaches a router or a peer (an in-memory bus always
-        does): only then does a vanished token mean its owner is gone."""
+    def links(self) -> tuple[str, ...]:
+        """The zenoh ids of the routers this process's session reaches (or, without a
+        router, its peers); empty: cut off. An in-memory bus always reaches everyone."""
         session = getattr(self._transport, "session", None)
         if session is None:
-            return True
+            return ("bus",)
         try:
             info = session.info
-            return bool(info.routers_zid()) or bool(info.peers_zid())
+            ids = info.routers_zid() or info.peers_zid()
+            return tuple(sorted(str(z) for z in ids))
         except Exception:  # a closed session: nothing is confirmed any more
-            return False
+            return ()
+
+    def _note_links(self, now: float) -> None:
+        links = self.links()
+        if not links:
+            self._connected_since = None
+        elif self._connected_since is None or links != self._links:
+            self._connected_since = now  # (re)connected, maybe to a restarted router
+        self._links = links or self._links
+
+    def _watch_links(self) -> None:
+        """(loop thread, every second) Notice a reconnection even when no token went."""
+        self._note_links(time.time())
+        if self._loop is not None and self._transport is not None:
+            self._loop.call_later(1.0, self._watch_links)
 
     def _confirm_losses(self) -> None:
         """(loop thread) Teammates whose token stayed gone for the grace, while we have
@@ -153,11 +172,9 @@ class ProcessBase:
         if not self._vanished:
             return
         now = time.time()
-        if not self.connected():
-            self._connected_since = None
-        elif self._connected_since is None:
-            self._connected_since = now
-        ok = self._connected_since is not None and now - self._connected_since >= LOSS_GRACE_S
+        self._note_links(now)
+        ok = (self._connected_since is not None
+              and now - self._connected_since >= RECONNECT_GRACE_S)
         for rid, when in list(self._vanished.items()):
             if ok and now - when >= LOSS_GRACE_S and rid not in self.alive:
                 del self._vanished[rid]
@@ -199,6 +216,8 @@ class ProcessBase:
         )
         transport = self._transport = self._factory(self.name)
         try:
+            self._links = self.links()
+            loop.call_later(1.0, self._watch_links)
             self.setup(transport)
             transport.subscribe(keys.control(spec.team), self._on_control)
             transport.subscribe_liveliness(keys.alive_all(spec.team, "robot"), self._on_alive)
