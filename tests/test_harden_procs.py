@@ -96,7 +96,7 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
             assert all(rv.status is not None and rv.status.members == sc.ids
                        for rv in s.robots.values()), "nobody excluded over a router restart"
 
-            # -- SIGSTOP robot 3: excluded; SIGCONT: it learns it and says so --------------
+            # -- SIGSTOP robot 3: excluded; SIGCONT: it learns it, says so, is refused ------
             r3 = next(c for c in h.children if c.name == "robot 3")
             os.kill(r3.pid, signal.SIGSTOP)
             try:
@@ -106,9 +106,10 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
                     for i in others), 40), _why(m.snapshot())
             finally:
                 os.kill(r3.pid, signal.SIGCONT)
-            assert wait(lambda s: bool(_counters(s, 3).get("excluded")), 30), _counters(
+            assert wait(lambda s: bool(_counters(s, 3).get("excluded")), 40), _counters(
                 m.snapshot(), 3)
-            assert "rejoining is refused" in r3.log_path.read_text()
+            assert r3.popen.wait(30) == 3  # refused back: it leaves the team, exit code 3
+            assert "refused" in r3.log_path.read_text()
 
             # -- the plant dies: robots hold still; a plant is back: they go on ------------
             plant = next(c for c in h.children if c.name == "plant")
@@ -123,14 +124,18 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
             with h._cond:
                 assert h._cond.wait_for(lambda: h.plant_key in h._alive, 60)
             assert h.restart_if_plant_back()
-            assert wait(lambda s: all(_counters(s, i).get("restarts") == 1
-                                      and not _counters(s, i).get("holding")
-                                      for i in others), 40), _why(m.snapshot())
+            t_held = {i: _counters(m.snapshot(), i).get("ticks", 0) for i in others}
+            assert wait(lambda s: all(not _counters(s, i).get("holding")
+                                      and not _counters(s, i).get("plant_down")
+                                      and int(str(_counters(s, i).get("ticks", 0)))
+                                      > int(str(t_held[i])) for i in others), 60), _why(
+                m.snapshot())
             s = m.snapshot()
             for i in others:
                 x = s.robots[i].status
                 assert x is not None and 3 not in x.members, (i, x)  # exclusions kept
-            assert "holding still" in (tmp_path / f"{team}.logs" / "robot-1.log").read_text()
+            assert "holding until it is back" in (
+                tmp_path / f"{team}.logs" / "robot-1.log").read_text()
 
             # -- a robot dies: the plant stops its body ------------------------------------
             r5 = next(c for c in h.children if c.name == "robot 5")

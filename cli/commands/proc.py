@@ -55,6 +55,10 @@ def _with_credentials(rs: RunSpec, path: Path | None) -> RunSpec:
         raise typer.Exit(code=2) from None
     zs = rs.zenoh.model_copy(update={"extra": {**rs.zenoh.extra, **cred.zenoh_extra()}})
     return rs.model_copy(update={"zenoh": zs})
+LeaseOpt = Annotated[float | None, typer.Option(
+    "--lease", min=0.1, max=3600,
+    help="seconds of silence after which a link counts as down (zenoh's lease, 10 s by "
+         "default): a router with --lease 2 withdraws a cut-off host's tokens within 2 s")]
 
 
 def _spec(
@@ -71,6 +75,7 @@ def _spec(
     zenoh_config: Path | None,
     allow_remote: bool,
     until_stopped: bool,
+    lease: float | None,
 ) -> RunSpec:
     if spec is not None:
         try:
@@ -88,6 +93,7 @@ def _spec(
             connect=tuple(connect or ()),
             config_file=zenoh_config,
             allow_remote=allow_remote,
+            lease=lease,
         )
     except (ScenarioError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -124,8 +130,10 @@ def agent(
     allow_remote: RemoteOpt = False,
     until_stopped: ForeverOpt = False,
     credentials: CredsOpt = None,
+    lease: LeaseOpt = None,
 ) -> None:
-    """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped."""
+    """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped.
+    Exit code 3: its link was down, the team excluded it meanwhile and refused it back."""
     options = dict(locals())
     del options["robot"], options["credentials"]
     rs = _with_credentials(_spec(**options), credentials)
@@ -154,6 +162,7 @@ def plant(
     allow_remote: RemoteOpt = False,
     until_stopped: ForeverOpt = False,
     credentials: CredsOpt = None,
+    lease: LeaseOpt = None,
 ) -> None:
     """Run the plant (dynamics, measurement noise, faults) until the run ends or it is stopped."""
     options = dict(locals())
@@ -182,6 +191,9 @@ def router(
     team: Annotated[str | None, typer.Option("--team", help="--secure: the team's name")] = None,
     robots: Annotated[int | None, typer.Option("--robots", min=1, help="--secure: team size")
                       ] = None,
+    connect: Annotated[list[str] | None, typer.Option(
+        "--connect", help="another router to join (repeatable): a team over two sites")] = None,
+    lease: LeaseOpt = None,
 ) -> None:
     """Run a Zenoh router (embedded, no other binary) for processes on several machines."""
     import signal
@@ -223,7 +235,8 @@ def router(
     try:
         zs = ZenohSettings(
             mode=ZMode.ROUTER, listen=tuple(listen or ("tcp/127.0.0.1:7447",)),
-            config_file=zenoh_config, allow_remote=allow_remote, extra=extra,
+            connect=tuple(connect or ()), config_file=zenoh_config,
+            allow_remote=allow_remote, lease=lease, extra=extra,
         )
         transport = ZenohTransport.open(zs, name="router")
     except (ValueError, ZenohConfigError, TransportError) as exc:
@@ -232,7 +245,9 @@ def router(
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    typer.echo(f"zenoh router listening on {', '.join(zs.listen)}; Ctrl-C stops it")
+    joined = f", joined to {', '.join(zs.connect)}" if zs.connect else ""
+    typer.echo(f"zenoh router listening on {', '.join(zs.listen)}{joined}; Ctrl-C stops it",
+               )
     try:
         done.wait()
     finally:

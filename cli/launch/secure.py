@@ -139,12 +139,16 @@ def access_control(team: str, robots: Iterable[int]) -> dict[str, Any]:
                       "liveliness_query"], "key_exprs": [f"{p}/**"]},
         {"id": "plant", "permission": "allow", "flows": ["ingress"],
          "messages": ["put", "reply", "declare_queryable"],
-         "key_exprs": [keys.all_robots(team, keys.Channel.MEAS), keys.truth(team),
-                       keys.plant_report(team), keys.fault(team), keys.control(team)]},
+         "key_exprs": [keys.measurements(team), keys.all_robots(team, keys.Channel.MEAS),
+                       keys.truth(team), keys.plant_report(team), keys.fault(team),
+                       keys.control(team), keys.proc(team, "plant", 0)]},
         {"id": "plant-token", "permission": "allow", "flows": ["ingress"],
          "messages": ["liveliness_token"], "key_exprs": [keys.alive(team, "plant", 0)]},
+        {"id": "ask-teammates", "permission": "allow", "flows": ["ingress"],
+         "messages": ["query"], "key_exprs": [keys.proc_all(team, "robot")]},
         {"id": "operator", "permission": "allow", "flows": ["ingress"],
-         "messages": ["put", "query"], "key_exprs": [keys.net_cmd(team), keys.fault(team)]},
+         "messages": ["put", "query"],
+         "key_exprs": [keys.net_cmd(team), keys.fault(team), keys.proc_all(team)]},
     ]
     subjects: list[dict[str, Any]] = [
         {"id": PLANT, "usernames": [PLANT]}, {"id": OPERATOR, "usernames": [OPERATOR]}]
@@ -164,7 +168,13 @@ def access_control(team: str, robots: Iterable[int]) -> dict[str, Any]:
         rules.append({"id": f"{u}-token", "permission": "allow", "flows": ["ingress"],
                       "messages": ["liveliness_token"],
                       "key_exprs": [keys.alive(team, "robot", i)]})
+        # Its own process queryable (info, stop), and asking its teammates' (whether they
+        # excluded it while it was cut off).
+        rules.append({"id": f"{u}-proc", "permission": "allow", "flows": ["ingress"],
+                      "messages": ["declare_queryable", "reply"],
+                      "key_exprs": [keys.proc(team, "robot", i)]})
         subjects.append({"id": u, "usernames": [u]})
-        policies.append({"id": u, "rules": [u, f"{u}-token"], "subjects": [u]})
+        policies.append({"id": u, "rules": [u, f"{u}-token", f"{u}-proc", "ask-teammates"],
+                         "subjects": [u]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}

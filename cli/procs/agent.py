@@ -7,7 +7,10 @@ y_hat of step k); realtime: it steps on its own timer with whatever has arrived.
 
 It also closes a gap of the paper: a teammate whose process dies (its liveliness token
 goes) is invisible to the residuals (only robot l corrects block l), so it is excluded as
-if isolated at that instant.
+if isolated at that instant. Across hosts, a robot whose own link goes down sees the plant
+and every teammate go at once: it holds instead (it excludes nobody) and, once the link is
+back, asks its teammates whether they excluded it meanwhile; if they did it is refused (the
+rejoin rule, ``REJOIN_RULE``), says so and leaves the team (exit code 3).
 """
 
 from __future__ import annotations
@@ -15,35 +18,42 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from fdir.agents.brain import Brain, Isolation, Resize
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
+from fdir.cli.procs.remote import REJOIN_RULE, declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.runners.exchange import Inbox
 from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
+from fdir.netem.aio import in_thread
+from fdir.netem.clock import RealtimeClock
 from fdir.netem.commands import CommandGate, net_command_error
 from fdir.netem.emulator import EmulatedTransport
 from fdir.netem.errors import NetSpecError
 from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
-    Control,
     Event,
     Input,
-    Measurement,
+    Measurements,
     Message,
     NetCommand,
+    ProcCommand,
+    ProcInfo,
     Report,
     Status,
     YHat,
     trusted_yhat,
 )
+from fdir.netem.zenoh_transport import ZenohTransport
 from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.agent")
 FloatArray = NDArray[np.float64]
+EventKind = Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off"]
+EXIT_REFUSED = 3
 
 
 class AgentProcess(ProcessBase):
@@ -69,28 +79,42 @@ class AgentProcess(ProcessBase):
         self.resizes: list[Resize] = []
         self.seq = 0
         self._emu: EmulatedTransport | None = None
+        self.brain: Brain | None = None
+        self.t = 0.0
+        self.back: dict[int, float] = {}  # robot -> wall time its token returned after going
+        self.plant_gone: float | None = None  # wall time the plant's token went
+        self.plant_losses = 0  # times it went (a loss and a return between two ticks count)
+        self.refused = False  # excluded while cut off: the rejoin rule keeps this robot out
         self.gate = CommandGate(f"robot {robot}", _log)
-        self.plant_alive: bool | None = None  # the plant's liveliness token (None: not seen)
-        self.excluded_by: tuple[int, ...] = ()  # neighbours whose y_hat no longer has us
-        self.restarts = 0  # times the team started again after the plant was gone
-        self._plant_wait: int | None = None  # holding since the plant went at this step
         self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
+        self._ids: tuple[int, ...] = ()  # the ids of the last Measurements, and our row in them
+        self._at = -1
 
     # ------------------------------------------------------------------ callbacks
-    def _on_meas(self, _key: str, msg: Message) -> None:
-        if isinstance(msg, Measurement):
-            if self.lockstep:
-                self.meas[msg.step] = msg.x_m
-            if msg.step >= self.latest_step:
-                self.latest, self.latest_step = msg.x_m, msg.step
-            self.poke()
+    def _row(self, msg: Measurements) -> FloatArray | None:
+        """This robot's row of the team's measurements (None if it is not in them)."""
+        ids = msg.ids
+        if ids is not self._ids:
+            self._ids = ids
+            self._at = ids.index(self.robot) if self.robot in ids else -1
+        return None if self._at < 0 else msg.x_m[self._at]
+
+    def _on_meas(self, _key: str, msg: Message) -> None:  # lockstep
+        if isinstance(msg, Measurements):
+            x_m = self._row(msg)
+            if x_m is not None:
+                self.meas[msg.step] = x_m
+                self.poke()
 
     def _on_arrival(self, _src: int, _msg: Message) -> None:
         self.poke()
 
-    def _on_plant(self, _key: str, alive: bool) -> None:
-        self.plant_alive = alive
-        self.poke()
+    def _on_alive(self, key: str, alive: bool) -> None:
+        rid = keys.robot_id(key)
+        was_gone = rid in self.gone
+        super()._on_alive(key, alive)
+        if alive and was_gone and rid is not None:
+            self.back[rid] = time.time()
 
     def _on_net(self, key: str, msg: Message) -> None:
         """A link-emulation command: the checks of ``fdir net`` (robots of the team, edges),
@@ -107,11 +131,36 @@ class AgentProcess(ProcessBase):
                 why = str(exc)
         self.gate.refuse(key, why)
 
-    def _take_meas(self) -> None:
+    def _on_plant(self, _key: str, alive: bool) -> None:
+        # Every teammate and the plant going at once means this robot's own link is down:
+        # the plant's token tells the two apart (see _hold_while_cut_off).
+        if alive:
+            self.plant_gone = None
+        elif self.plant_gone is None:
+            self.plant_gone = time.time()
+            self.plant_losses += 1
+        self.poke()
+
+    def _stop_asked(self) -> None:
+        self.stop = True
+        self.poke()
+
+    def _proc_state(self) -> dict[str, Any]:
+        b, emu = self.brain, self._emu
+        return {
+            "t": round(self.t, 6),
+            "members": b.members if b is not None else self.spec.scenario.ids,
+            "isolated": tuple(sorted(list(b.isolated))) if b is not None else (),
+            "network": emu.config.model_dump_json(exclude_unset=True) if emu else "",
+        }
+
+    def _take_meas(self) -> None:  # realtime
         assert self._meas_box is not None
         for _key, msg in self._meas_box.drain():
-            if isinstance(msg, Measurement) and msg.step >= self.latest_step:
-                self.latest, self.latest_step = msg.x_m, msg.step
+            if isinstance(msg, Measurements) and msg.step >= self.latest_step:
+                x_m = self._row(msg)
+                if x_m is not None:
+                    self.latest, self.latest_step = x_m, msg.step
 
     @property
     def emu(self) -> EmulatedTransport:
@@ -140,13 +189,14 @@ class AgentProcess(ProcessBase):
         )
         for j in self.neighbours:
             emu.subscribe(keys.yhat(spec.team, j), self.inbox.put)
-        transport.subscribe(keys.net_cmd(spec.team), self._on_net)
-        transport.subscribe_liveliness(keys.alive(spec.team, "plant", 0), self._on_plant)
         if lockstep:
             emu.add_arrival_listener(self._on_arrival)
-            transport.subscribe(keys.meas(spec.team, i), self._on_meas)
+            transport.subscribe(keys.measurements(spec.team), self._on_meas)
         else:
-            self._meas_box = transport.mailbox(keys.meas(spec.team, i), 1)
+            self._meas_box = transport.mailbox(keys.measurements(spec.team), 1)
+        transport.subscribe_liveliness(keys.alive(spec.team, "plant", 0), self._on_plant)
+        transport.subscribe(keys.net_cmd(spec.team), self._on_net)
+        declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked)
 
     def teardown(self) -> None:
         if self._emu is not None:
@@ -170,29 +220,6 @@ class AgentProcess(ProcessBase):
             await asyncio.sleep(pause)
 
     async def body(self, transport: Transport) -> None:
-        excluded: frozenset[int] = frozenset()
-        while True:
-            again = await self._run(transport, excluded)
-            if again is None or self.stopping():
-                return
-            # The plant process died and a plant is back: the team starts again from the
-            # scenario's start, with the members this robot still has.
-            start, excluded = again
-            self.restarts += 1
-            self.restart = None
-            self.start = start
-            if self._meas_box is not None:
-                self._meas_box.drain()  # the old plant's last measurement: not the new one's
-            self.latest, self.latest_step = None, -1
-            self.clock.start(start.epoch)
-            _log.warning("robot %d: a plant is back: starting again from the scenario's start "
-                         "(restart %d), without robots %s", self.robot, self.restarts,
-                         sorted(excluded) or "none")
-
-    async def _run(self, transport: Transport, excluded: frozenset[int]
-                   ) -> tuple[Control, frozenset[int]] | None:
-        """Step until the run ends (None), or until a new start comes while the plant was
-        gone: then that start and the robots excluded so far, to start again with."""
         spec, sc = self.spec, self.spec.scenario
         team, i, dt = spec.team, self.robot, sc.dt
         lockstep, clock, emu = self.lockstep, self.clock, self.emu
@@ -200,11 +227,8 @@ class AgentProcess(ProcessBase):
         forever = spec.until_stopped and not lockstep
         x0 = await self._first_measurement()
         if x0 is None:
-            return None
-        topo = self.topology.without(excluded) if excluded else self.topology
-        brain = make_brain(sc, topo, i, self.thresholds, x0)
-        self.holding = False
-        self._plant_wait = None
+            return
+        brain = self.brain = make_brain(sc, self.topology, i, self.thresholds, x0)
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
         transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
@@ -214,50 +238,31 @@ class AgentProcess(ProcessBase):
         next_status = time.monotonic()
         meas, estimates = self.meas, self.inbox.estimates
         dead_handled: set[int] = set()
+        losses_handled = 0
         k = 0
         wall0, cpu0 = time.perf_counter(), time.process_time()
         while (forever or k < steps) and not self.stop:
 
             def ready(k: int = k) -> bool:
-                return self.stop or self.plant_alive is False or (
-                    k in meas and emu.has_step(k, self._waiting(brain.neighbours)))
+                return self.stop or (k in meas
+                                     and emu.has_step(k, self._waiting(brain.neighbours)))
 
             await clock.wait_step(k, ready, self.waker)
             if self.stopping():
                 break
-            t = k * dt
+            t = self.t = k * dt
+            if not lockstep and self.plant_losses > losses_handled:
+                # Also when the link came back before this tick: the team may have
+                # excluded this robot meanwhile, so it asks.
+                losses_handled = self.plant_losses
+                if not await self._hold_while_cut_off(transport, brain, event_key, t):
+                    break
+                assert isinstance(clock, RealtimeClock)
+                k = max(k, int(clock.now() / dt))  # no burst of catch-up ticks
+                t = self.t = k * dt
             if not lockstep:
                 emu.pump()
             clock.run_until(t)
-            if lockstep and self.plant_alive is False and k not in meas:
-                _log.error("robot %d: the plant is gone at t=%.2f; a lockstep run cannot go "
-                           "on without it", i, t)
-                self.stop = True
-                break
-            if not self.excluded_by:
-                self._check_excluded(t)
-            if not lockstep:
-                # No input is trusted without measurements: with the plant gone (or this
-                # robot excluded) the brain holds still. A plant that is merely late is
-                # not a reason: the robot steps on the newest measurement, as always.
-                # After the plant went, only the same plant's measurements carrying on (a
-                # router restart) end the hold; a new plant restarts the team instead.
-                if self.holding:
-                    self._take_meas()
-                lost = (self.plant_alive is False or self._waiting_for_plant()
-                        or bool(self.excluded_by))
-                if lost != self.holding:
-                    self._hold(transport, lost, k, t)
-                if self.holding:
-                    if self.restart is not None:
-                        gone = set(self.topology.ids) - set(brain.members)
-                        return self.restart, frozenset(gone | set(brain.isolated))
-                    now = time.monotonic()
-                    if now >= next_status:
-                        next_status = now + status_every
-                        transport.publish(status_key, self._status(brain, transport, k, t))
-                    k += 1
-                    continue
             if lockstep:
                 x_m = meas.pop(k)
                 received = estimates
@@ -277,6 +282,15 @@ class AgentProcess(ProcessBase):
                         brain.exclude(rid, t)
                         self.isolations.append(Isolation(i, rid, t))
                         self._event(transport, event_key, "isolate", rid, t, brain.members)
+            for rid in list(self.back):
+                del self.back[rid]
+                if rid in brain.isolated:
+                    _log.warning(
+                        "robot %d: robot %d is back (its liveliness token returned) but was "
+                        "excluded at t=%.2f: refused (rejoin rule %r)",
+                        i, rid, brain.isolated[rid], REJOIN_RULE,
+                    )
+                    self._event(transport, event_key, "refused", rid, t, brain.members)
             res = brain.step(t, x_m, received)
             # Our own values: built without pydantic's validation (the receiver validates).
             transport.publish(input_key, Input.model_construct(sender=i, seq=k, stamp=t,
@@ -341,43 +355,66 @@ class AgentProcess(ProcessBase):
             )
             transport.publish(keys.report(team, i), report)
             await self.linger()
-        return None
 
-    def _waiting_for_plant(self) -> bool:
-        """Held since the plant went, and no newer measurement of that plant since."""
-        return self._plant_wait is not None and self.latest_step <= self._plant_wait
+    async def _hold_while_cut_off(
+        self, transport: Transport, brain: Brain, event_key: str, t: float
+    ) -> bool:
+        """The plant's token went: this host is cut off (its teammates' tokens went with
+        it, which is no reason to exclude them) or the plant stopped. Hold (no step) until
+        it is back; then ask the teammates whether they excluded this robot meanwhile.
+        False: leave the team (refused, or stopped)."""
+        i, team = self.robot, self.spec.team
+        _log.warning(
+            "robot %d: lost the plant (and %d teammates) at t=%.2f: this host is cut off, "
+            "or the plant stopped; holding until it is back%s",
+            i, len(self.gone), t, "" if self.plant_gone is not None else " (it is)",
+        )
+        self._event(transport, event_key, "cut_off", i, t, brain.members)
+        k = round(t / self.spec.scenario.dt)
+        self.holding = True  # said in the status (plant_down, holding) before it waits
+        transport.publish(keys.status(team, i), self._status(brain, transport, k, t))
+        await self.waker.wait(lambda: self.stop or self.plant_gone is None)
+        self.holding = False
+        if self.stop:
+            return False
+        excluded_by: list[int] = []
+        answered: list[int] = []
+        if isinstance(transport, ZenohTransport):
+            for _attempt in range(3):  # the teammates' queryables may reach us a moment later
+                replies, _errors = await in_thread(
+                    transport.query_all, keys.proc_all(team, "robot"),
+                    ProcCommand(action="info"), 2.0,
+                )
+                infos = [m for _k, m in replies if isinstance(m, ProcInfo) and m.robot != i]
+                answered = sorted(m.robot for m in infos)
+                excluded_by = sorted(m.robot for m in infos if i in m.isolated)
+                if answered:
+                    break
+            # Who is really alive now (tokens that went with the link and came back).
+            alive = await in_thread(transport.alive, keys.alive_all(team, "robot"), 2.0)
+            now_alive = {keys.robot_id(k) for k in alive}
+            for rid in list(self.gone):
+                if rid in now_alive:
+                    self.gone.pop(rid, None)
+        self.back.clear()
+        if excluded_by or not answered:
+            why = (f"robots {excluded_by} excluded it while it was cut off" if excluded_by
+                   else "no teammate answered")
+            _log.warning(
+                "robot %d: the link is back, but %s: refused (rejoin rule %r); leaving the team",
+                i, why, REJOIN_RULE,
+            )
+            self._event(transport, event_key, "refused", i, t, brain.members)
+            self.refused = True
+            transport.publish(keys.status(team, i), self._status(brain, transport, k, t))
+            return False
+        _log.warning(
+            "robot %d: the link is back and no teammate excluded it (%s answered): rejoined",
+            i, answered,
+        )
+        self._event(transport, event_key, "rejoined", i, t, brain.members)
+        return True
 
-    def _hold(self, transport: Transport, hold: bool, k: int, t: float) -> None:
-        """Start or end holding still (real time): no brain step, a zero input, said so."""
-        self.holding = hold
-        i = self.robot
-        self._plant_wait = (self.latest_step if hold and self.plant_alive is False
-                            else None)
-        if not hold:
-            _log.warning("robot %d: measurements again at t=%.2f: going on", i, t)
-            return
-        why = ("the team excluded it" if self.excluded_by else
-               "the plant is gone (liveliness lost)")
-        _log.warning("robot %d: %s at t=%.2f: holding still (no input it can trust)", i, why, t)
-        # A plant that still runs must not drive on our last input.
-        transport.publish(keys.input_(self.spec.team, i),
-                          Input(sender=i, seq=k, stamp=t, step=k, u=np.zeros(self.spec.scenario.dim)))
-
-    def _check_excluded(self, t: float) -> None:
-        """A robot whose teammates dropped it (it was isolated, or silent: stopped, crashed
-        and restarted) learns it from their y_hat, whose members no longer hold it. It says
-        so (log, status) and does not rejoin: fdir has no protocol to re-admit a member, so
-        the team's decision stands; in real time it also holds still."""
-        i = self.robot
-        by = tuple(sorted(j for j, e in dict(self.inbox.estimates).items()
-                          if i not in e.members and j not in self.gone))
-        if not by:
-            return
-        self.excluded_by = by
-        _log.warning("robot %d: excluded by the team at t=%.2f (robots %s no longer count it "
-                     "as a member); rejoining is refused: a member the team excluded stays "
-                     "out%s", i, t, ", ".join(map(str, by)),
-                     "" if self.lockstep else "; holding still")
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
         return trusted_yhat(self.robot, step, stamp, step, brain.members, brain.y_hat)
@@ -386,7 +423,7 @@ class AgentProcess(ProcessBase):
         self,
         transport: Transport,
         key: str,
-        kind: Literal["isolate", "resize", "local_fault"],
+        kind: EventKind,
         subject: int,
         t: float,
         members: tuple[int, ...],
@@ -416,11 +453,9 @@ class AgentProcess(ProcessBase):
             "ticks": k,
             "rejected": sum(transport.rejected().values()),
             "refused_commands": sum(self.gate.counts().values()),
-            "plant_down": self.plant_alive is False,
+            "plant_down": self.plant_gone is not None,
             "holding": self.holding,
-            "restarts": self.restarts,
-            "excluded": bool(self.excluded_by),
-            "excluded_by": ",".join(map(str, self.excluded_by)),
+            "excluded": self.refused,
         }
         for link, stats in self.emu.counters_dict().items():
             for name in ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered"):
@@ -441,5 +476,9 @@ class AgentProcess(ProcessBase):
 
 
 def main(spec: RunSpec, robot: int) -> int:
-    """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT."""
-    return run_process(AgentProcess(spec, robot))
+    """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT. Exit code
+    0, or :data:`EXIT_REFUSED` when the team refused this robot back after its link was
+    down."""
+    proc = AgentProcess(spec, robot)
+    code = run_process(proc)
+    return EXIT_REFUSED if proc.refused else code
