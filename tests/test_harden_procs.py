@@ -125,32 +125,42 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
                 assert h._cond.wait_for(lambda: h.plant_key in h._alive, 60)
             assert h.restart_if_plant_back()
             t_held = {i: _counters(m.snapshot(), i).get("ticks", 0) for i in others}
-            assert wait(lambda s: all(not _counters(s, i).get("holding")
-                                      and not _counters(s, i).get("plant_down")
-                                      and int(str(_counters(s, i).get("ticks", 0)))
-                                      > int(str(t_held[i])) for i in others), 60), _why(
-                m.snapshot())
-            s = m.snapshot()
+            proc = {i: next(c for c in h.children if c.name == f"robot {i}") for i in others}
+
+            def resumed(s: Snapshot, i: int) -> bool:
+                c = _counters(s, i)
+                return (not c.get("holding") and not c.get("plant_down")
+                        and int(str(c.get("ticks", 0))) > int(str(t_held[i])))
+
+            # Each goes on, or (if teammates isolated it meanwhile: the residuals after the
+            # outages above) is refused back and leaves with exit code 3, saying why.
+            assert wait(lambda s: all(resumed(s, i) or proc[i].popen.poll() == 3
+                                      for i in others), 60), _why(m.snapshot())
+            going = [i for i in others if proc[i].popen.poll() is None]
+            assert len(going) >= 2, _why(m.snapshot())
             for i in others:
+                if i not in going:
+                    assert "refused" in proc[i].log_path.read_text()
+            s = m.snapshot()
+            for i in going:
                 x = s.robots[i].status
                 assert x is not None and 3 not in x.members, (i, x)  # exclusions kept
-            assert "holding until it is back" in (
-                tmp_path / f"{team}.logs" / "robot-1.log").read_text()
+            assert "holding until it is back" in proc[going[0]].log_path.read_text()
 
             # -- a robot dies: the plant stops its body ------------------------------------
-            r5 = next(c for c in h.children if c.name == "robot 5")
-            os.kill(r5.pid, signal.SIGKILL)
-            assert wait(lambda s: not s.robots[5].alive, 30)
+            victim, watcher = going[-1], going[0]
+            os.kill(proc[victim].pid, signal.SIGKILL)
+            assert wait(lambda s: not s.robots[victim].alive, 30)
 
-            def t_of_1(s: Snapshot) -> float:  # the restarted run's time (robot 1's status)
-                t = _counters(s, 1).get("t")
+            def t_of(s: Snapshot) -> float:
+                t = _counters(s, watcher).get("t")
                 return float(t) if isinstance(t, int | float) else -1.0
 
-            t_dead = t_of_1(m.snapshot())
-            assert wait(lambda s: t_of_1(s) > t_dead + 0.6, 30)  # the plant has noticed
-            p1 = m.snapshot().robots[5].position
-            assert wait(lambda s: t_of_1(s) > t_dead + 1.6, 30)
-            p2 = m.snapshot().robots[5].position
+            t_dead = t_of(m.snapshot())
+            assert wait(lambda s: t_of(s) > t_dead + 0.6, 30)  # the plant has noticed
+            p1 = m.snapshot().robots[victim].position
+            assert wait(lambda s: t_of(s) > t_dead + 1.6, 30)
+            p2 = m.snapshot().robots[victim].position
             assert p1 is not None and p1 == p2, (p1, p2)
             assert "its body stops" in (tmp_path / "plant2.log").read_text()
         finally:
