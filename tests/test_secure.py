@@ -43,8 +43,10 @@ def test_access_control_names_only_own_keys() -> None:
     assert acl["default_permission"] == "deny"
     assert rules["robot-2"]["key_exprs"] == [f"fdir/lab/robot/2/{c}" for c in
                                               ("yhat", "input", "status", "event", "report")]
-    assert "fdir/lab/robot/*/meas" in rules["plant"]["key_exprs"]
-    assert rules["operator"]["key_exprs"] == ["fdir/lab/net/cmd", "fdir/lab/plant/fault"]
+    assert "fdir/lab/plant/measurements" in rules["plant"]["key_exprs"]
+    assert rules["operator"]["key_exprs"] == ["fdir/lab/net/cmd", "fdir/lab/plant/fault",
+                                              "fdir/lab/proc/**"]
+    assert rules["robot-2-proc"]["key_exprs"] == ["fdir/lab/proc/robot/2"]
 
 
 @pytest.mark.timeout(180)
