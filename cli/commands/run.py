@@ -66,6 +66,20 @@ NetOpt = Annotated[
         help="link emulation, e.g. delay=50ms,jitter=10ms,loss=10% (all links) or 1-2:down (repeatable)",
     ),
 ]
+class ResizePolicy(StrEnum):
+    PAPER = "paper"
+    IMMEDIATE = "immediate"
+    AGREEMENT = "agreement"
+
+
+ResizeOpt = Annotated[
+    ResizePolicy | None,
+    typer.Option("--resize", help="resize policy (default: the file's [detection] resize)"),
+]
+HealOpt = Annotated[
+    bool | None,
+    typer.Option("--heal/--no-heal", help="neighbours of a removed robot connect to each other"),
+]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="print one JSON object on stdout, nothing else")
 ]
@@ -81,6 +95,8 @@ def _load(
     clear_faults: bool = False,
     faults: list[str] | None = None,
     net: list[str] | None = None,
+    resize: ResizePolicy | None = None,
+    heal: bool | None = None,
 ) -> Scenario:
     try:
         sc = load_scenario(path)
@@ -94,6 +110,8 @@ def _load(
             clear_faults=clear_faults,
             faults=faults or (),
             net=net or (),
+            resize=None if resize is None else resize.value,
+            heal=heal,
         )
     except ScenarioError as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
@@ -124,6 +142,8 @@ def run(
     clear_faults: ClearOpt = False,
     fault: FaultOpt = None,
     net: NetOpt = None,
+    resize: ResizeOpt = None,
+    heal: HealOpt = None,
     mode: Annotated[
         RunMode,
         typer.Option(
@@ -145,7 +165,8 @@ def run(
         "(see fdir up --secure)")] = False,
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
-    sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net)
+    sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net,
+               resize, heal)
     if secure and mode is RunMode.INPROCESS:
         err.print("[red]error:[/red] --secure is for --mode lockstep or realtime (processes "
                   "over zenoh); an in-process run has no network to secure",
@@ -223,6 +244,10 @@ def run(
         sys.stdout.write(json.dumps(summary) + "\n")
     else:
         typer.echo(render(summary))
+    # 3: the healthy robots disagree on the members; 4: they agree, but the run was not
+    # clean (false alarm, missed isolation, cut graph, undetectable fault): see "problems".
+    if summary["exit_code"]:
+        raise typer.Exit(code=summary["exit_code"])
 
 
 @app.command("calibrate")

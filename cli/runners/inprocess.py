@@ -18,7 +18,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from fdir.agents.brain import Brain, Estimate, Isolation, Resize, Thresholds
+from fdir.agents.brain import Brain, Estimate, Isolation, Note, Resize, Thresholds
 from fdir.cli.runners.exchange import TransportExchange, make_exchange
 from fdir.cli.runners.result import (
     RunResult,
@@ -83,6 +83,7 @@ def run_inprocess(
         xs[0] = plant.x
     isolations: list[Isolation] = []
     resizes: list[Resize] = []
+    notes: list[Note] = []
     u = np.zeros((n_rob, dim))
     order = list(enumerate(ids))
     tick = max(1, steps // 200)
@@ -99,6 +100,10 @@ def run_inprocess(
                 isolations.extend(res.isolations)
             if res.resizes:
                 resizes.extend(res.resizes)
+            if res.notes:
+                notes.extend(res.notes)
+            if res.neighbours_changed:
+                ex.listen(i, b.neighbours)
             ex.publish(i, k + 1, t + dt, res.estimate)
         plant.step(t, dt, u)
         for r in comp:
@@ -126,6 +131,8 @@ def run_inprocess(
         wall_s=wall,
         link_counters=ex.counters(),
         thresholds_source=next(iter(thresholds.values())).source,
+        notes=notes,
+        final_neighbours={i: brains[i].neighbours for i in ids},
     )
 
 
