@@ -279,6 +279,9 @@ class AgentProcess(ProcessBase):
                 assert isinstance(clock, RealtimeClock)
                 k = max(k, int(clock.now() / dt))  # no burst of catch-up ticks
                 t = self.t = k * dt
+                # Our own outage is not the teammates' silence: they count as heard now.
+                for member in brain.heard:
+                    brain.heard[member] = max(brain.heard[member], t)
             if not lockstep:
                 emu.pump()
             clock.run_until(t)
