@@ -47,6 +47,8 @@ class RunResult:
     notes: list[Note] = field(default_factory=list)
     # Each robot's neighbours at the end (healing changes them).
     final_neighbours: dict[int, tuple[int, ...]] = field(default_factory=dict)
+    # In-process runs ended by a ``stop`` hook before ``scenario.duration``: the time reached.
+    stopped_at: float | None = None
 
 
 def expected_faulty(sc: Scenario) -> list[int]:
