@@ -25,7 +25,9 @@ from fdir.agents.topology import TopologyKind
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch import remote as rm
 from fdir.cli.launch import state as st
+from fdir.cli.launch.secure import OPERATOR, TeamCredentials
 from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.scenario.calibrate import CalibrationProgress
 from fdir.cli.scenario.model import (
     Scenario,
     ScenarioError,
@@ -36,7 +38,7 @@ from fdir.cli.scenario.model import (
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.view.live import LINK_FIELDS, Snapshot, TeamMonitor, links_table, render, robots_table
 from fdir.netem import keys
-from fdir.netem.config import NetworkConfig, combine
+from fdir.netem.config import NetworkConfig, check_selectors, combine
 from fdir.netem.errors import NetSpecError, TransportError, ZenohConfigError
 from fdir.netem.wire import FaultAck, FaultCommand, NetCommand, Truth
 from fdir.netem.zconfig import Mode as ZMode
@@ -50,7 +52,7 @@ from rich.table import Table
 app = typer.Typer(help="A live team of processes.")
 
 out = Console(width=None if sys.stdout.isatty() else 160)
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True)
 
 DEFAULT_SCENARIO = packaged_scenario("team")
 
@@ -69,16 +71,28 @@ def _fail(message: str, code: int = 1) -> typer.Exit:
     return typer.Exit(code=code)
 
 
-def _state(team: str) -> st.TeamState:
+def _state(team: str, json_out: bool = False) -> st.TeamState:
+    """The team's state, or exit 1 saying why (with ``json_out`` also one JSON object on
+    stdout, so a script reading it gets an answer)."""
     try:
         return st.read_state(team)
     except st.StateError as exc:
+        if json_out:
+            sys.stdout.write(json.dumps({"team": team, "running": False,
+                                         "error": str(exc)}) + "\n")
         raise _fail(str(exc)) from None
 
 
 def _connect(state: st.TeamState) -> ZenohTransport:
+    settings = ln.child_settings(state.endpoint)
+    if state.credentials_dir is not None:  # --secure: the operator's credentials
+        try:
+            cred = TeamCredentials.open(Path(state.credentials_dir)).credential(OPERATOR)
+        except ValueError as exc:
+            raise _fail(f"team {state.team!r} is secure: {exc}") from None
+        settings = settings.model_copy(update={"extra": cred.zenoh_extra()})
     try:
-        return ZenohTransport.open(ln.child_settings(state.endpoint), name="fdir-cli")
+        return ZenohTransport.open(settings, name="fdir-cli")
     except TransportError as exc:
         raise _fail(f"team {state.team!r}: cannot reach its router at {state.endpoint}: "
                     f"{exc}") from None
@@ -109,11 +123,11 @@ class _Target:
 
 
 def _target(team: str, connect: list[str] | None, allow_remote: bool, timeout: float = 2.0,
-            *, wait: bool = False) -> tuple[_Target, ZenohTransport]:
+            *, wait: bool = False, json_out: bool = False) -> tuple[_Target, ZenohTransport]:
     """The team and an open client session on its router (the caller closes it). ``wait``
     (with ``connect``): until the router and the team are there (Ctrl-C gives up)."""
     if not connect:
-        state = _state(team)
+        state = _state(team, json_out)
         spec = _spec(state)
         sc = spec.scenario
         return (_Target(team, state.endpoint, state.robots, sc.dim, sc.dt, spec.status_hz,
@@ -203,6 +217,10 @@ def up(
         "--foxglove", min=0, max=65535, metavar="PORT",
         help="also serve the team live over the Foxglove WebSocket protocol on "
              "127.0.0.1:PORT (8765 is Foxglove's default; 0: any free port)")] = None,
+    secure: Annotated[bool, typer.Option(
+        "--secure", help="credentials per process and access control: robot i may publish "
+        "only its own keys, only the plant measurements, only the operator faults and "
+        "network changes")] = False,
 ) -> None:
     """Start a team (router, plant, robots) that runs until stopped, with a live view."""
     sc = _scenario(scenario, robots, topology, seed, net)
@@ -210,10 +228,7 @@ def up(
         keys.prefix(team)
     except ValueError as exc:
         raise _fail(str(exc), 2) from None
-    with contextlib.suppress(st.StateError):
-        s = st.read_state(team)
-        raise _fail(f"team {team!r} is already running (supervisor pid {s.supervisor_pid}, "
-                    f"{s.endpoint}); stop it with `fdir down --team {team}` or use --team")
+    _refuse_beside(team)
     spec = RunSpec(scenario=sc, team=team, mode="realtime", speed=speed,
                    seed=sc.seed, until_stopped=True)
     if ln.needs_calibration(sc):
@@ -221,24 +236,44 @@ def up(
                   f"{sc.team.topology.value}); the first time takes about 10 s ...",
                   highlight=False)
     try:
-        spec = spec.with_thresholds()
+        progress = CalibrationProgress(lambda line: err.print(line, highlight=False))
+        progress.start()
+        spec = spec.with_thresholds(progress)
     except ScenarioError as exc:
         raise _fail(str(exc), 2) from None
     if detach:
         if foxglove is not None or record is not None:
             raise _fail("--foxglove and --record work from the `fdir up` process: use them "
                         "without --detach (or `fdir record` to attach to a detached team)", 2)
-        _up_detached(spec, port, ready_timeout)
+        _up_detached(spec, port, ready_timeout, secure)
     elif record is None:
-        _up_attached(spec, port, ready_timeout, foxglove)
+        _up_attached(spec, port, ready_timeout, secure, foxglove)
     else:
         with tempfile.TemporaryDirectory(prefix="fdir-record-") as parts:
             spec = spec.model_copy(update={"record_dir": parts})
             t0 = time.perf_counter()
             try:
-                _up_attached(spec, port, ready_timeout, foxglove)
+                _up_attached(spec, port, ready_timeout, secure, foxglove)
             finally:
                 _write_session(spec, Path(parts), record, time.perf_counter() - t0)
+
+
+def _refuse_beside(team: str) -> None:
+    """Exit 1 when team ``team`` runs, or when processes of an earlier one survived it
+    (named, with the way to end them): a new team would mix with them."""
+    try:
+        s = st.read_state(team)
+    except st.SurvivorsError as exc:
+        raise _fail(f"{exc}; not starting a new team beside them") from None
+    except st.StateError:
+        left = st.survivors(team)
+        if left:
+            raise _fail(f"team {team!r}: {st.describe(left)} of an earlier team still run "
+                        f"(its supervisor is gone); end them with `fdir down --team {team}`; "
+                        "not starting a new team beside them") from None
+        return
+    raise _fail(f"team {team!r} is already running (supervisor pid {s.supervisor_pid}, "
+                f"{s.endpoint}); stop it with `fdir down --team {team}` or use --team")
 
 
 def _hints(team: str) -> str:
@@ -247,9 +282,9 @@ def _hints(team: str) -> str:
             f"status: fdir status{t}   stop: fdir down{t}")
 
 
-def _up_detached(spec: RunSpec, port: int, ready_timeout: float) -> None:
+def _up_detached(spec: RunSpec, port: int, ready_timeout: float, secure: bool) -> None:
     try:
-        s = ln.start_detached(spec, port, ready_timeout)
+        s = ln.start_detached(spec, port, ready_timeout, secure)
     except ln.LauncherError as exc:
         raise _fail(str(exc)) from None
     out.print(f"team {s.team!r} is up: plant + {len(s.robots)} robots on {s.endpoint} "
@@ -257,13 +292,13 @@ def _up_detached(spec: RunSpec, port: int, ready_timeout: float) -> None:
     out.print(_hints(s.team), highlight=False)
 
 
-def _up_attached(spec: RunSpec, port: int, ready_timeout: float,
+def _up_attached(spec: RunSpec, port: int, ready_timeout: float, secure: bool = False,
                  foxglove: int | None = None) -> None:
     restore = ln.install_stop_signals()
     code = 0
     try:
         try:
-            handle = ln.start_team(spec, port=port)
+            handle = ln.start_team(spec, port=port, secure=secure)
         except ln.LauncherError as exc:
             raise _fail(str(exc)) from None
         with handle:
@@ -341,12 +376,16 @@ def _follow(handle: ln.TeamHandle, monitor: TeamMonitor) -> int:
             while handle.running():
                 for ex in handle.exited():
                     monitor.note(ex.describe())
+                if handle.restart_if_plant_back():
+                    monitor.note("a plant is back: the team starts again")
                 monitor.wait(0.25)
                 live.update(render(monitor.snapshot(), hint=hint))
     else:
         while handle.running():
             for ex in handle.exited():
                 monitor.note(ex.describe())
+            if handle.restart_if_plant_back():
+                monitor.note("a plant is back: the team starts again")
             monitor.wait(0.25)
             for line in monitor.drain():
                 print(line, flush=True)
@@ -363,9 +402,10 @@ def serve_cmd(
     spec: Annotated[Path, typer.Option("--spec", help="RunSpec JSON")],
     port: Annotated[int, typer.Option("--port")] = ln.DEFAULT_PORT,
     ready_timeout: Annotated[float, typer.Option("--ready-timeout")] = 60.0,
+    secure: Annotated[bool, typer.Option("--secure")] = False,
 ) -> None:
     """(internal) The supervisor of a detached team."""
-    raise typer.Exit(code=ln.serve_main(spec, port, ready_timeout))
+    raise typer.Exit(code=ln.serve_main(spec, port, ready_timeout, secure))
 
 
 # ---- inject --------------------------------------------------------------------------------
@@ -538,7 +578,7 @@ def status(
     allow_remote: RemoteOpt = False,
 ) -> None:
     """Each process of the team alive or not, members, isolations, link counters."""
-    target, transport = _target(team, connect, allow_remote, wait=watch)
+    target, transport = _target(team, connect, allow_remote, wait=watch, json_out=json_out)
     if watch:
         try:
             _watch(target, transport, json_out)
@@ -652,7 +692,15 @@ def net(
         commands = [NetCommand.from_spec(s, stamp=time.time()) for s in specs or ()]
     except (NetSpecError, ValueError) as exc:
         raise _fail(str(exc), 2) from None
-    target, transport = _target(team, connect, allow_remote)
+    target, transport = _target(team, connect, allow_remote, json_out=json_out)
+    if target.state is not None:  # the team's spec: its robots and edges
+        topo = _spec(target.state).scenario.topology()
+        try:
+            for c in commands:
+                check_selectors(c.links or (), topo.ids, topo.edges)
+        except NetSpecError as exc:
+            transport.close()
+            raise _fail(f"team {team!r}: {exc}", 2) from None
     try:
         try:
             config = combine(target.network, specs or ())
@@ -686,6 +734,17 @@ def net(
 # ---- down ----------------------------------------------------------------------------------
 
 
+def _end_survivors(team: str, procs: list[tuple[str, int]]) -> None:
+    """End processes of a team whose supervisor is gone (SIGTERM, then SIGKILL)."""
+    gone = ln.end_processes([pid for _name, pid in procs])
+    st.remove_state(team)
+    left = [(n, p) for n, p in procs if p not in gone]
+    if left:
+        raise _fail(f"team {team!r}: still running after SIGKILL: {st.describe(left)}")
+    out.print(f"team {team!r}: its supervisor was gone; ended {st.describe(procs)}",
+              highlight=False)
+
+
 @app.command("down")
 def down(
     team: TeamOpt = "default",
@@ -699,7 +758,17 @@ def down(
     if connect:
         _down_remote(team, connect, allow_remote, timeout)
         return
-    state = _state(team)
+    try:
+        state = st.read_state(team)
+    except st.SurvivorsError as exc:
+        _end_survivors(team, exc.survivors)
+        return
+    except st.StateError as exc:
+        found = st.survivors(team)
+        if not found:
+            raise _fail(str(exc)) from None
+        _end_survivors(team, found)
+        return
     n = 1 + len(state.children)
     killed = ln.stop_detached(state, timeout)
     left = [c.name for c in state.children if st.pid_alive(c.pid)]

@@ -38,7 +38,9 @@ from pathlib import Path
 from types import TracebackType
 
 from fdir.agents.params import CalibratedThresholds
+from fdir.cli.launch import lifeline
 from fdir.cli.launch import state as st
+from fdir.cli.launch.secure import PLANT, TeamCredentials, robot_user
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.calibrate import _cache_dir, fingerprint
 from fdir.cli.scenario.model import Scenario
@@ -92,19 +94,30 @@ def needs_calibration(sc: Scenario) -> bool:
     return not (_cache_dir() / f"{fp}.json").is_file()
 
 
-def child_settings(endpoint: str) -> ZenohSettings:
-    """How every child reaches the launcher's router."""
-    return ZenohSettings(mode=Mode.CLIENT, connect=(endpoint,), multicast_scouting=False)
+LEASE_KEY = "transport/link/tx/lease"
 
 
-def router_settings(port: int) -> ZenohSettings:
-    return ZenohSettings(mode=Mode.ROUTER, listen=(loopback(port),), multicast_scouting=False)
+def child_settings(endpoint: str, lease_ms: int | None = None) -> ZenohSettings:
+    """How every child reaches the launcher's router. ``lease_ms``: zenoh's session lease
+    (default 10 s): how long a silent process (stopped, hung) keeps its liveliness token."""
+    extra: dict[str, object] = {} if lease_ms is None else {LEASE_KEY: int(lease_ms)}
+    return ZenohSettings(mode=Mode.CLIENT, connect=(endpoint,), multicast_scouting=False,
+                         extra=extra)
 
 
-def prepare_spec(spec: RunSpec, endpoint: str) -> RunSpec:
+def router_settings(port: int, credentials: TeamCredentials | None = None) -> ZenohSettings:
+    """The launcher's router; with ``credentials`` (``--secure``) it authenticates every
+    session and applies the team's access control (cli/launch/secure.py)."""
+    extra = {} if credentials is None else credentials.router_extra()
+    return ZenohSettings(mode=Mode.ROUTER, listen=(loopback(port),), multicast_scouting=False,
+                         extra=extra)
+
+
+def prepare_spec(spec: RunSpec, endpoint: str, lease_ms: int | None = None) -> RunSpec:
     """The spec handed to every child: thresholds resolved once, zenoh pointed at the
     router."""
-    return spec.with_thresholds().model_copy(update={"zenoh": child_settings(endpoint)})
+    return spec.with_thresholds().model_copy(
+        update={"zenoh": child_settings(endpoint, lease_ms)})
 
 
 @dataclass
@@ -144,6 +157,7 @@ class ChildExit:
 
 def _child_env(extra: Mapping[str, str] | None) -> dict[str, str]:
     env = dict(os.environ)
+    env.pop(lifeline.PARENT_ENV, None)  # set per spawn, only where the child must follow us
     env["PYTHONUNBUFFERED"] = "1"
     env.update(extra or {})
     return env
@@ -159,10 +173,13 @@ class TeamHandle:
     transport: ZenohTransport
     log_dir: Path
     children: list[Child] = field(default_factory=list)
+    credentials: TeamCredentials | None = None  # --secure
     epoch: float | None = None
     _alive: set[str] = field(default_factory=set)
     _cond: threading.Condition = field(default_factory=threading.Condition)
     _stopped: bool = False
+    _plant_lost: bool = False
+    _plant_back: bool = False
 
     @property
     def endpoint(self) -> str:
@@ -179,10 +196,31 @@ class TeamHandle:
     def _on_liveliness(self, key: str, alive: bool) -> None:
         with self._cond:
             if alive:
+                if key == self.plant_key and self._plant_lost:
+                    self._plant_back = True
                 self._alive.add(key)
             else:
+                if key == self.plant_key and self.epoch is not None:
+                    self._plant_lost = True
                 self._alive.discard(key)
             self._cond.notify_all()
+
+    @property
+    def plant_key(self) -> str:
+        return keys.alive(self.team, "plant", 0)
+
+    def restart_if_plant_back(self) -> bool:
+        """When the plant process died and a plant is back (started again, by hand or by a
+        test), start the team again: a new Control(start), which the plant and the robots
+        holding still since the plant went take as a fresh start. True if it did."""
+        with self._cond:
+            back = self._plant_back
+            if back:
+                self._plant_back = self._plant_lost = False
+        if back:
+            _log.warning("team %r: a plant is back: starting the team again", self.team)
+            self.start()
+        return back
 
     def alive_keys(self) -> set[str]:
         with self._cond:
@@ -191,6 +229,21 @@ class TeamHandle:
     def missing(self) -> list[Child]:
         alive = self.alive_keys()
         return [c for c in self.children if c.alive_key not in alive]
+
+    def restart_router(self, down_for: float = 0.0) -> None:
+        """Close the team's router and open it again on the same port after ``down_for``
+        seconds (the children reconnect by themselves): how a test, or an operator's
+        tooling, exercises a router restart without stopping the team."""
+        self.transport.close()
+        if down_for > 0:
+            time.sleep(down_for)  # the outage itself, not a wait for readiness
+        try:
+            self.transport = ZenohTransport.open(router_settings(self.port, self.credentials),
+                                                 name="launcher")
+        except TransportError as exc:
+            raise LauncherError(f"cannot reopen the zenoh router on {self.endpoint}: "
+                                f"{exc}") from None
+        self.transport.subscribe_liveliness(keys.alive_all(self.team), self._on_liveliness)
 
     def wait_ready(self, timeout: float = 30.0) -> None:
         """Return once every child's liveliness token is seen. On a timeout, or when a
@@ -310,13 +363,15 @@ def start_team(
     workdir: Path | None = None,
     env: Mapping[str, str] | None = None,
     extra_args: Sequence[str] = (),
+    lease_ms: int | None = None,
+    secure: bool = False,
 ) -> TeamHandle:
     """Open the router on ``port``, write the child spec into ``workdir`` (default: the
     state directory) and spawn the plant and every robot. Raises :class:`PortBusyError` or
     :class:`LauncherError`; on any failure nothing is left running."""
     check_port(port)
     endpoint = loopback(port)
-    child_spec = prepare_spec(spec, endpoint)
+    child_spec = prepare_spec(spec, endpoint, lease_ms)
     team = child_spec.team
     workdir = workdir or st.state_dir()
     workdir.mkdir(parents=True, exist_ok=True)
@@ -324,20 +379,33 @@ def start_team(
     child_spec.write(spec_file)
     logs = workdir / f"{team}.logs"
     logs.mkdir(parents=True, exist_ok=True)
+    creds = (TeamCredentials.create(team, child_spec.scenario.ids, workdir / f"{team}.creds")
+             if secure else None)
     try:
-        transport = ZenohTransport.open(router_settings(port), name="launcher")
+        transport = ZenohTransport.open(router_settings(port, creds), name="launcher")
     except TransportError as exc:
         raise LauncherError(f"cannot start the zenoh router on {endpoint}: {exc}") from None
-    handle = TeamHandle(child_spec, spec_file, port, transport, logs)
+    handle = TeamHandle(child_spec, spec_file, port, transport, logs, credentials=creds)
     try:
         transport.subscribe_liveliness(keys.alive_all(team), handle._on_liveliness)
         cenv = _child_env(env)
+        # Every child dies with this process, even on SIGKILL (lifeline.py); the signal
+        # follows the thread that forks, so that thread must be the one that stays.
+        cenv[lifeline.PARENT_ENV] = str(os.getpid())
+        if threading.current_thread() is not threading.main_thread():
+            _log.warning("start_team from a thread other than the main one: the team dies "
+                         "when that thread ends (PR_SET_PDEATHSIG follows the forking thread)")
         base = [sys.executable, "-m", "fdir.cli"]
+
+        def creds_of(user: str) -> list[str]:
+            return [] if creds is None else ["--credentials", str(creds.path(user))]
+
         jobs: list[tuple[str, str, list[str]]] = [
             ("plant", keys.alive(team, "plant", 0),
-             [*base, "plant", "--spec", str(spec_file), *extra_args])]
+             [*base, "plant", "--spec", str(spec_file), *creds_of(PLANT), *extra_args])]
         jobs += [(f"robot {i}", keys.alive(team, "robot", i),
-                  [*base, "agent", "--spec", str(spec_file), "--id", str(i), *extra_args])
+                  [*base, "agent", "--spec", str(spec_file), "--id", str(i),
+                   *creds_of(robot_user(i)), *extra_args])
                  for i in child_spec.scenario.ids]
         leader = 0
         for name, alive_key, argv in jobs:
@@ -371,6 +439,8 @@ def state_of(handle: TeamHandle, *, detached: bool) -> st.TeamState:
                        for c in handle.children),
         spec_path=str(handle.spec_path), log_dir=str(handle.log_dir), detached=detached,
         started=time.time(), network=handle.spec.scenario.network,
+        credentials_dir=(None if handle.credentials is None
+                         else str(handle.credentials.directory)),
     )
 
 
@@ -393,14 +463,15 @@ def install_stop_signals() -> Callable[[], None]:
 
 
 def serve(spec_path: Path, port: int, ready_timeout: float = 60.0,
-          report: Callable[[dict[str, object]], None] | None = None) -> int:
+          report: Callable[[dict[str, object]], None] | None = None,
+          secure: bool = False) -> int:
     """The supervisor (``fdir _serve``): start the team, report readiness once through
     ``report``, then supervise until SIGTERM / SIGINT / SIGHUP; always stops and reaps."""
     install_stop_signals()
     spec = RunSpec.read(spec_path)
     say = report or (lambda _d: None)
     try:
-        handle = start_team(spec, port=port)
+        handle = start_team(spec, port=port, secure=secure)
     except LauncherError as exc:
         say({"ready": False, "error": str(exc)})
         return 1
@@ -433,6 +504,7 @@ def serve(spec_path: Path, port: int, ready_timeout: float = 60.0,
 
             while handle.running():
                 record()
+                handle.restart_if_plant_back()
                 time.sleep(0.2)  # supervision poll, not a readiness signal
             record()
             _log.warning("every process of team %r has exited", handle.team)
@@ -450,7 +522,7 @@ def serve(spec_path: Path, port: int, ready_timeout: float = 60.0,
     return 0
 
 
-def serve_main(spec_path: Path, port: int, ready_timeout: float) -> int:
+def serve_main(spec_path: Path, port: int, ready_timeout: float, secure: bool = False) -> int:
     """``fdir _serve`` entry: the readiness line goes to stdout (a pipe to ``fdir up
     --detach``), which is then pointed at /dev/null so a parent that has gone cannot
     break us with EPIPE."""
@@ -467,10 +539,11 @@ def serve_main(spec_path: Path, port: int, ready_timeout: float) -> int:
         os.dup2(devnull, 1)
         os.close(devnull)
 
-    return serve(spec_path, port, ready_timeout, report)
+    return serve(spec_path, port, ready_timeout, report, secure)
 
 
-def start_detached(spec: RunSpec, port: int, ready_timeout: float = 60.0) -> st.TeamState:
+def start_detached(spec: RunSpec, port: int, ready_timeout: float = 60.0,
+                   secure: bool = False) -> st.TeamState:
     """Start ``fdir _serve`` in a session of its own and return its state once the team is
     ready; raise :class:`LauncherError` with the supervisor's reason otherwise."""
     check_port(port)
@@ -482,7 +555,7 @@ def start_detached(spec: RunSpec, port: int, ready_timeout: float = 60.0) -> st.
     with log_path.open("ab") as log:
         p = subprocess.Popen(
             [sys.executable, "-m", "fdir.cli", "_serve", "--spec", str(path), "--port",
-             str(port), "--ready-timeout", str(ready_timeout)],
+             str(port), "--ready-timeout", str(ready_timeout), *(["--secure"] if secure else [])],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log,
             env=_child_env(None), start_new_session=True,
         )
@@ -546,3 +619,23 @@ def stop_detached(state: st.TeamState, timeout: float = 15.0) -> list[str]:
             time.sleep(0.05)
     st.remove_state(state.team)
     return killed
+
+
+def end_processes(pids: Sequence[int], grace: float = 5.0) -> set[int]:
+    """SIGTERM each pid that still runs fdir, SIGKILL what is left after ``grace`` s; the
+    pids that are gone at the end. For survivors of a dead supervisor (not our children,
+    so they cannot be waited for: their end is observed through /proc)."""
+    for pid in pids:
+        if st.is_ours(pid):
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.kill(pid, signal.SIGTERM)
+    for sig in (signal.SIGKILL, None):
+        end = time.monotonic() + grace
+        while time.monotonic() < end and any(st.pid_alive(p) for p in pids):
+            time.sleep(0.05)  # not our children: nothing to wait() on
+        if sig is not None:
+            for pid in pids:
+                if st.is_ours(pid):
+                    with contextlib.suppress(ProcessLookupError, PermissionError):
+                        os.kill(pid, sig)
+    return {p for p in pids if not st.pid_alive(p)}

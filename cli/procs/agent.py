@@ -32,13 +32,16 @@ from fdir.cli.scenario.build import Streams, make_brain
 from fdir.netem import keys
 from fdir.netem.aio import in_thread
 from fdir.netem.clock import RealtimeClock
+from fdir.netem.commands import CommandGate, net_command_error
 from fdir.netem.emulator import EmulatedTransport
+from fdir.netem.errors import NetSpecError
 from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
     Event,
     Input,
     Measurements,
     Message,
+    NetCommand,
     ProcCommand,
     ProcInfo,
     Report,
@@ -87,6 +90,7 @@ class AgentProcess(ProcessBase):
         self.plant_gone: float | None = None  # wall time the plant's token went
         self.plant_losses = 0  # times it went (a loss and a return between two ticks count)
         self.refused = False  # excluded while cut off: the rejoin rule keeps this robot out
+        self.gate = CommandGate(f"robot {robot}", _log)
         self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
         self._ids: tuple[int, ...] = ()  # the ids of the last Measurements, and our row in them
         self._at = -1
@@ -116,6 +120,21 @@ class AgentProcess(ProcessBase):
         super()._on_alive(key, alive)
         if alive and was_gone and rid is not None:
             self.back[rid] = time.time()
+
+    def _on_net(self, key: str, msg: Message) -> None:
+        """A link-emulation command: the checks of ``fdir net`` (robots of the team, edges),
+        then applied; a refused one is counted and logged, nothing else."""
+        if not isinstance(msg, NetCommand):
+            return
+        topo = self.topology
+        why = net_command_error(msg, topo.ids, topo.edges)
+        if why is None:
+            try:
+                self.emu.apply(msg.changes, msg.links, replace=msg.replace)
+                return
+            except (NetSpecError, ValueError, TypeError) as exc:
+                why = str(exc)
+        self.gate.refuse(key, why)
 
     def _on_plant(self, _key: str, alive: bool) -> None:
         # Every teammate and the plant going at once means this robot's own link is down:
@@ -167,7 +186,7 @@ class AgentProcess(ProcessBase):
             seed=self.streams.net_seed,
             quantum=sc.dt if lockstep else None,
             clock="stamp" if lockstep else "arrival",
-            listen_commands=True,
+            listen_commands=False,  # self._on_net: checked against the team first
             sources=self.neighbours,
             # Realtime: nobody waits for an arrival, so none wakes anything; the loop reads
             # what came once per tick (pump, drain).
@@ -181,6 +200,7 @@ class AgentProcess(ProcessBase):
         else:
             self._meas_box = transport.mailbox(keys.measurements(spec.team), 1)
         transport.subscribe_liveliness(keys.alive(spec.team, "plant", 0), self._on_plant)
+        transport.subscribe(keys.net_cmd(spec.team), self._on_net)
         declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked)
 
     def teardown(self) -> None:
@@ -262,6 +282,9 @@ class AgentProcess(ProcessBase):
                 assert isinstance(clock, RealtimeClock)
                 k = max(k, int(clock.now() / dt))  # no burst of catch-up ticks
                 t = self.t = k * dt
+                # Our own outage is not the teammates' silence: they count as heard now.
+                for member in brain.heard:
+                    brain.heard[member] = max(brain.heard[member], t)
             if not lockstep:
                 emu.pump()
             clock.run_until(t)
@@ -405,7 +428,11 @@ class AgentProcess(ProcessBase):
             i, len(self.gone), t, "" if self.plant_gone is not None else " (it is)",
         )
         self._event(transport, event_key, "cut_off", i, t, brain.members)
+        k = round(t / self.spec.scenario.dt)
+        self.holding = True  # said in the status (plant_down, holding) before it waits
+        transport.publish(keys.status(team, i), self._status(brain, transport, k, t))
         await self.waker.wait(lambda: self.stop or self.plant_gone is None)
+        self.holding = False
         if self.stop:
             return False
         excluded_by: list[int] = []
@@ -437,6 +464,7 @@ class AgentProcess(ProcessBase):
             )
             self._event(transport, event_key, "refused", i, t, brain.members)
             self.refused = True
+            transport.publish(keys.status(team, i), self._status(brain, transport, k, t))
             return False
         _log.warning(
             "robot %d: the link is back and no teammate excluded it (%s answered): rejoined",
@@ -486,6 +514,10 @@ class AgentProcess(ProcessBase):
             "lateness_p99_ms": round(p99 * 1e3, 3),
             "ticks": k,
             "rejected": sum(transport.rejected().values()),
+            "refused_commands": sum(self.gate.counts().values()),
+            "plant_down": self.plant_gone is not None,
+            "holding": self.holding,
+            "excluded": self.refused,
         }
         for link, stats in self.emu.counters_dict().items():
             for name in ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered"):

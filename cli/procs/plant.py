@@ -15,7 +15,6 @@ import logging
 import threading
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
@@ -23,6 +22,7 @@ from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.build import Streams, make_plant
 from fdir.netem import keys
+from fdir.netem.commands import CommandGate, fault_command_spec
 from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
     Control,
@@ -34,7 +34,7 @@ from fdir.netem.wire import (
     Truth,
     trusted_measurements,
 )
-from fdir.plant.faults import FaultError, fault_from_fields
+from fdir.plant.faults import FaultError
 from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.plant")
@@ -59,6 +59,7 @@ class PlantProcess(ProcessBase):
         self._meas_key = keys.measurements(spec.team)
         # Fault commands come on zenoh's thread; the plant steps on the loop's.
         self._lock = threading.Lock()
+        self.gate = CommandGate("plant", _log)
 
     def _on_input(self, _key: str, msg: Message) -> None:  # lockstep
         if isinstance(msg, Input) and msg.sender in self.row:
@@ -73,33 +74,34 @@ class PlantProcess(ProcessBase):
                 u[row[msg.sender]] = msg.u
 
     def on_gone(self, robot: int) -> None:
-        _log.warning("robot %d went away at t=%.2f", robot, self.t)
+        # A dead robot does not drive on its last input: its body stops.
+        self.u[self.row[robot]] = 0.0
+        _log.warning("robot %d went away at t=%.2f: its body stops", robot, self.t)
 
-    def _on_fault(self, _key: str, msg: Message) -> Message:
+    def _on_fault(self, key: str, msg: Message) -> Message:
         with self._lock:  # zenoh's thread; the loop steps the plant under the same lock
-            return self._fault(msg)
+            return self._fault(key, msg)
 
-    def _fault(self, msg: Message) -> Message:
+    def _fault(self, key: str, msg: Message) -> Message:
+        """A fault command from the network: the same checks as ``fdir inject``; a refused
+        one is answered ok=False with the reason, counted and logged."""
         if not isinstance(msg, FaultCommand):
-            return FaultAck(ok=False, message=f"expected a FaultCommand, got {type(msg).__name__}")
+            text = f"expected a FaultCommand, got {type(msg).__name__}"
+            self.gate.refuse(key, text)
+            return FaultAck(ok=False, message=text)
         try:
             if msg.action == "clear":
+                if msg.robot not in self.row:
+                    raise FaultError(f"robot {msg.robot}: the team has robots "
+                                     f"{self.ids[0]}..{self.ids[-1]}")
                 n = self.plant.clear(msg.robot, self.t)
                 text = f"robot {msg.robot}: {n} fault(s) ended at t={self.t:.2f} s"
             else:
-                fields: dict[str, Any] = dict(msg.fault)
-                fields["robot"] = msg.robot
-                if fields.get("t_start") is None:
-                    now = round(self.t, 6)  # k * dt, without its float residue in messages
-                    fields["t_start"] = now
-                    if fields.get("t_end") is None and fields.get("duration") is not None:
-                        fields["t_end"] = now + float(fields["duration"])
-                fields.pop("duration", None)
-                fault = fault_from_fields(fields, self.spec.scenario.dim)
+                fault = fault_command_spec(msg, self.ids, self.spec.scenario.dim, self.t)
                 self.plant.inject(fault)
                 text = f"injected {fault.label} (now t={self.t:.2f} s)"
         except (FaultError, ValueError, TypeError) as exc:
-            _log.info("fault command refused: %s", exc)
+            self.gate.refuse(key, str(exc))
             return FaultAck(ok=False, message=str(exc)[:4000])
         _log.info(text)
         return FaultAck(ok=True, message=text)
@@ -174,6 +176,9 @@ class PlantProcess(ProcessBase):
             got = self.inputs.pop(k, {})
             for r, v in got.items():
                 u[self.row[r]] = v
+            for r in gone:
+                if r not in got:
+                    u[self.row[r]] = 0.0  # a dead robot's body stops
             with lock:
                 self.plant.step(self.t, dt, u)
                 xs[k + 1] = self.plant.x.ravel()
