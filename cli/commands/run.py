@@ -13,7 +13,7 @@ from typing import Annotated, Any
 import typer
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import TopologyKind
-from fdir.cli.launch.launcher import LauncherError
+from fdir.cli.launch.launcher import LauncherError, needs_calibration
 from fdir.cli.procs.runspec import Mode
 from fdir.cli.record.trace import RunTrace
 from fdir.cli.runners.distributed import DistributedRunError, run_distributed
@@ -23,6 +23,7 @@ from fdir.cli.scenario.calibrate import (
     CHECK_TOLERANCE,
     CalibrationCheck,
     CalibrationCheckError,
+    CalibrationProgress,
     calibrate,
     check_calibration,
     fingerprint,
@@ -43,7 +44,7 @@ class RunMode(StrEnum):
     REALTIME = "realtime"
 
 
-err = Console(stderr=True)
+err = Console(stderr=True, soft_wrap=True)
 
 ScenarioArg = Annotated[
     Path, typer.Argument(help="scenario TOML file, e.g. scenarios/paper_experiment.toml")
@@ -123,6 +124,15 @@ def _progress_wanted(json_out: bool) -> bool:
     return sys.stderr.isatty()
 
 
+def _say(line: str) -> None:
+    err.print(line, highlight=False)
+
+
+def _cal_runs(sc: Scenario) -> int:
+    th = sc.thresholds
+    return th.seeds if isinstance(th, CalibratedThresholds) else 0
+
+
 @app.command("run")
 def run(
     scenario: ScenarioArg,
@@ -148,17 +158,26 @@ def run(
     ] = 1.0,
     port: Annotated[
         int | None,
-        typer.Option("--port", help="router port for lockstep/realtime (default: a free one)"),
+        typer.Option("--port", min=1, max=65535,
+                     help="router port for lockstep/realtime (default: a free one)"),
     ] = None,
     json_out: JsonOpt = False,
     record: Annotated[
         Path | None,
         typer.Option("--record", help="record the run to this MCAP file (fdir score/replay/plot/report read it)"),
     ] = None,
+    secure: Annotated[bool, typer.Option(
+        "--secure", help="lockstep/realtime: credentials per process and access control "
+        "(see fdir up --secure)")] = False,
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
     sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net,
                resize, heal)
+    if secure and mode is RunMode.INPROCESS:
+        err.print("[red]error:[/red] --secure is for --mode lockstep or realtime (processes "
+                  "over zenoh); an in-process run has no network to secure",
+                  markup=True, highlight=False)
+        raise typer.Exit(code=2)
     show = _progress_wanted(json_out)
     record_dir = (tempfile.TemporaryDirectory(prefix="fdir-record-")
                   if record is not None and mode is not RunMode.INPROCESS else None)
@@ -173,8 +192,11 @@ def run(
             transient=True,
         ) as bar:
             cal_task = bar.add_task("calibrating", total=None, info="", visible=False)
+            # Without a terminal (a pipe, a CI log) one plain line per calibration run.
+            cal = CalibrationProgress(None if show else _say)
 
             def cal_progress(done: int, total: int) -> None:
+                cal(done, total)
                 bar.update(
                     cal_task,
                     visible=True,
@@ -183,6 +205,10 @@ def run(
                     info=f"{done}/{total} fault-free runs",
                 )
 
+            if not show and needs_calibration(sc):
+                _say(f"calibrating thresholds for this scenario shape (new network or team; "
+                     f"{_cal_runs(sc)} fault-free runs) ...")
+            cal.start()
             thresholds = resolve_thresholds(sc, cal_progress)
             bar.update(cal_task, visible=False)
             task = bar.add_task("simulating", total=sc.duration, info="")
@@ -207,6 +233,7 @@ def run(
                     thresholds_source=next(iter(thresholds.values())).source,
                     progress=progress,
                     record_dir=Path(record_dir.name) if record_dir is not None else None,
+                    secure=secure,
                 )
     except ScenarioError as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
@@ -215,6 +242,8 @@ def run(
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
         raise typer.Exit(code=1) from None
     summary = summarise(sc, res, mode=mode.value)
+    # wall_s and rtf are the run's; the thresholds' calibration before it is stated apart.
+    summary["calibration_s"] = round(cal.seconds, 3)
     if record is not None:
         from fdir.cli.record.parts import from_parts
         from fdir.cli.record.recording import RecordingError, from_inprocess, write_mcap
@@ -308,13 +337,8 @@ def calibrate_cmd(
     if seeds is not None:
         update["seeds"] = seeds
     sc = sc.model_copy(update={"thresholds": th.model_copy(update=update)})
-    done = {"n": 0}
-
-    def progress(n: int, total: int) -> None:
-        done["n"] = n
-        if sys.stderr.isatty():
-            err.print(f"  fault-free run {n}/{total}", highlight=False)
-
+    progress = CalibrationProgress(_say, "calibrating")
+    progress.start()
     cal = calibrate(sc, progress)
     out = cal.to_json() | {"scenario": sc.name, "robots": list(sc.ids)}
     if json_out:

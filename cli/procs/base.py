@@ -20,6 +20,7 @@ import signal
 import time
 from collections.abc import Callable
 
+from fdir.cli.launch import lifeline
 from fdir.cli.procs.runspec import Mode, RunSpec
 from fdir.netem import keys
 from fdir.netem.aio import Waker, inline
@@ -33,6 +34,12 @@ _log = logging.getLogger("fdir.procs")
 # A report is large and a session's close does not wait for it to leave: a process that has
 # published its report stays until the launcher, which has it then, says stop (or this long).
 REPORT_GRACE_S = 60.0
+# A teammate's liveliness token must stay gone this long, while this process is connected,
+# before it counts as gone: a router restart makes every token vanish at once for a moment.
+LOSS_GRACE_S = 0.5
+# After this process's session (re)connects to a router, teammates reconnect on their own
+# schedule (zenoh retries up to every 4 s): no token loss is confirmed for this long.
+RECONNECT_GRACE_S = 5.0
 
 TransportFactory = Callable[[str], Transport]
 
@@ -91,6 +98,13 @@ class ProcessBase:
         self.stop = False
         self.alive: set[int] = set()  # robots whose liveliness token is up
         self.gone: dict[int, float] = {}  # robot -> wall time its token went (seen alive first)
+        self.restart: Control | None = None  # a new start while holding (a plant is back)
+        self.holding = False  # (robots) not stepping: no trusted measurements
+        self._vanished: dict[int, float] = {}  # token went, not yet confirmed (LOSS_GRACE_S)
+        self._connected_since: float | None = 0.0  # 0.0: connected from the start
+        self._links: tuple[str, ...] | None = None  # the routers (or peers) we reach
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._transport: Transport | None = None
         self._waker: Waker | None = None
         self._subs: list[Subscription] = []
 
@@ -117,6 +131,9 @@ class ProcessBase:
         if isinstance(msg, Control):
             if msg.action == "start" and self.start is None:
                 self.start = msg
+            elif (msg.action == "start" and self.holding and self.start is not None
+                  and msg.epoch != self.start.epoch):
+                self.restart = msg  # the team starts again (a plant is back)
             elif msg.action == "stop":
                 self.stop = True
             self.poke()
@@ -128,10 +145,59 @@ class ProcessBase:
         if alive:
             self.alive.add(rid)
             self.gone.pop(rid, None)
+            self._vanished.pop(rid, None)
         elif rid in self.alive:
             self.alive.discard(rid)
-            self.gone.setdefault(rid, time.time())
-            self.on_gone(rid)
+            # Not gone yet: confirmed once it stays gone while we are connected.
+            self._vanished.setdefault(rid, time.time())
+            loop = self._loop
+            if loop is not None:
+                loop.call_soon_threadsafe(loop.call_later, LOSS_GRACE_S, self._confirm_losses)
+        self.poke()
+
+    def links(self) -> tuple[str, ...]:
+        """The zenoh ids of the routers this process's session reaches (or, without a
+        router, its peers); empty: cut off. An in-memory bus always reaches everyone."""
+        session = getattr(self._transport, "session", None)
+        if session is None:
+            return ("bus",)
+        try:
+            info = session.info
+            ids = info.routers_zid() or info.peers_zid()
+            return tuple(sorted(str(z) for z in ids))
+        except Exception:  # a closed session: nothing is confirmed any more
+            return ()
+
+    def _note_links(self, now: float) -> None:
+        links = self.links()
+        if not links:
+            self._connected_since = None
+        elif self._connected_since is None or links != self._links:
+            self._connected_since = now  # (re)connected, maybe to a restarted router
+        self._links = links or self._links
+
+    def _watch_links(self) -> None:
+        """(loop thread, every second) Notice a reconnection even when no token went."""
+        self._note_links(time.time())
+        if self._loop is not None and self._transport is not None:
+            self._loop.call_later(1.0, self._watch_links)
+
+    def _confirm_losses(self) -> None:
+        """(loop thread) Teammates whose token stayed gone for the grace, while we have
+        been connected for the grace too, are gone; the others are looked at again later."""
+        if not self._vanished:
+            return
+        now = time.time()
+        self._note_links(now)
+        ok = (self._connected_since is not None
+              and now - self._connected_since >= RECONNECT_GRACE_S)
+        for rid, when in list(self._vanished.items()):
+            if ok and now - when >= LOSS_GRACE_S and rid not in self.alive:
+                del self._vanished[rid]
+                self.gone.setdefault(rid, when)
+                self.on_gone(rid)
+        if self._vanished and self._loop is not None:
+            self._loop.call_later(LOSS_GRACE_S / 4, self._confirm_losses)
         self.poke()
 
     def on_gone(self, robot: int) -> None:
@@ -160,11 +226,14 @@ class ProcessBase:
         spec, sc = self.spec, self.spec.scenario
         loop = asyncio.get_running_loop()
         self._waker = Waker(loop)
+        self._loop = loop
         self.clock: Clock = (
             Clock(sc.dt) if self.lockstep else RealtimeClock(sc.dt, speed=spec.speed, loop=loop)
         )
-        transport = self._factory(self.name)
+        transport = self._transport = self._factory(self.name)
         try:
+            self._links = self.links()
+            loop.call_later(1.0, self._watch_links)
             self.setup(transport)
             transport.subscribe(keys.control(spec.team), self._on_control)
             transport.subscribe_liveliness(keys.alive_all(spec.team, "robot"), self._on_alive)
@@ -194,6 +263,13 @@ class ProcessBase:
         await self.waker.wait(lambda: self.stop, REPORT_GRACE_S)
 
 
+def _stop_on(sig: signal.Signals, task: asyncio.Task[None], who: str) -> None:
+    """SIGTERM / SIGINT: say so (a launcher that dies sends SIGTERM, see
+    fdir.cli.launch.lifeline), then leave through the normal shutdown path."""
+    _log.warning("%s: %s: stopping", who, sig.name)
+    task.cancel()
+
+
 def run_process(proc: ProcessBase) -> int:
     """Run ``proc`` until done, stopped, SIGTERM or SIGINT (the ``fdir agent/plant`` entry)."""
 
@@ -203,9 +279,11 @@ def run_process(proc: ProcessBase) -> int:
         assert task is not None
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(NotImplementedError):
-                loop.add_signal_handler(sig, task.cancel)
+                loop.add_signal_handler(sig, _stop_on, sig, task, proc.name)
         await proc.run()
 
     with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
         asyncio.run(runner())
+    if lifeline.parent_gone():  # checked last: the kernel signals while the parent is dying
+        _log.warning("%s: the launcher that started it is gone; exiting with it", proc.name)
     return 0
