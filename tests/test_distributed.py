@@ -33,7 +33,12 @@ SAME = (
 )
 
 
-def fdir_json(*args: str, timeout: float, env_dir: Path) -> dict[str, Any]:
+def fdir_json(
+    *args: str, timeout: float, env_dir: Path, codes: tuple[int, ...] = (0,)
+) -> dict[str, Any]:
+    """``fdir run ... --json``; ``codes``: the exit codes the run may end with (4: the run
+    ended before the paper's Δ_d,max resize, so the faulty robot is still a member, which
+    the summary rightly calls not clean). The JSON's ``exit_code`` must say the same."""
     env = {"FDIR_STATE": str(env_dir / "state")}
     import os
 
@@ -47,10 +52,11 @@ def fdir_json(*args: str, timeout: float, env_dir: Path) -> dict[str, Any]:
         env=full_env,
         check=False,
     )
-    assert out.returncode == 0, out.stderr[-3000:]
+    assert out.returncode in codes, out.stderr[-3000:]
     lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
     assert len(lines) == 1, out.stdout[-2000:]
     result: dict[str, Any] = json.loads(lines[0])
+    assert result["exit_code"] == out.returncode, result.get("problems")
     return result
 
 
@@ -99,10 +105,12 @@ def test_lockstep_with_impairments_equals_inprocess(tmp_path: Path) -> None:
         "--net",
         "delay=30ms,jitter=20ms,loss=10%,duplicate=2%,reorder=5%",
     )
-    inproc = fdir_json(*args, "--mode", "inprocess", timeout=200, env_dir=tmp_path)
+    inproc = fdir_json(*args, "--mode", "inprocess", timeout=200, env_dir=tmp_path, codes=(0, 4))
     lock = fdir_json(
-        *args, "--mode", "lockstep", "--port", str(free_port()), timeout=250, env_dir=tmp_path
+        *args, "--mode", "lockstep", "--port", str(free_port()), timeout=250, env_dir=tmp_path,
+        codes=(0, 4),
     )
+    assert (lock["outcome"], lock["problems"]) == (inproc["outcome"], inproc["problems"])
     for key in SAME:
         assert lock[key] == inproc[key], key
     assert {d["by"] for d in lock["isolations"] if d["robot"] == 5} >= {1, 2, 3, 4}
@@ -140,9 +148,10 @@ def test_realtime_run_gives_the_same_summary(tmp_path: Path) -> None:
     """`fdir run --mode realtime`: robots on their own timers, the same JSON summary as the
     in-process run of the same seed, value for value, within the tolerances above."""
     args = (str(EXPERIMENT), "--duration", "20", "--clear-faults", "--fault", "5:stop@8")
-    inproc = fdir_json(*args, "--mode", "inprocess", timeout=120, env_dir=tmp_path)
+    # 4 (not clean): the run ends before the paper's resize, 18 s after the stop.
+    inproc = fdir_json(*args, "--mode", "inprocess", timeout=120, env_dir=tmp_path, codes=(0, 4))
     rt = fdir_json(*args, "--mode", "realtime", "--speed", "1", "--port", str(free_port()),
-                   timeout=200, env_dir=tmp_path)
+                   timeout=200, env_dir=tmp_path, codes=(0, 4))
     assert rt["mode"] == "realtime"
     assert set(rt) == set(inproc) | {"lateness_ms", "kept_up"}
     for key in SETUP:
