@@ -445,7 +445,10 @@ class Brain:
         if changed:
             self._publish_verdicts()
         me = known.get(self.id)
-        told = me is not None and me >= self._needed(self.id, t)
+        # Under 'agreement' every remaining member's confirmation is the drop itself; under
+        # the other rules the team drops l later (Δ_d,max), and until then this robot keeps
+        # its observer running, so the residuals about the others stay decoupled (22)-(23).
+        told = self._agreement and me is not None and me >= self._needed(self.id, t)
         # Every neighbour that still talks to this robot has dropped its block.
         if told or (present and dropped_me == present):
             self.excluded_at = t
