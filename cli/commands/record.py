@@ -43,7 +43,12 @@ def _read(path: Path) -> Recording:
 def score_of(rec: Recording) -> dict[str, Any]:
     from fdir.cli.runners.summary import summarise
 
-    return summarise(rec.scenario, rec.to_result(), mode=rec.mode)
+    summary = summarise(rec.scenario, rec.to_result(), mode=rec.mode)
+    # The calibration before the run is a measured time (like wall_s, which the recording
+    # keeps), not something the recorded steps can give back: carried over as printed.
+    if rec.summary is not None and "calibration_s" in rec.summary:
+        summary["calibration_s"] = rec.summary["calibration_s"]
+    return summary
 
 
 @app.command("score")
