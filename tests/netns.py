@@ -37,7 +37,9 @@ def readme_commands() -> list[str]:
     """The ``fdir ...`` lines of the README's *Across machines* section."""
     text = README.read_text(encoding="utf-8")
     start = text.index("### Across machines")
-    end = text.index("\n## ", start)
+    # up to the next heading of any level (### Secure teams follows, with its own commands)
+    end = min(i for i in (text.find("\n## ", start + 1), text.find("\n### ", start + 1))
+              if i > 0)
     section = text[start:end]
     lines: list[str] = []
     for block in re.findall(r"```sh\n(.*?)```", section, flags=re.S):
