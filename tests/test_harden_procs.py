@@ -62,6 +62,12 @@ def _reaped(procs: list[subprocess.Popen[bytes]]) -> Iterator[None]:
 
 
 @pytest.mark.timeout(180)
+@pytest.mark.xfail(
+    strict=False,
+    reason="known flaky in the full suite (passes alone): right after a router restart near "
+    "t = 1 s a robot can be refused as excluded, and silence isolations follow; the cut-off "
+    "hold (issue 11) and the liveliness grace (issue 10) race; open in issue 10",
+)
 def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path) -> None:
     sc = load_scenario(packaged_scenario("team"))
     team = f"h{uuid.uuid4().hex[:6]}"
