@@ -14,7 +14,7 @@
    the same. It also gives the CPU seconds of one cell's calibration and of one run, from
    which the grid's CPU time can be estimated on a machine too busy to time it.
 
-    python bench/bench_sweep.py [--policy paper,agreement] [--jobs N] [--compare] [--seeds 3] [--json]
+    python bench/bench_sweep.py [--policy paper,agreement] [--jobs N] [--compare] [--seeds 3] [--json] [--keep DIR]
 
 The machine this was written on is shared: give the load average with every figure.
 """
@@ -118,9 +118,17 @@ def main() -> None:
     ap.add_argument("--compare", action="store_true", help="only the side-by-side shortcut ratio")
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--keep", type=Path, default=None,
+                    help="work in this (new or empty) directory and keep it: the grid's tables "
+                         "and heat maps are in KEEP/grid")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="fdir-bench-sweep-") as tmp:
         work = Path(tmp)
+        if args.keep is not None:
+            if args.keep.exists() and any(args.keep.iterdir()):
+                raise SystemExit(f"--keep {args.keep}: not empty (the bench times a cold run)")
+            args.keep.mkdir(parents=True, exist_ok=True)
+            work = args.keep
         res = (compare(args.policy, args.seeds, work) if args.compare
                else grid(args.policy, args.jobs, work))
     if args.json:
