@@ -105,10 +105,18 @@ def test_one_seed_gives_one_run(which: str, duration: float) -> None:
 SEEDS = range(20)
 
 
+#: The experiment is 160 s long; every check below is settled by 110 s (the last resize,
+#: Delta_d,max after the last isolation, comes before 85 s; the task error is over the last
+#: 20 s, after it), so the runs end there. The thresholds are the 160 s scenario's.
+EXPERIMENT_S = 110.0
+
+
 @pytest.fixture(scope="module")
 def experiment_runs() -> list[dict[str, Any]]:
     sc = experiment()
-    return [run(sc, seed)[0] for seed in SEEDS]
+    th = resolve_thresholds(sc)
+    short = sc.model_copy(update={"duration": EXPERIMENT_S})
+    return [run(short, seed, th)[0] for seed in SEEDS]
 
 
 @pytest.mark.slow
@@ -147,6 +155,7 @@ def test_experiment_resizes_delta_d_max_after_each_detection(
         for i, r in resized.items():
             assert r["removed"] == 5 and r["members"] == [1, 2, 3, 4]
             assert r["t"] == pytest.approx(t_d[i] + 18.0, abs=0.011)
+            assert r["t"] < EXPERIMENT_S - 20.0  # the task error's window comes after it
 
 
 @pytest.mark.slow

@@ -61,27 +61,23 @@ def fdir_json(
 
 
 @pytest.mark.multiprocess
-@pytest.mark.timeout(420)
+@pytest.mark.timeout(300)
 def test_lockstep_equals_inprocess_on_the_paper_experiment(tmp_path: Path) -> None:
-    inproc = fdir_json(
-        str(EXPERIMENT), "--mode", "inprocess", "--seed", "3", timeout=300, env_dir=tmp_path
-    )
-    lock = fdir_json(
-        str(EXPERIMENT),
-        "--mode",
-        "lockstep",
-        "--seed",
-        "3",
-        "--port",
-        str(free_port()),
-        timeout=400,
-        env_dir=tmp_path,
-    )
+    """The paper's experiment through its detection and its Delta_d,max resize, with robot 5
+    stopping at 20 s instead of 60 s (the 160 s run, identical decisions, is
+    ``bench/bench_lockstep.py``: it takes minutes in lockstep)."""
+    args = (str(EXPERIMENT), "--seed", "3", "--duration", "45", "--clear-faults",
+            "--fault", "5:stop@20")
+    inproc = fdir_json(*args, "--mode", "inprocess", timeout=200, env_dir=tmp_path)
+    lock = fdir_json(*args, "--mode", "lockstep", "--port", str(free_port()), timeout=250,
+                     env_dir=tmp_path)
     assert inproc["mode"] == "inprocess" and lock["mode"] == "lockstep"
     for key in SAME:
         assert lock[key] == inproc[key], key
-    # And it is the real experiment: every healthy robot isolated robot 5, nobody else.
+    # And it is the real experiment: every healthy robot isolated robot 5, nobody else, and
+    # resized Delta_d,max later.
     assert {d["by"] for d in lock["isolations"] if d["robot"] == 5} >= {1, 2, 3, 4}
+    assert {(r["robot"], r["removed"]) for r in lock["resizes"]} == {(i, 5) for i in (1, 2, 3, 4)}
     assert not lock["false_alarms"] and not lock["missed"]
     # Same link traffic, counted by each receiver's emulator.
     for link, counts in inproc["links"].items():

@@ -67,7 +67,10 @@ def test_isolation_survives_delay_and_loss(seed: int) -> None:
     """`fdir run paper_experiment --net delay=100ms,loss=20%`: thresholds calibrated for that
     network; every healthy robot isolates robot 5, no false alarm."""
     sc = experiment(net=["delay=100ms,loss=20%"])
-    s = summarise(sc, run_inprocess(sc, resolve_thresholds(sc), seed=seed))
+    # Settled by 100 s (isolations by about 66 s, the Delta_d,max resize by about 85 s): the
+    # run ends there, on the 160 s scenario's thresholds.
+    short = sc.model_copy(update={"duration": 100.0})
+    s = summarise(short, run_inprocess(short, resolve_thresholds(sc), seed=seed))
     assert not s["false_alarms"]
     assert not s["missed"]
     assert {d["by"] for d in s["isolations"] if d["robot"] == 5} >= {1, 2, 3, 4}
