@@ -11,6 +11,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import re
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -230,7 +231,7 @@ class _Out:
         return ch
 
     def put(self, topic: str, schema: dict[str, Any], t_ns: int, msg: dict[str, Any]) -> None:
-        self.put_raw(topic, schema, t_ns, json.dumps(msg, separators=(",", ":")).encode())
+        self.put_raw(topic, schema, t_ns, _ENC.encode(msg).encode())
 
     def put_raw(self, topic: str, schema: dict[str, Any], t_ns: int, data: bytes) -> None:
         ch = self.channel(topic, schema)
@@ -239,16 +240,42 @@ class _Out:
         self.w.add_message(ch, t_ns, data, t_ns, n)
 
 
+_ENC = json.JSONEncoder(separators=(",", ":"))  # json.dumps(..., separators=...) without
+# building an encoder per call
+_NON_FINITE = re.compile(r"-?Infinity|NaN")
+
+
+def _rows_inner(a: AnyArray) -> list[str]:
+    """Each row of ``a`` (any shape past the first axis, flattened) as the inside of a JSON
+    array (``1.0,2.5``); NaN and infinities become null. One encoder call for the array."""
+    n = a.shape[0]
+    if not n:
+        return []
+    flat = a.reshape(n, -1)
+    if not flat.shape[1]:
+        return [""] * n
+    text = _ENC.encode(flat.tolist())
+    if not np.isfinite(flat).all():  # JSON has no NaN: a non-member's entry is null
+        text = _NON_FINITE.sub("null", text)
+    return text[2:-2].split("],[")
+
+
 def _rows_json(a: AnyArray) -> list[str]:
     """Each row of ``a`` (any shape past the first axis) as a JSON array; NaN becomes null."""
-    flat = a.reshape(a.shape[0], -1)
-    bad = [not bool(v) for v in np.asarray(np.isfinite(flat).all(axis=1))]
-    out = []
-    for row, b in zip(flat.tolist(), bad, strict=True):
-        if b:
-            row = [v if math.isfinite(v) else None for v in row]
-        out.append(json.dumps(row, separators=(",", ":")))
-    return out
+    return [f"[{r}]" for r in _rows_inner(a)]
+
+
+def _nested_rows(a: AnyArray) -> list[str]:
+    """Each ``a[k]`` of a (rows, m, n) array as nested JSON arrays, NaN as null."""
+    rows, m, n = a.shape
+    if not rows:
+        return []
+    if not m or not n:
+        return [_ENC.encode(v) for v in a.tolist()]
+    text = _ENC.encode(a.tolist())
+    if not np.isfinite(a).all():
+        text = _NON_FINITE.sub("null", text)
+    return [f"[[{r}]]" for r in text[3:-3].split("]],[[")]
 
 
 def _meta(rec: Recording) -> dict[str, Any]:
@@ -329,6 +356,19 @@ def _p3(v: list[float]) -> str:
     return f'{{"x":{x!r},"y":{y!r},"z":{z!r}}}'
 
 
+def _p3_rows(a: FloatArray) -> list[str]:
+    """``_p3`` of every row of ``a`` (rows, n), the numbers formatted in one call."""
+    rows, dim = a.shape
+    if not rows:
+        return []
+    nums = _ENC.encode(a.ravel().tolist())[1:-1].split(",")
+    zero = ["0.0"] * rows
+    xs = nums[0::dim]
+    ys = nums[1::dim] if dim > 1 else zero
+    zs = nums[2::dim] if dim > 2 else zero
+    return [f'{{"x":{x},"y":{y},"z":{z}}}' for x, y, z in zip(xs, ys, zs, strict=True)]
+
+
 def _pose_json(v: list[float]) -> str:
     return f'{{"position":{_p3(v)},{_Q}}}'
 
@@ -342,6 +382,7 @@ _COLOURS = {"healthy": _color_json(HEALTHY), "faulty": _color_json(FAULTY),
             "text": _color_json(_color(0, 0, 0))}
 _SIZE_ROBOT = '{"x":0.08,"y":0.08,"z":0.08}'
 _SIZE_SLOT = '{"x":0.04,"y":0.04,"z":0.04}'
+LABEL_OFFSET = 0.07  # m: a robot's id is drawn this far from it on every axis
 
 
 def team_messages(
@@ -351,26 +392,32 @@ def team_messages(
     """The team's readable messages at one instant, as JSON: true poses, desired poses, the
     3D scene (robots coloured healthy / isolated / excluded, their ids, the desired polygon).
     Written as text templates: these are the most numerous large messages of a recording."""
+    return _team_json(t_ns, ids, _p3_rows(x), _p3_rows(desired), _p3_rows(x + LABEL_OFFSET),
+                      team, isolated_at, t)
+
+
+def _team_json(
+    t_ns: int, ids: tuple[int, ...], xs: list[str], ds: list[str], labels: list[str],
+    team: tuple[int, ...], isolated_at: dict[int, float], t: float,
+) -> list[tuple[str, dict[str, Any], bytes]]:
+    """:func:`team_messages` from the positions already formatted (``_p3`` strings)."""
     stamp = sch.stamp(t_ns)
     ts = f'{{"sec":{stamp["sec"]},"nsec":{stamp["nsec"]}}}'
-    xs = x.tolist()
-    ds = desired.tolist()
-    poses = ",".join(_pose_json(v) for v in xs)
-    dposes = ",".join(_pose_json(v) for v in ds)
+    poses_l = [f'{{"position":{v},{_Q}}}' for v in xs]
+    dposes_l = [f'{{"position":{v},{_Q}}}' for v in ds]
     spheres, texts = [], []
-    for r, v in zip(ids, xs, strict=True):
+    for r, pose, label in zip(ids, poses_l, labels, strict=True):
         colour = ("excluded" if r not in team else
                   "faulty" if isolated_at.get(r, math.inf) <= t else "healthy")
-        spheres.append(f'{{"pose":{_pose_json(v)},"size":{_SIZE_ROBOT},'
-                       f'"color":{_COLOURS[colour]}}}')
-        label = [a + 0.07 for a in v]
-        texts.append(f'{{"pose":{_pose_json(label)},"billboard":true,"font_size":14.0,'
+        spheres.append(f'{{"pose":{pose},"size":{_SIZE_ROBOT},"color":{_COLOURS[colour]}}}')
+        texts.append(f'{{"pose":{{"position":{label},{_Q}}},"billboard":true,"font_size":14.0,'
                      f'"scale_invariant":true,"color":{_COLOURS["text"]},"text":"{r}"}}')
-    cubes = ",".join(f'{{"pose":{_pose_json(v)},"size":{_SIZE_SLOT},'
-                     f'"color":{_COLOURS["desired"]}}}' for v in ds)
-    points = ",".join(_p3(v) for v in ds)
-    line = (f'{{"type":1,"pose":{_pose_json([0.0, 0.0, 0.0])},"thickness":2.0,'
-            f'"scale_invariant":true,"points":[{points}],"color":{_COLOURS["desired"]},'
+    desired_colour = _COLOURS["desired"]
+    cubes = ",".join(f'{{"pose":{v},"size":{_SIZE_SLOT},"color":{desired_colour}}}'
+                     for v in dposes_l)
+    points = ",".join(ds)
+    line = (f'{{"type":1,"pose":{_ORIGIN_POSE},"thickness":2.0,'
+            f'"scale_invariant":true,"points":[{points}],"color":{desired_colour},'
             '"colors":[],"indices":[]}')
     entity = (f'{{"timestamp":{ts},"frame_id":"{sch.FRAME}","id":"team",'
               '"lifetime":{"sec":0,"nsec":0},"frame_locked":false,"metadata":[],"arrows":[],'
@@ -378,14 +425,20 @@ def team_messages(
               f'"lines":[{line}],"triangles":[],"texts":[{",".join(texts)}],"models":[]}}')
     head = f'{{"timestamp":{ts},"frame_id":"{sch.FRAME}","poses":['
     return [
-        (sch.T_POSES, sch.POSES_IN_FRAME, (head + poses + "]}").encode()),
-        (sch.T_DESIRED, sch.POSES_IN_FRAME, (head + dposes + "]}").encode()),
+        (sch.T_POSES, sch.POSES_IN_FRAME, (head + ",".join(poses_l) + "]}").encode()),
+        (sch.T_DESIRED, sch.POSES_IN_FRAME, (head + ",".join(dposes_l) + "]}").encode()),
         (sch.T_SCENE, sch.SCENE_UPDATE, f'{{"deletions":[],"entities":[{entity}]}}'.encode()),
     ]
 
 
+_ORIGIN_POSE = _pose_json([0.0, 0.0, 0.0])
+
+
 def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> None:
-    """The readable channels, decimated: what Foxglove shows (and ``read_channels`` gives)."""
+    """The readable channels, decimated: what Foxglove shows (and ``read_channels`` gives).
+
+    Numbers are formatted a whole array at a time (one JSON encoder call per array, split
+    into rows), and each message is a text template of those pieces."""
     sc, ids, dt = rec.scenario, rec.ids, rec.dt
     every = max(1, round(1.0 / (display_hz * dt)))
     ks = np.arange(0, rec.steps, every)
@@ -396,17 +449,30 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
     isolated_at: dict[int, float] = {}
     for d in rec.isolations:
         isolated_at[d.robot] = min(d.t, isolated_at.get(d.robot, math.inf))
-    for k in ks.tolist():
+    n_rob, dim = len(ids), sc.dim
+    kl = ks.tolist()
+    teams = [rec.team_at(k * dt) for k in kl]
+    offsets: dict[int, FloatArray] = {}
+    desired = np.empty((len(kl), n_rob, dim))
+    for q, (k, team) in enumerate(zip(kl, teams, strict=True)):
+        off = offsets.get(len(team))
+        if off is None:
+            off = offsets[len(team)] = sc.formation.offsets(len(team), dim)
+        desired[q, : len(team)] = path(k * dt)[0] + off
+    xk = rec.x[ks]
+    xs = _p3_rows(xk.reshape(-1, dim))
+    labels = _p3_rows((xk + LABEL_OFFSET).reshape(-1, dim))
+    ds = _p3_rows(desired.reshape(-1, dim))
+    for q, (k, team) in enumerate(zip(kl, teams, strict=True)):
         t = k * dt
-        team = rec.team_at(t)
-        centre = path(t)[0]
-        desired = centre + sc.formation.offsets(len(team), sc.dim)
-        xk = rec.x[k]
-        for topic, schema, data in team_messages(ns(t), ids, xk, desired, team, isolated_at, t):
-            out.put_raw(topic, schema, ns(t), data)
-    # Per robot: every field of every tick as ready JSON fragments (numpy does the maths
-    # once; one json.dumps per row, not per message field).
-    ids_json = json.dumps(list(ids), separators=(",", ":"))
+        t_ns = ns(t)
+        a, b = q * n_rob, (q + 1) * n_rob
+        for topic, schema, data in _team_json(t_ns, ids, xs[a:b], ds[a:a + len(team)],
+                                              labels[a:b], team, isolated_at, t):
+            out.put_raw(topic, schema, t_ns, data)
+    # Per robot: every field of every tick as ready JSON fragments.
+    ids_json = _ENC.encode(list(ids))
+    members_json: dict[tuple[int, ...], str] = {}
     rstride = max(1, round(1.0 / (sch.ROBOT_HZ * dt)))
     for i, tr in rec.robots.items():
         p = col[i]
@@ -416,20 +482,23 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
         r = tr.residual[kk]
         norm = np.sqrt((r * r).sum(axis=2))
         m = rec.threshold_series(i, kk.astype(np.float64) * dt)
-        cols = [_rows_json(a) for a in (norm, m, norm / m)]
-        state = [_rows_json(a) for a in (rec.x[kk, p], tr.x_m[kk], tr.u[kk], rec.phi[kk, p],
-                                         tr.phi_hat[kk])]
+        cols = [_rows_inner(a) for a in (norm, m, norm / m)]
+        state = [_rows_inner(a) for a in (rec.x[kk, p], tr.x_m[kk], tr.u[kk], rec.phi[kk, p],
+                                          tr.phi_hat[kk])]
         t_res, t_state = sch.t_residuals(i), sch.t_state(i)
         for n, k in enumerate(kk.tolist()):
             t = k * dt
             t_ns = ns(t)
             out.put_raw(t_res, sch.RESIDUALS, t_ns, (
-                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"norm":{cols[0][n]},'
-                f'"threshold":{cols[1][n]},"ratio":{cols[2][n]}}}').encode())
-            members = json.dumps(list(rec.team_at(t)), separators=(",", ":"))
+                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"norm":[{cols[0][n]}],'
+                f'"threshold":[{cols[1][n]}],"ratio":[{cols[2][n]}]}}').encode())
+            team = rec.team_at(t)
+            members = members_json.get(team)
+            if members is None:
+                members = members_json[team] = _ENC.encode(list(team))
             out.put_raw(t_state, sch.ROBOT_STATE, t_ns, (
-                f'{{"t":{t!r},"robot":{i},"x":{state[0][n]},"x_m":{state[1][n]},'
-                f'"u":{state[2][n]},"phi":{state[3][n]},"phi_hat":{state[4][n]},'
+                f'{{"t":{t!r},"robot":{i},"x":[{state[0][n]}],"x_m":[{state[1][n]}],'
+                f'"u":[{state[2][n]}],"phi":[{state[3][n]}],"phi_hat":[{state[4][n]}],'
                 f'"members":{members}}}').encode())
     est_stride = max(1, round(1.0 / (sch.ESTIMATE_HZ * dt)))
     for i, tr in rec.robots.items():
@@ -441,14 +510,14 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
         kk = qs * tr.est_every
         xh = tr.x_hat[qs]
         err = np.sqrt(((xh - rec.x[kk]) ** 2).sum(axis=2))
-        es = _rows_json(err)
+        es = _rows_inner(err)
+        # x_hat is (members, n) in the JSON: nested rows; a non-member's numbers are null.
+        xrows = _nested_rows(xh)
         for n, k in enumerate(kk.tolist()):
             t = k * dt
-            # x_hat is (members, n) in the JSON: nested rows; a non-member's row is null.
-            rows = json.dumps(xh[n].tolist(), separators=(",", ":")).replace("NaN", "null")
             out.put_raw(sch.t_estimate(i), sch.ESTIMATE, ns(t), (
-                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"x_hat":{rows},'
-                f'"error":{es[n]}}}').encode())
+                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"x_hat":{xrows[n]},'
+                f'"error":[{es[n]}]}}').encode())
 
 
 # ------------------------------------------------------------------------------- reading

@@ -1,8 +1,11 @@
 """What a run records while it runs: the sinks the runner and the processes call each step.
 
 A sink only keeps references or copies into preallocated arrays (no per-step JSON, no I/O):
-the recording is written once the run is over (cli/record/mcap_io.py), so a recorded run
-costs a few microseconds per robot step.
+the recording is written once the run is over (cli/record/recording.py). The in-process
+runner's sink (:class:`RunTrace`) writes one row per step for the whole team (measurements,
+inputs, the plant's phi) and, per robot step, only keeps references to the brain's fresh
+arrays (:meth:`RobotTrace.keep`), stacked into the rows every :data:`CHUNK` steps: well under
+a microsecond per robot step. A robot process copies its own step (:meth:`RobotTrace.step`).
 
 Per robot step k it keeps, for replay (cli/record/replay.py):
 
@@ -32,6 +35,7 @@ AnyArray = NDArray[Any]
 IntArray = NDArray[np.int64]
 
 EST_EVERY_S = 0.1  # the estimate is kept at 10 Hz (its error is a figure, not a replay input)
+CHUNK = 512  # in-process: steps of kept references stacked into the rows at once
 
 
 @dataclass
@@ -68,6 +72,15 @@ class RobotTrace:
         self.x_hat = np.full(((s + self.est_every - 1) // self.est_every, n, d), np.nan)
         self._col = {r: p for p, r in enumerate(self.ids)}
         self._full = self.ids
+        # In-process (keep): references since row _k0, and where the members changed.
+        self._k0 = 0
+        self._res: list[FloatArray] = []
+        self._ph: list[FloatArray] = []
+        self._used: list[tuple[int, ...]] = []
+        self._src: Mapping[int, int] = {}
+        self._members: tuple[int, ...] | None = None
+        self._segs: list[tuple[int, tuple[int, ...]]] = []
+        self._team: RunTrace | None = None
 
     def start(self, x_m0: FloatArray) -> None:
         self.x_m0[:] = x_m0
@@ -78,8 +91,6 @@ class RobotTrace:
     def step(self, k: int, x_m: FloatArray, used: Mapping[int, int], brain: Brain,
              u: FloatArray) -> None:
         """After ``brain.step(k dt, x_m, inbox)``: ``used`` is the inbox's step per sender."""
-        if k >= self.steps:
-            self._grow(k)
         self.x_m[k] = x_m
         self.u[k] = u
         self.phi_hat[k] = brain.phi_hat
@@ -99,6 +110,69 @@ class RobotTrace:
         self.count = k + 1
         if self.t_fault is None and brain.t_fault is not None:
             self.t_fault = brain.t_fault
+
+    def keep(self, k: int, brain: Brain, used: Mapping[int, int]) -> None:
+        """The in-process runner's step ``k`` (rows follow on from the last :meth:`flush`):
+        keeps references to the brain's residual rows and phi_hat, which its step makes
+        afresh and never writes to afterwards, and the inbox's steps per sender; x_m and u
+        are the team's rows (:meth:`RunTrace.team_step`).
+
+        ``used`` is the same mapping every step (the runner's inbox), which only ever gains
+        senders, in insertion order: so its values alone say the step of each sender.
+        """
+        self._res.append(brain.last_residual)
+        self._ph.append(brain.phi_hat)
+        self._used.append(tuple(used.values()))
+        self._src = used
+        m = brain.members
+        if m is not self._members:
+            self._segs.append((k, m))
+            self._members = m
+        if k % self.est_every == 0:
+            if m == self._full:
+                self.x_hat[k // self.est_every] = brain.y_hat + brain.U
+            else:
+                idx = [self._col[r] for r in m]
+                self.x_hat[k // self.est_every, idx] = brain.y_hat + brain.U
+        if self.t_fault is None and brain.t_fault is not None:
+            self.t_fault = brain.t_fault
+
+    def flush(self) -> None:
+        """Stack the references kept since the last flush into the rows (in-process)."""
+        n = len(self._res)
+        if not n:
+            return
+        a = self._k0
+        b = a + n
+        if b > self.steps:
+            self._grow(b - 1)
+        team = self._team
+        if team is not None:
+            p = self._col[self.robot]
+            self.x_m[a:b] = team.x_m[a:b, p]
+            self.u[a:b] = team.u[a:b, p]
+        self.phi_hat[a:b] = np.array(self._ph)
+        col = self._col
+        ends = [k for k, _m in self._segs[1:]] + [b]
+        for (s, m), e in zip(self._segs, ends, strict=True):
+            rows = np.array(self._res[s - a:e - a])
+            if m == self._full:
+                self.residual[s:e] = rows
+            else:
+                self.residual[s:e, [col[r] for r in m]] = rows
+        vals = self._used
+        keys = [col[j] for j in self._src]
+        width = len(vals[0])
+        if all(len(v) == width for v in vals):
+            if width:
+                self.used[a:b, keys[:width]] = np.array(vals, dtype=np.int64)
+        else:
+            for k, v in enumerate(vals, a):
+                self.used[k, keys[:len(v)]] = v
+        self.count = b
+        self._k0 = b
+        self._res, self._ph, self._used = [], [], []
+        self._segs = [(b, self._members)] if self._members is not None else []
 
     def _grow(self, k: int) -> None:
         """A run until stopped: double the arrays (amortised; never in a fixed-length run)."""
@@ -122,6 +196,8 @@ class RobotTrace:
 
     def trimmed(self) -> RobotTrace:
         """The rows actually stepped."""
+        if self._team is not None:
+            self._team.flush()
         k = self.count
         out = RobotTrace(self.robot, self.ids, self.dim, k, self.est_every)
         out.x_m0 = self.x_m0
@@ -182,7 +258,8 @@ def est_every(dt: float) -> int:
 
 
 class RunTrace:
-    """The in-process runner's sink: every robot's trace and the plant's phi per step.
+    """The in-process runner's sink: every robot's trace, and per step the team's
+    measurements and inputs and the plant's phi (one row each for the whole team).
 
     ``x`` (truth) comes from the run's result; ``phi`` is the plant's fault after step k
     (the value the summary's phi_hat tracking compares with).
@@ -191,11 +268,28 @@ class RunTrace:
     def __init__(self, ids: tuple[int, ...], dim: int, dt: float, steps: int) -> None:
         every = est_every(dt)
         self.robots = {i: RobotTrace(i, ids, dim, steps, every) for i in ids}
+        for tr in self.robots.values():
+            tr._team = self
+        self.steps = steps
         self.phi = np.full((steps, len(ids), dim), np.nan)
+        self.x_m = np.full((steps, len(ids), dim), np.nan)  # the plant's measurements
+        self.u = np.full((steps, len(ids), dim), np.nan)  # the inputs the robots sent
         self.links: list[tuple[float, dict[str, dict[str, int]]]] = []
+        self._next_flush = CHUNK
 
-    def plant_step(self, k: int, phi: FloatArray) -> None:
+    def team_step(self, k: int, x_m: FloatArray, u: FloatArray, phi: FloatArray) -> None:
+        """After step ``k`` of every robot (each :meth:`RobotTrace.keep`) and of the plant:
+        the measurements the robots were stepped on, their inputs, the plant's fault."""
+        self.x_m[k] = x_m
+        self.u[k] = u
         self.phi[k] = phi
+        if k + 1 >= self._next_flush:
+            self.flush()
+
+    def flush(self) -> None:
+        for tr in self.robots.values():
+            tr.flush()
+        self._next_flush = next(iter(self.robots.values())).count + CHUNK if self.robots else 0
 
     def link_sample(self, t: float, counters: dict[str, dict[str, int]]) -> None:
         self.links.append((t, counters))

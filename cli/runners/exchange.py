@@ -22,7 +22,11 @@ TEAM = "inprocess"
 
 
 class Inbox:
-    """The newest estimate from each neighbour (a stale, reordered one never replaces it)."""
+    """The newest estimate from each neighbour (a stale, reordered one never replaces it).
+
+    ``newest`` (each sender's newest step) only ever gains senders, in the order they were
+    first heard: the recording's sink keeps just its values per step (cli/record/trace.py).
+    """
 
     __slots__ = ("estimates", "newest", "stale")
 
@@ -96,7 +100,8 @@ class TransportExchange:
         return self._inbox[robot].estimates
 
     def used(self, robot: int) -> Mapping[int, int]:
-        """The step of each neighbour's estimate in ``robot``'s inbox (what it uses)."""
+        """The step of each neighbour's estimate in ``robot``'s inbox (what it uses): the
+        same mapping for the whole run, updated in place."""
         return self._inbox[robot].newest
 
     def counters(self) -> dict[str, dict[str, int]]:

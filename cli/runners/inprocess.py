@@ -156,6 +156,7 @@ class InProcessRun:
         xm = self._xm
         sink = self.sink
         traces = sink.robots if sink is not None else None
+        used = {i: ex.used(i) for i in self.ids} if sink is not None else {}
         sample_links = max(1, round(1.0 / dt))
         t0 = time.perf_counter()
         for k in range(self.k, end):
@@ -167,7 +168,7 @@ class InProcessRun:
                 res = brains[i].step(t, xm[p], ex.inbox(i))
                 u[p] = res.u
                 if traces is not None:
-                    traces[i].step(k, xm[p], ex.used(i), brains[i], res.u)
+                    traces[i].keep(k, brains[i], used[i])
                 if res.isolations:
                     isolations.extend(res.isolations)
                 if res.resizes:
@@ -179,7 +180,7 @@ class InProcessRun:
                 ex.publish(i, k + 1, t + dt, res.estimate)
             plant.step(t, dt, u)
             if sink is not None:
-                sink.plant_step(k, plant.phi)
+                sink.team_step(k, xm, u, plant.phi)
                 if k % sample_links == 0:
                     sink.link_sample(t, ex.counters())
             for r in comp:
