@@ -2,10 +2,9 @@
 
 A sink only keeps references or copies into preallocated arrays (no per-step JSON, no I/O):
 the recording is written once the run is over (cli/record/recording.py). The in-process
-runner's sink (:class:`RunTrace`) writes one row per step for the whole team (measurements,
-inputs, the plant's phi) and, per robot step, only keeps references to the brain's fresh
-arrays (:meth:`RobotTrace.keep`), stacked into the rows every :data:`CHUNK` steps: well under
-a microsecond per robot step. A robot process copies its own step (:meth:`RobotTrace.step`).
+runner's sink (:class:`RunTrace`) is called once per step for the whole team and writes one
+row per quantity for all robots at once; a robot process copies its own step
+(:meth:`RobotTrace.step`).
 
 Per robot step k it keeps, for replay (cli/record/replay.py):
 
@@ -21,9 +20,10 @@ and, for the figures and the score: the input u_i, phi_hat_i, the residual rows 
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from fdir.agents.brain import Brain, EstimateLike, Isolation, Resize
@@ -35,7 +35,6 @@ AnyArray = NDArray[Any]
 IntArray = NDArray[np.int64]
 
 EST_EVERY_S = 0.1  # the estimate is kept at 10 Hz (its error is a figure, not a replay input)
-CHUNK = 512  # in-process: steps of kept references stacked into the rows at once
 
 
 @dataclass
@@ -72,15 +71,7 @@ class RobotTrace:
         self.x_hat = np.full(((s + self.est_every - 1) // self.est_every, n, d), np.nan)
         self._col = {r: p for p, r in enumerate(self.ids)}
         self._full = self.ids
-        # In-process (keep): references since row _k0, and where the members changed.
-        self._k0 = 0
-        self._res: list[FloatArray] = []
-        self._ph: list[FloatArray] = []
-        self._used: list[tuple[int, ...]] = []
-        self._src: Mapping[int, int] = {}
-        self._members: tuple[int, ...] | None = None
-        self._segs: list[tuple[int, tuple[int, ...]]] = []
-        self._team: RunTrace | None = None
+        self._team: RunTrace | None = None  # in-process: its rows come from the team's sink
 
     def start(self, x_m0: FloatArray) -> None:
         self.x_m0[:] = x_m0
@@ -110,69 +101,6 @@ class RobotTrace:
         self.count = k + 1
         if self.t_fault is None and brain.t_fault is not None:
             self.t_fault = brain.t_fault
-
-    def keep(self, k: int, brain: Brain, used: Mapping[int, int]) -> None:
-        """The in-process runner's step ``k`` (rows follow on from the last :meth:`flush`):
-        keeps references to the brain's residual rows and phi_hat, which its step makes
-        afresh and never writes to afterwards, and the inbox's steps per sender; x_m and u
-        are the team's rows (:meth:`RunTrace.team_step`).
-
-        ``used`` is the same mapping every step (the runner's inbox), which only ever gains
-        senders, in insertion order: so its values alone say the step of each sender.
-        """
-        self._res.append(brain.last_residual)
-        self._ph.append(brain.phi_hat)
-        self._used.append(tuple(used.values()))
-        self._src = used
-        m = brain.members
-        if m is not self._members:
-            self._segs.append((k, m))
-            self._members = m
-        if k % self.est_every == 0:
-            if m == self._full:
-                self.x_hat[k // self.est_every] = brain.y_hat + brain.U
-            else:
-                idx = [self._col[r] for r in m]
-                self.x_hat[k // self.est_every, idx] = brain.y_hat + brain.U
-        if self.t_fault is None and brain.t_fault is not None:
-            self.t_fault = brain.t_fault
-
-    def flush(self) -> None:
-        """Stack the references kept since the last flush into the rows (in-process)."""
-        n = len(self._res)
-        if not n:
-            return
-        a = self._k0
-        b = a + n
-        if b > self.steps:
-            self._grow(b - 1)
-        team = self._team
-        if team is not None:
-            p = self._col[self.robot]
-            self.x_m[a:b] = team.x_m[a:b, p]
-            self.u[a:b] = team.u[a:b, p]
-        self.phi_hat[a:b] = np.array(self._ph)
-        col = self._col
-        ends = [k for k, _m in self._segs[1:]] + [b]
-        for (s, m), e in zip(self._segs, ends, strict=True):
-            rows = np.array(self._res[s - a:e - a])
-            if m == self._full:
-                self.residual[s:e] = rows
-            else:
-                self.residual[s:e, [col[r] for r in m]] = rows
-        vals = self._used
-        keys = [col[j] for j in self._src]
-        width = len(vals[0])
-        if all(len(v) == width for v in vals):
-            if width:
-                self.used[a:b, keys[:width]] = np.array(vals, dtype=np.int64)
-        else:
-            for k, v in enumerate(vals, a):
-                self.used[k, keys[:len(v)]] = v
-        self.count = b
-        self._k0 = b
-        self._res, self._ph, self._used = [], [], []
-        self._segs = [(b, self._members)] if self._members is not None else []
 
     def _grow(self, k: int) -> None:
         """A run until stopped: double the arrays (amortised; never in a fixed-length run)."""
@@ -258,38 +186,133 @@ def est_every(dt: float) -> int:
 
 
 class RunTrace:
-    """The in-process runner's sink: every robot's trace, and per step the team's
-    measurements and inputs and the plant's phi (one row each for the whole team).
+    """The in-process runner's sink: every robot's trace, filled from team-wide rows.
 
     ``x`` (truth) comes from the run's result; ``phi`` is the plant's fault after step k
     (the value the summary's phi_hat tracking compares with).
+
+    It is called once per step (:meth:`team_step`), after every robot and the plant have
+    stepped, and writes one row per quantity for the whole team: the measurements, the
+    inputs, the plant's phi, every brain's residual rows, phi_hat and (every ``est_every``
+    steps) x_hat, each gathered with one ``np.concatenate`` into its row, and the inbox
+    steps of every robot. Robot by robot (:meth:`flush`, before the traces are read) those
+    rows are cut into each :class:`RobotTrace`. Rows of a brain follow its members, which
+    only ever shrink (a resize): a change shows as a change in the row count, and each one
+    starts a new layout.
     """
 
     def __init__(self, ids: tuple[int, ...], dim: int, dt: float, steps: int) -> None:
         every = est_every(dt)
+        n = len(ids)
         self.robots = {i: RobotTrace(i, ids, dim, steps, every) for i in ids}
         for tr in self.robots.values():
             tr._team = self
-        self.steps = steps
-        self.phi = np.full((steps, len(ids), dim), np.nan)
-        self.x_m = np.full((steps, len(ids), dim), np.nan)  # the plant's measurements
-        self.u = np.full((steps, len(ids), dim), np.nan)  # the inputs the robots sent
+        self.ids = ids
+        self.dim = dim
+        self.every = every
+        self.phi = np.full((steps, n, dim), np.nan)
+        self.x_m = np.full((steps, n, dim), np.nan)  # the plant's measurements
+        self.u = np.full((steps, n, dim), np.nan)  # the inputs the robots sent
         self.links: list[tuple[float, dict[str, dict[str, int]]]] = []
-        self._next_flush = CHUNK
+        # Team-wide rows: every brain's residual rows (members) one after another, its
+        # phi_hat, its x_hat at every est_every-th step, the steps of its inbox's senders.
+        self._res = np.full((steps, n * n, dim), np.nan)
+        self._ph = np.full((steps, n * dim), np.nan)
+        self._xh = np.full(((steps + every - 1) // every, n * n, dim), np.nan)
+        self._used = np.full((steps, n * n), -1, dtype=np.int64)
+        self._rows = 0  # residual rows of the current layout (0: none yet)
+        self._layouts: list[tuple[int, tuple[tuple[int, ...], ...]]] = []  # (from step, members)
+        self._width = -1  # inbox senders of the current layout
+        self._widths: list[tuple[int, tuple[int, ...]]] = []  # (from step, senders per robot)
+        self._k0 = 0  # the first step not yet cut into the robots' traces
+        self._k1 = 0  # one past the last step recorded
+        self._brains: list[Brain] = []
+        self._inboxes: list[Mapping[int, int]] = []
+
+    def attach(self, brains: Mapping[int, Brain], used: Mapping[int, Mapping[int, int]]) -> None:
+        """The runner's brains and each robot's inbox steps per sender (``used[i]``: the
+        same mapping for the whole run, updated in place, which only ever gains senders,
+        in the order they were first heard; cli/runners/exchange.py). Inboxes change only
+        when the runner delivers, before the robots step: so after every robot stepped,
+        ``used[i]`` is still what robot i used."""
+        self._brains = [brains[i] for i in self.ids]
+        self._inboxes = [used[i] for i in self.ids]
 
     def team_step(self, k: int, x_m: FloatArray, u: FloatArray, phi: FloatArray) -> None:
-        """After step ``k`` of every robot (each :meth:`RobotTrace.keep`) and of the plant:
-        the measurements the robots were stepped on, their inputs, the plant's fault."""
+        """After step ``k`` (t = k dt) of every robot and of the plant: ``x_m`` the
+        measurements the robots were stepped on, ``u`` their inputs, ``phi`` the plant's
+        fault (rows in ``ids`` order)."""
         self.x_m[k] = x_m
         self.u[k] = u
         self.phi[k] = phi
-        if k + 1 >= self._next_flush:
-            self.flush()
+        brains = self._brains
+        res = [b.last_residual for b in brains]
+        try:
+            np.concatenate(res, out=self._res[k, : self._rows])
+        except ValueError:  # the first step, or a brain's members changed
+            self._rows = sum(len(r) for r in res)
+            self._layouts.append((k, tuple(b.members for b in brains)))
+            np.concatenate(res, out=self._res[k, : self._rows])
+        np.concatenate([b.phi_hat for b in brains], out=self._ph[k])
+        steps = [s for d in self._inboxes for s in d.values()]
+        if len(steps) != self._width:
+            self._width = len(steps)
+            self._widths.append((k, tuple(len(d) for d in self._inboxes)))
+        self._used[k, : self._width] = steps
+        if k % self.every == 0:  # x_hat = y_hat + U, and U is updated in place: sum it now
+            row = self._xh[k // self.every, : self._rows]
+            np.concatenate([b.y_hat for b in brains], out=row)
+            row += np.concatenate([b.U for b in brains])
+        self._k1 = k + 1
 
     def flush(self) -> None:
-        for tr in self.robots.values():
-            tr.flush()
-        self._next_flush = next(iter(self.robots.values())).count + CHUNK if self.robots else 0
+        """Cut the team's rows since the last flush into the robots' traces."""
+        a, b = self._k0, self._k1
+        if b <= a:
+            return
+        d, every = self.dim, self.every
+        traces = list(self.robots.values())
+        for tr in traces:
+            if b > tr.steps:
+                tr._grow(b - 1)
+        for p, tr in enumerate(traces):
+            tr.x_m[a:b] = self.x_m[a:b, p]
+            tr.u[a:b] = self.u[a:b, p]
+            tr.phi_hat[a:b] = self._ph[a:b, p * d:(p + 1) * d]
+        for s, e, members in _spans(self._layouts, a, b):
+            qs, qe = -(-s // every), -(-e // every)  # the x_hat rows of steps s..e-1
+            off = 0
+            for tr, m in zip(traces, members, strict=True):
+                cols = slice(None) if m == tr.ids else [tr._col[r] for r in m]
+                tr.residual[s:e, cols] = self._res[s:e, off:off + len(m)]
+                tr.x_hat[qs:qe, cols] = self._xh[qs:qe, off:off + len(m)]
+                off += len(m)
+        for s, e, widths in _spans(self._widths, a, b):
+            off = 0
+            for tr, w, inbox in zip(traces, widths, self._inboxes, strict=True):
+                if w:
+                    senders = [tr._col[j] for j in itertools.islice(inbox, w)]
+                    tr.used[s:e, senders] = self._used[s:e, off:off + w]
+                off += w
+        for tr, brain in zip(traces, self._brains, strict=True):
+            tr.count = b
+            if tr.t_fault is None:
+                tr.t_fault = brain.t_fault  # set once, when the brain notices, then kept
+        self._k0 = b
 
     def link_sample(self, t: float, counters: dict[str, dict[str, int]]) -> None:
         self.links.append((t, counters))
+
+
+_Layout = TypeVar("_Layout")
+
+
+def _spans(changes: list[tuple[int, _Layout]], a: int, b: int) -> list[tuple[int, int, _Layout]]:
+    """The parts of steps a..b-1 under each layout (``changes``: (first step, layout))."""
+    out = []
+    for n, (start, layout) in enumerate(changes):
+        end = changes[n + 1][0] if n + 1 < len(changes) else b
+        s, e = max(a, start), min(b, end)
+        if s < e:
+            out.append((s, e, layout))
+    return out

@@ -155,8 +155,8 @@ class InProcessRun:
         tick = max(1, self.steps // 200)
         xm = self._xm
         sink = self.sink
-        traces = sink.robots if sink is not None else None
-        used = {i: ex.used(i) for i in self.ids} if sink is not None else {}
+        if sink is not None:
+            sink.attach(brains, {i: ex.used(i) for i in self.ids})
         sample_links = max(1, round(1.0 / dt))
         t0 = time.perf_counter()
         for k in range(self.k, end):
@@ -167,8 +167,6 @@ class InProcessRun:
             for p, i in order:
                 res = brains[i].step(t, xm[p], ex.inbox(i))
                 u[p] = res.u
-                if traces is not None:
-                    traces[i].keep(k, brains[i], used[i])
                 if res.isolations:
                     isolations.extend(res.isolations)
                 if res.resizes:
