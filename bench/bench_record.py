@@ -9,7 +9,14 @@ ratio of CPU times (less sensitive to other load than wall time), the
 file's size, and the load average with each round. The machine is shared and noisy: trust
 the ratio more than either figure.
 
+``--interleaved`` measures the same thing under load: the plain and the recorded run are
+advanced alternately, ``--chunk`` steps at a time (who goes first alternates too), and only
+the CPU time of each is summed; then the recorded run's MCAP is built and written. Both
+runs see the same machine within a fraction of a second, which whole runs one after the
+other do not (on a shared 2-core machine their CPU times vary by 20% from run to run).
+
     python bench/bench_record.py [--rounds 3] [--json]
+    python bench/bench_record.py --interleaved [--rounds 3] [--chunk 100]
 """
 
 from __future__ import annotations
@@ -22,11 +29,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from fdir.agents.brain import Thresholds
 from fdir.cli.record.recording import from_inprocess, write_mcap
 from fdir.cli.record.trace import RunTrace
-from fdir.cli.runners.inprocess import run_inprocess
+from fdir.cli.runners.inprocess import InProcessRun, run_inprocess
 from fdir.cli.scenario.calibrate import resolve_thresholds
-from fdir.cli.scenario.model import load_scenario, packaged_scenario
+from fdir.cli.scenario.model import Scenario, load_scenario, packaged_scenario
 
 
 def main() -> None:
@@ -34,10 +42,16 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--scenario", default="paper_experiment")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--interleaved", action="store_true",
+                    help="advance both runs alternately, CPU time only (for a loaded machine)")
+    ap.add_argument("--chunk", type=int, default=100, help="steps per turn with --interleaved")
     args = ap.parse_args()
     sc = load_scenario(packaged_scenario(args.scenario))
     thresholds = resolve_thresholds(sc)
     steps = round(sc.duration / sc.dt)
+    if args.interleaved:
+        interleaved(sc, thresholds, steps, args.rounds, args.chunk, args.json)
+        return
     plain: list[float] = []
     recorded: list[float] = []
     parts: list[tuple[float, float, float]] = []
@@ -98,6 +112,55 @@ def main() -> None:
               f"cpu ratio {summary['cpu_ratio']:.3f}")
         print(f"    stepping with the sink {step_s:8.2f} s, building {build_s:.2f} s, "
               f"writing {write_s:.2f} s ({size / 1e6:.1f} MB)")
+
+
+def interleaved(sc: Scenario, thresholds: dict[int, Thresholds], steps: int, rounds: int,
+                chunk: int, as_json: bool) -> None:
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run.mcap"
+        for r in range(rounds):
+            load = os.getloadavg()[0]
+            plain = InProcessRun(sc, thresholds, seed=r)
+            trace = RunTrace(sc.ids, sc.dim, sc.dt, steps)
+            rec = InProcessRun(sc, thresholds, seed=r, sink=trace)
+            cpu = {"plain": 0.0, "recorded": 0.0}
+            for n, k in enumerate(range(chunk, steps + chunk, chunk)):
+                turns = [("plain", plain), ("recorded", rec)]
+                for name, run in turns if n % 2 == 0 else turns[::-1]:
+                    c0 = time.process_time()
+                    run.advance(until=k)
+                    cpu[name] += time.process_time() - c0
+            c0 = time.process_time()
+            plain.result()
+            cpu["plain"] += time.process_time() - c0
+            c0 = time.process_time()
+            recording = from_inprocess(sc, rec.result(), trace, thresholds)
+            c1 = time.process_time()
+            write_mcap(out, recording)
+            c2 = time.process_time()
+            sink_s = cpu["recorded"] - cpu["plain"]
+            cpu["recorded"] += c2 - c0
+            row = {"round": r, "plain_cpu_s": round(cpu["plain"], 3),
+                   "recorded_cpu_s": round(cpu["recorded"], 3),
+                   "cpu_ratio": round(cpu["recorded"] / cpu["plain"], 3),
+                   "sink_cpu_s": round(sink_s, 3), "build_cpu_s": round(c1 - c0, 3),
+                   "write_cpu_s": round(c2 - c1, 3), "file_bytes": out.stat().st_size,
+                   "load_1min": round(load, 2)}
+            rows.append(row)
+            if not as_json:
+                print(f"  round {r}: plain {cpu['plain']:6.2f} s  recorded {cpu['recorded']:6.2f} s"
+                      f"  cpu ratio {row['cpu_ratio']:5.3f}  (sink {sink_s:+.3f} s, build "
+                      f"{c1 - c0:.3f} s, write {c2 - c1:.3f} s; load average {load:.2f})",
+                      flush=True)
+    ratio = statistics.median(float(r["cpu_ratio"]) for r in rows)
+    if as_json:
+        print(json.dumps({"scenario": sc.name, "simulated_s": sc.duration, "rounds": rounds,
+                          "interleaved_chunk": chunk, "cpu_ratio": round(ratio, 3),
+                          "rows": rows, "load_1min_end": round(os.getloadavg()[0], 2)}))
+    else:
+        print(f"{sc.name}, {sc.duration:g} s simulated, in-process, {rounds} rounds interleaved "
+              f"{chunk} steps at a time: cpu ratio {ratio:.3f} (median; aim: under 1.10)")
 
 
 if __name__ == "__main__":
