@@ -4,6 +4,6 @@ from fdir.cli.launch.lifeline import arm
 
 arm()  # before anything slow: a child of a launcher dies with it (see lifeline.py)
 
-from fdir.cli.commands import app  # noqa: E402
+from fdir.cli.commands import main  # noqa: E402
 
-app()
+main()

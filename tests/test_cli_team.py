@@ -92,3 +92,35 @@ def test_the_default_team_scenario() -> None:
     assert sc.path.kind in ("circle", "figure8")  # a closed path: it can run for ever
     assert sc.faults == ()
     assert sc.network.is_ideal
+
+
+@pytest.mark.parametrize(
+    ("argv", "want"),
+    [
+        (["up", "--foxglove"], ["up", "--foxglove", "8765"]),
+        (["up", "--foxglove", "--robots", "3"], ["up", "--foxglove", "8765", "--robots", "3"]),
+        (["up", "--foxglove", "9000"], ["up", "--foxglove", "9000"]),
+        (["up", "--foxglove", "0", "--detach"], ["up", "--foxglove", "0", "--detach"]),
+        (["up", "--foxglove", "-1"], ["up", "--foxglove", "-1"]),  # refused by the option
+        (["up", "--robots", "3"], ["up", "--robots", "3"]),
+    ],
+)
+def test_foxglove_port_is_optional(argv: list[str], want: list[str]) -> None:
+    from fdir.cli.commands import fill_optional_values
+
+    assert fill_optional_values(argv) == want
+
+
+def test_foxglove_bare_and_bad_port_from_the_command_line() -> None:
+    import subprocess
+    import sys
+
+    def fdir(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "fdir.cli", *args], capture_output=True,
+                              text=True, timeout=60, check=False)
+
+    # Bare --foxglove is accepted (then --detach refuses the combination, exit 2, by name).
+    bare = fdir("up", "--foxglove", "--detach", "--team", "nobody-fox")
+    assert bare.returncode == 2 and "--foxglove and --record" in bare.stderr, bare.stderr
+    bad = fdir("up", "--foxglove", "-1")
+    assert bad.returncode == 2 and "--foxglove" in bad.stderr, bad.stderr

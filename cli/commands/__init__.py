@@ -3,6 +3,8 @@ with ``add_typer``. This package is the only place typer is imported."""
 
 from __future__ import annotations
 
+import sys
+
 import typer
 from fdir.cli.commands import proc, record, run, sweep, team
 
@@ -18,3 +20,26 @@ app.add_typer(team.app)
 app.add_typer(proc.app)
 app.add_typer(record.app)
 app.add_typer(sweep.app)
+
+
+#: Options whose value may be left out (``fdir up --foxglove [PORT]``): given bare, they take
+#: this value. typer has no optional-value options, so :func:`main` fills it in first.
+OPTIONAL_VALUES = {"--foxglove": "8765"}
+
+
+def fill_optional_values(argv: list[str]) -> list[str]:
+    """``argv`` with each bare optional-value option followed by its default value: bare
+    means last, or followed by another option (``--x``; a negative number is a value)."""
+    out: list[str] = []
+    for n, arg in enumerate(argv):
+        out.append(arg)
+        if arg in OPTIONAL_VALUES:
+            nxt = argv[n + 1] if n + 1 < len(argv) else None
+            if nxt is None or (nxt.startswith("-") and not nxt.lstrip("-").isdigit()):
+                out.append(OPTIONAL_VALUES[arg])
+    return out
+
+
+def main() -> None:
+    """The `fdir` command (console script and ``python -m fdir.cli``)."""
+    app(args=fill_optional_values(sys.argv[1:]), prog_name="fdir")

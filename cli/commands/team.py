@@ -214,9 +214,10 @@ def up(
         "--record", help="record the session to this MCAP file when the team stops "
                          "(score, replay, plot, report read it)")] = None,
     foxglove: Annotated[int | None, typer.Option(
-        "--foxglove", min=0, max=65535, metavar="PORT",
+        "--foxglove", min=0, max=65535, metavar="[PORT]",
         help="also serve the team live over the Foxglove WebSocket protocol on "
-             "127.0.0.1:PORT (8765 is Foxglove's default; 0: any free port)")] = None,
+             "127.0.0.1:PORT (bare --foxglove: 8765, Foxglove's default; 0: any free port)")
+    ] = None,
     secure: Annotated[bool, typer.Option(
         "--secure", help="credentials per process and access control: robot i may publish "
         "only its own keys, only the plant measurements, only the operator faults and "
