@@ -72,7 +72,7 @@ def test_the_wheel_holds_only_the_fdir_package(wheel: Path) -> None:
         assert f"fdir/scenarios/{scenario}.toml" in names, scenario
     assert not [n for n in names if "/tests/" in n or "/bench/" in n or n.endswith(".pyc")]
     entry = zipfile.ZipFile(wheel).read(f"{info}/entry_points.txt").decode()
-    assert "fdir = fdir.cli.commands:app" in entry
+    assert "fdir = fdir.cli.commands:main" in entry
 
 
 @pytest.mark.timeout(240)
