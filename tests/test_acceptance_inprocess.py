@@ -24,6 +24,7 @@ from fdir.cli.scenario.model import Scenario, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 
 from tests._brains import lockstep
+from tests._pool import pmap
 
 SCENARIOS = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -79,6 +80,7 @@ def _without_timing(s: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in s.items() if k not in ("wall_s", "rtf")}
 
 
+@pytest.mark.timeout(600)
 @pytest.mark.parametrize(("which", "duration"), [("paper_sim", 50.0), ("paper_experiment", 70.0)])
 def test_one_seed_gives_one_run(which: str, duration: float) -> None:
     base = paper_sim() if which == "paper_sim" else experiment()
@@ -116,10 +118,22 @@ def experiment_runs() -> list[dict[str, Any]]:
     sc = experiment()
     th = resolve_thresholds(sc)
     short = sc.model_copy(update={"duration": EXPERIMENT_S})
-    return [run(short, seed, th)[0] for seed in SEEDS]
+    return pmap(summary_of, [(short, seed, th) for seed in SEEDS])
+
+
+def summary_of(sc: Scenario, seed: int, th: dict[int, Thresholds]) -> dict[str, Any]:
+    return run(sc, seed, th)[0]
+
+
+def summary_and_members(
+    sc: Scenario, seed: int, th: dict[int, Thresholds]
+) -> tuple[dict[str, Any], dict[int, tuple[int, ...]]]:
+    s, res = run(sc, seed, th)
+    return s, {i: tuple(m) for i, m in res.final_members.items()}
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_experiment_every_healthy_robot_isolates_robot_5(
     experiment_runs: list[dict[str, Any]],
 ) -> None:
@@ -134,6 +148,7 @@ def test_experiment_every_healthy_robot_isolates_robot_5(
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_experiment_robots_not_connected_to_5_isolate_it(
     experiment_runs: list[dict[str, Any]],
 ) -> None:
@@ -145,6 +160,7 @@ def test_experiment_robots_not_connected_to_5_isolate_it(
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_experiment_resizes_delta_d_max_after_each_detection(
     experiment_runs: list[dict[str, Any]],
 ) -> None:
@@ -159,6 +175,7 @@ def test_experiment_resizes_delta_d_max_after_each_detection(
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_experiment_task_errors_after_the_resize(experiment_runs: list[dict[str, Any]]) -> None:
     for s in experiment_runs:
         te = s["task_error"]
@@ -169,10 +186,11 @@ def test_experiment_task_errors_after_the_resize(experiment_runs: list[dict[str,
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)
 def test_paper_sim_compensates_both_faults_and_isolates_nobody() -> None:
     sc = paper_sim()
-    for seed in SEEDS:
-        s, _ = run(sc, seed)
+    th = resolve_thresholds(sc)
+    for seed, s in zip(SEEDS, pmap(summary_of, [(sc, seed, th) for seed in SEEDS]), strict=True):
         assert s["isolations"] == [] and s["resizes"] == [], (seed, s["isolations"])
         assert set(s["phi_hat_rms"]) == {"1", "2"}
         for robot, rms in s["phi_hat_rms"].items():
@@ -187,6 +205,7 @@ VARIANT_SEEDS = (0, 1)
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(600)
 @pytest.mark.parametrize(
     ("label", "overrides", "faulty"),
     [
@@ -206,13 +225,13 @@ def test_variants(label: str, overrides: dict[str, Any], faulty: int) -> None:
     sc = sc.with_overrides(**{"thresholds.seeds": 3})
     healthy = [i for i in sc.ids if i != faulty]
     th = resolve_thresholds(sc)
-    for seed in VARIANT_SEEDS:
-        s, res = run(sc, seed, th)
+    runs = pmap(summary_and_members, [(sc, seed, th) for seed in VARIANT_SEEDS])
+    for seed, (s, final_members) in zip(VARIANT_SEEDS, runs, strict=True):
         by = {d["by"] for d in s["isolations"] if d["robot"] == faulty}
         assert by >= set(healthy), (label, seed, s["isolations"])
         assert s["false_alarms"] == [], (label, seed)
         assert {d["robot"] for d in s["isolations"]} == {faulty}, (label, seed)
         for i in healthy:
-            assert list(res.final_members[i]) == healthy, (label, seed, i)
+            assert list(final_members[i]) == healthy, (label, seed, i)
         te = s["task_error"]
         assert te["centroid_rms"] < 0.05 and te["formation_rms"] < 0.05, (label, seed, te)

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from fdir.agents.brain import Thresholds
 from fdir.cli.runners.exchange import TransportExchange
 from fdir.cli.runners.inprocess import run_inprocess
 from fdir.cli.runners.summary import summarise
@@ -13,6 +15,8 @@ from fdir.cli.scenario.build import Streams
 from fdir.cli.scenario.calibrate import resolve_thresholds
 from fdir.cli.scenario.model import Scenario, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
+
+from tests._pool import pmap
 
 ROOT = Path(__file__).resolve().parents[1]
 IMPAIRED = "delay=40ms,jitter=20ms,loss=15%,duplicate=3%,reorder=10%"
@@ -60,18 +64,22 @@ def test_codec_path_gives_the_same_run() -> None:
     assert np.array_equal(plain.x, wired.x)
 
 
+def _summary(sc: Scenario, th: dict[int, Thresholds], seed: int) -> dict[str, Any]:
+    return summarise(sc, run_inprocess(sc, th, seed=seed))
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_isolation_survives_delay_and_loss(seed: int) -> None:
+def test_isolation_survives_delay_and_loss() -> None:
     """`fdir run paper_experiment --net delay=100ms,loss=20%`: thresholds calibrated for that
-    network; every healthy robot isolates robot 5, no false alarm."""
+    network; on seeds 0, 1, 2 every healthy robot isolates robot 5, no false alarm."""
     sc = experiment(net=["delay=100ms,loss=20%"])
     # Settled by 100 s (isolations by about 66 s, the Delta_d,max resize by about 85 s): the
-    # run ends there, on the 160 s scenario's thresholds.
+    # runs end there, on the 160 s scenario's thresholds.
     short = sc.model_copy(update={"duration": 100.0})
-    s = summarise(short, run_inprocess(short, resolve_thresholds(sc), seed=seed))
-    assert not s["false_alarms"]
-    assert not s["missed"]
-    assert {d["by"] for d in s["isolations"] if d["robot"] == 5} >= {1, 2, 3, 4}
-    assert all(v == [1, 2, 3, 4] for v in s["final_members"].values())
+    th = resolve_thresholds(sc)
+    for seed, s in enumerate(pmap(_summary, [(short, th, seed) for seed in (0, 1, 2)])):
+        assert not s["false_alarms"], seed
+        assert not s["missed"], seed
+        assert {d["by"] for d in s["isolations"] if d["robot"] == 5} >= {1, 2, 3, 4}, seed
+        assert all(v == [1, 2, 3, 4] for v in s["final_members"].values()), seed

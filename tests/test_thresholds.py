@@ -224,3 +224,20 @@ def test_analytic_mode_with_a_large_k_o_gives_formula_28() -> None:
             coeff = 2 * 2 + (1 if i == k else 0)
             assert th[i].constant[k] == pytest.approx(coeff * beta + (eb if i == k else 0.0))
             assert th[i].transient[k] > 0
+
+
+@pytest.mark.timeout(120)
+def test_calibration_on_two_processes_equals_one_process() -> None:
+    """The seeds' fault-free runs are independent and their maximum is order-free: on a
+    process pool the calibration is the very same as one run after the other."""
+    from fdir.cli.scenario.calibrate import calibrate
+
+    sc = load_scenario(SCENARIOS / "team.toml").with_overrides(
+        **{"duration": 4.0, "thresholds.seeds": 3, "thresholds.duration": 4.0,
+           "thresholds.values": None, "thresholds.fingerprint": None})
+    seen: list[tuple[int, int]] = []
+    one = calibrate(sc, jobs=1)
+    two = calibrate(sc, progress=lambda n, of: seen.append((n, of)), jobs=2)
+    assert one == two
+    assert seen == [(1, 3), (2, 3), (3, 3)]
+    assert all(v > 0 for row in one.values for v in row)

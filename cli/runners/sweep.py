@@ -204,7 +204,8 @@ def validate(sc: Scenario, grid: Grid) -> None:
 # ----------------------------------------------------------------------------- one run
 def calibrate_cell(sc: Scenario, cell: Cell) -> dict[str, Any]:
     """The cell's calibration (cache first), as JSON; what a worker returns."""
-    return cached_calibration(cell_scenario(sc, cell)).to_json()
+    # One process per calibration: the sweep already spreads cells over its workers.
+    return cached_calibration(cell_scenario(sc, cell), jobs=1).to_json()
 
 
 def thresholds_for(sc: Scenario, cal: dict[str, Any] | None, margin: float) -> dict[int, Any]:

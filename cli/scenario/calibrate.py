@@ -15,11 +15,13 @@ recalibrated, not run with stale values.
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import functools
 import hashlib
 import importlib.util
 import json
 import math
+import multiprocessing
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,7 +125,39 @@ def _cache_dir() -> Path:
     return Path(base) / "calibration"
 
 
-def calibrate(sc: Scenario, progress: Any = None) -> Calibration:
+def _worst_of_seed(free: Scenario, never: dict[int, Thresholds], seed: int, lam: float,
+                   a: np.ndarray, warm: float) -> np.ndarray:
+    """One fault-free run: the largest residual norm of each robot about each teammate past
+    the warm-up, less the transient term (a process-pool task, so top level)."""
+    ids = free.topology().ids
+    worst = np.zeros((len(ids), len(ids)))
+
+    def record(t: float, brains: dict[int, Brain]) -> None:
+        if t < warm:
+            return
+        decay = math.exp(-lam * t)
+        for p, i in enumerate(ids):
+            b = brains[i]
+            np.maximum(worst[p], b.residual_norms() - a[p] * decay, out=worst[p])
+
+    run_inprocess(free, never, seed=seed, recorder=Recorder(record), record_truth=False)
+    return worst
+
+
+def calibration_jobs(seeds: int) -> int:
+    """How many processes calibrate: one per core, at most one per seed; ``FDIR_JOBS``
+    (a positive integer) caps it, e.g. ``FDIR_JOBS=1`` for one process."""
+    jobs = os.cpu_count() or 1
+    env = os.environ.get("FDIR_JOBS", "")
+    if env.isdigit() and int(env) > 0:
+        jobs = min(jobs, int(env))
+    return max(1, min(jobs, seeds))
+
+
+def calibrate(sc: Scenario, progress: Any = None, jobs: int | None = None) -> Calibration:
+    """Calibrate ``sc``'s thresholds. The seeds' runs are independent and their maximum does
+    not depend on their order, so they run on ``jobs`` processes (default
+    :func:`calibration_jobs`) with the very same result as one after the other."""
     th = sc.thresholds
     assert isinstance(th, CalibratedThresholds)
     topo = sc.topology()
@@ -140,25 +174,28 @@ def calibrate(sc: Scenario, progress: Any = None) -> Calibration:
     a = np.array([[trans[i][k] for k in ids] for i in ids])
     warm = sc.detection.warmup_s
     seeds = tuple(th.seed_base + s for s in range(th.seeds))
-
-    def record(t: float, brains: dict[int, Brain]) -> None:
-        if t < warm:
-            return
-        decay = math.exp(-lam * t)
-        for p, i in enumerate(ids):
-            b = brains[i]
-            np.maximum(worst[p], b.residual_norms() - a[p] * decay, out=worst[p])
-
-    for n, s in enumerate(seeds):
-        run_inprocess(free, never, seed=s, recorder=Recorder(record), record_truth=False)
-        if progress is not None:
-            progress(n + 1, len(seeds))
+    n_jobs = calibration_jobs(len(seeds)) if jobs is None else max(1, min(jobs, len(seeds)))
+    if n_jobs <= 1:
+        for n, s in enumerate(seeds):
+            np.maximum(worst, _worst_of_seed(free, never, s, lam, a, warm), out=worst)
+            if progress is not None:
+                progress(n + 1, len(seeds))
+    else:
+        # spawn: the caller may run threads (a progress display, zenoh), unsafe to fork.
+        with cf.ProcessPoolExecutor(max_workers=n_jobs,
+                                    mp_context=multiprocessing.get_context("spawn")) as ex:
+            futures = [ex.submit(_worst_of_seed, free, never, s, lam, a, warm) for s in seeds]
+            for n, f in enumerate(cf.as_completed(futures)):
+                np.maximum(worst, f.result(), out=worst)
+                if progress is not None:
+                    progress(n + 1, len(seeds))
     maxima = tuple(tuple(float(v) for v in row) for row in worst)
     values = tuple(tuple(float(max(v, 1e-9) * th.margin) for v in row) for row in worst)
     return Calibration(fingerprint(sc), th.margin, seeds, duration, maxima, values)
 
 
-def cached_calibration(sc: Scenario, progress: Any = None) -> Calibration:
+def cached_calibration(sc: Scenario, progress: Any = None,
+                       jobs: int | None = None) -> Calibration:
     fp = fingerprint(sc)
     path = _cache_dir() / f"{fp}.json"
     try:
@@ -167,7 +204,7 @@ def cached_calibration(sc: Scenario, progress: Any = None) -> Calibration:
             return cal
     except (OSError, ValueError, KeyError, TypeError):
         pass
-    cal = calibrate(sc, progress)
+    cal = calibrate(sc, progress, jobs)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
