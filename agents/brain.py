@@ -159,13 +159,17 @@ class Thresholds:
     """Threshold (28) for one robot about every member: mu_k(t) = a_k e^{-lambda t} + c_k.
 
     ``constant`` and ``transient`` are indexed by robot id (dicts), so that they survive a
-    resize unchanged for the remaining members.
+    resize unchanged for the remaining members. ``after`` holds the constants for smaller
+    teams: for each set of removed robots, the constant about every robot left (calibrated
+    for that team, cli/scenario/calibrate.py). A resize to a team with an entry uses it; to
+    a team without one, ``constant`` carries over (scaled with the degree after healing).
     """
 
     constant: Mapping[int, float]
     transient: Mapping[int, float]
     decay: float
     source: str = "calibrated"
+    after: Mapping[frozenset[int], Mapping[int, float]] = field(default_factory=dict)
 
 
 @dataclass(slots=True)
@@ -292,6 +296,9 @@ class Brain:
         self._quiet_until = 0.0
         self._agreement = detection.resize == "agreement"
         self._silence = detection.silence_s
+        self._ids0 = frozenset(members)
+        #: False once a resize left a team without thresholds of its own (carried over).
+        self.thresholds_for_team = True
         self._set_members(tuple(members))
 
     # ----------------------------------------------------------------- bookkeeping
@@ -299,8 +306,15 @@ class Brain:
         self.members = members
         self._index = {k: p for p, k in enumerate(members)}
         self._self = self._index[self.id]
-        self._mu_c = np.array([self.thresholds.constant[k] * (1.0 if k == self.id else
-                                                              self._scale) for k in members])
+        removed = self._ids0.difference(members)
+        table = self.thresholds.after.get(removed) if removed else None
+        if table is not None and all(k in table for k in members):
+            # Calibrated for this very team (healing included): no degree scaling.
+            self._mu_c = np.array([float(table[k]) for k in members])
+        else:
+            self._mu_c = np.array([self.thresholds.constant[k] * (1.0 if k == self.id else
+                                                                  self._scale) for k in members])
+        self.thresholds_for_team = not removed or table is not None
         self._mu_a = np.array([self.thresholds.transient.get(k, 0.0) for k in members])
         # Only members not yet isolated by this robot compete in (24).
         self._watch = np.array([k not in self.isolated for k in members])
@@ -654,6 +668,18 @@ class Brain:
         res = StepResult(_ZERO, _NO_ESTIMATE)
         self._decide(robot, t, res, "liveliness")
         return res.isolations
+
+    def drop(self, robot: int, t: float) -> None:
+        """Drop ``robot``'s block at the next step as if the whole team had agreed, without
+        an isolation of this robot's own (calibration of the smaller teams: a fault-free
+        run continued without ``robot``)."""
+        if robot in self._index and robot != self.id:
+            self._pending[robot] = t
+
+    def isolating(self, t: float) -> bool:
+        """Whether the residual test (24) runs at ``t`` (past the warm-up, and past the
+        quiet time after healing)."""
+        return t >= self._warmup and t >= self._quiet_until
 
     def force_isolation(self, robot: int, t: float) -> Isolation:
         """Isolate ``robot`` as if (24) had held (tests and fault drills: a mistaken verdict)."""

@@ -108,3 +108,11 @@ class CalibratedThresholds(_Frozen):
     )
     fingerprint: str | None = None
     values: tuple[tuple[float, ...], ...] | None = None
+    after_resize: Literal["carry", "calibrate"] = Field(
+        "carry",
+        description=(
+            "thresholds after a resize: 'carry' keeps the full team's (scaled with the degree "
+            "after healing); 'calibrate' calibrates every team of N - 1 (fault-free runs "
+            "continued without each robot in turn; cached like the full team's)"
+        ),
+    )

@@ -14,7 +14,7 @@ import typer
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import TopologyKind
 from fdir.cli.launch.launcher import LauncherError, needs_calibration
-from fdir.cli.procs.runspec import Mode
+from fdir.cli.procs.runspec import Mode, after_tables
 from fdir.cli.record.trace import RunTrace
 from fdir.cli.runners.distributed import DistributedRunError, run_distributed
 from fdir.cli.runners.inprocess import run_inprocess
@@ -130,7 +130,9 @@ def _say(line: str) -> None:
 
 def _cal_runs(sc: Scenario) -> int:
     th = sc.thresholds
-    return th.seeds if isinstance(th, CalibratedThresholds) else 0
+    if not isinstance(th, CalibratedThresholds):
+        return 0
+    return th.seeds * (1 + sc.team.robots) if th.after_resize == "calibrate" else th.seeds
 
 
 @app.command("run")
@@ -231,6 +233,7 @@ def run(
                     speed=speed,
                     port=port or free_port(),
                     thresholds_source=next(iter(thresholds.values())).source,
+                    thresholds_after=after_tables(thresholds),
                     progress=progress,
                     record_dir=Path(record_dir.name) if record_dir is not None else None,
                     secure=secure,

@@ -42,7 +42,7 @@ from fdir.cli.launch import lifeline
 from fdir.cli.launch import state as st
 from fdir.cli.launch.secure import PLANT, TeamCredentials, robot_user
 from fdir.cli.procs.runspec import RunSpec
-from fdir.cli.scenario.calibrate import _cache_dir, fingerprint
+from fdir.cli.scenario.calibrate import _cache_dir, fingerprint, needs_after_calibration
 from fdir.cli.scenario.model import Scenario
 from fdir.netem import keys
 from fdir.netem.errors import TransportError
@@ -88,6 +88,8 @@ def needs_calibration(sc: Scenario) -> bool:
     th = sc.thresholds
     if not isinstance(th, CalibratedThresholds):
         return False
+    if needs_after_calibration(sc):
+        return True
     fp = fingerprint(sc)
     if th.values is not None and th.fingerprint == fp:
         return False

@@ -261,6 +261,8 @@ class AgentProcess(ProcessBase):
         meas, estimates = self.meas, self.inbox.estimates
         dead_handled: set[int] = set()
         losses_handled = 0
+        # Test drills (RunSpec.forced_isolations): this robot's forced mistaken verdicts.
+        drills = sorted((f for f in spec.forced_isolations if f.by == i), key=lambda f: f.at)
         k = 0
         wall0, cpu0 = time.perf_counter(), time.process_time()
         while (forever or k < steps) and not self.stop:
@@ -319,6 +321,8 @@ class AgentProcess(ProcessBase):
                         i, rid, brain.isolated[rid], REJOIN_RULE,
                     )
                     self._event(transport, event_key, "refused", rid, t, brain.members)
+            while drills and t >= drills[0].at - 1e-9:
+                self._force(brain, transport, event_key, drills.pop(0).robot, t)
             res = brain.step(t, x_m, received)
             if trace is not None:
                 trace.step(k, x_m, used_steps(received), brain, res.u)
@@ -403,6 +407,18 @@ class AgentProcess(ProcessBase):
             )
             transport.publish(keys.report(team, i), report)
             await self.linger()
+
+    def _force(self, brain: Brain, transport: Transport, event_key: str, robot: int,
+               t: float) -> None:
+        """A drill: isolate ``robot`` now as if (24) had held; reported like any isolation
+        (so the summary rightly counts it as a false alarm)."""
+        if robot not in brain.members or robot in brain.isolated:
+            return
+        iso = brain.force_isolation(robot, t)
+        self.isolations.append(iso)
+        _log.warning("robot %d isolates robot %d at t=%.2f (forced: a test drill)", self.robot,
+                     robot, t)
+        self._event(transport, event_key, "isolate", robot, t, brain.members, iso.cause)
 
     def _trace(self, x0: FloatArray) -> RobotTrace | None:
         """``--record``: this robot's per-step record (cli/record/trace.py), else None."""

@@ -9,7 +9,7 @@ thresholds.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from enum import StrEnum
 from pathlib import Path
 
@@ -18,7 +18,7 @@ from fdir.cli.scenario.build import thresholds_from_table
 from fdir.cli.scenario.calibrate import resolve_thresholds
 from fdir.cli.scenario.model import Scenario
 from fdir.netem.zconfig import ZenohSettings
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class Mode(StrEnum):
@@ -26,6 +26,56 @@ class Mode(StrEnum):
 
     REALTIME = "realtime"  # each on its own timer, wall clock times the speed
     LOCKSTEP = "lockstep"  # step k starts when what it needs has arrived
+
+
+class ForcedIsolation(BaseModel):
+    """A drill, for tests only: robot ``by`` isolates robot ``robot`` at simulated time
+    ``at`` as if its own residual test (24) had held (``Brain.force_isolation``): the way
+    to show across real processes that one robot's mistaken verdict does not get a healthy
+    teammate dropped. No command line option sets it; the in-process runner does the same
+    with a ``Recorder`` callback (tests/test_agreement.py)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    by: int
+    robot: int
+    at: float = Field(ge=0.0, description="simulated time of the forced isolation, s")
+
+
+class TeamThresholds(BaseModel):
+    """The constant thresholds of the team left without ``removed`` (rows and columns
+    ``ids``): ``Thresholds.after``, for ``[thresholds] after_resize = "calibrate"``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    removed: tuple[int, ...]
+    ids: tuple[int, ...]
+    values: tuple[tuple[float, ...], ...]
+
+
+def after_tables(th: Mapping[int, Thresholds]) -> tuple[TeamThresholds, ...]:
+    """The smaller teams' thresholds of ``th`` as tables (the inverse of :func:`attach_after`)."""
+    every = sorted(th)
+    sets = sorted({r for t in th.values() for r in t.after}, key=lambda r: sorted(r))
+    out = []
+    for removed in sets:
+        ids = tuple(i for i in every if i not in removed)
+        out.append(TeamThresholds(removed=tuple(sorted(removed)), ids=ids, values=tuple(
+            tuple(float(th[i].after[removed][k]) for k in ids) for i in ids)))
+    return tuple(out)
+
+
+def attach_after(th: dict[int, Thresholds], tables: tuple[TeamThresholds, ...]
+                 ) -> dict[int, Thresholds]:
+    """``th`` with the smaller teams' ``tables`` as ``Thresholds.after``."""
+    if not tables:
+        return th
+    per: dict[int, dict[frozenset[int], dict[int, float]]] = {}
+    for team in tables:
+        for i, row in zip(team.ids, team.values, strict=True):
+            per.setdefault(i, {})[frozenset(team.removed)] = dict(zip(team.ids, row, strict=True))
+    return {i: Thresholds(t.constant, t.transient, t.decay, t.source, per.get(i, {}))
+            for i, t in th.items()}
 
 
 class RunSpec(BaseModel):
@@ -36,6 +86,9 @@ class RunSpec(BaseModel):
         None, description="constant thresholds table (row i about column k); None: resolve"
     )
     thresholds_source: str = "calibrated"
+    thresholds_after: tuple[TeamThresholds, ...] = Field(
+        (), description="the smaller teams' thresholds (after_resize = 'calibrate')"
+    )
     team: str = "default"
     mode: Mode = Mode.REALTIME
     speed: float = Field(1.0, gt=0, description="realtime: simulated seconds per wall second")
@@ -56,16 +109,29 @@ class RunSpec(BaseModel):
     )
     status_hz: float = Field(5.0, gt=0, description="Status messages per wall second")
     truth_hz: float = Field(10.0, gt=0, description="Truth messages per wall second (realtime)")
+    forced_isolations: tuple[ForcedIsolation, ...] = Field(
+        (), description="tests only: mistaken isolations forced at given times (ForcedIsolation)"
+    )
+
+    @model_validator(mode="after")
+    def _drills_name_team_members(self) -> RunSpec:
+        ids = self.scenario.ids
+        for f in self.forced_isolations:
+            if f.by not in ids or f.robot not in ids or f.by == f.robot:
+                raise ValueError(
+                    f"forced isolation {f.by} -> {f.robot}: both must be distinct robots of "
+                    f"the team {list(ids)}")
+        return self
 
     def resolved_thresholds(self) -> dict[int, Thresholds]:
         sc = self.scenario
         if self.thresholds is None:
             return resolve_thresholds(sc)
         out = thresholds_from_table(sc, sc.topology(), self.thresholds)
-        return {
+        return attach_after({
             i: Thresholds(t.constant, t.transient, t.decay, self.thresholds_source)
             for i, t in out.items()
-        }
+        }, self.thresholds_after)
 
     def with_thresholds(self, progress: Callable[[int, int], None] | None = None) -> RunSpec:
         """A copy with the threshold table filled in (what the launcher hands out);
@@ -76,7 +142,8 @@ class RunSpec(BaseModel):
         ids = self.scenario.ids
         table = tuple(tuple(th[i].constant[k] for k in ids) for i in ids)
         source = next(iter(th.values())).source
-        return self.model_copy(update={"thresholds": table, "thresholds_source": source})
+        return self.model_copy(update={"thresholds": table, "thresholds_source": source,
+                                       "thresholds_after": after_tables(th)})
 
     def write(self, path: Path) -> None:
         tmp = path.with_suffix(".tmp")

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 from fdir.agents.brain import Cause, Isolation, Note, NoteKind, Resize
 from fdir.cli.launch.launcher import TeamHandle, start_team
-from fdir.cli.procs.runspec import Mode, RunSpec
+from fdir.cli.procs.runspec import ForcedIsolation, Mode, RunSpec, TeamThresholds
 from fdir.cli.runners.result import RunResult, build_result, compensated
 from fdir.cli.scenario.model import Scenario
 from fdir.netem import keys
@@ -43,21 +43,27 @@ def run_distributed(
     record_dir: Path | None = None,
     secure: bool = False,
     before_start: Callable[[TeamHandle], None] | None = None,
+    forced_isolations: tuple[ForcedIsolation, ...] = (),
+    thresholds_after: tuple[TeamThresholds, ...] = (),
 ) -> RunResult:
     """``record_dir``: every process saves its part of the recording there (cli/record/parts.py);
     ``secure``: credentials per process and the team's access control (``--secure``);
-    ``before_start(handle)``: called once every process is up, before the start."""
+    ``before_start(handle)``: called once every process is up, before the start;
+    ``forced_isolations``: test drills only (``RunSpec.forced_isolations``);
+    ``thresholds_after``: the smaller teams' thresholds (``RunSpec.thresholds_after``)."""
     team = team or f"run{port}"
     spec = RunSpec(
         scenario=sc,
         thresholds=thresholds_table,
         thresholds_source=thresholds_source,
+        thresholds_after=thresholds_after,
         team=team,
         mode=mode,
         speed=speed,
         seed=seed,
         until_stopped=False,
         record_dir=None if record_dir is None else str(record_dir),
+        forced_isolations=forced_isolations,
     )
     ids = sc.ids
     reports: dict[int, Report] = {}

@@ -186,6 +186,9 @@ def validate(sc: Scenario, grid: Grid) -> None:
         raise SweepError(f"--loss: a loss rate is at most 100%, got {list(grid.losses_pct)}")
     if not isinstance(sc.thresholds, CalibratedThresholds) and grid.margins:
         raise SweepError("--margin needs calibrated thresholds; this scenario's are analytic")
+    if isinstance(sc.thresholds, CalibratedThresholds) and sc.thresholds.after_resize != "carry":
+        raise SweepError("[thresholds] after_resize = 'calibrate' is not supported by the sweep "
+                         "yet (its cells calibrate the full team only); use 'carry'")
     if any(not math.isfinite(m) or m < 1.0 for m in grid.margins):
         raise SweepError(f"--margin: each margin must be >= 1, got {list(grid.margins)}")
     for p in grid.policies:

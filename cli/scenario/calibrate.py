@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from fdir.agents.brain import Brain, Thresholds
 from fdir.agents.params import CalibratedThresholds
-from fdir.cli.runners.inprocess import Recorder, run_inprocess
+from fdir.cli.runners.inprocess import InProcessRun, Recorder, run_inprocess
 from fdir.cli.scenario.build import analytic_thresholds, thresholds_from_table, transient_and_decay
 from fdir.cli.scenario.model import Scenario
 
@@ -178,15 +178,227 @@ def cached_calibration(sc: Scenario, progress: Any = None) -> Calibration:
     return cal
 
 
+# ---- the teams a run can reach: each team of N - 1 ----------------------------------------
+
+
+@dataclass(frozen=True)
+class TeamCalibration:
+    """The thresholds of the team left without ``removed``: rows and columns ``ids``."""
+
+    removed: tuple[int, ...]
+    ids: tuple[int, ...]
+    maxima: tuple[tuple[float, ...], ...]
+    values: tuple[tuple[float, ...], ...]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"removed": list(self.removed), "ids": list(self.ids),
+                "maxima": [list(r) for r in self.maxima], "values": [list(r) for r in self.values]}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TeamCalibration:
+        return cls(tuple(int(v) for v in d["removed"]), tuple(int(v) for v in d["ids"]),
+                   tuple(tuple(float(v) for v in r) for r in d["maxima"]),
+                   tuple(tuple(float(v) for v in r) for r in d["values"]))
+
+
+@dataclass(frozen=True)
+class AfterCalibration:
+    """Thresholds for every team of N - 1: the calibration runs of the full team (same
+    seeds, same length), each forked at ``t_drop`` into one continuation per robot l in
+    which every other robot drops l (``Brain.drop``: as after an agreed isolation, healing
+    included) and l, told so by its neighbours' estimates, parks. The worst residual of each
+    remaining robot about each remaining robot, from the drop to the end (the re-forming
+    transient included; not while a healed robot's test is quiet), times the margin."""
+
+    fingerprint: str
+    margin: float
+    seeds: tuple[int, ...]
+    t_drop: float
+    duration: float
+    teams: tuple[TeamCalibration, ...]
+
+    def to_json(self) -> dict[str, Any]:
+        return {"fingerprint": self.fingerprint, "margin": self.margin,
+                "seeds": list(self.seeds), "t_drop": self.t_drop, "duration": self.duration,
+                "teams": [t.to_json() for t in self.teams]}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> AfterCalibration:
+        return cls(str(d["fingerprint"]), float(d["margin"]),
+                   tuple(int(v) for v in d["seeds"]), float(d["t_drop"]),
+                   float(d["duration"]), tuple(TeamCalibration.from_json(t) for t in d["teams"]))
+
+    def tables(self) -> dict[int, dict[frozenset[int], dict[int, float]]]:
+        """Robot -> removed set -> its constant about each robot left (``Thresholds.after``)."""
+        out: dict[int, dict[frozenset[int], dict[int, float]]] = {}
+        for team in self.teams:
+            for row, i in zip(team.values, team.ids, strict=True):
+                out.setdefault(i, {})[frozenset(team.removed)] = dict(
+                    zip(team.ids, row, strict=True))
+        return out
+
+
+def drop_time(sc: Scenario) -> float:
+    """When the continuations of :func:`calibrate_after` drop their robot: a third of the way
+    from the warm-up to the end of the calibration run, on a step."""
+    th = sc.thresholds
+    assert isinstance(th, CalibratedThresholds)
+    duration = th.duration if th.duration is not None else sc.duration
+    warm = sc.detection.warmup_s
+    return round((warm + (duration - warm) / 3.0) / sc.dt) * sc.dt
+
+
+def after_fingerprint(sc: Scenario) -> str:
+    """:func:`fingerprint`, plus what shapes the smaller teams' runs: healing."""
+    blob = json.dumps({"full": fingerprint(sc), "heal": sc.team.heal, "after": 1})
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def calibrate_after(sc: Scenario, progress: Any = None) -> AfterCalibration:
+    """:class:`AfterCalibration` for ``sc`` (cost: one run to ``t_drop`` plus N forked
+    continuations of N - 1 robots, per seed; about (1 + 2 (N - 1) / 3) times the full
+    team's calibration)."""
+    th = sc.thresholds
+    assert isinstance(th, CalibratedThresholds)
+    topo = sc.topology()
+    ids = topo.ids
+    trans, lam = transient_and_decay(sc, topo)
+    never = {i: Thresholds(dict.fromkeys(ids, math.inf), trans[i], lam) for i in ids}
+    duration = th.duration if th.duration is not None else sc.duration
+    free = sc.model_copy(update={
+        "faults": (), "duration": duration,
+        "detection": sc.detection.model_copy(update={"silence_s": 0.0}),
+    })
+    t_drop = drop_time(sc)
+    k_drop = round(t_drop / sc.dt)
+    seeds = tuple(th.seed_base + s for s in range(th.seeds))
+    teams = [((l,), tuple(i for i in ids if i != l)) for l in ids]
+    worst = {removed: np.zeros((len(left), len(left))) for removed, left in teams}
+    done, total = 0, len(seeds) * len(teams)
+    for s in seeds:
+        run = InProcessRun(free, never, seed=s, record_truth=False)
+        run.advance(until=k_drop)
+        for removed, left in teams:
+            w = worst[removed]
+            a = np.array([[trans[i][k] for k in left] for i in left])
+
+            def record(t: float, brains: dict[int, Brain], left: tuple[int, ...] = left,
+                       w: Any = w, a: Any = a) -> None:
+                decay = math.exp(-lam * t)
+                for p, i in enumerate(left):
+                    b = brains[i]
+                    if b.members == left and b.isolating(t):
+                        np.maximum(w[p], b.residual_norms() - a[p] * decay, out=w[p])
+
+            twin = run.fork(recorder=Recorder(record))
+            for i in left:
+                for l in removed:
+                    twin.brains[i].drop(l, t_drop)
+            twin.advance()
+            done += 1
+            if progress is not None:
+                progress(done, total)
+    out = tuple(
+        TeamCalibration(removed, left,
+                        tuple(tuple(float(v) for v in row) for row in worst[removed]),
+                        tuple(tuple(float(max(v, 1e-9) * th.margin) for v in row)
+                              for row in worst[removed]))
+        for removed, left in teams
+    )
+    return AfterCalibration(after_fingerprint(sc), th.margin, seeds, t_drop, duration, out)
+
+
+def headroom_after_drop(sc: Scenario, thresholds: dict[int, Thresholds],
+                        removed: tuple[int, ...], seed: int, t_drop: float,
+                        duration: float) -> tuple[float, float]:
+    """(before, after): the largest ||^i r_k|| / mu_ik(t) of a fault-free run of ``sc`` on
+    ``seed``, over the robots and about the robots not in ``removed``, before and after
+    every robot drops ``removed`` at ``t_drop`` (``Brain.drop``), while (24) runs. Under 1
+    the thresholds hold; 1 / margin is what the calibration seeds reach at most."""
+    free = sc.model_copy(update={
+        "faults": (), "duration": duration,
+        "detection": sc.detection.model_copy(update={"silence_s": 0.0}),
+    })
+    worst = [0.0, 0.0]
+    k_drop = round(t_drop / sc.dt)
+    run = InProcessRun(free, thresholds, seed=seed, record_truth=False)
+    left = tuple(i for i in sc.ids if i not in removed)
+    keep = {i for i in left}
+
+    def record(t: float, brains: dict[int, Brain]) -> None:
+        for i in left:
+            b = brains[i]
+            if not b.isolating(t):
+                continue
+            mask = np.array([k in keep for k in b.members])
+            ratio = float(np.max((b.residual_norms() / b.threshold(t))[mask]))
+            at = 0 if b.members != left else 1
+            worst[at] = max(worst[at], ratio)
+
+    run.recorder = Recorder(record)
+    run.advance(until=k_drop)
+    for i in left:
+        for l in removed:
+            run.brains[i].drop(l, k_drop * sc.dt)
+    run.advance()
+    if run.isolations:
+        raise RuntimeError(f"isolations in a fault-free run: {run.isolations}")
+    return worst[0], worst[1]
+
+
+def _after_path(sc: Scenario) -> Path:
+    return _cache_dir() / f"{after_fingerprint(sc)}.after.json"
+
+
+def cached_after(sc: Scenario, progress: Any = None) -> AfterCalibration:
+    """:func:`calibrate_after`, cached under $FDIR_CACHE like the full team's."""
+    fp = after_fingerprint(sc)
+    path = _after_path(sc)
+    try:
+        cal = AfterCalibration.from_json(json.loads(path.read_text()))
+        if cal.fingerprint == fp:
+            return cal
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    cal = calibrate_after(sc, progress)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(cal.to_json()))
+        tmp.replace(path)
+    except OSError:
+        pass
+    return cal
+
+
+def needs_after_calibration(sc: Scenario) -> bool:
+    """True when resolving ``sc``'s thresholds will run :func:`calibrate_after`."""
+    th = sc.thresholds
+    return (isinstance(th, CalibratedThresholds) and th.after_resize == "calibrate"
+            and not _after_path(sc).is_file())
+
+
+def with_after(thresholds: dict[int, Thresholds],
+               tables: dict[int, dict[frozenset[int], dict[int, float]]]) -> dict[int, Thresholds]:
+    """``thresholds`` with the smaller teams' constants (``Thresholds.after``) added."""
+    return {i: Thresholds(t.constant, t.transient, t.decay, t.source, tables.get(i, {}))
+            for i, t in thresholds.items()}
+
+
 def resolve_thresholds(sc: Scenario, progress: Any = None) -> dict[int, Thresholds]:
-    """The thresholds a run uses: analytic, or calibrated (from the file, cache, or fresh)."""
+    """The thresholds a run uses: analytic, or calibrated (from the file, cache, or fresh);
+    with ``after_resize = "calibrate"``, those of every team of N - 1 as well."""
     topo = sc.topology()
     th = sc.thresholds
     if not isinstance(th, CalibratedThresholds):
         return analytic_thresholds(sc, topo)
     if th.values is not None and th.fingerprint == fingerprint(sc):
-        return thresholds_from_table(sc, topo, th.values)
-    return thresholds_from_table(sc, topo, cached_calibration(sc, progress).values)
+        out = thresholds_from_table(sc, topo, th.values)
+    else:
+        out = thresholds_from_table(sc, topo, cached_calibration(sc, progress).values)
+    if th.after_resize == "calibrate":
+        out = with_after(out, cached_after(sc, progress).tables())
+    return out
 
 
 class CalibrationProgress:
