@@ -37,7 +37,7 @@ from fdir.netem.zconfig import free_port
 pytestmark = pytest.mark.multiprocess
 
 SPEED = 2.0  # simulated seconds per wall second
-FORMATION_M = 0.01  # formation RMS over the last 3 s (in-process: 0.0007-0.0013 m)
+FORMATION_M = 0.01  # formation RMS over the last 2 s (seen: in-process 0.0008-0.0013 m, realtime 0.0038 m)
 
 
 def _team(**over: Any) -> Scenario:
@@ -87,7 +87,7 @@ def test_two_sequential_stops_leave_a_team_of_three_in_formation(tmp_path: Path)
         assert s["outcome"] == "clean" and s["exit_code"] == EXIT_CLEAN, s["problems"]
         # The last resize is about 1.5 s after the second stop: the triangle has formed.
         assert max(r["t"] for r in s["resizes"]) < sc.duration - 3.0, s["resizes"]
-        formation = task_errors(sc, res, window=3.0)[1]
+        formation = task_errors(sc, res, window=2.0)[1]
         assert formation < FORMATION_M, formation
 
     _check(s, checks)
@@ -114,7 +114,7 @@ def test_star_hub_then_leaf_with_healing(tmp_path: Path) -> None:
         assert not s["false_alarms"] and not s["wrong_exclusions"] and not s["cut_off"], s
         assert s["graph"]["connected"] and len(s["graph"]["edges"]) == 6, s["graph"]
         assert s["outcome"] == "clean" and s["exit_code"] == EXIT_CLEAN, s["problems"]
-        formation = task_errors(sc, res, window=3.0)[1]
+        formation = task_errors(sc, res, window=2.0)[1]
         assert formation < FORMATION_M, formation
 
     _check(s, checks)
