@@ -14,6 +14,7 @@ Prints one row per (team, seed) with the load average: the ratios are determinis
 outcomes (load cannot change them), only the CPU seconds are not.
 
     python bench/bench_after_resize.py [--scenario paper_experiment] [--seeds 3] [--pairs]
+    python bench/bench_after_resize.py --scenario team --drop 12 --seeds 2 --pairs
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="seeds 1..N (not calibration seeds)")
     ap.add_argument("--drop", type=float, default=None,
                     help="drop time, s (default: the scenario's first fault, else 60)")
+    ap.add_argument("--duration", type=float, default=None,
+                    help="run length, s (default: the calibration runs' length)")
     ap.add_argument("--pairs", action="store_true", help="also the teams of N - 2")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
@@ -62,6 +65,9 @@ def main() -> None:
     rules = {"carry": resolve_thresholds(carry_sc), "calibrate": resolve_thresholds(sc)}
     t_drop = args.drop if args.drop is not None else min(
         (f.t_start for f in base.faults), default=60.0)
+    duration = args.duration if args.duration is not None else cal.duration
+    if not t_drop < duration:
+        ap.error(f"--drop {t_drop} s is not before the end of the run ({duration} s)")
     teams: list[tuple[int, ...]] = [(l,) for l in sc.ids]
     if args.pairs:
         teams += list(itertools.combinations(sc.ids, 2))
@@ -71,8 +77,7 @@ def main() -> None:
         for seed in range(1, args.seeds + 1):
             row: dict[str, Any] = {"removed": list(removed), "seed": seed}
             for name, th in rules.items():
-                before, after = headroom_after_drop(sc, th, removed, seed, t_drop,
-                                                    base.duration)
+                before, after = headroom_after_drop(sc, th, removed, seed, t_drop, duration)
                 row["before"] = round(before, 4)
                 row[name] = round(after, 4)
             row["load"] = round(os.getloadavg()[0], 2)
