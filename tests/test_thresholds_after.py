@@ -17,6 +17,7 @@ import pytest
 from fdir.agents.brain import Thresholds
 from fdir.cli.procs.runspec import RunSpec, TeamThresholds, after_tables, attach_after
 from fdir.cli.runners.inprocess import InProcessRun
+from fdir.cli.runners.sweep import Grid, SweepError, validate
 from fdir.cli.scenario.calibrate import (
     cached_after,
     drop_time,
@@ -112,3 +113,12 @@ def test_the_tables_reach_the_processes_unchanged(
     tables = after_tables(th)
     assert attach_after(th, tables).keys() == th.keys()
     assert all(isinstance(t, TeamThresholds) for t in tables)
+
+
+def test_the_sweep_refuses_what_it_would_not_honour(
+    team: tuple[Scenario, dict[int, Thresholds]],
+) -> None:
+    """Its cells calibrate the full team only: silently carrying over would mislabel a grid."""
+    sc, _ = team
+    with pytest.raises(SweepError, match="after_resize"):
+        validate(sc, Grid(delays_ms=(0.0,), losses_pct=(0.0,)))
