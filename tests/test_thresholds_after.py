@@ -16,7 +16,8 @@ import math
 import pytest
 from fdir.agents.brain import Thresholds
 from fdir.cli.procs.runspec import RunSpec, TeamThresholds, after_tables, attach_after
-from fdir.cli.runners.inprocess import InProcessRun
+from fdir.cli.runners.inprocess import InProcessRun, run_inprocess
+from fdir.cli.runners.summary import summarise
 from fdir.cli.runners.sweep import Grid, SweepError, validate
 from fdir.cli.scenario.calibrate import (
     cached_after,
@@ -25,6 +26,7 @@ from fdir.cli.scenario.calibrate import (
     resolve_thresholds,
 )
 from fdir.cli.scenario.model import Scenario, load_scenario, packaged_scenario
+from fdir.cli.scenario.overrides import apply_overrides
 
 # Largest ||r|| / mu allowed, before and after the drop: the thresholds hold with at least
 # 25 % to spare. The calibration seeds reach 1 / margin = 0.4 by construction; seen on seed
@@ -97,6 +99,18 @@ def test_a_resize_switches_to_the_smaller_teams_thresholds(
     b = run.brains[1]
     assert not b.thresholds_for_team
     assert list(b.threshold(1e6)) == [th[1].constant[k] for k in b.members]
+
+
+def test_the_summary_says_which_teams_ran_on_carried_over_thresholds(
+    team: tuple[Scenario, dict[int, Thresholds]],
+) -> None:
+    sc, th = team
+    run = apply_overrides(sc, faults=["5:stop@4", "4:stop@9"], duration=12.0)
+    s = summarise(run, run_inprocess(run, th))
+    assert s["member_sets"] == [[1, 2, 3]]
+    # The team of four has its own thresholds; the team of three (N - 2) does not.
+    assert s["thresholds_after_resize"] == {
+        "rule": "calibrate", "teams_reached": [[4, 5], [5]], "carried_over": [[4, 5]]}
 
 
 def test_the_tables_reach_the_processes_unchanged(

@@ -6,6 +6,7 @@ from typing import Any
 
 import numpy as np
 from fdir.agents.brain import COMM_CAUSES
+from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import Topology
 from fdir.cli.runners.result import RunResult, expected_faulty, healthy_ids, task_errors
 from fdir.cli.scenario.model import Scenario
@@ -121,6 +122,12 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
     if any(n["kind"] == "ambiguous" for n in notes) and (missed or not agree):
         problems.append("ambiguous detections left unresolved (see notes)")
     code = EXIT_DISAGREE if not agree else (EXIT_NOT_CLEAN if problems else EXIT_CLEAN)
+    # Which thresholds the smaller teams ran with: their own (after_resize = "calibrate",
+    # teams of N - 1), or the full team's, carried over.
+    th = sc.thresholds
+    rule = th.after_resize if isinstance(th, CalibratedThresholds) else "carry"
+    own = {frozenset({l}) for l in res.ids} if rule == "calibrate" else set()
+    reached = sorted({tuple(sorted(set(res.ids) - set(r.members))) for r in res.resizes})
     return {
         "scenario": sc.name,
         "mode": mode,
@@ -163,6 +170,11 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "outcome": "disagree" if not agree else ("not_clean" if problems else "clean"),
         "problems": problems,
         "exit_code": code,
+        "thresholds_after_resize": {
+            "rule": rule,
+            "teams_reached": [list(t) for t in reached],  # the removed robots, per team
+            "carried_over": [list(t) for t in reached if frozenset(t) not in own],
+        },
         "task_error": {
             "window_s": 20.0,
             "centroid_rms": round(centroid_rms, 6),
