@@ -128,7 +128,7 @@ def test_a_mistaken_isolation_does_not_get_a_teammate_dropped(tmp_path: Path) ->
     nobody drops 3; at 4 s + delta_d_max (3 s) robot 1 finds no majority and reports its
     isolation as unconfirmed, and keeps 3."""
     base = _team()
-    sc = _team(duration=9.0)
+    sc = _team(duration=8.0)
     bound = sc.detection.delta_d_max
     s, _ = _run(sc, base, tmp_path, forced=(ForcedIsolation(by=1, robot=3, at=4.0),))
 

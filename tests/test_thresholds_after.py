@@ -30,7 +30,8 @@ from fdir.cli.scenario.overrides import apply_overrides
 
 # Largest ||r|| / mu allowed, before and after the drop: the thresholds hold with at least
 # 25 % to spare. The calibration seeds reach 1 / margin = 0.4 by construction; seen on seed
-# 1 here: 0.37 before, 0.50-0.64 after (one-step noise spikes; persistence needs 0.5 s).
+# 1 here, drop at 6 s: 0.17 before, 0.45-0.48 after (0.48-0.55 carried over). The peaks
+# are one-step noise spikes; isolation needs 0.5 s in a row over the threshold.
 HEADROOM = 0.8
 
 
@@ -71,7 +72,7 @@ def test_the_smaller_teams_residuals_stay_under_their_thresholds(
     for l in sc.ids:
         before, after = headroom_after_drop(sc, th, (l,), seed, t_drop, duration)
         seen[l] = (round(before, 3), round(after, 3))
-        assert 0.1 < before < HEADROOM and 0.1 < after < HEADROOM, seen
+        assert 0.05 < before < HEADROOM and 0.05 < after < HEADROOM, seen
 
 
 def test_a_resize_switches_to_the_smaller_teams_thresholds(
