@@ -182,6 +182,7 @@ class EmulatedTransport:
         # ``sources``: listen to these robots' y_hat only (a robot's neighbours), so a team
         # of N does not carry N^2 y_hat streams; None: every robot's.
         self._source_subs: dict[int, Subscription] = {}
+        self._from_step: dict[int, int] = {}  # src -> first step taken (add_source)
         self._poll = poll and sources is not None
         self._boxes: dict[int, Mailbox] = {}
         self._own: list[Subscription] = []
@@ -215,9 +216,16 @@ class EmulatedTransport:
         self._open()
         self._inner.publish(key, msg)
 
-    def add_source(self, src: int) -> None:
-        """Start receiving robot ``src``'s y_hat (only with an explicit ``sources`` list)."""
+    def add_source(self, src: int, from_step: int = 0) -> None:
+        """Start receiving robot ``src``'s y_hat (only with an explicit ``sources`` list).
+
+        ``from_step``: its messages of earlier steps are ignored, as if never subscribed
+        (not counted, not emulated). A link made at run time (healing) takes ``src``'s
+        messages from the first step that every runner can be sure to receive, so that an
+        in-process run and a lockstep run of processes see the very same messages."""
         self._open()
+        if from_step > 0:
+            self._from_step[src] = from_step
         if self._poll:
             if src not in self._boxes:
                 self._boxes[src] = self._inner.mailbox(keys.yhat(self.team, src), POLL_KEEP)
@@ -348,6 +356,8 @@ class EmulatedTransport:
         if type(msg) is not YHat or src is None or src == self.robot:
             self._dispatch(key, msg)  # own loopback (or not y_hat): no link in between
             return
+        if self._from_step and msg.step < self._from_step.get(src, 0):
+            return  # from before this link was made (add_source)
         now = self._scheduler.now()
         seq = msg.seq
         with self._lock:

@@ -82,6 +82,7 @@ class AgentProcess(ProcessBase):
         self.resizes: list[Resize] = []
         self.notes: list[Note] = []
         self.sources: set[int] = set(self.neighbours)
+        self._healed_from: dict[int, int] = {}  # healed neighbour -> its first step taken
         self.seq = 0
         self._emu: EmulatedTransport | None = None
         self.brain: Brain | None = None
@@ -207,23 +208,29 @@ class AgentProcess(ProcessBase):
         if self._emu is not None:
             self._emu.close()
 
-    def _waiting(self, brain_neighbours: tuple[int, ...] | list[int]) -> list[int]:
-        gone = self.gone
-        # A neighbour gained by healing is waited for once its first y_hat is in: the one
-        # it published before this robot subscribed is never coming.
+    def _waiting(self, brain_neighbours: tuple[int, ...] | list[int], k: int) -> list[int]:
+        gone, healed = self.gone, self._healed_from
+        # A neighbour gained by healing at step h is waited for from step h + 2 on: its
+        # messages of earlier steps are ignored (see _heal), in-process as well.
         return [j for j in brain_neighbours if j not in gone
-                and (j in self.topology_neighbours or self.emu.arrived_step(j) >= 0)]
+                and (j in self.topology_neighbours or k >= healed.get(j, k + 1))]
 
     @property
     def topology_neighbours(self) -> tuple[int, ...]:
         return self.neighbours
 
-    def _heal(self, brain: Brain) -> None:
-        """Subscribe, at run time, to the neighbours healing gave the brain."""
+    def _heal(self, brain: Brain, k: int) -> None:
+        """Subscribe, at run time, to the neighbours healing gave the brain at step ``k``,
+        before this step's input goes out. Their messages count from step k + 2 on: j's
+        y_hat of step k + 2 leaves j after j's step k + 1, which needs the plant's
+        measurement of step k + 1, which needs this robot's input of step k, sent after the
+        subscription on the same session; so the router knows the subscription by then,
+        and a lockstep run receives exactly what the in-process run does."""
         for j in brain.neighbours:
             if j not in self.sources:
                 self.sources.add(j)
-                self.emu.add_source(j)
+                self._healed_from[j] = k + 2
+                self.emu.add_source(j, k + 2)
                 self.emu.subscribe(keys.yhat(self.spec.team, j), self.inbox.put)
                 _log.info("robot %d now listens to robot %d (healing)", self.robot, j)
 
@@ -269,7 +276,7 @@ class AgentProcess(ProcessBase):
 
             def ready(k: int = k) -> bool:
                 return self.stop or (k in meas
-                                     and emu.has_step(k, self._waiting(brain.neighbours)))
+                                     and emu.has_step(k, self._waiting(brain.neighbours, k)))
 
             await clock.wait_step(k, ready, self.waker)
             if self.stopping():
@@ -324,6 +331,8 @@ class AgentProcess(ProcessBase):
             while drills and t >= drills[0].at - 1e-9:
                 self._force(brain, transport, event_key, drills.pop(0).robot, t)
             res = brain.step(t, x_m, received)
+            if res.neighbours_changed:
+                self._heal(brain, k)
             if trace is not None:
                 trace.step(k, x_m, used_steps(received), brain, res.u)
             # Our own values: built without pydantic's validation (the receiver validates).
@@ -344,8 +353,6 @@ class AgentProcess(ProcessBase):
                 _log.info("robot %d: %s %s at t=%.2f", i, note.kind, list(note.robots), note.t)
                 self._event(transport, event_key, note.kind,
                             note.robots[0] if note.robots else i, note.t, note.robots)
-            if res.neighbours_changed:
-                self._heal(brain)
             for rz in res.resizes:
                 self.resizes.append(rz)
                 # The brain no longer reads rz.removed; its y_hat still arrives (and is
@@ -364,7 +371,7 @@ class AgentProcess(ProcessBase):
             # The neighbours' last y_hat (of step ``steps``) still counts as an arrival, as in
             # the in-process run: wait for it, so the link counters do not depend on timing.
             def last_in(k: int = k) -> bool:
-                return self.stop or emu.has_step(k, self._waiting(self.neighbours))
+                return self.stop or emu.has_step(k, self._waiting(sorted(self.sources), k))
 
             await clock.wait_step(k, last_in, self.waker)
         wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0

@@ -81,12 +81,13 @@ class TransportExchange:
                            estimate.verdicts, estimate.heard, estimate.links)
         self._pub[sender].publish(self._key[sender], msg)
 
-    def listen(self, robot: int, neighbours: tuple[int, ...]) -> None:
-        """Healing: ``robot`` starts receiving the y_hat of the ``neighbours`` it is new to."""
+    def listen(self, robot: int, neighbours: tuple[int, ...], from_step: int = 0) -> None:
+        """Healing: ``robot`` starts receiving the y_hat of the ``neighbours`` it is new to,
+        from their messages of step ``from_step`` on (see EmulatedTransport.add_source)."""
         for j in neighbours:
             if j not in self._sources[robot]:
                 self._sources[robot].add(j)
-                self._emu[robot].add_source(j)
+                self._emu[robot].add_source(j, from_step)
                 self._emu[robot].subscribe(self._key[j], partial(Inbox.put, self._inbox[robot]))
 
     def deliver_until(self, t: float) -> None:

@@ -175,7 +175,9 @@ class InProcessRun:
                 if res.notes:
                     notes.extend(res.notes)
                 if res.neighbours_changed:
-                    ex.listen(i, brains[i].neighbours)
+                    # A link made at step k takes the messages of step k + 2 on: the first
+                    # that a robot process can be sure to receive (cli/procs/agent.py).
+                    ex.listen(i, brains[i].neighbours, k + 2)
                 ex.publish(i, k + 1, t + dt, res.estimate)
             plant.step(t, dt, u)
             if sink is not None:
