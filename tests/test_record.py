@@ -181,3 +181,18 @@ def test_report_text_and_html(recorded: dict[str, tuple[Path, dict[str, Any]]],
         assert url.startswith("data:image/png;base64,")
         png = base64.b64decode(url.split(",", 1)[1], validate=True)
         assert png.startswith(b"\x89PNG\r\n\x1a\n")
+
+
+def test_a_process_part_keeps_each_isolations_cause() -> None:
+    """A robot process's part (what `fdir up --record` and the distributed runs merge) keeps
+    why it isolated whom: a silence or liveliness exclusion stays a communication fault."""
+    import numpy as np
+    from fdir.agents.brain import Isolation
+    from fdir.cli.record.trace import RobotTrace
+
+    tr = RobotTrace(2, (1, 2, 3), 2, 4, 1)
+    tr.start(np.zeros(2))
+    tr.isolations = [Isolation(2, 3, 0.5, "silence"), Isolation(2, 1, 0.7, "residual"),
+                     Isolation(2, 1, 0.9, "liveliness"), Isolation(2, 3, 1.1, "agreement")]
+    back = RobotTrace.from_npz(tr.to_npz())
+    assert back.isolations == tr.isolations

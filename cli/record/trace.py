@@ -20,16 +20,19 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, get_args
 
 import numpy as np
-from fdir.agents.brain import Brain, EstimateLike, Isolation, Resize
+from fdir.agents.brain import Brain, Cause, EstimateLike, Isolation, Resize
 from fdir.netem.wire import YHat
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 AnyArray = NDArray[Any]
 IntArray = NDArray[np.int64]
+
+#: An isolation's cause, stored as its index here (numpy archives hold no pickles).
+CAUSES: tuple[Cause, ...] = get_args(Cause)
 
 EST_EVERY_S = 0.1  # the estimate is kept at 10 Hz (its error is a figure, not a replay input)
 
@@ -144,6 +147,8 @@ class RobotTrace:
             "t_fault": np.array([np.nan if t.t_fault is None else t.t_fault]),
             "isolations": np.array([[d.robot, d.t] for d in self.isolations],
                                    dtype=np.float64).reshape(-1, 2),
+            "isolation_causes": np.array([CAUSES.index(d.cause) for d in self.isolations],
+                                         dtype=np.int64),
             "resizes": np.array([[z.removed, z.t] for z in self.resizes],
                                 dtype=np.float64).reshape(-1, 2),
         }
@@ -164,7 +169,11 @@ class RobotTrace:
         tf = float(z["t_fault"][0])
         out.t_fault = None if np.isnan(tf) else tf
         if "isolations" in z:
-            out.isolations = [Isolation(out.robot, int(r), float(t)) for r, t in z["isolations"]]
+            # Recordings made before causes were stored: "residual", as they were read.
+            causes = (z["isolation_causes"] if "isolation_causes" in z
+                      else np.zeros(len(z["isolations"]), dtype=np.int64))
+            out.isolations = [Isolation(out.robot, int(r), float(t), CAUSES[int(c)])
+                              for (r, t), c in zip(z["isolations"], causes, strict=True)]
             members = list(ids)
             for r, t in z["resizes"]:
                 members.remove(int(r))
