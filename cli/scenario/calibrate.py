@@ -23,9 +23,10 @@ import json
 import math
 import multiprocessing
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from fdir.agents.brain import Brain, Thresholds
@@ -154,10 +155,14 @@ def calibration_jobs(seeds: int) -> int:
     return max(1, min(jobs, seeds))
 
 
-def calibrate(sc: Scenario, progress: Any = None, jobs: int | None = None) -> Calibration:
-    """Calibrate ``sc``'s thresholds. The seeds' runs are independent and their maximum does
-    not depend on their order, so they run on ``jobs`` processes (default
-    :func:`calibration_jobs`) with the very same result as one after the other."""
+def _calibration_setup(sc: Scenario) -> tuple[
+    CalibratedThresholds, tuple[int, ...], dict[int, dict[int, float]], float,
+    dict[int, Thresholds], float, Scenario,
+]:
+    """What every calibration starts from: the settings, the ids, the transient terms and
+    their decay, thresholds that never fire, the runs' length, and the fault-free scenario
+    (no silence rule either: a calibration network with a link down must not exclude
+    anybody)."""
     th = sc.thresholds
     assert isinstance(th, CalibratedThresholds)
     topo = sc.topology()
@@ -165,11 +170,18 @@ def calibrate(sc: Scenario, progress: Any = None, jobs: int | None = None) -> Ca
     trans, lam = transient_and_decay(sc, topo)
     never = {i: Thresholds(dict.fromkeys(ids, math.inf), trans[i], lam) for i in ids}
     duration = th.duration if th.duration is not None else sc.duration
-    # No silence rule: a calibration network with a link down must not exclude anybody.
     free = sc.model_copy(update={
         "faults": (), "duration": duration,
         "detection": sc.detection.model_copy(update={"silence_s": 0.0}),
     })
+    return th, ids, trans, lam, never, duration, free
+
+
+def calibrate(sc: Scenario, progress: Any = None, jobs: int | None = None) -> Calibration:
+    """Calibrate ``sc``'s thresholds. The seeds' runs are independent and their maximum does
+    not depend on their order, so they run on ``jobs`` processes (default
+    :func:`calibration_jobs`) with the very same result as one after the other."""
+    th, ids, trans, lam, never, duration, free = _calibration_setup(sc)
     worst = np.zeros((len(ids), len(ids)))
     a = np.array([[trans[i][k] for k in ids] for i in ids])
     warm = sc.detection.warmup_s
@@ -197,14 +209,23 @@ def calibrate(sc: Scenario, progress: Any = None, jobs: int | None = None) -> Ca
 def cached_calibration(sc: Scenario, progress: Any = None,
                        jobs: int | None = None) -> Calibration:
     fp = fingerprint(sc)
-    path = _cache_dir() / f"{fp}.json"
+    return _cached(_cache_dir() / f"{fp}.json", fp, Calibration.from_json,
+                   lambda: calibrate(sc, progress, jobs))
+
+
+_C = TypeVar("_C", "Calibration", "AfterCalibration")
+
+
+def _cached(path: Path, fp: str, load: Callable[[dict[str, Any]], _C],
+            make: Callable[[], _C]) -> _C:
+    """The calibration in ``path`` if it is for ``fp``, else ``make()``, stored there."""
     try:
-        cal = Calibration.from_json(json.loads(path.read_text()))
+        cal = load(json.loads(path.read_text()))
         if cal.fingerprint == fp:
             return cal
     except (OSError, ValueError, KeyError, TypeError):
         pass
-    cal = calibrate(sc, progress, jobs)
+    cal = make()
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp")
@@ -295,17 +316,7 @@ def calibrate_after(sc: Scenario, progress: Any = None) -> AfterCalibration:
     """:class:`AfterCalibration` for ``sc`` (cost: one run to ``t_drop`` plus N forked
     continuations of N - 1 robots, per seed; about (1 + 2 (N - 1) / 3) times the full
     team's calibration)."""
-    th = sc.thresholds
-    assert isinstance(th, CalibratedThresholds)
-    topo = sc.topology()
-    ids = topo.ids
-    trans, lam = transient_and_decay(sc, topo)
-    never = {i: Thresholds(dict.fromkeys(ids, math.inf), trans[i], lam) for i in ids}
-    duration = th.duration if th.duration is not None else sc.duration
-    free = sc.model_copy(update={
-        "faults": (), "duration": duration,
-        "detection": sc.detection.model_copy(update={"silence_s": 0.0}),
-    })
+    th, ids, trans, lam, never, duration, free = _calibration_setup(sc)
     t_drop = drop_time(sc)
     k_drop = round(t_drop / sc.dt)
     seeds = tuple(th.seed_base + s for s in range(th.seeds))
@@ -389,23 +400,8 @@ def _after_path(sc: Scenario) -> Path:
 
 def cached_after(sc: Scenario, progress: Any = None) -> AfterCalibration:
     """:func:`calibrate_after`, cached under $FDIR_CACHE like the full team's."""
-    fp = after_fingerprint(sc)
-    path = _after_path(sc)
-    try:
-        cal = AfterCalibration.from_json(json.loads(path.read_text()))
-        if cal.fingerprint == fp:
-            return cal
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
-    cal = calibrate_after(sc, progress)
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(cal.to_json()))
-        tmp.replace(path)
-    except OSError:
-        pass
-    return cal
+    return _cached(_after_path(sc), after_fingerprint(sc), AfterCalibration.from_json,
+                   lambda: calibrate_after(sc, progress))
 
 
 def needs_after_calibration(sc: Scenario) -> bool:
