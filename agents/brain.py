@@ -47,6 +47,17 @@ What the paper does not model, closed here (SPEC 7, "known gaps"):
 - Healing. With ``heal``, the neighbours of a dropped robot connect to each other (each
   estimate carries its sender's neighbour list); a robot left with no neighbour reports
   that the graph is cut, and parks.
+- Rejoining (the inverse of the resize). A robot excluded for a communication fault that is
+  back, once the caller has agreed it with the team (the scenario's rule), re-initialises
+  (:meth:`Brain.rejoin`): every block from its neighbours' estimates, aligned by id, its own
+  from its measurement with U_i = 0, so its block starts afresh (y_i = x_{i,m}); every
+  teammate told (:meth:`Brain.expect`) inserts that block at the first step a neighbour's
+  estimate holds it with a heartbeat from the new start on (so blocks never mix: a block
+  held before the exclusion is never taken for the new one). Verdicts about the robot from
+  before its return are ignored; the thresholds are the calibrated ones for the larger
+  member set; no isolation for ``warmup_s`` while the new block's consensus settles.
+  The other rows of U only shape x_hat of the others, never u_i or any residual, so they
+  need no agreement.
 """
 
 from __future__ import annotations
@@ -124,7 +135,7 @@ class Isolation:
     cause: Cause = "residual"
 
 
-NoteKind = Literal["ambiguous", "unconfirmed", "excluded", "cut", "healed"]
+NoteKind = Literal["ambiguous", "unconfirmed", "excluded", "cut", "healed", "rejoined"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,7 +146,8 @@ class Note:
     cannot separate; ``unconfirmed``: Delta_{d,max} passed without a majority confirming
     this robot's isolation of ``robots[0]``, which it keeps; ``excluded``: this robot learnt
     it was excluded (it parks); ``cut``: no neighbour left; ``healed``: new neighbours
-    ``robots`` after a removal.
+    ``robots`` after a removal; ``rejoined``: ``robots[0]`` is a member again (this robot
+    re-initialised, or it inserted that robot's block).
     """
 
     by: int
@@ -250,6 +262,7 @@ class Brain:
         self._decay = thresholds.decay
 
         self.neighbours: tuple[int, ...] = tuple(sorted(neighbours))
+        self._topology_neighbours = self.neighbours
         self.members: tuple[int, ...] = ()
         # Observer state (6): ^i y_hat and U_i = int ^i u_hat, one row per member.
         m = len(members)
@@ -292,6 +305,12 @@ class Brain:
         self._quiet_until = 0.0
         self._agreement = detection.resize == "agreement"
         self._silence = detection.silence_s
+        # Rejoining: robot -> time from which it is a member again (its new start), robots
+        # expected back, and (this robot, after its own return) until when a neighbour's
+        # estimate without its block is taken for one sent before the team took it back.
+        self.rejoined: dict[int, float] = {}
+        self.expected: dict[int, float] = {}
+        self._rejoining_until = -math.inf
         self._set_members(tuple(members))
 
     # ----------------------------------------------------------------- bookkeeping
@@ -353,6 +372,8 @@ class Brain:
             return StepResult(np.zeros(self.dim), self.estimate())
         self.heard[self.id] = t + self.dt
         result = StepResult(_ZERO, _NO_ESTIMATE)
+        if self.expected:
+            self._admit(t, received, result)
         if self._listen(t, received, result):
             result.u = np.zeros(self.dim)
             result.estimate = self.estimate()
@@ -418,6 +439,7 @@ class Brain:
         changed = False
         dropped_me = 0
         present = 0
+        rejoined = self.rejoined
         for j in self.neighbours:
             est = received.get(j)
             if est is None:
@@ -426,6 +448,10 @@ class Brain:
             if self.id not in est.members:
                 dropped_me += 1
             hb = est.heard
+            if rejoined:
+                for l, since in rejoined.items():
+                    if l != j and not _holds_since(est, l, since):
+                        est = _without_verdicts_on(est, l)
             if len(hb) == len(est.members):
                 for k, h in zip(est.members, hb, strict=True):
                     if h > heard.get(k, math.inf):
@@ -449,7 +475,10 @@ class Brain:
         # the other rules the team drops l later (Δ_d,max), and until then this robot keeps
         # its observer running, so the residuals about the others stay decoupled (22)-(23).
         told = self._agreement and me is not None and me >= self._needed(self.id, t)
-        # Every neighbour that still talks to this robot has dropped its block.
+        # Every neighbour that still talks to this robot has dropped its block (right after
+        # this robot rejoined, its neighbours' estimates lack it until they take it back).
+        if t < self._rejoining_until:
+            dropped_me = 0
         if told or (present and dropped_me == present):
             self.excluded_at = t
             result.notes.append(Note(self.id, "excluded", (self.id,), t))
@@ -660,3 +689,154 @@ class Brain:
         res = StepResult(_ZERO, _NO_ESTIMATE)
         self._decide(robot, t, res, "residual")
         return res.isolations[0]
+
+    # ----------------------------------------------------------------- rejoining
+    def expect(self, robot: int, since: float) -> None:
+        """Robot ``robot`` rejoins as a member from time ``since`` (the team agreed it; the
+        caller applies the scenario's rule): its block is inserted at the first step where
+        a neighbour's estimate holds it with a heartbeat of ``since`` or later."""
+        if robot == self.id:
+            raise BrainError(f"robot {self.id} cannot expect itself back (see rejoin)")
+        if robot not in self.thresholds.constant:
+            raise BrainError(f"robot {self.id}: no threshold for robot {robot}")
+        self.expected[robot] = since
+
+    def _admit(self, t: float, received: Mapping[int, EstimateLike], result: StepResult) -> None:
+        for k, since in sorted(self.expected.items()):
+            rows = []
+            heard = since
+            for j in self.neighbours + ((k,) if k not in self.neighbours else ()):
+                est = received.get(j)
+                if est is not None and _holds_since(est, k, since):
+                    p = est.members.index(k)
+                    rows.append(est.y_hat[p])
+                    heard = max(heard, est.heard[p])
+            if rows:
+                del self.expected[k]
+                self._insert(k, np.mean(rows, axis=0), since, heard, t, result)
+
+    def _insert(self, k: int, row: FloatArray, since: float, heard: float, t: float,
+                result: StepResult) -> None:
+        """Make ``k`` a member again with ``row`` as its block of ^i y_hat (U row 0: the
+        block starts afresh, as robot k's own does)."""
+        members = tuple(sorted(set(self.members) | {k}))
+        old = self._index
+        y = np.zeros((len(members), self.dim))
+        U = np.zeros_like(y)
+        r = np.zeros_like(y)
+        for p, q in enumerate(members):
+            if q == k:
+                y[p] = row
+            elif q in old:
+                y[p], U[p], r[p] = self.y_hat[old[q]], self.U[old[q]], self.last_residual[old[q]]
+        self.y_hat, self.U, self.last_residual = y, U, r
+        self._forget(k)
+        self.rejoined[k] = since
+        self.heard[k] = heard
+        if k in self._topology_neighbours and k not in self.neighbours:
+            self.neighbours = tuple(sorted(set(self.neighbours) | {k}))
+            result.neighbours_changed = True
+        if self.heal:
+            self._scale = max(1.0, len(self.neighbours) / self._degree0)
+        if self.neighbours:
+            self.cut = False
+        self._quiet_until = max(self._quiet_until, t + self._warmup)
+        self._set_members(members)
+        result.notes.append(Note(self.id, "rejoined", (k,), t))
+
+    def _forget(self, k: int) -> None:
+        """Drop every decision about ``k`` (it comes back as a new member)."""
+        for d in (self.isolated, self.cause, self._pending, self.suspects, self.unconfirmed,
+                  self.dropped):
+            d.pop(k, None)
+        self.known.pop(k, None)
+        for conf in self.known.values():  # its own verdicts from before are forgotten too
+            conf.discard(k)
+        self.known = {l: c for l, c in self.known.items() if c}
+        self._publish_verdicts()
+        self._reported_ambiguous = {g for g in self._reported_ambiguous if k not in g}
+
+    def rejoin(self, t: float, x_m: FloatArray, received: Mapping[int, EstimateLike],
+               window: float) -> Note:
+        """This robot, excluded and back, is a member again from ``t`` (the caller agreed
+        it with the team). Every decision is forgotten; the members are those its
+        neighbours hold, plus itself; each other block is the mean of the neighbours' rows
+        for it (aligned by id; its own old row if none holds it); its own block is
+        y_i = x_{i,m} with U_i = 0; the local accommodation (15)-(18) starts again from
+        x_{i,m}. For ``window`` seconds a neighbour's estimate without its block does not
+        mean it was excluded (they take it back when its first new estimate reaches them)."""
+        x0 = np.asarray(x_m, dtype=np.float64)
+        if x0.shape != (self.dim,):
+            raise BrainError(f"x_m must have shape ({self.dim},), got {x0.shape}")
+        got = [e for j in self._topology_neighbours if (e := received.get(j)) is not None]
+        members = tuple(sorted({q for e in got for q in e.members} | {self.id}))
+        bad = [q for q in members if q not in self.thresholds.constant]
+        if bad:
+            raise BrainError(f"robot {self.id}: no threshold for members {bad}")
+        old = self._index
+        y = np.zeros((len(members), self.dim))
+        U = np.zeros_like(y)
+        for p, q in enumerate(members):
+            if q == self.id:
+                y[p] = x0
+                continue
+            rows = [e.y_hat[e.members.index(q)] for e in got if q in e.members]
+            if rows:
+                y[p] = np.mean(rows, axis=0)
+            elif q in old:
+                y[p] = self.y_hat[old[q]]
+            if q in old:
+                U[p] = self.U[old[q]]
+        self.y_hat, self.U = y, U
+        self.last_residual = np.zeros_like(y)
+        for d in (self.isolated, self.cause, self._pending, self.suspects, self.unconfirmed,
+                  self.dropped, self.known, self.expected):
+            d.clear()
+        self._publish_verdicts()
+        self._reported_ambiguous = set()
+        self.excluded_at = None
+        self.heard = dict.fromkeys(members, t)
+        self.neighbours = tuple(j for j in self._topology_neighbours if j in members)
+        self.cut = not self.neighbours and len(members) > 1
+        self._scale = max(1.0, len(self.neighbours) / self._degree0) if self.heal else 1.0
+        self.z = x0.copy()
+        self._e_int = np.zeros(self.dim)
+        self._e_filt = np.zeros(self.dim)
+        self._phi_raw = np.zeros(self.dim)
+        self.phi_hat = np.zeros(self.dim)
+        self.t_fault = None
+        self._multi = frozenset()
+        self._multi_streak = 0
+        self.rejoined = {self.id: t}
+        self._rejoining_until = t + window
+        self._quiet_until = t + self._warmup
+        self._set_members(members)
+        return Note(self.id, "rejoined", (self.id,), t)
+
+
+def _holds_since(est: EstimateLike, k: int, since: float) -> bool:
+    """``est`` holds a block for ``k`` that it has heard of at ``since`` or later (one from
+    after k's return, never one kept from before its exclusion)."""
+    members = est.members
+    if k not in members:
+        return False
+    hb = est.heard
+    return len(hb) == len(members) and hb[members.index(k)] >= since
+
+
+@dataclass(frozen=True, slots=True)
+class _Verdictless:
+    """An estimate whose verdicts about one robot are left out (they predate its return)."""
+
+    members: tuple[int, ...]
+    y_hat: FloatArray
+    verdicts: Verdicts
+    heard: tuple[float, ...]
+    links: tuple[int, ...]
+
+
+def _without_verdicts_on(est: EstimateLike, l: int) -> EstimateLike:
+    if not any(v == l for v, _ in est.verdicts):
+        return est
+    return _Verdictless(est.members, est.y_hat, tuple(v for v in est.verdicts if v[0] != l),
+                        est.heard, est.links)

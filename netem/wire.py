@@ -522,13 +522,25 @@ class PlantReport(Message):
 class ProcCommand(Message):
     """CLI -> one process, or every process of a team through a wildcard query
     (``fdir status|down --connect``): ``info`` asks what it runs, ``stop`` asks it to stop
-    (it answers first, then stops)."""
+    (it answers first, then stops). Robot -> its teammates: ``readmit`` asks them to take
+    robot ``robot`` back as a member from simulated time ``t`` (it was excluded for a
+    communication fault and the rejoin rule is ``"rejoin"``)."""
 
     KIND: ClassVar[int] = 20
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.PROC
 
     sender: int = 0
-    action: Literal["info", "stop"]
+    action: Literal["info", "stop", "readmit"]
+    robot: int = Field(0, ge=0, le=MAX_ROBOT_ID)
+    t: float = 0.0
+
+    def _check(self, lim: Limits) -> None:
+        if self.action == "readmit":
+            _check_robot(self.robot, "robot", lim)
+            if self.sender != self.robot:
+                raise WireError("sender_mismatch",
+                                f"sender {self.sender} asks to readmit robot {self.robot}")
+            _check_stamp(self.t)
 
 
 class ProcInfo(Message):
@@ -536,7 +548,9 @@ class ProcInfo(Message):
     ``sender`` is the robot id, 0 for the plant), where it runs (``host``, ``pid``), what it
     runs (the team's ids, ``dim``, ``dt``, ``mode``, ``speed``, ``status_hz``), now: its
     simulated time ``t``, its ``members`` and whom it ``isolated`` (robots), its link emulation settings as
-    NetworkConfig JSON (robots), whether it is ``stopping``, and its ``rejoin`` rule."""
+    NetworkConfig JSON (robots), whether it is ``stopping``, and its ``rejoin`` rule; robots:
+    why it isolated each of ``isolated`` (``causes``, same order) and which robots it has
+    agreed to take back (``readmitting``)."""
 
     KIND: ClassVar[int] = 21
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.PROC
@@ -557,8 +571,17 @@ class ProcInfo(Message):
     network: str = Field("", max_length=65536)
     stopping: bool = False
     rejoin: str = Field("refuse", max_length=32)
+    causes: tuple[str, ...] = ()
+    readmitting: tuple[int, ...] = ()
 
     def _check(self, lim: Limits) -> None:
+        if self.causes and len(self.causes) != len(self.isolated):
+            raise WireError("bad_field", f"{len(self.causes)} causes for "
+                            f"{len(self.isolated)} isolated robots")
+        if any(len(c) > 32 for c in self.causes):
+            raise WireError("bad_field", "a cause longer than 32 characters")
+        if self.readmitting:
+            _check_ids(self.readmitting, "readmitting", lim)
         if self.robot != self.sender:
             raise WireError("sender_mismatch", f"sender {self.sender} != robot {self.robot}")
         if (self.role == "plant") != (self.robot == 0):
@@ -585,7 +608,7 @@ _FIELDS: dict[type[Message], tuple[str, ...]] = {
     for cls in KINDS.values()
 }
 _TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes",
-                 "robots", "heard", "causes", "neighbours"}
+                 "robots", "heard", "causes", "neighbours", "readmitting"}
 _DEEP_TUPLE_FIELDS = {"verdicts", "notes"}
 
 

@@ -82,6 +82,16 @@ HealOpt = Annotated[
     bool | None,
     typer.Option("--heal/--no-heal", help="neighbours of a removed robot connect to each other"),
 ]
+class RejoinRule(StrEnum):
+    REFUSE = "refuse"
+    REJOIN = "rejoin"
+
+
+RejoinOpt = Annotated[
+    RejoinRule | None,
+    typer.Option("--rejoin", help="a robot excluded for a communication fault that comes back "
+                 "is refused or rejoins (default: the file's [team] rejoin)"),
+]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="print one JSON object on stdout, nothing else")
 ]
@@ -99,6 +109,7 @@ def _load(
     net: list[str] | None = None,
     resize: ResizePolicy | None = None,
     heal: bool | None = None,
+    rejoin: RejoinRule | None = None,
 ) -> Scenario:
     try:
         sc = load_scenario(path)
@@ -114,6 +125,7 @@ def _load(
             net=net or (),
             resize=None if resize is None else resize.value,
             heal=heal,
+            rejoin=None if rejoin is None else rejoin.value,
         )
     except ScenarioError as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
@@ -146,6 +158,7 @@ def run(
     net: NetOpt = None,
     resize: ResizeOpt = None,
     heal: HealOpt = None,
+    rejoin: RejoinOpt = None,
     mode: Annotated[
         RunMode,
         typer.Option(
@@ -172,7 +185,7 @@ def run(
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
     sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net,
-               resize, heal)
+               resize, heal, rejoin)
     if secure and mode is RunMode.INPROCESS:
         err.print("[red]error:[/red] --secure is for --mode lockstep or realtime (processes "
                   "over zenoh); an in-process run has no network to secure",

@@ -22,6 +22,7 @@ from typing import Annotated, Any
 
 import typer
 from fdir.agents.topology import TopologyKind
+from fdir.cli.commands.run import RejoinOpt, RejoinRule
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch import remote as rm
 from fdir.cli.launch import state as st
@@ -177,10 +178,12 @@ def _target(team: str, connect: list[str] | None, allow_remote: bool, timeout: f
 
 
 def _scenario(path: Path | None, robots: int | None, topology: TopologyKind | None,
-              seed: int | None, net: list[str] | None) -> Scenario:
+              seed: int | None, net: list[str] | None,
+              rejoin: RejoinRule | None = None) -> Scenario:
     try:
         sc = apply_overrides(load_scenario(path or DEFAULT_SCENARIO), robots=robots,
-                             topology=topology, seed=seed)
+                             topology=topology, seed=seed,
+                             rejoin=None if rejoin is None else rejoin.value)
         if net:
             data = sc.model_dump(mode="python")
             data["network"] = combine(sc.network, net).model_dump(mode="python")
@@ -221,9 +224,10 @@ def up(
         "--secure", help="credentials per process and access control: robot i may publish "
         "only its own keys, only the plant measurements, only the operator faults and "
         "network changes")] = False,
+    rejoin: RejoinOpt = None,
 ) -> None:
     """Start a team (router, plant, robots) that runs until stopped, with a live view."""
-    sc = _scenario(scenario, robots, topology, seed, net)
+    sc = _scenario(scenario, robots, topology, seed, net, rejoin)
     try:
         keys.prefix(team)
     except ValueError as exc:

@@ -9,22 +9,29 @@ It also closes a gap of the paper: a teammate whose process dies (its liveliness
 goes) is invisible to the residuals (only robot l corrects block l), so it is excluded as
 if isolated at that instant. Across hosts, a robot whose own link goes down sees the plant
 and every teammate go at once: it holds instead (it excludes nobody) and, once the link is
-back, asks its teammates whether they excluded it meanwhile; if they did it is refused (the
-rejoin rule, ``REJOIN_RULE``), says so and leaves the team (exit code 3).
+back, asks its teammates whether they excluded it meanwhile. If they did, the scenario's
+rule decides (``[team] rejoin``): under ``"refuse"``, or when any of them isolated it for a
+residual fault (its actuator: nothing a return mends), it is refused, says why and leaves
+the team (exit code 3); under ``"rejoin"`` it asks every teammate to take it back
+(ProcCommand ``readmit``, from the next step on), and once each has agreed it re-initialises
+its brain (Brain.rejoin) and is a member again; each teammate inserts its block at its
+first new estimate (Brain.expect). A robot stopped with SIGSTOP and resumed comes through
+the same path: its session's lease ran out, so it lost the plant and its teammates too.
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from fdir.agents.brain import Brain, Isolation, Note, Resize
-from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
-from fdir.cli.procs.remote import REJOIN_RULE, declare_proc_queryable
+from fdir.agents.brain import COMM_CAUSES, Brain, Isolation, Note, Resize
+from fdir.cli.procs.base import RECONNECT_GRACE_S, ProcessBase, TransportFactory, run_process
+from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.record.trace import RobotTrace, est_every, used_steps
 from fdir.cli.runners.exchange import Inbox
@@ -57,6 +64,11 @@ FloatArray = NDArray[np.float64]
 EventKind = Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off",
                     "ambiguous", "unconfirmed", "excluded", "cut", "healed"]
 EXIT_REFUSED = 3
+QUERY_TIMEOUT_S = 2.0  # one query to the teammates' queryables
+QUERY_TRIES = 3  # ... asked again while a teammate whose token is up has not answered
+# After it rejoined, a neighbour's estimate without its block is one sent before that
+# neighbour took it back (its first new estimate has to reach them), for this long.
+REJOIN_WINDOW_S = 3.0
 
 
 class AgentProcess(ProcessBase):
@@ -90,6 +102,13 @@ class AgentProcess(ProcessBase):
         self.plant_gone: float | None = None  # wall time the plant's token went
         self.plant_losses = 0  # times it went (a loss and a return between two ticks count)
         self.refused = False  # excluded while cut off: the rejoin rule keeps this robot out
+        self.rule = spec.scenario.team.rejoin
+        self.rejoins = 0  # times this robot was excluded, came back and was re-admitted
+        self._rejoin_at: float | None = None  # agreed: re-initialise at this step's time
+        self._readmit: dict[int, float] = {}  # teammates' readmit asks, not yet in the brain
+        self.accepted: dict[int, float] = {}  # teammates this robot agreed to take back
+        self._dead_handled: set[int] = set()  # teammates excluded for their lost token
+        self._heard_until = 0.0  # wall time: until then, teammates count as heard (reconnect)
         self.gate = CommandGate(f"robot {robot}", _log)
         self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
         self._ids: tuple[int, ...] = ()  # the ids of the last Measurements, and our row in them
@@ -150,12 +169,34 @@ class AgentProcess(ProcessBase):
         self.stop = True
         self.poke()
 
+    def _on_readmit(self, cmd: ProcCommand) -> None:
+        """(zenoh's thread: quick) A teammate back after its exclusion asks to be taken
+        back from ``cmd.t``: agreed under the rule ``"rejoin"`` unless this robot isolated
+        it for a residual fault; the loop tells the brain (Brain.expect)."""
+        k, b = cmd.robot, self.brain
+        if k not in self.spec.scenario.ids or b is None:
+            return
+        cause = b.cause.get(k) if k in b.isolated else None
+        if self.rule != "rejoin" or (cause is not None and cause not in COMM_CAUSES):
+            if k not in self.accepted:
+                _log.warning("robot %d: robot %d asks to rejoin: refused (%s)", self.robot, k,
+                             f"rejoin rule {self.rule!r}" if self.rule != "rejoin"
+                             else f"it was isolated for a {cause} fault")
+            return
+        if self.accepted.get(k) != cmd.t:
+            self.accepted[k] = cmd.t
+            self._readmit[k] = cmd.t
+            self.poke()
+
     def _proc_state(self) -> dict[str, Any]:
         b, emu = self.brain, self._emu
+        iso = tuple(sorted(list(b.isolated))) if b is not None else ()
         return {
             "t": round(self.t, 6),
             "members": b.members if b is not None else self.spec.scenario.ids,
-            "isolated": tuple(sorted(list(b.isolated))) if b is not None else (),
+            "isolated": iso,
+            "causes": tuple(b.cause.get(k, "") for k in iso) if b is not None else (),
+            "readmitting": tuple(sorted(self.accepted)),
             "network": emu.config.model_dump_json(exclude_unset=True) if emu else "",
         }
 
@@ -201,7 +242,8 @@ class AgentProcess(ProcessBase):
             self._meas_box = transport.mailbox(keys.measurements(spec.team), 1)
         transport.subscribe_liveliness(keys.alive(spec.team, "plant", 0), self._on_plant)
         transport.subscribe(keys.net_cmd(spec.team), self._on_net)
-        declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked)
+        declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked,
+                               self._on_readmit)
 
     def teardown(self) -> None:
         if self._emu is not None:
@@ -259,7 +301,7 @@ class AgentProcess(ProcessBase):
         status_every = 1.0 / spec.status_hz
         next_status = time.monotonic()
         meas, estimates = self.meas, self.inbox.estimates
-        dead_handled: set[int] = set()
+        dead_handled = self._dead_handled
         losses_handled = 0
         k = 0
         wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -281,8 +323,14 @@ class AgentProcess(ProcessBase):
                     break
                 assert isinstance(clock, RealtimeClock)
                 k = max(k, int(clock.now() / dt))  # no burst of catch-up ticks
+                if self._rejoin_at is not None:
+                    k = max(k, round(self._rejoin_at / dt))
                 t = self.t = k * dt
-                # Our own outage is not the teammates' silence: they count as heard now.
+                # Our own outage is not the teammates' silence, and neither is the team's
+                # reconnection after it (zenoh retries on its own schedule, seconds apart):
+                # for RECONNECT_GRACE_S they count as heard.
+                self._heard_until = time.time() + RECONNECT_GRACE_S
+            if self._heard_until and time.time() < self._heard_until:
                 for member in brain.heard:
                     brain.heard[member] = max(brain.heard[member], t)
             if not lockstep:
@@ -296,6 +344,27 @@ class AgentProcess(ProcessBase):
                 assert self.latest is not None
                 x_m = self.latest
                 received = estimates
+            if self._rejoin_at is not None and t >= self._rejoin_at - 1e-9:
+                self._rejoin_at = None
+                note = brain.rejoin(t, x_m, received, REJOIN_WINDOW_S)
+                self.notes.append(note)
+                self.rejoins += 1
+                self.refused = False
+                dead_handled.clear()
+                _log.warning("robot %d: rejoined the team as a member at t=%.2f (rejoin rule "
+                             "'rejoin'): members %s", i, t, brain.members)
+                self._event(transport, event_key, "rejoined", i, t, brain.members,
+                            "readmitted")
+                transport.publish(status_key, self._status(brain, transport, k, t))
+            if self._readmit:
+                for rid, since in sorted(self._readmit.items()):
+                    del self._readmit[rid]
+                    brain.expect(rid, since)
+                    dead_handled.discard(rid)
+                    self.gone.pop(rid, None)
+                    _log.info("robot %d: robot %d asks to rejoin from t=%.2f: agreed (rejoin "
+                              "rule 'rejoin'); its block comes back with its first new "
+                              "estimate", i, rid, since)
             if self.gone:
                 for rid in list(self.gone):
                     if rid not in dead_handled and rid in brain.members:
@@ -313,10 +382,19 @@ class AgentProcess(ProcessBase):
             for rid in list(self.back):
                 del self.back[rid]
                 if rid in brain.isolated:
+                    cause = brain.cause.get(rid, "residual")
+                    if self.rule == "rejoin" and cause in COMM_CAUSES:
+                        _log.warning(
+                            "robot %d: robot %d is back (its liveliness token returned), "
+                            "excluded at t=%.2f for a %s fault: it may rejoin (rejoin rule "
+                            "'rejoin')", i, rid, brain.isolated[rid], cause)
+                        continue
                     _log.warning(
                         "robot %d: robot %d is back (its liveliness token returned) but was "
-                        "excluded at t=%.2f: refused (rejoin rule %r)",
-                        i, rid, brain.isolated[rid], REJOIN_RULE,
+                        "excluded at t=%.2f: refused (%s)",
+                        i, rid, brain.isolated[rid],
+                        f"rejoin rule {self.rule!r}" if self.rule != "rejoin"
+                        else f"isolated for a {cause} fault",
                     )
                     self._event(transport, event_key, "refused", rid, t, brain.members)
             res = brain.step(t, x_m, received)
@@ -332,11 +410,18 @@ class AgentProcess(ProcessBase):
                 self._event(transport, event_key, "local_fault", i, t, brain.members)
             for iso in res.isolations:
                 self.isolations.append(iso)
+                self.accepted.pop(iso.robot, None)
                 _log.info("robot %d isolates robot %d at t=%.2f", i, iso.robot, iso.t)
                 self._event(transport, event_key, "isolate", iso.robot, iso.t, brain.members,
                             iso.cause)
             for note in res.notes:
                 self.notes.append(note)
+                if note.kind == "rejoined":
+                    _log.warning("robot %d takes robot %d back as a member at t=%.2f: members "
+                                 "%s", i, note.robots[0], note.t, brain.members)
+                    self._event(transport, event_key, "rejoined", note.robots[0], note.t,
+                                brain.members, "readmitted")
+                    continue
                 _log.info("robot %d: %s %s at t=%.2f", i, note.kind, list(note.robots), note.t)
                 self._event(transport, event_key, note.kind,
                             note.robots[0] if note.robots else i, note.t, note.robots)
@@ -418,9 +503,10 @@ class AgentProcess(ProcessBase):
         self, transport: Transport, brain: Brain, event_key: str, t: float
     ) -> bool:
         """The plant's token went: this host is cut off (its teammates' tokens went with
-        it, which is no reason to exclude them) or the plant stopped. Hold (no step) until
-        it is back; then ask the teammates whether they excluded this robot meanwhile.
-        False: leave the team (refused, or stopped)."""
+        it, which is no reason to exclude them), the router restarted, or the plant
+        stopped. Hold (no step) until it is back; then ask the teammates whether they
+        excluded this robot meanwhile, and apply the rejoin rule. False: leave the team
+        (refused, or stopped)."""
         i, team = self.robot, self.spec.team
         _log.warning(
             "robot %d: lost the plant (and %d teammates) at t=%.2f: this host is cut off, "
@@ -431,47 +517,106 @@ class AgentProcess(ProcessBase):
         k = round(t / self.spec.scenario.dt)
         self.holding = True  # said in the status (plant_down, holding) before it waits
         transport.publish(keys.status(team, i), self._status(brain, transport, k, t))
-        await self.waker.wait(lambda: self.stop or self.plant_gone is None)
-        self.holding = False
-        if self.stop:
-            return False
-        excluded_by: list[int] = []
-        answered: list[int] = []
-        if isinstance(transport, ZenohTransport):
-            for _attempt in range(3):  # the teammates' queryables may reach us a moment later
-                replies, _errors = await in_thread(
-                    transport.query_all, keys.proc_all(team, "robot"),
-                    ProcCommand(action="info"), 2.0,
-                )
-                infos = [m for _k, m in replies if isinstance(m, ProcInfo) and m.robot != i]
-                answered = sorted(m.robot for m in infos)
-                excluded_by = sorted(m.robot for m in infos if i in m.isolated)
-                if answered:
-                    break
-            # Who is really alive now (tokens that went with the link and came back).
-            alive = await in_thread(transport.alive, keys.alive_all(team, "robot"), 2.0)
-            now_alive = {keys.robot_id(k) for k in alive}
-            for rid in list(self.gone):
-                if rid in now_alive:
-                    self.gone.pop(rid, None)
+        try:
+            await self.waker.wait(lambda: self.stop or self.plant_gone is None)
+            if self.stop:
+                return False
+            if not isinstance(transport, ZenohTransport):
+                return True  # an in-memory bus is never cut off
+            infos = await self._ask_teammates(transport, brain, ProcCommand(action="info"))
+            if infos is None:
+                return False
+        finally:
+            self.holding = False
         self.back.clear()
-        if excluded_by or not answered:
-            why = (f"robots {excluded_by} excluded it while it was cut off" if excluded_by
-                   else "no teammate answered")
-            _log.warning(
-                "robot %d: the link is back, but %s: refused (rejoin rule %r); leaving the team",
-                i, why, REJOIN_RULE,
-            )
-            self._event(transport, event_key, "refused", i, t, brain.members)
-            self.refused = True
-            transport.publish(keys.status(team, i), self._status(brain, transport, k, t))
+        answered = sorted(m.robot for m in infos)
+        by = {m.robot: m.causes[m.isolated.index(i)] if len(m.causes) == len(m.isolated)
+              else "" for m in infos if i in m.isolated}
+        if not by:
+            _log.warning("robot %d: the link is back and no teammate excluded it (%s "
+                         "answered): rejoined", i, answered)
+            self._event(transport, event_key, "rejoined", i, t, brain.members)
+            return True
+        excluded_by = sorted(by)
+        residual = sorted(r for r, c in by.items() if c not in COMM_CAUSES)
+        if self.rule != "rejoin":
+            why = (f"robots {excluded_by} excluded it while it was cut off: refused (rejoin "
+                   f"rule {self.rule!r})")
+            return self._refuse(transport, brain, event_key, t, why, f"rule {self.rule}")
+        if residual:
+            causes = sorted({by[r] or "residual" for r in residual})
+            why = (f"robots {residual} isolated it for a {'/'.join(causes)} fault (its "
+                   f"actuator: a return does not mend it): refused even under the rejoin "
+                   f"rule 'rejoin'")
+            return self._refuse(transport, brain, event_key, t, why, "residual fault")
+        # Every exclusion was a communication fault: ask the whole team to take it back
+        # from the next step on; the brain re-initialises then (see body).
+        assert isinstance(self.clock, RealtimeClock)
+        dt = self.spec.scenario.dt
+        since = (math.floor(self.clock.now() / dt) + 1) * dt
+        ask = ProcCommand(sender=i, action="readmit", robot=i, t=since)
+        replies = await self._ask_teammates(transport, brain, ask, want=set(answered))
+        if replies is None:
             return False
-        _log.warning(
-            "robot %d: the link is back and no teammate excluded it (%s answered): rejoined",
-            i, answered,
-        )
-        self._event(transport, event_key, "rejoined", i, t, brain.members)
+        agreed = sorted(m.robot for m in replies if i in m.readmitting)
+        refused = sorted(set(answered) - set(agreed))
+        if refused or not agreed:
+            why = (f"robots {excluded_by} excluded it (communication fault), and robots "
+                   f"{refused} did not agree to take it back (their rejoin rule, or no answer)")
+            return self._refuse(transport, brain, event_key, t, why, "not taken back")
+        _log.warning("robot %d: the link is back; robots %s excluded it for a communication "
+                     "fault (%s); robots %s agree to take it back from t=%.2f (rejoin rule "
+                     "'rejoin')", i, excluded_by, sorted(set(by.values())), agreed, since)
+        self._rejoin_at = since
         return True
+
+    def _refuse(self, transport: Transport, brain: Brain, event_key: str, t: float,
+                why: str, short: str) -> bool:
+        i = self.robot
+        _log.warning("robot %d: the link is back, but %s; leaving the team", i, why)
+        self._event(transport, event_key, "refused", i, t, brain.members, short)
+        self.refused = True
+        k = round(t / self.spec.scenario.dt)
+        transport.publish(keys.status(self.spec.team, i), self._status(brain, transport, k, t))
+        return False
+
+    async def _ask_teammates(self, transport: ZenohTransport, brain: Brain, cmd: ProcCommand,
+                             want: set[int] | None = None) -> list[ProcInfo] | None:
+        """Ask every teammate's queryable, once their liveliness tokens are back (a router
+        that restarted has none of their queryables until they reconnect, so an early
+        query reaches nobody). Asked again while a teammate whose token is up has not
+        answered. Nobody answering is no evidence of anything: this robot then goes on
+        holding (its status says so) until one does. None: told to stop meanwhile."""
+        i, team = self.robot, self.spec.team
+        if want is None:
+            want = {j for j in brain.members if j != i and j not in self.gone}
+        got: dict[int, ProcInfo] = {}
+        while not self.stop:
+            # Readiness from their tokens, not a sleep; bounded: one may really be gone.
+            await self.waker.wait(lambda: self.stop or want <= self.alive, RECONNECT_GRACE_S)
+            if not self.alive and not self.stopping():
+                await self.waker.wait(lambda: self.stop or bool(self.alive))
+            for _attempt in range(QUERY_TRIES):
+                if self.stopping():
+                    return None
+                replies, _errors = await in_thread(transport.query_all,
+                                                   keys.proc_all(team, "robot"), cmd,
+                                                   QUERY_TIMEOUT_S)
+                for _key, m in replies:
+                    if isinstance(m, ProcInfo) and m.robot != i:
+                        got[m.robot] = m
+                if (want & self.alive) <= set(got):
+                    break
+            if got:
+                # Tokens that went with the link and came back: those robots are not gone.
+                for rid in list(self.gone):
+                    if rid in self.alive:
+                        self.gone.pop(rid, None)
+                return list(got.values())
+            _log.warning("robot %d: no teammate answered (%s alive): still holding", i,
+                         sorted(self.alive))
+            self.holding = True
+        return None
 
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
         self.seq += 1
@@ -518,6 +663,8 @@ class AgentProcess(ProcessBase):
             "plant_down": self.plant_gone is not None,
             "holding": self.holding,
             "excluded": self.refused,
+            "rejoin": self.rule,
+            "rejoins": self.rejoins,
         }
         for link, stats in self.emu.counters_dict().items():
             for name in ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered"):

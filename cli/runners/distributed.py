@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+import typing
 from collections.abc import Callable
 from pathlib import Path
 
@@ -154,7 +155,7 @@ def run_distributed(
 
 
 _CAUSES: tuple[Cause, ...] = ("residual", "agreement", "silence", "liveliness")
-_NOTE_KINDS: tuple[NoteKind, ...] = ("ambiguous", "unconfirmed", "excluded", "cut", "healed")
+_NOTE_KINDS: tuple[NoteKind, ...] = typing.get_args(NoteKind)
 
 
 def _cause(causes: tuple[str, ...], n: int) -> Cause:

@@ -99,12 +99,13 @@ def fingerprint(sc: Scenario) -> str:
     data = sc.model_dump(
         mode="json", exclude={"name", "description", "seed", "faults", "thresholds"}
     )
-    # What happens after an isolation (resize policy, its bound, healing) and the silence
+    # What happens after an isolation (resize policy, its bound, healing, rejoining) and the silence
     # rule (off in calibration runs) cannot shape a fault-free run's residuals: one
     # calibration serves every policy.
     for name in _NOT_IN_FINGERPRINT:
         data["detection"].pop(name, None)
     data["team"].pop("heal", None)
+    data["team"].pop("rejoin", None)  # who may come back after an exclusion: not a residual
     data["calibration"] = {
         "margin": th.margin,
         "seeds": th.seeds,

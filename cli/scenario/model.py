@@ -10,7 +10,7 @@ import math
 import tomllib
 from importlib import resources
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fdir.agents.formation import Formation, HoldPath, PathSpec
 from fdir.agents.params import AnalyticThresholds, CalibratedThresholds, Detection, Gains
@@ -57,6 +57,14 @@ class Team(_Frozen):
         description=(
             "when a robot is removed, its neighbours connect to each other (as a ring "
             "closes), so removing a hub or an inner robot does not cut the graph"
+        ),
+    )
+    rejoin: Literal["refuse", "rejoin"] = Field(
+        "refuse",
+        description=(
+            "a robot excluded for a communication fault (silence, liveliness, cut off) that "
+            "comes back: 'refuse' keeps it out (it says so and leaves), 'rejoin' re-admits it "
+            "as a member; one excluded for a residual fault is refused either way"
         ),
     )
 

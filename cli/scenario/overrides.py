@@ -25,6 +25,7 @@ def apply_overrides(
     net: Sequence[str] = (),
     resize: str | None = None,
     heal: bool | None = None,
+    rejoin: str | None = None,
 ) -> Scenario:
     """The scenario with the command line's changes, validated as a whole."""
     if net:
@@ -49,6 +50,8 @@ def apply_overrides(
         data["detection"]["resize"] = resize
     if heal is not None:
         data["team"]["heal"] = heal
+    if rejoin is not None:
+        data["team"]["rejoin"] = rejoin
     if clear_faults:
         data["faults"] = []
     target_dim = int(data["dim"])

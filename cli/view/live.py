@@ -222,11 +222,19 @@ class TeamMonitor:
                 line = (f"robot {msg.sender} lost the plant and its teammates: its link is "
                         f"down, holding (at t={msg.t:.2f})")
             elif msg.kind == "refused" and msg.subject == msg.sender:
-                line = (f"robot {msg.sender} is back but was excluded: refused, it leaves "
-                        f"the team (at t={msg.t:.2f})")
+                why = f" ({msg.cause})" if msg.cause else ""
+                line = (f"robot {msg.sender} is back but was excluded: refused{why}, it "
+                        f"leaves the team (at t={msg.t:.2f})")
             elif msg.kind == "refused":
                 line = (f"robot {msg.sender} refuses robot {msg.subject}, back after its "
                         f"exclusion (at t={msg.t:.2f})")
+            elif msg.kind == "rejoined" and msg.subject != msg.sender:
+                members = ",".join(map(str, msg.members))
+                line = (f"robot {msg.sender} took robot {msg.subject} back as a member: "
+                        f"members {members} (at t={msg.t:.2f})")
+            elif msg.kind == "rejoined" and msg.cause == "readmitted":
+                line = (f"robot {msg.sender} was excluded and is back: it rejoined the team "
+                        f"as a member (rejoin rule) (at t={msg.t:.2f})")
             else:
                 line = (f"robot {msg.sender} is back and was never excluded: carries on "
                         f"(at t={msg.t:.2f})")

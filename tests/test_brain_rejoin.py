@@ -1,0 +1,138 @@
+"""Rejoining (the inverse of the resize), on the brains alone: team.toml's five robots with
+their calibrated thresholds, noise and the plant, stepped in lockstep by hand so that one
+robot can be cut off and brought back.
+
+Robot 3 goes silent at 6 s (its process is stopped: it neither steps nor publishes, and its
+body stops); its teammates exclude it by liveliness and agree to drop its block. At 12 s it
+is back: it re-initialises (Brain.rejoin) and every teammate is told (Brain.expect). Each
+then holds five blocks again, aligned by id, the formation is the pentagon again, and nobody
+isolates anybody afterwards.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fdir.agents.brain import Brain, BrainError, Estimate, Isolation, Note
+from fdir.cli.scenario.build import (
+    Streams,
+    initial_positions,
+    make_brain,
+    make_reference,
+    thresholds_from_table,
+)
+from fdir.cli.scenario.model import load_scenario
+from fdir.plant.dynamics import Plant
+
+GONE, BACK, END = 6.0, 12.0, 22.0
+VICTIM = 3
+
+
+def _run(rejoin: bool) -> tuple[dict[int, Brain], Plant, list[Isolation], list[Note], float]:
+    sc = load_scenario("scenarios/team.toml")
+    topo = sc.topology()
+    assert sc.thresholds.values is not None  # type: ignore[union-attr]
+    th = thresholds_from_table(sc, topo, sc.thresholds.values)  # type: ignore[union-attr]
+    streams = Streams.from_seed(3)
+    plant = Plant(topo.ids, initial_positions(sc, streams.start), sc.noise.sigma,
+                  streams.noise, (), sc.speed_limit)
+    ref = make_reference(sc)
+    xm = plant.measure(0.0)
+    brains = {i: make_brain(sc, topo, i, th[i], xm[p], ref) for p, i in enumerate(topo.ids)}
+    published: dict[int, Estimate] = {i: b.estimate() for i, b in brains.items()}
+    isolations: list[Isolation] = []
+    notes: list[Note] = []
+    dt = sc.dt
+    u = np.zeros((len(topo.ids), sc.dim))
+    t_back = -1.0
+    for k in range(round(END / dt)):
+        t = k * dt
+        xm = plant.measure(t)
+        stopped = GONE <= t < BACK
+        if rejoin and t_back < 0 and t >= BACK:
+            t_back = t
+            # Excluded first: every teammate dropped its block, and it learnt so.
+            assert all(b.members == (1, 2, 4, 5) for i, b in brains.items() if i != VICTIM)
+            b3 = brains[VICTIM]
+            notes.append(b3.rejoin(t, xm[VICTIM - 1], {j: published[j] for j in b3.neighbours
+                                                       if j in published}, window=3.0))
+            for i, b in brains.items():
+                if i != VICTIM:
+                    b.expect(VICTIM, t)
+        out: dict[int, Estimate] = {}
+        for p, i in enumerate(topo.ids):
+            b = brains[i]
+            if i == VICTIM and (stopped or (not rejoin and t >= BACK)):
+                u[p] = 0.0  # stopped: its body stops (the plant's on_gone)
+                continue
+            if i != VICTIM and t == GONE + 0.5:
+                isolations.extend(b.exclude(VICTIM, t))  # its liveliness token went
+            # What its process is subscribed to: its graph neighbours, dropped ones too.
+            inbox = {j: published[j] for j in topo.neighbours(i) if j in published
+                     and not (j == VICTIM and t >= GONE and (not rejoin or t < t_back))}
+            res = b.step(t, xm[p], inbox)
+            u[p] = res.u
+            isolations.extend(res.isolations)
+            notes.extend(res.notes)
+            out[i] = res.estimate
+        published.update(out)
+        plant.step(t, dt, u)
+    return brains, plant, isolations, notes, t_back
+
+
+@pytest.fixture(scope="module")
+def rejoined() -> tuple[dict[int, Brain], Plant, list[Isolation], list[Note], float]:
+    return _run(rejoin=True)
+
+
+def test_every_robot_holds_every_block_again_aligned_by_id(
+        rejoined: tuple[dict[int, Brain], Plant, list[Isolation], list[Note], float]) -> None:
+    brains, _plant, isolations, notes, _t_back = rejoined
+    ids = (1, 2, 3, 4, 5)
+    # It was excluded first: by liveliness, dropped by all (agreement).
+    assert {iso.by for iso in isolations if iso.robot == VICTIM} == {1, 2, 4, 5}
+    assert sorted(n.by for n in notes if n.kind == "rejoined") == [1, 2, 3, 4, 5]
+    for b in brains.values():
+        assert b.members == ids
+        assert b.y_hat.shape == (5, 2) and b.U.shape == (5, 2)
+        assert not b.isolated and b.excluded_at is None and not b.cut
+        assert b.neighbours == brains[b.id]._topology_neighbours
+        # The thresholds are the full team's calibrated ones again.
+        np.testing.assert_array_equal(b.threshold(1e6),
+                                      [b.thresholds.constant[k] for k in ids])
+    # Blocks never mixed: each block agrees across the team (consensus), row by row.
+    for q in range(5):
+        rows = np.array([b.y_hat[q] for b in brains.values()])
+        assert np.ptp(rows, axis=0).max() < 0.02, (q, rows)
+
+
+def test_the_formation_is_the_pentagon_again_and_no_false_alarm(
+        rejoined: tuple[dict[int, Brain], Plant, list[Isolation], list[Note], float]) -> None:
+    brains, plant, isolations, notes, t_back = rejoined
+    after = [iso for iso in isolations if iso.t >= t_back]
+    assert after == [], after
+    assert not [n for n in notes if n.t >= t_back and n.kind != "rejoined"]
+    b = brains[1]
+    x_d = b.reference.feedforward(END, b.members)  # k_c (c + offsets) + c_dot
+    c, cd = b.reference.path(END)
+    offsets = (x_d - cd) / b.gains.k_c - c
+    assert offsets.shape == (5, 2)
+    err = np.linalg.norm(plant.x - (c + offsets), axis=1)
+    assert err.max() < 0.05, err  # every robot back on its slot of the pentagon
+
+
+def test_refused_robot_stays_out_and_the_rest_keep_four() -> None:
+    brains, _plant, _isolations, notes, _t = _run(rejoin=False)
+    assert all(b.members == (1, 2, 4, 5) for i, b in brains.items() if i != VICTIM)
+    assert not [n for n in notes if n.kind == "rejoined"]
+
+
+def test_a_robot_cannot_expect_itself_or_an_unknown_robot() -> None:
+    sc = load_scenario("scenarios/team.toml")
+    topo = sc.topology()
+    th = thresholds_from_table(sc, topo, sc.thresholds.values)  # type: ignore[union-attr, arg-type]
+    b = make_brain(sc, topo, 1, th[1], np.zeros(2))
+    with pytest.raises(BrainError, match="itself"):
+        b.expect(1, 1.0)
+    with pytest.raises(BrainError, match="no threshold"):
+        b.expect(9, 1.0)
