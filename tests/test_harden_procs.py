@@ -174,6 +174,54 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
             tr.close()
 
 
+# ---- a robot back after SIGSTOP, under the rule "rejoin" ----------------------------------------
+
+
+@pytest.mark.timeout(150)
+def test_a_stopped_robot_comes_back_and_rejoins_under_the_rejoin_rule(tmp_path: Path) -> None:
+    base = load_scenario(packaged_scenario("team"))
+    sc = base.model_copy(update={"team": base.team.model_copy(update={"rejoin": "rejoin"})})
+    team = f"j{uuid.uuid4().hex[:6]}"
+    spec = RunSpec(scenario=sc, team=team, mode="realtime", seed=sc.seed, until_stopped=True)
+    with ln.start_team(spec, port=free_port(), workdir=tmp_path, lease_ms=LEASE_MS) as h:
+        h.wait_ready(90)
+        h.start()
+        tr = ZenohTransport.open(ln.child_settings(h.endpoint, LEASE_MS), name="test")
+        m = TeamMonitor(tr, team, sc.ids, sc.dt)
+        wait: Callable[[Callable[[Snapshot], bool], float], bool] = m.wait_for
+        try:
+            assert wait(lambda s: s.sim_t is not None and s.sim_t > 1.0 and all(
+                rv.status is not None for rv in s.robots.values()), 40), _why(m.snapshot())
+            r3 = next(c for c in h.children if c.name == "robot 3")
+            others = (1, 2, 4, 5)
+            os.kill(r3.pid, signal.SIGSTOP)
+            try:
+                assert wait(lambda s: all(
+                    (x := s.robots[i].status) is not None and 3 not in x.members
+                    for i in others), 40), _why(m.snapshot())
+            finally:
+                os.kill(r3.pid, signal.SIGCONT)
+
+            def member_everywhere(s: Snapshot) -> bool:
+                return (int(str(_counters(s, 3).get("rejoins", 0))) >= 1 and all(
+                    (x := rv.status) is not None and x.members == sc.ids and 3 not in x.isolated
+                    for rv in s.robots.values()))
+
+            assert wait(member_everywhere, 40), _why(m.snapshot())
+            assert r3.popen.poll() is None, "a robot taken back stays in the team"
+            s = m.snapshot()
+            assert _counters(s, 3).get("excluded") is False
+            assert _counters(s, 3).get("rejoin") == "rejoin"
+            assert "rejoined the team as a member" in r3.log_path.read_text()
+            for i in others:
+                log = next(c for c in h.children if c.name == f"robot {i}").log_path.read_text()
+                assert "takes robot 3 back as a member" in log, (i, log)
+            assert any("took robot 3 back" in e for e in s.events), s.events
+        finally:
+            m.close()
+            tr.close()
+
+
 # ---- the supervisor killed with SIGKILL ---------------------------------------------------------
 
 

@@ -342,14 +342,24 @@ def _proc_cell(alive: bool, ever: bool, s: Status | None) -> Text:
     if not alive:
         return Text("DOWN" if ever else "-", "bold red")
     flags = [name for name in ("holding", "excluded") if s is not None and s.counters.get(name)]
-    return Text("up" + "".join(f" {f.upper()}" for f in flags), "yellow" if flags else "green")
+    rejoins = s.counters.get("rejoins") if s is not None else None
+    back = f" REJOINED{'' if rejoins == 1 else f'x{rejoins}'}" if (
+        isinstance(rejoins, int) and not isinstance(rejoins, bool) and rejoins > 0) else ""
+    return Text("up" + "".join(f" {f.upper()}" for f in flags) + back,
+                "yellow" if flags else "green")
+
+
+def _rule(snap: Snapshot) -> str:
+    rules = {str(rv.status.counters.get("rejoin")) for rv in snap.robots.values()
+             if rv.status is not None and "rejoin" in rv.status.counters}
+    return f"   rejoin rule {'/'.join(sorted(rules))}" if rules else ""
 
 
 def robots_table(snap: Snapshot) -> Table:
     ids = sorted(snap.robots)
     t = Table(title=f"team {snap.team}   t = "
               f"{'-' if snap.sim_t is None else f'{snap.sim_t:.1f} s'}   plant "
-              f"{'up' if snap.plant_alive else 'DOWN'}", title_justify="left",
+              f"{'up' if snap.plant_alive else 'DOWN'}{_rule(snap)}", title_justify="left",
               expand=False, pad_edge=False)
     t.add_column("robot", justify="right")
     t.add_column("proc")
