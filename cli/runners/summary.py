@@ -257,7 +257,7 @@ def render(summary: dict[str, Any]) -> str:
             "excluded": "learnt it was excluded: parked",
             "cut": "has no neighbour left: the graph is cut",
             "healed": "connected to robots {r} (healing)",
-            "rejoined": "re-admitted robot {r} as a member (rejoin rule)",
+            "rejoined": "counts robots {r} as members again (rejoin rule)",
         }[n["kind"]]
         lines.append(f"  t={n['t']:8.2f} s  robot {n['by']} " + text.format(r=n["robots"]))
     undet = s["undetectable"]
