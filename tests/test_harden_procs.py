@@ -62,12 +62,6 @@ def _reaped(procs: list[subprocess.Popen[bytes]]) -> Iterator[None]:
 
 
 @pytest.mark.timeout(180)
-@pytest.mark.xfail(
-    strict=False,
-    reason="known flaky in the full suite (passes alone): right after a router restart near "
-    "t = 1 s a robot can be refused as excluded, and silence isolations follow; the cut-off "
-    "hold (issue 11) and the liveliness grace (issue 10) race; open in issue 10",
-)
 def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path) -> None:
     sc = load_scenario(packaged_scenario("team"))
     team = f"h{uuid.uuid4().hex[:6]}"
@@ -98,6 +92,8 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
 
             assert wait(reconnected, 40), (m.snapshot().link_counters(), _why(m.snapshot()))
             s = m.snapshot()
+            left = [(c.name, c.popen.poll()) for c in h.children if c.popen.poll() is not None]
+            assert left == [], f"left the team over a router restart: {left}; {_why(s)}"
             assert _links_sum(s, "dropped") == 0, "an outage is not emulated loss"
             assert all(rv.status is not None and rv.status.members == sc.ids
                        for rv in s.robots.values()), "nobody excluded over a router restart"

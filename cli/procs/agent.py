@@ -109,6 +109,7 @@ class AgentProcess(ProcessBase):
         self.accepted: dict[int, float] = {}  # teammates this robot agreed to take back
         self._dead_handled: set[int] = set()  # teammates excluded for their lost token
         self._heard_until = 0.0  # wall time: until then, teammates count as heard (reconnect)
+        self._beat: asyncio.TimerHandle | None = None  # the Status re-sent while holding
         self.gate = CommandGate(f"robot {robot}", _log)
         self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
         self._ids: tuple[int, ...] = ()  # the ids of the last Measurements, and our row in them
@@ -507,7 +508,7 @@ class AgentProcess(ProcessBase):
         stopped. Hold (no step) until it is back; then ask the teammates whether they
         excluded this robot meanwhile, and apply the rejoin rule. False: leave the team
         (refused, or stopped)."""
-        i, team = self.robot, self.spec.team
+        i = self.robot
         _log.warning(
             "robot %d: lost the plant (and %d teammates) at t=%.2f: this host is cut off, "
             "or the plant stopped; holding until it is back%s",
@@ -516,7 +517,9 @@ class AgentProcess(ProcessBase):
         self._event(transport, event_key, "cut_off", i, t, brain.members)
         k = round(t / self.spec.scenario.dt)
         self.holding = True  # said in the status (plant_down, holding) before it waits
-        transport.publish(keys.status(team, i), self._status(brain, transport, k, t))
+        # ... and said again at the status rate while it holds: a Status is sent without
+        # waiting on a full queue (real time), so one sent once can be lost.
+        self._status_beat(transport, brain, k, t)
         try:
             await self.waker.wait(lambda: self.stop or self.plant_gone is None)
             if self.stop:
@@ -528,6 +531,9 @@ class AgentProcess(ProcessBase):
                 return False
         finally:
             self.holding = False
+            if self._beat is not None:
+                self._beat.cancel()
+                self._beat = None
         self.back.clear()
         answered = sorted(m.robot for m in infos)
         by = {m.robot: m.causes[m.isolated.index(i)] if len(m.causes) == len(m.isolated)
@@ -569,6 +575,15 @@ class AgentProcess(ProcessBase):
                      "'rejoin')", i, excluded_by, sorted(set(by.values())), agreed, since)
         self._rejoin_at = since
         return True
+
+    def _status_beat(self, transport: Transport, brain: Brain, k: int, t: float) -> None:
+        """Publish this robot's Status now, and again at the status rate until
+        ``self._beat`` is cancelled (while the loop waits in a hold)."""
+        transport.publish(keys.status(self.spec.team, self.robot),
+                          self._status(brain, transport, k, t))
+        assert self._loop is not None
+        self._beat = self._loop.call_later(1.0 / self.spec.status_hz, self._status_beat,
+                                           transport, brain, k, t)
 
     def _refuse(self, transport: Transport, brain: Brain, event_key: str, t: float,
                 why: str, short: str) -> bool:
