@@ -535,11 +535,8 @@ class ProcCommand(Message):
     t: float = 0.0
 
     def _check(self, lim: Limits) -> None:
-        if self.action == "readmit":
+        if self.action == "readmit":  # sent on proc keys, like every query there: sender 0
             _check_robot(self.robot, "robot", lim)
-            if self.sender != self.robot:
-                raise WireError("sender_mismatch",
-                                f"sender {self.sender} asks to readmit robot {self.robot}")
             _check_stamp(self.t)
 
 

@@ -204,6 +204,13 @@ def test_a_stopped_robot_comes_back_and_rejoins_under_the_rejoin_rule(tmp_path: 
                     for rv in s.robots.values()))
 
             assert wait(member_everywhere, 40), _why(m.snapshot())
+            # ... and stays one: no false alarm once the warm-up after its return is over.
+            t_in = m.snapshot().sim_t or 0.0
+            quiet = sc.detection.warmup_s + 1.0
+            assert wait(lambda s: all(
+                rv.status is not None and float(str(rv.status.counters.get("t", 0))) > t_in
+                + quiet for rv in s.robots.values()), 30), _why(m.snapshot())
+            assert member_everywhere(m.snapshot()), _why(m.snapshot())
             assert r3.popen.poll() is None, "a robot taken back stays in the team"
             s = m.snapshot()
             assert _counters(s, 3).get("excluded") is False

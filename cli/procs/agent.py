@@ -560,8 +560,9 @@ class AgentProcess(ProcessBase):
         assert isinstance(self.clock, RealtimeClock)
         dt = self.spec.scenario.dt
         since = (math.floor(self.clock.now() / dt) + 1) * dt
-        ask = ProcCommand(sender=i, action="readmit", robot=i, t=since)
-        replies = await self._ask_teammates(transport, brain, ask, want=set(answered))
+        ask = ProcCommand(action="readmit", robot=i, t=since)
+        replies = await self._ask_teammates(transport, brain, ask, want=set(answered),
+                                            persist=False)
         if replies is None:
             return False
         agreed = sorted(m.robot for m in replies if i in m.readmitting)
@@ -596,16 +597,19 @@ class AgentProcess(ProcessBase):
         return False
 
     async def _ask_teammates(self, transport: ZenohTransport, brain: Brain, cmd: ProcCommand,
-                             want: set[int] | None = None) -> list[ProcInfo] | None:
+                             want: set[int] | None = None, persist: bool = True
+                             ) -> list[ProcInfo] | None:
         """Ask every teammate's queryable, once their liveliness tokens are back (a router
         that restarted has none of their queryables until they reconnect, so an early
         query reaches nobody). Asked again while a teammate whose token is up has not
-        answered. Nobody answering is no evidence of anything: this robot then goes on
-        holding (its status says so) until one does. None: told to stop meanwhile."""
+        answered. Nobody answering is no evidence of anything: with ``persist`` this robot
+        then goes on holding (its status says so) and asks again every
+        :data:`QUERY_TIMEOUT_S` until one does. None: told to stop meanwhile."""
         i, team = self.robot, self.spec.team
         if want is None:
             want = {j for j in brain.members if j != i and j not in self.gone}
         got: dict[int, ProcInfo] = {}
+        said = False
         while not self.stop:
             # Readiness from their tokens, not a sleep; bounded: one may really be gone.
             await self.waker.wait(lambda: self.stop or want <= self.alive, RECONNECT_GRACE_S)
@@ -622,15 +626,18 @@ class AgentProcess(ProcessBase):
                         got[m.robot] = m
                 if (want & self.alive) <= set(got):
                     break
-            if got:
+            if got or not persist:
                 # Tokens that went with the link and came back: those robots are not gone.
                 for rid in list(self.gone):
                     if rid in self.alive:
                         self.gone.pop(rid, None)
                 return list(got.values())
-            _log.warning("robot %d: no teammate answered (%s alive): still holding", i,
-                         sorted(self.alive))
+            if not said:
+                said = True
+                _log.warning("robot %d: no teammate answered (%s alive): still holding, "
+                             "asking again every %g s", i, sorted(self.alive), QUERY_TIMEOUT_S)
             self.holding = True
+            await self.waker.wait(lambda: self.stop, QUERY_TIMEOUT_S)  # a retry period
         return None
 
     def _yhat(self, brain: Brain, step: int, stamp: float) -> YHat:
