@@ -158,13 +158,16 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
                 t = _counters(s, watcher).get("t")
                 return float(t) if isinstance(t, int | float) else -1.0
 
+            plant_log = tmp_path / "plant2.log"
+            # Readiness: the plant says it noticed (a busy plant confirms the loss later).
+            assert wait(lambda s: f"robot {victim} went away" in plant_log.read_text(), 30)
+            assert "its body stops" in plant_log.read_text()
             t_dead = t_of(m.snapshot())
-            assert wait(lambda s: t_of(s) > t_dead + 0.6, 30)  # the plant has noticed
+            assert wait(lambda s: t_of(s) > t_dead + 0.2, 30)  # a Truth after the stop
             p1 = m.snapshot().robots[victim].position
-            assert wait(lambda s: t_of(s) > t_dead + 1.6, 30)
+            assert wait(lambda s: t_of(s) > t_dead + 1.2, 30)
             p2 = m.snapshot().robots[victim].position
             assert p1 is not None and p1 == p2, (p1, p2)
-            assert "its body stops" in (tmp_path / "plant2.log").read_text()
         finally:
             m.close()
             tr.close()
