@@ -48,6 +48,8 @@ def test_run_refuses_bad_values(args: list[str], part: str) -> None:
         ('[[network.links]]\nlink = "1-3"\ndown = true\n', "write 'pair:1-3'"),
         ("duration = inf\n", "duration = inf: must be a finite number"),
         ("[gains]\nk_o = inf\n", "gains.k_o = inf"),
+        ('[team]\nrejoin = "maybe"\n',
+         "team.rejoin: Input should be 'refuse' or 'rejoin' (got 'maybe')"),
     ],
 )
 def test_scenario_file_refuses_bad_values(tmp_path: Path, body: str, part: str) -> None:

@@ -90,7 +90,7 @@ class RejoinRule(StrEnum):
 RejoinOpt = Annotated[
     RejoinRule | None,
     typer.Option("--rejoin", help="a robot excluded for a communication fault that comes back "
-                 "is refused or rejoins (default: the file's [team] rejoin)"),
+                 "is refused or rejoins (default: the scenario file's team.rejoin)"),
 ]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="print one JSON object on stdout, nothing else")
