@@ -62,12 +62,6 @@ def _reaped(procs: list[subprocess.Popen[bytes]]) -> Iterator[None]:
 
 
 @pytest.mark.timeout(180)
-@pytest.mark.xfail(
-    strict=False,
-    reason="known flaky in the full suite (passes alone): right after a router restart near "
-    "t = 1 s a robot can be refused as excluded, and silence isolations follow; the cut-off "
-    "hold (issue 11) and the liveliness grace (issue 10) race; open in issue 10",
-)
 def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path) -> None:
     sc = load_scenario(packaged_scenario("team"))
     team = f"h{uuid.uuid4().hex[:6]}"
@@ -98,6 +92,8 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
 
             assert wait(reconnected, 40), (m.snapshot().link_counters(), _why(m.snapshot()))
             s = m.snapshot()
+            left = [(c.name, c.popen.poll()) for c in h.children if c.popen.poll() is not None]
+            assert left == [], f"left the team over a router restart: {left}; {_why(s)}"
             assert _links_sum(s, "dropped") == 0, "an outage is not emulated loss"
             assert all(rv.status is not None and rv.status.members == sc.ids
                        for rv in s.robots.values()), "nobody excluded over a router restart"
@@ -162,13 +158,71 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
                 t = _counters(s, watcher).get("t")
                 return float(t) if isinstance(t, int | float) else -1.0
 
+            plant_log = tmp_path / "plant2.log"
+            # Readiness: the plant says it noticed (a busy plant confirms the loss later).
+            assert wait(lambda s: f"robot {victim} went away" in plant_log.read_text(), 30)
+            assert "its body stops" in plant_log.read_text()
             t_dead = t_of(m.snapshot())
-            assert wait(lambda s: t_of(s) > t_dead + 0.6, 30)  # the plant has noticed
+            assert wait(lambda s: t_of(s) > t_dead + 0.2, 30)  # a Truth after the stop
             p1 = m.snapshot().robots[victim].position
-            assert wait(lambda s: t_of(s) > t_dead + 1.6, 30)
+            assert wait(lambda s: t_of(s) > t_dead + 1.2, 30)
             p2 = m.snapshot().robots[victim].position
             assert p1 is not None and p1 == p2, (p1, p2)
-            assert "its body stops" in (tmp_path / "plant2.log").read_text()
+        finally:
+            m.close()
+            tr.close()
+
+
+# ---- a robot back after SIGSTOP, under the rule "rejoin" ----------------------------------------
+
+
+@pytest.mark.timeout(150)
+def test_a_stopped_robot_comes_back_and_rejoins_under_the_rejoin_rule(tmp_path: Path) -> None:
+    base = load_scenario(packaged_scenario("team"))
+    sc = base.model_copy(update={"team": base.team.model_copy(update={"rejoin": "rejoin"})})
+    team = f"j{uuid.uuid4().hex[:6]}"
+    spec = RunSpec(scenario=sc, team=team, mode="realtime", seed=sc.seed, until_stopped=True)
+    with ln.start_team(spec, port=free_port(), workdir=tmp_path, lease_ms=LEASE_MS) as h:
+        h.wait_ready(90)
+        h.start()
+        tr = ZenohTransport.open(ln.child_settings(h.endpoint, LEASE_MS), name="test")
+        m = TeamMonitor(tr, team, sc.ids, sc.dt)
+        wait: Callable[[Callable[[Snapshot], bool], float], bool] = m.wait_for
+        try:
+            assert wait(lambda s: s.sim_t is not None and s.sim_t > 1.0 and all(
+                rv.status is not None for rv in s.robots.values()), 40), _why(m.snapshot())
+            r3 = next(c for c in h.children if c.name == "robot 3")
+            others = (1, 2, 4, 5)
+            os.kill(r3.pid, signal.SIGSTOP)
+            try:
+                assert wait(lambda s: all(
+                    (x := s.robots[i].status) is not None and 3 not in x.members
+                    for i in others), 40), _why(m.snapshot())
+            finally:
+                os.kill(r3.pid, signal.SIGCONT)
+
+            def member_everywhere(s: Snapshot) -> bool:
+                return (int(str(_counters(s, 3).get("rejoins", 0))) >= 1 and all(
+                    (x := rv.status) is not None and x.members == sc.ids and 3 not in x.isolated
+                    for rv in s.robots.values()))
+
+            assert wait(member_everywhere, 40), _why(m.snapshot())
+            # ... and stays one: no false alarm once the warm-up after its return is over.
+            t_in = m.snapshot().sim_t or 0.0
+            quiet = sc.detection.warmup_s + 1.0
+            assert wait(lambda s: all(
+                rv.status is not None and float(str(rv.status.counters.get("t", 0))) > t_in
+                + quiet for rv in s.robots.values()), 30), _why(m.snapshot())
+            assert member_everywhere(m.snapshot()), _why(m.snapshot())
+            assert r3.popen.poll() is None, "a robot taken back stays in the team"
+            s = m.snapshot()
+            assert _counters(s, 3).get("excluded") is False
+            assert _counters(s, 3).get("rejoin") == "rejoin"
+            assert "rejoined the team as a member" in r3.log_path.read_text()
+            for i in others:
+                log = next(c for c in h.children if c.name == f"robot {i}").log_path.read_text()
+                assert "takes robot 3 back as a member" in log, (i, log)
+            assert any("took robot 3 back" in e for e in s.events), s.events
         finally:
             m.close()
             tr.close()
