@@ -4,16 +4,23 @@ from __future__ import annotations
 
 import base64
 import html.parser
+import itertools
 import json
 import re
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
+from fdir.agents.brain import Brain
 from fdir.cli.commands import app
 from fdir.cli.record import schema as sch
 from fdir.cli.record.recording import ARRAYS, read_channels, read_mcap
 from fdir.cli.record.replay import replay
+from fdir.cli.record.trace import RobotTrace, RunTrace, est_every
+from fdir.cli.runners.inprocess import Recorder, run_inprocess
+from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.model import load_scenario
 from mcap.reader import make_reader
 from typer.testing import CliRunner
 
@@ -181,3 +188,46 @@ def test_report_text_and_html(recorded: dict[str, tuple[Path, dict[str, Any]]],
         assert url.startswith("data:image/png;base64,")
         png = base64.b64decode(url.split(",", 1)[1], validate=True)
         assert png.startswith(b"\x89PNG\r\n\x1a\n")
+
+
+def test_a_process_part_keeps_each_isolations_cause() -> None:
+    """A robot process's part (what `fdir up --record` and the distributed runs merge) keeps
+    why it isolated whom: a silence or liveliness exclusion stays a communication fault."""
+    import numpy as np
+    from fdir.agents.brain import Isolation
+    from fdir.cli.record.trace import RobotTrace
+
+    tr = RobotTrace(2, (1, 2, 3), 2, 4, 1)
+    tr.start(np.zeros(2))
+    tr.isolations = [Isolation(2, 3, 0.5, "silence"), Isolation(2, 1, 0.7, "residual"),
+                     Isolation(2, 1, 0.9, "liveliness"), Isolation(2, 3, 1.1, "agreement")]
+    back = RobotTrace.from_npz(tr.to_npz())
+    assert back.isolations == tr.isolations
+
+
+def test_the_inprocess_sink_keeps_what_every_brain_had(tmp_path: Path) -> None:
+    """The in-process sink (team-wide rows, cut per robot at the end) against the robot
+    processes' one (RobotTrace.step copies each brain's arrays, step by step), through a
+    run whose members change: rows, layouts after the resize, x_hat, t_fault."""
+    sc = load_scenario(short_experiment(tmp_path))
+    thresholds = resolve_thresholds(sc)
+    steps = round(sc.duration / sc.dt)
+    sink = RunTrace(sc.ids, sc.dim, sc.dt, steps)
+    copies = {i: RobotTrace(i, sc.ids, sc.dim, steps, est_every(sc.dt)) for i in sc.ids}
+    count = itertools.count()
+
+    def copy(_t: float, brains: dict[int, Brain]) -> None:
+        k = next(count)
+        for i, b in brains.items():
+            copies[i].step(k, np.zeros(sc.dim), {}, b, np.zeros(sc.dim))
+
+    res = run_inprocess(sc, thresholds, recorder=Recorder(copy), sink=sink)
+    assert res.resizes  # the members change
+    for i in sc.ids:
+        got, want = sink.robots[i].trimmed(), copies[i].trimmed()
+        assert got.count == want.count == steps
+        for name in ("residual", "phi_hat", "x_hat"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name), name)
+        assert got.t_fault == want.t_fault
+        assert (got.used[steps // 2] >= 0).sum() == 2  # both ring neighbours' estimates
+    assert any(tr.t_fault is not None for tr in sink.robots.values())

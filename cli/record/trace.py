@@ -23,16 +23,19 @@ from __future__ import annotations
 import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any, TypeVar, get_args
 
 import numpy as np
-from fdir.agents.brain import Brain, EstimateLike, Isolation, Resize
+from fdir.agents.brain import Brain, Cause, EstimateLike, Isolation, Resize
 from fdir.netem.wire import YHat
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 AnyArray = NDArray[Any]
 IntArray = NDArray[np.int64]
+
+#: An isolation's cause, stored as its index here (numpy archives hold no pickles).
+CAUSES: tuple[Cause, ...] = get_args(Cause)
 
 EST_EVERY_S = 0.1  # the estimate is kept at 10 Hz (its error is a figure, not a replay input)
 
@@ -148,6 +151,8 @@ class RobotTrace:
             "t_fault": np.array([np.nan if t.t_fault is None else t.t_fault]),
             "isolations": np.array([[d.robot, d.t] for d in self.isolations],
                                    dtype=np.float64).reshape(-1, 2),
+            "isolation_causes": np.array([CAUSES.index(d.cause) for d in self.isolations],
+                                         dtype=np.int64),
             "resizes": np.array([[z.removed, z.t] for z in self.resizes],
                                 dtype=np.float64).reshape(-1, 2),
         }
@@ -168,7 +173,11 @@ class RobotTrace:
         tf = float(z["t_fault"][0])
         out.t_fault = None if np.isnan(tf) else tf
         if "isolations" in z:
-            out.isolations = [Isolation(out.robot, int(r), float(t)) for r, t in z["isolations"]]
+            # Recordings made before causes were stored: "residual", as they were read.
+            causes = (z["isolation_causes"] if "isolation_causes" in z
+                      else np.zeros(len(z["isolations"]), dtype=np.int64))
+            out.isolations = [Isolation(out.robot, int(r), float(t), CAUSES[int(c)])
+                              for (r, t), c in zip(z["isolations"], causes, strict=True)]
             members = list(ids)
             for r, t in z["resizes"]:
                 members.remove(int(r))
@@ -196,9 +205,8 @@ class RunTrace:
     inputs, the plant's phi, every brain's residual rows, phi_hat and (every ``est_every``
     steps) x_hat, each gathered with one ``np.concatenate`` into its row, and the inbox
     steps of every robot. Robot by robot (:meth:`flush`, before the traces are read) those
-    rows are cut into each :class:`RobotTrace`. Rows of a brain follow its members, which
-    only ever shrink (a resize): a change shows as a change in the row count, and each one
-    starts a new layout.
+    rows are cut into each :class:`RobotTrace`. Rows of a brain follow its members: each
+    step where any brain's members changed (a resize, a rejoin) starts a new layout.
     """
 
     def __init__(self, ids: tuple[int, ...], dim: int, dt: float, steps: int) -> None:
@@ -220,7 +228,8 @@ class RunTrace:
         self._ph = np.full((steps, n * dim), np.nan)
         self._xh = np.full(((steps + every - 1) // every, n * n, dim), np.nan)
         self._used = np.full((steps, n * n), -1, dtype=np.int64)
-        self._rows = 0  # residual rows of the current layout (0: none yet)
+        self._members: list[tuple[int, ...]] = []  # every brain's members, the current layout
+        self._rows = 0  # residual rows of the current layout
         self._layouts: list[tuple[int, tuple[tuple[int, ...], ...]]] = []  # (from step, members)
         self._width = -1  # inbox senders of the current layout
         self._widths: list[tuple[int, tuple[int, ...]]] = []  # (from step, senders per robot)
@@ -228,6 +237,7 @@ class RunTrace:
         self._k1 = 0  # one past the last step recorded
         self._brains: list[Brain] = []
         self._inboxes: list[Mapping[int, int]] = []
+        self._unnoticed: list[tuple[RobotTrace, Brain]] = []
 
     def attach(self, brains: Mapping[int, Brain], used: Mapping[int, Mapping[int, int]]) -> None:
         """The runner's brains and each robot's inbox steps per sender (``used[i]``: the
@@ -237,6 +247,8 @@ class RunTrace:
         ``used[i]`` is still what robot i used."""
         self._brains = [brains[i] for i in self.ids]
         self._inboxes = [used[i] for i in self.ids]
+        self._unnoticed = [(tr, b) for tr, b in zip(self.robots.values(), self._brains,
+                                                    strict=True) if tr.t_fault is None]
 
     def team_step(self, k: int, x_m: FloatArray, u: FloatArray, phi: FloatArray) -> None:
         """After step ``k`` (t = k dt) of every robot and of the plant: ``x_m`` the
@@ -246,14 +258,18 @@ class RunTrace:
         self.u[k] = u
         self.phi[k] = phi
         brains = self._brains
-        res = [b.last_residual for b in brains]
-        try:
-            np.concatenate(res, out=self._res[k, : self._rows])
-        except ValueError:  # the first step, or a brain's members changed
-            self._rows = sum(len(r) for r in res)
-            self._layouts.append((k, tuple(b.members for b in brains)))
-            np.concatenate(res, out=self._res[k, : self._rows])
+        members = [b.members for b in brains]
+        if members != self._members:  # a tuple equals itself at once: cheap while unchanged
+            self._members = members
+            self._rows = sum(len(m) for m in members)
+            self._layouts.append((k, tuple(members)))
+        np.concatenate([b.last_residual for b in brains], out=self._res[k, : self._rows])
         np.concatenate([b.phi_hat for b in brains], out=self._ph[k])
+        if self._unnoticed:  # t_fault: the first local fault each robot noticed
+            for tr, b in list(self._unnoticed):
+                if b.t_fault is not None:
+                    tr.t_fault = b.t_fault
+                    self._unnoticed.remove((tr, b))
         steps = [s for d in self._inboxes for s in d.values()]
         if len(steps) != self._width:
             self._width = len(steps)
@@ -294,10 +310,8 @@ class RunTrace:
                     senders = [tr._col[j] for j in itertools.islice(inbox, w)]
                     tr.used[s:e, senders] = self._used[s:e, off:off + w]
                 off += w
-        for tr, brain in zip(traces, self._brains, strict=True):
+        for tr in traces:
             tr.count = b
-            if tr.t_fault is None:
-                tr.t_fault = brain.t_fault  # set once, when the brain notices, then kept
         self._k0 = b
 
     def link_sample(self, t: float, counters: dict[str, dict[str, int]]) -> None:

@@ -222,11 +222,19 @@ class TeamMonitor:
                 line = (f"robot {msg.sender} lost the plant and its teammates: its link is "
                         f"down, holding (at t={msg.t:.2f})")
             elif msg.kind == "refused" and msg.subject == msg.sender:
-                line = (f"robot {msg.sender} is back but was excluded: refused, it leaves "
-                        f"the team (at t={msg.t:.2f})")
+                why = f" ({msg.cause})" if msg.cause else ""
+                line = (f"robot {msg.sender} is back but was excluded: refused{why}, it "
+                        f"leaves the team (at t={msg.t:.2f})")
             elif msg.kind == "refused":
                 line = (f"robot {msg.sender} refuses robot {msg.subject}, back after its "
                         f"exclusion (at t={msg.t:.2f})")
+            elif msg.kind == "rejoined" and msg.subject != msg.sender:
+                members = ",".join(map(str, msg.members))
+                line = (f"robot {msg.sender} took robot {msg.subject} back as a member: "
+                        f"members {members} (at t={msg.t:.2f})")
+            elif msg.kind == "rejoined" and msg.cause == "readmitted":
+                line = (f"robot {msg.sender} was excluded and is back: it rejoined the team "
+                        f"as a member (rejoin rule) (at t={msg.t:.2f})")
             else:
                 line = (f"robot {msg.sender} is back and was never excluded: carries on "
                         f"(at t={msg.t:.2f})")
@@ -334,14 +342,24 @@ def _proc_cell(alive: bool, ever: bool, s: Status | None) -> Text:
     if not alive:
         return Text("DOWN" if ever else "-", "bold red")
     flags = [name for name in ("holding", "excluded") if s is not None and s.counters.get(name)]
-    return Text("up" + "".join(f" {f.upper()}" for f in flags), "yellow" if flags else "green")
+    rejoins = s.counters.get("rejoins") if s is not None else None
+    back = f" REJOINED{'' if rejoins == 1 else f'x{rejoins}'}" if (
+        isinstance(rejoins, int) and not isinstance(rejoins, bool) and rejoins > 0) else ""
+    return Text("up" + "".join(f" {f.upper()}" for f in flags) + back,
+                "yellow" if flags else "green")
+
+
+def _rule(snap: Snapshot) -> str:
+    rules = {str(rv.status.counters.get("rejoin")) for rv in snap.robots.values()
+             if rv.status is not None and "rejoin" in rv.status.counters}
+    return f"   rejoin rule {'/'.join(sorted(rules))}" if rules else ""
 
 
 def robots_table(snap: Snapshot) -> Table:
     ids = sorted(snap.robots)
     t = Table(title=f"team {snap.team}   t = "
               f"{'-' if snap.sim_t is None else f'{snap.sim_t:.1f} s'}   plant "
-              f"{'up' if snap.plant_alive else 'DOWN'}", title_justify="left",
+              f"{'up' if snap.plant_alive else 'DOWN'}{_rule(snap)}", title_justify="left",
               expand=False, pad_edge=False)
     t.add_column("robot", justify="right")
     t.add_column("proc")
