@@ -1,8 +1,10 @@
 """What one wake-up costs on this machine: the floor under every realtime tick and message.
 
 A bare loop that sleeps to a 100 Hz deadline, with nothing else to do, as asyncio, as
-asyncio on uvloop (if installed), and as time.sleep, interleaved round by round so the
-three see the same machine; prints the CPU time each tick costs (median of the rounds) and
+asyncio on uvloop (if installed), as time.sleep, and through the processes' own
+``RealtimeClock.wait_step`` both ways (``clock``: a loop timer; ``clock_block``: what a
+process that owns its loop does, time.sleep and then one pass of the loop), interleaved
+round by round so they all see the same machine; prints the CPU time each tick costs (median of the rounds) and
 the load average. A robot process wakes at least once per
 tick (realtime) or per message (lockstep), so this bounds what any process-per-robot design
 can reach here.
@@ -27,6 +29,23 @@ async def _asyncio_ticks(n: int, dt: float) -> float:
     for k in range(1, n + 1):
         await asyncio.sleep(max(0.0, t0 + k * dt - loop.time()))
     return (time.process_time() - c0) / n
+
+
+async def _clock_ticks(n: int, dt: float, block: bool) -> float:
+    from fdir.netem.aio import Waker
+    from fdir.netem.clock import RealtimeClock
+
+    clock = RealtimeClock(dt, block=block)
+    waker = Waker()
+    clock.start(time.time())
+    c0 = time.process_time()
+    for k in range(1, n + 1):
+        await clock.wait_step(k, _true, waker)
+    return (time.process_time() - c0) / n
+
+
+def _true() -> bool:
+    return True
 
 
 def _sleep_ticks(n: int, dt: float) -> float:
@@ -54,6 +73,8 @@ def main() -> None:
     kinds: dict[str, Callable[[int, float], float]] = {
         "asyncio": lambda n, d: asyncio.run(_asyncio_ticks(n, d)),
         "time_sleep": _sleep_ticks,
+        "clock": lambda n, d: asyncio.run(_clock_ticks(n, d, False)),
+        "clock_block": lambda n, d: asyncio.run(_clock_ticks(n, d, True)),
     }
     uv = _uvloop_run()
     if uv is not None:
@@ -76,7 +97,9 @@ def main() -> None:
         f"an idle 100 Hz loop costs {out['asyncio_cpu_us_per_tick']:.0f} us of CPU per tick "
         f"with asyncio, " + (f"{uvs:.0f} us with uvloop, " if uvs is not None else
                              "(uvloop not installed), ")
-        + f"{out['time_sleep_cpu_us_per_tick']:.0f} us with time.sleep "
+        + f"{out['time_sleep_cpu_us_per_tick']:.0f} us with time.sleep; a RealtimeClock tick "
+        f"{out['clock_cpu_us_per_tick']:.0f} us on a loop timer, "
+        f"{out['clock_block_cpu_us_per_tick']:.0f} us with block=True "
         f"(median of {args.rounds} interleaved rounds; load {out['load_before']:.1f} before, "
         f"{out['load_after']:.1f} after)"
     )

@@ -13,7 +13,11 @@ what waiting and the reading of time mean.
   shared by every process of a team. Step k starts at ``epoch + k dt / speed``, whatever has
   arrived; how late the loop got there is recorded (:meth:`Clock.lateness`). Due events run
   at the owner's next ``run_until`` (a robot: once per tick, so a delayed y_hat costs no
-  wake-up of its own), or on a loop timer with ``timers=True``.
+  wake-up of its own), or on a loop timer with ``timers=True``. A process that owns its
+  event loop (``block=True``) sleeps to each tick in the kernel (``time.sleep``), then lets
+  the loop run what came meanwhile: about a third of the CPU of an ``asyncio.sleep`` per
+  tick here, and to the microsecond where the selector rounds its timeout up to the
+  millisecond (``bench/bench_wakeup.py``).
 """
 
 from __future__ import annotations
@@ -32,6 +36,12 @@ from numpy.typing import NDArray
 if TYPE_CHECKING:
     from fdir.netem.aio import Waker
 
+# block=True sleeps outside the loop only this long at once: a longer wait (the team's start,
+# a hold) keeps the loop free for its timers and callbacks.
+BLOCK_MAX_S = 0.05
+# ... and lets the loop have a pass at least this often (what only its selector sees: the
+# signal wake-up fd, sockets) even when it shows no work due.
+YIELD_EVERY_S = 0.1
 _EPS = 1e-9  # float slack: k * dt computed two ways must still count as the same step
 
 
@@ -109,11 +119,14 @@ class RealtimeClock(Clock):
     ``epoch`` (``time.time()``). ``timers``: run each event on a loop timer when it is due
     (the events must then be scheduled from the loop's thread); otherwise only the owner's
     ``run_until`` runs them. ``keep``: lateness samples kept for the percentiles.
+    ``block``: the caller owns ``loop`` (nothing else runs on it that must not wait up to
+    :data:`BLOCK_MAX_S`): :meth:`wait_step` sleeps in ``time.sleep`` and then yields to the
+    loop once, instead of a loop timer (three passes of the loop per tick).
     """
 
     def __init__(self, dt: float = 0.0, *, speed: float = 1.0,
                  loop: asyncio.AbstractEventLoop | None = None, timers: bool = False,
-                 keep: int = 10_000) -> None:
+                 keep: int = 10_000, block: bool = False) -> None:
         if not speed > 0:
             raise ValueError(f"speed = {speed!r}: must be > 0")
         super().__init__(dt)
@@ -121,6 +134,8 @@ class RealtimeClock(Clock):
         self.speed = speed
         self._origin = self._loop.time()
         self._timers = timers
+        self.block = block
+        self._next_yield = 0.0
         # The last ``keep`` lateness samples (a ring) and the worst of the run: percentiles
         # cost O(keep) whenever asked, however long the run.
         self._late = np.zeros(keep)
@@ -151,7 +166,18 @@ class RealtimeClock(Clock):
         target = self.target(k)
         delay = target - loop.time()
         if delay > 0:
-            await asyncio.sleep(delay)
+            if self.block and delay <= BLOCK_MAX_S:
+                # The thread sleeps in the kernel (the GIL released: zenoh's threads run
+                # meanwhile); then the loop gets one pass if it has work (callbacks handed
+                # to it, a timer due) or has not had one for YIELD_EVERY_S (signals, I/O).
+                # A pass costs about as much as the sleep itself here, so not every tick.
+                time.sleep(delay)
+                now = loop.time()
+                if now >= self._next_yield or _loop_has_work(loop, now):
+                    self._next_yield = now + YIELD_EVERY_S
+                    await asyncio.sleep(0)
+            else:
+                await asyncio.sleep(delay)
         late = loop.time() - target
         if late < 0.0:
             late = 0.0
@@ -167,6 +193,16 @@ class RealtimeClock(Clock):
         a = self._late[: min(self._count, len(self._late))]
         p50, p99 = _percentiles(a, (50.0, 99.0))
         return (p50, p99, self._worst)
+
+
+def _loop_has_work(loop: asyncio.AbstractEventLoop, now: float) -> bool:
+    """Whether ``loop`` has callbacks ready (``call_soon``, ``call_soon_threadsafe``) or a
+    timer due. Read from CPython's event loop; any other loop is assumed to have work."""
+    ready = getattr(loop, "_ready", None)
+    scheduled = getattr(loop, "_scheduled", None)
+    if ready is None or scheduled is None:
+        return True
+    return bool(ready) or bool(scheduled and scheduled[0].when() <= now)
 
 
 def _percentiles(a: NDArray[np.float64], qs: tuple[float, ...]) -> list[float]:

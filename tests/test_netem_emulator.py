@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 
 import numpy as np
 import pytest
@@ -137,6 +138,36 @@ def test_asyncio_scheduler_and_stream() -> None:
         return out
 
     assert asyncio.run(main()) == [0, 1, 2]
+
+
+def test_blocking_realtime_clock_still_runs_the_loop() -> None:
+    """block=True (a process that owns its loop) sleeps to each tick outside the loop, yet
+    what other threads hand the loop, and its timers, still run between ticks; a wait
+    longer than BLOCK_MAX_S (a team's start) goes through the loop."""
+    from fdir.netem.aio import Waker
+    from fdir.netem.clock import BLOCK_MAX_S
+
+    async def main() -> tuple[list[int], list[int], int]:
+        loop = asyncio.get_running_loop()
+        clock = RealtimeClock(DT, speed=10.0, block=True)
+        clock.start(time.time() + 2 * BLOCK_MAX_S)  # a start beyond the cap
+        waker = Waker(loop)
+        handed: list[int] = []
+        timer: list[int] = []
+        ran_during_first = False
+        loop.call_later(BLOCK_MAX_S, lambda: timer.append(0))  # due before step 0
+        for k in range(20):
+            # Another thread hands the loop work during the tick's sleep.
+            loop.call_soon_threadsafe(handed.append, k)
+            await clock.wait_step(k, lambda: True, waker)
+            if k == 0:
+                ran_during_first = bool(timer)
+            assert handed == list(range(k + 1)), "the loop ran what it was handed"
+        assert ran_during_first, "a wait beyond BLOCK_MAX_S kept the loop free"
+        return handed, timer, clock._count
+
+    handed, timer, count = asyncio.run(main())
+    assert handed == list(range(20)) and timer == [0] and count == 20
 
 
 def test_spec_parsing_and_combining() -> None:

@@ -89,6 +89,10 @@ class ProcessBase:
     name = "process"
     role = "robot"  # liveliness role of this process's token
     ident = 0
+    # Set by run_process: this process's event loop is its own (an OS process), so its
+    # realtime clock may sleep to each tick in the kernel (RealtimeClock block=True). Not
+    # when several processes share one loop (tests on the in-memory bus).
+    owns_loop = False
 
     def __init__(self, spec: RunSpec, transport: TransportFactory | None = None) -> None:
         self.spec = spec
@@ -228,7 +232,8 @@ class ProcessBase:
         self._waker = Waker(loop)
         self._loop = loop
         self.clock: Clock = (
-            Clock(sc.dt) if self.lockstep else RealtimeClock(sc.dt, speed=spec.speed, loop=loop)
+            Clock(sc.dt) if self.lockstep
+            else RealtimeClock(sc.dt, speed=spec.speed, loop=loop, block=self.owns_loop)
         )
         transport = self._transport = self._factory(self.name)
         try:
@@ -282,6 +287,7 @@ def run_process(proc: ProcessBase) -> int:
                 loop.add_signal_handler(sig, _stop_on, sig, task, proc.name)
         await proc.run()
 
+    proc.owns_loop = True
     with contextlib.suppress(asyncio.CancelledError, KeyboardInterrupt):
         asyncio.run(runner())
     if lifeline.parent_gone():  # checked last: the kernel signals while the parent is dying
