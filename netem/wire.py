@@ -754,11 +754,34 @@ def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
     verdicts, heard, links = (o[8], o[9], o[10]) if len(o) == 11 else ([], [], [])
     if type(members) is not list or not members or sender not in members:
         return None
-    # The common case of the team info: no verdict yet, one finite float heartbeat per
-    # member (or none), links valid ids without the sender; anything else goes to pydantic.
-    if (type(verdicts) is not list or verdicts or type(heard) is not list
+    # The team info: verdicts sorted by robot, each with a valid (or empty) id list; one
+    # finite float heartbeat per member (or none); links valid ids without the sender.
+    # Anything else goes to pydantic, which names the reason.
+    if (type(verdicts) is not list or type(heard) is not list
             or (heard and len(heard) != len(members)) or type(links) is not list):
         return None
+    fast_verdicts: tuple[tuple[int, tuple[int, ...]], ...] = ()
+    if verdicts:
+        out = []
+        prev = 0
+        for v in verdicts:
+            if type(v) is not list or len(v) != 2:
+                return None
+            robot, ids = v
+            if type(robot) is not int or robot <= prev or type(ids) is not list:
+                return None
+            prev = robot
+            p = 0
+            for x in ids:
+                if type(x) is not int or x <= p:
+                    return None
+                p = x
+            if p > lim.max_robot:
+                return None
+            out.append((robot, tuple(ids)))
+        if prev > lim.max_robot:
+            return None
+        fast_verdicts = tuple(out)
     for h in heard:
         if not (type(h) is float or type(h) is int) or not math.isfinite(h):
             return None
@@ -787,7 +810,7 @@ def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
     return _build(YHat, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
                          "step": step, "members": tuple(members),
                          "y_hat": np.frombuffer(data, dtype="<f8").reshape(r, c),
-                         "verdicts": (), "heard": tuple(map(float, heard)),
+                         "verdicts": fast_verdicts, "heard": tuple(map(float, heard)),
                          "links": tuple(links)})
 
 

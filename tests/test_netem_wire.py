@@ -207,6 +207,10 @@ def _hot_arrays() -> st.SearchStrategy[list[Any]]:
     good = [msgpack.unpackb(encode(m)) for _, m in SAMPLES[:3]]
     good += [msgpack.unpackb(encode(_y(sender=s, members=m))) for s, m in
              [(2, (2,)), (1, (1, 3)), (5, (1, 2, 3, 4, 5))]]
+    # With team info: verdicts (one with an empty id list), heartbeats and links.
+    team = _y_team()
+    good += [msgpack.unpackb(encode(team)),
+             msgpack.unpackb(encode(team.model_copy(update={"verdicts": ((1, ()), (4, (2,)))})))]
 
     def array(t: tuple[list[int], float]) -> list[Any]:
         shape, value = t
@@ -214,9 +218,15 @@ def _hot_arrays() -> st.SearchStrategy[list[Any]]:
 
     arrays = st.tuples(st.lists(st.integers(-1, 6), max_size=3),
                        st.sampled_from([0.5, -1e300, math.nan, math.inf])).map(array)
+    # Verdict lists near validity: robots unsorted or out of range, id lists likewise,
+    # pairs of the wrong length or type.
+    verdict = st.one_of(
+        st.tuples(st.integers(-1, 7), st.lists(st.integers(-1, 7), max_size=4)).map(list),
+        st.lists(st.one_of(st.integers(0, 6), st.booleans(), st.none()), max_size=3))
+    verdicts = st.lists(verdict, max_size=3)
     junk = st.one_of(st.integers(-2, 7), st.integers(-(2**63), 2**64 - 1),
                      st.floats(), st.booleans(), st.none(), st.binary(max_size=24),
-                     st.lists(st.integers(-1, 7), max_size=6), arrays)
+                     st.lists(st.integers(-1, 7), max_size=6), arrays, verdicts)
 
     def replace(t: tuple[list[Any], list[tuple[int, Any]]]) -> list[Any]:
         o = list(t[0])
@@ -234,11 +244,16 @@ def _hot_arrays() -> st.SearchStrategy[list[Any]]:
     large = st.tuples(st.integers(33, 40), st.integers(0, 79),
                       st.sampled_from([1e300, -0.0, math.nan, math.inf, -math.inf]),
                       st.integers(0, 41)).map(big)
+    def with_verdicts(v: list[Any]) -> list[Any]:
+        o = list(good[-1])
+        o[8] = v
+        return o
+
     return st.one_of(
         st.tuples(st.sampled_from(good),
                   st.lists(st.tuples(st.integers(0, 10), junk), min_size=1, max_size=3)
                   ).map(replace),
-        large)
+        large, verdicts.map(with_verdicts))
 
 
 @settings(max_examples=2000, deadline=None, derandomize=True,
