@@ -865,6 +865,14 @@ def trusted_measurements(seq: int, stamp: float, step: int, ids: tuple[int, ...]
     return m
 
 
+def trusted_input(sender: int, seq: int, stamp: float, step: int, u: FloatArray) -> Input:
+    """An Input from values this robot made itself (no validation; the plant validates)."""
+    m = _build(Input, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
+                       "step": step, "u": u})
+    assert isinstance(m, Input)
+    return m
+
+
 def _fast_input(o: list[Any], lim: Limits) -> Message | None:
     head = _fast_header(o, 7)
     if head is None or not 1 <= head[0] <= lim.max_robot:

@@ -13,12 +13,14 @@ from fdir.netem import keys
 from fdir.netem.errors import WireError
 from fdir.netem.wire import (
     _FAST,
+    Input,
     Limits,
     Measurements,
     Message,
     decode,
     decode_generic,
     encode,
+    trusted_input,
     trusted_measurements,
 )
 from hypothesis import HealthCheck, given, settings
@@ -26,6 +28,14 @@ from hypothesis import strategies as st
 
 LIM = Limits(max_robot=5, dim=2)
 T = "w"
+
+
+def test_trusted_input_is_the_validated_input() -> None:
+    u = np.array([0.25, -1.5])
+    msg = Input(sender=3, seq=7, stamp=0.07, step=7, u=u)
+    built = trusted_input(3, 7, 0.07, 7, u)
+    assert encode(built) == encode(msg) and built == msg
+    assert decode(encode(built), keys.input_(T, 3), LIM) == msg
 
 
 def test_round_trip_key_and_trusted_builder() -> None:

@@ -38,7 +38,6 @@ from fdir.netem.errors import NetSpecError
 from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
     Event,
-    Input,
     Measurements,
     Message,
     NetCommand,
@@ -47,6 +46,7 @@ from fdir.netem.wire import (
     Report,
     Status,
     YHat,
+    trusted_input,
     trusted_yhat,
 )
 from fdir.netem.zenoh_transport import ZenohTransport
@@ -323,8 +323,7 @@ class AgentProcess(ProcessBase):
             if trace is not None:
                 trace.step(k, x_m, used_steps(received), brain, res.u)
             # Our own values: built without pydantic's validation (the receiver validates).
-            transport.publish(input_key, Input.model_construct(sender=i, seq=k, stamp=t,
-                                                               step=k, u=res.u))
+            transport.publish(input_key, trusted_input(i, k, t, k, res.u))
             transport.publish(yhat_key, self._yhat(brain, k + 1, t + dt))
             if record:
                 phi_hat[k] = brain.phi_hat
