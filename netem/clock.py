@@ -165,19 +165,20 @@ class RealtimeClock(Clock):
         loop = self._loop
         target = self.target(k)
         delay = target - loop.time()
-        if delay > 0:
-            if self.block and delay <= BLOCK_MAX_S:
-                # The thread sleeps in the kernel (the GIL released: zenoh's threads run
-                # meanwhile); then the loop gets one pass if it has work (callbacks handed
-                # to it, a timer due) or has not had one for YIELD_EVERY_S (signals, I/O).
-                # A pass costs about as much as the sleep itself here, so not every tick.
+        if self.block and delay <= BLOCK_MAX_S:
+            # The thread sleeps in the kernel (the GIL released: zenoh's threads run
+            # meanwhile); then the loop gets one pass if it has work (callbacks handed to
+            # it, a timer due) or has not had one for YIELD_EVERY_S (signals, I/O), also
+            # on a late tick. A pass costs about as much as the sleep itself here, so not
+            # every tick.
+            if delay > 0:
                 time.sleep(delay)
-                now = loop.time()
-                if now >= self._next_yield or _loop_has_work(loop, now):
-                    self._next_yield = now + YIELD_EVERY_S
-                    await asyncio.sleep(0)
-            else:
-                await asyncio.sleep(delay)
+            now = loop.time()
+            if now >= self._next_yield or _loop_has_work(loop, now):
+                self._next_yield = now + YIELD_EVERY_S
+                await asyncio.sleep(0)
+        elif delay > 0:
+            await asyncio.sleep(delay)
         late = loop.time() - target
         if late < 0.0:
             late = 0.0
