@@ -360,6 +360,7 @@ class EmulatedTransport:
             if msg.step > link.max_step:
                 link.max_step = msg.step
             ideal = link.ideal
+            targets: tuple[_LocalSub, ...] | None = None
             if ideal and self._use_stamp:
                 # The common case: no draws (an ideal link consumes no random numbers, so
                 # runs stay reproducible), one delivery at the stamp's step.
@@ -367,9 +368,21 @@ class EmulatedTransport:
                 link.in_flight += 1
                 self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True),
                                         (src,))
+            elif ideal:
+                # Delivered now, from here (_deliver's bookkeeping, under the same lock).
+                link.delivered += 1
+                if seq < link.max_delivered_seq:
+                    link.out_of_order += 1
+                else:
+                    link.max_delivered_seq = seq
+                targets = self._routes.get(key)
         if ideal:
             if not self._use_stamp:
-                self._deliver(link, key, msg, False)
+                if targets is None:
+                    self._dispatch(key, msg)
+                else:
+                    for sub in targets:
+                        sub.callback(key, msg)
             for fn in self._listeners:
                 fn(src, msg)
             return

@@ -140,6 +140,24 @@ def test_asyncio_scheduler_and_stream() -> None:
     assert asyncio.run(main()) == [0, 1, 2]
 
 
+def test_ideal_link_on_arrival_delivers_at_once_and_counts() -> None:
+    """Realtime's common case (arrival clock, ideal link): each y_hat is delivered from the
+    arrival itself, in arrival order, and counted (an older one after a newer: out of
+    order), the same counters as any other delivery."""
+    bus = MemoryBus()
+    rx = EmulatedTransport(bus.transport(wire=True), team=T, robot=1, scheduler=Clock(),
+                           clock="arrival", sources=[2])
+    got: list[int] = []
+    rx.subscribe(keys.yhat(T, 2), lambda _k, m: got.append(m.seq))
+    tx = bus.transport()
+    for k in (0, 1, 3, 2, 4):
+        tx.publish(keys.yhat(T, 2), _yhat(2, k))
+    assert got == [0, 1, 3, 2, 4]
+    c = rx.counters()["2>1"]
+    assert (c.sent, c.arrived, c.delivered, c.out_of_order, c.in_flight, c.dropped) == (
+        5, 5, 5, 1, 0, 0)
+
+
 def test_blocking_realtime_clock_still_runs_the_loop() -> None:
     """block=True (a process that owns its loop) sleeps to each tick outside the loop, yet
     what other threads hand the loop, and its timers, still run between ticks; a wait
