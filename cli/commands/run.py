@@ -14,7 +14,7 @@ import typer
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import TopologyKind
 from fdir.cli.launch.launcher import LauncherError, needs_calibration
-from fdir.cli.procs.runspec import Mode
+from fdir.cli.procs.runspec import Mode, after_tables
 from fdir.cli.record.trace import RunTrace
 from fdir.cli.runners.distributed import DistributedRunError, run_distributed
 from fdir.cli.runners.inprocess import run_inprocess
@@ -82,6 +82,16 @@ HealOpt = Annotated[
     bool | None,
     typer.Option("--heal/--no-heal", help="neighbours of a removed robot connect to each other"),
 ]
+class RejoinRule(StrEnum):
+    REFUSE = "refuse"
+    REJOIN = "rejoin"
+
+
+RejoinOpt = Annotated[
+    RejoinRule | None,
+    typer.Option("--rejoin", help="a robot excluded for a communication fault that comes back "
+                 "is refused or rejoins (default: the scenario file's team.rejoin)"),
+]
 JsonOpt = Annotated[
     bool, typer.Option("--json", help="print one JSON object on stdout, nothing else")
 ]
@@ -99,6 +109,7 @@ def _load(
     net: list[str] | None = None,
     resize: ResizePolicy | None = None,
     heal: bool | None = None,
+    rejoin: RejoinRule | None = None,
 ) -> Scenario:
     try:
         sc = load_scenario(path)
@@ -114,6 +125,7 @@ def _load(
             net=net or (),
             resize=None if resize is None else resize.value,
             heal=heal,
+            rejoin=None if rejoin is None else rejoin.value,
         )
     except ScenarioError as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
@@ -130,7 +142,9 @@ def _say(line: str) -> None:
 
 def _cal_runs(sc: Scenario) -> int:
     th = sc.thresholds
-    return th.seeds if isinstance(th, CalibratedThresholds) else 0
+    if not isinstance(th, CalibratedThresholds):
+        return 0
+    return th.seeds * (1 + sc.team.robots) if th.after_resize == "calibrate" else th.seeds
 
 
 @app.command("run")
@@ -146,6 +160,7 @@ def run(
     net: NetOpt = None,
     resize: ResizeOpt = None,
     heal: HealOpt = None,
+    rejoin: RejoinOpt = None,
     mode: Annotated[
         RunMode,
         typer.Option(
@@ -172,7 +187,7 @@ def run(
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
     sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net,
-               resize, heal)
+               resize, heal, rejoin)
     if secure and mode is RunMode.INPROCESS:
         err.print("[red]error:[/red] --secure is for --mode lockstep or realtime (processes "
                   "over zenoh); an in-process run has no network to secure",
@@ -231,6 +246,7 @@ def run(
                     speed=speed,
                     port=port or free_port(),
                     thresholds_source=next(iter(thresholds.values())).source,
+                    thresholds_after=after_tables(thresholds),
                     progress=progress,
                     record_dir=Path(record_dir.name) if record_dir is not None else None,
                     secure=secure,
