@@ -765,6 +765,29 @@ def _fast_vector(v: object, lim: Limits) -> FloatArray | None:
     return None
 
 
+def _fast_matrix(v: object, rows: int, lim: Limits) -> FloatArray | None:
+    """A ``rows`` x dim matrix of finite floats as ``[[rows, dim], bytes]``, else None."""
+    if type(v) is list and len(v) == 2:
+        shape, data = v
+        if type(shape) is list and len(shape) == 2 and type(data) is bytes:
+            r, c = shape
+            if (r == rows and type(c) is int and 1 <= c <= _MAX_DIM
+                    and (lim.dim is None or c == lim.dim) and len(data) == 8 * r * c
+                    and _finite(data, r * c)):
+                return np.frombuffer(data, dtype="<f8").reshape(r, c)
+    return None
+
+
+def _increasing_ids(xs: list[Any], lim: Limits) -> bool:
+    """Robot ids (ints), strictly increasing, within 1..max_robot (an empty list is)."""
+    prev = 0
+    for x in xs:
+        if type(x) is not int or x <= prev:
+            return False
+        prev = x
+    return prev <= lim.max_robot
+
+
 def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
     head = _fast_header(o, 11) if len(o) != 8 else _fast_header(o, 8)
     if head is None:
@@ -791,12 +814,7 @@ def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
             if type(robot) is not int or robot <= prev or type(ids) is not list:
                 return None
             prev = robot
-            p = 0
-            for x in ids:
-                if type(x) is not int or x <= p:
-                    return None
-                p = x
-            if p > lim.max_robot:
+            if not _increasing_ids(ids, lim):
                 return None
             out.append((robot, tuple(ids)))
         if prev > lim.max_robot:
@@ -805,31 +823,14 @@ def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
     for h in heard:
         if not (type(h) is float or type(h) is int) or not math.isfinite(h):
             return None
-    prev = 0
-    for x in links:
-        if type(x) is not int or x <= prev or x == sender:
-            return None
-        prev = x
-    if prev > lim.max_robot:
+    if (not _increasing_ids(links, lim) or sender in links
+            or not _increasing_ids(members, lim)):
         return None
-    prev = 0
-    for x in members:
-        if type(x) is not int or x <= prev:
-            return None
-        prev = x
-    if prev > lim.max_robot or type(y) is not list or len(y) != 2:
-        return None
-    shape, data = y
-    if type(shape) is not list or len(shape) != 2 or type(data) is not bytes:
-        return None
-    r, c = shape
-    if not (r == len(members) and type(c) is int and 1 <= c <= _MAX_DIM
-            and (lim.dim is None or c == lim.dim) and len(data) == 8 * r * c
-            and _finite(data, r * c)):
+    y_hat = _fast_matrix(y, len(members), lim)
+    if y_hat is None:
         return None
     return _build(YHat, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
-                         "step": step, "members": tuple(members),
-                         "y_hat": np.frombuffer(data, dtype="<f8").reshape(r, c),
+                         "step": step, "members": tuple(members), "y_hat": y_hat,
                          "verdicts": fast_verdicts, "heard": tuple(map(float, heard)),
                          "links": tuple(links)})
 
@@ -852,27 +853,14 @@ def _fast_measurements(o: list[Any], lim: Limits) -> Message | None:
     if head is None or head[0] != 0:
         return None
     ids, x = o[6], o[7]
-    if type(ids) is not list or not ids:
+    if type(ids) is not list or not ids or not _increasing_ids(ids, lim):
         return None
-    prev = 0
-    for v in ids:
-        if type(v) is not int or v <= prev:
-            return None
-        prev = v
-    if prev > lim.max_robot or type(x) is not list or len(x) != 2:
-        return None
-    shape, data = x
-    if type(shape) is not list or len(shape) != 2 or type(data) is not bytes:
-        return None
-    r, c = shape
-    if not (r == len(ids) and type(c) is int and 1 <= c <= _MAX_DIM
-            and (lim.dim is None or c == lim.dim) and len(data) == 8 * r * c
-            and _finite(data, r * c)):
+    x_m = _fast_matrix(x, len(ids), lim)
+    if x_m is None:
         return None
     _, seq, stamp, step = head
     return _build(Measurements, {"version": WIRE_VERSION, "sender": 0, "seq": seq,
-                                 "stamp": stamp, "step": step, "ids": tuple(ids),
-                                 "x_m": np.frombuffer(data, dtype="<f8").reshape(r, c)})
+                                 "stamp": stamp, "step": step, "ids": tuple(ids), "x_m": x_m})
 
 
 def trusted_measurements(seq: int, stamp: float, step: int, ids: tuple[int, ...],
