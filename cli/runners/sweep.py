@@ -452,19 +452,13 @@ def _row(
     else:
         win_sc = sc.model_copy(update={"duration": end})
         centroid, formation = task_errors(win_sc, res, min(settings.window_s, end))
+
     def rel(v: float | None) -> float | None:
         return None if v is None else round(v, 4)
 
     return {
         "key": f"{group.key}_s{seed}",
-        "group": group.key,
-        "cell": group.cell.key,
-        "delay_ms": group.cell.delay_ms,
-        "loss_pct": group.cell.loss_pct,
-        "jitter_ms": group.cell.jitter_ms,
-        "burst": group.cell.burst,
-        "policy": group.policy,
-        "margin": group.margin,
+        **group_fields(group),
         "seed": seed,
         "fault_t": t_fault,
         "faulty": sorted(faulty),
@@ -498,14 +492,9 @@ RATE_METRICS = ("false_alarm_rate", "correct_isolation_rate", "consistency_rate"
 TIME_METRICS = ("first_isolation", "last_isolation", "resized_all")
 
 
-def _rate(rows: list[dict[str, Any]], key: str) -> float | None:
-    vals = [r[key] for r in rows if r[key] is not None]
-    return sum(bool(v) for v in vals) / len(vals) if vals else None
-
-
-def aggregate(group: Group, rows: list[dict[str, Any]]) -> dict[str, Any]:
-    n = len(rows)
-    out: dict[str, Any] = {
+def group_fields(group: Group) -> dict[str, Any]:
+    """The columns that name a row's group: its network condition, policy and margin."""
+    return {
         "group": group.key,
         "cell": group.cell.key,
         "delay_ms": group.cell.delay_ms,
@@ -514,6 +503,18 @@ def aggregate(group: Group, rows: list[dict[str, Any]]) -> dict[str, Any]:
         "burst": group.cell.burst,
         "policy": group.policy,
         "margin": group.margin,
+    }
+
+
+def _rate(rows: list[dict[str, Any]], key: str) -> float | None:
+    vals = [r[key] for r in rows if r[key] is not None]
+    return sum(bool(v) for v in vals) / len(vals) if vals else None
+
+
+def aggregate(group: Group, rows: list[dict[str, Any]]) -> dict[str, Any]:
+    n = len(rows)
+    out: dict[str, Any] = {
+        **group_fields(group),
         "runs": n,
         "false_alarm_rate": sum(r["false_alarms"] > 0 for r in rows) / n,
         "false_alarms": sum(r["false_alarms"] for r in rows),
