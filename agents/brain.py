@@ -786,7 +786,8 @@ class Brain:
                window: float) -> Note:
         """This robot, excluded and back, is a member again from ``t`` (the caller agreed
         it with the team). Every decision is forgotten; the members are those its
-        neighbours hold, plus itself; each other block is the mean of the neighbours' rows
+        neighbours hold (those of its neighbours that the others still hold), plus itself;
+        each other block is the mean of the neighbours' rows
         for it (aligned by id; its own old row if none holds it); its own block is
         y_i = x_{i,m} with U_i = 0; the local accommodation (15)-(18) starts again from
         x_{i,m}. For ``window`` seconds a neighbour's estimate without its block does not
@@ -794,7 +795,12 @@ class Brain:
         x0 = np.asarray(x_m, dtype=np.float64)
         if x0.shape != (self.dim,):
             raise BrainError(f"x_m must have shape ({self.dim},), got {x0.shape}")
-        got = [e for j in self._topology_neighbours if (e := received.get(j)) is not None]
+        heard = {j: e for j in self._topology_neighbours if (e := received.get(j)) is not None}
+        # A neighbour that the other neighbours no longer hold (excluded meanwhile: a robot
+        # that learnt it was excluded parks and may still hold the whole team) does not
+        # speak for the team's members.
+        got = [e for j, e in heard.items()
+               if all(j in o.members for k, o in heard.items() if k != j)] or list(heard.values())
         members = tuple(sorted({q for e in got for q in e.members} | {self.id}))
         bad = [q for q in members if q not in self.thresholds.constant]
         if bad:

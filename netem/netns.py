@@ -218,6 +218,14 @@ class Lab:
 # ---- processes on the lab's hosts ------------------------------------------------------------
 
 
+def niced(argv: list[str], nice: int) -> list[str]:
+    """``argv`` run with its niceness changed by ``nice`` (``nice -n``; negative needs
+    root). The hosts of a lab share this machine's CPUs, which real hosts would not: a
+    lab's processes given priority over the machine's other work behave like processes on
+    hosts of their own, whatever else runs here."""
+    return argv if nice == 0 else ["nice", "-n", str(nice), *argv]
+
+
 @dataclass
 class Proc:
     name: str
@@ -275,13 +283,14 @@ class Procs:
     procs: list[Proc] = field(default_factory=list)
 
     def start(self, name: str, host: str, command: Sequence[str], *, pipe: bool = False,
-              env: dict[str, str] | None = None) -> Proc:
+              env: dict[str, str] | None = None, nice: int = 0) -> Proc:
         """Start ``command`` on ``host`` (``pipe``: its stdout is a pipe, for a
-        :class:`LineReader`; otherwise it goes to the log with stderr)."""
+        :class:`LineReader`; otherwise it goes to the log with stderr). ``nice``: its
+        scheduling niceness relative to ours (see :func:`niced`)."""
         log_path = self.log_dir / f"{name.replace(' ', '-')}.log"
         with log_path.open("ab") as log:
             p = subprocess.Popen(
-                self.lab.argv(host, command), stdin=subprocess.DEVNULL,
+                niced(self.lab.argv(host, command), nice), stdin=subprocess.DEVNULL,
                 stdout=subprocess.PIPE if pipe else log, stderr=log,
                 start_new_session=True, env=env,
             )

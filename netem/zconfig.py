@@ -27,6 +27,18 @@ _LOOPBACK = {"127.0.0.1", "localhost", "[::1]"}
 
 
 LEASE_KEY = "transport/link/tx/lease"  # ms, zenoh 1.x
+KEEP_ALIVE_KEY = "transport/link/tx/keep_alive"  # keep-alive messages per lease
+# The longest a session waits between two messages on an idle link. zenoh also uses it as
+# the time it gives a link it is closing to flush what is queued for it: a router that drops
+# a dead host (its lease ran out) keeps that host's liveliness tokens that long more. With
+# zenoh's 4 a lease, a router with a 4 s lease withdrew a pulled cable's tokens 1 s late.
+KEEP_ALIVE_INTERVAL_MS = 100
+
+
+def keep_alive(lease_ms: int) -> int:
+    """zenoh's ``keep_alive`` (messages a lease) for a keep-alive interval of at most
+    :data:`KEEP_ALIVE_INTERVAL_MS` (and zenoh's own 4 a lease at least)."""
+    return max(4, -(-lease_ms // KEEP_ALIVE_INTERVAL_MS))
 
 
 class Mode(StrEnum):
@@ -118,6 +130,13 @@ class ZenohSettings(BaseModel):
             for key, value in explicit.items():
                 conf.insert_json5(key, json.dumps(value))
         except zenoh.ZError as exc:
+            raise ZenohConfigError(f"zenoh config: {exc}") from exc
+        try:
+            if KEEP_ALIVE_KEY not in explicit and (
+                    conf.get_json(KEEP_ALIVE_KEY) == pristine.get_json(KEEP_ALIVE_KEY)):
+                conf.insert_json5(KEEP_ALIVE_KEY, json.dumps(keep_alive(
+                    int(json.loads(conf.get_json(LEASE_KEY))))))
+        except (zenoh.ZError, TypeError, ValueError) as exc:
             raise ZenohConfigError(f"zenoh config: {exc}") from exc
         if not self.allow_remote:
             self._check_conf_local(conf)

@@ -31,6 +31,13 @@ from fdir.netem.netns import Lab, LineReader, Proc, Procs
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 FDIR = [sys.executable, "-m", "fdir.cli"]
+# The lab's processes run at this niceness (root: the tests need it for namespaces anyway).
+# Seven hosts share two cores here with whatever else the machine runs; real hosts have
+# their own. At the same priority, a busy machine (load 11-23) made the realtime team
+# act on stale data and diverge before anything was tested; with it, the lab's processes
+# get the CPU they need first (about one core), as on hosts of their own. What they
+# decide, and when, is still only what their own clocks and messages say.
+NICE = -10
 
 
 def readme_commands() -> list[str]:
@@ -92,9 +99,15 @@ class NsTeam:
     lab: Lab
     procs: Procs
     env: dict[str, str]
+    nice: int = NICE
 
-    def start(self, name: str, host: str, argv: Sequence[str], *, pipe: bool = False) -> Proc:
-        return self.procs.start(name, host, argv, pipe=pipe, env=self.env)
+    def start(self, name: str, host: str, argv: Sequence[str], *, pipe: bool = False,
+              nice: int | None = None) -> Proc:
+        """Start a process on ``host``: a team's process (a router, the plant, a robot) at
+        :data:`NICE`; ``nice=0`` for an observer, which on real machines would not share
+        the robots' CPU either."""
+        return self.procs.start(name, host, argv, pipe=pipe, env=self.env,
+                                nice=self.nice if nice is None else nice)
 
     def router(self, name: str, host: str, argv: Sequence[str], timeout: float = 30.0) -> Proc:
         """Start a router and wait for its "listening" line."""
@@ -108,12 +121,13 @@ class NsTeam:
         ``--watch --json``, run on ``host``."""
         base = command("fdir status", ROUTER=router)
         assert base[-2:] == ["--team", team], base
-        p = self.start("watch", host, [*base, "--watch", "--json"], pipe=True)
+        p = self.start("watch", host, [*base, "--watch", "--json"], pipe=True, nice=0)
         return Watch(p, LineReader(p.popen))
 
     def run(self, host: str, *argvs: Sequence[str], timeout: float = 60.0
             ) -> list[tuple[int, str, str]]:
-        """Run commands on ``host`` side by side; (exit code, stdout, stderr) of each."""
+        """Run commands on ``host`` side by side (a user's commands: not niced, see
+        :meth:`start`); (exit code, stdout, stderr) of each."""
         ps = [subprocess.Popen(self.lab.argv(host, a), stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=self.env,
                                start_new_session=True) for a in argvs]

@@ -16,6 +16,7 @@ import json
 import re
 import time
 from collections.abc import Callable, Sequence
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -34,19 +35,29 @@ HEALTHY = (1, 2, 3, 4)
 
 
 @pytest.fixture(scope="module")
-def scenario(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The paper experiment, shortened, with its thresholds calibrated once here (the
-    processes find them in the session's $FDIR_CACHE instead of calibrating each)."""
+def scenarios(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """The paper experiment, shortened, under each rejoin rule (``[team] rejoin``; the
+    default is "refuse"), with its thresholds calibrated once here (the processes find them
+    in the session's $FDIR_CACHE instead of calibrating each; the rule is not part of the
+    calibration)."""
     text = (ROOT / "scenarios" / "paper_experiment.toml").read_text(encoding="utf-8")
     for old, new in (("t_start = 60.0", "t_start = 3.0"),
                      ("delta_d_max = 18.0", "delta_d_max = 1.0"),
                      ("seeds = 6\n", "seeds = 6\nduration = 20\n")):
         assert old in text, old
         text = text.replace(old, new)
-    path = tmp_path_factory.mktemp("netns") / "lab.toml"
-    path.write_text(text, encoding="utf-8")
-    resolve_thresholds(load_scenario(path))
-    return path
+    d = tmp_path_factory.mktemp("netns")
+    paths = {"refuse": d / "lab.toml", "rejoin": d / "lab-rejoin.toml"}
+    paths["refuse"].write_text(text, encoding="utf-8")
+    ring = 'topology = "ring"\n'
+    assert ring in text
+    paths["rejoin"].write_text(text.replace(ring, ring + 'rejoin = "rejoin"\n'),
+                               encoding="utf-8")
+    for rule, path in paths.items():
+        sc = load_scenario(path)
+        assert sc.team.rejoin == rule
+        resolve_thresholds(sc)
+    return paths
 
 
 def _team_up(t: NsTeam, sc: Path, plant_router: str, robot_router: dict[int, str]) -> None:
@@ -59,6 +70,11 @@ def _team_up(t: NsTeam, sc: Path, plant_router: str, robot_router: dict[int, str
 def _robot(doc: dict[str, Any], i: int) -> dict[str, Any]:
     r: dict[str, Any] = doc.get("robots", {}).get(str(i)) or {}
     return r
+
+
+def _counters(doc: dict[str, Any], i: int) -> dict[str, Any]:
+    c: dict[str, Any] = _robot(doc, i).get("counters") or {}
+    return c
 
 
 def _running(doc: dict[str, Any]) -> bool:
@@ -98,6 +114,49 @@ def _experiment(t: NsTeam, w: Watch) -> None:
         assert decided == {(i, FAULTY)}, (i, decided, _why(t, w))
 
 
+_STAMP = r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) "
+
+
+def _logged_at(log: str, pattern: str) -> float | None:
+    """Wall time of the first log line matching ``pattern`` (the processes' logging
+    stamps, this machine's clock), or None."""
+    m = re.search(_STAMP + pattern, log, flags=re.M)
+    if m is None:
+        return None
+    return datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+
+def _pull_cable(t: NsTeam, w: Watch, robot: int, teammates: Sequence[int],
+                members: Sequence[int]) -> None:
+    """Robot ``robot``'s cable is pulled: its router hears nothing from it for a lease,
+    drops the link and withdraws its liveliness token; every teammate excludes it (its
+    own log says when, measured here from the moment the link went down) and the rest of
+    the ``members`` re-form without it."""
+    host = f"r{robot}"
+    cut = time.time()
+    t.lab.link(host, up=False)
+    assert w.wait_for(lambda d: all(robot in (_robot(d, i).get("isolated") or ())
+                                    for i in teammates), 30), _why(t, w)
+    procs = {p.name: p for p in t.procs.procs}
+    after = {}
+    for i in teammates:
+        at = _logged_at(procs[f"robot {i}"].log(),
+                        rf"fdir\.agent WARNING robot {i}: robot {robot} went silent "
+                        r"\(liveliness lost\)")
+        assert at is not None, (i, _why(t, w))
+        after[i] = round(at - cut, 3)
+    print(f"robot {robot}'s link down: excluded after {after} s (lease {LEASE} s)")
+    # One lease after its last message (zenoh's), plus what the router takes to drop the
+    # link (at most its keep-alive interval, 0.1 s) and each teammate to confirm the loss
+    # (0.2 s) and act on it (one tick): measured 2.3 s. The bound leaves room for a busy
+    # machine; zenoh's default lease alone is 10 s, and before this the same took 3-3.5 s.
+    assert all(LEASE - 0.5 < a < LEASE + 0.75 for a in after.values()), after
+    # Re-formed without it (only that: a realtime team on a busy machine may make more
+    # decisions of its own meanwhile, which this test does not judge).
+    assert w.wait_for(lambda d: all(robot not in (_robot(d, i).get("members") or [robot])
+                                    for i in members), 20), _why(t, w)
+
+
 def _down(t: NsTeam, host: str, router: str, expect: Sequence[str]) -> None:
     [(rc, out, err)] = t.run(host, command("fdir down", ROUTER=router))
     assert rc == 0, out + err
@@ -108,19 +167,19 @@ def _down(t: NsTeam, host: str, router: str, expect: Sequence[str]) -> None:
 
 
 @pytest.mark.timeout(150)
-def test_paper_experiment_across_seven_hosts_status_inject_down(
-        ns_lab: Callable[[Sequence[str]], NsTeam], scenario: Path) -> None:
+def test_paper_experiment_across_seven_hosts_status_inject_a_pulled_cable_refused_down(
+        ns_lab: Callable[[Sequence[str]], NsTeam], scenarios: dict[str, Path]) -> None:
     t = ns_lab(["router", "plant", "r1", "r2", "r3", "r4", "r5"])
     router = t.lab.addr("router")
     t.router("router", "router", command("fdir router", without="--connect", ROUTER=router))
-    _team_up(t, scenario, router, dict.fromkeys(range(1, 6), router))
+    _team_up(t, scenarios["refuse"], router, dict.fromkeys(range(1, 6), router))
     w = t.watch("router", router)
     _experiment(t, w)
 
-    # Side by side (the realtime team does not wait for us): the status, and a fault.
-    (rc, out, err), (irc, iout, ierr), (nrc, nout, nerr) = t.run(
+    # Side by side (the realtime team does not wait for us): the status and the links.
+    (rc, out, err), (nrc, nout, nerr) = t.run(
         "router", [*command("fdir status", ROUTER=router), "--json"],
-        command("fdir inject", ROUTER=router), [*command("fdir net", ROUTER=router), "--json"])
+        [*command("fdir net", ROUTER=router), "--json"])
     assert nrc == 0, nout + nerr
     net = json.loads(nout)
     assert net["settings"]["links"] == [] and len(net["links"]) == 10, net  # ring: 2 x 5
@@ -131,55 +190,75 @@ def test_paper_experiment_across_seven_hosts_status_inject_down(
     for i in HEALTHY:  # (what else a realtime team decides meanwhile is not judged here)
         r = doc["robots"][str(i)]
         assert FAULTY in r["isolated"] and FAULTY not in r["members"], doc["robots"]
+
+    # Robot 4's cable is pulled, then put back: under the default rule ("refuse") it is
+    # refused, says why, and leaves (exit 3); its teammates say they refused it.
+    _pull_cable(t, w, 4, (1, 2, 3, 5), (1, 2, 3))
+    t.lab.link("r4", up=True)
+    robot = {p.name: p for p in t.procs.procs}
+    assert robot["robot 4"].popen.wait(40) == 3, robot["robot 4"].tail()
+    log4 = robot["robot 4"].log()
+    assert "holding until it is back" in log4
+    assert re.search(r"robots \[1, 2, 3, 5\] excluded it while it was cut off: refused "
+                     r"\(rejoin rule 'refuse'\); leaving the team", log4), log4
+    assert w.wait_for(lambda d: all(_robot(d, i).get("members") == [1, 2, 3]
+                                    for i in (1, 2, 3)), 20), _why(t, w)
+
+    # A fault through the router: the plant acts on it (its Truth shows phi_3 on).
+    [(irc, iout, ierr)] = t.run("router", command("fdir inject", ROUTER=router))
     assert irc == 0, iout + ierr
     assert "injected stop on robot 3" in iout
-    # The plant acts on it (its Truth shows phi_3 on).
     assert w.wait_for(lambda d: any("fault acting on robot 3" in e for e in d["events"]), 20), \
         _why(t, w)
 
-    _down(t, "router", router, ["plant", *(f"robot {i}" for i in range(1, 6))])
+    _down(t, "router", router, ["plant", *(f"robot {i}" for i in (1, 2, 3, 5))])
+    for i in (1, 2, 3, 5):
+        assert re.search(r"robot 4 is back \(its liveliness token returned\) but was excluded "
+                         r"at t=[\d.]+: refused \(rejoin rule 'refuse'\)",
+                         robot[f"robot {i}"].log()), robot[f"robot {i}"].tail()
     assert [p.name for p in t.procs.running()] == ["router", "watch"]
 
 
 @pytest.mark.timeout(150)
-def test_two_routers_then_a_robot_host_loses_its_link(
-        ns_lab: Callable[[Sequence[str]], NsTeam], scenario: Path) -> None:
+def test_two_routers_a_pulled_cable_and_the_robot_rejoins(
+        ns_lab: Callable[[Sequence[str]], NsTeam], scenarios: dict[str, Path]) -> None:
     t = ns_lab(["sitea", "siteb", "plant", "r1", "r2", "r3", "r4", "r5"])
     a, b = t.lab.addr("sitea"), t.lab.addr("siteb")
     t.router("router A", "sitea", command("fdir router", without="--connect", ROUTER=a))
     t.router("router B", "siteb", command("fdir router --listen tcp/$ROUTER_B", ROUTER_A=a,
                                           ROUTER_B=b))
-    _team_up(t, scenario, b, {1: a, 2: a, 3: a, 4: b, 5: b})
+    _team_up(t, scenarios["rejoin"], b, {1: a, 2: a, 3: a, 4: b, 5: b})
     w = t.watch("sitea", a)
     _experiment(t, w)
 
-    # Robot 4's cable is pulled: router B hears nothing from it for a lease and withdraws
-    # its liveliness token; robots 1-3 (on router A) exclude it and re-form as a triangle.
-    cut = time.monotonic()
-    t.lab.link("r4", up=False)
-    assert w.wait_for(lambda d: all(4 in (_robot(d, i).get("isolated") or ())
-                                    for i in (1, 2, 3)), 30), _why(t, w)
-    excluded_after = time.monotonic() - cut
-    # Re-formed without robot 4 (only that: a realtime team on a busy machine may make
-    # more decisions of its own meanwhile, which this test does not judge).
-    assert w.wait_for(lambda d: all(4 not in (_robot(d, i).get("members") or [4])
-                                    for i in (1, 2, 3)), 20), _why(t, w)
-    robot = {p.name: p for p in t.procs.procs}
-    for i in (1, 2, 3):
-        assert "robot 4 went silent (liveliness lost)" in robot[f"robot {i}"].log()
-    # zenoh checks a link's silence once per lease, so a dead link goes after one to two
-    # leases; plus the watch's own delays (Status at 5 Hz, a busy machine). Far under
-    # zenoh's default lease of 10 s.
-    assert excluded_after < 2 * LEASE + 3.0, excluded_after
-    print(f"robot 4 excluded {excluded_after:.2f} s after its link went down (lease {LEASE} s)")
-
-    # The link comes back: robot 4 learns it was excluded and is refused (the default).
+    # Robot 4 (on router B) loses its link; robots 1-3 (on router A) and 5 exclude it.
+    _pull_cable(t, w, 4, (1, 2, 3, 5), (1, 2, 3))
+    # The link comes back: under the rule "rejoin" (it was excluded for a communication
+    # fault) robot 4 asks to be taken back and is a member again at every healthy robot.
     t.lab.link("r4", up=True)
-    assert robot["robot 4"].popen.wait(40) == 3, robot["robot 4"].tail()
-    assert "refused (rejoin rule 'refuse'); leaving the team" in robot["robot 4"].log()
-    assert "holding until it is back" in robot["robot 4"].log()
+    back = [1, 2, 3, 4]
 
-    _down(t, "sitea", a, ["plant", *(f"robot {i}" for i in (1, 2, 3, 5))])
+    def member_again(d: dict[str, Any]) -> bool:
+        return int(_counters(d, 4).get("rejoins") or 0) >= 1 and all(
+            _robot(d, i).get("members") == back and 4 not in (_robot(d, i).get("isolated")
+                                                              or ()) for i in back)
+
+    assert w.wait_for(member_again, 40), _why(t, w)
+    # ... and stays one once the warm-up after its return is over (no false alarm).
+    sc = load_scenario(scenarios["rejoin"])
+    t_in = max(float(_counters(w.last, i).get("t") or 0) for i in back)
+    quiet = sc.detection.warmup_s + 1.0
+    assert w.wait_for(lambda d: all(float(_counters(d, i).get("t") or 0) > t_in + quiet
+                                    for i in back), 30), _why(t, w)
+    assert member_again(w.last), _why(t, w)
+    robot = {p.name: p for p in t.procs.procs}
+    assert robot["robot 4"].popen.poll() is None, robot["robot 4"].tail()
+    assert _counters(w.last, 4).get("excluded") is False
+    assert _counters(w.last, 4).get("rejoin") == "rejoin"
+    assert "rejoined the team as a member" in robot["robot 4"].log()
     for i in (1, 2, 3):
-        assert "robot 4 is back" in robot[f"robot {i}"].log(), robot[f"robot {i}"].tail()
+        assert "takes robot 4 back as a member" in robot[f"robot {i}"].log(), \
+            robot[f"robot {i}"].tail()
+
+    _down(t, "sitea", a, ["plant", *(f"robot {i}" for i in range(1, 6))])
     assert sorted(p.name for p in t.procs.running()) == ["router A", "router B", "watch"]

@@ -30,7 +30,13 @@ from typing import Any, Literal
 
 import numpy as np
 from fdir.agents.brain import COMM_CAUSES, Brain, Isolation, Note, Resize
-from fdir.cli.procs.base import RECONNECT_GRACE_S, ProcessBase, TransportFactory, run_process
+from fdir.cli.procs.base import (
+    LOSS_GRACE_S,
+    RECONNECT_GRACE_S,
+    ProcessBase,
+    TransportFactory,
+    run_process,
+)
 from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.record.trace import RobotTrace, est_every, used_steps
@@ -66,6 +72,9 @@ EventKind = Literal["isolate", "resize", "local_fault", "refused", "rejoined", "
 EXIT_REFUSED = 3
 QUERY_TIMEOUT_S = 2.0  # one query to the teammates' queryables
 QUERY_TRIES = 3  # ... asked again while a teammate whose token is up has not answered
+# A teammate's token gone while the plant's is up counts as gone after this long: the
+# burst of undeclarations of a router restart (the plant's among them) takes milliseconds.
+QUICK_LOSS_S = 0.2
 # After it rejoined, a neighbour's estimate without its block is one sent before that
 # neighbour took it back (its first new estimate has to reach them), for this long.
 REJOIN_WINDOW_S = 3.0
@@ -166,6 +175,15 @@ class AgentProcess(ProcessBase):
             self.plant_gone = time.time()
             self.plant_losses += 1
         self.poke()
+
+    def loss_grace(self) -> float:
+        """A teammate's token that goes while the plant's stays is that teammate's own loss
+        (its process, or its host's link after the lease): confirmed after
+        :data:`QUICK_LOSS_S`. When a router restarts (or this host is cut off) every token
+        goes at once, the plant's with them, in the same burst of undeclarations; the
+        plant's loss then holds this robot (no step, no exclusion) and the usual grace
+        applies."""
+        return QUICK_LOSS_S if self.plant_gone is None else LOSS_GRACE_S
 
     def _stop_asked(self) -> None:
         self.stop = True

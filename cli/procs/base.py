@@ -156,7 +156,8 @@ class ProcessBase:
             self._vanished.setdefault(rid, time.time())
             loop = self._loop
             if loop is not None:
-                loop.call_soon_threadsafe(loop.call_later, LOSS_GRACE_S, self._confirm_losses)
+                loop.call_soon_threadsafe(loop.call_later, self.loss_grace(),
+                                          self._confirm_losses)
         self.poke()
 
     def links(self) -> tuple[str, ...]:
@@ -195,14 +196,21 @@ class ProcessBase:
         self._note_links(now)
         ok = (self._connected_since is not None
               and now - self._connected_since >= RECONNECT_GRACE_S)
+        grace = self.loss_grace() - 0.005  # (the timer's clock is not time.time())
         for rid, when in list(self._vanished.items()):
-            if ok and now - when >= LOSS_GRACE_S and rid not in self.alive:
+            if ok and now - when >= grace and rid not in self.alive:
                 del self._vanished[rid]
                 self.gone.setdefault(rid, when)
                 self.on_gone(rid)
         if self._vanished and self._loop is not None:
-            self._loop.call_later(LOSS_GRACE_S / 4, self._confirm_losses)
+            self._loop.call_later(self.loss_grace() / 4, self._confirm_losses)
         self.poke()
+
+    def loss_grace(self) -> float:
+        """How long a teammate's token must stay gone, while this process is connected,
+        before it counts as gone (:data:`LOSS_GRACE_S`; a robot shortens it while it sees
+        the plant)."""
+        return LOSS_GRACE_S
 
     def on_gone(self, robot: int) -> None:
         """A teammate's liveliness token went (called on the callback's thread)."""
