@@ -136,3 +136,26 @@ def test_a_robot_cannot_expect_itself_or_an_unknown_robot() -> None:
         b.expect(1, 1.0)
     with pytest.raises(BrainError, match="no threshold"):
         b.expect(9, 1.0)
+
+
+def test_a_rejoining_robot_takes_no_members_from_an_excluded_neighbour() -> None:
+    """Robot 4 comes back after robot 5 was excluded: robot 5 (its neighbour, parked) still
+    holds the whole team, robot 3 holds (1, 2, 3). The members are robot 3's and its own:
+    a neighbour the other neighbours no longer hold does not speak for the team."""
+    sc = load_scenario("scenarios/team.toml")
+    topo = sc.topology()
+    th = thresholds_from_table(sc, topo, sc.thresholds.values)  # type: ignore[union-attr, arg-type]
+    b = make_brain(sc, topo, 4, th[4], np.zeros(2))
+    assert list(b.neighbours) == [3, 5]
+    r3 = Estimate((1, 2, 3), np.ones((3, 2)), heard=(1.0, 1.0, 1.0))
+    r5 = Estimate((1, 2, 3, 4, 5), np.full((5, 2), 9.0), heard=(1.0,) * 5)
+    b.rejoin(1.0, np.array([0.5, 0.5]), {3: r3, 5: r5}, window=3.0)
+    assert b.members == (1, 2, 3, 4)
+    assert list(b.neighbours) == [3]
+    assert np.allclose(b.y_hat, np.array([[1.0, 1.0], [1.0, 1.0], [1.0, 1.0], [0.5, 0.5]]))
+    # Both neighbours members (the usual return): the members are everything they hold.
+    b = make_brain(sc, topo, 4, th[4], np.zeros(2))
+    r5 = Estimate((1, 2, 3, 5), np.ones((4, 2)), heard=(1.0,) * 4)
+    b.rejoin(1.0, np.array([0.5, 0.5]), {3: Estimate((1, 2, 3, 5), np.ones((4, 2))), 5: r5},
+             window=3.0)
+    assert b.members == (1, 2, 3, 4, 5) and b.neighbours == (3, 5)

@@ -86,6 +86,13 @@ def test_one_wildcard_query_reaches_every_process_and_stop_is_answered(
 def test_lease_setting_reaches_the_zenoh_config() -> None:
     conf = ZenohSettings(lease=2.0).to_config()
     assert conf.get_json("transport/link/tx/lease") == "2000"
+    # A keep-alive every 0.1 s at least: zenoh also gives a link it drops that long to
+    # flush, which delays the withdrawal of a dead host's tokens.
+    assert conf.get_json("transport/link/tx/keep_alive") == "20"
+    assert ZenohSettings().to_config().get_json("transport/link/tx/keep_alive") == "100"
+    assert ZenohSettings(lease=0.2).to_config().get_json("transport/link/tx/keep_alive") == "4"
+    mine = ZenohSettings(lease=2.0, extra={"transport/link/tx/keep_alive": 8}).to_config()
+    assert mine.get_json("transport/link/tx/keep_alive") == "8"
     with pytest.raises(ValueError):
         ZenohSettings(lease=0.0)
 
