@@ -37,7 +37,8 @@ FDIR = [sys.executable, "-m", "fdir.cli"]
 # act on stale data and diverge before anything was tested; with it, the lab's processes
 # get the CPU they need first (about one core), as on hosts of their own. What they
 # decide, and when, is still only what their own clocks and messages say.
-NICE = -10
+# FDIR_NETNS_NICE=0 runs them like everything else.
+NICE = int(os.environ.get("FDIR_NETNS_NICE", "-10"))
 
 
 def readme_commands() -> list[str]:
@@ -100,6 +101,7 @@ class NsTeam:
     procs: Procs
     env: dict[str, str]
     nice: int = NICE
+    watched: Watch | None = None  # the last watch started
 
     def start(self, name: str, host: str, argv: Sequence[str], *, pipe: bool = False,
               nice: int | None = None) -> Proc:
@@ -122,7 +124,8 @@ class NsTeam:
         base = command("fdir status", ROUTER=router)
         assert base[-2:] == ["--team", team], base
         p = self.start("watch", host, [*base, "--watch", "--json"], pipe=True, nice=0)
-        return Watch(p, LineReader(p.popen))
+        self.watched = Watch(p, LineReader(p.popen))
+        return self.watched
 
     def run(self, host: str, *argvs: Sequence[str], timeout: float = 60.0
             ) -> list[tuple[int, str, str]]:

@@ -13,7 +13,10 @@ test fails.
 from __future__ import annotations
 
 import json
+import os
 import re
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Sequence
 from datetime import datetime
@@ -23,8 +26,10 @@ from typing import Any
 import pytest
 from fdir.cli.scenario.calibrate import resolve_thresholds
 from fdir.cli.scenario.model import load_scenario
+from fdir.netem import netns
+from fdir.netem.netns import niced
 
-from tests.netns import NsTeam, Watch, command
+from tests.netns import NICE, NsTeam, Watch, command
 
 pytestmark = pytest.mark.multiprocess
 
@@ -40,6 +45,9 @@ def scenarios(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     default is "refuse"), with its thresholds calibrated once here (the processes find them
     in the session's $FDIR_CACHE instead of calibrating each; the rule is not part of the
     calibration)."""
+    why = netns.unavailable()
+    if why is not None:
+        pytest.skip(f"no network namespaces here: {why}")
     text = (ROOT / "scenarios" / "paper_experiment.toml").read_text(encoding="utf-8")
     for old, new in (("t_start = 60.0", "t_start = 3.0"),
                      ("delta_d_max = 18.0", "delta_d_max = 1.0"),
@@ -53,6 +61,13 @@ def scenarios(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     assert ring in text
     paths["rejoin"].write_text(text.replace(ring, ring + 'rejoin = "rejoin"\n'),
                                encoding="utf-8")
+    # Calibrated in a process of its own, at the lab's priority (a busy machine made this
+    # take a minute at ours); the processes and the checks below read it from the cache.
+    code = ("import sys; from fdir.cli.scenario.calibrate import resolve_thresholds; "
+            "from fdir.cli.scenario.model import load_scenario; "
+            "resolve_thresholds(load_scenario(sys.argv[1]))")
+    subprocess.run(niced([sys.executable, "-c", code, str(paths["refuse"])], NICE),
+                   check=True, timeout=120)
     for rule, path in paths.items():
         sc = load_scenario(path)
         assert sc.team.rejoin == rule
@@ -158,6 +173,9 @@ def _pull_cable(t: NsTeam, w: Watch, robot: int, teammates: Sequence[int],
 
 
 def _down(t: NsTeam, host: str, router: str, expect: Sequence[str]) -> None:
+    late = {i: (c.get("lateness_p50_ms"), c.get("lateness_p99_ms"))
+            for i in range(1, 6) if (c := _counters(t.watched.last if t.watched else {}, i))}
+    print(f"lateness p50/p99 ms per robot: {late}, load {os.getloadavg()[0]:.1f}")
     [(rc, out, err)] = t.run(host, command("fdir down", ROUTER=router))
     assert rc == 0, out + err
     assert "none left" in out, out + err

@@ -58,7 +58,8 @@ def _with_credentials(rs: RunSpec, path: Path | None) -> RunSpec:
 LeaseOpt = Annotated[float | None, typer.Option(
     "--lease", min=0.1, max=3600,
     help="seconds of silence after which a link counts as down (zenoh's lease, 10 s by "
-         "default): a router with --lease 2 withdraws a cut-off host's tokens within 2 s")]
+         "default); it is announced to the other end: a process with --lease 2 whose cable "
+         "is pulled loses its tokens at its router 2 s after its last message")]
 
 
 def _spec(
