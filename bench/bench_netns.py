@@ -6,11 +6,16 @@ the team (`scenarios/team.toml`, realtime, every process with lease L) exactly a
 README's *Across machines* section does, waits until every robot reports, sets robot 4's
 interface down, and reads from the robots' own logs (same machine clock) when each
 teammate excluded it (its liveliness token gone), then sets the link up again and times
-until robot 4 is refused (its process exits with code 3). Every process is reaped and every
+until robot 4 is refused (its process exits with code 3) or, with ``--rule rejoin``, until
+it is a member again (its log says it rejoined). Every process is reaped and every
 namespace deleted, whatever happens.
 
     sudo .venv/bin/python bench/bench_netns.py                 # leases 1, 2, 4 s
     sudo .venv/bin/python bench/bench_netns.py --leases 2,10 --json
+    sudo .venv/bin/python bench/bench_netns.py --leases 2 --rule rejoin
+
+Expected: exclusion one lease after the pull plus about 0.3 s (the router's keep-alive
+interval, 0.1 s, a teammate's 0.2 s confirmation, a tick).
 
 Each row prints the load average: a busy machine delays every figure.
 """
@@ -36,14 +41,17 @@ from fdir.netem.netns import Lab, LineReader, Procs
 
 FDIR = [sys.executable, "-m", "fdir.cli"]
 _SILENT = re.compile(r"^(\S+ \S+) fdir\.agent WARNING robot (\d+): robot 4 went silent")
+_REJOINED = re.compile(r"^(\S+ \S+) fdir\.agent WARNING robot 4: rejoined the team", re.M)
 
 
 @dataclass
 class Row:
     lease_s: float
     excluded_after_s: dict[int, float]  # teammate -> s from the cut to its exclusion
-    refused_after_s: float | None  # s from the link back up to robot 4's exit (code 3)
-    robot4_exit: int | None
+    rule: str
+    back_after_s: float | None  # s from the link back up to robot 4's exit (code 3, refuse)
+    #                             or to its "rejoined" (rejoin)
+    robot4_exit: int | None  # None: still running (as it should under rejoin)
     load: str
 
 
@@ -72,8 +80,12 @@ def _running(doc: dict[str, object]) -> bool:
         (robots.get(str(i)) or {}).get("members") for i in range(1, 6))
 
 
-def run_one(lease: float, workdir: Path) -> Row:
-    sc = str(packaged_scenario("team"))
+def run_one(lease: float, workdir: Path, rule: str) -> Row:
+    text = packaged_scenario("team").read_text(encoding="utf-8")
+    ring = 'topology = "ring"\n'
+    path = workdir / "team.toml"
+    path.write_text(text.replace(ring, f'{ring}rejoin = "{rule}"\n'), encoding="utf-8")
+    sc = str(path)
     lab = Lab.create(["router", "plant", "r1", "r2", "r3", "r4", "r5"], subnet="10.47.90")
     procs = Procs(lab, workdir)
     try:
@@ -110,15 +122,25 @@ def run_one(lease: float, workdir: Path) -> Row:
             time.sleep(0.1)  # polling log files the processes write; not a readiness signal
         back = time.time()
         lab.link("r4", up=True)
-        r4 = by_robot["robot 4"].popen
-        try:
-            code: int | None = r4.wait(30 + 4 * lease)
-            refused: float | None = round(time.time() - back, 3)
-        except subprocess.TimeoutExpired:
-            code, refused = None, None
-            print(f"lease {lease:g} s: robot 4 did not leave after its link came back:\n"
-                  f"{by_robot['robot 4'].tail(8)}", file=sys.stderr)
-        return Row(lease, excluded, refused, code, _load())
+        r4 = by_robot["robot 4"]
+        code: int | None = None
+        after: float | None = None
+        if rule == "refuse":
+            try:
+                code = r4.popen.wait(30 + 4 * lease)
+                after = round(time.time() - back, 3)
+            except subprocess.TimeoutExpired:
+                print(f"lease {lease:g} s: robot 4 did not leave after its link came back:\n"
+                      f"{r4.tail(8)}", file=sys.stderr)
+        else:
+            deadline = time.monotonic() + 30 + 4 * lease
+            while after is None and time.monotonic() < deadline and r4.popen.poll() is None:
+                m = _REJOINED.search(r4.log())
+                if m:
+                    after = round(_stamp(m.group(1)) - back, 3)
+                time.sleep(0.1)  # polling a log file; not a readiness signal
+            code = r4.popen.poll()
+        return Row(lease, excluded, rule, after, code, _load())
     finally:
         procs.reap()
         lab.close()
@@ -131,6 +153,8 @@ def _load() -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--leases", default="1,2,4", help="client leases in s, comma-separated")
+    ap.add_argument("--rule", choices=("refuse", "rejoin"), default="refuse",
+                    help="the scenario's [team] rejoin rule (default: refuse)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     why = netns.unavailable()
@@ -145,21 +169,24 @@ def main() -> int:
         for n, lease in enumerate(float(x) for x in args.leases.split(",")):
             d = Path(tmp) / f"run{n}"
             d.mkdir()
-            row = run_one(lease, d)
+            row = run_one(lease, d, args.rule)
             rows.append(row)
             if not args.json:
                 ex = row.excluded_after_s
                 worst = max(ex.values()) if ex else float("nan")
                 print(f"lease {lease:4g} s: robot 4 excluded by {sorted(ex)} after "
                       f"{min(ex.values()) if ex else float('nan'):.2f}..{worst:.2f} s "
-                      f"({worst / lease:.2f} leases); link back -> refused after "
-                      f"{row.refused_after_s} s (exit {row.robot4_exit})   load {row.load}",
+                      f"({worst / lease:.2f} leases, {worst - lease:+.2f} s); link back -> "
+                      f"{'refused' if args.rule == 'refuse' else 'rejoined'} after "
+                      f"{row.back_after_s} s (exit {row.robot4_exit})   load {row.load}",
                       flush=True)
     if args.json:
         print(json.dumps([asdict(r) for r in rows]))
-    ok = all(len(r.excluded_after_s) == 4 and r.robot4_exit == 3 for r in rows)
+    ok = all(len(r.excluded_after_s) == 4 and r.back_after_s is not None
+             and r.robot4_exit == (3 if r.rule == "refuse" else None) for r in rows)
     if not ok:
-        print("bench_netns: some run did not exclude and refuse robot 4 (see rows)",
+        print(f"bench_netns: some run did not exclude robot 4 and then "
+              f"{'refuse' if args.rule == 'refuse' else 're-admit'} it (see rows)",
               file=sys.stderr)
     return 0 if ok else 1
 
