@@ -41,6 +41,7 @@ from fdir.netem.netns import Lab, LineReader, Procs
 
 FDIR = [sys.executable, "-m", "fdir.cli"]
 _SILENT = re.compile(r"^(\S+ \S+) fdir\.agent WARNING robot (\d+): robot 4 went silent")
+_DROPS = re.compile(r"^(\S+ \S+) fdir\.agent INFO robot (\d+) drops robot 4 at")
 _REJOINED = re.compile(r"^(\S+ \S+) fdir\.agent WARNING robot 4: rejoined the team", re.M)
 
 
@@ -48,6 +49,7 @@ _REJOINED = re.compile(r"^(\S+ \S+) fdir\.agent WARNING robot 4: rejoined the te
 class Row:
     lease_s: float
     excluded_after_s: dict[int, float]  # teammate -> s from the cut to its exclusion
+    reformed_after_s: dict[int, float]  # teammate -> s from the cut to its resize without 4
     rule: str
     back_after_s: float | None  # s from the link back up to robot 4's exit (code 3, refuse)
     #                             or to its "rejoined" (rejoin)
@@ -112,13 +114,15 @@ def run_one(lease: float, workdir: Path, rule: str) -> Row:
         lab.link("r4", up=False)
         by_robot = {p.name: p for p in procs.procs}
         excluded: dict[int, float] = {}
+        reformed: dict[int, float] = {}
         deadline = time.monotonic() + 10 * lease + 20
-        while len(excluded) < 4 and time.monotonic() < deadline:
+        while (len(excluded) < 4 or len(reformed) < 4) and time.monotonic() < deadline:
             for i in (1, 2, 3, 5):
                 for ln in by_robot[f"robot {i}"].log().splitlines():
-                    m = _SILENT.match(ln)
-                    if m and i not in excluded:
-                        excluded[i] = round(_stamp(m.group(1)) - cut, 3)
+                    for pat, got in ((_SILENT, excluded), (_DROPS, reformed)):
+                        m = pat.match(ln)
+                        if m and i not in got:
+                            got[i] = round(_stamp(m.group(1)) - cut, 3)
             time.sleep(0.1)  # polling log files the processes write; not a readiness signal
         back = time.time()
         lab.link("r4", up=True)
@@ -140,7 +144,7 @@ def run_one(lease: float, workdir: Path, rule: str) -> Row:
                     after = round(_stamp(m.group(1)) - back, 3)
                 time.sleep(0.1)  # polling a log file; not a readiness signal
             code = r4.popen.poll()
-        return Row(lease, excluded, rule, after, code, _load())
+        return Row(lease, excluded, reformed, rule, after, code, _load())
     finally:
         procs.reap()
         lab.close()
@@ -176,7 +180,9 @@ def main() -> int:
                 worst = max(ex.values()) if ex else float("nan")
                 print(f"lease {lease:4g} s: robot 4 excluded by {sorted(ex)} after "
                       f"{min(ex.values()) if ex else float('nan'):.2f}..{worst:.2f} s "
-                      f"({worst / lease:.2f} leases, {worst - lease:+.2f} s); link back -> "
+                      f"({worst / lease:.2f} leases, {worst - lease:+.2f} s), re-formed "
+                      f"without it after {max(row.reformed_after_s.values(), default=0):.2f} s"
+                      f"; link back -> "
                       f"{'refused' if args.rule == 'refuse' else 'rejoined'} after "
                       f"{row.back_after_s} s (exit {row.robot4_exit})   load {row.load}",
                       flush=True)
