@@ -6,23 +6,18 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import multiprocessing
-import os
 from collections.abc import Callable, Iterable
 from typing import Any, TypeVar
 
+from fdir.cli.scenario.calibrate import calibration_jobs
+
 T = TypeVar("T")
-
-
-def jobs() -> int:
-    env = os.environ.get("FDIR_JOBS", "")
-    n = os.cpu_count() or 1
-    return max(1, min(n, int(env))) if env.isdigit() and int(env) > 0 else n
 
 
 def pmap(fn: Callable[..., T], calls: Iterable[tuple[Any, ...]]) -> list[T]:
     """``[fn(*args) for args in calls]``, on a spawn process pool when there are cores."""
     todo = list(calls)
-    n = min(jobs(), len(todo))
+    n = calibration_jobs(len(todo))  # one per core, at most one per call; FDIR_JOBS caps it
     if n <= 1:
         return [fn(*args) for args in todo]
     with cf.ProcessPoolExecutor(max_workers=n,
