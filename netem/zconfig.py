@@ -70,9 +70,10 @@ class ZenohSettings(BaseModel):
     multicast_scouting: bool = False
     config_file: Path | None = None
     allow_remote: bool = False
-    # Seconds without a message after which this session drops a link (zenoh 1.x
-    # ``transport/link/tx/lease``, 10 s by default): how soon a router notices a host whose
-    # cable was pulled and withdraws its liveliness tokens. None: zenoh's (or the file's).
+    # This session's lease (zenoh 1.x ``transport/link/tx/lease``, 10 s by default): it is
+    # announced to the other end of each link, which drops the link after that long without
+    # a message from this session. So a host's own lease is how soon its router notices that
+    # its cable was pulled and withdraws its liveliness tokens. None: zenoh's (or the file's).
     lease: float | None = Field(None, gt=0.05, le=3600.0)
     extra: dict[str, Any] = {}
 
