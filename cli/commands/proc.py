@@ -40,19 +40,41 @@ RemoteOpt = Annotated[bool, typer.Option("--allow-remote", help="allow non-loopb
 ForeverOpt = Annotated[bool, typer.Option("--until-stopped", help="realtime: run until stopped")]
 CredsOpt = Annotated[Path | None, typer.Option(
     "--credentials", help="this process's credentials file (a secure team: fdir router --secure)")]
+TlsOpt = Annotated[bool, typer.Option(
+    "--tls", help="with --credentials: connect over mutual TLS (tls/HOST:PORT endpoints) with "
+    "the certificate named in the credentials file (fdir router --secure --tls)")]
 
 
-def _with_credentials(rs: RunSpec, path: Path | None) -> RunSpec:
-    """The spec with this process's zenoh user and password (a --secure team)."""
+def _usage(message: str) -> typer.Exit:
+    typer.echo(f"error: {message}", err=True)
+    return typer.Exit(code=2)
+
+
+def _with_credentials(rs: RunSpec, path: Path | None, tls: bool = False) -> RunSpec:
+    """The spec with this process's zenoh user and password (a --secure team), and with
+    ``tls`` its certificate; a TLS team's endpoints must all be ``tls/``, so no link goes
+    out in the clear by mistake."""
+    plain = [e for e in rs.zenoh.connect if not e.startswith("tls/")]
     if path is None:
+        if tls:
+            raise _usage("--tls needs --credentials FILE (the certificate is named there)")
         return rs
     from fdir.cli.launch.secure import Credential
 
     try:
         cred = Credential.read(path)
+        if tls:
+            if cred.tls is None:
+                raise ValueError(f"{path} names no TLS certificate: its team's credentials "
+                                 "were made without --tls (fdir router --secure --tls)")
+            cred.tls.check()
+            if plain or not rs.zenoh.connect:
+                raise ValueError(f"--tls: connect to the router's tls/ endpoint (e.g. --connect "
+                                 f"tls/HOST:7447), not {', '.join(plain) or 'nothing'}")
+        elif cred.tls is not None and len(plain) < len(rs.zenoh.connect):
+            raise ValueError("a tls/ endpoint with a TLS team's credentials: give --tls")
     except ValueError as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(code=2) from None
+        raise _usage(str(exc)) from None
     zs = rs.zenoh.model_copy(update={"extra": {**rs.zenoh.extra, **cred.zenoh_extra()}})
     return rs.model_copy(update={"zenoh": zs})
 LeaseOpt = Annotated[float | None, typer.Option(
@@ -130,13 +152,14 @@ def agent(
     allow_remote: RemoteOpt = False,
     until_stopped: ForeverOpt = False,
     credentials: CredsOpt = None,
+    tls: TlsOpt = False,
     lease: LeaseOpt = None,
 ) -> None:
     """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped.
     Exit code 3: its link was down, the team excluded it meanwhile and refused it back."""
     options = dict(locals())
-    del options["robot"], options["credentials"]
-    rs = _with_credentials(_spec(**options), credentials)
+    del options["robot"], options["credentials"], options["tls"]
+    rs = _with_credentials(_spec(**options), credentials, tls)
     _logging()
     from fdir.cli.procs.agent import main
 
@@ -162,12 +185,13 @@ def plant(
     allow_remote: RemoteOpt = False,
     until_stopped: ForeverOpt = False,
     credentials: CredsOpt = None,
+    tls: TlsOpt = False,
     lease: LeaseOpt = None,
 ) -> None:
     """Run the plant (dynamics, measurement noise, faults) until the run ends or it is stopped."""
     options = dict(locals())
-    del options["credentials"]
-    rs = _with_credentials(_spec(**options), credentials)
+    del options["credentials"], options["tls"]
+    rs = _with_credentials(_spec(**options), credentials, tls)
     _logging()
     from fdir.cli.procs.plant import main
 
@@ -194,6 +218,14 @@ def router(
     connect: Annotated[list[str] | None, typer.Option(
         "--connect", help="another router to join (repeatable): a team over two sites")] = None,
     lease: LeaseOpt = None,
+    tls: Annotated[bool, typer.Option(
+        "--tls", help="with --secure: listen on tls/ only (default tls/127.0.0.1:7447) and "
+        "require a certificate of the team's CA from every process (mutual TLS); the "
+        "certificates are made with the credentials")] = False,
+    tls_name: Annotated[list[str] | None, typer.Option(
+        "--tls-name", help="--tls: a host name or address the other machines reach this "
+        "router by, for its certificate (repeatable; loopback, this host's name and the "
+        "--listen hosts are always in it)")] = None,
 ) -> None:
     """Run a Zenoh router (embedded, no other binary) for processes on several machines."""
     import signal
@@ -204,10 +236,25 @@ def router(
     from fdir.netem.zenoh_transport import ZenohTransport
 
     extra: dict[str, object] = {}
+    if (tls or tls_name) and not secure:
+        raise _usage("--tls is an option of --secure (the certificates are among the "
+                     "team's credentials)")
+    if tls_name and not tls:
+        raise _usage("--tls-name is for --tls")
+    listen = list(listen or (f"{'tls' if tls else 'tcp'}/127.0.0.1:7447",))
+    if tls:
+        plain = [e for e in listen if not e.startswith("tls/")]
+        if plain:
+            raise _usage(f"--tls: every --listen endpoint must be tls/ (a {plain[0]} beside "
+                         "it would let processes in without a certificate)")
+        if connect:
+            raise _usage("--tls with --connect (a router joining another) is not supported; "
+                         "run the team on one router")
     if secure:
         if credentials is None:
             typer.echo("error: --secure needs --credentials DIR", err=True)
             raise typer.Exit(code=2)
+        fresh = False
         try:
             if (credentials / "team.json").is_file():
                 tc = TeamCredentials.open(credentials)
@@ -220,21 +267,30 @@ def router(
                     typer.echo(f"error: {credentials} holds no credentials yet: give --team "
                                "and --robots to create them", err=True)
                     raise typer.Exit(code=2)
-                tc = TeamCredentials.create(team, range(1, robots + 1), credentials)
-                typer.echo(f"credentials for team {team!r} written to {credentials}: give "
-                           "each process only its own file (--credentials):")
+                tc = TeamCredentials.create(team, range(1, robots + 1), credentials, tls=tls)
+                fresh = True
+            if tls and not tc.tls:
+                tc = tc.with_tls()
+                fresh = True
+            elif tc.tls and not tls:
+                raise ValueError(f"{credentials} holds the TLS certificates of team "
+                                 f"{tc.team!r}: give --tls (its processes connect with --tls)")
+            if fresh:
+                what = "credentials and TLS certificates" if tc.tls else "credentials"
+                typer.echo(f"{what} for team {tc.team!r} written to {tc.directory}: give each "
+                           "process only its own files (--credentials is the .json):")
                 for user in tc.users:
-                    typer.echo(f"  {user:>10}: {tc.path(user)}")
+                    typer.echo(f"  {user:>10}: {' '.join(str(p) for p in tc.files_of(user))}")
+            extra = tc.router_extra(listen, tls_name or ())
         except ValueError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(code=2) from None
-        extra = tc.router_extra()
     elif credentials is not None:
         typer.echo("error: --credentials is for --secure", err=True)
         raise typer.Exit(code=2)
     try:
         zs = ZenohSettings(
-            mode=ZMode.ROUTER, listen=tuple(listen or ("tcp/127.0.0.1:7447",)),
+            mode=ZMode.ROUTER, listen=tuple(listen),
             connect=tuple(connect or ()), config_file=zenoh_config,
             allow_remote=allow_remote, lease=lease, extra=extra,
         )

@@ -184,6 +184,9 @@ def run(
     secure: Annotated[bool, typer.Option(
         "--secure", help="lockstep/realtime: credentials per process and access control "
         "(see fdir up --secure)")] = False,
+    tls: Annotated[bool, typer.Option(
+        "--tls", help="with --secure: over mutual TLS, a certificate per process (see fdir up "
+        "--secure --tls)")] = False,
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
     sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net,
@@ -191,6 +194,10 @@ def run(
     if secure and mode is RunMode.INPROCESS:
         err.print("[red]error:[/red] --secure is for --mode lockstep or realtime (processes "
                   "over zenoh); an in-process run has no network to secure",
+                  markup=True, highlight=False)
+        raise typer.Exit(code=2)
+    if tls and not secure:
+        err.print("[red]error:[/red] --tls is an option of --secure: give both",
                   markup=True, highlight=False)
         raise typer.Exit(code=2)
     show = _progress_wanted(json_out)
@@ -250,6 +257,7 @@ def run(
                     progress=progress,
                     record_dir=Path(record_dir.name) if record_dir is not None else None,
                     secure=secure,
+                    tls=tls,
                 )
     except ScenarioError as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)

@@ -225,6 +225,10 @@ def up(
         "--secure", help="credentials per process and access control: robot i may publish "
         "only its own keys, only the plant measurements, only the operator faults and "
         "network changes")] = False,
+    tls: Annotated[bool, typer.Option(
+        "--tls", help="with --secure: over mutual TLS (tls/127.0.0.1:PORT); the launcher "
+        "makes a team CA and a certificate per process, and a process without one cannot "
+        "open a link")] = False,
     rejoin: RejoinOpt = None,
 ) -> None:
     """Start a team (router, plant, robots) that runs until stopped, with a live view."""
@@ -233,6 +237,9 @@ def up(
         keys.prefix(team)
     except ValueError as exc:
         raise _fail(str(exc), 2) from None
+    if tls and not secure:
+        raise _fail("--tls is an option of --secure: give both (the certificates are among "
+                    "the team's credentials)", 2)
     _refuse_beside(team)
     spec = RunSpec(scenario=sc, team=team, mode="realtime", speed=speed,
                    seed=sc.seed, until_stopped=True)
@@ -250,15 +257,15 @@ def up(
         if foxglove is not None or record is not None:
             raise _fail("--foxglove and --record work from the `fdir up` process: use them "
                         "without --detach (or `fdir record` to attach to a detached team)", 2)
-        _up_detached(spec, port, ready_timeout, secure)
+        _up_detached(spec, port, ready_timeout, secure, tls)
     elif record is None:
-        _up_attached(spec, port, ready_timeout, secure, foxglove)
+        _up_attached(spec, port, ready_timeout, secure, foxglove, tls)
     else:
         with tempfile.TemporaryDirectory(prefix="fdir-record-") as parts:
             spec = spec.model_copy(update={"record_dir": parts})
             t0 = time.perf_counter()
             try:
-                _up_attached(spec, port, ready_timeout, secure, foxglove)
+                _up_attached(spec, port, ready_timeout, secure, foxglove, tls)
             finally:
                 _write_session(spec, Path(parts), record, time.perf_counter() - t0)
 
@@ -287,9 +294,10 @@ def _hints(team: str) -> str:
             f"status: fdir status{t}   stop: fdir down{t}")
 
 
-def _up_detached(spec: RunSpec, port: int, ready_timeout: float, secure: bool) -> None:
+def _up_detached(spec: RunSpec, port: int, ready_timeout: float, secure: bool,
+                 tls: bool = False) -> None:
     try:
-        s = ln.start_detached(spec, port, ready_timeout, secure)
+        s = ln.start_detached(spec, port, ready_timeout, secure, tls)
     except ln.LauncherError as exc:
         raise _fail(str(exc)) from None
     out.print(f"team {s.team!r} is up: plant + {len(s.robots)} robots on {s.endpoint} "
@@ -298,12 +306,12 @@ def _up_detached(spec: RunSpec, port: int, ready_timeout: float, secure: bool) -
 
 
 def _up_attached(spec: RunSpec, port: int, ready_timeout: float, secure: bool = False,
-                 foxglove: int | None = None) -> None:
+                 foxglove: int | None = None, tls: bool = False) -> None:
     restore = ln.install_stop_signals()
     code = 0
     try:
         try:
-            handle = ln.start_team(spec, port=port, secure=secure)
+            handle = ln.start_team(spec, port=port, secure=secure, tls=tls)
         except ln.LauncherError as exc:
             raise _fail(str(exc)) from None
         with handle:
@@ -408,9 +416,10 @@ def serve_cmd(
     port: Annotated[int, typer.Option("--port")] = ln.DEFAULT_PORT,
     ready_timeout: Annotated[float, typer.Option("--ready-timeout")] = 60.0,
     secure: Annotated[bool, typer.Option("--secure")] = False,
+    tls: Annotated[bool, typer.Option("--tls")] = False,
 ) -> None:
     """(internal) The supervisor of a detached team."""
-    raise typer.Exit(code=ln.serve_main(spec, port, ready_timeout, secure))
+    raise typer.Exit(code=ln.serve_main(spec, port, ready_timeout, secure, tls))
 
 
 # ---- inject --------------------------------------------------------------------------------

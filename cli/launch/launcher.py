@@ -8,7 +8,7 @@
     # __exit__: Control(stop), then SIGTERM to the group, then SIGKILL; every child reaped
 
 The router is a zenoh session in router mode in this process, listening on
-``tcp/127.0.0.1:<port>`` with multicast scouting off; the children connect to it as clients.
+``tcp/127.0.0.1:<port>`` (``tls/`` with ``--secure --tls``) with multicast scouting off; the children connect to it as clients.
 The children run ``python -m fdir.cli agent|plant --spec FILE`` in one process group of their
 own (the plant leads it), so a terminal's Ctrl-C reaches only the launcher, which then stops
 them in order. Signals go only to that group or to pids this module started.
@@ -107,11 +107,18 @@ def child_settings(endpoint: str, lease_ms: int | None = None) -> ZenohSettings:
                          extra=extra)
 
 
+def router_endpoint(port: int, credentials: TeamCredentials | None = None) -> str:
+    """``tcp/127.0.0.1:<port>``, or ``tls/...`` for a team secured with ``--tls``."""
+    return loopback(port, "tls" if credentials is not None and credentials.tls else "tcp")
+
+
 def router_settings(port: int, credentials: TeamCredentials | None = None) -> ZenohSettings:
     """The launcher's router; with ``credentials`` (``--secure``) it authenticates every
-    session and applies the team's access control (cli/launch/secure.py)."""
-    extra = {} if credentials is None else credentials.router_extra()
-    return ZenohSettings(mode=Mode.ROUTER, listen=(loopback(port),), multicast_scouting=False,
+    session and applies the team's access control (cli/launch/secure.py), and with TLS
+    among them (``--tls``) it listens on ``tls/`` and requires a client certificate."""
+    endpoint = router_endpoint(port, credentials)
+    extra = {} if credentials is None else credentials.router_extra([endpoint])
+    return ZenohSettings(mode=Mode.ROUTER, listen=(endpoint,), multicast_scouting=False,
                          extra=extra)
 
 
@@ -185,7 +192,7 @@ class TeamHandle:
 
     @property
     def endpoint(self) -> str:
-        return loopback(self.port)
+        return router_endpoint(self.port, self.credentials)
 
     @property
     def team(self) -> str:
@@ -367,22 +374,29 @@ def start_team(
     extra_args: Sequence[str] = (),
     lease_ms: int | None = None,
     secure: bool = False,
+    tls: bool = False,
 ) -> TeamHandle:
     """Open the router on ``port``, write the child spec into ``workdir`` (default: the
-    state directory) and spawn the plant and every robot. Raises :class:`PortBusyError` or
-    :class:`LauncherError`; on any failure nothing is left running."""
+    state directory) and spawn the plant and every robot. ``secure``: credentials per
+    process and access control; ``tls`` (with ``secure``): over mutual TLS, a team CA and a
+    certificate per process. Raises :class:`PortBusyError` or :class:`LauncherError`; on
+    any failure nothing is left running."""
+    if tls and not secure:
+        raise LauncherError("--tls is an option of --secure (the certificates are among "
+                            "the team's credentials)")
     check_port(port)
-    endpoint = loopback(port)
-    child_spec = prepare_spec(spec, endpoint, lease_ms)
-    team = child_spec.team
     workdir = workdir or st.state_dir()
     workdir.mkdir(parents=True, exist_ok=True)
+    creds = (TeamCredentials.create(spec.team, spec.scenario.ids, workdir / f"{spec.team}.creds",
+                                    tls=tls)
+             if secure else None)
+    endpoint = router_endpoint(port, creds)
+    child_spec = prepare_spec(spec, endpoint, lease_ms)
+    team = child_spec.team
     spec_file = workdir / f"{team}.spec.json"
     child_spec.write(spec_file)
     logs = workdir / f"{team}.logs"
     logs.mkdir(parents=True, exist_ok=True)
-    creds = (TeamCredentials.create(team, child_spec.scenario.ids, workdir / f"{team}.creds")
-             if secure else None)
     try:
         transport = ZenohTransport.open(router_settings(port, creds), name="launcher")
     except TransportError as exc:
@@ -400,7 +414,9 @@ def start_team(
         base = [sys.executable, "-m", "fdir.cli"]
 
         def creds_of(user: str) -> list[str]:
-            return [] if creds is None else ["--credentials", str(creds.path(user))]
+            if creds is None:
+                return []
+            return ["--credentials", str(creds.path(user)), *(["--tls"] if creds.tls else [])]
 
         jobs: list[tuple[str, str, list[str]]] = [
             ("plant", keys.alive(team, "plant", 0),
@@ -466,14 +482,14 @@ def install_stop_signals() -> Callable[[], None]:
 
 def serve(spec_path: Path, port: int, ready_timeout: float = 60.0,
           report: Callable[[dict[str, object]], None] | None = None,
-          secure: bool = False) -> int:
+          secure: bool = False, tls: bool = False) -> int:
     """The supervisor (``fdir _serve``): start the team, report readiness once through
     ``report``, then supervise until SIGTERM / SIGINT / SIGHUP; always stops and reaps."""
     install_stop_signals()
     spec = RunSpec.read(spec_path)
     say = report or (lambda _d: None)
     try:
-        handle = start_team(spec, port=port, secure=secure)
+        handle = start_team(spec, port=port, secure=secure, tls=tls)
     except LauncherError as exc:
         say({"ready": False, "error": str(exc)})
         return 1
@@ -524,7 +540,8 @@ def serve(spec_path: Path, port: int, ready_timeout: float = 60.0,
     return 0
 
 
-def serve_main(spec_path: Path, port: int, ready_timeout: float, secure: bool = False) -> int:
+def serve_main(spec_path: Path, port: int, ready_timeout: float, secure: bool = False,
+               tls: bool = False) -> int:
     """``fdir _serve`` entry: the readiness line goes to stdout (a pipe to ``fdir up
     --detach``), which is then pointed at /dev/null so a parent that has gone cannot
     break us with EPIPE."""
@@ -541,11 +558,11 @@ def serve_main(spec_path: Path, port: int, ready_timeout: float, secure: bool = 
         os.dup2(devnull, 1)
         os.close(devnull)
 
-    return serve(spec_path, port, ready_timeout, report, secure)
+    return serve(spec_path, port, ready_timeout, report, secure, tls)
 
 
 def start_detached(spec: RunSpec, port: int, ready_timeout: float = 60.0,
-                   secure: bool = False) -> st.TeamState:
+                   secure: bool = False, tls: bool = False) -> st.TeamState:
     """Start ``fdir _serve`` in a session of its own and return its state once the team is
     ready; raise :class:`LauncherError` with the supervisor's reason otherwise."""
     check_port(port)
@@ -557,7 +574,8 @@ def start_detached(spec: RunSpec, port: int, ready_timeout: float = 60.0,
     with log_path.open("ab") as log:
         p = subprocess.Popen(
             [sys.executable, "-m", "fdir.cli", "_serve", "--spec", str(path), "--port",
-             str(port), "--ready-timeout", str(ready_timeout), *(["--secure"] if secure else [])],
+             str(port), "--ready-timeout", str(ready_timeout), *(["--secure"] if secure else []),
+             *(["--tls"] if tls else [])],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=log,
             env=_child_env(None), start_new_session=True,
         )

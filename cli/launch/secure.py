@@ -26,9 +26,12 @@ import secrets
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from fdir.netem import keys
+
+if TYPE_CHECKING:
+    from fdir.cli.launch.tls import TlsFiles
 
 OPERATOR = "operator"
 PLANT = "plant"
@@ -43,28 +46,47 @@ def robot_user(i: int) -> str:
 
 @dataclass(frozen=True)
 class Credential:
+    """One process's credentials: its zenoh user and password, and with ``--tls`` its
+    certificate, key and the team CA's certificate (cli/launch/tls.py)."""
+
     user: str
     password: str
+    tls: TlsFiles | None = None
 
     def zenoh_extra(self) -> dict[str, Any]:
         """What a client session adds to its zenoh config to authenticate."""
-        return {"transport/auth/usrpwd/user": self.user,
-                "transport/auth/usrpwd/password": self.password}
+        extra: dict[str, Any] = {"transport/auth/usrpwd/user": self.user,
+                                 "transport/auth/usrpwd/password": self.password}
+        if self.tls is not None:
+            extra.update(self.tls.client_extra())
+        return extra
 
     def write(self, path: Path) -> Path:
-        _write_private(path, json.dumps({"user": self.user, "password": self.password}))
+        d: dict[str, Any] = {"user": self.user, "password": self.password}
+        if self.tls is not None:  # names next to the file: copy them along with it
+            d["tls"] = {"ca": self.tls.ca.name, "cert": self.tls.cert.name,
+                        "key": self.tls.key.name}
+        write_private(path, json.dumps(d))
         return path
 
     @classmethod
     def read(cls, path: Path) -> Credential:
         try:
             d = json.loads(path.read_text(encoding="utf-8"))
-            return cls(str(d["user"]), str(d["password"]))
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+            tls = None
+            if d.get("tls") is not None:
+                from fdir.cli.launch.tls import TlsFiles
+
+                here = path.resolve().parent
+                t = d["tls"]
+                tls = TlsFiles(here / str(t["ca"]), here / str(t["cert"]), here / str(t["key"]))
+            return cls(str(d["user"]), str(d["password"]), tls)
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             raise ValueError(f"credentials {path}: unreadable ({exc})") from None
 
 
-def _write_private(path: Path, text: str) -> None:
+def write_private(path: Path, text: str) -> None:
+    """``text`` into ``path`` with mode 0600, in a directory of mode 0700 (made if missing)."""
     path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
     with os.fdopen(fd, "w", encoding="utf-8") as f:
@@ -74,32 +96,53 @@ def _write_private(path: Path, text: str) -> None:
 @dataclass(frozen=True)
 class TeamCredentials:
     """Every process's credentials of one team, kept in one directory: ``<user>.json``
-    per process (hand each process only its own) and ``router.usrpwd`` for the router."""
+    per process (hand each process only its own; with ``--tls`` also its ``<user>.pem``,
+    ``<user>.key`` and ``ca.pem``) and ``router.usrpwd`` (and ``ca.key``) for the router."""
 
     team: str
     robots: tuple[int, ...]
     directory: Path
+    tls: bool = False
 
     @classmethod
-    def create(cls, team: str, robots: Iterable[int], directory: Path) -> TeamCredentials:
-        """Fresh random passwords for every process (files that exist are replaced)."""
-        tc = cls(team, tuple(robots), directory)
-        lines = []
-        for user in tc.users:
-            cred = Credential(user, secrets.token_urlsafe(24))
-            cred.write(tc.path(user))
-            lines.append(f"{cred.user}:{cred.password}")
-        _write_private(tc.dictionary, "\n".join(lines) + "\n")
-        _write_private(directory / "team.json",
-                       json.dumps({"team": team, "robots": list(tc.robots)}))
+    def create(cls, team: str, robots: Iterable[int], directory: Path, *, tls: bool = False
+               ) -> TeamCredentials:
+        """Fresh random passwords for every process (files that exist are replaced), and
+        with ``tls`` a new team CA and a certificate per process."""
+        tc = cls(team, tuple(robots), directory.resolve())
+        creds = [Credential(user, secrets.token_urlsafe(24)) for user in tc.users]
+        write_private(tc.dictionary,
+                      "".join(f"{c.user}:{c.password}\n" for c in creds))
+        tc._write(creds)
+        return tc.with_tls() if tls else tc
+
+    def _write(self, creds: Iterable[Credential]) -> None:
+        for c in creds:
+            c.write(self.path(c.user))
+        write_private(self.directory / "team.json",
+                      json.dumps({"team": self.team, "robots": list(self.robots),
+                                  "tls": self.tls}))
+
+    def with_tls(self) -> TeamCredentials:
+        """These credentials with TLS: a new team CA, a certificate per process (the
+        passwords stay); what :meth:`create` does with ``tls``, for a directory made
+        without it."""
+        from fdir.cli.launch import tls
+
+        tc = TeamCredentials(self.team, self.robots, self.directory, tls=True)
+        tls.create_ca(self.directory, self.team)
+        tc._write(Credential(c.user, c.password, tls.issue(self.directory, c.user, self.team))
+                  for c in (self.credential(u) for u in self.users))
         return tc
 
     @classmethod
     def open(cls, directory: Path) -> TeamCredentials:
         """The credentials :meth:`create` wrote into ``directory``."""
+        directory = directory.resolve()
         try:
             d = json.loads((directory / "team.json").read_text(encoding="utf-8"))
-            tc = cls(str(d["team"]), tuple(int(r) for r in d["robots"]), directory)
+            tc = cls(str(d["team"]), tuple(int(r) for r in d["robots"]), directory,
+                     tls=bool(d.get("tls", False)))
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise ValueError(f"credentials directory {directory}: no usable team.json "
                              f"({exc})") from None
@@ -118,17 +161,36 @@ class TeamCredentials:
     def path(self, user: str) -> Path:
         return self.directory / f"{user}.json"
 
+    def files_of(self, user: str) -> list[Path]:
+        """What process ``user`` needs on its machine (``--credentials`` is the first)."""
+        c = self.credential(user)
+        return [self.path(user), *(() if c.tls is None else (c.tls.cert, c.tls.key, c.tls.ca))]
+
     def credential(self, user: str) -> Credential:
         return Credential.read(self.path(user))
 
-    def router_extra(self) -> dict[str, Any]:
-        """The router's zenoh config: authentication and access control."""
-        return {"transport/auth/usrpwd/dictionary_file": str(self.dictionary),
-                "access_control": access_control(self.team, self.robots)}
+    def router_extra(self, listen: Iterable[str] = (), names: Iterable[str] = ()
+                     ) -> dict[str, Any]:
+        """The router's zenoh config: authentication and access control; with TLS, a
+        router certificate issued now for the names clients reach it by (``listen``'s
+        hosts, loopback, this host, ``names``) and mutual TLS."""
+        extra: dict[str, Any] = {
+            "transport/auth/usrpwd/dictionary_file": str(self.dictionary),
+            "access_control": access_control(self.team, self.robots, tls=self.tls)}
+        if self.tls:
+            from fdir.cli.launch import tls
+
+            files = tls.issue(self.directory, tls.ROUTER, self.team,
+                              server_names=tls.router_names(listen, names))
+            extra.update(files.router_extra())
+        return extra
 
 
-def access_control(team: str, robots: Iterable[int]) -> dict[str, Any]:
-    """zenoh 1.x ``access_control`` for a team (see the module docstring)."""
+def access_control(team: str, robots: Iterable[int], *, tls: bool = False) -> dict[str, Any]:
+    """zenoh 1.x ``access_control`` for a team (see the module docstring). With ``tls``
+    each subject is a user name AND the common name of its TLS certificate (zenoh matches
+    every attribute a subject lists), so one process's password with another's
+    certificate is nobody."""
     p = keys.prefix(team)
     rules: list[dict[str, Any]] = [
         # What the router passes on to a member, and what any member may ask for.
@@ -150,8 +212,10 @@ def access_control(team: str, robots: Iterable[int]) -> dict[str, Any]:
          "messages": ["put", "query"],
          "key_exprs": [keys.net_cmd(team), keys.fault(team), keys.proc_all(team)]},
     ]
-    subjects: list[dict[str, Any]] = [
-        {"id": PLANT, "usernames": [PLANT]}, {"id": OPERATOR, "usernames": [OPERATOR]}]
+    def subject(user: str) -> dict[str, Any]:
+        return {"id": user, "usernames": [user], **({"cert_common_names": [user]} if tls else {})}
+
+    subjects = [subject(PLANT), subject(OPERATOR)]
     policies: list[dict[str, Any]] = [
         {"id": "everyone", "rules": ["deliver", "listen"],
          "subjects": [PLANT, OPERATOR, *(robot_user(i) for i in robots)]},
@@ -173,7 +237,7 @@ def access_control(team: str, robots: Iterable[int]) -> dict[str, Any]:
         rules.append({"id": f"{u}-proc", "permission": "allow", "flows": ["ingress"],
                       "messages": ["declare_queryable", "reply"],
                       "key_exprs": [keys.proc(team, "robot", i)]})
-        subjects.append({"id": u, "usernames": [u]})
+        subjects.append(subject(u))
         policies.append({"id": u, "rules": [u, f"{u}-token", f"{u}-proc", "ask-teammates"],
                          "subjects": [u]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,

@@ -43,12 +43,14 @@ def run_distributed(
     progress: Callable[[float], None] | None = None,
     record_dir: Path | None = None,
     secure: bool = False,
+    tls: bool = False,
     before_start: Callable[[TeamHandle], None] | None = None,
     forced_isolations: tuple[ForcedIsolation, ...] = (),
     thresholds_after: tuple[TeamThresholds, ...] = (),
 ) -> RunResult:
     """``record_dir``: every process saves its part of the recording there (cli/record/parts.py);
     ``secure``: credentials per process and the team's access control (``--secure``);
+    ``tls`` (with ``secure``): over mutual TLS, a certificate per process (``--tls``);
     ``before_start(handle)``: called once every process is up, before the start;
     ``forced_isolations``: test drills only (``RunSpec.forced_isolations``);
     ``thresholds_after``: the smaller teams' thresholds (``RunSpec.thresholds_after``)."""
@@ -86,7 +88,8 @@ def run_distributed(
                 progress(float(t))
 
     budget = timeout if timeout is not None else max(120.0, 4 * sc.duration / speed + 60.0)
-    with start_team(spec, port=port, workdir=workdir, secure=secure) as handle:
+    with start_team(spec, port=port, workdir=workdir, secure=secure,
+                    tls=tls) as handle:
         tr = handle.transport
         tr.subscribe(keys.all_robots(team, keys.Channel.REPORT), on_report)
         tr.subscribe(keys.plant_report(team), on_report)
