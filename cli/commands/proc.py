@@ -54,28 +54,17 @@ def _with_credentials(rs: RunSpec, path: Path | None, tls: bool = False) -> RunS
     """The spec with this process's zenoh user and password (a --secure team), and with
     ``tls`` its certificate; a TLS team's endpoints must all be ``tls/``, so no link goes
     out in the clear by mistake."""
-    plain = [e for e in rs.zenoh.connect if not e.startswith("tls/")]
     if path is None:
         if tls:
             raise _usage("--tls needs --credentials FILE (the certificate is named there)")
         return rs
-    from fdir.cli.launch.secure import Credential
+    from fdir.cli.launch.secure import client_extra
 
     try:
-        cred = Credential.read(path)
-        if tls:
-            if cred.tls is None:
-                raise ValueError(f"{path} names no TLS certificate: its team's credentials "
-                                 "were made without --tls (fdir router --secure --tls)")
-            cred.tls.check()
-            if plain or not rs.zenoh.connect:
-                raise ValueError(f"--tls: connect to the router's tls/ endpoint (e.g. --connect "
-                                 f"tls/HOST:7447), not {', '.join(plain) or 'nothing'}")
-        elif cred.tls is not None and len(plain) < len(rs.zenoh.connect):
-            raise ValueError("a tls/ endpoint with a TLS team's credentials: give --tls")
+        extra = client_extra(path, tls, rs.zenoh.connect)
     except ValueError as exc:
         raise _usage(str(exc)) from None
-    zs = rs.zenoh.model_copy(update={"extra": {**rs.zenoh.extra, **cred.zenoh_extra()}})
+    zs = rs.zenoh.model_copy(update={"extra": {**rs.zenoh.extra, **extra}})
     return rs.model_copy(update={"zenoh": zs})
 LeaseOpt = Annotated[float | None, typer.Option(
     "--lease", min=0.1, max=3600,

@@ -26,7 +26,7 @@ from fdir.cli.commands.run import RejoinOpt, RejoinRule
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch import remote as rm
 from fdir.cli.launch import state as st
-from fdir.cli.launch.secure import OPERATOR, TeamCredentials
+from fdir.cli.launch.secure import OPERATOR, TeamCredentials, client_extra
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.calibrate import CalibrationProgress
 from fdir.cli.scenario.model import (
@@ -65,6 +65,12 @@ ConnectOpt = Annotated[list[str] | None, typer.Option(
     "tcp/10.0.0.1:7447, instead of the state file of `fdir up`")]
 RemoteOpt = Annotated[bool, typer.Option(
     "--allow-remote", help="allow a --connect endpoint that is not on loopback")]
+OperatorOpt = Annotated[Path | None, typer.Option(
+    "--credentials", help="with --connect, a secure team: the operator's credentials file "
+    "(operator.json, from fdir router --secure)")]
+TlsConnectOpt = Annotated[bool, typer.Option(
+    "--tls", help="with --connect and --credentials: over mutual TLS (tls/HOST:PORT), a "
+    "team made with fdir router --secure --tls")]
 
 
 def _fail(message: str, code: int = 1) -> typer.Exit:
@@ -124,9 +130,16 @@ class _Target:
 
 
 def _target(team: str, connect: list[str] | None, allow_remote: bool, timeout: float = 2.0,
-            *, wait: bool = False, json_out: bool = False) -> tuple[_Target, ZenohTransport]:
+            *, wait: bool = False, json_out: bool = False, credentials: Path | None = None,
+            tls: bool = False) -> tuple[_Target, ZenohTransport]:
     """The team and an open client session on its router (the caller closes it). ``wait``
-    (with ``connect``): until the router and the team are there (Ctrl-C gives up)."""
+    (with ``connect``): until the router and the team are there (Ctrl-C gives up).
+    ``credentials`` (``tls``): the operator's, for a secure team reached by ``connect``."""
+    if (credentials is not None or tls) and not connect:
+        raise _fail("--credentials and --tls are for --connect (a team started with `fdir "
+                    "up` uses the credentials in its state)", 2)
+    if tls and credentials is None:
+        raise _fail("--tls needs --credentials FILE (the certificate is named there)", 2)
     if not connect:
         state = _state(team, json_out)
         spec = _spec(state)
@@ -134,9 +147,13 @@ def _target(team: str, connect: list[str] | None, allow_remote: bool, timeout: f
         return (_Target(team, state.endpoint, state.robots, sc.dim, sc.dt, spec.status_hz,
                         state.network, state=state), _connect(state))
     try:
+        extra = {} if credentials is None else client_extra(credentials, tls, connect)
+    except ValueError as exc:
+        raise _fail(str(exc), 2) from None
+    try:
         keys.prefix(team)
         settings = ZenohSettings(mode=ZMode.CLIENT, connect=tuple(connect),
-                                 allow_remote=allow_remote)
+                                 allow_remote=allow_remote, extra=extra)
         settings.to_config()
     except (ValueError, ZenohConfigError) as exc:
         hint = "" if allow_remote else " (add --allow-remote for another host)"
@@ -465,6 +482,8 @@ def inject(
                                            help="seconds to wait for the plant")] = 5.0,
     connect: ConnectOpt = None,
     allow_remote: RemoteOpt = False,
+    credentials: OperatorOpt = None,
+    tls: TlsConnectOpt = False,
 ) -> None:
     """Inject a fault on a robot of the running team (the plant acknowledges it)."""
     if not clear and kind is None:
@@ -475,7 +494,7 @@ def inject(
             raise _fail(f"parameter {p!r}: expected key=value, e.g. value=0.1,0", 2)
         k, v = p.split("=", 1)
         pairs[k.strip()] = v.strip()
-    target, transport = _target(team, connect, allow_remote)
+    target, transport = _target(team, connect, allow_remote, credentials=credentials, tls=tls)
     fault: dict[str, Any] = {}
     try:
         if robot not in target.robots:
@@ -590,9 +609,12 @@ def status(
         "at most 4 a second, whenever something changed)")] = False,
     connect: ConnectOpt = None,
     allow_remote: RemoteOpt = False,
+    credentials: OperatorOpt = None,
+    tls: TlsConnectOpt = False,
 ) -> None:
     """Each process of the team alive or not, members, isolations, link counters."""
-    target, transport = _target(team, connect, allow_remote, wait=watch, json_out=json_out)
+    target, transport = _target(team, connect, allow_remote, wait=watch, json_out=json_out,
+                                credentials=credentials, tls=tls)
     if watch:
         try:
             _watch(target, transport, json_out)
@@ -698,6 +720,8 @@ def net(
     timeout: Annotated[float, typer.Option("--timeout", min=0.1)] = 5.0,
     connect: ConnectOpt = None,
     allow_remote: RemoteOpt = False,
+    credentials: OperatorOpt = None,
+    tls: TlsConnectOpt = False,
 ) -> None:
     """Change the link emulation of the running team (every robot applies it), or --show."""
     if not specs and not show:
@@ -706,7 +730,8 @@ def net(
         commands = [NetCommand.from_spec(s, stamp=time.time()) for s in specs or ()]
     except (NetSpecError, ValueError) as exc:
         raise _fail(str(exc), 2) from None
-    target, transport = _target(team, connect, allow_remote, json_out=json_out)
+    target, transport = _target(team, connect, allow_remote, json_out=json_out,
+                                credentials=credentials, tls=tls)
     if target.state is not None:  # the team's spec: its robots and edges
         topo = _spec(target.state).scenario.topology()
         try:
@@ -765,12 +790,14 @@ def down(
     timeout: Annotated[float, typer.Option("--timeout", min=1)] = 20.0,
     connect: ConnectOpt = None,
     allow_remote: RemoteOpt = False,
+    credentials: OperatorOpt = None,
+    tls: TlsConnectOpt = False,
 ) -> None:
     """Stop the team: every process, nothing left behind; removes its state file. With
     --connect: asks each process of the team (found by name) to stop, and waits until each
     has (the routers keep running)."""
     if connect:
-        _down_remote(team, connect, allow_remote, timeout)
+        _down_remote(team, connect, allow_remote, timeout, credentials, tls)
         return
     try:
         state = st.read_state(team)
@@ -794,8 +821,9 @@ def down(
     out.print(f"team {team!r} stopped: {n} processes, none left{extra}", highlight=False)
 
 
-def _down_remote(team: str, connect: list[str], allow_remote: bool, timeout: float) -> None:
-    target, transport = _target(team, connect, allow_remote)
+def _down_remote(team: str, connect: list[str], allow_remote: bool, timeout: float,
+                 credentials: Path | None = None, tls: bool = False) -> None:
+    target, transport = _target(team, connect, allow_remote, credentials=credentials, tls=tls)
     try:
         try:
             res = rm.stop_team(transport, team, timeout)

@@ -23,7 +23,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -83,6 +83,27 @@ class Credential:
             return cls(str(d["user"]), str(d["password"]), tls)
         except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
             raise ValueError(f"credentials {path}: unreadable ({exc})") from None
+
+
+def client_extra(path: Path, tls: bool, connect: Sequence[str]) -> dict[str, Any]:
+    """The zenoh config a hand-started process adds for its credentials file ``path``
+    (``--credentials FILE``, with ``--tls``: its certificate too). A TLS team's endpoints
+    must all be ``tls/`` and a ``tls/`` endpoint needs ``--tls``, so nothing goes out in
+    the clear by mistake. Raises ValueError saying what is wrong."""
+    cred = Credential.read(path)
+    plain = [e for e in connect if not e.startswith("tls/")]
+    if tls:
+        if cred.tls is None:
+            raise ValueError(f"{path} names no TLS certificate: its team's credentials were "
+                             "made without --tls (fdir router --secure --tls)")
+        cred.tls.check()
+        if plain or not connect:
+            raise ValueError("--tls: connect to the router's tls/ endpoint (e.g. --connect "
+                             f"tls/HOST:7447), not {', '.join(plain) or 'nothing'}")
+    elif len(plain) < len(connect):
+        raise ValueError("a tls/ endpoint: give --tls (and the credentials of a team made "
+                         "with fdir router --secure --tls)")
+    return cred.zenoh_extra()
 
 
 def write_private(path: Path, text: str) -> None:
