@@ -33,10 +33,14 @@ README = ROOT / "README.md"
 FDIR = [sys.executable, "-m", "fdir.cli"]
 
 
-def readme_commands() -> list[str]:
-    """The ``fdir ...`` lines of the README's *Across machines* section."""
+ACROSS = "### Across machines"
+SECURE = "### Secure teams"
+
+
+def readme_commands(section: str = ACROSS) -> list[str]:
+    """The ``fdir ...`` lines of one README section (*Across machines* by default)."""
     text = README.read_text(encoding="utf-8")
-    start = text.index("### Across machines")
+    start = text.index(section)
     # up to the next heading of any level (### Secure teams follows, with its own commands)
     end = min(i for i in (text.find("\n## ", start + 1), text.find("\n### ", start + 1))
               if i > 0)
@@ -47,10 +51,12 @@ def readme_commands() -> list[str]:
     return lines
 
 
-def command(prefix: str, *, without: str | None = None, **subs: str) -> list[str]:
-    """The one README line starting with ``prefix`` (and not containing ``without``), its
-    ``$NAME`` placeholders filled in, as an argv that runs this checkout's fdir."""
-    found = [ln for ln in readme_commands()
+def command(prefix: str, *, without: str | None = None, section: str = ACROSS,
+            **subs: str) -> list[str]:
+    """The one README line of ``section`` starting with ``prefix`` (and not containing
+    ``without``), its ``$NAME`` placeholders filled in, as an argv that runs this
+    checkout's fdir."""
+    found = [ln for ln in readme_commands(section)
              if ln.startswith(prefix) and (without is None or without not in ln)]
     assert len(found) == 1, f"README: {len(found)} lines start with {prefix!r}: {found}"
     argv = shlex.split(string.Template(found[0]).substitute(subs))

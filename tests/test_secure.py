@@ -1,6 +1,7 @@
-"""Multi-process: ``--secure``. Intruders on a secure team's router are refused and the team
-runs on undisturbed: its decisions are the in-process run's (lockstep is bit for bit the
-in-process run, so a single accepted forged message would show)."""
+"""Multi-process: ``--secure --tls``. Intruders on a secure team's router are refused and the
+team runs on undisturbed: its decisions are the in-process run's (lockstep is bit for bit
+the in-process run, so a single accepted forged message would show). The same rules over
+plain TCP (``--secure`` alone) are checked on one router in tests/test_secure_tls.py."""
 
 from __future__ import annotations
 
@@ -27,12 +28,16 @@ from fdir.plant.faults import parse_fault_spec
 pytestmark = pytest.mark.multiprocess
 
 
-def _session(handle: ln.TeamHandle, user: str | None) -> ZenohTransport:
+def _session(handle: ln.TeamHandle, user: str | None, *, certificate: bool = True
+             ) -> ZenohTransport:
     settings = ln.child_settings(handle.endpoint)
     if user is not None:
         assert handle.credentials is not None
-        cred = handle.credentials.credential(user)
-        settings = settings.model_copy(update={"extra": cred.zenoh_extra()})
+        extra = handle.credentials.credential(user).zenoh_extra()
+        if not certificate:  # the password and the team's CA, no certificate of its own
+            extra = {k: v for k, v in extra.items()
+                     if "connect_" not in k and "enable_mtls" not in k}
+        settings = settings.model_copy(update={"extra": extra})
     lim = Limits(max_robot=handle.spec.scenario.team.robots, dim=handle.spec.scenario.dim)
     return ZenohTransport.open(settings, limits=lim, name=f"intruder-{user}")
 
@@ -50,7 +55,7 @@ def test_access_control_names_only_own_keys() -> None:
 
 
 @pytest.mark.timeout(180)
-def test_secure_team_refuses_intruders_and_runs_undisturbed(tmp_path: Path) -> None:
+def test_secure_tls_team_refuses_intruders_and_runs_undisturbed(tmp_path: Path) -> None:
     base = load_scenario("paper_experiment")
     sc = base.model_copy(update={
         "duration": 10.0, "faults": (parse_fault_spec("5:stop@5", base.dim),),
@@ -67,11 +72,17 @@ def test_secure_team_refuses_intruders_and_runs_undisturbed(tmp_path: Path) -> N
 
     def intrude(handle: ln.TeamHandle) -> None:
         team, dim = handle.team, sc.dim
+        seen["endpoint"] = handle.endpoint
         try:
             _session(handle, None).close()
             seen["no credentials"] = "opened"
         except TransportError as exc:
             seen["no credentials"] = exc
+        try:
+            _session(handle, OPERATOR, certificate=False).close()
+            seen["no certificate"] = "opened"
+        except TransportError as exc:
+            seen["no certificate"] = exc
         robot3 = _session(handle, robot_user(3))
         try:
             robot3.query(keys.fault(team), FaultCommand(action="inject", robot=1,
@@ -109,13 +120,15 @@ def test_secure_team_refuses_intruders_and_runs_undisturbed(tmp_path: Path) -> N
 
     try:
         res = run_distributed(sc, table, mode=Mode.LOCKSTEP, seed=sc.seed, port=free_port(),
-                              workdir=tmp_path, secure=True, before_start=intrude,
+                              workdir=tmp_path, secure=True, tls=True, before_start=intrude,
                               timeout=150.0)
     finally:
         stop.set()
         for t in threads:
             t.join(10)
     assert isinstance(seen["no credentials"], TransportError), seen
+    assert isinstance(seen["no certificate"], TransportError), seen
+    assert str(seen["endpoint"]).startswith("tls/127.0.0.1:"), seen
     assert isinstance(seen["robot injects"], QueryTimeoutError | TransportError), seen
     assert isinstance(seen["forged"], int) and seen["forged"] > 100, seen
     assert [(d.by, d.robot, d.t) for d in res.isolations] == [

@@ -118,7 +118,7 @@ def _spec(
         seed=sc.seed,
         zenoh=zs,
         until_stopped=until_stopped,
-    ).with_thresholds()
+    )  # thresholds (perhaps a calibration) once the credentials are checked
 
 
 def _logging() -> None:
@@ -148,7 +148,7 @@ def agent(
     Exit code 3: its link was down, the team excluded it meanwhile and refused it back."""
     options = dict(locals())
     del options["robot"], options["credentials"], options["tls"]
-    rs = _with_credentials(_spec(**options), credentials, tls)
+    rs = _with_credentials(_spec(**options), credentials, tls).with_thresholds()
     _logging()
     from fdir.cli.procs.agent import main
 
@@ -180,7 +180,7 @@ def plant(
     """Run the plant (dynamics, measurement noise, faults) until the run ends or it is stopped."""
     options = dict(locals())
     del options["credentials"], options["tls"]
-    rs = _with_credentials(_spec(**options), credentials, tls)
+    rs = _with_credentials(_spec(**options), credentials, tls).with_thresholds()
     _logging()
     from fdir.cli.procs.plant import main
 
