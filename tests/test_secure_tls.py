@@ -264,3 +264,26 @@ def test_tls_options_refused_with_the_reason(tmp_path: Path, args: list[str], sa
     assert res.exit_code == 2, res.output
     assert says in res.output, res.output
     assert "Traceback" not in res.output
+
+
+def test_tls_added_to_credentials_made_without_it_keeps_the_passwords(tmp_path: Path) -> None:
+    tc = TeamCredentials.create(TEAM, (1, 2), tmp_path)
+    before = {u: tc.credential(u).password for u in tc.users}
+    assert not tc.tls and tc.credential(OPERATOR).tls is None
+    tls = TeamCredentials.open(tmp_path).with_tls()
+    assert tls.tls and TeamCredentials.open(tmp_path).tls
+    for u in tls.users:
+        c = tls.credential(u)
+        assert c.password == before[u] and c.tls is not None
+        c.tls.check()
+        assert tls.files_of(u) == [tls.path(u), c.tls.cert, c.tls.key, c.tls.ca]
+    extra = tls.router_extra(["tls/127.0.0.1:7447"], ["robots.lab"])
+    assert extra["transport/link/tls/enable_mtls"] is True
+    subjects = {s["id"]: s for s in extra["access_control"]["subjects"]}
+    assert subjects[robot_user(2)] == {"id": "robot-2", "usernames": ["robot-2"],
+                                       "cert_common_names": ["robot-2"]}
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate((tmp_path / "router.pem").read_bytes())
+    names = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    assert "robots.lab" in names.get_values_for_type(x509.DNSName)
