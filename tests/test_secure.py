@@ -73,6 +73,8 @@ def test_secure_tls_team_refuses_intruders_and_runs_undisturbed(tmp_path: Path) 
     def intrude(handle: ln.TeamHandle) -> None:
         team, dim = handle.team, sc.dim
         seen["endpoint"] = handle.endpoint
+        assert handle.credentials is not None
+        seen["users"] = [p.stem for p in handle.credentials.directory.glob("*.json")]
         try:
             _session(handle, None).close()
             seen["no credentials"] = "opened"
@@ -135,8 +137,5 @@ def test_secure_tls_team_refuses_intruders_and_runs_undisturbed(tmp_path: Path) 
         (d.by, d.robot, d.t) for d in ref.isolations]
     assert res.final_members == ref.final_members
     np.testing.assert_array_equal(res.x, ref.x)
-    assert OPERATOR in (p.stem for p in (tmp_path / f"{res_team(tmp_path)}.creds").glob("*.json"))
-
-
-def res_team(workdir: Path) -> str:
-    return next(p.name.removesuffix(".creds") for p in workdir.glob("*.creds"))
+    assert isinstance(seen["users"], list) and OPERATOR in seen["users"], seen
+    assert not list(tmp_path.glob("*.creds")), "the credentials outlived the team"

@@ -26,6 +26,7 @@ import json
 import logging
 import os
 import select
+import shutil
 import signal
 import socket
 import subprocess
@@ -323,7 +324,8 @@ class TeamHandle:
 
     def stop(self, grace: float = 3.0) -> dict[str, int]:
         """Control(stop), then SIGTERM to the group, then SIGKILL after ``grace`` s; every
-        child reaped and the router closed. Idempotent. Returns each child's exit code."""
+        child reaped and the router closed; the team's credentials (``--secure``: passwords,
+        keys) removed. Idempotent. Returns each child's exit code."""
         if not self._stopped:
             self._stopped = True
             try:
@@ -334,6 +336,8 @@ class TeamHandle:
                 raise
             finally:
                 self.transport.close()
+                if self.credentials is not None:  # no private key outlives its team
+                    shutil.rmtree(self.credentials.directory, ignore_errors=True)
         return {c.name: c.popen.returncode for c in self.children}
 
     def _stop(self, grace: float) -> None:
