@@ -271,6 +271,12 @@ def router(
                 for user in tc.users:
                     typer.echo(f"  {user:>10}: {' '.join(str(p) for p in tc.files_of(user))}")
             extra = tc.router_extra(listen, tls_name or ())
+            if tc.tls:
+                from fdir.cli.launch.tls import router_names
+
+                typer.echo("TLS: the router's certificate is for "
+                           f"{', '.join(router_names(listen, tls_name or ()))}; processes on "
+                           "other machines connect by one of those (else add --tls-name)")
         except ValueError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(code=2) from None

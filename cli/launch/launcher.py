@@ -404,6 +404,8 @@ def start_team(
     try:
         transport = ZenohTransport.open(router_settings(port, creds), name="launcher")
     except TransportError as exc:
+        if creds is not None:
+            shutil.rmtree(creds.directory, ignore_errors=True)
         raise LauncherError(f"cannot start the zenoh router on {endpoint}: {exc}") from None
     handle = TeamHandle(child_spec, spec_file, port, transport, logs, credentials=creds)
     try:
