@@ -16,6 +16,11 @@ with zenoh's user-password authentication (``transport/auth/usrpwd``, a dictiona
 
 A session without credentials (or with wrong ones) is refused by the router. Files are
 written with mode 0600. Without ``--secure`` none of this exists and nothing changes.
+
+``--tls`` adds a team CA and a certificate per process (cli/launch/tls.py): the router
+listens on ``tls/`` with mutual TLS, so a process without a certificate of the team's CA
+cannot open a link at all, and each access-control subject is a user name and the common
+name of its certificate together.
 """
 
 from __future__ import annotations
