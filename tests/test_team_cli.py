@@ -216,7 +216,15 @@ def test_status_and_status_json_then_down_leaves_nothing(team_env: TeamEnv) -> N
 
 @pytest.mark.timeout(120)
 def test_a_second_up_on_a_busy_port_fails_clearly(team_env: TeamEnv) -> None:
-    state = team_env.up()
+    # The team is a --secure --tls one: `fdir up`'s own path to mutual TLS, and `status`
+    # reaching it with the operator's certificate from the state.
+    state = team_env.up("--secure", "--tls")
+    assert state.endpoint == f"tls/127.0.0.1:{team_env.port}"
+    assert state.credentials_dir is not None
+    creds = Path(state.credentials_dir)
+    assert (creds / "ca.pem").is_file() and (creds / "operator.key").is_file()
+    text = team_env.fdir("status")
+    assert text.returncode == 0 and "6/6 processes alive" in text.stdout, text.stdout + text.stderr
     other = TeamEnv(team_env.team + "b", team_env.port, team_env.state_dir, team_env.env)
     r = other.fdir("up", "--detach", "--port", str(team_env.port))
     assert r.returncode == 1
@@ -225,6 +233,7 @@ def test_a_second_up_on_a_busy_port_fails_clearly(team_env: TeamEnv) -> None:
     assert same.returncode == 1
     assert "already running" in same.stderr
     _down_and_gone(team_env, state)
+    assert not creds.exists(), "the team's keys outlived it"
 
 
 @pytest.mark.timeout(120)

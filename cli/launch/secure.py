@@ -31,12 +31,9 @@ import secrets
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from fdir.netem import keys
-
-if TYPE_CHECKING:
-    from fdir.cli.launch.tls import TlsFiles
 
 OPERATOR = "operator"
 PLANT = "plant"
@@ -47,6 +44,41 @@ _ALL_MESSAGES = ["put", "delete", "query", "reply", "declare_subscriber", "decla
 
 def robot_user(i: int) -> str:
     return f"robot-{i}"
+
+
+_TLS = "transport/link/tls"
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """One process's TLS material: the team CA's certificate, its own certificate and key."""
+
+    ca: Path
+    cert: Path
+    key: Path
+
+    def check(self) -> None:
+        for what, p in (("CA certificate", self.ca), ("certificate", self.cert),
+                        ("private key", self.key)):
+            if not p.is_file():
+                raise ValueError(f"TLS {what} {p}: no such file")
+
+    def client_extra(self) -> dict[str, Any]:
+        """What a client session adds to its zenoh config: trust only the team's CA, and
+        present its own certificate (mutual TLS)."""
+        return {f"{_TLS}/root_ca_certificate": str(self.ca),
+                f"{_TLS}/connect_certificate": str(self.cert),
+                f"{_TLS}/connect_private_key": str(self.key),
+                f"{_TLS}/enable_mtls": True,
+                f"{_TLS}/verify_name_on_connect": True}
+
+    def router_extra(self) -> dict[str, Any]:
+        """The router's: its certificate on the listening side, and every client must
+        present a certificate signed by the team's CA."""
+        return {f"{_TLS}/root_ca_certificate": str(self.ca),
+                f"{_TLS}/listen_certificate": str(self.cert),
+                f"{_TLS}/listen_private_key": str(self.key),
+                f"{_TLS}/enable_mtls": True}
 
 
 @dataclass(frozen=True)
@@ -80,8 +112,6 @@ class Credential:
             d = json.loads(path.read_text(encoding="utf-8"))
             tls = None
             if d.get("tls") is not None:
-                from fdir.cli.launch.tls import TlsFiles
-
                 here = path.resolve().parent
                 t = d["tls"]
                 tls = TlsFiles(here / str(t["ca"]), here / str(t["cert"]), here / str(t["key"]))

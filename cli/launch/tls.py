@@ -19,55 +19,18 @@ import datetime as dt
 import ipaddress
 import socket
 from collections.abc import Iterable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-from fdir.cli.launch.secure import write_private
+from fdir.cli.launch.secure import TlsFiles, write_private
 
 CA_CERT = "ca.pem"
 CA_KEY = "ca.key"
 ROUTER = "router"
 VALID_DAYS = 365
-
-_TLS = "transport/link/tls"
-
-
-@dataclass(frozen=True)
-class TlsFiles:
-    """One process's TLS material: the team CA's certificate, its own certificate and key."""
-
-    ca: Path
-    cert: Path
-    key: Path
-
-    def check(self) -> None:
-        for what, p in (("CA certificate", self.ca), ("certificate", self.cert),
-                        ("private key", self.key)):
-            if not p.is_file():
-                raise ValueError(f"TLS {what} {p}: no such file")
-
-    def client_extra(self) -> dict[str, Any]:
-        """What a client session adds to its zenoh config: trust only the team's CA, and
-        present its own certificate (mutual TLS)."""
-        return {f"{_TLS}/root_ca_certificate": str(self.ca),
-                f"{_TLS}/connect_certificate": str(self.cert),
-                f"{_TLS}/connect_private_key": str(self.key),
-                f"{_TLS}/enable_mtls": True,
-                f"{_TLS}/verify_name_on_connect": True}
-
-    def router_extra(self) -> dict[str, Any]:
-        """The router's: its certificate on the listening side, and every client must
-        present a certificate signed by the team's CA."""
-        return {f"{_TLS}/root_ca_certificate": str(self.ca),
-                f"{_TLS}/listen_certificate": str(self.cert),
-                f"{_TLS}/listen_private_key": str(self.key),
-                f"{_TLS}/enable_mtls": True}
-
 
 def _key() -> ec.EllipticCurvePrivateKey:
     return ec.generate_private_key(ec.SECP256R1())
