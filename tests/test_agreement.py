@@ -142,14 +142,14 @@ def test_star_hub_then_leaf_with_healing(base: tuple[Scenario, dict[int, Thresho
 
 
 class _TwoHang(TransportExchange):
-    """Robots 3 and 4 (next to each other on team.toml's ring) hang at 10 s: robot 1, whose
+    """Robots 3 and 4 (next to each other on team.toml's ring) hang at 4 s: robot 1, whose
     neighbours are 2 and 5, sees both go silent beyond them (ambiguous: either may only be
     cut off behind the other) and drops them on its teammates' agreement."""
 
     strip_comm = False
 
     def publish(self, sender: int, step: int, stamp: float, estimate: Estimate) -> None:
-        if sender in (3, 4) and stamp > 10.0:
+        if sender in (3, 4) and stamp > 4.0:
             return
         if self.strip_comm:  # as if nobody had said the isolations were communication faults
             estimate = Estimate(estimate.members, estimate.y_hat,
@@ -174,7 +174,7 @@ def test_an_agreed_isolation_keeps_the_communication_cause_of_the_team(
     from fdir.cli.scenario.build import thresholds_from_table
 
     sc = apply_overrides(load_scenario(SCENARIOS / "team.toml"), clear_faults=True,
-                         duration=13.5)
+                         duration=7.5)
     assert sc.detection.resize == "agreement" and sc.thresholds.values is not None  # type: ignore[union-attr]
     th = thresholds_from_table(sc, sc.topology(), sc.thresholds.values)  # type: ignore[union-attr]
     ex = exchange_cls(sc, sc.topology(), Streams.from_seed(sc.seed).net_seed)
