@@ -26,7 +26,7 @@ from fdir.cli.commands.run import RejoinOpt, RejoinRule
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch import remote as rm
 from fdir.cli.launch import state as st
-from fdir.cli.launch.secure import OPERATOR, TeamCredentials
+from fdir.cli.launch.secure import OPERATOR, TeamCredentials, client_extra
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.calibrate import CalibrationProgress
 from fdir.cli.scenario.model import (
@@ -65,6 +65,12 @@ ConnectOpt = Annotated[list[str] | None, typer.Option(
     "tcp/10.0.0.1:7447, instead of the state file of `fdir up`")]
 RemoteOpt = Annotated[bool, typer.Option(
     "--allow-remote", help="allow a --connect endpoint that is not on loopback")]
+OperatorOpt = Annotated[Path | None, typer.Option(
+    "--credentials", help="with --connect, a secure team: the operator's credentials file "
+    "(operator.json, from fdir router --secure)")]
+TlsConnectOpt = Annotated[bool, typer.Option(
+    "--tls", help="with --connect and --credentials: over mutual TLS (tls/HOST:PORT), a "
+    "team made with fdir router --secure --tls")]
 
 
 def _fail(message: str, code: int = 1) -> typer.Exit:
@@ -124,9 +130,16 @@ class _Target:
 
 
 def _target(team: str, connect: list[str] | None, allow_remote: bool, timeout: float = 2.0,
-            *, wait: bool = False, json_out: bool = False) -> tuple[_Target, ZenohTransport]:
+            *, wait: bool = False, json_out: bool = False, credentials: Path | None = None,
+            tls: bool = False) -> tuple[_Target, ZenohTransport]:
     """The team and an open client session on its router (the caller closes it). ``wait``
-    (with ``connect``): until the router and the team are there (Ctrl-C gives up)."""
+    (with ``connect``): until the router and the team are there (Ctrl-C gives up).
+    ``credentials`` (``tls``): the operator's, for a secure team reached by ``connect``."""
+    if (credentials is not None or tls) and not connect:
+        raise _fail("--credentials and --tls are for --connect (a team started with `fdir "
+                    "up` uses the credentials in its state)", 2)
+    if tls and credentials is None:
+        raise _fail("--tls needs --credentials FILE (the certificate is named there)", 2)
     if not connect:
         state = _state(team, json_out)
         spec = _spec(state)
@@ -134,9 +147,13 @@ def _target(team: str, connect: list[str] | None, allow_remote: bool, timeout: f
         return (_Target(team, state.endpoint, state.robots, sc.dim, sc.dt, spec.status_hz,
                         state.network, state=state), _connect(state))
     try:
+        extra = {} if credentials is None else client_extra(credentials, tls, connect)
+    except ValueError as exc:
+        raise _fail(str(exc), 2) from None
+    try:
         keys.prefix(team)
         settings = ZenohSettings(mode=ZMode.CLIENT, connect=tuple(connect),
-                                 allow_remote=allow_remote)
+                                 allow_remote=allow_remote, extra=extra)
         settings.to_config()
     except (ValueError, ZenohConfigError) as exc:
         hint = "" if allow_remote else " (add --allow-remote for another host)"
@@ -225,6 +242,10 @@ def up(
         "--secure", help="credentials per process and access control: robot i may publish "
         "only its own keys, only the plant measurements, only the operator faults and "
         "network changes")] = False,
+    tls: Annotated[bool, typer.Option(
+        "--tls", help="with --secure: over mutual TLS (tls/127.0.0.1:PORT); the launcher "
+        "makes a team CA and a certificate per process, and a process without one cannot "
+        "open a link")] = False,
     rejoin: RejoinOpt = None,
 ) -> None:
     """Start a team (router, plant, robots) that runs until stopped, with a live view."""
@@ -233,6 +254,9 @@ def up(
         keys.prefix(team)
     except ValueError as exc:
         raise _fail(str(exc), 2) from None
+    if tls and not secure:
+        raise _fail("--tls is an option of --secure: give both (the certificates are among "
+                    "the team's credentials)", 2)
     _refuse_beside(team)
     spec = RunSpec(scenario=sc, team=team, mode="realtime", speed=speed,
                    seed=sc.seed, until_stopped=True)
@@ -250,15 +274,15 @@ def up(
         if foxglove is not None or record is not None:
             raise _fail("--foxglove and --record work from the `fdir up` process: use them "
                         "without --detach (or `fdir record` to attach to a detached team)", 2)
-        _up_detached(spec, port, ready_timeout, secure)
+        _up_detached(spec, port, ready_timeout, secure, tls)
     elif record is None:
-        _up_attached(spec, port, ready_timeout, secure, foxglove)
+        _up_attached(spec, port, ready_timeout, secure, foxglove, tls)
     else:
         with tempfile.TemporaryDirectory(prefix="fdir-record-") as parts:
             spec = spec.model_copy(update={"record_dir": parts})
             t0 = time.perf_counter()
             try:
-                _up_attached(spec, port, ready_timeout, secure, foxglove)
+                _up_attached(spec, port, ready_timeout, secure, foxglove, tls)
             finally:
                 _write_session(spec, Path(parts), record, time.perf_counter() - t0)
 
@@ -287,9 +311,10 @@ def _hints(team: str) -> str:
             f"status: fdir status{t}   stop: fdir down{t}")
 
 
-def _up_detached(spec: RunSpec, port: int, ready_timeout: float, secure: bool) -> None:
+def _up_detached(spec: RunSpec, port: int, ready_timeout: float, secure: bool,
+                 tls: bool = False) -> None:
     try:
-        s = ln.start_detached(spec, port, ready_timeout, secure)
+        s = ln.start_detached(spec, port, ready_timeout, secure, tls)
     except ln.LauncherError as exc:
         raise _fail(str(exc)) from None
     out.print(f"team {s.team!r} is up: plant + {len(s.robots)} robots on {s.endpoint} "
@@ -298,12 +323,12 @@ def _up_detached(spec: RunSpec, port: int, ready_timeout: float, secure: bool) -
 
 
 def _up_attached(spec: RunSpec, port: int, ready_timeout: float, secure: bool = False,
-                 foxglove: int | None = None) -> None:
+                 foxglove: int | None = None, tls: bool = False) -> None:
     restore = ln.install_stop_signals()
     code = 0
     try:
         try:
-            handle = ln.start_team(spec, port=port, secure=secure)
+            handle = ln.start_team(spec, port=port, secure=secure, tls=tls)
         except ln.LauncherError as exc:
             raise _fail(str(exc)) from None
         with handle:
@@ -408,9 +433,10 @@ def serve_cmd(
     port: Annotated[int, typer.Option("--port")] = ln.DEFAULT_PORT,
     ready_timeout: Annotated[float, typer.Option("--ready-timeout")] = 60.0,
     secure: Annotated[bool, typer.Option("--secure")] = False,
+    tls: Annotated[bool, typer.Option("--tls")] = False,
 ) -> None:
     """(internal) The supervisor of a detached team."""
-    raise typer.Exit(code=ln.serve_main(spec, port, ready_timeout, secure))
+    raise typer.Exit(code=ln.serve_main(spec, port, ready_timeout, secure, tls))
 
 
 # ---- inject --------------------------------------------------------------------------------
@@ -456,6 +482,8 @@ def inject(
                                            help="seconds to wait for the plant")] = 5.0,
     connect: ConnectOpt = None,
     allow_remote: RemoteOpt = False,
+    credentials: OperatorOpt = None,
+    tls: TlsConnectOpt = False,
 ) -> None:
     """Inject a fault on a robot of the running team (the plant acknowledges it)."""
     if not clear and kind is None:
@@ -466,7 +494,7 @@ def inject(
             raise _fail(f"parameter {p!r}: expected key=value, e.g. value=0.1,0", 2)
         k, v = p.split("=", 1)
         pairs[k.strip()] = v.strip()
-    target, transport = _target(team, connect, allow_remote)
+    target, transport = _target(team, connect, allow_remote, credentials=credentials, tls=tls)
     fault: dict[str, Any] = {}
     try:
         if robot not in target.robots:
@@ -581,9 +609,12 @@ def status(
         "at most 4 a second, whenever something changed)")] = False,
     connect: ConnectOpt = None,
     allow_remote: RemoteOpt = False,
+    credentials: OperatorOpt = None,
+    tls: TlsConnectOpt = False,
 ) -> None:
     """Each process of the team alive or not, members, isolations, link counters."""
-    target, transport = _target(team, connect, allow_remote, wait=watch, json_out=json_out)
+    target, transport = _target(team, connect, allow_remote, wait=watch, json_out=json_out,
+                                credentials=credentials, tls=tls)
     if watch:
         try:
             _watch(target, transport, json_out)
@@ -689,6 +720,8 @@ def net(
     timeout: Annotated[float, typer.Option("--timeout", min=0.1)] = 5.0,
     connect: ConnectOpt = None,
     allow_remote: RemoteOpt = False,
+    credentials: OperatorOpt = None,
+    tls: TlsConnectOpt = False,
 ) -> None:
     """Change the link emulation of the running team (every robot applies it), or --show."""
     if not specs and not show:
@@ -697,7 +730,8 @@ def net(
         commands = [NetCommand.from_spec(s, stamp=time.time()) for s in specs or ()]
     except (NetSpecError, ValueError) as exc:
         raise _fail(str(exc), 2) from None
-    target, transport = _target(team, connect, allow_remote, json_out=json_out)
+    target, transport = _target(team, connect, allow_remote, json_out=json_out,
+                                credentials=credentials, tls=tls)
     if target.state is not None:  # the team's spec: its robots and edges
         topo = _spec(target.state).scenario.topology()
         try:
@@ -756,12 +790,14 @@ def down(
     timeout: Annotated[float, typer.Option("--timeout", min=1)] = 20.0,
     connect: ConnectOpt = None,
     allow_remote: RemoteOpt = False,
+    credentials: OperatorOpt = None,
+    tls: TlsConnectOpt = False,
 ) -> None:
     """Stop the team: every process, nothing left behind; removes its state file. With
     --connect: asks each process of the team (found by name) to stop, and waits until each
     has (the routers keep running)."""
     if connect:
-        _down_remote(team, connect, allow_remote, timeout)
+        _down_remote(team, connect, allow_remote, timeout, credentials, tls)
         return
     try:
         state = st.read_state(team)
@@ -785,8 +821,9 @@ def down(
     out.print(f"team {team!r} stopped: {n} processes, none left{extra}", highlight=False)
 
 
-def _down_remote(team: str, connect: list[str], allow_remote: bool, timeout: float) -> None:
-    target, transport = _target(team, connect, allow_remote)
+def _down_remote(team: str, connect: list[str], allow_remote: bool, timeout: float,
+                 credentials: Path | None = None, tls: bool = False) -> None:
+    target, transport = _target(team, connect, allow_remote, credentials=credentials, tls=tls)
     try:
         try:
             res = rm.stop_team(transport, team, timeout)
