@@ -112,7 +112,26 @@ class CalibratedThresholds(_Frozen):
         "carry",
         description=(
             "thresholds after a resize: 'carry' keeps the full team's (scaled with the degree "
-            "after healing); 'calibrate' calibrates every team of N - 1 (fault-free runs "
-            "continued without each robot in turn; cached like the full team's)"
+            "after healing); 'calibrate' calibrates every team a run can reach, down to "
+            "N - after_resize_depth (fault-free runs continued without each robot in turn, "
+            "then without each second one; cached like the full team's)"
         ),
     )
+    after_resize_depth: int = Field(
+        2,
+        ge=1,
+        le=3,
+        description=(
+            "with after_resize = 'calibrate': how many robots removed one after the other "
+            "still leave a team with thresholds of its own (2: every team of N - 1 and of "
+            "N - 2), never a team of fewer than 2 robots; smaller teams carry over. Cost per "
+            "seed: N (N - 1) ... continuations, each a shorter part of a calibration run"
+        ),
+    )
+
+    def depth_for(self, robots: int) -> int:
+        """How many robots removed still leave a team with its own thresholds, for a team of
+        ``robots`` (0: every smaller team carries over)."""
+        if self.after_resize != "calibrate":
+            return 0
+        return max(0, min(self.after_resize_depth, robots - 2))

@@ -1,32 +1,50 @@
 """Thresholds after a resize (issue 8): ``[thresholds] after_resize = "calibrate"``.
 
-Every team of N - 1 is calibrated (cli/scenario/calibrate.py ``calibrate_after``: the
-full team's calibration runs, forked when a third of the way through, each continued
-without one robot). Shown here on `fdir up`'s team (5-robot ring, a line once a robot is
+Every team of N - 1 and N - 2 is calibrated (cli/scenario/calibrate.py ``calibrate_after``:
+the full team's calibration runs, forked a third of the way through and continued without
+each robot, each of those forked again two thirds of the way through and continued without
+each second robot). Shown here on `fdir up`'s team (5-robot ring, a line once a robot is
 dropped) with a short calibration (2 seeds of 20 s, as the other short tests): on a seed
 the calibration never saw, fault-free runs continued without each robot in turn keep every
-residual of the smaller team under its threshold with margin, and the brains use the
-smaller team's own thresholds; the tables reach the robot processes unchanged.
+residual of the smaller team under its threshold with margin; the brains use the smaller
+team's own thresholds after one stop and after two; the summary says which teams had
+their own; the tables reach the robot processes unchanged; and ``fdir sweep`` calibrates
+its cells' smaller teams the same way.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
+from pathlib import Path
 
 import pytest
 from fdir.agents.brain import Thresholds
+from fdir.agents.params import CalibratedThresholds
 from fdir.cli.procs.runspec import RunSpec, TeamThresholds, after_tables, attach_after
-from fdir.cli.runners.inprocess import InProcessRun, run_inprocess
-from fdir.cli.runners.summary import summarise
-from fdir.cli.runners.sweep import Grid, SweepError, validate
+from fdir.cli.runners.inprocess import InProcessRun
+from fdir.cli.runners.summary import render, summarise
+from fdir.cli.runners.sweep import (
+    Cell,
+    Grid,
+    Settings,
+    calibrate_cell,
+    cell_scenario,
+    sweep,
+    thresholds_for,
+)
 from fdir.cli.scenario.calibrate import (
+    after_depth,
     cached_after,
     drop_time,
+    drop_times,
     headroom_after_drop,
     resolve_thresholds,
 )
 from fdir.cli.scenario.model import Scenario, load_scenario, packaged_scenario
 from fdir.cli.scenario.overrides import apply_overrides
+
+from tests.test_sweep import short_toml
 
 # Largest ||r|| / mu allowed, before and after the drop: the thresholds hold with at least
 # 25 % to spare. The calibration seeds reach 1 / margin = 0.4 by construction; seen on seed
@@ -43,13 +61,16 @@ def team() -> tuple[Scenario, dict[int, Thresholds]]:
     return sc, resolve_thresholds(sc)
 
 
-def test_every_team_of_n_minus_1_is_calibrated(
+def test_every_team_of_n_minus_1_and_n_minus_2_is_calibrated(
     team: tuple[Scenario, dict[int, Thresholds]],
 ) -> None:
     sc, th = team
     cal = cached_after(sc)
-    assert cal.t_drop == pytest.approx(drop_time(sc)) and 2.0 < cal.t_drop < 20.0
-    assert [t.removed for t in cal.teams] == [(l,) for l in sc.ids]
+    assert after_depth(sc) == cal.depth == 2
+    assert cal.t_drops == drop_times(sc) == pytest.approx((8.0, 14.0))
+    assert cal.t_drop == pytest.approx(drop_time(sc))
+    assert [t.removed for t in cal.teams] == (
+        [(l,) for l in sc.ids] + list(itertools.combinations(sc.ids, 2)))
     for t in cal.teams:
         assert t.ids == tuple(i for i in sc.ids if i not in t.removed)
         assert all(0 < v < math.inf for row in t.values for v in row)
@@ -102,16 +123,51 @@ def test_a_resize_switches_to_the_smaller_teams_thresholds(
     assert list(b.threshold(1e6)) == [th[1].constant[k] for k in b.members]
 
 
-def test_the_summary_says_which_teams_ran_on_carried_over_thresholds(
+def test_two_sequential_stops_run_on_the_n_minus_2_teams_own_thresholds(
     team: tuple[Scenario, dict[int, Thresholds]],
 ) -> None:
     sc, th = team
-    run = apply_overrides(sc, faults=["5:stop@4", "4:stop@9"], duration=12.0)
-    s = summarise(run, run_inprocess(run, th))
-    assert s["member_sets"] == [[1, 2, 3]]
-    # The team of four has its own thresholds; the team of three (N - 2) does not.
+    sc2 = apply_overrides(sc, faults=["5:stop@4", "4:stop@9"], duration=12.0)
+    run = InProcessRun(sc2, th)
+    run.advance()
+    s = summarise(sc2, run.result())
+    assert s["member_sets"] == [[1, 2, 3]] and s["outcome"] == "clean", s["problems"]
+    for i in (1, 2, 3):
+        b = run.brains[i]
+        assert b.members == (1, 2, 3) and b.thresholds_for_team
+        assert list(b.threshold(1e6)) == [th[i].after[frozenset({4, 5})][k] for k in (1, 2, 3)]
     assert s["thresholds_after_resize"] == {
-        "rule": "calibrate", "teams_reached": [[4, 5], [5]], "carried_over": [[4, 5]]}
+        "rule": "calibrate", "depth": 2, "teams_reached": [[5], [4, 5]],
+        "own_thresholds": [[5], [4, 5]], "carried_over": []}
+    # Calibrated one level only (after_resize_depth = 1), the team of three carries over,
+    # and the summary says so.
+    one = sc2.with_overrides(**{"thresholds.after_resize_depth": 1})
+    th1 = {i: Thresholds(t.constant, t.transient, t.decay, t.source,
+                         {r: v for r, v in t.after.items() if len(r) == 1})
+           for i, t in th.items()}
+    run = InProcessRun(one, th1)
+    run.advance()
+    assert not run.brains[1].thresholds_for_team
+    s1 = summarise(one, run.result())
+    assert s1["thresholds_after_resize"] == {
+        "rule": "calibrate", "depth": 1, "teams_reached": [[5], [4, 5]],
+        "own_thresholds": [[5]], "carried_over": [[4, 5]]}
+    assert "carried over from the full team for the teams without [[4, 5]]" in render(s1)
+
+
+def test_the_n_minus_2_teams_residuals_stay_under_their_thresholds(
+    team: tuple[Scenario, dict[int, Thresholds]],
+) -> None:
+    """Two robots dropped one after the other (not at the calibration's times), seed 1."""
+    sc, th = team
+    carry = {i: Thresholds(t.constant, t.transient, t.decay, t.source) for i, t in th.items()}
+    seen = {}
+    for pair in ((5, 4), (2, 4)):  # an end of the line, then an inner robot
+        before, own = headroom_after_drop(sc, th, pair, sc.seed, (6.0, 11.0), 20.0)
+        _, carried = headroom_after_drop(sc, carry, pair, sc.seed, (6.0, 11.0), 20.0)
+        seen[pair] = (round(before, 3), round(own, 3), round(carried, 3))
+        assert 0.05 < before < HEADROOM and 0.05 < own < HEADROOM, seen
+        assert own != carried, seen  # the team of three really has other thresholds
 
 
 def test_the_tables_reach_the_processes_unchanged(
@@ -119,7 +175,7 @@ def test_the_tables_reach_the_processes_unchanged(
 ) -> None:
     sc, th = team
     spec = RunSpec(scenario=sc).with_thresholds()
-    assert len(spec.thresholds_after) == len(sc.ids)
+    assert len(spec.thresholds_after) == 5 + 10  # every team of N - 1 and of N - 2
     back = RunSpec.model_validate_json(spec.model_dump_json()).resolved_thresholds()
     for i in sc.ids:
         assert dict(back[i].constant) == dict(th[i].constant)
@@ -130,10 +186,27 @@ def test_the_tables_reach_the_processes_unchanged(
     assert all(isinstance(t, TeamThresholds) for t in tables)
 
 
-def test_the_sweep_refuses_what_it_would_not_honour(
-    team: tuple[Scenario, dict[int, Thresholds]],
-) -> None:
-    """Its cells calibrate the full team only: silently carrying over would mislabel a grid."""
-    sc, _ = team
-    with pytest.raises(SweepError, match="after_resize"):
-        validate(sc, Grid(delays_ms=(0.0,), losses_pct=(0.0,)))
+@pytest.mark.timeout(300)
+def test_the_sweep_calibrates_its_cells_smaller_teams(tmp_path: Path) -> None:
+    """A tiny grid (one cell, one seed; the stop of the paper's experiment at 8 s): the
+    cell's calibration holds the smaller teams', the run uses them, the row says so, and a
+    margin rescales them exactly as [thresholds] margin in the file would."""
+    short = load_scenario(short_toml(tmp_path)).with_overrides(**{
+        "thresholds.after_resize": "calibrate"})
+    grid = Grid(delays_ms=(0.0,), losses_pct=(0.0,), policies=("agreement",), seeds=1)
+    res = sweep(short, grid, tmp_path / "out", Settings(settle_s=1.0, window_s=2.0,
+                                                         tail_s=12.0), jobs=1)
+    assert not res.failed and res.calibrated == 1
+    (row,) = res.rows
+    assert row["after_resize"] == "calibrate" and row["thresholds_carried_over"] == []
+    assert row["isolated_by_all"] and row["false_alarms"] == 0
+    assert res.cells[0]["thresholds_carried_runs"] == 0
+    cell = Cell(0.0, 0.0)
+    cal = calibrate_cell(short, cell)  # from the cache now
+    assert len(cal["after"]["teams"]) == 5 + 10
+    sc = cell_scenario(short, cell)
+    th = sc.thresholds
+    assert isinstance(th, CalibratedThresholds)
+    as_file = sc.model_copy(update={"thresholds": th.model_copy(update={"margin": 3.0})})
+    got, want = thresholds_for(sc, cal, 3.0), resolve_thresholds(as_file)
+    assert got == want and len(got[1].after) == 4 + 6

@@ -24,6 +24,7 @@ from fdir.cli.scenario.calibrate import (
     CalibrationCheck,
     CalibrationCheckError,
     CalibrationProgress,
+    after_runs,
     calibrate,
     check_calibration,
     fingerprint,
@@ -144,7 +145,9 @@ def _cal_runs(sc: Scenario) -> int:
     th = sc.thresholds
     if not isinstance(th, CalibratedThresholds):
         return 0
-    return th.seeds * (1 + sc.team.robots) if th.after_resize == "calibrate" else th.seeds
+    # With after_resize = "calibrate", each seed's run is also continued without each robot
+    # in turn (and then without each second one...): those continuations count too.
+    return th.seeds * (1 + after_runs(sc))
 
 
 @app.command("run")

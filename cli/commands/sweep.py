@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from fdir.agents.params import Detection
+from fdir.agents.params import CalibratedThresholds, Detection
 from fdir.cli.report.sweep_figures import draw
 from fdir.cli.runners.sweep import Grid, Settings, SweepError, parse_list, sweep
 from fdir.cli.scenario.model import ScenarioError, load_scenario
@@ -49,13 +49,16 @@ def sweep_cmd(
     jitter: Annotated[str, typer.Option("--jitter", help="jitter values, e.g. 0,10ms")] = "0ms",
     burst: Annotated[
         str | None,
-        typer.Option("--burst", help="Gilbert-Elliott burst loss, the --net ge= value p/r[/1-h[/1-k]]; several separated by ';', 'none' for no burst"),
+        typer.Option("--burst", help="Gilbert-Elliott burst loss, the --net ge= value p/r\\[/1-h\\[/1-k]]; several separated by ';', 'none' for no burst"),
     ] = None,
     policy: Annotated[
         str | None, typer.Option("--policy", help="resize policies, e.g. paper,agreement (default: paper and agreement)")
     ] = None,
     margin: Annotated[
         str | None, typer.Option("--margin", help="threshold margins, e.g. 2,2.5,3 (default: the file's); several also draw the trade-off curve")
+    ] = None,
+    after_resize: Annotated[
+        str | None, typer.Option("--after-resize", help="thresholds after a resize: carry or calibrate (every team down to N - \\[thresholds] after_resize_depth; default: the file's)")
     ] = None,
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="seeded runs per grid point (seeds S..S+n-1, S the file's seed)")] = 10,
     jobs: Annotated[int | None, typer.Option("--jobs", min=1, help="local worker processes (default: every core)")] = None,
@@ -71,6 +74,13 @@ def sweep_cmd(
     (in-process, deterministic), resumable; write runs and cells (CSV, JSON) and heat maps."""
     try:
         sc = load_scenario(scenario)
+        if after_resize is not None:
+            if after_resize not in ("carry", "calibrate"):
+                raise SweepError(f"--after-resize {after_resize!r}: carry or calibrate")
+            if not isinstance(sc.thresholds, CalibratedThresholds):
+                raise SweepError("--after-resize needs calibrated thresholds; this scenario's "
+                                 "are analytic")
+            sc = sc.with_overrides(**{"thresholds.after_resize": after_resize})
         delays = parse_list(delay, "ms", "--delay")
         losses = parse_list(loss, "%", "--loss")
         jitters = parse_list(jitter, "ms", "--jitter")

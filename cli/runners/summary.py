@@ -123,11 +123,13 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         problems.append("ambiguous detections left unresolved (see notes)")
     code = EXIT_DISAGREE if not agree else (EXIT_NOT_CLEAN if problems else EXIT_CLEAN)
     # Which thresholds the smaller teams ran with: their own (after_resize = "calibrate",
-    # teams of N - 1), or the full team's, carried over.
+    # teams of N - 1 ... N - depth), or the full team's, carried over.
     th = sc.thresholds
     rule = th.after_resize if isinstance(th, CalibratedThresholds) else "carry"
-    own = {frozenset({l}) for l in res.ids} if rule == "calibrate" else set()
-    reached = sorted({tuple(sorted(set(res.ids) - set(r.members))) for r in res.resizes})
+    depth = th.depth_for(len(res.ids)) if isinstance(th, CalibratedThresholds) else 0
+    reached = sorted({tuple(sorted(set(res.ids) - set(r.members))) for r in res.resizes},
+                     key=lambda t: (len(t), t))
+    carried = [list(t) for t in reached if len(t) > depth]
     return {
         "scenario": sc.name,
         "mode": mode,
@@ -172,8 +174,10 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "exit_code": code,
         "thresholds_after_resize": {
             "rule": rule,
+            "depth": depth,  # teams of N - 1 ... N - depth have thresholds of their own
             "teams_reached": [list(t) for t in reached],  # the removed robots, per team
-            "carried_over": [list(t) for t in reached if frozenset(t) not in own],
+            "own_thresholds": [list(t) for t in reached if len(t) <= depth],
+            "carried_over": carried,
         },
         "task_error": {
             "window_s": 20.0,
@@ -286,6 +290,16 @@ def render(summary: dict[str, Any]) -> str:
     members = {tuple(v) for v in s["final_members"].values()}
     lines.append("final members: " + ", ".join(str(list(m)) for m in sorted(members))
                  + ("" if s["members_agree"] else "   (THE HEALTHY ROBOTS DISAGREE)"))
+    after = s["thresholds_after_resize"]
+    if after["teams_reached"]:
+        own, carried = after["own_thresholds"], after["carried_over"]
+        lines.append(
+            "thresholds after a resize: "
+            + (f"own for the teams without {own}" if own else "")
+            + ("; " if own and carried else "")
+            + (f"carried over from the full team for the teams without {carried}"
+               if carried else "")
+            + (f" ([thresholds] after_resize = {after['rule']!r})"))
     if not s["graph"]["connected"]:
         lines.append("communication graph cut: components "
                      + ", ".join(str(c) for c in s["graph"]["components"])

@@ -56,10 +56,15 @@ from fdir.cli.scenario.build import (
     thresholds_from_table,
 )
 from fdir.cli.scenario.calibrate import (
+    AfterCalibration,
     Calibration,
+    after_depth,
+    after_fingerprint,
+    cached_after,
     cached_calibration,
     code_version,
     fingerprint,
+    with_after,
 )
 from fdir.cli.scenario.model import Scenario, ScenarioError
 from fdir.netem.config import combine
@@ -186,9 +191,6 @@ def validate(sc: Scenario, grid: Grid) -> None:
         raise SweepError(f"--loss: a loss rate is at most 100%, got {list(grid.losses_pct)}")
     if not isinstance(sc.thresholds, CalibratedThresholds) and grid.margins:
         raise SweepError("--margin needs calibrated thresholds; this scenario's are analytic")
-    if isinstance(sc.thresholds, CalibratedThresholds) and sc.thresholds.after_resize != "carry":
-        raise SweepError("[thresholds] after_resize = 'calibrate' is not supported by the sweep "
-                         "yet (its cells calibrate the full team only); use 'carry'")
     if any(not math.isfinite(m) or m < 1.0 for m in grid.margins):
         raise SweepError(f"--margin: each margin must be >= 1, got {list(grid.margins)}")
     for p in grid.policies:
@@ -206,9 +208,29 @@ def validate(sc: Scenario, grid: Grid) -> None:
 
 # ----------------------------------------------------------------------------- one run
 def calibrate_cell(sc: Scenario, cell: Cell) -> dict[str, Any]:
-    """The cell's calibration (cache first), as JSON; what a worker returns."""
+    """The cell's calibration (cache first), as JSON; what a worker returns. With
+    ``[thresholds] after_resize = "calibrate"``, the smaller teams' calibration too (key
+    ``after``), as ``fdir run --net ...`` would use."""
+    cs = cell_scenario(sc, cell)
     # One process per calibration: the sweep already spreads cells over its workers.
-    return cached_calibration(cell_scenario(sc, cell), jobs=1).to_json()
+    out = cached_calibration(cs, jobs=1).to_json()
+    if after_depth(cs) > 0:
+        out["after"] = cached_after(cs, jobs=1).to_json()
+    return out
+
+
+def cell_calibration_current(sc: Scenario, cell: Cell, cal: Any) -> bool:
+    """Whether a stored cell calibration is for this code and scenario (and holds the
+    smaller teams' when the scenario asks for them)."""
+    if not isinstance(cal, dict):
+        return False
+    cs = cell_scenario(sc, cell)
+    if cal.get("fingerprint") != fingerprint(cs):
+        return False
+    if after_depth(cs) == 0:
+        return True
+    after = cal.get("after")
+    return isinstance(after, dict) and after.get("fingerprint") == after_fingerprint(cs)
 
 
 def thresholds_for(sc: Scenario, cal: dict[str, Any] | None, margin: float) -> dict[int, Any]:
@@ -218,7 +240,10 @@ def thresholds_for(sc: Scenario, cal: dict[str, Any] | None, margin: float) -> d
     maxima = Calibration.from_json(cal).maxima
     # Exactly calibrate()'s rule with the group's margin.
     table = tuple(tuple(float(max(v, 1e-9) * margin) for v in row) for row in maxima)
-    return thresholds_from_table(sc, topo, table)
+    out = thresholds_from_table(sc, topo, table)
+    if "after" in cal:
+        out = with_after(out, AfterCalibration.from_json(cal["after"]).tables(margin))
+    return out
 
 
 def fault_time(sc: Scenario) -> float | None:
@@ -443,6 +468,10 @@ def _row(
         last = max(v for v in per if v is not None) - t_fault if isolated_all and per else None
     finals = {h: res.final_members[h] for h in healthy}
     agree = len(set(finals.values())) == 1
+    th = sc.thresholds
+    depth = th.depth_for(len(sc.ids)) if isinstance(th, CalibratedThresholds) else 0
+    reached = sorted({tuple(sorted(set(sc.ids) - set(r.members))) for r in res.resizes},
+                     key=lambda t: (len(t), t))
     expected_members = tuple(i for i in sc.ids if i not in faulty)
     members_ok = agree and next(iter(finals.values())) == expected_members
     recovered = watch.t_recovered is not None
@@ -474,6 +503,10 @@ def _row(
         "members_agree": agree,
         "members_expected": members_ok,
         "final_members": sorted({tuple(v) for v in finals.values()}),
+        # Which thresholds the smaller teams ran with (as the run summary's
+        # thresholds_after_resize): their own down to N - depth, else carried over.
+        "after_resize": th.after_resize if isinstance(th, CalibratedThresholds) else "carry",
+        "thresholds_carried_over": [list(t) for t in reached if len(t) > depth],
         "mixed_steps": watch.mixed_steps,
         "misaligned_steps": watch.misaligned_steps,
         "consistent": agree and watch.misaligned_steps == 0,
@@ -523,6 +556,8 @@ def aggregate(group: Group, rows: list[dict[str, Any]]) -> dict[str, Any]:
         "members_expected_rate": sum(bool(r["members_expected"]) for r in rows) / n,
         "misaligned_runs": sum(r["misaligned_steps"] > 0 for r in rows),
         "recovered_rate": _rate(rows, "recovered"),
+        # Runs in which a smaller team ran on the full team's thresholds, carried over.
+        "thresholds_carried_runs": sum(bool(r.get("thresholds_carried_over")) for r in rows),
     }
     for m in TIME_METRICS:
         vals = [r[f"{m}_s"] for r in rows]
@@ -724,10 +759,10 @@ def sweep(
         p = cal_dir / f"{cell.key}.json"
         try:
             c = json.loads(p.read_text(encoding="utf-8"))
-            if c.get("fingerprint") == fingerprint(cell_scenario(sc, cell)):
+            if cell_calibration_current(sc, cell, c):
                 cals[cell] = c
                 continue
-        except (OSError, ValueError, AttributeError):
+        except (OSError, ValueError):
             pass
         need_cal.append(cell)
 

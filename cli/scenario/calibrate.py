@@ -237,7 +237,7 @@ def _cached(path: Path, fp: str, load: Callable[[dict[str, Any]], _C],
     return cal
 
 
-# ---- the teams a run can reach: each team of N - 1 ----------------------------------------
+# ---- the teams a run can reach: each team of N - 1, N - 2, ... ----------------------------
 
 
 @dataclass(frozen=True)
@@ -262,73 +262,122 @@ class TeamCalibration:
 
 @dataclass(frozen=True)
 class AfterCalibration:
-    """Thresholds for every team of N - 1: the calibration runs of the full team (same
-    seeds, same length), each forked at ``t_drop`` into one continuation per robot l in
-    which every other robot drops l (``Brain.drop``: as after an agreed isolation, healing
-    included) and l, told so by its neighbours' estimates, parks. The worst residual of each
-    remaining robot about each remaining robot, from the drop to the end (the re-forming
-    transient included; not while a healed robot's test is quiet), times the margin."""
+    """Thresholds for every team a run can reach, down to N - ``depth``.
+
+    The calibration runs of the full team (same seeds, same length) are forked at
+    ``t_drops[0]`` into one continuation per robot l, in which every other robot drops l
+    (``Brain.drop``: as after an agreed isolation, healing included) and l, told so by its
+    neighbours' estimates, parks. Each continuation is forked again at ``t_drops[1]`` into
+    one per second robot m, and so on: a team of N - 2 is reached in both orders (l then m,
+    m then l), as a run can reach it. The worst residual of each remaining robot about each
+    remaining robot, from the team's drop to the end (the re-forming transient included; not
+    while a healed robot's test is quiet), over every seed and order, times the margin."""
 
     fingerprint: str
     margin: float
     seeds: tuple[int, ...]
-    t_drop: float
+    t_drops: tuple[float, ...]
     duration: float
     teams: tuple[TeamCalibration, ...]
 
+    @property
+    def depth(self) -> int:
+        return len(self.t_drops)
+
+    @property
+    def t_drop(self) -> float:
+        """When the first robot is dropped."""
+        return self.t_drops[0]
+
     def to_json(self) -> dict[str, Any]:
         return {"fingerprint": self.fingerprint, "margin": self.margin,
-                "seeds": list(self.seeds), "t_drop": self.t_drop, "duration": self.duration,
-                "teams": [t.to_json() for t in self.teams]}
+                "seeds": list(self.seeds), "t_drops": list(self.t_drops),
+                "duration": self.duration, "teams": [t.to_json() for t in self.teams]}
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> AfterCalibration:
         return cls(str(d["fingerprint"]), float(d["margin"]),
-                   tuple(int(v) for v in d["seeds"]), float(d["t_drop"]),
+                   tuple(int(v) for v in d["seeds"]), tuple(float(v) for v in d["t_drops"]),
                    float(d["duration"]), tuple(TeamCalibration.from_json(t) for t in d["teams"]))
 
-    def tables(self) -> dict[int, dict[frozenset[int], dict[int, float]]]:
-        """Robot -> removed set -> its constant about each robot left (``Thresholds.after``)."""
+    def tables(self, margin: float | None = None
+               ) -> dict[int, dict[frozenset[int], dict[int, float]]]:
+        """Robot -> removed set -> its constant about each robot left (``Thresholds.after``);
+        ``margin``: the maxima times this one instead (``fdir sweep --margin``), by exactly
+        :func:`calibrate`'s rule."""
         out: dict[int, dict[frozenset[int], dict[int, float]]] = {}
         for team in self.teams:
-            for row, i in zip(team.values, team.ids, strict=True):
+            rows = team.values if margin is None else tuple(
+                tuple(float(max(v, 1e-9) * margin) for v in row) for row in team.maxima)
+            for row, i in zip(rows, team.ids, strict=True):
                 out.setdefault(i, {})[frozenset(team.removed)] = dict(
                     zip(team.ids, row, strict=True))
         return out
 
 
-def drop_time(sc: Scenario) -> float:
-    """When the continuations of :func:`calibrate_after` drop their robot: a third of the way
-    from the warm-up to the end of the calibration run, on a step."""
+def after_depth(sc: Scenario) -> int:
+    """How many robots removed still leave a team with thresholds of its own
+    (``[thresholds] after_resize_depth``, never below a team of 2; 0 with ``carry``)."""
+    th = sc.thresholds
+    if not isinstance(th, CalibratedThresholds):
+        return 0
+    return th.depth_for(sc.team.robots)
+
+
+def drop_times(sc: Scenario) -> tuple[float, ...]:
+    """When the continuations of :func:`calibrate_after` drop their first, second...
+    robot: evenly from the warm-up to the end of the calibration run (depth 2: a third and
+    two thirds of the way), each on a step."""
     th = sc.thresholds
     assert isinstance(th, CalibratedThresholds)
     duration = th.duration if th.duration is not None else sc.duration
     warm = sc.detection.warmup_s
-    return round((warm + (duration - warm) / 3.0) / sc.dt) * sc.dt
+    depth = max(1, after_depth(sc))
+    return tuple(round((warm + k * (duration - warm) / (depth + 1)) / sc.dt) * sc.dt
+                 for k in range(1, depth + 1))
+
+
+def drop_time(sc: Scenario) -> float:
+    """When the continuations of :func:`calibrate_after` drop their first robot."""
+    return drop_times(sc)[0]
+
+
+def after_runs(sc: Scenario) -> int:
+    """Continuations per calibration seed: N + N (N - 1) + ... down to the depth."""
+    n, total, level = sc.team.robots, 0, 1
+    for d in range(after_depth(sc)):
+        level *= n - d
+        total += level
+    return total
 
 
 def after_fingerprint(sc: Scenario) -> str:
-    """:func:`fingerprint`, plus what shapes the smaller teams' runs: healing."""
-    blob = json.dumps({"full": fingerprint(sc), "heal": sc.team.heal, "after": 1})
+    """:func:`fingerprint`, plus what shapes the smaller teams' runs: healing, the depth."""
+    blob = json.dumps({"full": fingerprint(sc), "heal": sc.team.heal,
+                       "depth": after_depth(sc), "after": 2})
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
-def calibrate_after(sc: Scenario, progress: Any = None) -> AfterCalibration:
-    """:class:`AfterCalibration` for ``sc`` (cost: one run to ``t_drop`` plus N forked
-    continuations of N - 1 robots, per seed; about (1 + 2 (N - 1) / 3) times the full
-    team's calibration)."""
-    th, ids, trans, lam, never, duration, free = _calibration_setup(sc)
-    t_drop = drop_time(sc)
-    k_drop = round(t_drop / sc.dt)
-    seeds = tuple(th.seed_base + s for s in range(th.seeds))
-    teams = [((l,), tuple(i for i in ids if i != l)) for l in ids]
-    worst = {removed: np.zeros((len(left), len(left))) for removed, left in teams}
-    done, total = 0, len(seeds) * len(teams)
-    for s in seeds:
-        run = InProcessRun(free, never, seed=s, record_truth=False)
-        run.advance(until=k_drop)
-        for removed, left in teams:
-            w = worst[removed]
+def _after_of_seed(free: Scenario, never: dict[int, Thresholds], seed: int, lam: float,
+                   trans: dict[int, dict[int, float]], t_drops: tuple[float, ...],
+                   progress: Callable[[], None] | None = None,
+                   ) -> dict[tuple[int, ...], np.ndarray]:
+    """One seed of :func:`calibrate_after`: the worst residual (less the transient) per
+    team reached, keyed by the removed robots (sorted); a process-pool task, so top level.
+    The work is shared: the run to the first drop is done once, each continuation to the
+    next drop once, and every deeper team forks from its parent's continuation."""
+    ids = free.topology().ids
+    k_drops = [round(t / free.dt) for t in t_drops]
+    worst: dict[tuple[int, ...], np.ndarray] = {}
+
+    def branch(parent: InProcessRun, gone: tuple[int, ...], level: int) -> None:
+        for l in ids:
+            if l in gone:
+                continue
+            seq = (*gone, l)
+            left = tuple(i for i in ids if i not in seq)
+            key = tuple(sorted(seq))
+            w = worst.setdefault(key, np.zeros((len(left), len(left))))
             a = np.array([[trans[i][k] for k in left] for i in left])
 
             def record(t: float, brains: dict[int, Brain], left: tuple[int, ...] = left,
@@ -339,56 +388,118 @@ def calibrate_after(sc: Scenario, progress: Any = None) -> AfterCalibration:
                     if b.members == left and b.isolating(t):
                         np.maximum(w[p], b.residual_norms() - a[p] * decay, out=w[p])
 
-            twin = run.fork(recorder=Recorder(record))
+            twin = parent.fork(recorder=Recorder(record))
             for i in left:
-                for l in removed:
-                    twin.brains[i].drop(l, t_drop)
+                twin.brains[i].drop(l, t_drops[level])
+            if level + 1 < len(k_drops):
+                twin.advance(until=k_drops[level + 1])
+                branch(twin, seq, level + 1)
             twin.advance()
+            if progress is not None:
+                progress()
+
+    run = InProcessRun(free, never, seed=seed, record_truth=False)
+    run.advance(until=k_drops[0])
+    branch(run, (), 0)
+    return worst
+
+
+def calibrate_after(sc: Scenario, progress: Any = None,
+                    jobs: int | None = None) -> AfterCalibration:
+    """:class:`AfterCalibration` for ``sc``. Cost per seed: one run to the first drop,
+    N continuations of N - 1 robots from there, N (N - 1) of N - 2 robots from the second
+    drop... (depth 2, ring of 5: about 1 + 2.7 + 4 full-team runs' worth). The seeds are
+    independent and the maximum does not depend on their order, so they run on ``jobs``
+    processes (default :func:`calibration_jobs`) with the very same result."""
+    th, ids, trans, lam, never, duration, free = _calibration_setup(sc)
+    depth = after_depth(sc)
+    seeds = tuple(th.seed_base + s for s in range(th.seeds))
+    if depth == 0:
+        return AfterCalibration(after_fingerprint(sc), th.margin, seeds, (), duration, ())
+    t_drops = drop_times(sc)
+    per_seed = after_runs(sc)
+    total = len(seeds) * per_seed
+    worst: dict[tuple[int, ...], np.ndarray] = {}
+
+    def merge(w: dict[tuple[int, ...], np.ndarray]) -> None:
+        for key, v in w.items():
+            if key in worst:
+                np.maximum(worst[key], v, out=worst[key])
+            else:
+                worst[key] = v.copy()
+
+    n_jobs = calibration_jobs(len(seeds)) if jobs is None else max(1, min(jobs, len(seeds)))
+    if n_jobs <= 1:
+        done = 0
+
+        def tick() -> None:
+            nonlocal done
             done += 1
             if progress is not None:
                 progress(done, total)
+
+        for s in seeds:
+            merge(_after_of_seed(free, never, s, lam, trans, t_drops, tick))
+    else:
+        with cf.ProcessPoolExecutor(max_workers=n_jobs,
+                                    mp_context=multiprocessing.get_context("spawn")) as ex:
+            futures = [ex.submit(_after_of_seed, free, never, s, lam, trans, t_drops)
+                       for s in seeds]
+            for n, f in enumerate(cf.as_completed(futures)):
+                merge(f.result())
+                if progress is not None:
+                    progress((n + 1) * per_seed, total)
+    order = sorted(worst, key=lambda r: (len(r), r))
     out = tuple(
-        TeamCalibration(removed, left,
+        TeamCalibration(removed, tuple(i for i in ids if i not in removed),
                         tuple(tuple(float(v) for v in row) for row in worst[removed]),
                         tuple(tuple(float(max(v, 1e-9) * th.margin) for v in row)
                               for row in worst[removed]))
-        for removed, left in teams
+        for removed in order
     )
-    return AfterCalibration(after_fingerprint(sc), th.margin, seeds, t_drop, duration, out)
+    return AfterCalibration(after_fingerprint(sc), th.margin, seeds, t_drops, duration, out)
 
 
 def headroom_after_drop(sc: Scenario, thresholds: dict[int, Thresholds],
-                        removed: tuple[int, ...], seed: int, t_drop: float,
+                        removed: tuple[int, ...], seed: int,
+                        t_drop: float | tuple[float, ...],
                         duration: float) -> tuple[float, float]:
     """(before, after): the largest ||^i r_k|| / mu_ik(t) of a fault-free run of ``sc`` on
-    ``seed``, over the robots and about the robots not in ``removed``, before and after
-    every robot drops ``removed`` at ``t_drop`` (``Brain.drop``), while (24) runs. Under 1
-    the thresholds hold; 1 / margin is what the calibration seeds reach at most."""
+    ``seed``, over the robots and about the robots not in ``removed``, while the full team
+    is together and once every robot has dropped ``removed`` (``Brain.drop``), while (24)
+    runs. ``t_drop``: one time (all at once), or one per robot of ``removed``, in order (one
+    after the other, as a run reaches the team; the teams in between count for neither).
+    Under 1 the thresholds hold; 1 / margin is what the calibration seeds reach at most."""
     free = sc.model_copy(update={
         "faults": (), "duration": duration,
         "detection": sc.detection.model_copy(update={"silence_s": 0.0}),
     })
+    times = (t_drop,) * len(removed) if isinstance(t_drop, float | int) else tuple(t_drop)
+    if len(times) != len(removed) or list(times) != sorted(times):
+        raise ValueError(f"drop times {times}: one per removed robot {removed}, in order")
     worst = [0.0, 0.0]
-    k_drop = round(t_drop / sc.dt)
     run = InProcessRun(free, thresholds, seed=seed, record_truth=False)
     left = tuple(i for i in sc.ids if i not in removed)
-    keep = {i for i in left}
+    keep = set(left)
+    full = tuple(sc.ids)
 
     def record(t: float, brains: dict[int, Brain]) -> None:
         for i in left:
             b = brains[i]
-            if not b.isolating(t):
+            if not b.isolating(t) or b.members not in (full, left):
                 continue
             mask = np.array([k in keep for k in b.members])
             ratio = float(np.max((b.residual_norms() / b.threshold(t))[mask]))
-            at = 0 if b.members != left else 1
+            at = 0 if b.members == full else 1
             worst[at] = max(worst[at], ratio)
 
     run.recorder = Recorder(record)
-    run.advance(until=k_drop)
-    for i in left:
-        for l in removed:
-            run.brains[i].drop(l, k_drop * sc.dt)
+    for l, t in zip(removed, times, strict=True):
+        k = round(t / sc.dt)
+        run.advance(until=k)
+        for i in sc.ids:
+            if i != l and i not in removed[:removed.index(l)]:
+                run.brains[i].drop(l, k * sc.dt)
     run.advance()
     if run.isolations:
         raise RuntimeError(f"isolations in a fault-free run: {run.isolations}")
@@ -399,16 +510,17 @@ def _after_path(sc: Scenario) -> Path:
     return _cache_dir() / f"{after_fingerprint(sc)}.after.json"
 
 
-def cached_after(sc: Scenario, progress: Any = None) -> AfterCalibration:
+def cached_after(sc: Scenario, progress: Any = None,
+                 jobs: int | None = None) -> AfterCalibration:
     """:func:`calibrate_after`, cached under $FDIR_CACHE like the full team's."""
     return _cached(_after_path(sc), after_fingerprint(sc), AfterCalibration.from_json,
-                   lambda: calibrate_after(sc, progress))
+                   lambda: calibrate_after(sc, progress, jobs))
 
 
 def needs_after_calibration(sc: Scenario) -> bool:
     """True when resolving ``sc``'s thresholds will run :func:`calibrate_after`."""
     th = sc.thresholds
-    return (isinstance(th, CalibratedThresholds) and th.after_resize == "calibrate"
+    return (isinstance(th, CalibratedThresholds) and after_depth(sc) > 0
             and not _after_path(sc).is_file())
 
 
@@ -421,7 +533,7 @@ def with_after(thresholds: dict[int, Thresholds],
 
 def resolve_thresholds(sc: Scenario, progress: Any = None) -> dict[int, Thresholds]:
     """The thresholds a run uses: analytic, or calibrated (from the file, cache, or fresh);
-    with ``after_resize = "calibrate"``, those of every team of N - 1 as well."""
+    with ``after_resize = "calibrate"``, those of every team of N - 1 ... N - depth as well."""
     topo = sc.topology()
     th = sc.thresholds
     if not isinstance(th, CalibratedThresholds):
@@ -430,7 +542,7 @@ def resolve_thresholds(sc: Scenario, progress: Any = None) -> dict[int, Threshol
         out = thresholds_from_table(sc, topo, th.values)
     else:
         out = thresholds_from_table(sc, topo, cached_calibration(sc, progress).values)
-    if th.after_resize == "calibrate":
+    if after_depth(sc) > 0:
         out = with_after(out, cached_after(sc, progress).tables())
     return out
 
