@@ -161,4 +161,6 @@ def _report(cells: list[dict[str, Any]], meta: dict[str, Any]) -> None:
                 f"  {c['delay_ms']:>5g} ms {c['loss_pct']:>4g}%   FA {100 * c['false_alarm_rate']:3.0f}%  "
                 f"iso {_pc(c['correct_isolation_rate'])}  resized p95 {p95:>6}  "
                 f"consistent {100 * c['consistency_rate']:3.0f}%  ({c['runs']} runs)"
+                + (f"  false alarms by {', '.join(c['false_alarm_causes'])}"
+                   if c.get("false_alarm_causes") else "")
             )

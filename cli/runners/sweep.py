@@ -455,7 +455,8 @@ def _row(
     cap: float | None,
 ) -> dict[str, Any]:
     end = res.stopped_at if res.stopped_at is not None else sc.duration
-    false_alarms = [(d.by, d.robot, d.t) for d in res.isolations if d.robot not in faulty]
+    false_alarms = [(d.by, d.robot, d.t, d.cause) for d in res.isolations
+                    if d.robot not in faulty]
     first: float | None = None
     last: float | None = None
     isolated_all = bool(faulty)
@@ -493,7 +494,10 @@ def _row(
         "faulty": sorted(faulty),
         "healthy": healthy,
         "false_alarms": len(false_alarms),
-        "false_alarm_list": [[by, r, round(t, 3)] for by, r, t in false_alarms],
+        # [by, robot, t, cause]: "silence" and "liveliness" are communication-fault verdicts,
+        # not residuals over their thresholds.
+        "false_alarm_list": [[by, r, round(t, 3), c] for by, r, t, c in false_alarms],
+        "false_alarm_causes": sorted({c for *_, c in false_alarms}),
         # None: nothing to isolate in this scenario (then neither rate means anything).
         "isolated_by_all": (isolated_all and not false_alarms) if faulty else None,
         "first_isolation_s": rel(first),
@@ -551,6 +555,7 @@ def aggregate(group: Group, rows: list[dict[str, Any]]) -> dict[str, Any]:
         "runs": n,
         "false_alarm_rate": sum(r["false_alarms"] > 0 for r in rows) / n,
         "false_alarms": sum(r["false_alarms"] for r in rows),
+        "false_alarm_causes": sorted({c for r in rows for c in r.get("false_alarm_causes", ())}),
         "correct_isolation_rate": _rate(rows, "isolated_by_all"),
         "consistency_rate": sum(bool(r["consistent"]) for r in rows) / n,
         "members_expected_rate": sum(bool(r["members_expected"]) for r in rows) / n,
