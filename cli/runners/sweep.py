@@ -892,8 +892,11 @@ def _write_csv(path: Path, rows: Iterable[dict[str, Any]]) -> None:
     if not rows:
         path.write_text("", encoding="utf-8")
         return
+    # Every column any row has, in order of first appearance (a resumed directory may hold
+    # rows written by an fdir with fewer columns: those cells stay empty).
+    names = list(dict.fromkeys(k for r in rows for k in r))
     with path.open("w", newline="", encoding="utf-8") as fh:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w = csv.DictWriter(fh, fieldnames=names)
         w.writeheader()
         for r in rows:
             w.writerow({k: _flat(v) for k, v in r.items()})
