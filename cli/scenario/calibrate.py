@@ -538,12 +538,24 @@ def resolve_thresholds(sc: Scenario, progress: Any = None) -> dict[int, Threshol
     th = sc.thresholds
     if not isinstance(th, CalibratedThresholds):
         return analytic_thresholds(sc, topo)
+    # One count over both calibrations: the full team's runs, then the smaller teams'.
+    ran = [0]
+
+    def full_progress(done: int, total: int) -> None:
+        ran[0] = total
+        progress(done, total)
+
+    def after_progress(done: int, total: int) -> None:
+        progress(ran[0] + done, ran[0] + total)
+
     if th.values is not None and th.fingerprint == fingerprint(sc):
         out = thresholds_from_table(sc, topo, th.values)
     else:
-        out = thresholds_from_table(sc, topo, cached_calibration(sc, progress).values)
+        out = thresholds_from_table(sc, topo, cached_calibration(
+            sc, full_progress if progress is not None else None).values)
     if after_depth(sc) > 0:
-        out = with_after(out, cached_after(sc, progress).tables())
+        out = with_after(out, cached_after(
+            sc, after_progress if progress is not None else None).tables())
     return out
 
 
