@@ -18,15 +18,17 @@ Also the CPU cost of the smaller teams' calibration beside the full team's (both
 Prints one row per (team, seed) with the load average: the ratios are deterministic
 outcomes (load cannot change them), only the CPU seconds are not.
 
-    python bench/bench_after_resize.py --pairs                      # paper experiment
+    python bench/bench_after_resize.py --pairs --jobs 2             # paper experiment
     python bench/bench_after_resize.py --scenario team --drop 12 --drop2 24 --pairs
 """
 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import itertools
 import json
+import multiprocessing
 import os
 import resource
 import tempfile
@@ -60,6 +62,8 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=None,
                     help="run length, s (default: the calibration runs' length)")
     ap.add_argument("--pairs", action="store_true", help="also the teams of N - 2")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="processes for the fault-free runs (the calibration uses every core)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     os.environ.setdefault("FDIR_CACHE", tempfile.mkdtemp(prefix="fdir-bench-after-"))
@@ -91,11 +95,17 @@ def main() -> None:
         teams += [(p, (t_drop, t_drop2)) for p in itertools.combinations(sc.ids, 2)]
     rows: list[dict[str, Any]] = []
     print(f"{'removed':>8} {'seed':>4} {'before':>7} {'carry':>7} {'calibrated':>10}  load")
-    for removed, times in teams:
-        for seed in range(1, args.seeds + 1):
+    points = [(removed, times, seed) for removed, times in teams
+              for seed in range(1, args.seeds + 1)]
+    with cf.ProcessPoolExecutor(max_workers=max(1, args.jobs),
+                                mp_context=multiprocessing.get_context("spawn")) as ex:
+        futures = {(removed, seed, name): ex.submit(headroom_after_drop, sc, th, removed, seed, times,
+                                                    duration)
+                   for removed, times, seed in points for name, th in rules.items()}
+        for removed, _, seed in points:
             row: dict[str, Any] = {"removed": list(removed), "seed": seed}
-            for name, th in rules.items():
-                before, after = headroom_after_drop(sc, th, removed, seed, times, duration)
+            for name in rules:
+                before, after = futures[removed, seed, name].result()
                 row["before"] = round(before, 4)
                 row[name] = round(after, 4)
             row["load"] = round(os.getloadavg()[0], 2)
