@@ -85,8 +85,9 @@ def test_two_sequential_stops_leave_a_team_of_three_in_formation(tmp_path: Path)
         assert not s["false_alarms"] and not s["missed"] and not s["wrong_exclusions"], s
         assert s["excluded_told"] == [4, 5], s["notes"]
         assert s["outcome"] == "clean" and s["exit_code"] == EXIT_CLEAN, s["problems"]
-        assert s["thresholds_after_resize"] == {"rule": "carry", "teams_reached": [
-            [4, 5], [5]], "carried_over": [[4, 5], [5]]}
+        assert s["thresholds_after_resize"] == {
+            "rule": "carry", "depth": 0, "teams_reached": [[5], [4, 5]], "own_thresholds": [],
+            "carried_over": [[5], [4, 5]]}
         # The last resize is about 1.5 s after the second stop: the triangle has formed.
         assert max(r["t"] for r in s["resizes"]) < sc.duration - 3.0, s["resizes"]
         formation = task_errors(sc, res, window=2.0)[1]
