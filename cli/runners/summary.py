@@ -171,6 +171,7 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "undetectable": undetectable,
         "outcome": "disagree" if not agree else ("not_clean" if problems else "clean"),
         "problems": problems,
+        "hints": _silence_hints(sc, false_alarms, graph),
         "exit_code": code,
         "thresholds_after_resize": {
             "rule": rule,
@@ -190,6 +191,45 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "wall_s": round(res.wall_s, 4),
         "rtf": round(sc.duration / res.wall_s, 2) if res.wall_s > 0 else None,
     }
+
+
+def _silence_hints(sc: Scenario, false_alarms: list[dict[str, Any]],
+                   graph: dict[str, Any]) -> list[str]:
+    """Why a healthy robot was isolated for silence, when the network explains it: the
+    heartbeats that say a member is alive are relayed hop by hop, so over h hops of delay d
+    they are about h (d + jitter + dt) old; when that reaches ``silence_s``, a live member
+    looks silent (the paper's experiment at 1000 ms: the line 1-2-3-4 left after robot 5)."""
+    silence = sc.detection.silence_s
+    if silence <= 0:
+        return []
+    adj: dict[int, set[int]] = {}
+    for a, b in graph["edges"]:
+        adj.setdefault(a, set()).add(b)
+        adj.setdefault(b, set()).add(a)
+    net = sc.network
+    links = [(a, b) for e in graph["edges"] for a, b in ((e[0], e[1]), (e[1], e[0]))]
+    per_hop = max((net.settings_for(a, b).delay + net.settings_for(a, b).jitter
+                   for a, b in links), default=0.0)
+    hints = []
+    for d in false_alarms:
+        if d["cause"] != "silence":
+            continue
+        seen, frontier, hops = {d["by"]}, {d["by"]}, 0
+        while frontier and d["robot"] not in seen:
+            frontier = {n for f in frontier for n in adj.get(f, ()) if n not in seen}
+            seen |= frontier
+            hops += 1
+        if d["robot"] not in seen:
+            continue
+        stale = hops * (per_hop + sc.dt)
+        if stale >= silence:
+            hints.append(
+                f"robot {d['by']} isolated robot {d['robot']} for silence at {d['t']:.2f} s: "
+                f"it is {hops} hops away over the team's links at the end, so its heartbeats "
+                f"arrive about "
+                f"{hops} x {per_hop + sc.dt:.2f} s = {stale:.2f} s old, against [detection] "
+                f"silence_s = {silence:g} s; set silence_s above that")
+    return hints
 
 
 def _graph(sc: Scenario, res: RunResult, healthy: list[int]) -> dict[str, Any]:
@@ -325,6 +365,8 @@ def render(summary: dict[str, Any]) -> str:
     if s.get("calibration_s"):
         lines.append(f"calibrating the thresholds took {s['calibration_s']:.1f} s before the run "
                      "(not in wall_s)")
+    for h in s.get("hints", ()):
+        lines.append(f"hint: {h}")
     if s["problems"]:
         lines.append(f"outcome: {s['outcome'].upper()} (exit {s['exit_code']}): "
                      + "; ".join(s["problems"]))
