@@ -20,7 +20,6 @@ from pathlib import Path
 
 import pytest
 from fdir.agents.brain import Thresholds
-from fdir.agents.params import CalibratedThresholds
 from fdir.cli.procs.runspec import RunSpec, TeamThresholds, after_tables, attach_after
 from fdir.cli.runners.inprocess import InProcessRun
 from fdir.cli.runners.summary import render, summarise
@@ -189,8 +188,9 @@ def test_the_tables_reach_the_processes_unchanged(
 @pytest.mark.timeout(300)
 def test_the_sweep_calibrates_its_cells_smaller_teams(tmp_path: Path) -> None:
     """A tiny grid (one cell, one seed; the stop of the paper's experiment at 8 s): the
-    cell's calibration holds the smaller teams', the run uses them, the row says so, and a
-    margin rescales them exactly as [thresholds] margin in the file would."""
+    cell's calibration holds the smaller teams', the run uses them, the row says so, the
+    file's margin gives the thresholds `fdir run` would use, and another margin rescales the
+    smaller teams' too."""
     short = load_scenario(short_toml(tmp_path)).with_overrides(**{
         "thresholds.after_resize": "calibrate"})
     grid = Grid(delays_ms=(0.0,), losses_pct=(0.0,), policies=("agreement",), seeds=1)
@@ -205,8 +205,11 @@ def test_the_sweep_calibrates_its_cells_smaller_teams(tmp_path: Path) -> None:
     cal = calibrate_cell(short, cell)  # from the cache now
     assert len(cal["after"]["teams"]) == 5 + 10
     sc = cell_scenario(short, cell)
-    th = sc.thresholds
-    assert isinstance(th, CalibratedThresholds)
-    as_file = sc.model_copy(update={"thresholds": th.model_copy(update={"margin": 3.0})})
-    got, want = thresholds_for(sc, cal, 3.0), resolve_thresholds(as_file)
-    assert got == want and len(got[1].after) == 4 + 6
+    at_file, at_3 = thresholds_for(sc, cal, 2.5), thresholds_for(sc, cal, 3.0)
+    assert at_file == resolve_thresholds(sc)  # the file's margin: what `fdir run --net` uses
+    # Another margin rescales the smaller teams' thresholds as it does the full team's.
+    assert len(at_3[1].after) == 4 + 6
+    for i, t in at_3.items():
+        for removed, row in t.after.items():
+            assert row == pytest.approx(
+                {k: v * 3.0 / 2.5 for k, v in at_file[i].after[removed].items()}, rel=1e-12)
