@@ -124,8 +124,9 @@ class CalibratedThresholds(_Frozen):
         description=(
             "with after_resize = 'calibrate': how many robots removed one after the other "
             "still leave a team with thresholds of its own (2: every team of N - 1 and of "
-            "N - 2), never a team of fewer than 2 robots; smaller teams carry over. Cost per "
-            "seed: N (N - 1) ... continuations, each a shorter part of a calibration run"
+            "N - 2 whose graph stays connected), never a team of fewer than 2 robots; the "
+            "others carry over. Cost per seed: up to N (N - 1) ... continuations, each a "
+            "shorter part of a calibration run"
         ),
     )
 

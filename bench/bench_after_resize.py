@@ -5,7 +5,8 @@ seeds the calibration never used (1..S; the calibration's are 10000 and up), con
 without robot l from ``--drop`` (every other robot drops l at once: ``Brain.drop``) and,
 with ``--pairs``, without a second robot m from ``--drop2`` (one after the other, as a run
 with two sequential faults reaches the team of N - 2; the pair (l, m) in the order of
-``itertools.combinations``). Per (team, seed) and per rule (``carry``: the full team's
+``itertools.combinations``; pairs that cut the graph are left out, as the calibration
+leaves them). Per (team, seed) and per rule (``carry``: the full team's
 thresholds; ``calibrate``: those calibrated for that very team, ``[thresholds] after_resize
 = "calibrate"``, depth 2), the largest ||r_k|| / mu_k over the robots left about the robots
 left: ``before`` while the full team is together, then once the team is the smaller one.
@@ -40,6 +41,7 @@ from fdir.cli.scenario.calibrate import (
     cached_calibration,
     headroom_after_drop,
     resolve_thresholds,
+    stays_connected,
 )
 from fdir.cli.scenario.model import load_scenario, packaged_scenario
 
@@ -92,7 +94,12 @@ def main() -> None:
     teams: list[tuple[tuple[int, ...], float | tuple[float, ...]]] = [
         ((l,), t_drop) for l in sc.ids]
     if args.pairs:
-        teams += [(p, (t_drop, t_drop2)) for p in itertools.combinations(sc.ids, 2)]
+        pairs = list(itertools.combinations(sc.ids, 2))
+        cut = [p for p in pairs if not stays_connected(sc, p)]
+        teams += [(p, (t_drop, t_drop2)) for p in pairs if p not in cut]
+        if cut:
+            print(f"# teams of N - 2 left cut (no thresholds of their own, not measured: their "
+                  f"cut-off robots park and are excluded): without {cut}")
     rows: list[dict[str, Any]] = []
     print(f"{'removed':>8} {'seed':>4} {'before':>7} {'carry':>7} {'calibrated':>10}  load")
     points = [(removed, times, seed) for removed, times in teams

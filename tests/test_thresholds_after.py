@@ -14,7 +14,6 @@ its cells' smaller teams the same way.
 
 from __future__ import annotations
 
-import itertools
 import math
 from pathlib import Path
 
@@ -34,11 +33,13 @@ from fdir.cli.runners.sweep import (
 )
 from fdir.cli.scenario.calibrate import (
     after_depth,
+    after_teams,
     cached_after,
     drop_time,
     drop_times,
     headroom_after_drop,
     resolve_thresholds,
+    stays_connected,
 )
 from fdir.cli.scenario.model import Scenario, load_scenario, packaged_scenario
 from fdir.cli.scenario.overrides import apply_overrides
@@ -68,8 +69,13 @@ def test_every_team_of_n_minus_1_and_n_minus_2_is_calibrated(
     assert after_depth(sc) == cal.depth == 2
     assert cal.t_drops == drop_times(sc) == pytest.approx((8.0, 14.0))
     assert cal.t_drop == pytest.approx(drop_time(sc))
-    assert [t.removed for t in cal.teams] == (
-        [(l,) for l in sc.ids] + list(itertools.combinations(sc.ids, 2)))
+    # Every team of four (lines), and the teams of three that stay connected without
+    # healing: two neighbours on the ring removed (two apart would leave one robot alone).
+    adjacent = [(1, 2), (1, 5), (2, 3), (3, 4), (4, 5)]
+    assert [t.removed for t in cal.teams] == [(l,) for l in sc.ids] + adjacent
+    assert after_teams(sc) == {frozenset(t.removed) for t in cal.teams}
+    assert not stays_connected(sc, (1, 3)) and stays_connected(sc, (1, 2))
+    assert stays_connected(sc.with_overrides(**{"team.heal": True}), (1, 3))
     for t in cal.teams:
         assert t.ids == tuple(i for i in sc.ids if i not in t.removed)
         assert all(0 < v < math.inf for row in t.values for v in row)
@@ -161,7 +167,7 @@ def test_the_n_minus_2_teams_residuals_stay_under_their_thresholds(
     sc, th = team
     carry = {i: Thresholds(t.constant, t.transient, t.decay, t.source) for i, t in th.items()}
     seen = {}
-    for pair in ((5, 4), (2, 4)):  # an end of the line, then an inner robot
+    for pair in ((5, 4), (3, 2)):  # two ways to a line of three
         before, own = headroom_after_drop(sc, th, pair, sc.seed, (6.0, 11.0), 20.0)
         _, carried = headroom_after_drop(sc, carry, pair, sc.seed, (6.0, 11.0), 20.0)
         seen[pair] = (round(before, 3), round(own, 3), round(carried, 3))
@@ -174,7 +180,7 @@ def test_the_tables_reach_the_processes_unchanged(
 ) -> None:
     sc, th = team
     spec = RunSpec(scenario=sc).with_thresholds()
-    assert len(spec.thresholds_after) == 5 + 10  # every team of N - 1 and of N - 2
+    assert len(spec.thresholds_after) == 5 + 5  # every team of N - 1, connected ones of N - 2
     back = RunSpec.model_validate_json(spec.model_dump_json()).resolved_thresholds()
     for i in sc.ids:
         assert dict(back[i].constant) == dict(th[i].constant)
@@ -203,12 +209,12 @@ def test_the_sweep_calibrates_its_cells_smaller_teams(tmp_path: Path) -> None:
     assert res.cells[0]["thresholds_carried_runs"] == 0
     cell = Cell(0.0, 0.0)
     cal = calibrate_cell(short, cell)  # from the cache now
-    assert len(cal["after"]["teams"]) == 5 + 10
+    assert len(cal["after"]["teams"]) == 5 + 5
     sc = cell_scenario(short, cell)
     at_file, at_3 = thresholds_for(sc, cal, 2.5), thresholds_for(sc, cal, 3.0)
     assert at_file == resolve_thresholds(sc)  # the file's margin: what `fdir run --net` uses
     # Another margin rescales the smaller teams' thresholds as it does the full team's.
-    assert len(at_3[1].after) == 4 + 6
+    assert len(at_3[1].after) == 4 + 3  # robot 1 is in 4 teams of four, 3 of three
     for i, t in at_3.items():
         for removed, row in t.after.items():
             assert row == pytest.approx(

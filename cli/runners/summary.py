@@ -9,6 +9,7 @@ from fdir.agents.brain import COMM_CAUSES
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import Topology
 from fdir.cli.runners.result import RunResult, expected_faulty, healthy_ids, task_errors
+from fdir.cli.scenario.calibrate import after_teams
 from fdir.cli.scenario.model import Scenario
 
 #: ``fdir run``'s exit codes (also ``exit_code`` in the summary). 1 and 2 are errors (the run
@@ -129,7 +130,8 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
     depth = th.depth_for(len(res.ids)) if isinstance(th, CalibratedThresholds) else 0
     reached = sorted({tuple(sorted(set(res.ids) - set(r.members))) for r in res.resizes},
                      key=lambda t: (len(t), t))
-    carried = [list(t) for t in reached if len(t) > depth]
+    own = after_teams(sc) if depth > 0 else set()
+    carried = [list(t) for t in reached if frozenset(t) not in own]
     return {
         "scenario": sc.name,
         "mode": mode,
@@ -175,9 +177,10 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "exit_code": code,
         "thresholds_after_resize": {
             "rule": rule,
-            "depth": depth,  # teams of N - 1 ... N - depth have thresholds of their own
+            # Teams of N - 1 ... N - depth that stay connected have thresholds of their own.
+            "depth": depth,
             "teams_reached": [list(t) for t in reached],  # the removed robots, per team
-            "own_thresholds": [list(t) for t in reached if len(t) <= depth],
+            "own_thresholds": [list(t) for t in reached if frozenset(t) in own],
             "carried_over": carried,
         },
         "task_error": {

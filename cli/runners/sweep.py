@@ -60,6 +60,7 @@ from fdir.cli.scenario.calibrate import (
     Calibration,
     after_depth,
     after_fingerprint,
+    after_teams,
     cached_after,
     cached_calibration,
     code_version,
@@ -470,7 +471,7 @@ def _row(
     finals = {h: res.final_members[h] for h in healthy}
     agree = len(set(finals.values())) == 1
     th = sc.thresholds
-    depth = th.depth_for(len(sc.ids)) if isinstance(th, CalibratedThresholds) else 0
+    own = after_teams(sc) if after_depth(sc) > 0 else set()
     reached = sorted({tuple(sorted(set(sc.ids) - set(r.members))) for r in res.resizes},
                      key=lambda t: (len(t), t))
     expected_members = tuple(i for i in sc.ids if i not in faulty)
@@ -510,7 +511,7 @@ def _row(
         # Which thresholds the smaller teams ran with (as the run summary's
         # thresholds_after_resize): their own down to N - depth, else carried over.
         "after_resize": th.after_resize if isinstance(th, CalibratedThresholds) else "carry",
-        "thresholds_carried_over": [list(t) for t in reached if len(t) > depth],
+        "thresholds_carried_over": [list(t) for t in reached if frozenset(t) not in own],
         "mixed_steps": watch.mixed_steps,
         "misaligned_steps": watch.misaligned_steps,
         "consistent": agree and watch.misaligned_steps == 0,

@@ -23,7 +23,7 @@ import json
 import math
 import multiprocessing
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -31,6 +31,7 @@ from typing import Any, TypeVar
 import numpy as np
 from fdir.agents.brain import Brain, Thresholds
 from fdir.agents.params import CalibratedThresholds
+from fdir.agents.topology import Topology
 from fdir.cli.runners.inprocess import InProcessRun, Recorder, run_inprocess
 from fdir.cli.scenario.build import analytic_thresholds, thresholds_from_table, transient_and_decay
 from fdir.cli.scenario.model import Scenario
@@ -269,7 +270,8 @@ class AfterCalibration:
     (``Brain.drop``: as after an agreed isolation, healing included) and l, told so by its
     neighbours' estimates, parks. Each continuation is forked again at ``t_drops[1]`` into
     one per second robot m, and so on: a team of N - 2 is reached in both orders (l then m,
-    m then l), as a run can reach it. The worst residual of each remaining robot about each
+    m then l), as a run can reach it. Only teams that stay connected
+    (:func:`stays_connected`) are calibrated; a cut one carries over. The worst residual of each remaining robot about each
     remaining robot, from the team's drop to the end (the re-forming transient included; not
     while a healed robot's test is quiet), over every seed and order, times the margin."""
 
@@ -342,24 +344,59 @@ def drop_time(sc: Scenario) -> float:
     return drop_times(sc)[0]
 
 
+def stays_connected(sc: Scenario, removed: Iterable[int]) -> bool:
+    """Whether the team left without ``removed`` still forms one connected graph: always
+    with ``[team] heal``; without it, the topology's edges among the robots left. A cut team
+    is no team a run settles in: its cut-off robots park and the others exclude them (a
+    smaller team again), so it gets no thresholds of its own (its cut-off robots' residuals
+    freeze, and a table of them would be noise)."""
+    if sc.team.heal:
+        return True
+    gone = set(removed)
+    topo = sc.topology()
+    left = tuple(i for i in topo.ids if i not in gone)
+    edges = frozenset(e for e in topo.edges if gone.isdisjoint(e))
+    return len(Topology(left, edges).components()) <= 1
+
+
+def after_sequences(sc: Scenario) -> list[tuple[int, ...]]:
+    """The drops a calibration continuation makes, in order (robot l, then m, ...): every
+    sequence down to the depth whose every team stays connected."""
+    ids, out = sc.ids, []
+
+    def grow(seq: tuple[int, ...]) -> None:
+        if len(seq) == after_depth(sc):
+            return
+        for l in ids:
+            nxt = (*seq, l)
+            if l not in seq and stays_connected(sc, nxt):
+                out.append(nxt)
+                grow(nxt)
+
+    grow(())
+    return out
+
+
+def after_teams(sc: Scenario) -> set[frozenset[int]]:
+    """The removed sets that :func:`calibrate_after` gives thresholds of their own."""
+    return {frozenset(q) for q in after_sequences(sc)}
+
+
 def after_runs(sc: Scenario) -> int:
-    """Continuations per calibration seed: N + N (N - 1) + ... down to the depth."""
-    n, total, level = sc.team.robots, 0, 1
-    for d in range(after_depth(sc)):
-        level *= n - d
-        total += level
-    return total
+    """Continuations per calibration seed (ring of 5, depth 2: 5 + 10)."""
+    return len(after_sequences(sc))
 
 
 def after_fingerprint(sc: Scenario) -> str:
     """:func:`fingerprint`, plus what shapes the smaller teams' runs: healing, the depth."""
     blob = json.dumps({"full": fingerprint(sc), "heal": sc.team.heal,
-                       "depth": after_depth(sc), "after": 2})
+                       "depth": after_depth(sc), "after": 3})
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
 def _after_of_seed(free: Scenario, never: dict[int, Thresholds], seed: int, lam: float,
                    trans: dict[int, dict[int, float]], t_drops: tuple[float, ...],
+                   sequences: tuple[tuple[int, ...], ...],
                    progress: Callable[[], None] | None = None,
                    ) -> dict[tuple[int, ...], np.ndarray]:
     """One seed of :func:`calibrate_after`: the worst residual (less the transient) per
@@ -369,12 +406,13 @@ def _after_of_seed(free: Scenario, never: dict[int, Thresholds], seed: int, lam:
     ids = free.topology().ids
     k_drops = [round(t / free.dt) for t in t_drops]
     worst: dict[tuple[int, ...], np.ndarray] = {}
+    wanted = set(sequences)
 
     def branch(parent: InProcessRun, gone: tuple[int, ...], level: int) -> None:
         for l in ids:
-            if l in gone:
-                continue
             seq = (*gone, l)
+            if seq not in wanted:
+                continue
             left = tuple(i for i in ids if i not in seq)
             key = tuple(sorted(seq))
             w = worst.setdefault(key, np.zeros((len(left), len(left))))
@@ -407,8 +445,9 @@ def _after_of_seed(free: Scenario, never: dict[int, Thresholds], seed: int, lam:
 def calibrate_after(sc: Scenario, progress: Any = None,
                     jobs: int | None = None) -> AfterCalibration:
     """:class:`AfterCalibration` for ``sc``. Cost per seed: one run to the first drop,
-    N continuations of N - 1 robots from there, N (N - 1) of N - 2 robots from the second
-    drop... (depth 2, ring of 5: about 1 + 2.7 + 4 full-team runs' worth). The seeds are
+    a continuation of N - 1 robots from there per robot, one of N - 2 robots from the
+    second drop per ordered pair that leaves the team connected... (depth 2, a ring of 5
+    without healing: 5 and 10 continuations, about 5 full-team runs' worth). The seeds are
     independent and the maximum does not depend on their order, so they run on ``jobs``
     processes (default :func:`calibration_jobs`) with the very same result."""
     th, ids, trans, lam, never, duration, free = _calibration_setup(sc)
@@ -417,7 +456,8 @@ def calibrate_after(sc: Scenario, progress: Any = None,
     if depth == 0:
         return AfterCalibration(after_fingerprint(sc), th.margin, seeds, (), duration, ())
     t_drops = drop_times(sc)
-    per_seed = after_runs(sc)
+    sequences = tuple(after_sequences(sc))
+    per_seed = len(sequences)
     total = len(seeds) * per_seed
     worst: dict[tuple[int, ...], np.ndarray] = {}
 
@@ -439,12 +479,12 @@ def calibrate_after(sc: Scenario, progress: Any = None,
                 progress(done, total)
 
         for s in seeds:
-            merge(_after_of_seed(free, never, s, lam, trans, t_drops, tick))
+            merge(_after_of_seed(free, never, s, lam, trans, t_drops, sequences, tick))
     else:
         with cf.ProcessPoolExecutor(max_workers=n_jobs,
                                     mp_context=multiprocessing.get_context("spawn")) as ex:
-            futures = [ex.submit(_after_of_seed, free, never, s, lam, trans, t_drops)
-                       for s in seeds]
+            futures = [ex.submit(_after_of_seed, free, never, s, lam, trans, t_drops,
+                                 sequences) for s in seeds]
             for n, f in enumerate(cf.as_completed(futures)):
                 merge(f.result())
                 if progress is not None:
