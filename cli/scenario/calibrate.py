@@ -271,9 +271,10 @@ class AfterCalibration:
     neighbours' estimates, parks. Each continuation is forked again at ``t_drops[1]`` into
     one per second robot m, and so on: a team of N - 2 is reached in both orders (l then m,
     m then l), as a run can reach it. Only teams that stay connected
-    (:func:`stays_connected`) are calibrated; a cut one carries over. The worst residual of each remaining robot about each
-    remaining robot, from the team's drop to the end (the re-forming transient included; not
-    while a healed robot's test is quiet), over every seed and order, times the margin."""
+    (:func:`stays_connected`) are calibrated; a cut one carries over. The worst residual of
+    each remaining robot about each remaining robot, from the team's drop to the end (the
+    re-forming transient included; not while a healed robot's test is quiet), over every
+    seed and order, times the margin."""
 
     fingerprint: str
     margin: float
