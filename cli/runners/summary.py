@@ -229,9 +229,8 @@ def _silence_hints(sc: Scenario, false_alarms: list[dict[str, Any]],
             hints.append(
                 f"robot {d['by']} isolated robot {d['robot']} for silence at {d['t']:.2f} s: "
                 f"it is {hops} hops away over the team's links at the end, so its heartbeats "
-                f"arrive about "
-                f"{hops} x {per_hop + sc.dt:.2f} s = {stale:.2f} s old, against [detection] "
-                f"silence_s = {silence:g} s; set silence_s above that")
+                f"arrive about {hops} x {per_hop + sc.dt:.2f} s = {stale:.2f} s old, against "
+                f"[detection] silence_s = {silence:g} s; set silence_s above that")
     return hints
 
 
