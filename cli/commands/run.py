@@ -77,7 +77,7 @@ class ResizePolicy(StrEnum):
 
 ResizeOpt = Annotated[
     ResizePolicy | None,
-    typer.Option("--resize", help="resize policy (default: the file's [detection] resize)"),
+    typer.Option("--resize", help="resize policy (default: the file's \\[detection] resize)"),
 ]
 HealOpt = Annotated[
     bool | None,
