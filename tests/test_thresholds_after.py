@@ -43,8 +43,9 @@ from fdir.cli.scenario.calibrate import (
 )
 from fdir.cli.scenario.model import Scenario, load_scenario, packaged_scenario
 from fdir.cli.scenario.overrides import apply_overrides
+from fdir.netem.zconfig import free_port
 
-from tests.test_sweep import short_toml
+from tests.test_sweep import ROOT, short_toml
 
 # Largest ||r|| / mu allowed, before and after the drop: the thresholds hold with at least
 # 25 % to spare. The calibration seeds reach 1 / margin = 0.4 by construction; seen on seed
@@ -219,3 +220,28 @@ def test_the_sweep_calibrates_its_cells_smaller_teams(tmp_path: Path) -> None:
         for removed, row in t.after.items():
             assert row == pytest.approx(
                 {k: v * 3.0 / 2.5 for k, v in at_file[i].after[removed].items()}, rel=1e-12)
+
+
+@pytest.mark.multiprocess
+@pytest.mark.timeout(300)
+def test_lockstep_on_the_smaller_teams_thresholds_equals_inprocess(tmp_path: Path) -> None:
+    """Two sequential stops: the processes get the teams of four and three's tables through
+    the run's spec and decide bit for bit as the in-process run does (one short calibration,
+    1 seed of 12 s, made by the first run and taken from the session's cache by the second)."""
+    from tests.test_distributed import SAME, fdir_json
+
+    text = (ROOT / "scenarios" / "team.toml").read_text()
+    head, _, _ = text.partition("[thresholds]")
+    path = tmp_path / "team_after.toml"
+    path.write_text(head + '[thresholds]\nmode = "calibrated"\nmargin = 2.5\nseeds = 1\n'
+                    'seed_base = 10000\nduration = 12\nafter_resize = "calibrate"\n')
+    args = (str(path), "--fault", "5:stop@4", "--fault", "4:stop@8", "--duration", "11",
+            "--resize", "agreement")
+    inproc = fdir_json(*args, "--mode", "inprocess", timeout=200, env_dir=tmp_path)
+    lock = fdir_json(*args, "--mode", "lockstep", "--port", str(free_port()), timeout=250,
+                     env_dir=tmp_path)
+    assert inproc["thresholds_after_resize"]["own_thresholds"] == [[5], [4, 5]]
+    assert inproc["outcome"] == "clean", inproc["problems"]
+    assert lock["calibration_s"] == 0.0  # the first run's calibration, from the cache
+    for key in (*SAME, "links", "notes", "outcome", "thresholds_after_resize"):
+        assert lock[key] == inproc[key], key
