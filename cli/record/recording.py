@@ -11,7 +11,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import re
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -19,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 from fdir.agents.brain import Isolation, Note, Resize, Thresholds
 from fdir.agents.formation import CentroidPath
 from fdir.cli.record import schema as sch
@@ -242,7 +242,14 @@ class _Out:
 
 _ENC = json.JSONEncoder(separators=(",", ":"))  # json.dumps(..., separators=...) without
 # building an encoder per call
-_NON_FINITE = re.compile(r"-?Infinity|NaN")
+
+
+def _json_numbers(a: AnyArray) -> str:
+    """``a`` as JSON arrays of numbers (nested like ``a``), NaN and infinities as null, each
+    number the shortest text that reads back as the same float64 (orjson: about 15 times
+    faster than ``json`` for the per-row numbers, which dominate writing a recording)."""
+    return orjson.dumps(np.ascontiguousarray(a, dtype=np.float64),
+                        option=orjson.OPT_SERIALIZE_NUMPY).decode()
 
 
 def _rows_inner(a: AnyArray) -> list[str]:
@@ -254,10 +261,7 @@ def _rows_inner(a: AnyArray) -> list[str]:
     flat = a.reshape(n, -1)
     if not flat.shape[1]:
         return [""] * n
-    text = _ENC.encode(flat.tolist())
-    if not np.isfinite(flat).all():  # JSON has no NaN: a non-member's entry is null
-        text = _NON_FINITE.sub("null", text)
-    return text[2:-2].split("],[")
+    return _json_numbers(flat)[2:-2].split("],[")
 
 
 def _rows_json(a: AnyArray) -> list[str]:
@@ -272,10 +276,7 @@ def _nested_rows(a: AnyArray) -> list[str]:
         return []
     if not m or not n:
         return [_ENC.encode(v) for v in a.tolist()]
-    text = _ENC.encode(a.tolist())
-    if not np.isfinite(a).all():
-        text = _NON_FINITE.sub("null", text)
-    return [f"[[{r}]]" for r in text[3:-3].split("]],[[")]
+    return [f"[[{r}]]" for r in _json_numbers(a)[3:-3].split("]],[[")]
 
 
 def _meta(rec: Recording) -> dict[str, Any]:
@@ -361,7 +362,7 @@ def _p3_rows(a: FloatArray) -> list[str]:
     rows, dim = a.shape
     if not rows:
         return []
-    nums = _ENC.encode(a.ravel().tolist())[1:-1].split(",")
+    nums = _json_numbers(a.ravel())[1:-1].split(",")
     zero = ["0.0"] * rows
     xs = nums[0::dim]
     ys = nums[1::dim] if dim > 1 else zero
