@@ -12,10 +12,10 @@ import io
 import json
 import math
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import orjson
@@ -32,7 +32,8 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 AnyArray = NDArray[Any]
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the arrays as fdir/arrays.bin (pack_arrays); 1: as fdir/arrays.npz
+READS_FORMATS = (1, 2)
 
 
 class RecordingError(ValueError):
@@ -156,28 +157,93 @@ def from_inprocess(sc: Scenario, res: RunResult, trace: RunTrace,
 
 
 # ------------------------------------------------------------------------------- writing
-ARRAYS = "fdir/arrays.npz"
+ARRAYS = "fdir/arrays.bin"  # format 2 (ARRAYS_MEDIA below)
+ARRAYS_NPZ = "fdir/arrays.npz"  # format 1, the same arrays as a .npz (still read)
+ARRAYS_MEDIA = "application/x-fdir-arrays"
+_INT32 = np.iinfo(np.int32)
 
 
-def _arrays(rec: Recording) -> bytes:
+def _arrays(rec: Recording) -> bytearray:
     arrays: dict[str, AnyArray] = {"x": rec.x, "phi": rec.phi}
     for i, tr in rec.robots.items():
         for name, a in tr.to_npz().items():
             arrays[f"robot{i}/{name}"] = a
-    buf = io.BytesIO()
-    np.savez(buf, allow_pickle=False, **arrays)
-    return buf.getvalue()
+    return pack_arrays(arrays)
 
 
-def _unarrays(data: bytes) -> tuple[FloatArray, FloatArray, dict[int, RobotTrace]]:
-    with np.load(io.BytesIO(data), allow_pickle=False) as z:
-        x = np.asarray(z["x"], dtype=np.float64)
-        phi = np.asarray(z["phi"], dtype=np.float64)
-        per: dict[int, dict[str, AnyArray]] = {}
-        for name in z.files:
-            if name.startswith("robot"):
-                head, field_name = name.split("/", 1)
-                per.setdefault(int(head[5:]), {})[field_name] = z[name]
+def pack_arrays(arrays: dict[str, AnyArray]) -> bytearray:
+    """Named arrays as one buffer (the ``fdir/arrays.bin`` attachment), made with one copy
+    of each array: an unsigned 64-bit little-endian header length L, L bytes of JSON
+    (``{"arrays": [[name, stored dtype, shape, offset, dtype], ...]}``, space-padded to a
+    multiple of 8), then each array's bytes in C order, little-endian, at ``offset`` from
+    the end of the header (a multiple of 8, so every array can be read in place).
+
+    An int64 array whose values all fit in int32 is stored as int32 (the inbox steps: a
+    tenth of the file) and read back as int64. Floats are stored as they are (exact)."""
+    entries: list[tuple[str, AnyArray, np.dtype[Any], int]] = []
+    head: list[list[Any]] = []
+    off = 0
+    for name, a in arrays.items():
+        a = np.asarray(a)
+        if a.dtype.kind not in "biuf":
+            raise ValueError(f"array {name!r}: dtype {a.dtype} cannot be stored")
+        stored = a.dtype.newbyteorder("<")
+        if (a.dtype == np.int64 and a.size and _INT32.min <= int(a.min())
+                and int(a.max()) <= _INT32.max):
+            stored = np.dtype("<i4")
+        entries.append((name, a, stored, off))
+        head.append([name, stored.str, list(a.shape), off, a.dtype.newbyteorder("<").str])
+        off += -(-a.size * stored.itemsize // 8) * 8
+    header = json.dumps({"arrays": head}, separators=(",", ":")).encode()
+    hlen = -(-len(header) // 8) * 8
+    base = 8 + hlen
+    buf = bytearray(base + off)
+    buf[:8] = hlen.to_bytes(8, "little")
+    buf[8:base] = header.ljust(hlen)
+    for _name, a, stored, o in entries:
+        if a.size:
+            np.frombuffer(buf, dtype=stored, count=a.size, offset=base + o).reshape(
+                a.shape)[...] = a
+    return buf
+
+
+def unpack_arrays(data: bytes | bytearray) -> dict[str, AnyArray]:
+    """The arrays of :func:`pack_arrays` (writable, each in its own dtype)."""
+    buf = bytearray(data)  # one copy: the arrays below are views of it, writable
+    if len(buf) < 8:
+        raise ValueError(f"{len(buf)} bytes, too short for the header")
+    hlen = int.from_bytes(buf[:8], "little")
+    base = 8 + hlen
+    if base > len(buf):
+        raise ValueError(f"a header of {hlen} bytes in {len(buf)}")
+    head = json.loads(bytes(buf[8:base]))
+    out: dict[str, AnyArray] = {}
+    for name, stored, shape, off, dtype in head["arrays"]:
+        count = math.prod(shape)
+        if count:
+            a = np.frombuffer(buf, dtype=stored, count=count, offset=base + off).reshape(shape)
+        else:
+            a = np.empty(shape, dtype=stored)
+        out[str(name)] = a if a.dtype == np.dtype(dtype) else a.astype(dtype)
+    return out
+
+
+def _unarrays(data: bytes, packed: bool = True) -> tuple[
+        FloatArray, FloatArray, dict[int, RobotTrace]]:
+    """x, phi and every robot's trace from the attachment (``packed``: ``fdir/arrays.bin``,
+    else a format-1 ``fdir/arrays.npz``)."""
+    if packed:
+        z: Mapping[str, AnyArray] = unpack_arrays(data)
+    else:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            z = {name: npz[name] for name in npz.files}
+    x = np.asarray(z["x"], dtype=np.float64)
+    phi = np.asarray(z["phi"], dtype=np.float64)
+    per: dict[int, dict[str, AnyArray]] = {}
+    for name in z:
+        if name.startswith("robot"):
+            head, field_name = name.split("/", 1)
+            per.setdefault(int(head[5:]), {})[field_name] = z[name]
     return x, phi, {i: RobotTrace.from_npz(d) for i, d in sorted(per.items())}
 
 
@@ -323,9 +389,13 @@ def _write_all(out: _Out, rec: Recording, display_hz: float) -> None:
 
     steps = rec.steps
     # The per-step arrays, exact (score and replay need them bit for bit): one attachment,
-    # an uncompressed .npz (little-endian float64 / int64), not a channel: Foxglove has no
-    # use for them and a JSON message per step would cost more than the run itself.
-    out.w.add_attachment(rec.epoch_ns, ns(0.0), ARRAYS, "application/x-npz", _arrays(rec))
+    # uncompressed (pack_arrays: little-endian float64 / int32 / int64), not a channel:
+    # Foxglove has no use for them and a JSON message per step would cost more than the
+    # run itself. (Not a .npz: its zip layer cost a quarter of writing the file.)
+    # mcap only takes len() of the data and writes it: a bytearray does, without the copy
+    # that bytes() would make of ~16 MB.
+    out.w.add_attachment(rec.epoch_ns, ns(0.0), ARRAYS, ARRAYS_MEDIA,
+                         cast(bytes, _arrays(rec)))
     # Events, faults, network, links.
     for d in rec.isolations:
         out.put(sch.T_EVENTS, sch.EVENT, ns(d.t), {"t": d.t, "kind": "isolate", "by": d.by,
@@ -548,16 +618,17 @@ def read_meta(path: Path | str) -> dict[str, Any]:
 def read_mcap(path: Path | str) -> Recording:
     path = Path(path)
     meta = read_meta(path)
-    if meta.get("format") != FORMAT_VERSION:
+    if meta.get("format") not in READS_FORMATS:
         raise RecordingError(f"{path}: recording format {meta.get('format')}, this fdir reads "
-                             f"{FORMAT_VERSION}")
+                             f"{', '.join(map(str, READS_FORMATS))}")
     sc = validate_scenario(meta["scenario"], source=f"{path} (scenario)")
     data = None
+    packed = True
     try:
         with open(path, "rb") as f:
             for att in make_reader(f).iter_attachments():
-                if att.name == ARRAYS:
-                    data = att.data
+                if att.name in (ARRAYS, ARRAYS_NPZ):
+                    data, packed = att.data, att.name == ARRAYS
     except (ValueError, OSError) as exc:
         raise RecordingError(f"{path}: cannot read its attachments ({exc})") from None
     if data is None:
@@ -565,8 +636,8 @@ def read_mcap(path: Path | str) -> Recording:
                              "record` holds the live channels only; score, replay and plot "
                              "need one made with --record)")
     try:
-        x, phi, robots = _unarrays(data)
-    except (KeyError, ValueError, OSError) as exc:
+        x, phi, robots = _unarrays(data, packed)
+    except (KeyError, ValueError, TypeError, OSError) as exc:
         raise RecordingError(f"{path}: damaged per-step arrays ({exc})") from None
     if x.shape[1:] != (len(sc.ids), sc.dim) or phi.shape[0] != int(meta["steps"]):
         raise RecordingError(f"{path}: arrays of shape {x.shape} do not fit the scenario")

@@ -20,6 +20,7 @@ and, for the figures and the score: the input u_i, phi_hat_i, the residual rows 
 
 from __future__ import annotations
 
+import array
 import itertools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -130,7 +131,8 @@ class RobotTrace:
         if self._team is not None:
             self._team.flush()
         k = self.count
-        out = RobotTrace(self.robot, self.ids, self.dim, k, self.est_every)
+        out = RobotTrace(self.robot, self.ids, self.dim, 0, self.est_every)  # views below
+        out.steps = k
         out.x_m0 = self.x_m0
         out.x_m, out.u, out.phi_hat = self.x_m[:k], self.u[:k], self.phi_hat[:k]
         out.residual, out.used = self.residual[:k], self.used[:k]
@@ -203,8 +205,10 @@ class RunTrace:
     It is called once per step (:meth:`team_step`), after every robot and the plant have
     stepped, and writes one row per quantity for the whole team: the measurements, the
     inputs, the plant's phi, every brain's residual rows, phi_hat and (every ``est_every``
-    steps) x_hat, each gathered with one ``np.concatenate`` into its row, and the inbox
-    steps of every robot. Robot by robot (:meth:`flush`, before the traces are read) those
+    steps) x_hat, each gathered with one ``np.concatenate`` into its row (a slice of a
+    flat buffer: a cheaper view than ``[k, :rows]``), and the inbox steps of every robot,
+    appended to one growing ``array('q')`` (a C loop over the dicts' values, half the cost
+    of a numpy row assignment from a list). Robot by robot (:meth:`flush`, before the traces are read) those
     rows are cut into each :class:`RobotTrace`. Rows of a brain follow its members: each
     step where any brain's members changed (a resize, a rejoin) starts a new layout.
     """
@@ -224,10 +228,14 @@ class RunTrace:
         self.links: list[tuple[float, dict[str, dict[str, int]]]] = []
         # Team-wide rows: every brain's residual rows (members) one after another, its
         # phi_hat, its x_hat at every est_every-th step, the steps of its inbox's senders.
-        self._res = np.full((steps, n * n, dim), np.nan)
-        self._ph = np.full((steps, n * dim), np.nan)
-        self._xh = np.full(((steps + every - 1) // every, n * n, dim), np.nan)
-        self._used = np.full((steps, n * n), -1, dtype=np.int64)
+        # Only the written part of a row is ever read (flush): no fill.
+        self._res = np.empty((steps, n * n, dim))
+        self._ph = np.empty((steps, n * dim))
+        self._xh = np.empty(((steps + every - 1) // every, n * n, dim))
+        self._nn, self._nd = n * n, n * dim  # flat views: row k at k * _nn, k * _nd
+        self._res_flat = self._res.reshape(-1, dim)
+        self._ph_flat = self._ph.reshape(-1)
+        self._used = array.array("q")  # steps _k0.._k1-1, each robot's senders in order
         self._members: list[tuple[int, ...]] = []  # every brain's members, the current layout
         self._rows = 0  # residual rows of the current layout
         self._layouts: list[tuple[int, tuple[tuple[int, ...], ...]]] = []  # (from step, members)
@@ -263,18 +271,22 @@ class RunTrace:
             self._members = members
             self._rows = sum(len(m) for m in members)
             self._layouts.append((k, tuple(members)))
-        np.concatenate([b.last_residual for b in brains], out=self._res[k, : self._rows])
-        np.concatenate([b.phi_hat for b in brains], out=self._ph[k])
+        o = k * self._nn
+        np.concatenate([b.last_residual for b in brains], out=self._res_flat[o:o + self._rows])
+        o = k * self._nd
+        np.concatenate([b.phi_hat for b in brains], out=self._ph_flat[o:o + self._nd])
         if self._unnoticed:  # t_fault: the first local fault each robot noticed
             for tr, b in list(self._unnoticed):
                 if b.t_fault is not None:
                     tr.t_fault = b.t_fault
                     self._unnoticed.remove((tr, b))
-        steps = [s for d in self._inboxes for s in d.values()]
-        if len(steps) != self._width:
-            self._width = len(steps)
+        used = self._used
+        n0 = len(used)
+        for d in self._inboxes:
+            used.extend(d.values())
+        if len(used) - n0 != self._width:
+            self._width = len(used) - n0
             self._widths.append((k, tuple(len(d) for d in self._inboxes)))
-        self._used[k, : self._width] = steps
         if k % self.every == 0:  # x_hat = y_hat + U, and U is updated in place: sum it now
             row = self._xh[k // self.every, : self._rows]
             np.concatenate([b.y_hat for b in brains], out=row)
@@ -303,13 +315,19 @@ class RunTrace:
                 tr.residual[s:e, cols] = self._res[s:e, off:off + len(m)]
                 tr.x_hat[qs:qe, cols] = self._xh[qs:qe, off:off + len(m)]
                 off += len(m)
+        logged = np.frombuffer(self._used, dtype=np.int64)  # steps a..b-1
+        q = 0
         for s, e, widths in _spans(self._widths, a, b):
+            total = sum(widths)
+            rows = logged[q:q + (e - s) * total].reshape(e - s, total)
+            q += (e - s) * total
             off = 0
             for tr, w, inbox in zip(traces, widths, self._inboxes, strict=True):
                 if w:
                     senders = [tr._col[j] for j in itertools.islice(inbox, w)]
-                    tr.used[s:e, senders] = self._used[s:e, off:off + w]
+                    tr.used[s:e, senders] = rows[:, off:off + w]
                 off += w
+        self._used = array.array("q")  # a new one: numpy views hold the old one's buffer
         for tr in traces:
             tr.count = b
         self._k0 = b
