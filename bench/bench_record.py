@@ -1,22 +1,22 @@
 """What recording costs: the same run recorded (--record) and not, side by side.
 
-In one run, alternating so that both see the same machine load, on the paper's experiment
-(160 s at dt = 10 ms, in-process): the run alone, and the run with the recording sink plus
-building and writing the MCAP file (everything `fdir run --record` adds). Reports the wall
-time of each (median over the rounds), their ratio (the aim: under 1.10), where the recorded
-run's time goes (stepping with the sink, building the recording, writing the file), the
-ratio of CPU times (less sensitive to other load than wall time), the
-file's size, and the load average with each round. The machine is shared and noisy: trust
-the ratio more than either figure.
+On the paper's experiment (160 s at dt = 10 ms, in-process), by default interleaved: the
+plain and the recorded run are advanced alternately, ``--chunk`` steps at a time (who goes
+first alternates too), and only the CPU time of each is summed; then the recorded run's
+MCAP is built and written. The recorded run's CPU counts everything ``fdir run --record``
+adds: making the sink (its preallocated arrays), stepping with it, building the recording
+and writing the file. Both runs see the same machine within a fraction of a second, which
+whole runs one after the other do not (on a shared 2-core machine their CPU times vary by
+20% from run to run), so the ratio holds on a loaded machine. Each round prints the ratio
+(the aim: under 1.10), where the extra time goes (sink, build, write), the file's size and
+the load average.
 
-``--interleaved`` measures the same thing under load: the plain and the recorded run are
-advanced alternately, ``--chunk`` steps at a time (who goes first alternates too), and only
-the CPU time of each is summed; then the recorded run's MCAP is built and written. Both
-runs see the same machine within a fraction of a second, which whole runs one after the
-other do not (on a shared 2-core machine their CPU times vary by 20% from run to run).
+``--whole-runs`` is the older measure: each round runs the plain run, then the recorded
+run, whole, and reports their wall and CPU times and the ratio of the medians (trust it
+only on an idle machine).
 
-    python bench/bench_record.py [--rounds 3] [--json]
-    python bench/bench_record.py --interleaved [--rounds 3] [--chunk 100]
+    python bench/bench_record.py [--rounds 3] [--chunk 100] [--json]
+    python bench/bench_record.py --whole-runs [--rounds 5] [--json]
 """
 
 from __future__ import annotations
@@ -43,13 +43,15 @@ def main() -> None:
     ap.add_argument("--scenario", default="paper_experiment")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--interleaved", action="store_true",
-                    help="advance both runs alternately, CPU time only (for a loaded machine)")
+                    help="advance both runs alternately, CPU time only (the default)")
+    ap.add_argument("--whole-runs", action="store_true",
+                    help="whole runs one after the other, wall and CPU time (idle machine)")
     ap.add_argument("--chunk", type=int, default=100, help="steps per turn with --interleaved")
     args = ap.parse_args()
     sc = load_scenario(packaged_scenario(args.scenario))
     thresholds = resolve_thresholds(sc)
     steps = round(sc.duration / sc.dt)
-    if args.interleaved:
+    if not args.whole_runs:
         interleaved(sc, thresholds, steps, args.rounds, args.chunk, args.json)
         return
     plain: list[float] = []
@@ -121,10 +123,12 @@ def interleaved(sc: Scenario, thresholds: dict[int, Thresholds], steps: int, rou
         out = Path(tmp) / "run.mcap"
         for r in range(rounds):
             load = os.getloadavg()[0]
+            c0 = time.process_time()
             plain = InProcessRun(sc, thresholds, seed=r)
+            c1 = time.process_time()
             trace = RunTrace(sc.ids, sc.dim, sc.dt, steps)
             rec = InProcessRun(sc, thresholds, seed=r, sink=trace)
-            cpu = {"plain": 0.0, "recorded": 0.0}
+            cpu = {"plain": c1 - c0, "recorded": time.process_time() - c1}
             for n, k in enumerate(range(chunk, steps + chunk, chunk)):
                 turns = [("plain", plain), ("recorded", rec)]
                 for name, run in turns if n % 2 == 0 else turns[::-1]:
@@ -151,16 +155,20 @@ def interleaved(sc: Scenario, thresholds: dict[int, Thresholds], steps: int, rou
             if not as_json:
                 print(f"  round {r}: plain {cpu['plain']:6.2f} s  recorded {cpu['recorded']:6.2f} s"
                       f"  cpu ratio {row['cpu_ratio']:5.3f}  (sink {sink_s:+.3f} s, build "
-                      f"{c1 - c0:.3f} s, write {c2 - c1:.3f} s; load average {load:.2f})",
+                      f"{c1 - c0:.3f} s, write {c2 - c1:.3f} s, {row['file_bytes'] / 1e6:.1f} MB; "
+                      f"load average {load:.2f})",
                       flush=True)
-    ratio = statistics.median(float(r["cpu_ratio"]) for r in rows)
+    ratios = [float(r["cpu_ratio"]) for r in rows]
+    ratio = statistics.median(ratios)
     if as_json:
         print(json.dumps({"scenario": sc.name, "simulated_s": sc.duration, "rounds": rounds,
                           "interleaved_chunk": chunk, "cpu_ratio": round(ratio, 3),
                           "rows": rows, "load_1min_end": round(os.getloadavg()[0], 2)}))
     else:
         print(f"{sc.name}, {sc.duration:g} s simulated, in-process, {rounds} rounds interleaved "
-              f"{chunk} steps at a time: cpu ratio {ratio:.3f} (median; aim: under 1.10)")
+              f"{chunk} steps at a time: cpu ratio {ratio:.3f} (median; rounds "
+              f"{min(ratios):.3f} to {max(ratios):.3f}; aim: under 1.10), load average "
+              f"{os.getloadavg()[0]:.2f} at the end")
 
 
 if __name__ == "__main__":

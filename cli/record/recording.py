@@ -297,7 +297,7 @@ class _Out:
         return ch
 
     def put(self, topic: str, schema: dict[str, Any], t_ns: int, msg: dict[str, Any]) -> None:
-        self.put_raw(topic, schema, t_ns, _ENC.encode(msg).encode())
+        self.put_raw(topic, schema, t_ns, orjson.dumps(msg, option=_ORJSON))
 
     def put_raw(self, topic: str, schema: dict[str, Any], t_ns: int, data: bytes) -> None:
         ch = self.channel(topic, schema)
@@ -308,6 +308,9 @@ class _Out:
 
 _ENC = json.JSONEncoder(separators=(",", ":"))  # json.dumps(..., separators=...) without
 # building an encoder per call
+# orjson for whole messages: keys as json writes them (an int key becomes a string), numpy
+# numbers too, NaN as null (json would write NaN, which is not JSON).
+_ORJSON = orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY
 
 
 def _json_numbers(a: AnyArray) -> str:
@@ -371,7 +374,9 @@ def write_mcap(path: Path | str, rec: Recording, display_hz: float = sch.DISPLAY
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
     with open(tmp, "wb") as f:
-        w = Writer(f, compression=CompressionType.ZSTD)
+        # lz4 chunks: the readable channels are ~5 MB of JSON; zstd made them 0.3 MB but
+        # cost ~10 ms more per recording than lz4 (0.7 MB); the arrays are not compressed.
+        w = Writer(f, compression=CompressionType.LZ4)
         w.start(profile=sch.PROFILE, library="fdir")
         out = _Out(w)
         _write_all(out, rec, display_hz)
