@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import base64
 import html.parser
+import io
 import itertools
 import json
 import re
@@ -15,13 +16,21 @@ import pytest
 from fdir.agents.brain import Brain
 from fdir.cli.commands import app
 from fdir.cli.record import schema as sch
-from fdir.cli.record.recording import ARRAYS, read_channels, read_mcap
+from fdir.cli.record.recording import (
+    ARRAYS,
+    ARRAYS_NPZ,
+    pack_arrays,
+    read_channels,
+    read_mcap,
+    unpack_arrays,
+)
 from fdir.cli.record.replay import replay
 from fdir.cli.record.trace import RobotTrace, RunTrace, est_every
-from fdir.cli.runners.inprocess import Recorder, run_inprocess
+from fdir.cli.runners.inprocess import InProcessRun, Recorder
 from fdir.cli.scenario.calibrate import resolve_thresholds
 from fdir.cli.scenario.model import load_scenario
 from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
 from typer.testing import CliRunner
 
 from tests._short import short_experiment, short_sim
@@ -218,16 +227,89 @@ def test_the_inprocess_sink_keeps_what_every_brain_had(tmp_path: Path) -> None:
 
     def copy(_t: float, brains: dict[int, Brain]) -> None:
         k = next(count)
-        for i, b in brains.items():
-            copies[i].step(k, np.zeros(sc.dim), {}, b, np.zeros(sc.dim))
+        for i, b in brains.items():  # the inbox steps as a robot process snapshots them
+            copies[i].step(k, np.zeros(sc.dim), dict(run.exchange.used(i)), b,
+                           np.zeros(sc.dim))
 
-    res = run_inprocess(sc, thresholds, recorder=Recorder(copy), sink=sink)
+    run = InProcessRun(sc, thresholds, recorder=Recorder(copy), sink=sink)
+    run.advance()
+    res = run.result()
     assert res.resizes  # the members change
     for i in sc.ids:
         got, want = sink.robots[i].trimmed(), copies[i].trimmed()
         assert got.count == want.count == steps
-        for name in ("residual", "phi_hat", "x_hat"):
+        for name in ("residual", "phi_hat", "x_hat", "used"):
             np.testing.assert_array_equal(getattr(got, name), getattr(want, name), name)
         assert got.t_fault == want.t_fault
         assert (got.used[steps // 2] >= 0).sum() == 2  # both ring neighbours' estimates
     assert any(tr.t_fault is not None for tr in sink.robots.values())
+
+
+def test_packed_arrays_read_back_exactly() -> None:
+    """The attachment's container: every dtype and shape back as it was (the inbox steps
+    are stored as int32, read as int64), NaN kept; a damaged one is refused."""
+    arrays = {
+        "f": np.array([[1.5, np.nan], [-0.0, 1e-300]]),
+        "steps": np.array([[-1, 7], [2**31 - 1, -(2**31)]], dtype=np.int64),
+        "big": np.array([2**40, -1], dtype=np.int64),  # does not fit int32: stored as is
+        "empty": np.empty((0, 3)),
+        "one": np.array([3], dtype=np.int64),
+        "odd": np.arange(3, dtype=np.int32),  # 12 bytes: the next array stays aligned
+        "after": np.array([0.25, 0.5]),
+    }
+    buf = pack_arrays(arrays)
+    assert len(buf) % 8 == 0
+    back = unpack_arrays(bytes(buf))
+    assert list(back) == list(arrays)
+    for name, a in arrays.items():
+        assert back[name].dtype == a.dtype and back[name].shape == a.shape, name
+        np.testing.assert_array_equal(back[name], a, name)
+        assert back[name].flags.writeable
+    for damaged in (bytes(buf[:4]), bytes(buf[:-8]), b"\xff" * 8 + bytes(buf[8:])):
+        with pytest.raises(ValueError):
+            unpack_arrays(damaged)
+
+
+def test_a_format_1_recording_still_reads(
+        recorded: dict[str, tuple[Path, dict[str, Any]]], tmp_path: Path) -> None:
+    """A recording made before the packed attachment (format 1: the arrays as a .npz,
+    int64 inbox steps) reads back to the same arrays, scores and replays."""
+    mcap, printed = recorded["experiment"]
+    old = tmp_path / "format1.mcap"
+    with open(mcap, "rb") as f, open(old, "wb") as g:
+        reader = make_reader(f)
+        w = Writer(g, compression=CompressionType.ZSTD)
+        w.start(profile="fdir", library="fdir")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            assert schema is not None
+            if schema.id not in schemas:
+                schemas[schema.id] = w.register_schema(schema.name, schema.encoding,
+                                                       schema.data)
+            if channel.id not in channels:
+                channels[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                          schemas[schema.id])
+            w.add_message(channels[channel.id], message.log_time, message.data,
+                          message.publish_time, message.sequence)
+        for att in reader.iter_attachments():
+            arrays = {k: v.astype(np.int64) if v.dtype.kind == "i" else v
+                      for k, v in unpack_arrays(att.data).items()}
+            buf = io.BytesIO()
+            np.savez(buf, allow_pickle=False, **arrays)
+            w.add_attachment(att.create_time, att.log_time, ARRAYS_NPZ, "application/x-npz",
+                             buf.getvalue())
+        for m in reader.iter_metadata():
+            meta = json.loads(m.metadata["run"])
+            meta["format"] = 1
+            w.add_metadata(m.name, {"run": json.dumps(meta)})
+        w.finish()  # type: ignore[no-untyped-call]
+    new_rec, old_rec = read_mcap(mcap), read_mcap(old)
+    np.testing.assert_array_equal(old_rec.x, new_rec.x)
+    np.testing.assert_array_equal(old_rec.phi, new_rec.phi)
+    for i, tr in new_rec.robots.items():
+        for name in ("x_m0", "x_m", "u", "phi_hat", "residual", "used", "x_hat"):
+            a, b = getattr(old_rec.robots[i], name), getattr(tr, name)
+            assert a.dtype == b.dtype, name
+            np.testing.assert_array_equal(a, b, name)
+    assert json.loads(_run(["score", str(old), "--json"])) == printed
