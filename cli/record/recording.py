@@ -550,6 +550,15 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
     ids_json = _ENC.encode(list(ids))
     members_json: dict[tuple[int, ...], str] = {}
     rstride = max(1, round(1.0 / (sch.ROBOT_HZ * dt)))
+    ticks: list[tuple[str, int, str]] = []  # per tick: t as JSON, its log time, the members
+    for k in range(0, rec.steps, rstride):  # the same for every robot: made once
+        t = k * dt
+        team = rec.team_at(t)
+        members = members_json.get(team)
+        if members is None:
+            members = members_json[team] = _ENC.encode(list(team))
+        ticks.append((repr(t), ns(t), members))
+    put = out.put_raw
     for i, tr in rec.robots.items():
         p = col[i]
         kk = np.arange(0, min(tr.count, rec.steps), rstride)
@@ -558,24 +567,19 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
         r = tr.residual[kk]
         norm = np.sqrt((r * r).sum(axis=2))
         m = rec.threshold_series(i, kk.astype(np.float64) * dt)
-        cols = [_rows_inner(a) for a in (norm, m, norm / m)]
-        state = [_rows_inner(a) for a in (rec.x[kk, p], tr.x_m[kk], tr.u[kk], rec.phi[kk, p],
-                                          tr.phi_hat[kk])]
+        n0, n1, n2 = (_rows_inner(a) for a in (norm, m, norm / m))
+        s0, s1, s2, s3, s4 = (_rows_inner(a) for a in (
+            rec.x[kk, p], tr.x_m[kk], tr.u[kk], rec.phi[kk, p], tr.phi_hat[kk]))
         t_res, t_state = sch.t_residuals(i), sch.t_state(i)
-        for n, k in enumerate(kk.tolist()):
-            t = k * dt
-            t_ns = ns(t)
-            out.put_raw(t_res, sch.RESIDUALS, t_ns, (
-                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"norm":[{cols[0][n]}],'
-                f'"threshold":[{cols[1][n]}],"ratio":[{cols[2][n]}]}}').encode())
-            team = rec.team_at(t)
-            members = members_json.get(team)
-            if members is None:
-                members = members_json[team] = _ENC.encode(list(team))
-            out.put_raw(t_state, sch.ROBOT_STATE, t_ns, (
-                f'{{"t":{t!r},"robot":{i},"x":[{state[0][n]}],"x_m":[{state[1][n]}],'
-                f'"u":[{state[2][n]}],"phi":[{state[3][n]}],"phi_hat":[{state[4][n]}],'
-                f'"members":{members}}}').encode())
+        res_head, state_head = f',"robot":{i},"robots":{ids_json},"norm":[', f',"robot":{i},"x":['
+        for n in range(len(kk)):
+            t_json, t_ns, members = ticks[n]
+            put(t_res, sch.RESIDUALS, t_ns, (
+                f'{{"t":{t_json}{res_head}{n0[n]}],"threshold":[{n1[n]}],"ratio":[{n2[n]}]}}'
+            ).encode())
+            put(t_state, sch.ROBOT_STATE, t_ns, (
+                f'{{"t":{t_json}{state_head}{s0[n]}],"x_m":[{s1[n]}],"u":[{s2[n]}],'
+                f'"phi":[{s3[n]}],"phi_hat":[{s4[n]}],"members":{members}}}').encode())
     est_stride = max(1, round(1.0 / (sch.ESTIMATE_HZ * dt)))
     for i, tr in rec.robots.items():
         stride = max(1, est_stride // tr.est_every)
