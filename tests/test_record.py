@@ -265,7 +265,12 @@ def test_packed_arrays_read_back_exactly() -> None:
         assert back[name].dtype == a.dtype and back[name].shape == a.shape, name
         np.testing.assert_array_equal(back[name], a, name)
         assert back[name].flags.writeable
-    for damaged in (bytes(buf[:4]), bytes(buf[:-8]), b"\xff" * 8 + bytes(buf[8:])):
+    hlen = int.from_bytes(buf[:8], "little")
+    head = json.loads(bytes(buf[8:8 + hlen]))
+    head["arrays"][0][2] = [-1, 2]  # a shape that numpy would take as "whatever is left"
+    negative = json.dumps(head, separators=(",", ":")).encode().ljust(hlen)
+    for damaged in (bytes(buf[:4]), bytes(buf[:-8]), b"\xff" * 8 + bytes(buf[8:]),
+                    bytes(buf[:8]) + negative + bytes(buf[8 + hlen:])):
         with pytest.raises(ValueError):
             unpack_arrays(damaged)
 

@@ -219,6 +219,8 @@ def unpack_arrays(data: bytes | bytearray) -> dict[str, AnyArray]:
     head = json.loads(bytes(buf[8:base]))
     out: dict[str, AnyArray] = {}
     for name, stored, shape, off, dtype in head["arrays"]:
+        if not all(isinstance(v, int) and v >= 0 for v in [*shape, off]):
+            raise ValueError(f"array {name!r}: shape {shape}, offset {off}")
         count = math.prod(shape)
         if count:
             a = np.frombuffer(buf, dtype=stored, count=count, offset=base + off).reshape(shape)
