@@ -77,6 +77,17 @@ class RobotTrace:
         self._full = self.ids
         self._team: RunTrace | None = None  # in-process: its rows come from the team's sink
 
+    def unfilled(self, steps: int) -> None:
+        """Arrays of ``steps`` rows left unfilled (``np.empty``), for a writer that sets
+        every element of every row it uses (:meth:`RunTrace.flush`): no NaN / -1 fill
+        pass over ~3 MB per robot that the writer would overwrite anyway."""
+        n, d, e = len(self.ids), self.dim, self.est_every
+        self.x_m, self.u, self.phi_hat = (np.empty((steps, d)) for _ in range(3))
+        self.residual = np.empty((steps, n, d))
+        self.used = np.empty((steps, n), dtype=np.int64)
+        self.x_hat = np.empty(((steps + e - 1) // e, n, d))
+        self.steps = steps
+
     def start(self, x_m0: FloatArray) -> None:
         self.x_m0[:] = x_m0
 
@@ -216,15 +227,16 @@ class RunTrace:
     def __init__(self, ids: tuple[int, ...], dim: int, dt: float, steps: int) -> None:
         every = est_every(dt)
         n = len(ids)
-        self.robots = {i: RobotTrace(i, ids, dim, steps, every) for i in ids}
+        self.robots = {i: RobotTrace(i, ids, dim, 0, every) for i in ids}
         for tr in self.robots.values():
+            tr.unfilled(steps)  # flush sets every element of the rows it cuts
             tr._team = self
         self.ids = ids
         self.dim = dim
         self.every = every
         self.phi = np.full((steps, n, dim), np.nan)
-        self.x_m = np.full((steps, n, dim), np.nan)  # the plant's measurements
-        self.u = np.full((steps, n, dim), np.nan)  # the inputs the robots sent
+        self.x_m = np.empty((steps, n, dim))  # the plant's measurements (rows < _k1 set)
+        self.u = np.empty((steps, n, dim))  # the inputs the robots sent (rows < _k1 set)
         self.links: list[tuple[float, dict[str, dict[str, int]]]] = []
         # Team-wide rows: every brain's residual rows (members) one after another, its
         # phi_hat, its x_hat at every est_every-th step, the steps of its inbox's senders.
@@ -311,9 +323,16 @@ class RunTrace:
             qs, qe = -(-s // every), -(-e // every)  # the x_hat rows of steps s..e-1
             off = 0
             for tr, m in zip(traces, members, strict=True):
-                cols = slice(None) if m == tr.ids else [tr._col[r] for r in m]
-                tr.residual[s:e, cols] = self._res[s:e, off:off + len(m)]
-                tr.x_hat[qs:qe, cols] = self._xh[qs:qe, off:off + len(m)]
+                if m == tr.ids:
+                    tr.residual[s:e] = self._res[s:e, off:off + len(m)]
+                    tr.x_hat[qs:qe] = self._xh[qs:qe, off:off + len(m)]
+                else:  # a non-member's rows are NaN
+                    cols = [tr._col[r] for r in m]
+                    rest = [c for c in range(len(tr.ids)) if c not in cols]
+                    tr.residual[s:e, cols] = self._res[s:e, off:off + len(m)]
+                    tr.residual[s:e, rest] = np.nan
+                    tr.x_hat[qs:qe, cols] = self._xh[qs:qe, off:off + len(m)]
+                    tr.x_hat[qs:qe, rest] = np.nan
                 off += len(m)
         logged = np.frombuffer(self._used, dtype=np.int64)  # steps a..b-1
         q = 0
@@ -323,9 +342,11 @@ class RunTrace:
             q += (e - s) * total
             off = 0
             for tr, w, inbox in zip(traces, widths, self._inboxes, strict=True):
+                senders = [tr._col[j] for j in itertools.islice(inbox, w)]
                 if w:
-                    senders = [tr._col[j] for j in itertools.islice(inbox, w)]
                     tr.used[s:e, senders] = rows[:, off:off + w]
+                rest = [c for c in range(len(tr.ids)) if c not in senders]
+                tr.used[s:e, rest] = -1  # not heard from (yet): no message used
                 off += w
         self._used = array.array("q")  # a new one: numpy views hold the old one's buffer
         for tr in traces:
