@@ -235,15 +235,17 @@ class RunTrace:
         self.dim = dim
         self.every = every
         self.phi = np.full((steps, n, dim), np.nan)
-        self.x_m = np.empty((steps, n, dim))  # the plant's measurements (rows < _k1 set)
-        self.u = np.empty((steps, n, dim))  # the inputs the robots sent (rows < _k1 set)
+        # The rows written during the run are filled here, at once: left to np.empty, their
+        # pages would fault in one by one during the run, which costs more (measured: ~0.1
+        # s per 160 s run under load) than this fill.
+        self.x_m = np.full((steps, n, dim), np.nan)  # the plant's measurements
+        self.u = np.full((steps, n, dim), np.nan)  # the inputs the robots sent
         self.links: list[tuple[float, dict[str, dict[str, int]]]] = []
         # Team-wide rows: every brain's residual rows (members) one after another, its
         # phi_hat, its x_hat at every est_every-th step, the steps of its inbox's senders.
-        # Only the written part of a row is ever read (flush): no fill.
-        self._res = np.empty((steps, n * n, dim))
-        self._ph = np.empty((steps, n * dim))
-        self._xh = np.empty(((steps + every - 1) // every, n * n, dim))
+        self._res = np.full((steps, n * n, dim), np.nan)
+        self._ph = np.full((steps, n * dim), np.nan)
+        self._xh = np.full(((steps + every - 1) // every, n * n, dim), np.nan)
         self._nn, self._nd = n * n, n * dim  # flat views: row k at k * _nn, k * _nd
         self._res_flat = self._res.reshape(-1, dim)
         self._ph_flat = self._ph.reshape(-1)
