@@ -217,11 +217,16 @@ class RunTrace:
     stepped, and writes one row per quantity for the whole team: the measurements, the
     inputs, the plant's phi, every brain's residual rows, phi_hat and (every ``est_every``
     steps) x_hat, each gathered with one ``np.concatenate`` into its row (a slice of a
-    flat buffer: a cheaper view than ``[k, :rows]``), and the inbox steps of every robot,
-    appended to one growing ``array('q')`` (a C loop over the dicts' values, half the cost
-    of a numpy row assignment from a list). Robot by robot (:meth:`flush`, before the traces are read) those
-    rows are cut into each :class:`RobotTrace`. Rows of a brain follow its members: each
-    step where any brain's members changed (a resize, a rejoin) starts a new layout.
+    flat buffer, cheaper to make than a ``[k, :rows]`` view), and the inbox steps of every
+    robot, appended to one growing ``array('q')`` (a C loop over the dicts' values, not a
+    numpy row assigned from a list). Robot by robot (:meth:`flush`, before the traces are
+    read) those rows are cut into each :class:`RobotTrace`. Rows of a brain follow its
+    members: each step where any brain's members changed (a resize, a rejoin) starts a new
+    layout.
+
+    Measured (Dec 13, 2-core machine under load): about 6 us per step cache-hot, 8 to 10
+    us within a run; keeping references and concatenating every 256 steps instead, or
+    writing every step into the same row, cost the same within a run.
     """
 
     def __init__(self, ids: tuple[int, ...], dim: int, dt: float, steps: int) -> None:
