@@ -1,6 +1,6 @@
 """A run's recording: one object in memory (:class:`Recording`), one MCAP file on disk.
 
-``write_mcap(path, rec)`` writes it with the ``mcap`` library (zstd chunks, indexed, every
+``write_mcap(path, rec)`` writes it with the ``mcap`` library (lz4 chunks, indexed, every
 channel with its JSON schema); ``read_mcap(path)`` gives it back as arrays, bit for bit
 (``fdir score``, ``fdir replay``, ``fdir plot``); ``read_channels(path)`` gives any channel as
 arrays per field (the small reading API for users' own analysis).
