@@ -376,8 +376,9 @@ def write_mcap(path: Path | str, rec: Recording, display_hz: float = sch.DISPLAY
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
     with open(tmp, "wb") as f:
-        # lz4 chunks: the readable channels are ~5 MB of JSON; zstd made them 0.3 MB but
-        # cost ~10 ms more per recording than lz4 (0.7 MB); the arrays are not compressed.
+        # lz4 chunks: the readable channels are 5.3 MB of JSON; zstd made them 0.15 MB but
+        # cost 5 to 10 ms more CPU per recording than lz4 (0.7 MB; none: 5 ms less than
+        # lz4, for 5.3 MB). The arrays' attachment is not compressed.
         w = Writer(f, compression=CompressionType.LZ4)
         w.start(profile=sch.PROFILE, library="fdir")
         out = _Out(w)
