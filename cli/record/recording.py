@@ -1,6 +1,6 @@
 """A run's recording: one object in memory (:class:`Recording`), one MCAP file on disk.
 
-``write_mcap(path, rec)`` writes it with the ``mcap`` library (zstd chunks, indexed, every
+``write_mcap(path, rec)`` writes it with the ``mcap`` library (lz4 chunks, indexed, every
 channel with its JSON schema); ``read_mcap(path)`` gives it back as arrays, bit for bit
 (``fdir score``, ``fdir replay``, ``fdir plot``); ``read_channels(path)`` gives any channel as
 arrays per field (the small reading API for users' own analysis).
@@ -11,14 +11,14 @@ from __future__ import annotations
 import io
 import json
 import math
-import re
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
+import orjson
 from fdir.agents.brain import Isolation, Note, Resize, Thresholds
 from fdir.agents.formation import CentroidPath
 from fdir.cli.record import schema as sch
@@ -32,7 +32,8 @@ from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 AnyArray = NDArray[Any]
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the arrays as fdir/arrays.bin (pack_arrays); 1: as fdir/arrays.npz
+READS_FORMATS = (1, 2)
 
 
 class RecordingError(ValueError):
@@ -156,28 +157,95 @@ def from_inprocess(sc: Scenario, res: RunResult, trace: RunTrace,
 
 
 # ------------------------------------------------------------------------------- writing
-ARRAYS = "fdir/arrays.npz"
+ARRAYS = "fdir/arrays.bin"  # format 2 (ARRAYS_MEDIA below)
+ARRAYS_NPZ = "fdir/arrays.npz"  # format 1, the same arrays as a .npz (still read)
+ARRAYS_MEDIA = "application/x-fdir-arrays"
+_INT32 = np.iinfo(np.int32)
 
 
-def _arrays(rec: Recording) -> bytes:
+def _arrays(rec: Recording) -> bytearray:
     arrays: dict[str, AnyArray] = {"x": rec.x, "phi": rec.phi}
     for i, tr in rec.robots.items():
         for name, a in tr.to_npz().items():
             arrays[f"robot{i}/{name}"] = a
-    buf = io.BytesIO()
-    np.savez(buf, allow_pickle=False, **arrays)
-    return buf.getvalue()
+    return pack_arrays(arrays)
 
 
-def _unarrays(data: bytes) -> tuple[FloatArray, FloatArray, dict[int, RobotTrace]]:
-    with np.load(io.BytesIO(data), allow_pickle=False) as z:
-        x = np.asarray(z["x"], dtype=np.float64)
-        phi = np.asarray(z["phi"], dtype=np.float64)
-        per: dict[int, dict[str, AnyArray]] = {}
-        for name in z.files:
-            if name.startswith("robot"):
-                head, field_name = name.split("/", 1)
-                per.setdefault(int(head[5:]), {})[field_name] = z[name]
+def pack_arrays(arrays: dict[str, AnyArray]) -> bytearray:
+    """Named arrays as one buffer (the ``fdir/arrays.bin`` attachment), made with one copy
+    of each array: an unsigned 64-bit little-endian header length L, L bytes of JSON
+    (``{"arrays": [[name, stored dtype, shape, offset, dtype], ...]}``, space-padded to a
+    multiple of 8), then each array's bytes in C order, little-endian, at ``offset`` from
+    the end of the header (a multiple of 8, so every array can be read in place).
+
+    An int64 array whose values all fit in int32 is stored as int32 (the inbox steps: a
+    tenth of the file) and read back as int64. Floats are stored as they are (exact)."""
+    entries: list[tuple[str, AnyArray, np.dtype[Any], int]] = []
+    head: list[list[Any]] = []
+    off = 0
+    for name, a in arrays.items():
+        a = np.asarray(a)
+        if a.dtype.kind not in "biuf":
+            raise ValueError(f"array {name!r}: dtype {a.dtype} cannot be stored")
+        stored = a.dtype.newbyteorder("<")
+        if (a.dtype == np.int64 and a.size and _INT32.min <= int(a.min())
+                and int(a.max()) <= _INT32.max):
+            stored = np.dtype("<i4")
+        entries.append((name, a, stored, off))
+        head.append([name, stored.str, list(a.shape), off, a.dtype.newbyteorder("<").str])
+        off += -(-a.size * stored.itemsize // 8) * 8
+    header = json.dumps({"arrays": head}, separators=(",", ":")).encode()
+    hlen = -(-len(header) // 8) * 8
+    base = 8 + hlen
+    buf = bytearray(base + off)
+    buf[:8] = hlen.to_bytes(8, "little")
+    buf[8:base] = header.ljust(hlen)
+    for _name, a, stored, o in entries:
+        if a.size:
+            np.frombuffer(buf, dtype=stored, count=a.size, offset=base + o).reshape(
+                a.shape)[...] = a
+    return buf
+
+
+def unpack_arrays(data: bytes | bytearray) -> dict[str, AnyArray]:
+    """The arrays of :func:`pack_arrays` (writable, each in its own dtype)."""
+    buf = bytearray(data)  # one copy: the arrays below are views of it, writable
+    if len(buf) < 8:
+        raise ValueError(f"{len(buf)} bytes, too short for the header")
+    hlen = int.from_bytes(buf[:8], "little")
+    base = 8 + hlen
+    if base > len(buf):
+        raise ValueError(f"a header of {hlen} bytes in {len(buf)}")
+    head = json.loads(bytes(buf[8:base]))
+    out: dict[str, AnyArray] = {}
+    for name, stored, shape, off, dtype in head["arrays"]:
+        if not all(isinstance(v, int) and v >= 0 for v in [*shape, off]):
+            raise ValueError(f"array {name!r}: shape {shape}, offset {off}")
+        count = math.prod(shape)
+        if count:
+            a = np.frombuffer(buf, dtype=stored, count=count, offset=base + off).reshape(shape)
+        else:
+            a = np.empty(shape, dtype=stored)
+        out[str(name)] = a if a.dtype == np.dtype(dtype) else a.astype(dtype)
+    return out
+
+
+def _unarrays(data: bytes, packed: bool = True) -> tuple[
+        FloatArray, FloatArray, dict[int, RobotTrace]]:
+    """x, phi and every robot's trace from the attachment (``packed``: ``fdir/arrays.bin``,
+    else a format-1 ``fdir/arrays.npz``)."""
+    if packed:
+        z: Mapping[str, AnyArray] = unpack_arrays(data)
+    else:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            z = {name: npz[name] for name in npz.files}
+    x = np.asarray(z["x"], dtype=np.float64)
+    phi = np.asarray(z["phi"], dtype=np.float64)
+    per: dict[int, dict[str, AnyArray]] = {}
+    for name in z:
+        if name.startswith("robot"):
+            head, field_name = name.split("/", 1)
+            per.setdefault(int(head[5:]), {})[field_name] = z[name]
     return x, phi, {i: RobotTrace.from_npz(d) for i, d in sorted(per.items())}
 
 
@@ -231,7 +299,7 @@ class _Out:
         return ch
 
     def put(self, topic: str, schema: dict[str, Any], t_ns: int, msg: dict[str, Any]) -> None:
-        self.put_raw(topic, schema, t_ns, _ENC.encode(msg).encode())
+        self.put_raw(topic, schema, t_ns, orjson.dumps(msg, option=_ORJSON))
 
     def put_raw(self, topic: str, schema: dict[str, Any], t_ns: int, data: bytes) -> None:
         ch = self.channel(topic, schema)
@@ -242,7 +310,17 @@ class _Out:
 
 _ENC = json.JSONEncoder(separators=(",", ":"))  # json.dumps(..., separators=...) without
 # building an encoder per call
-_NON_FINITE = re.compile(r"-?Infinity|NaN")
+# orjson for whole messages: keys as json writes them (an int key becomes a string), numpy
+# numbers too, NaN as null (json would write NaN, which is not JSON).
+_ORJSON = orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY
+
+
+def _json_numbers(a: AnyArray) -> str:
+    """``a`` as JSON arrays of numbers (nested like ``a``), NaN and infinities as null, each
+    number the shortest text that reads back as the same float64 (orjson: about 15 times
+    faster than ``json`` for the per-row numbers, which dominate writing a recording)."""
+    return orjson.dumps(np.ascontiguousarray(a, dtype=np.float64),
+                        option=orjson.OPT_SERIALIZE_NUMPY).decode()
 
 
 def _rows_inner(a: AnyArray) -> list[str]:
@@ -254,10 +332,7 @@ def _rows_inner(a: AnyArray) -> list[str]:
     flat = a.reshape(n, -1)
     if not flat.shape[1]:
         return [""] * n
-    text = _ENC.encode(flat.tolist())
-    if not np.isfinite(flat).all():  # JSON has no NaN: a non-member's entry is null
-        text = _NON_FINITE.sub("null", text)
-    return text[2:-2].split("],[")
+    return _json_numbers(flat)[2:-2].split("],[")
 
 
 def _rows_json(a: AnyArray) -> list[str]:
@@ -272,10 +347,7 @@ def _nested_rows(a: AnyArray) -> list[str]:
         return []
     if not m or not n:
         return [_ENC.encode(v) for v in a.tolist()]
-    text = _ENC.encode(a.tolist())
-    if not np.isfinite(a).all():
-        text = _NON_FINITE.sub("null", text)
-    return [f"[[{r}]]" for r in text[3:-3].split("]],[[")]
+    return [f"[[{r}]]" for r in _json_numbers(a)[3:-3].split("]],[[")]
 
 
 def _meta(rec: Recording) -> dict[str, Any]:
@@ -304,7 +376,10 @@ def write_mcap(path: Path | str, rec: Recording, display_hz: float = sch.DISPLAY
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
     with open(tmp, "wb") as f:
-        w = Writer(f, compression=CompressionType.ZSTD)
+        # lz4 chunks: the readable channels are 5.3 MB of JSON; zstd made them 0.15 MB but
+        # cost 5 to 10 ms more CPU per recording than lz4 (0.7 MB; none: 5 ms less than
+        # lz4, for 5.3 MB). The arrays' attachment is not compressed.
+        w = Writer(f, compression=CompressionType.LZ4)
         w.start(profile=sch.PROFILE, library="fdir")
         out = _Out(w)
         _write_all(out, rec, display_hz)
@@ -322,9 +397,13 @@ def _write_all(out: _Out, rec: Recording, display_hz: float) -> None:
 
     steps = rec.steps
     # The per-step arrays, exact (score and replay need them bit for bit): one attachment,
-    # an uncompressed .npz (little-endian float64 / int64), not a channel: Foxglove has no
-    # use for them and a JSON message per step would cost more than the run itself.
-    out.w.add_attachment(rec.epoch_ns, ns(0.0), ARRAYS, "application/x-npz", _arrays(rec))
+    # uncompressed (pack_arrays: little-endian float64 / int32 / int64), not a channel:
+    # Foxglove has no use for them and a JSON message per step would cost more than the
+    # run itself. (Not a .npz: its zip layer cost a quarter of writing the file.)
+    # mcap only takes len() of the data and writes it: a bytearray does, without the copy
+    # that bytes() would make of ~16 MB.
+    out.w.add_attachment(rec.epoch_ns, ns(0.0), ARRAYS, ARRAYS_MEDIA,
+                         cast(bytes, _arrays(rec)))
     # Events, faults, network, links.
     for d in rec.isolations:
         out.put(sch.T_EVENTS, sch.EVENT, ns(d.t), {"t": d.t, "kind": "isolate", "by": d.by,
@@ -361,7 +440,7 @@ def _p3_rows(a: FloatArray) -> list[str]:
     rows, dim = a.shape
     if not rows:
         return []
-    nums = _ENC.encode(a.ravel().tolist())[1:-1].split(",")
+    nums = _json_numbers(a.ravel())[1:-1].split(",")
     zero = ["0.0"] * rows
     xs = nums[0::dim]
     ys = nums[1::dim] if dim > 1 else zero
@@ -474,6 +553,15 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
     ids_json = _ENC.encode(list(ids))
     members_json: dict[tuple[int, ...], str] = {}
     rstride = max(1, round(1.0 / (sch.ROBOT_HZ * dt)))
+    ticks: list[tuple[str, int, str]] = []  # per tick: t as JSON, its log time, the members
+    for k in range(0, rec.steps, rstride):  # the same for every robot: made once
+        t = k * dt
+        team = rec.team_at(t)
+        members = members_json.get(team)
+        if members is None:
+            members = members_json[team] = _ENC.encode(list(team))
+        ticks.append((repr(t), ns(t), members))
+    put = out.put_raw
     for i, tr in rec.robots.items():
         p = col[i]
         kk = np.arange(0, min(tr.count, rec.steps), rstride)
@@ -482,24 +570,19 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
         r = tr.residual[kk]
         norm = np.sqrt((r * r).sum(axis=2))
         m = rec.threshold_series(i, kk.astype(np.float64) * dt)
-        cols = [_rows_inner(a) for a in (norm, m, norm / m)]
-        state = [_rows_inner(a) for a in (rec.x[kk, p], tr.x_m[kk], tr.u[kk], rec.phi[kk, p],
-                                          tr.phi_hat[kk])]
+        n0, n1, n2 = (_rows_inner(a) for a in (norm, m, norm / m))
+        s0, s1, s2, s3, s4 = (_rows_inner(a) for a in (
+            rec.x[kk, p], tr.x_m[kk], tr.u[kk], rec.phi[kk, p], tr.phi_hat[kk]))
         t_res, t_state = sch.t_residuals(i), sch.t_state(i)
-        for n, k in enumerate(kk.tolist()):
-            t = k * dt
-            t_ns = ns(t)
-            out.put_raw(t_res, sch.RESIDUALS, t_ns, (
-                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"norm":[{cols[0][n]}],'
-                f'"threshold":[{cols[1][n]}],"ratio":[{cols[2][n]}]}}').encode())
-            team = rec.team_at(t)
-            members = members_json.get(team)
-            if members is None:
-                members = members_json[team] = _ENC.encode(list(team))
-            out.put_raw(t_state, sch.ROBOT_STATE, t_ns, (
-                f'{{"t":{t!r},"robot":{i},"x":[{state[0][n]}],"x_m":[{state[1][n]}],'
-                f'"u":[{state[2][n]}],"phi":[{state[3][n]}],"phi_hat":[{state[4][n]}],'
-                f'"members":{members}}}').encode())
+        res_head, state_head = f',"robot":{i},"robots":{ids_json},"norm":[', f',"robot":{i},"x":['
+        for n in range(len(kk)):
+            t_json, t_ns, members = ticks[n]
+            put(t_res, sch.RESIDUALS, t_ns, (
+                f'{{"t":{t_json}{res_head}{n0[n]}],"threshold":[{n1[n]}],"ratio":[{n2[n]}]}}'
+            ).encode())
+            put(t_state, sch.ROBOT_STATE, t_ns, (
+                f'{{"t":{t_json}{state_head}{s0[n]}],"x_m":[{s1[n]}],"u":[{s2[n]}],'
+                f'"phi":[{s3[n]}],"phi_hat":[{s4[n]}],"members":{members}}}').encode())
     est_stride = max(1, round(1.0 / (sch.ESTIMATE_HZ * dt)))
     for i, tr in rec.robots.items():
         stride = max(1, est_stride // tr.est_every)
@@ -547,16 +630,17 @@ def read_meta(path: Path | str) -> dict[str, Any]:
 def read_mcap(path: Path | str) -> Recording:
     path = Path(path)
     meta = read_meta(path)
-    if meta.get("format") != FORMAT_VERSION:
+    if meta.get("format") not in READS_FORMATS:
         raise RecordingError(f"{path}: recording format {meta.get('format')}, this fdir reads "
-                             f"{FORMAT_VERSION}")
+                             f"{', '.join(map(str, READS_FORMATS))}")
     sc = validate_scenario(meta["scenario"], source=f"{path} (scenario)")
     data = None
+    packed = True
     try:
         with open(path, "rb") as f:
             for att in make_reader(f).iter_attachments():
-                if att.name == ARRAYS:
-                    data = att.data
+                if att.name in (ARRAYS, ARRAYS_NPZ):
+                    data, packed = att.data, att.name == ARRAYS
     except (ValueError, OSError) as exc:
         raise RecordingError(f"{path}: cannot read its attachments ({exc})") from None
     if data is None:
@@ -564,8 +648,8 @@ def read_mcap(path: Path | str) -> Recording:
                              "record` holds the live channels only; score, replay and plot "
                              "need one made with --record)")
     try:
-        x, phi, robots = _unarrays(data)
-    except (KeyError, ValueError, OSError) as exc:
+        x, phi, robots = _unarrays(data, packed)
+    except (KeyError, ValueError, TypeError, OSError) as exc:
         raise RecordingError(f"{path}: damaged per-step arrays ({exc})") from None
     if x.shape[1:] != (len(sc.ids), sc.dim) or phi.shape[0] != int(meta["steps"]):
         raise RecordingError(f"{path}: arrays of shape {x.shape} do not fit the scenario")
