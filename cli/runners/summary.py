@@ -9,6 +9,7 @@ from fdir.agents.brain import COMM_CAUSES
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import Topology
 from fdir.cli.runners.result import RunResult, expected_faulty, healthy_ids, task_errors
+from fdir.cli.scenario.calibrate import after_teams
 from fdir.cli.scenario.model import Scenario
 
 #: ``fdir run``'s exit codes (also ``exit_code`` in the summary). 1 and 2 are errors (the run
@@ -123,11 +124,14 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         problems.append("ambiguous detections left unresolved (see notes)")
     code = EXIT_DISAGREE if not agree else (EXIT_NOT_CLEAN if problems else EXIT_CLEAN)
     # Which thresholds the smaller teams ran with: their own (after_resize = "calibrate",
-    # teams of N - 1), or the full team's, carried over.
+    # teams of N - 1 ... N - depth), or the full team's, carried over.
     th = sc.thresholds
     rule = th.after_resize if isinstance(th, CalibratedThresholds) else "carry"
-    own = {frozenset({l}) for l in res.ids} if rule == "calibrate" else set()
-    reached = sorted({tuple(sorted(set(res.ids) - set(r.members))) for r in res.resizes})
+    depth = th.depth_for(len(res.ids)) if isinstance(th, CalibratedThresholds) else 0
+    reached = sorted({tuple(sorted(set(res.ids) - set(r.members))) for r in res.resizes},
+                     key=lambda t: (len(t), t))
+    own = after_teams(sc) if depth > 0 else set()
+    carried = [list(t) for t in reached if frozenset(t) not in own]
     return {
         "scenario": sc.name,
         "mode": mode,
@@ -169,11 +173,15 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "undetectable": undetectable,
         "outcome": "disagree" if not agree else ("not_clean" if problems else "clean"),
         "problems": problems,
+        "hints": _silence_hints(sc, false_alarms, graph),
         "exit_code": code,
         "thresholds_after_resize": {
             "rule": rule,
+            # Teams of N - 1 ... N - depth that stay connected have thresholds of their own.
+            "depth": depth,
             "teams_reached": [list(t) for t in reached],  # the removed robots, per team
-            "carried_over": [list(t) for t in reached if frozenset(t) not in own],
+            "own_thresholds": [list(t) for t in reached if frozenset(t) in own],
+            "carried_over": carried,
         },
         "task_error": {
             "window_s": 20.0,
@@ -186,6 +194,44 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "wall_s": round(res.wall_s, 4),
         "rtf": round(sc.duration / res.wall_s, 2) if res.wall_s > 0 else None,
     }
+
+
+def _silence_hints(sc: Scenario, false_alarms: list[dict[str, Any]],
+                   graph: dict[str, Any]) -> list[str]:
+    """Why a healthy robot was isolated for silence, when the network explains it: the
+    heartbeats that say a member is alive are relayed hop by hop, so over h hops of delay d
+    they are about h (d + jitter + dt) old; when that reaches ``silence_s``, a live member
+    looks silent (the paper's experiment at 1000 ms: the line 1-2-3-4 left after robot 5)."""
+    silence = sc.detection.silence_s
+    if silence <= 0:
+        return []
+    adj: dict[int, set[int]] = {}
+    for a, b in graph["edges"]:
+        adj.setdefault(a, set()).add(b)
+        adj.setdefault(b, set()).add(a)
+    net = sc.network
+    links = [(a, b) for e in graph["edges"] for a, b in ((e[0], e[1]), (e[1], e[0]))]
+    per_hop = max((net.settings_for(a, b).delay + net.settings_for(a, b).jitter
+                   for a, b in links), default=0.0)
+    hints = []
+    for d in false_alarms:
+        if d["cause"] != "silence":
+            continue
+        seen, frontier, hops = {d["by"]}, {d["by"]}, 0
+        while frontier and d["robot"] not in seen:
+            frontier = {n for f in frontier for n in adj.get(f, ()) if n not in seen}
+            seen |= frontier
+            hops += 1
+        if d["robot"] not in seen:
+            continue
+        stale = hops * (per_hop + sc.dt)
+        if stale >= silence:
+            hints.append(
+                f"robot {d['by']} isolated robot {d['robot']} for silence at {d['t']:.2f} s: "
+                f"it is {hops} hops away over the team's links at the end, so its heartbeats "
+                f"arrive about {hops} x {per_hop + sc.dt:.2f} s = {stale:.2f} s old, against "
+                f"[detection] silence_s = {silence:g} s; set silence_s above that")
+    return hints
 
 
 def _graph(sc: Scenario, res: RunResult, healthy: list[int]) -> dict[str, Any]:
@@ -286,6 +332,16 @@ def render(summary: dict[str, Any]) -> str:
     members = {tuple(v) for v in s["final_members"].values()}
     lines.append("final members: " + ", ".join(str(list(m)) for m in sorted(members))
                  + ("" if s["members_agree"] else "   (THE HEALTHY ROBOTS DISAGREE)"))
+    after = s["thresholds_after_resize"]
+    if after["teams_reached"]:
+        own, carried = after["own_thresholds"], after["carried_over"]
+        lines.append(
+            "thresholds after a resize: "
+            + (f"own for the teams without {own}" if own else "")
+            + ("; " if own and carried else "")
+            + (f"carried over from the full team for the teams without {carried}"
+               if carried else "")
+            + (f" ([thresholds] after_resize = {after['rule']!r})"))
     if not s["graph"]["connected"]:
         lines.append("communication graph cut: components "
                      + ", ".join(str(c) for c in s["graph"]["components"])
@@ -311,6 +367,8 @@ def render(summary: dict[str, Any]) -> str:
     if s.get("calibration_s"):
         lines.append(f"calibrating the thresholds took {s['calibration_s']:.1f} s before the run "
                      "(not in wall_s)")
+    for h in s.get("hints", ()):
+        lines.append(f"hint: {h}")
     if s["problems"]:
         lines.append(f"outcome: {s['outcome'].upper()} (exit {s['exit_code']}): "
                      + "; ".join(s["problems"]))
