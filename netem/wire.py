@@ -547,7 +547,9 @@ class ProcInfo(Message):
     simulated time ``t``, its ``members`` and whom it ``isolated`` (robots), its link emulation settings as
     NetworkConfig JSON (robots), whether it is ``stopping``, and its ``rejoin`` rule; robots:
     why it isolated each of ``isolated`` (``causes``, same order) and which robots it has
-    agreed to take back (``readmitting``)."""
+    agreed to take back (``readmitting``). ``epoch``: the wall time its team started (0: not
+    started), and ``position``: where it believes it is (robots; empty before its first
+    measurement), which a process new to a running team (a restarted plant) starts from."""
 
     KIND: ClassVar[int] = 21
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.PROC
@@ -570,8 +572,15 @@ class ProcInfo(Message):
     rejoin: str = Field("refuse", max_length=32)
     causes: tuple[str, ...] = ()
     readmitting: tuple[int, ...] = ()
+    epoch: float = 0.0
+    position: tuple[float, ...] = ()
 
     def _check(self, lim: Limits) -> None:
+        if not math.isfinite(self.epoch) or not all(map(math.isfinite, self.position)):
+            raise WireError("not_finite", "epoch or position is not finite")
+        if self.position and len(self.position) != (lim.dim or self.dim):
+            raise WireError("size_mismatch", f"position has {len(self.position)} values, "
+                            f"the state dimension is {lim.dim or self.dim}")
         if self.causes and len(self.causes) != len(self.isolated):
             raise WireError("bad_field", f"{len(self.causes)} causes for "
                             f"{len(self.isolated)} isolated robots")
@@ -605,7 +614,8 @@ _FIELDS: dict[type[Message], tuple[str, ...]] = {
     for cls in KINDS.values()
 }
 _TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes",
-                 "robots", "heard", "causes", "neighbours", "readmitting"}
+                 "robots", "heard", "causes", "neighbours", "readmitting",
+                 "position"}
 _DEEP_TUPLE_FIELDS = {"verdicts", "notes"}
 
 

@@ -1,8 +1,10 @@
 """Multi-process: the emulator survives its own faults.
 
 One team (launcher in this process, so the test can restart its router) goes through a
-router restart, a robot stopped with SIGSTOP and resumed, the plant killed and started again,
-and a robot killed; a detached team's supervisor is killed with SIGKILL. Readiness and
+router restart, a robot stopped with SIGSTOP and resumed, the plant killed and started again
+(the bodies resume where they were, a live fault is applied again), and a robot killed and
+started again by hand (refused under the rule "refuse"; a member again under "rejoin"); a
+detached team's supervisor is killed with SIGKILL. Readiness and
 every outcome come from signals (Status, Truth, liveliness tokens, exit codes), never a
 sleep; every process a test starts is reaped, even when it fails.
 """
@@ -20,12 +22,17 @@ import uuid
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import numpy as np
+import numpy.typing as npt
 import pytest
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch import state as st
 from fdir.cli.procs.runspec import RunSpec
+from fdir.cli.scenario.build import Streams, initial_positions
 from fdir.cli.scenario.model import load_scenario, packaged_scenario
 from fdir.cli.view.live import Snapshot, TeamMonitor
+from fdir.netem import keys
+from fdir.netem.wire import FaultAck, FaultCommand
 from fdir.netem.zconfig import free_port
 from fdir.netem.zenoh_transport import ZenohTransport
 
@@ -47,6 +54,20 @@ def _why(s: Snapshot) -> str:
 
 def _links_sum(s: Snapshot, field: str) -> int:
     return sum(c.get(field, 0) for c in s.link_counters().values())
+
+
+def _fdir_proc(tmp_path: Path, log: str, *args: str) -> subprocess.Popen[bytes]:
+    """A process of the team started by hand (``fdir agent`` / ``fdir plant``)."""
+    return subprocess.Popen([sys.executable, "-m", "fdir.cli", *args],
+                            stdout=(tmp_path / log).open("wb"), stderr=subprocess.STDOUT,
+                            start_new_session=True)
+
+
+def _spread(s: Snapshot, ids: tuple[int, ...]) -> npt.NDArray[np.float64]:
+    """The bodies' pairwise distances (the formation's shape, wherever it is)."""
+    p = np.array([s.robots[i].position for i in ids], dtype=np.float64)
+    d: npt.NDArray[np.float64] = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
+    return d
 
 
 @contextlib.contextmanager
@@ -77,7 +98,9 @@ def _monitored(spec: RunSpec, workdir: Path) -> Iterator[tuple[ln.TeamHandle, Te
 
 
 @pytest.mark.timeout(180)
-def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path) -> None:
+def test_router_restart_stopped_robot_plant_death_and_dead_robot(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FDIR_STATE", str(tmp_path / "state"))  # the plant's fault journal
     sc = load_scenario(packaged_scenario("team"))
     team = f"h{uuid.uuid4().hex[:6]}"
     spec = RunSpec(scenario=sc, team=team, mode="realtime", seed=sc.seed, until_stopped=True)
@@ -107,11 +130,73 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
         assert all(rv.status is not None and rv.status.members == sc.ids
                    for rv in s.robots.values()), "nobody excluded over a router restart"
 
+        # -- the plant dies: robots hold still; a plant is back: it resumes the bodies
+        # where they were (not at the scenario's start), with the live fault it had ------
+        ack = h.transport.query(keys.fault(team), FaultCommand(
+            action="inject", robot=2, fault={"kind": "stop", "t_start": 3000.0}))
+        assert isinstance(ack, FaultAck) and ack.ok, ack  # a fault far ahead: no effect now
+        plant = next(c for c in h.children if c.name == "plant")
+        # A calm team first (every residual well under its threshold after the router's
+        # restart), so no persistence count of before the outage goes on after it; and
+        # bodies far enough from the scenario's start (where the old code restarted them)
+        # for the distance bound below to tell the two apart.
+        x0 = initial_positions(sc, Streams.from_seed(spec.seed).start)
+
+        def from_start(s: Snapshot) -> float:
+            return min(float(np.linalg.norm(x0[p] - np.asarray(s.robots[i].position)))
+                       if s.robots[i].position is not None else 0.0
+                       for p, i in enumerate(sc.ids))
+
+        assert wait(lambda s: all((x := rv.status) is not None and x.members == sc.ids
+                                  and float(np.max(x.ratio, initial=0.0)) < 0.5
+                                  for rv in s.robots.values()) and from_start(s) > 0.25, 30
+                    ), _why(m.snapshot())
+        before = m.snapshot()
+        os.kill(plant.pid, signal.SIGKILL)
+        assert wait(lambda s: all(_counters(s, i).get("holding")
+                                  and _counters(s, i).get("plant_down")
+                                  for i in sc.ids), 30), _why(m.snapshot())
+        t_kill = m.snapshot().sim_t or 0.0
+        extra.append(_fdir_proc(tmp_path, "plant2.log", "plant", "--spec", str(h.spec_path)))
+        with h._cond:
+            assert h._cond.wait_for(lambda: h.plant_key in h._alive, 60)
+        h.restart_if_plant_back()  # a plant that resumed the team ignores this start
+        t_held = {i: _counters(m.snapshot(), i).get("ticks", 0) for i in sc.ids}
+        proc = {i: next(c for c in h.children if c.name == f"robot {i}") for i in sc.ids}
+        assert wait(lambda s: (s.sim_t or 0.0) > t_kill + 0.1, 30)  # the new plant's Truth
+        s = m.snapshot()
+        moved = {i: float(np.linalg.norm(np.subtract(s.robots[i].position or (),
+                                                     before.robots[i].position or ())))
+                 for i in sc.ids}
+        # What is left: a Truth of the old plant up to 0.1 s old, and the noise.
+        assert max(moved.values()) < 0.1, (moved, _why(s))
+        text = (tmp_path / "plant2.log").read_text()
+        assert "resuming it at" in text and "the 1 of the previous plant" in text, text
+
+        def resumed(s: Snapshot, i: int) -> bool:
+            c = _counters(s, i)
+            return (not c.get("holding") and not c.get("plant_down")
+                    and int(str(c.get("ticks", 0))) > int(str(t_held[i])))
+
+        # Every robot goes on, nobody isolates anybody over the outage, and the team keeps
+        # its formation: the bodies' pairwise distances as before the plant died.
+        assert wait(lambda s: all(resumed(s, i) for i in sc.ids), 60), _why(m.snapshot())
+        t_on = m.snapshot().sim_t or 0.0
+        assert wait(lambda s: (s.sim_t or 0.0) > t_on + 2.0, 30)
+        s = m.snapshot()
+        assert [i for i in sc.ids if proc[i].popen.poll() is not None] == [], _why(s)
+        for i in sc.ids:
+            x = s.robots[i].status
+            assert x is not None and x.members == sc.ids and not x.isolated, (i, x)
+        shape = float(np.abs(_spread(s, sc.ids) - _spread(before, sc.ids)).max())
+        assert shape < 0.1, (shape, _why(s))
+        assert "holding until it is back" in proc[1].log_path.read_text()
+
         # -- SIGSTOP robot 3: excluded; SIGCONT: it learns it, says so, is refused ------
-        r3 = next(c for c in h.children if c.name == "robot 3")
+        r3 = proc[3]
+        others = (1, 2, 4, 5)
         os.kill(r3.pid, signal.SIGSTOP)
         try:
-            others = (1, 2, 4, 5)
             assert wait(lambda s: all(
                 (x := s.robots[i].status) is not None and 3 not in x.members
                 for i in others), 40), _why(m.snapshot())
@@ -121,42 +206,10 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
             m.snapshot(), 3)
         assert r3.popen.wait(30) == 3  # refused back: it leaves the team, exit code 3
         assert "refused" in r3.log_path.read_text()
-
-        # -- the plant dies: robots hold still; a plant is back: they go on ------------
-        plant = next(c for c in h.children if c.name == "plant")
-        os.kill(plant.pid, signal.SIGKILL)
-        assert wait(lambda s: all(_counters(s, i).get("holding")
-                                  and _counters(s, i).get("plant_down")
-                                  for i in others), 30), _why(m.snapshot())
-        extra.append(subprocess.Popen(
-            [sys.executable, "-m", "fdir.cli", "plant", "--spec", str(h.spec_path)],
-            stdout=(tmp_path / "plant2.log").open("wb"), stderr=subprocess.STDOUT,
-            start_new_session=True))
-        with h._cond:
-            assert h._cond.wait_for(lambda: h.plant_key in h._alive, 60)
-        assert h.restart_if_plant_back()
-        t_held = {i: _counters(m.snapshot(), i).get("ticks", 0) for i in others}
-        proc = {i: next(c for c in h.children if c.name == f"robot {i}") for i in others}
-
-        def resumed(s: Snapshot, i: int) -> bool:
-            c = _counters(s, i)
-            return (not c.get("holding") and not c.get("plant_down")
-                    and int(str(c.get("ticks", 0))) > int(str(t_held[i])))
-
-        # Each goes on, or (if teammates isolated it meanwhile: the residuals after the
-        # outages above) is refused back and leaves with exit code 3, saying why.
-        assert wait(lambda s: all(resumed(s, i) or proc[i].popen.poll() == 3
-                                  for i in others), 60), _why(m.snapshot())
+        # (After the resize without robot 3 a teammate may isolate another for a while: a
+        # transient of the residuals, which is not what this test is about.)
         going = [i for i in others if proc[i].popen.poll() is None]
         assert len(going) >= 2, _why(m.snapshot())
-        for i in others:
-            if i not in going:
-                assert "refused" in proc[i].log_path.read_text()
-        s = m.snapshot()
-        for i in going:
-            x = s.robots[i].status
-            assert x is not None and 3 not in x.members, (i, x)  # exclusions kept
-        assert "holding until it is back" in proc[going[0]].log_path.read_text()
 
         # -- a robot dies: the plant stops its body ------------------------------------
         victim, watcher = going[-1], going[0]
@@ -177,6 +230,22 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(tmp_path: Path)
         assert wait(lambda s: t_of(s) > t_dead + 1.2, 30)
         p2 = m.snapshot().robots[victim].position
         assert p1 is not None and p1 == p2, (p1, p2)
+
+        # -- ... and is started again by hand: it learns the team excluded it, says so
+        # (its Status), and is refused under the rule "refuse" (exit code 3) ------------
+        assert wait(lambda s: all((x := s.robots[i].status) is not None
+                                  and victim not in x.members
+                                  for i in going if i != victim), 30), _why(m.snapshot())
+        again = _fdir_proc(tmp_path, "again.log", "agent", "--spec", str(h.spec_path),
+                           "--id", str(victim))
+        extra.append(again)
+        assert wait(lambda s: bool(_counters(s, victim).get("restarted")
+                                   and _counters(s, victim).get("excluded")), 40), _counters(
+            m.snapshot(), victim)
+        assert again.wait(30) == 3
+        text = (tmp_path / "again.log").read_text()
+        assert "restarted as a new process of a running team" in text, text
+        assert "refused (rejoin rule 'refuse'); leaving the team" in text, text
 
 
 # ---- a robot back after SIGSTOP, under the rule "rejoin" ----------------------------------------
@@ -224,6 +293,23 @@ def test_a_stopped_robot_comes_back_and_rejoins_under_the_rejoin_rule(tmp_path: 
             log = next(c for c in h.children if c.name == f"robot {i}").log_path.read_text()
             assert "takes robot 3 back as a member" in log, (i, log)
         assert any("took robot 3 back" in e for e in s.events), s.events
+
+        # -- robot 3 killed with SIGKILL and started again by hand, as a new process: it
+        # learns the team's time and its exclusion from its teammates and is a member again
+        os.kill(r3.pid, signal.SIGKILL)
+        assert wait(lambda s: all((x := s.robots[i].status) is not None and 3 not in x.members
+                                  for i in others), 30), _why(m.snapshot())
+        with _reaped(extra := [_fdir_proc(tmp_path, "again.log", "agent", "--spec",
+                                          str(h.spec_path), "--id", "3")]):
+            assert wait(lambda s: bool(_counters(s, 3).get("restarted"))
+                        and member_everywhere(s), 40), _why(m.snapshot())
+            t_in = m.snapshot().sim_t or 0.0
+            assert wait(lambda s: (s.sim_t or 0.0) > t_in + 1.0, 30)
+            assert member_everywhere(m.snapshot()), _why(m.snapshot())
+            assert extra[0].poll() is None, "a robot taken back stays in the team"
+            text = (tmp_path / "again.log").read_text()
+            assert "restarted as a new process of a running team" in text, text
+            assert "rejoined the team as a member" in text, text
 
 
 # ---- the supervisor killed with SIGKILL ---------------------------------------------------------

@@ -213,14 +213,16 @@ class TeamHandle:
 
     def restart_if_plant_back(self) -> bool:
         """When the plant process died and a plant is back (started again, by hand or by a
-        test), start the team again: a new Control(start), which the plant and the robots
-        holding still since the plant went take as a fresh start. True if it did."""
+        test), send a new Control(start): a plant that found the team running has resumed
+        it already and ignores it (see fdir.cli.procs.plant), one that found no robot to
+        ask starts with it. True if it sent one."""
         with self._cond:
             back = self._plant_back
             if back:
                 self._plant_back = self._plant_lost = False
         if back:
-            _log.warning("team %r: a plant is back: starting the team again", self.team)
+            _log.warning("team %r: a plant is back (a new start sent, for a plant that could "
+                         "not resume the team)", self.team)
             self.start()
         return back
 

@@ -30,12 +30,19 @@ from typing import Any, Literal
 
 import numpy as np
 from fdir.agents.brain import COMM_CAUSES, Brain, Isolation, Note, Resize
-from fdir.cli.procs.base import RECONNECT_GRACE_S, ProcessBase, TransportFactory, run_process
+from fdir.cli.procs.base import (
+    QUERY_TIMEOUT_S,
+    RECONNECT_GRACE_S,
+    ProcessBase,
+    TransportFactory,
+    run_process,
+    team_epoch,
+)
 from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.record.trace import RobotTrace, est_every, used_steps
 from fdir.cli.runners.exchange import Inbox
-from fdir.cli.scenario.build import Streams, make_brain
+from fdir.cli.scenario.build import Streams, eta_bar, make_brain
 from fdir.netem import keys
 from fdir.netem.aio import in_thread
 from fdir.netem.clock import RealtimeClock
@@ -44,6 +51,7 @@ from fdir.netem.emulator import EmulatedTransport
 from fdir.netem.errors import NetSpecError
 from fdir.netem.transport import Mailbox, Transport
 from fdir.netem.wire import (
+    Control,
     Event,
     Measurements,
     Message,
@@ -64,11 +72,13 @@ FloatArray = NDArray[np.float64]
 EventKind = Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off",
                     "ambiguous", "unconfirmed", "excluded", "cut", "healed"]
 EXIT_REFUSED = 3
-QUERY_TIMEOUT_S = 2.0  # one query to the teammates' queryables
 QUERY_TRIES = 3  # ... asked again while a teammate whose token is up has not answered
 # After it rejoined, a neighbour's estimate without its block is one sent before that
 # neighbour took it back (its first new estimate has to reach them), for this long.
 REJOIN_WINDOW_S = 3.0
+# A refused robot re-sends the Status that says so for this long before it leaves (a Status
+# is sent without waiting on a full queue, so one sent once can be lost).
+REFUSED_LINGER_S = 1.0
 
 
 class AgentProcess(ProcessBase):
@@ -86,6 +96,7 @@ class AgentProcess(ProcessBase):
         self.neighbours = self.topology.neighbours(robot)
         self.thresholds = spec.resolved_thresholds()[robot]
         self.streams = Streams.from_seed(spec.seed)
+        self._eta_bar = eta_bar(sc)  # the measurement noise bound (thresholds use it too)
         self.meas: dict[int, FloatArray] = {}  # lockstep: step -> measurement
         self.latest: FloatArray | None = None  # realtime: the newest measurement
         self.latest_step = -1
@@ -109,6 +120,9 @@ class AgentProcess(ProcessBase):
         self._readmit: dict[int, float] = {}  # teammates' readmit asks, not yet in the brain
         self.accepted: dict[int, float] = {}  # teammates this robot agreed to take back
         self._dead_handled: set[int] = set()  # teammates excluded for their lost token
+        # A new process of a team that runs already (restarted): the teammates' answers.
+        self._joined: dict[int, ProcInfo] | None = None
+        self.excluded = False  # the team excluded it and it is not a member again (yet)
         self._heard_until = 0.0  # wall time: until then, teammates count as heard (reconnect)
         self._beat: asyncio.TimerHandle | None = None  # the Status re-sent while holding
         self.gate = CommandGate(f"robot {robot}", _log)
@@ -200,7 +214,43 @@ class AgentProcess(ProcessBase):
             "causes": tuple(b.cause.get(k, "") for k in iso) if b is not None else (),
             "readmitting": tuple(sorted(self.accepted)),
             "network": emu.config.model_dump_json(exclude_unset=True) if emu else "",
+            "epoch": self.start.epoch if self.start is not None else 0.0,
+            "position": self._position(),
         }
+
+    def _position(self) -> tuple[float, ...]:
+        """Where this robot believes it is: its local observer z (16), which follows its
+        measurements with their noise filtered, while it agrees with its last measurement
+        within the noise bound (after a disruption z may still be catching up, or it
+        compensates a fault); otherwise that measurement. Empty before the first."""
+        b, x = self.brain, self.latest
+        if x is None:
+            return ()
+        if b is not None and float(np.linalg.norm(b.z - x)) <= self._eta_bar:
+            x = b.z
+        return tuple(float(v) for v in x)
+
+    async def join_running(self, transport: Transport) -> Control | None:
+        """A robot process started while its team runs (restarted after a crash: ``kill
+        -9``, then ``fdir agent`` again): it learns the team's epoch from its teammates and
+        takes that start; once it has a measurement it asks whether they excluded it and
+        applies the rejoin rule (see :meth:`_join_team`). None: the team has not started."""
+        infos = await self.ask_robots(transport)
+        epoch = team_epoch(infos)
+        if epoch is None or self.start is not None or self.stop:
+            return None
+        running = sorted(r for r, m in infos.items() if m.epoch > 0)
+        if self.lockstep:
+            _log.error("robot %d: its lockstep team runs already (robots %s): a lockstep "
+                       "team cannot take a restarted robot (each step waits for every "
+                       "robot's last one): leaving", self.robot, running)
+            self.refused = self.stop = True
+            return None
+        _log.warning("robot %d: its team runs already (robots %s answered, started at epoch "
+                     "%.3f): this is a new process of a robot the team may have excluded",
+                     self.robot, running, epoch)
+        self._joined = infos
+        return Control(action="start", epoch=epoch)
 
     def _take_meas(self) -> None:  # realtime
         assert self._meas_box is not None
@@ -277,6 +327,18 @@ class AgentProcess(ProcessBase):
                 self.emu.subscribe(keys.yhat(self.spec.team, j), self.inbox.put)
                 _log.info("robot %d now listens to robot %d (healing)", self.robot, j)
 
+    async def _measurement_after(self, step: int, timeout: float) -> bool:
+        """Realtime: wait (looking at a tenth of a tick, as for the first one) until a
+        measurement newer than ``step`` has come, at most ``timeout`` s; True if it did."""
+        pause = self.spec.scenario.dt / self.spec.speed / 10
+        end = time.monotonic() + timeout
+        while not self.stopping() and time.monotonic() < end:
+            self._take_meas()
+            if self.latest_step > step:
+                return True
+            await asyncio.sleep(pause)
+        return False
+
     async def _first_measurement(self) -> FloatArray | None:
         if self.lockstep:
             await self.waker.wait(lambda: 0 in self.meas or self.stop)
@@ -302,8 +364,20 @@ class AgentProcess(ProcessBase):
         brain = self.brain = make_brain(sc, self.topology, i, self.thresholds, x0)
         yhat_key, input_key = keys.yhat(team, i), keys.input_(team, i)
         status_key, event_key = keys.status(team, i), keys.event(team, i)
-        transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
-        trace = self._trace(x0)
+        k = 0
+        if self._joined is not None:  # a new process of a running team: see _join_team
+            assert isinstance(clock, RealtimeClock)
+            k = math.floor(clock.now() / dt) + 1
+            if not await self._join_team(transport, brain, event_key, k * dt):
+                return
+            k = max(k, math.floor(clock.now() / dt))
+            if self._rejoin_at is not None:
+                k = max(k, round(self._rejoin_at / dt))
+            self._heard_until = time.time() + RECONNECT_GRACE_S
+            trace = None  # a recording keeps a run from its start (cli/record)
+        else:
+            transport.publish(yhat_key, self._yhat(brain, 0, 0.0))
+            trace = self._trace(x0)
         record = not forever
         phi_hat = np.zeros((steps if record else 0, sc.dim))
         status_every = 1.0 / spec.status_hz
@@ -313,7 +387,6 @@ class AgentProcess(ProcessBase):
         losses_handled = 0
         # Test drills (RunSpec.forced_isolations): this robot's forced mistaken verdicts.
         drills = sorted((f for f in spec.forced_isolations if f.by == i), key=lambda f: f.at)
-        k = 0
         wall0, cpu0 = time.perf_counter(), time.process_time()
         while (forever or k < steps) and not self.stop:
 
@@ -359,7 +432,7 @@ class AgentProcess(ProcessBase):
                 note = brain.rejoin(t, x_m, received, REJOIN_WINDOW_S)
                 self.notes.append(note)
                 self.rejoins += 1
-                self.refused = False
+                self.refused = self.excluded = False
                 dead_handled.clear()
                 _log.warning("robot %d: rejoined the team as a member at t=%.2f (rejoin rule "
                              "'rejoin'): members %s", i, t, brain.members)
@@ -546,6 +619,10 @@ class AgentProcess(ProcessBase):
             await self.waker.wait(lambda: self.stop or self.plant_gone is None)
             if self.stop:
                 return False
+            if not self.lockstep:
+                # Not a step on the measurement from before the hold: its input would move
+                # the local observer (16) away from a body that has not moved.
+                await self._measurement_after(self.latest_step, RECONNECT_GRACE_S)
             if not isinstance(transport, ZenohTransport):
                 return True  # an in-memory bus is never cut off
             infos = await self._ask_teammates(transport, brain, ProcCommand(action="info"))
@@ -557,32 +634,69 @@ class AgentProcess(ProcessBase):
                 self._beat.cancel()
                 self._beat = None
         self.back.clear()
+        return await self._return(transport, brain, event_key, t, infos, "the link is back",
+                                  "while it was cut off")
+
+    async def _join_team(self, transport: Transport, brain: Brain, event_key: str,
+                         t: float) -> bool:
+        """A new process of a running team (see :meth:`join_running`), with its first
+        measurement: ask the teammates whether they excluded this robot, and apply the
+        rejoin rule as a robot back from a cut-off does (:meth:`_return`). Its brain is new
+        either way, so it re-initialises from its neighbours' estimates at its first step
+        (Brain.rejoin) even when nobody excluded it. False: leave the team."""
+        assert isinstance(transport, ZenohTransport) and self._joined is not None
+        infos = await self._ask_teammates(transport, brain, ProcCommand(action="info"),
+                                          want=set(self._joined) & self.alive)
+        if infos is None:
+            return False
+        return await self._return(transport, brain, event_key, t, infos,
+                                  "restarted as a new process of a running team",
+                                  "when its old process went", fresh=True)
+
+    async def _return(self, transport: Transport, brain: Brain, event_key: str, t: float,
+                      infos: list[ProcInfo], how: str, when: str, fresh: bool = False
+                      ) -> bool:
+        """Back with the team (``how``: its link came back, or a new process): the
+        teammates' answers ``infos`` say who excluded it and why; the rejoin rule decides.
+        ``fresh``: its brain is new, so it re-initialises at its next step even when
+        nobody excluded it. False: refused (it says why) or stopped."""
+        i = self.robot
         answered = sorted(m.robot for m in infos)
         by = {m.robot: m.causes[m.isolated.index(i)] if len(m.causes) == len(m.isolated)
               else "" for m in infos if i in m.isolated}
+        assert isinstance(self.clock, RealtimeClock)
+        dt = self.spec.scenario.dt
+        since = (math.floor(self.clock.now() / dt) + 1) * dt
         if not by:
-            _log.warning("robot %d: the link is back and no teammate excluded it (%s "
-                         "answered): rejoined", i, answered)
+            _log.warning("robot %d: %s and no teammate excluded it (%s answered): rejoined",
+                         i, how, answered)
             self._event(transport, event_key, "rejoined", i, t, brain.members)
+            if fresh:
+                self._rejoin_at = since
             return True
+        self.excluded = True  # said in its Status until it is a member again
+        transport.publish(keys.status(self.spec.team, i),
+                          self._status(brain, transport, round(t / dt), t))
         excluded_by = sorted(by)
+        _log.warning("robot %d: %s; robots %s excluded it %s (%s)", i, how, excluded_by, when,
+                     "/".join(sorted({c or "?" for c in by.values()})))
         residual = sorted(r for r, c in by.items() if c not in COMM_CAUSES)
         if self.rule != "rejoin":
-            why = (f"robots {excluded_by} excluded it while it was cut off: refused (rejoin "
+            why = (f"robots {excluded_by} excluded it {when}: refused (rejoin "
                    f"rule {self.rule!r})")
-            return self._refuse(transport, brain, event_key, t, why, f"rule {self.rule}")
+            return await self._refuse(transport, brain, event_key, t, why,
+                                      f"rule {self.rule}", how)
         if residual:
             causes = sorted({by[r] or "residual" for r in residual})
             why = (f"robots {residual} isolated it for a {'/'.join(causes)} fault (its "
                    f"actuator: a return does not mend it): refused even under the rejoin "
                    f"rule 'rejoin'")
-            return self._refuse(transport, brain, event_key, t, why, "residual fault")
+            return await self._refuse(transport, brain, event_key, t, why, "residual fault",
+                                      how)
         # Every exclusion was a communication fault: ask the whole team to take it back
         # from the next step on; the brain re-initialises then (see body).
-        assert isinstance(self.clock, RealtimeClock)
-        dt = self.spec.scenario.dt
-        since = (math.floor(self.clock.now() / dt) + 1) * dt
         ask = ProcCommand(action="readmit", robot=i, t=since)
+        assert isinstance(transport, ZenohTransport)
         replies = await self._ask_teammates(transport, brain, ask, want=set(answered),
                                             persist=False)
         if replies is None:
@@ -592,10 +706,11 @@ class AgentProcess(ProcessBase):
         if refused or not agreed:
             why = (f"robots {excluded_by} excluded it (communication fault), and robots "
                    f"{refused} did not agree to take it back (their rejoin rule, or no answer)")
-            return self._refuse(transport, brain, event_key, t, why, "not taken back")
-        _log.warning("robot %d: the link is back; robots %s excluded it for a communication "
-                     "fault (%s); robots %s agree to take it back from t=%.2f (rejoin rule "
-                     "'rejoin')", i, excluded_by, sorted(set(by.values())), agreed, since)
+            return await self._refuse(transport, brain, event_key, t, why, "not taken back",
+                                      how)
+        _log.warning("robot %d: %s; robots %s excluded it for a communication fault (%s); "
+                     "robots %s agree to take it back from t=%.2f (rejoin rule 'rejoin')",
+                     i, how, excluded_by, sorted(set(by.values())), agreed, since)
         self._rejoin_at = since
         return True
 
@@ -608,14 +723,22 @@ class AgentProcess(ProcessBase):
         self._beat = self._loop.call_later(1.0 / self.spec.status_hz, self._status_beat,
                                            transport, brain, k, t)
 
-    def _refuse(self, transport: Transport, brain: Brain, event_key: str, t: float,
-                why: str, short: str) -> bool:
+    async def _refuse(self, transport: Transport, brain: Brain, event_key: str, t: float,
+                      why: str, short: str, how: str) -> bool:
+        """Refused back: say why (log, event, its Status's ``excluded``, re-sent for
+        :data:`REFUSED_LINGER_S`), then leave the team (exit code 3)."""
         i = self.robot
-        _log.warning("robot %d: the link is back, but %s; leaving the team", i, why)
+        _log.warning("robot %d: %s, but %s; leaving the team", i, how, why)
         self._event(transport, event_key, "refused", i, t, brain.members, short)
         self.refused = True
         k = round(t / self.spec.scenario.dt)
-        transport.publish(keys.status(self.spec.team, i), self._status(brain, transport, k, t))
+        self._status_beat(transport, brain, k, t)
+        try:
+            await self.waker.wait(lambda: self.stop, REFUSED_LINGER_S)
+        finally:
+            if self._beat is not None:
+                self._beat.cancel()
+                self._beat = None
         return False
 
     async def _ask_teammates(self, transport: ZenohTransport, brain: Brain, cmd: ProcCommand,
@@ -706,7 +829,8 @@ class AgentProcess(ProcessBase):
             "refused_commands": sum(self.gate.counts().values()),
             "plant_down": self.plant_gone is not None,
             "holding": self.holding,
-            "excluded": self.refused,
+            "excluded": self.refused or self.excluded,
+            "restarted": self._joined is not None,
             "rejoin": self.rule,
             "rejoins": self.rejoins,
         }

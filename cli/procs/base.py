@@ -18,15 +18,16 @@ import contextlib
 import logging
 import signal
 import time
+from collections import Counter
 from collections.abc import Callable
 
 from fdir.cli.launch import lifeline
 from fdir.cli.procs.runspec import Mode, RunSpec
 from fdir.netem import keys
-from fdir.netem.aio import Waker, inline
+from fdir.netem.aio import Waker, in_thread, inline
 from fdir.netem.clock import Clock, RealtimeClock
 from fdir.netem.transport import Subscription, Transport
-from fdir.netem.wire import Control, Limits, Message
+from fdir.netem.wire import Control, Limits, Message, ProcCommand, ProcInfo
 from fdir.netem.zenoh_transport import Delivery, ZenohTransport
 
 _log = logging.getLogger("fdir.procs")
@@ -40,6 +41,11 @@ LOSS_GRACE_S = 0.5
 # After this process's session (re)connects to a router, teammates reconnect on their own
 # schedule (zenoh retries up to every 4 s): no token loss is confirmed for this long.
 RECONNECT_GRACE_S = 5.0
+
+# A process new to a team waits this long for a robot's token before asking whether the
+# team runs already: at a team's first start nobody may be up yet (and nothing runs).
+JOIN_WAIT_S = 1.0
+QUERY_TIMEOUT_S = 2.0  # one query to the robots' process queryables
 
 TransportFactory = Callable[[str], Transport]
 
@@ -220,6 +226,34 @@ class ProcessBase:
     def may_announce(self) -> bool:
         return False
 
+    # Declare this process's liveliness token before :meth:`join_running` (robots: the
+    # launcher waits for it), or after (the plant: robots holding since the plant went
+    # resume when its token is back, so it comes once the bodies are where they were).
+    token_before_join = True
+
+    async def join_running(self, transport: Transport) -> Control | None:
+        """Before waiting for the team's start: if the team is running already (this
+        process was restarted), the start to take (the team's epoch) after restoring what
+        this process needs; None: a team not started yet, wait for its start."""
+        return None
+
+    async def ask_robots(self, transport: Transport) -> dict[int, ProcInfo]:
+        """Every robot's answer (but this one's) to ``ProcCommand(info)`` on its process
+        queryable, once some robot's token is up (or after :data:`JOIN_WAIT_S`); empty on
+        an in-memory bus, or when a start or stop came meanwhile."""
+        if not isinstance(transport, ZenohTransport):
+            return {}
+        await self.waker.wait(lambda: self.stop or self.start is not None or bool(self.alive),
+                              JOIN_WAIT_S)
+        if self.stop or self.start is not None or not self.alive:
+            return {}
+        replies, _errors = await in_thread(
+            transport.query_all, keys.proc_all(self.spec.team, "robot"),
+            ProcCommand(action="info"), QUERY_TIMEOUT_S)
+        ids, me = set(self.spec.scenario.ids), self.ident if self.role == "robot" else 0
+        return {m.robot: m for _key, m in replies
+                if isinstance(m, ProcInfo) and m.robot in ids and m.robot != me}
+
     async def body(self, transport: Transport) -> None:
         raise NotImplementedError
 
@@ -242,9 +276,20 @@ class ProcessBase:
             self.setup(transport)
             transport.subscribe(keys.control(spec.team), self._on_control)
             transport.subscribe_liveliness(keys.alive_all(spec.team, "robot"), self._on_alive)
-            transport.declare_token(keys.alive(spec.team, self.role, self.ident))
+            token = keys.alive(spec.team, self.role, self.ident)
+            if self.token_before_join:
+                transport.declare_token(token)
+            # A process new to a team that is running already (restarted after a crash)
+            # gets no start: it learns the team's epoch and state from its teammates.
+            running = await self.join_running(transport)
+            if not self.token_before_join:
+                transport.declare_token(token)
             _log.info("%s ready (%s, team %s)", self.name, spec.mode.value, spec.team)
-            if not await self._wait_start(transport):
+            if running is not None:
+                self.start = running  # the team's epoch, whatever start came meanwhile
+            elif not await self._wait_start(transport):
+                return
+            if self.stop:
                 return
             assert self.start is not None
             self.clock.start(self.start.epoch)
@@ -293,3 +338,10 @@ def run_process(proc: ProcessBase) -> int:
     if lifeline.parent_gone():  # checked last: the kernel signals while the parent is dying
         _log.warning("%s: the launcher that started it is gone; exiting with it", proc.name)
     return 0
+
+
+def team_epoch(infos: dict[int, ProcInfo]) -> float | None:
+    """The epoch of a running team from its robots' answers (most of them agree; one that
+    has not started says 0), or None if none has started."""
+    epochs = Counter(m.epoch for m in infos.values() if m.epoch > 0)
+    return epochs.most_common(1)[0][0] if epochs else None

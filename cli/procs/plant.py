@@ -7,17 +7,34 @@ input of each robot (zero-order hold) and publish the measurements.
 
 Faults are injected live through a Zenoh queryable (``fdir inject``): each command is
 validated and acknowledged; a bad one gets ``ok = False`` and a message, nothing else.
+
+A plant started while its team runs (the old one was killed; realtime) resumes it rather than
+starting it again: it asks the robots (their process queryables) for the team's epoch and
+each one's last measurement, and starts each body there (less any sensor bias acting then),
+at the team's current step; a robot that does not answer starts at the scenario's start
+position, and the log names it. Faults: every fault the old plant had (the scenario's and
+those injected live, with their clears) is kept in a journal in the state directory
+(``<team>.plant-faults.json``, the team's epoch inside; written at each live fault command,
+removed when the run ends) and re-applied; without a journal
+for this epoch on this host, only the scenario's are, and the plant says that live faults
+are lost, naming the robots whose teammates isolated them for a residual fault.
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
 import logging
+import math
+import os
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
-from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process
+from fdir.agents.brain import COMM_CAUSES
+from fdir.cli.launch.state import state_dir
+from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process, team_epoch
 from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.build import Streams, make_plant
@@ -31,10 +48,12 @@ from fdir.netem.wire import (
     Input,
     Message,
     PlantReport,
+    ProcInfo,
     Truth,
     trusted_measurements,
 )
-from fdir.plant.faults import FaultError
+from fdir.plant.dynamics import Plant
+from fdir.plant.faults import FaultError, FaultKind, FaultSpec
 from numpy.typing import NDArray
 
 _log = logging.getLogger("fdir.plant")
@@ -44,13 +63,15 @@ FloatArray = NDArray[np.float64]
 class PlantProcess(ProcessBase):
     name = "plant"
     role = "plant"
+    token_before_join = False  # robots holding since the plant went resume on its token
 
     def __init__(self, spec: RunSpec, transport: TransportFactory | None = None) -> None:
         super().__init__(spec, transport)
         sc = spec.scenario
         self.ids = sc.ids
         self.row = {r: p for p, r in enumerate(self.ids)}
-        self.plant = make_plant(sc, Streams.from_seed(spec.seed))
+        self._streams = Streams.from_seed(spec.seed)
+        self.plant = make_plant(sc, self._streams)
         self.inputs: dict[int, dict[int, FloatArray]] = {}  # lockstep: step -> robot -> u
         self.u = np.zeros((len(self.ids), sc.dim))  # realtime: the latest u of each robot
         self.t = 0.0
@@ -60,6 +81,8 @@ class PlantProcess(ProcessBase):
         # Fault commands come on zenoh's thread; the plant steps on the loop's.
         self._lock = threading.Lock()
         self.gate = CommandGate("plant", _log)
+        self.k0 = 0  # the first step: 0, or the team's step when this plant resumed it
+        self.resumed: dict[str, object] = {}  # what a resume restored (its log says it too)
 
     def _on_input(self, _key: str, msg: Message) -> None:  # lockstep
         if isinstance(msg, Input) and msg.sender in self.row:
@@ -104,7 +127,103 @@ class PlantProcess(ProcessBase):
             self.gate.refuse(key, str(exc))
             return FaultAck(ok=False, message=str(exc)[:4000])
         _log.info(text)
+        self._journal()
         return FaultAck(ok=True, message=text)
+
+    @property
+    def journal_path(self) -> Path:
+        return state_dir() / f"{self.spec.team}.plant-faults.json"
+
+    def _journal(self) -> None:
+        """(under the lock) Keep every fault of this plant where a plant restarted on this
+        host finds it: a killed plant's live faults are not lost with it."""
+        if self.start is None or self.lockstep:
+            return
+        doc = {"team": self.spec.team, "epoch": self.start.epoch,
+               "faults": [f.model_dump(mode="json") for f in self.plant.faults]}
+        path = self.journal_path
+        tmp = path.with_name(f".{path.name}.{os.getpid()}")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(doc))
+            os.replace(tmp, path)
+        except OSError as exc:
+            _log.warning("cannot keep the fault journal %s (%s): a plant restarted after "
+                         "this one dies would lose the live faults", path, exc)
+
+    def _journal_faults(self, epoch: float) -> list[FaultSpec] | None:
+        """The faults the journal keeps for this team's run (``epoch``), or None."""
+        path = self.journal_path
+        try:
+            doc = json.loads(path.read_text())
+            if doc.get("team") != self.spec.team or doc.get("epoch") != epoch:
+                return None
+            return [FaultSpec.model_validate(f) for f in doc["faults"]]
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            _log.warning("the fault journal %s is unreadable (%s): ignored", path, exc)
+            return None
+
+    def _drop_journal(self) -> None:
+        if self.start is not None and self._journal_faults(self.start.epoch) is not None:
+            with contextlib.suppress(OSError):
+                self.journal_path.unlink()
+
+    async def join_running(self, transport: Transport) -> Control | None:
+        """Realtime: when the robots say their team runs (the old plant was killed), resume
+        it where it was (see the module docstring) and take the team's epoch."""
+        if self.lockstep:
+            return None
+        infos = await self.ask_robots(transport)
+        epoch = team_epoch(infos)
+        if epoch is None or self.stop:
+            return None
+        self._resume(epoch, infos)
+        return Control(action="start", epoch=epoch)
+
+    def _resume(self, epoch: float, infos: dict[int, ProcInfo]) -> None:
+        sc, dt = self.spec.scenario, self.spec.scenario.dt
+        k0 = max(0, math.ceil((time.time() - epoch) * self.spec.speed / dt))
+        t0 = k0 * dt
+        kept = self._journal_faults(epoch)
+        faults = kept if kept is not None else list(sc.faults)
+        x = self.plant.x  # the scenario's start positions, for whoever does not answer
+        probe = Plant(self.ids, x, 0.0, np.random.default_rng(0), faults, sc.speed_limit)
+        bias = {f.robot: np.asarray(f.value) for f in probe.active_faults(t0)
+                if f.kind is FaultKind.SENSOR_BIAS and f.value is not None}
+        told = []
+        for r, m in infos.items():
+            if len(m.position) == sc.dim and m.epoch == epoch:
+                x[self.row[r]] = np.asarray(m.position) - bias.get(r, 0.0)
+                told.append(r)
+        missing = [r for r in self.ids if r not in told]
+        # The run's noise stream goes on in the new plant; its start stream is spent above.
+        self.plant = Plant(self.ids, x, sc.noise.sigma, self._streams.noise, faults,
+                           sc.speed_limit)
+        self.k0, self.t = k0, t0
+        self.resumed = {"t": t0, "from_robots": told, "at_start": missing,
+                        "faults": len(faults), "journal": kept is not None}
+        _log.warning("the team runs already (started at epoch %.3f): resuming it at t=%.2f "
+                     "(step %d), the bodies of robots %s where they last measured themselves",
+                     epoch, t0, k0, told)
+        if missing:
+            _log.warning("robots %s did not answer: their bodies start again at the "
+                         "scenario's start positions", missing)
+        if kept is not None:
+            _log.warning("faults: the %d of the previous plant (scenario and live, from its "
+                         "journal %s) are applied again%s", len(kept), self.journal_path,
+                         "; a stuck input holds the first input after the resume"
+                         if any(f.kind is FaultKind.STUCK for f in kept) else "")
+            return
+        suspect = sorted({r for m in infos.values() for r, c in zip(m.isolated, m.causes,
+                                                                     strict=False)
+                          if c and c not in COMM_CAUSES})
+        _log.warning("faults: no journal of the previous plant for this run here (%s): only "
+                     "the scenario's %d faults are applied again; any fault injected live "
+                     "into the previous plant is LOST%s", self.journal_path, len(sc.faults),
+                     f" (its teammates isolated robots {suspect} for a residual fault)"
+                     if suspect else "")
 
     def setup(self, transport: Transport) -> None:
         team = self.spec.team
@@ -115,8 +234,9 @@ class PlantProcess(ProcessBase):
             # Read once per tick; room for a few ticks of every robot's input.
             self._inputs_box = transport.mailbox(inputs, 4 * len(self.ids))
         transport.declare_queryable(keys.fault(team), self._on_fault)
-        declare_proc_queryable(transport, self.spec, 0, lambda: {"t": round(self.t, 6)},
-                               self._stop_asked)
+        declare_proc_queryable(transport, self.spec, 0, lambda: {
+            "t": round(self.t, 6),
+            "epoch": self.start.epoch if self.start is not None else 0.0}, self._stop_asked)
 
     def _stop_asked(self) -> None:
         self.stop = True
@@ -138,6 +258,7 @@ class PlantProcess(ProcessBase):
             await self._lockstep(transport)
         else:
             await self._realtime(transport)
+        self._drop_journal()  # the run is over (stopped): nothing to resume
 
     def _publish_meas(self, transport: Transport, k: int, xm: FloatArray) -> None:
         # One put a step for the whole team (each robot reads its row), not one per robot.
@@ -210,8 +331,9 @@ class PlantProcess(ProcessBase):
         # A run of known length is recorded for its summary, as in lockstep.
         xs = np.empty((0 if forever else steps + 1, n * sc.dim))
         phis = np.empty((0 if forever else steps, n * sc.dim))
+        k = self.k0
         if not forever:
-            xs[0] = self.plant.x.ravel()
+            xs[: k + 1] = self.plant.x.ravel()  # resumed at step k: its rows until then
         # `fdir up --record`: a team that runs until stopped keeps its rows in lists.
         keep = forever and self.spec.record_dir is not None
         x_rows: list[FloatArray] = [self.plant.x.ravel().copy()] if keep else []
@@ -219,7 +341,6 @@ class PlantProcess(ProcessBase):
         truth_every = 1.0 / self.spec.truth_hz
         next_truth = time.monotonic()
         clock, lock = self.clock, self._lock
-        k = 0
         while (forever or k < steps) and not self.stop:
             await clock.wait_step(k, _always, self.waker)
             self._take_inputs()

@@ -335,13 +335,15 @@ def _fmt_pos(p: tuple[float, ...] | None) -> str:
 _FLAG_NOTES = (
     ("holding", "holds still: no measurements (plant gone?)", "measurements again"),
     ("excluded", "learned that the team excluded it", "is a member again"),
+    ("restarted", "is a new process of the running team (restarted)", "-"),
 )
 
 
 def _proc_cell(alive: bool, ever: bool, s: Status | None) -> Text:
     if not alive:
         return Text("DOWN" if ever else "-", "bold red")
-    flags = [name for name in ("holding", "excluded") if s is not None and s.counters.get(name)]
+    flags = [name for name in ("holding", "excluded", "restarted")
+             if s is not None and s.counters.get(name)]
     rejoins = s.counters.get("rejoins") if s is not None else None
     back = f" REJOINED{'' if rejoins == 1 else f'x{rejoins}'}" if (
         isinstance(rejoins, int) and not isinstance(rejoins, bool) and rejoins > 0) else ""
