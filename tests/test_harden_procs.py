@@ -294,14 +294,16 @@ def test_a_stopped_robot_comes_back_and_rejoins_under_the_rejoin_rule(tmp_path: 
             assert "takes robot 3 back as a member" in log, (i, log)
         assert any("took robot 3 back" in e for e in s.events), s.events
 
-        # -- robot 3 killed with SIGKILL and started again by hand, as a new process: it
+        # -- robot 5 killed with SIGKILL and started again by hand, as a new process: it
         # learns the team's time and its exclusion from its teammates and is a member again
-        os.kill(r3.pid, signal.SIGKILL)
-        assert wait(lambda s: all((x := s.robots[i].status) is not None and 3 not in x.members
-                                  for i in others), 30), _why(m.snapshot())
+        r5 = next(c for c in h.children if c.name == "robot 5")
+        os.kill(r5.pid, signal.SIGKILL)
+        assert wait(lambda s: all((x := s.robots[i].status) is not None and 5 not in x.members
+                                  for i in (1, 2, 3, 4)), 30), _why(m.snapshot())
         with _reaped(extra := [_fdir_proc(tmp_path, "again.log", "agent", "--spec",
-                                          str(h.spec_path), "--id", "3")]):
-            assert wait(lambda s: bool(_counters(s, 3).get("restarted"))
+                                          str(h.spec_path), "--id", "5")]):
+            assert wait(lambda s: bool(_counters(s, 5).get("restarted"))
+                        and int(str(_counters(s, 5).get("rejoins", 0))) >= 1
                         and member_everywhere(s), 40), _why(m.snapshot())
             t_in = m.snapshot().sim_t or 0.0
             assert wait(lambda s: (s.sim_t or 0.0) > t_in + 1.0, 30)

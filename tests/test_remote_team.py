@@ -39,6 +39,12 @@ def test_proc_messages_and_keys() -> None:
         _info(2, sender=3)
     with pytest.raises(ValueError, match="role"):
         _info(0, role="robot")
+    # A restarted process starts from these: the team's epoch, where the robot is.
+    info = _info(2, epoch=1.7e9, position=(0.5, -1.25))
+    assert decode(encode(info)) == info
+    for bad, reason in (((0.5,), "size_mismatch"), ((0.5, float("nan")), "not_finite")):
+        with pytest.raises(WireError, match=reason):
+            decode(encode(info.model_copy(update={"position": bad})))
     info_key = keys.parse(keys.proc(T, "plant", 0))
     assert info_key is not None and info_key.channel is keys.Channel.PROC
     assert keys.proc_all(T) == "fdir/lab/proc/**"
