@@ -133,7 +133,9 @@ def agent(
     lease: LeaseOpt = None,
 ) -> None:
     """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped.
-    Exit code 3: its link was down, the team excluded it meanwhile and refused it back."""
+    Started while its team runs (after its old process died), it joins the running team.
+    Exit code 3: its link was down or its process was restarted, the team excluded it
+    meanwhile and refused it back (the scenario's rejoin rule)."""
     options = dict(locals())
     del options["robot"], options["credentials"]
     rs = _with_credentials(_spec(**options), credentials)

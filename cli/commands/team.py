@@ -779,6 +779,14 @@ def down(
     left = [c.name for c in state.children if st.pid_alive(c.pid)]
     if st.pid_alive(state.supervisor_pid):
         left.append("supervisor")
+    else:
+        # Processes of the team its supervisor did not start (a robot started again by
+        # hand with the team's spec file): they had the team's stop too; any still up ends.
+        others = [(name, pid) for name, pid in st.survivors(team)
+                  if pid not in {c.pid for c in state.children}]
+        gone = ln.end_processes([pid for _name, pid in others]) if others else set()
+        n += len(others)
+        left += [f"{name} (pid {pid})" for name, pid in others if pid not in gone]
     if left:
         raise _fail(f"team {team!r}: still running after SIGKILL: {', '.join(left)}")
     extra = f" ({', '.join(killed)} had to be killed)" if killed else ""

@@ -17,6 +17,11 @@ the team (exit code 3); under ``"rejoin"`` it asks every teammate to take it bac
 its brain (Brain.rejoin) and is a member again; each teammate inserts its block at its
 first new estimate (Brain.expect). A robot stopped with SIGSTOP and resumed comes through
 the same path: its session's lease ran out, so it lost the plant and its teammates too.
+So does a new process of a robot whose old one died (``kill -9``, then ``fdir agent``
+again): it gets no start (that went out long ago), so it asks its teammates for the team's
+epoch (:meth:`AgentProcess.join_running`), and with its first measurement whether they
+excluded it (:meth:`AgentProcess._join_team`); its brain is new, so it starts from its
+neighbours' estimates (Brain.rejoin) even when they had not.
 """
 
 from __future__ import annotations
@@ -855,7 +860,7 @@ class AgentProcess(ProcessBase):
 def main(spec: RunSpec, robot: int) -> int:
     """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT. Exit code
     0, or :data:`EXIT_REFUSED` when the team refused this robot back after its link was
-    down."""
+    down or its process was restarted."""
     proc = AgentProcess(spec, robot)
     code = run_process(proc)
     return EXIT_REFUSED if proc.refused else code
