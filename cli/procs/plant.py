@@ -177,6 +177,11 @@ class PlantProcess(ProcessBase):
             return None
         infos = await self.ask_robots(transport)
         epoch = team_epoch(infos)
+        if not infos and self.alive and not self.stop and self.start is None:
+            _log.warning("robots %s are up but none answered the plant's query (a --secure "
+                         "router must let the plant ask them): if their team runs, this "
+                         "plant cannot resume it, and starts from the scenario's start",
+                         sorted(self.alive))
         if epoch is None or self.stop:
             return None
         self._resume(epoch, infos)
