@@ -10,8 +10,8 @@ validated and acknowledged; a bad one gets ``ok = False`` and a message, nothing
 
 A plant started while its team runs (the old one was killed; realtime) resumes it rather than
 starting it again: it asks the robots (their process queryables) for the team's epoch and
-each one's last measurement, and starts each body there (less any sensor bias acting then),
-at the team's current step; a robot that does not answer starts at the scenario's start
+where each believes it is (ProcInfo.position), and starts each body there (less any sensor
+bias acting then), at the team's current step; a robot that does not answer starts at the scenario's start
 position, and the log names it. Faults: every fault the old plant had (the scenario's and
 those injected live, with their clears) is kept in a journal in the state directory
 (``<team>.plant-faults.json``, the team's epoch inside; written at each live fault command,
@@ -210,7 +210,7 @@ class PlantProcess(ProcessBase):
         self.resumed = {"t": t0, "from_robots": told, "at_start": missing,
                         "faults": len(faults), "journal": kept is not None}
         _log.warning("the team runs already (started at epoch %.3f): resuming it at t=%.2f "
-                     "(step %d), the bodies of robots %s where they last measured themselves",
+                     "(step %d), the bodies of robots %s where they say they are",
                      epoch, t0, k0, told)
         if missing:
             _log.warning("robots %s did not answer: their bodies start again at the "
