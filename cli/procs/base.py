@@ -282,6 +282,8 @@ class ProcessBase:
             # A process new to a team that is running already (restarted after a crash)
             # gets no start: it learns the team's epoch and state from its teammates.
             running = await self.join_running(transport)
+            if self.stop:
+                return
             if not self.token_before_join:
                 transport.declare_token(token)
             _log.info("%s ready (%s, team %s)", self.name, spec.mode.value, spec.team)
