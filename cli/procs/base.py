@@ -282,7 +282,7 @@ class ProcessBase:
             # A process new to a team that is running already (restarted after a crash)
             # gets no start: it learns the team's epoch and state from its teammates.
             running = await self.join_running(transport)
-            if self.stop:
+            if self.stopping():
                 return
             if not self.token_before_join:
                 transport.declare_token(token)
@@ -291,7 +291,7 @@ class ProcessBase:
                 self.start = running  # the team's epoch, whatever start came meanwhile
             elif not await self._wait_start(transport):
                 return
-            if self.stop:
+            if self.stopping():
                 return
             assert self.start is not None
             self.clock.start(self.start.epoch)
