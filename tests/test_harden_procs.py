@@ -312,6 +312,9 @@ def test_a_stopped_robot_comes_back_and_rejoins_under_the_rejoin_rule(tmp_path: 
             text = (tmp_path / "again.log").read_text()
             assert "restarted as a new process of a running team" in text, text
             assert "rejoined the team as a member" in text, text
+            events = m.snapshot().events
+            assert any("robot 5: is a new process of the running team" in e
+                       for e in events), events
 
 
 # ---- the supervisor killed with SIGKILL ---------------------------------------------------------

@@ -627,7 +627,11 @@ class AgentProcess(ProcessBase):
             if not self.lockstep:
                 # Not a step on the measurement from before the hold: its input would move
                 # the local observer (16) away from a body that has not moved.
-                await self._measurement_after(self.latest_step, RECONNECT_GRACE_S)
+                if not await self._measurement_after(self.latest_step, RECONNECT_GRACE_S):
+                    _log.warning("robot %d: no measurement newer than step %d within %g s of "
+                                 "the plant's return (a plant that could not resume the "
+                                 "team?): going on with the last one", self.robot,
+                                 self.latest_step, RECONNECT_GRACE_S)
             if not isinstance(transport, ZenohTransport):
                 return True  # an in-memory bus is never cut off
             infos = await self._ask_teammates(transport, brain, ProcCommand(action="info"))
