@@ -624,14 +624,14 @@ class AgentProcess(ProcessBase):
             await self.waker.wait(lambda: self.stop or self.plant_gone is None)
             if self.stop:
                 return False
-            if not self.lockstep:
-                # Not a step on the measurement from before the hold: its input would move
-                # the local observer (16) away from a body that has not moved.
-                if not await self._measurement_after(self.latest_step, RECONNECT_GRACE_S):
-                    _log.warning("robot %d: no measurement newer than step %d within %g s of "
-                                 "the plant's return (a plant that could not resume the "
-                                 "team?): going on with the last one", self.robot,
-                                 self.latest_step, RECONNECT_GRACE_S)
+            # Not a step on the measurement from before the hold: its input would move the
+            # local observer (16) away from a body that has not moved.
+            if not self.lockstep and not await self._measurement_after(self.latest_step,
+                                                                       RECONNECT_GRACE_S):
+                _log.warning("robot %d: no measurement newer than step %d within %g s of "
+                             "the plant's return (a plant that could not resume the team?): "
+                             "going on with the last one", self.robot, self.latest_step,
+                             RECONNECT_GRACE_S)
             if not isinstance(transport, ZenohTransport):
                 return True  # an in-memory bus is never cut off
             infos = await self._ask_teammates(transport, brain, ProcCommand(action="info"))
