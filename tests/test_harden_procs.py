@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -224,10 +225,14 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(
         # Readiness: the plant says it noticed (a busy plant confirms the loss later).
         assert wait(lambda s: f"robot {victim} went away" in plant_log.read_text(), 30)
         assert "its body stops" in plant_log.read_text()
-        t_dead = t_of(m.snapshot())
-        assert wait(lambda s: t_of(s) > t_dead + 0.2, 30)  # a Truth after the stop
+        # From the plant's own time of the stop: a robot's Status (5 Hz) and the Truth
+        # (10 Hz) each lag a little behind the plant.
+        found = re.search(rf"robot {victim} went away at t=([0-9.]+)", plant_log.read_text())
+        assert found is not None
+        t_dead = float(found.group(1))
+        assert wait(lambda s: t_of(s) > t_dead + 0.5, 30)  # a Truth after the stop
         p1 = m.snapshot().robots[victim].position
-        assert wait(lambda s: t_of(s) > t_dead + 1.2, 30)
+        assert wait(lambda s: t_of(s) > t_dead + 1.5, 30)
         p2 = m.snapshot().robots[victim].position
         assert p1 is not None and p1 == p2, (p1, p2)
 

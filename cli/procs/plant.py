@@ -91,9 +91,10 @@ class PlantProcess(ProcessBase):
 
     def _take_inputs(self) -> None:  # realtime: the latest u of each robot (zero-order hold)
         assert self._inputs_box is not None
-        row, u = self.row, self.u
+        row, u, gone = self.row, self.u, self.gone
         for _key, msg in self._inputs_box.drain():
-            if isinstance(msg, Input) and msg.sender in row:
+            # A dead robot's last inputs may still wait here: its body stays stopped.
+            if isinstance(msg, Input) and msg.sender in row and msg.sender not in gone:
                 u[row[msg.sender]] = msg.u
 
     def on_gone(self, robot: int) -> None:
