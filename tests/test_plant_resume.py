@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fdir.cli.procs.base import team_epoch
 from fdir.cli.procs.plant import PlantProcess
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.model import load_scenario, packaged_scenario
@@ -85,3 +86,14 @@ def test_live_faults_come_back_from_the_journal_of_the_same_run_only() -> None:
     new.start = Control(action="start", epoch=epoch)
     new._drop_journal()  # the run is over: nothing left to resume
     assert not new.journal_path.exists()
+
+
+def test_a_team_runs_only_once_a_robot_has_stepped() -> None:
+    """At a team's first start a teammate may answer with the epoch it has just received
+    (t still 0) before this process has its own copy of the start: not a running team."""
+    epoch = time.time()
+    just_started = {1: _info(1, epoch, ()), 2: _info(2, 0.0, ())}
+    assert team_epoch(just_started) is None
+    stepped = {1: _info(1, epoch, (0.0, 0.0)).model_copy(update={"t": 0.01}),
+               2: _info(2, epoch, ())}
+    assert team_epoch(stepped) == epoch

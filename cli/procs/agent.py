@@ -244,7 +244,7 @@ class AgentProcess(ProcessBase):
         epoch = team_epoch(infos)
         if epoch is None or self.start is not None or self.stop:
             return None
-        running = sorted(r for r, m in infos.items() if m.epoch > 0)
+        running = sorted(r for r, m in infos.items() if m.epoch > 0 and m.t > 0)
         if self.lockstep:
             _log.error("robot %d: its lockstep team runs already (robots %s): a lockstep "
                        "team cannot take a restarted robot (each step waits for every "

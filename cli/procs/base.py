@@ -344,6 +344,8 @@ def run_process(proc: ProcessBase) -> int:
 
 def team_epoch(infos: dict[int, ProcInfo]) -> float | None:
     """The epoch of a running team from its robots' answers (most of them agree; one that
-    has not started says 0), or None if none has started."""
-    epochs = Counter(m.epoch for m in infos.values() if m.epoch > 0)
+    has not started says 0), or None if none has started. Only a robot that has stepped
+    counts (``t`` > 0): at a team's first start the answer of a teammate that has just
+    received the start may come before this process's own copy of it."""
+    epochs = Counter(m.epoch for m in infos.values() if m.epoch > 0 and m.t > 0)
     return epochs.most_common(1)[0][0] if epochs else None
