@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import re
 import signal
@@ -64,10 +65,10 @@ def _fdir_proc(tmp_path: Path, log: str, *args: str) -> subprocess.Popen[bytes]:
                             start_new_session=True)
 
 
-def _spread(s: Snapshot, ids: tuple[int, ...]) -> npt.NDArray[np.float64]:
-    """The bodies' pairwise distances (the formation's shape, wherever it is)."""
-    p = np.array([s.robots[i].position for i in ids], dtype=np.float64)
-    d: npt.NDArray[np.float64] = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
+def _spread(p: npt.ArrayLike) -> npt.NDArray[np.float64]:
+    """Pairwise distances of points (a formation's shape, wherever it is)."""
+    q = np.asarray(p, dtype=np.float64)
+    d: npt.NDArray[np.float64] = np.linalg.norm(q[:, None, :] - q[None, :, :], axis=2)
     return d
 
 
@@ -142,16 +143,24 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(
         # bodies far enough from the scenario's start (where the old code restarted them)
         # for the distance bound below to tell the two apart.
         x0 = initial_positions(sc, Streams.from_seed(spec.seed).start)
+        pentagon = _spread(sc.formation.offsets(len(sc.ids), sc.dim))
 
         def from_start(s: Snapshot) -> float:
             return min(float(np.linalg.norm(x0[p] - np.asarray(s.robots[i].position)))
                        if s.robots[i].position is not None else 0.0
                        for p, i in enumerate(sc.ids))
 
+        def off_shape(s: Snapshot) -> float:  # m: the bodies' distances less the pentagon's
+            where = [p for i in sc.ids if (p := s.robots[i].position) is not None]
+            if len(where) < len(sc.ids):
+                return math.inf
+            return float(np.abs(_spread(where) - pentagon).max())
+
+        # ... and in formation (the router's outage above moved the bodies apart).
         assert wait(lambda s: all((x := rv.status) is not None and x.members == sc.ids
                                   and float(np.max(x.ratio, initial=0.0)) < 0.5
-                                  for rv in s.robots.values()) and from_start(s) > 0.25, 30
-                    ), _why(m.snapshot())
+                                  for rv in s.robots.values()) and from_start(s) > 0.25
+                    and off_shape(s) < 0.05, 30), (off_shape(m.snapshot()), _why(m.snapshot()))
         before = m.snapshot()
         os.kill(plant.pid, signal.SIGKILL)
         assert wait(lambda s: all(_counters(s, i).get("holding")
@@ -180,7 +189,8 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(
                     and int(str(c.get("ticks", 0))) > int(str(t_held[i])))
 
         # Every robot goes on, nobody isolates anybody over the outage, and the team keeps
-        # its formation: the bodies' pairwise distances as before the plant died.
+        # its formation (the pentagon's pairwise distances) once it has caught up with its
+        # path, which went on during the outage.
         assert wait(lambda s: all(resumed(s, i) for i in sc.ids), 60), _why(m.snapshot())
         t_on = m.snapshot().sim_t or 0.0
         assert wait(lambda s: (s.sim_t or 0.0) > t_on + 2.0, 30)
@@ -189,8 +199,7 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(
         for i in sc.ids:
             x = s.robots[i].status
             assert x is not None and x.members == sc.ids and not x.isolated, (i, x)
-        shape = float(np.abs(_spread(s, sc.ids) - _spread(before, sc.ids)).max())
-        assert shape < 0.1, (shape, _why(s))
+        assert off_shape(s) < 0.1, (off_shape(s), _why(s))
         assert "holding until it is back" in proc[1].log_path.read_text()
 
         # -- SIGSTOP robot 3: excluded; SIGCONT: it learns it, says so, is refused ------
