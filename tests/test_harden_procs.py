@@ -320,7 +320,8 @@ def test_a_stopped_robot_comes_back_and_rejoins_under_the_rejoin_rule(tmp_path: 
                         and int(str(_counters(s, 5).get("rejoins", 0))) >= 1
                         and member_everywhere(s), 40), _why(m.snapshot())
             t_in = m.snapshot().sim_t or 0.0
-            assert wait(lambda s: (s.sim_t or 0.0) > t_in + 1.0, 30)
+            # ... and stays one past the warm-up after its return (nobody isolates then).
+            assert wait(lambda s: (s.sim_t or 0.0) > t_in + quiet, 30)
             assert member_everywhere(m.snapshot()), _why(m.snapshot())
             assert extra[0].poll() is None, "a robot taken back stays in the team"
             text = (tmp_path / "again.log").read_text()
