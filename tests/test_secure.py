@@ -52,6 +52,10 @@ def test_access_control_names_only_own_keys() -> None:
     assert rules["operator"]["key_exprs"] == ["fdir/lab/net/cmd", "fdir/lab/plant/fault",
                                               "fdir/lab/proc/**"]
     assert rules["robot-2-proc"]["key_exprs"] == ["fdir/lab/proc/robot/2"]
+    # Who may ask the robots' process queryables: the robots (whether they were excluded)
+    # and the plant (a restarted plant resumes the bodies where the robots say they are).
+    asking = {p["id"] for p in acl["policies"] if "ask-teammates" in p["rules"]}
+    assert asking == {"plant", "robot-1", "robot-2"}
 
 
 @pytest.mark.timeout(180)

@@ -275,7 +275,8 @@ def access_control(team: str, robots: Iterable[int], *, tls: bool = False) -> di
     policies: list[dict[str, Any]] = [
         {"id": "everyone", "rules": ["deliver", "listen"],
          "subjects": [PLANT, OPERATOR, *(robot_user(i) for i in robots)]},
-        {"id": "plant", "rules": ["plant", "plant-token"], "subjects": [PLANT]},
+        # The plant asks the robots too: a restarted plant resumes the bodies where they are.
+        {"id": "plant", "rules": ["plant", "plant-token", "ask-teammates"], "subjects": [PLANT]},
         {"id": "operator", "rules": ["operator"], "subjects": [OPERATOR]},
     ]
     own = (keys.Channel.YHAT, keys.Channel.INPUT, keys.Channel.STATUS, keys.Channel.EVENT,
