@@ -31,6 +31,14 @@ from fdir.netem.netns import Lab, LineReader, Proc, Procs
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 FDIR = [sys.executable, "-m", "fdir.cli"]
+# The lab's processes run at this niceness (root: the tests need it for namespaces anyway).
+# Seven hosts share two cores here with whatever else the machine runs; real hosts have
+# their own. At the same priority, a busy machine (load 11-23) made the realtime team
+# act on stale data and diverge before anything was tested; with it, the lab's processes
+# get the CPU they need first (about one core), as on hosts of their own. What they
+# decide, and when, is still only what their own clocks and messages say.
+# FDIR_NETNS_NICE=0 runs them like everything else.
+NICE = int(os.environ.get("FDIR_NETNS_NICE", "-10"))
 
 
 ACROSS = "### Across machines"
@@ -98,9 +106,16 @@ class NsTeam:
     lab: Lab
     procs: Procs
     env: dict[str, str]
+    nice: int = NICE
+    watched: Watch | None = None  # the last watch started
 
-    def start(self, name: str, host: str, argv: Sequence[str], *, pipe: bool = False) -> Proc:
-        return self.procs.start(name, host, argv, pipe=pipe, env=self.env)
+    def start(self, name: str, host: str, argv: Sequence[str], *, pipe: bool = False,
+              nice: int | None = None) -> Proc:
+        """Start a process on ``host``: a team's process (a router, the plant, a robot) at
+        :data:`NICE`; ``nice=0`` for an observer, which on real machines would not share
+        the robots' CPU either."""
+        return self.procs.start(name, host, argv, pipe=pipe, env=self.env,
+                                nice=self.nice if nice is None else nice)
 
     def router(self, name: str, host: str, argv: Sequence[str], timeout: float = 30.0) -> Proc:
         """Start a router and wait for its "listening" line."""
@@ -114,12 +129,14 @@ class NsTeam:
         ``--watch --json``, run on ``host``."""
         base = command("fdir status", ROUTER=router)
         assert base[-2:] == ["--team", team], base
-        p = self.start("watch", host, [*base, "--watch", "--json"], pipe=True)
-        return Watch(p, LineReader(p.popen))
+        p = self.start("watch", host, [*base, "--watch", "--json"], pipe=True, nice=0)
+        self.watched = Watch(p, LineReader(p.popen))
+        return self.watched
 
     def run(self, host: str, *argvs: Sequence[str], timeout: float = 60.0
             ) -> list[tuple[int, str, str]]:
-        """Run commands on ``host`` side by side; (exit code, stdout, stderr) of each."""
+        """Run commands on ``host`` side by side (a user's commands: not niced, see
+        :meth:`start`); (exit code, stdout, stderr) of each."""
         ps = [subprocess.Popen(self.lab.argv(host, a), stdout=subprocess.PIPE,
                                stderr=subprocess.PIPE, text=True, env=self.env,
                                start_new_session=True) for a in argvs]
