@@ -32,7 +32,11 @@ What the paper does not model, closed here (SPEC 7, "known gaps"):
   evidence (an isolation, or an ambiguous detection that names l), and Delta_{d,max} is only
   a bound for a member that never confirms: at t_d + Delta_{d,max} l is dropped if a strict
   majority of the members still heard of has confirmed, otherwise the isolation is reported
-  as unconfirmed and l stays.
+  as unconfirmed and l stays. Each verdict also names which of those ids isolated l for a
+  communication fault (silence, liveliness), merged the same way. An ambiguous detection
+  that every other member confirmed is then a communication fault (cause "silence", not
+  "agreement") when every one of them isolated l for one, so the rule for a robot that
+  comes back judges by what the team saw.
 - Ambiguity. Two faults at once put two residuals over their thresholds, which (24) cannot
   separate: a set that stays over for ``persistence_s`` is reported as ambiguous, and counts
   as this robot's evidence about each robot in it.
@@ -79,16 +83,18 @@ class BrainError(ValueError):
     """A brain built or fed with inconsistent data (sizes, ids)."""
 
 
-Verdicts = tuple[tuple[int, tuple[int, ...]], ...]
-"""(l, ids known to have isolated l), sorted by l; each id tuple sorted."""
+Verdicts = tuple[tuple[int, tuple[int, ...], tuple[int, ...]], ...]
+"""(l, ids known to have isolated l, those of them that did for a communication fault),
+sorted by l; each id tuple sorted, the second a subset of the first."""
 
 
 @dataclass(frozen=True, slots=True)
 class Estimate:
     """A robot's published estimate ^j y_hat: one row per member id (sorted).
 
-    ``verdicts``: who is known to have isolated whom; ``heard``: per member (same order),
-    the newest time the sender has heard of it; ``links``: the sender's neighbours.
+    ``verdicts``: who is known to have isolated whom (and who for a communication
+    fault); ``heard``: per member (same order), the newest time the sender has heard of it;
+    ``links``: the sender's neighbours.
     """
 
     members: tuple[int, ...]
@@ -118,7 +124,8 @@ class EstimateLike(Protocol):
 
 
 #: Why a robot isolated another: its residual (24); an ambiguous detection confirmed by
-#: every other member ("agreement"); silence past ``silence_s``; its liveliness token gone.
+#: every other member ("agreement"; "silence" when each of them isolated it for a
+#: communication fault); silence past ``silence_s``; its liveliness token gone.
 Cause = Literal["residual", "agreement", "silence", "liveliness"]
 
 #: Communication faults: the residuals cannot see them (only robot l corrects block l).
@@ -292,6 +299,7 @@ class Brain:
         # Verdicts, ambiguity, silence, healing, own exclusion (module docstring).
         self.heal = heal
         self.known: dict[int, set[int]] = {}  # l -> ids known to have isolated l
+        self.known_comm: dict[int, set[int]] = {}  # l -> those of them for a comm fault
         self._verdicts: Verdicts = ()
         self.suspects: dict[int, float] = {}  # l -> first ambiguous detection naming l
         self._reported_ambiguous: set[frozenset[int]] = set()
@@ -450,6 +458,7 @@ class Brain:
         it was excluded."""
         heard = self.heard
         known = self.known
+        known_comm = self.known_comm
         changed = False
         dropped_me = 0
         present = 0
@@ -472,7 +481,7 @@ class Brain:
                         heard[k] = h
             elif t > heard[j]:
                 heard[j] = t  # an estimate without heartbeats (hand-made): heard of now
-            for l, conf in est.verdicts:
+            for l, conf, comm in est.verdicts:
                 mine = known.get(l)
                 if mine is None:
                     known[l] = set(conf)
@@ -480,6 +489,14 @@ class Brain:
                 elif not mine.issuperset(conf):
                     mine.update(conf)
                     changed = True
+                if comm:
+                    mine = known_comm.get(l)
+                    if mine is None:
+                        known_comm[l] = set(comm)
+                        changed = True
+                    elif not mine.issuperset(comm):
+                        mine.update(comm)
+                        changed = True
             if est.links:
                 self.links[j] = est.links
         if changed:
@@ -500,7 +517,9 @@ class Brain:
         return False
 
     def _publish_verdicts(self) -> None:
-        self._verdicts = tuple((l, tuple(sorted(c))) for l, c in sorted(self.known.items()))
+        comm = self.known_comm
+        self._verdicts = tuple((l, tuple(sorted(c)), tuple(sorted(c & comm.get(l, set()))))
+                               for l, c in sorted(self.known.items()))
 
     def _reachable(self, k: int, t: float) -> bool:
         return self._silence <= 0 or t - self.heard.get(k, -math.inf) <= self._silence
@@ -556,8 +575,12 @@ class Brain:
             own = l in self.isolated
             if needed <= conf and (own or needed):
                 if not own:
-                    # Ambiguous evidence of its own, confirmed by every other member.
-                    self._decide(l, t, result, "agreement")
+                    # Ambiguous evidence of its own, confirmed by every other member: a
+                    # communication fault if each of them saw one (the cause is theirs).
+                    comm = self.known_comm.get(l, set())
+                    others = conf - {self.id}
+                    why: Cause = "silence" if others and others <= comm else "agreement"
+                    self._decide(l, t, result, why)
                 self._pending[l] = t
                 continue
             if not own or t < self.isolated[l] + bound:
@@ -646,6 +669,8 @@ class Brain:
         self._refresh_watch()
         result.isolations.append(Isolation(self.id, k, t, cause))
         self.known.setdefault(k, set()).add(self.id)
+        if cause in COMM_CAUSES:
+            self.known_comm.setdefault(k, set()).add(self.id)
         self._publish_verdicts()
         if k == self.id:
             return  # a robot that finds itself faulty reports it; it cannot drop its own block
@@ -776,9 +801,11 @@ class Brain:
                   self.dropped):
             d.pop(k, None)
         self.known.pop(k, None)
-        for conf in self.known.values():  # its own verdicts from before are forgotten too
-            conf.discard(k)
+        self.known_comm.pop(k, None)
+        for conf in (*self.known.values(), *self.known_comm.values()):
+            conf.discard(k)  # its own verdicts from before are forgotten too
         self.known = {l: c for l, c in self.known.items() if c}
+        self.known_comm = {l: c for l, c in self.known_comm.items() if c}
         self._publish_verdicts()
         self._reported_ambiguous = {g for g in self._reported_ambiguous if k not in g}
 
@@ -822,7 +849,7 @@ class Brain:
         self.y_hat, self.U = y, U
         self.last_residual = np.zeros_like(y)
         for d in (self.isolated, self.cause, self._pending, self.suspects, self.unconfirmed,
-                  self.dropped, self.known, self.expected):
+                  self.dropped, self.known, self.known_comm, self.expected):
             d.clear()
         self._publish_verdicts()
         self._reported_ambiguous = set()
@@ -868,7 +895,7 @@ class _Verdictless:
 
 
 def _without_verdicts_on(est: EstimateLike, l: int) -> EstimateLike:
-    if not any(v == l for v, _ in est.verdicts):
+    if not any(v[0] == l for v in est.verdicts):
         return est
     return _Verdictless(est.members, est.y_hat, tuple(v for v in est.verdicts if v[0] != l),
                         est.heard, est.links)

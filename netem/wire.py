@@ -227,8 +227,9 @@ class YHat(Message):
     step: int = Field(ge=0, lt=_U63)
     members: tuple[int, ...]
     y_hat: Array
-    #: (l, ids known to have isolated l), sorted by l (fdir.agents.brain: agreement).
-    verdicts: tuple[tuple[int, tuple[int, ...]], ...] = ()
+    #: (l, ids known to have isolated l, those of them that did for a communication
+    #: fault), sorted by l (fdir.agents.brain: agreement, and the rejoin rule's cause).
+    verdicts: tuple[tuple[int, tuple[int, ...], tuple[int, ...]], ...] = ()
     #: Per member (same order), the newest time the sender has heard of it (silence).
     heard: tuple[float, ...] = ()
     #: The sender's neighbours (healing).
@@ -242,13 +243,18 @@ class YHat(Message):
                             f"{list(self.members)}")
         _check_rows(self.y_hat, "y_hat", len(self.members), lim)
         prev = 0
-        for robot, ids in self.verdicts:
+        for robot, ids, comm in self.verdicts:
             _check_robot(robot, "verdicts robot", lim)
             if robot <= prev:
                 raise WireError("bad_field", f"verdicts: robots not sorted at {robot}")
             prev = robot
             if ids:
                 _check_ids(ids, "verdicts ids", lim)
+            if comm:
+                _check_ids(comm, "verdicts comm ids", lim)
+                if not set(comm) <= set(ids):
+                    raise WireError("bad_field", f"verdicts: comm ids {list(comm)} about "
+                                    f"robot {robot} are not among {list(ids)}")
         if self.heard and len(self.heard) != len(self.members):
             raise WireError("size_mismatch", f"heard has {len(self.heard)} entries for "
                             f"{len(self.members)} members")
@@ -731,7 +737,8 @@ def _build(cls: type[Message], fields: dict[str, Any]) -> Message:
 
 
 def trusted_yhat(sender: int, seq: int, stamp: float, step: int, members: tuple[int, ...],
-                 y_hat: FloatArray, verdicts: tuple[tuple[int, tuple[int, ...]], ...] = (),
+                 y_hat: FloatArray,
+                 verdicts: tuple[tuple[int, tuple[int, ...], tuple[int, ...]], ...] = (),
                  heard: tuple[float, ...] = (), links: tuple[int, ...] = ()) -> YHat:
     """A YHat from values this process made itself (no validation: the in-process runner's
     hot path; anything that crosses a process boundary is validated by :func:`decode`)."""
@@ -813,20 +820,23 @@ def _fast_yhat(o: list[Any], lim: Limits) -> Message | None:
     if (type(verdicts) is not list or type(heard) is not list
             or (heard and len(heard) != len(members)) or type(links) is not list):
         return None
-    fast_verdicts: tuple[tuple[int, tuple[int, ...]], ...] = ()
+    fast_verdicts: tuple[tuple[int, tuple[int, ...], tuple[int, ...]], ...] = ()
     if verdicts:
         out = []
         prev = 0
         for v in verdicts:
-            if type(v) is not list or len(v) != 2:
+            if type(v) is not list or len(v) != 3:
                 return None
-            robot, ids = v
-            if type(robot) is not int or robot <= prev or type(ids) is not list:
+            robot, ids, comm = v
+            if (type(robot) is not int or robot <= prev or type(ids) is not list
+                    or type(comm) is not list):
                 return None
             prev = robot
-            if not _increasing_ids(ids, lim):
+            if not _increasing_ids(ids, lim) or not _increasing_ids(comm, lim):
                 return None
-            out.append((robot, tuple(ids)))
+            if comm and not set(comm) <= set(ids):
+                return None
+            out.append((robot, tuple(ids), tuple(comm)))
         if prev > lim.max_robot:
             return None
         fast_verdicts = tuple(out)

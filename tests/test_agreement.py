@@ -139,3 +139,50 @@ def test_star_hub_then_leaf_with_healing(base: tuple[Scenario, dict[int, Thresho
     assert s["detection_latency"]["3"]["resized_by"] == 4
     assert s["exit_code"] == EXIT_CLEAN and s["graph"]["connected"]
     assert any(n["kind"] == "healed" for n in s["notes"])
+
+
+class _TwoHang(TransportExchange):
+    """Robots 3 and 4 (next to each other on team.toml's ring) hang at 4 s: robot 1, whose
+    neighbours are 2 and 5, sees both go silent beyond them (ambiguous: either may only be
+    cut off behind the other) and drops them on its teammates' agreement."""
+
+    strip_comm = False
+
+    def publish(self, sender: int, step: int, stamp: float, estimate: Estimate) -> None:
+        if sender in (3, 4) and stamp > 4.0:
+            return
+        if self.strip_comm:  # as if nobody had said the isolations were communication faults
+            estimate = Estimate(estimate.members, estimate.y_hat,
+                                tuple((l, c, ()) for l, c, _ in estimate.verdicts),
+                                estimate.heard, estimate.links)
+        super().publish(sender, step, stamp, estimate)
+
+
+class _TwoHangNoComm(_TwoHang):
+    strip_comm = True
+
+
+@pytest.mark.parametrize("exchange_cls, cause", [(_TwoHang, "silence"),
+                                                 (_TwoHangNoComm, "agreement")])
+def test_an_agreed_isolation_keeps_the_communication_cause_of_the_team(
+        exchange_cls: type[_TwoHang], cause: str) -> None:
+    """Robot 1's isolations of 3 and 4 come from its teammates' agreement; each of them saw
+    silence, and the verdicts say so, so robot 1's cause is "silence" (a communication
+    fault: the rejoin rule may take them back), not "agreement". Without that part of the
+    verdicts the same run gives "agreement" (residual evidence: refused)."""
+    from fdir.agents.brain import COMM_CAUSES
+    from fdir.cli.scenario.build import thresholds_from_table
+
+    sc = apply_overrides(load_scenario(SCENARIOS / "team.toml"), clear_faults=True,
+                         duration=7.5)
+    assert sc.detection.resize == "agreement" and sc.thresholds.values is not None  # type: ignore[union-attr]
+    th = thresholds_from_table(sc, sc.topology(), sc.thresholds.values)  # type: ignore[union-attr]
+    ex = exchange_cls(sc, sc.topology(), Streams.from_seed(sc.seed).net_seed)
+    res = run_inprocess(sc, th, exchange=ex)
+    assert any(n.by == 1 and n.kind == "ambiguous" and n.robots == (3, 4) for n in res.notes)
+    by1 = {d.robot: d.cause for d in res.isolations if d.by == 1}
+    assert by1 == {3: cause, 4: cause}, res.isolations
+    others = {(d.by, d.robot): d.cause for d in res.isolations if d.by in (2, 5)}
+    assert set(others) == {(2, 3), (2, 4), (5, 3), (5, 4)}, res.isolations
+    assert set(others.values()) <= COMM_CAUSES
+    assert {res.final_members[i] for i in (1, 2, 5)} == {(1, 2, 5)}

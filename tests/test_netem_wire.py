@@ -42,10 +42,12 @@ def _y(sender: int = 2, members: tuple[int, ...] = (1, 2, 3, 4, 5), seq: int = 7
 
 
 def _y_team() -> YHat:
-    """A YHat carrying verdicts (agreement), heartbeats (silence) and links (healing)."""
+    """A YHat carrying verdicts (agreement; with who saw a communication fault), heartbeats
+    (silence) and links (healing)."""
     y = np.arange(8.0).reshape(4, 2)
     return YHat(sender=2, seq=9, stamp=41.0, step=4100, members=(1, 2, 3, 4), y_hat=y,
-                verdicts=((3, (1, 2)), (5, (2, 3, 4))), heard=(40.9, 41.0, 40.95, 40.8),
+                verdicts=((3, (1, 2), (2,)), (5, (2, 3, 4), ())),
+                heard=(40.9, 41.0, 40.95, 40.8),
                 links=(1, 3))
 
 
@@ -80,10 +82,13 @@ def test_round_trip_and_fast_path_agree(key: str, msg: Message) -> None:
 @pytest.mark.parametrize(
     ("index", "value"),
     [
-        (8, [[3, [2, 1]]]),  # confirmers not sorted
-        (8, [[5, [1]], [3, [1]]]),  # verdicts not sorted by robot
-        (8, [[9, [1]]]),  # robot out of range
-        (8, [3]),  # not [robot, [ids]]
+        (8, [[3, [2, 1], []]]),  # confirmers not sorted
+        (8, [[5, [1], []], [3, [1], []]]),  # verdicts not sorted by robot
+        (8, [[9, [1], []]]),  # robot out of range
+        (8, [3]),  # not [robot, [ids], [comm ids]]
+        (8, [[3, [1]]]),  # no comm ids
+        (8, [[3, [1, 2], [4]]]),  # comm ids not among the confirmers
+        (8, [[3, [1, 2], [2, 1]]]),  # comm ids not sorted
         (9, [1.0, 2.0]),  # one heartbeat per member
         (9, [1.0, 2.0, float("nan"), 4.0]),
         (10, [2, 3]),  # links name the sender
@@ -210,7 +215,8 @@ def _hot_arrays() -> st.SearchStrategy[list[Any]]:
     # With team info: verdicts (one with an empty id list), heartbeats and links.
     team = _y_team()
     good += [msgpack.unpackb(encode(team)),
-             msgpack.unpackb(encode(team.model_copy(update={"verdicts": ((1, ()), (4, (2,)))})))]
+             msgpack.unpackb(encode(team.model_copy(
+                 update={"verdicts": ((1, (), ()), (4, (2,), (2,)))})))]
 
     def array(t: tuple[list[int], float]) -> list[Any]:
         shape, value = t
@@ -218,10 +224,14 @@ def _hot_arrays() -> st.SearchStrategy[list[Any]]:
 
     arrays = st.tuples(st.lists(st.integers(-1, 6), max_size=3),
                        st.sampled_from([0.5, -1e300, math.nan, math.inf])).map(array)
-    # Verdict lists near validity: robots unsorted or out of range, id lists likewise,
-    # pairs of the wrong length or type.
+    # Verdict lists near validity: robots unsorted or out of range, id lists likewise, comm
+    # ids outside the confirmers, entries of the wrong length or type.
+    ids = st.lists(st.integers(-1, 7), max_size=4)
     verdict = st.one_of(
-        st.tuples(st.integers(-1, 7), st.lists(st.integers(-1, 7), max_size=4)).map(list),
+        st.tuples(st.integers(-1, 7), ids, ids).map(list),
+        st.tuples(st.integers(1, 5), st.lists(st.integers(1, 5), max_size=4, unique=True)
+                  .map(sorted)).map(lambda t: [t[0], t[1], t[1][: len(t[1]) // 2]]),
+        st.tuples(st.integers(-1, 7), ids).map(list),
         st.lists(st.one_of(st.integers(0, 6), st.booleans(), st.none()), max_size=3))
     verdicts = st.lists(verdict, max_size=3)
     junk = st.one_of(st.integers(-2, 7), st.integers(-(2**63), 2**64 - 1),
