@@ -482,21 +482,9 @@ class Brain:
             elif t > heard[j]:
                 heard[j] = t  # an estimate without heartbeats (hand-made): heard of now
             for l, conf, comm in est.verdicts:
-                mine = known.get(l)
-                if mine is None:
-                    known[l] = set(conf)
-                    changed = True
-                elif not mine.issuperset(conf):
-                    mine.update(conf)
-                    changed = True
+                changed = _merge_ids(known, l, conf) or changed
                 if comm:
-                    mine = known_comm.get(l)
-                    if mine is None:
-                        known_comm[l] = set(comm)
-                        changed = True
-                    elif not mine.issuperset(comm):
-                        mine.update(comm)
-                        changed = True
+                    changed = _merge_ids(known_comm, l, comm) or changed
             if est.links:
                 self.links[j] = est.links
         if changed:
@@ -871,6 +859,18 @@ class Brain:
         self._quiet_until = t + self._warmup
         self._set_members(members)
         return Note(self.id, "rejoined", (self.id,), t)
+
+
+def _merge_ids(known: dict[int, set[int]], l: int, ids: tuple[int, ...]) -> bool:
+    """Add ``ids`` to what is known of ``l``; True if that taught anything new."""
+    mine = known.get(l)
+    if mine is None:
+        known[l] = set(ids)
+        return True
+    if mine.issuperset(ids):
+        return False
+    mine.update(ids)
+    return True
 
 
 def _holds_since(est: EstimateLike, k: int, since: float) -> bool:

@@ -99,6 +99,17 @@ def _monitored(spec: RunSpec, workdir: Path) -> Iterator[tuple[ln.TeamHandle, Te
             tr.close()
 
 
+def _stop_until_excluded(m: TeamMonitor, pid: int, robot: int, others: tuple[int, ...]) -> None:
+    """SIGSTOP a robot until every other robot has dropped it, then SIGCONT it (always)."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        assert m.wait_for(lambda s: all(
+            (x := s.robots[i].status) is not None and robot not in x.members
+            for i in others), 40), _why(m.snapshot())
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
 @pytest.mark.timeout(180)
 def test_router_restart_stopped_robot_plant_death_and_dead_robot(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -205,13 +216,7 @@ def test_router_restart_stopped_robot_plant_death_and_dead_robot(
         # -- SIGSTOP robot 3: excluded; SIGCONT: it learns it, says so, is refused ------
         r3 = proc[3]
         others = (1, 2, 4, 5)
-        os.kill(r3.pid, signal.SIGSTOP)
-        try:
-            assert wait(lambda s: all(
-                (x := s.robots[i].status) is not None and 3 not in x.members
-                for i in others), 40), _why(m.snapshot())
-        finally:
-            os.kill(r3.pid, signal.SIGCONT)
+        _stop_until_excluded(m, r3.pid, 3, others)
         assert wait(lambda s: bool(_counters(s, 3).get("excluded")), 40), _counters(
             m.snapshot(), 3)
         assert r3.popen.wait(30) == 3  # refused back: it leaves the team, exit code 3
@@ -277,13 +282,7 @@ def test_a_stopped_robot_comes_back_and_rejoins_under_the_rejoin_rule(tmp_path: 
             rv.status is not None for rv in s.robots.values()), 40), _why(m.snapshot())
         r3 = next(c for c in h.children if c.name == "robot 3")
         others = (1, 2, 4, 5)
-        os.kill(r3.pid, signal.SIGSTOP)
-        try:
-            assert wait(lambda s: all(
-                (x := s.robots[i].status) is not None and 3 not in x.members
-                for i in others), 40), _why(m.snapshot())
-        finally:
-            os.kill(r3.pid, signal.SIGCONT)
+        _stop_until_excluded(m, r3.pid, 3, others)
 
         def member_everywhere(s: Snapshot) -> bool:
             return (int(str(_counters(s, 3).get("rejoins", 0))) >= 1 and all(
