@@ -515,7 +515,8 @@ class AgentProcess(ProcessBase):
             for iso in res.isolations:
                 self.isolations.append(iso)
                 self.accepted.pop(iso.robot, None)
-                _log.info("robot %d isolates robot %d at t=%.2f", i, iso.robot, iso.t)
+                _log.info("robot %d isolates robot %d at t=%.2f (cause %s)", i, iso.robot, iso.t,
+                          iso.cause)
                 self._event(transport, event_key, "isolate", iso.robot, iso.t, brain.members,
                             iso.cause)
             for note in res.notes:
