@@ -214,8 +214,7 @@ class AgentProcess(ProcessBase):
         if self.rule != "rejoin" or (cause is not None and cause not in COMM_CAUSES):
             if k not in self.accepted:
                 _log.warning("robot %d: robot %d asks to rejoin: refused (%s)", self.robot, k,
-                             f"rejoin rule {self.rule!r}" if self.rule != "rejoin"
-                             else f"it was isolated for a {cause} fault")
+                             self._refusal(cause))
             return
         if self.accepted.get(k) != cmd.t:
             self.accepted[k] = cmd.t
@@ -493,9 +492,7 @@ class AgentProcess(ProcessBase):
                     _log.warning(
                         "robot %d: robot %d is back (its liveliness token returned) but was "
                         "excluded at t=%.2f: refused (%s)",
-                        i, rid, brain.isolated[rid],
-                        f"rejoin rule {self.rule!r}" if self.rule != "rejoin"
-                        else f"isolated for a {cause} fault",
+                        i, rid, brain.isolated[rid], self._refusal(cause),
                     )
                     self._event(transport, event_key, "refused", rid, t, brain.members)
             while drills and t >= drills[0].at - 1e-9:
@@ -653,9 +650,7 @@ class AgentProcess(ProcessBase):
                 return False
         finally:
             self.holding = False
-            if self._beat is not None:
-                self._beat.cancel()
-                self._beat = None
+            self._stop_beat()
         self.back.clear()
         return await self._return(transport, brain, event_key, t, infos, "the link is back",
                                   "while it was cut off")
@@ -746,6 +741,17 @@ class AgentProcess(ProcessBase):
         self._beat = self._loop.call_later(1.0 / self.spec.status_hz, self._status_beat,
                                            transport, brain, k, t)
 
+    def _stop_beat(self) -> None:
+        """Stop re-sending the Status (see :meth:`_status_beat`)."""
+        if self._beat is not None:
+            self._beat.cancel()
+            self._beat = None
+
+    def _refusal(self, cause: str | None) -> str:
+        """Why a teammate back from its exclusion is not taken back: the rule, or its cause."""
+        return (f"rejoin rule {self.rule!r}" if self.rule != "rejoin"
+                else f"isolated for a {cause} fault")
+
     async def _refuse(self, transport: Transport, brain: Brain, event_key: str, t: float,
                       why: str, short: str, how: str) -> bool:
         """Refused back: say why (log, event, its Status's ``excluded``, re-sent for
@@ -759,9 +765,7 @@ class AgentProcess(ProcessBase):
         try:
             await self.waker.wait(lambda: self.stop, REFUSED_LINGER_S)
         finally:
-            if self._beat is not None:
-                self._beat.cancel()
-                self._beat = None
+            self._stop_beat()
         return False
 
     async def _ask_teammates(self, transport: ZenohTransport, brain: Brain, cmd: ProcCommand,
