@@ -1,9 +1,10 @@
-"""Session-wide test setup: a private calibration cache.
+"""Session-wide test setup: a private calibration cache, one process pool.
 
 Calibrated thresholds are cached under $FDIR_CACHE (cli/calibrate.py). Every test session
 points it at one temporary directory of its own, so each calibration is computed once per
 session, shared by every test that needs it, and the user's ~/.cache/fdir is never read or
-written.
+written. The calibrations the test process runs, and tests._pool.pmap, share one process
+pool (tests/_pool.py), stopped at the end of the session.
 """
 
 from __future__ import annotations
@@ -12,7 +13,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from fdir.cli.scenario.calibrate import share_pool
 
+from tests import _pool
 from tests.netns import ns_lab  # noqa: F401  (a fixture: network namespaces as hosts)
 
 
@@ -21,5 +24,9 @@ def fdir_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     path = tmp_path_factory.mktemp("fdir_cache")
     mp = pytest.MonkeyPatch()
     mp.setenv("FDIR_CACHE", str(path))
+    # After FDIR_CACHE is set: the pool's workers inherit it.
+    share_pool(_pool.pool)
     yield path
+    share_pool(None)
+    _pool.shutdown()
     mp.undo()

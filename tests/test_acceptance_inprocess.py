@@ -9,6 +9,7 @@ each distinct scenario is calibrated once per session.
 from __future__ import annotations
 
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +20,7 @@ from fdir.agents.topology import TopologyKind
 from fdir.cli.runners.inprocess import Recorder, RunResult, run_inprocess
 from fdir.cli.runners.summary import summarise
 from fdir.cli.scenario.build import Streams, initial_positions, make_brain
-from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.calibrate import cached_calibration, resolve_thresholds
 from fdir.cli.scenario.model import Scenario, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 
@@ -73,6 +74,92 @@ def test_runner_is_jacobi_lockstep() -> None:
         np.testing.assert_allclose(seen[i], brains[i].y_hat, rtol=0, atol=1e-13)
 
 
+# ---- the module's runs: two pools for every seeded run below ---------------------------------
+#
+# The calibrations of the scenarios below run side by side on a process pool (each in one
+# worker), then every run of every test below on a second one, so both cores stay busy
+# from the first calibration to the last run (one pool per test left a core idle at the end
+# of each, and computed the determinism test's runs a second time). The runs are seeded:
+# where they ran does not change them.
+
+SEEDS = range(20)
+
+#: The experiment is 160 s long; every check below is settled by 110 s (the last resize,
+#: Delta_d,max after the last isolation, comes before 85 s; the task error is over the last
+#: 20 s, after it), so the runs end there. The thresholds are the 160 s scenario's.
+EXPERIMENT_S = 110.0
+
+#: Seeds whose whole runs (states, times, residual errors) the determinism test compares;
+#: the first of them is run twice.
+REPEAT = (11, 12)
+
+VARIANT_SEEDS = (0, 1)
+
+VARIANTS: dict[str, tuple[dict[str, Any], int]] = {
+    "star of 6, a leaf stops": (
+        {"robots": 6, "topology": TopologyKind.STAR, "faults": ["4:stop@60"]}, 4),
+    "line, an end stops": ({"topology": TopologyKind.LINE, "faults": ["5:stop@60"]}, 5),
+    "complete": ({"topology": TopologyKind.COMPLETE, "faults": ["2:stop@60"]}, 2),
+    "dim 3": ({"dim": 3, "faults": ["5:stop@60"]}, 5),
+}
+
+
+def variant(label: str) -> Scenario:
+    sc = apply_overrides(experiment(), clear_faults=True, duration=110.0,
+                         **VARIANTS[label][0])
+    # Calibrated on 3 fault-free runs rather than the file's 6, to keep the suite short.
+    return sc.with_overrides(**{"thresholds.seeds": 3})
+
+
+def thresholds_of(sc: Scenario, cache: str) -> dict[int, Thresholds]:
+    """``resolve_thresholds(sc)``, calibrating in this one process (a pool task: several
+    scenarios' calibrations share the cores; the result does not depend on the jobs), into
+    the session's cache ``cache``, where later tests find it."""
+    os.environ["FDIR_CACHE"] = cache  # the worker may have started under another test's
+    cached_calibration(sc, jobs=1)
+    return resolve_thresholds(sc)
+
+
+Run = tuple[dict[str, Any], dict[int, tuple[int, ...]], RunResult | None]
+
+
+def job(sc: Scenario, seed: int, th: dict[int, Thresholds], keep: bool) -> Run:
+    """One run: its summary, each robot's final members, and (``keep``) the whole result."""
+    s, res = run(sc, seed, th)
+    return s, {i: tuple(m) for i, m in res.final_members.items()}, res if keep else None
+
+
+@pytest.fixture(scope="module")
+def runs(fdir_cache: Path) -> dict[str, list[Run]]:
+    """Scenario name (``experiment``, ``paper_sim``, a variant's label) -> its runs, seed by
+    seed; then ``<name>/repeat``: the first REPEAT seed once more."""
+    # The dearest calibrations first (6 runs of 160 s, 6 of 80 s, then 3 of 110 s each), so
+    # the two workers end together.
+    scenarios = {
+        "experiment": experiment(),
+        "paper_sim": paper_sim(),
+        **{label: variant(label) for label in VARIANTS},
+    }
+    th = dict(zip(scenarios, pmap(thresholds_of, [(sc, str(fdir_cache))
+                                                   for sc in scenarios.values()]),
+                  strict=True))
+    short = scenarios["experiment"].model_copy(update={"duration": EXPERIMENT_S})
+    plan: list[tuple[str, tuple[Scenario, int, dict[int, Thresholds], bool]]] = []
+    for label in VARIANTS:  # runs of 110 s, two of 6 robots or in 3-D: the dearest first
+        plan += [(label, (scenarios[label], seed, th[label], False)) for seed in VARIANT_SEEDS]
+    for name, sc in (("experiment", short), ("paper_sim", scenarios["paper_sim"])):
+        plan += [(name, (sc, seed, th[name], seed in REPEAT)) for seed in SEEDS]
+        plan.append((f"{name}/repeat", (sc, REPEAT[0], th[name], True)))
+    out: dict[str, list[Run]] = {}
+    for (name, _), r in zip(plan, pmap(job, [args for _, args in plan]), strict=True):
+        out.setdefault(name, []).append(r)
+    return out
+
+
+def experiment_summaries(runs: dict[str, list[Run]]) -> list[dict[str, Any]]:
+    return [s for s, _, _ in runs["experiment"]]
+
+
 # ---- determinism ---------------------------------------------------------------------------
 
 
@@ -80,14 +167,15 @@ def _without_timing(s: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in s.items() if k not in ("wall_s", "rtf")}
 
 
-@pytest.mark.timeout(600)
-@pytest.mark.parametrize(("which", "duration"), [("paper_sim", 50.0), ("paper_experiment", 70.0)])
-def test_one_seed_gives_one_run(which: str, duration: float) -> None:
-    base = paper_sim() if which == "paper_sim" else experiment()
-    th = resolve_thresholds(base)
-    sc = base.model_copy(update={"duration": duration})
-    s1, r1 = run(sc, 11, th)
-    s2, r2 = run(sc, 11, th)
+@pytest.mark.timeout(1200)
+@pytest.mark.parametrize("which", ["paper_sim", "experiment"])
+def test_one_seed_gives_one_run(which: str, runs: dict[str, list[Run]]) -> None:
+    """Seed 11 twice (in the pool's processes, wherever each ran): the very same run, to the
+    last bit; seed 12: another run."""
+    by_seed = {s["seed"]: (s, res) for s, _, res in runs[which] if res is not None}
+    (s1, r1), (s3, r3) = by_seed[REPEAT[0]], by_seed[REPEAT[1]]
+    [(s2, _, r2)] = runs[f"{which}/repeat"]
+    assert r1 is not None and r2 is not None and r3 is not None
     assert _without_timing(s1) == _without_timing(s2)
     np.testing.assert_array_equal(r1.x, r2.x)
     np.testing.assert_array_equal(r1.times, r2.times)
@@ -95,49 +183,20 @@ def test_one_seed_gives_one_run(which: str, duration: float) -> None:
     assert r1.phi_err.keys() == r2.phi_err.keys()
     for k in r1.phi_err:
         np.testing.assert_array_equal(r1.phi_err[k][1], r2.phi_err[k][1])
-    if which == "paper_experiment":
+    if which == "experiment":
         assert s1["isolations"], "the comparison should cover isolation decisions"
-    s3, r3 = run(sc, 12, th)
     assert not np.array_equal(r1.x, r3.x)
     assert _without_timing(s1) != _without_timing(s3)
 
 
 # ---- acceptance: the paper's experiment (Section VI) ----------------------------------------
 
-SEEDS = range(20)
-
-
-#: The experiment is 160 s long; every check below is settled by 110 s (the last resize,
-#: Delta_d,max after the last isolation, comes before 85 s; the task error is over the last
-#: 20 s, after it), so the runs end there. The thresholds are the 160 s scenario's.
-EXPERIMENT_S = 110.0
-
-
-@pytest.fixture(scope="module")
-def experiment_runs() -> list[dict[str, Any]]:
-    sc = experiment()
-    th = resolve_thresholds(sc)
-    short = sc.model_copy(update={"duration": EXPERIMENT_S})
-    return pmap(summary_of, [(short, seed, th) for seed in SEEDS])
-
-
-def summary_of(sc: Scenario, seed: int, th: dict[int, Thresholds]) -> dict[str, Any]:
-    return run(sc, seed, th)[0]
-
-
-def summary_and_members(
-    sc: Scenario, seed: int, th: dict[int, Thresholds]
-) -> tuple[dict[str, Any], dict[int, tuple[int, ...]]]:
-    s, res = run(sc, seed, th)
-    return s, {i: tuple(m) for i, m in res.final_members.items()}
-
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
-def test_experiment_every_healthy_robot_isolates_robot_5(
-    experiment_runs: list[dict[str, Any]],
-) -> None:
-    for s in experiment_runs:
+@pytest.mark.timeout(1200)
+def test_experiment_every_healthy_robot_isolates_robot_5(runs: dict[str, list[Run]]) -> None:
+    assert [s["seed"] for s in experiment_summaries(runs)] == list(SEEDS)
+    for s in experiment_summaries(runs):
         seed = s["seed"]
         by = {d["by"] for d in s["isolations"] if d["robot"] == 5}
         assert by >= {1, 2, 3, 4}, (seed, s["isolations"])
@@ -148,23 +207,21 @@ def test_experiment_every_healthy_robot_isolates_robot_5(
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
-def test_experiment_robots_not_connected_to_5_isolate_it(
-    experiment_runs: list[dict[str, Any]],
-) -> None:
+@pytest.mark.timeout(1200)
+def test_experiment_robots_not_connected_to_5_isolate_it(runs: dict[str, list[Run]]) -> None:
     topo = experiment().topology()
     assert topo.neighbours(5) == (1, 4)  # so 2 and 3 only ever hear 1, 3 / 2, 4
-    for s in experiment_runs:
+    for s in experiment_summaries(runs):
         by = {d["by"] for d in s["isolations"] if d["robot"] == 5}
         assert {2, 3} <= by, s["seed"]
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
+@pytest.mark.timeout(1200)
 def test_experiment_resizes_delta_d_max_after_each_detection(
-    experiment_runs: list[dict[str, Any]],
+    runs: dict[str, list[Run]],
 ) -> None:
-    for s in experiment_runs:
+    for s in experiment_summaries(runs):
         t_d = {d["by"]: d["t"] for d in s["isolations"] if d["robot"] == 5}
         resized = {r["robot"]: r for r in s["resizes"]}
         assert set(resized) == {1, 2, 3, 4}, s["seed"]
@@ -175,9 +232,9 @@ def test_experiment_resizes_delta_d_max_after_each_detection(
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
-def test_experiment_task_errors_after_the_resize(experiment_runs: list[dict[str, Any]]) -> None:
-    for s in experiment_runs:
+@pytest.mark.timeout(1200)
+def test_experiment_task_errors_after_the_resize(runs: dict[str, list[Run]]) -> None:
+    for s in experiment_summaries(runs):
         te = s["task_error"]
         assert te["centroid_rms"] < 0.05 and te["formation_rms"] < 0.05, (s["seed"], te)
 
@@ -186,11 +243,14 @@ def test_experiment_task_errors_after_the_resize(experiment_runs: list[dict[str,
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
-def test_paper_sim_compensates_both_faults_and_isolates_nobody() -> None:
-    sc = paper_sim()
-    th = resolve_thresholds(sc)
-    for seed, s in zip(SEEDS, pmap(summary_of, [(sc, seed, th) for seed in SEEDS]), strict=True):
+@pytest.mark.timeout(1200)
+def test_paper_sim_compensates_both_faults_and_isolates_nobody(
+    runs: dict[str, list[Run]],
+) -> None:
+    sims = [s for s, _, _ in runs["paper_sim"]]
+    assert [s["seed"] for s in sims] == list(SEEDS)
+    assert all(s["duration_s"] == paper_sim().duration for s in sims)
+    for seed, s in zip(SEEDS, sims, strict=True):
         assert s["isolations"] == [] and s["resizes"] == [], (seed, s["isolations"])
         assert set(s["phi_hat_rms"]) == {"1", "2"}
         for robot, rms in s["phi_hat_rms"].items():
@@ -201,32 +261,16 @@ def test_paper_sim_compensates_both_faults_and_isolates_nobody() -> None:
 
 # ---- acceptance: variants -------------------------------------------------------------------
 
-VARIANT_SEEDS = (0, 1)
-
 
 @pytest.mark.slow
-@pytest.mark.timeout(600)
-@pytest.mark.parametrize(
-    ("label", "overrides", "faulty"),
-    [
-        (
-            "star of 6, a leaf stops",
-            {"robots": 6, "topology": TopologyKind.STAR, "faults": ["4:stop@60"]},
-            4,
-        ),
-        ("line, an end stops", {"topology": TopologyKind.LINE, "faults": ["5:stop@60"]}, 5),
-        ("complete", {"topology": TopologyKind.COMPLETE, "faults": ["2:stop@60"]}, 2),
-        ("dim 3", {"dim": 3, "faults": ["5:stop@60"]}, 5),
-    ],
-)
-def test_variants(label: str, overrides: dict[str, Any], faulty: int) -> None:
-    sc = apply_overrides(experiment(), clear_faults=True, duration=110.0, **overrides)
-    # Calibrated on 3 fault-free runs rather than the file's 6, to keep the suite short.
-    sc = sc.with_overrides(**{"thresholds.seeds": 3})
+@pytest.mark.timeout(1200)
+@pytest.mark.parametrize("label", list(VARIANTS))
+def test_variants(label: str, runs: dict[str, list[Run]]) -> None:
+    faulty = VARIANTS[label][1]
+    sc = variant(label)
     healthy = [i for i in sc.ids if i != faulty]
-    th = resolve_thresholds(sc)
-    runs = pmap(summary_and_members, [(sc, seed, th) for seed in VARIANT_SEEDS])
-    for seed, (s, final_members) in zip(VARIANT_SEEDS, runs, strict=True):
+    assert [s["seed"] for s, _, _ in runs[label]] == list(VARIANT_SEEDS)
+    for seed, (s, final_members, _) in zip(VARIANT_SEEDS, runs[label], strict=True):
         by = {d["by"] for d in s["isolations"] if d["robot"] == faulty}
         assert by >= set(healthy), (label, seed, s["isolations"])
         assert s["false_alarms"] == [], (label, seed)

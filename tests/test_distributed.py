@@ -64,10 +64,11 @@ def fdir_json(
 @pytest.mark.timeout(300)
 def test_lockstep_equals_inprocess_on_the_paper_experiment(tmp_path: Path) -> None:
     """The paper's experiment through its detection and its Delta_d,max resize, with robot 5
-    stopping at 20 s instead of 60 s (the 160 s run, identical decisions, is
-    ``bench/bench_lockstep.py``: it takes minutes in lockstep)."""
-    args = (str(EXPERIMENT), "--seed", "3", "--duration", "45", "--clear-faults",
-            "--fault", "5:stop@20")
+    stopping at 8 s instead of 60 s (isolations at 10.2-10.7 s, resizes at 28.2-28.7 s; the
+    160 s run, identical decisions, is ``bench/bench_lockstep.py``: it takes minutes in
+    lockstep)."""
+    args = (str(EXPERIMENT), "--seed", "3", "--duration", "30", "--clear-faults",
+            "--fault", "5:stop@8")
     inproc = fdir_json(*args, "--mode", "inprocess", timeout=200, env_dir=tmp_path)
     lock = fdir_json(*args, "--mode", "lockstep", "--port", str(free_port()), timeout=250,
                      env_dir=tmp_path)
@@ -88,16 +89,17 @@ def test_lockstep_equals_inprocess_on_the_paper_experiment(tmp_path: Path) -> No
 @pytest.mark.multiprocess
 @pytest.mark.timeout(300)
 def test_lockstep_with_impairments_equals_inprocess(tmp_path: Path) -> None:
-    # Robot 5 stops at 15 s (not 60) to keep the run short; isolations come within seconds.
+    # Robot 5 stops at 8 s (not 60) to keep the run short; isolations come within seconds
+    # (10.5-11.3 s); the run ends before the resize (exit code 4, in both runs).
     args = (
         str(EXPERIMENT),
         "--seed",
         "2",
         "--duration",
-        "30",
+        "20",
         "--clear-faults",
         "--fault",
-        "5:stop@15",
+        "5:stop@8",
         "--net",
         "delay=30ms,jitter=20ms,loss=10%,duplicate=2%,reorder=5%",
     )

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from fdir.agents.brain import Thresholds
 from fdir.cli.runners.exchange import TransportExchange
-from fdir.cli.runners.inprocess import run_inprocess
+from fdir.cli.runners.inprocess import RunResult, run_inprocess
 from fdir.cli.runners.summary import summarise
 from fdir.cli.scenario.build import Streams
 from fdir.cli.scenario.calibrate import resolve_thresholds
@@ -30,13 +30,23 @@ def strip(s: dict[str, object]) -> dict[str, object]:
     return {k: v for k, v in s.items() if k not in ("wall_s", "rtf")}
 
 
+def impaired() -> Scenario:
+    """The experiment on the impaired network, short: robot 5 stops at 15 s (not 60), so the
+    runs compare isolation decisions (robot 5's isolations come by about 20 s) in 30 s."""
+    return experiment(duration=30.0, net=[IMPAIRED], clear_faults=True, faults=["5:stop@15"])
+
+
+def _run(sc: Scenario, th: dict[int, Thresholds], seed: int) -> RunResult:
+    return run_inprocess(sc, th, seed=seed)
+
+
 @pytest.mark.timeout(120)
 def test_impaired_runs_are_bit_for_bit_reproducible() -> None:
-    sc = experiment(duration=70.0, net=[IMPAIRED])
+    sc = impaired()
     th = resolve_thresholds(sc)
-    a = run_inprocess(sc, th, seed=4)
-    b = run_inprocess(sc, th, seed=4)
-    c = run_inprocess(sc, th, seed=5)
+    # Seed 4 twice, in two processes, and seed 5.
+    a, b, c = pmap(_run, [(sc, th, 4), (sc, th, 4), (sc, th, 5)])
+    assert summarise(sc, a)["isolations"], "the comparison should cover isolation decisions"
     assert strip(summarise(sc, a)) == strip(summarise(sc, b))
     assert np.array_equal(a.x, b.x)
     assert not np.array_equal(a.x, c.x)
@@ -49,7 +59,7 @@ def test_impaired_runs_are_bit_for_bit_reproducible() -> None:
 @pytest.mark.timeout(120)
 def test_codec_path_gives_the_same_run() -> None:
     """Every y_hat encoded to bytes and decoded again: the very same decisions and states."""
-    sc = experiment(duration=70.0, net=[IMPAIRED])  # the same network: one calibration
+    sc = impaired()  # the same scenario: one calibration
     th = resolve_thresholds(sc)
     seed = 1
     topo = sc.topology()
@@ -60,6 +70,7 @@ def test_codec_path_gives_the_same_run() -> None:
         seed=seed,
         exchange=TransportExchange(sc, topo, Streams.from_seed(seed).net_seed, wire=True),
     )
+    assert summarise(sc, plain)["isolations"], "the comparison should cover isolation decisions"
     assert strip(summarise(sc, plain)) == strip(summarise(sc, wired))
     assert np.array_equal(plain.x, wired.x)
 

@@ -16,6 +16,7 @@ recalibrated, not run with stale values.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import functools
 import hashlib
 import importlib.util
@@ -23,7 +24,7 @@ import json
 import math
 import multiprocessing
 import os
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, TypeVar
@@ -147,6 +148,31 @@ def _worst_of_seed(free: Scenario, never: dict[int, Thresholds], seed: int, lam:
     return worst
 
 
+_shared_pool: Callable[[], cf.Executor] | None = None
+
+
+def share_pool(pool: Callable[[], cf.Executor] | None) -> None:
+    """Calibrations in this process submit their seeds' runs to ``pool()`` instead of each
+    starting (and tearing down) a process pool of its own; None: the default, a pool each.
+    For a process that calibrates many scenarios one after the other, such as a test
+    session: each pool's start costs a fresh interpreter and fdir's imports per worker. The
+    runs and their maximum are the same wherever they run."""
+    global _shared_pool
+    _shared_pool = pool
+
+
+@contextlib.contextmanager
+def _pool(n_jobs: int) -> Iterator[cf.Executor]:
+    """The shared pool (:func:`share_pool`) or a new one of ``n_jobs`` processes."""
+    if _shared_pool is not None:
+        yield _shared_pool()
+        return
+    # spawn: the caller may run threads (a progress display, zenoh), unsafe to fork.
+    with cf.ProcessPoolExecutor(max_workers=n_jobs,
+                                mp_context=multiprocessing.get_context("spawn")) as ex:
+        yield ex
+
+
 def calibration_jobs(seeds: int) -> int:
     """How many processes calibrate: one per core, at most one per seed; ``FDIR_JOBS``
     (a positive integer) caps it, e.g. ``FDIR_JOBS=1`` for one process."""
@@ -195,9 +221,7 @@ def calibrate(sc: Scenario, progress: Any = None, jobs: int | None = None) -> Ca
             if progress is not None:
                 progress(n + 1, len(seeds))
     else:
-        # spawn: the caller may run threads (a progress display, zenoh), unsafe to fork.
-        with cf.ProcessPoolExecutor(max_workers=n_jobs,
-                                    mp_context=multiprocessing.get_context("spawn")) as ex:
+        with _pool(n_jobs) as ex:
             futures = [ex.submit(_worst_of_seed, free, never, s, lam, a, warm) for s in seeds]
             for n, f in enumerate(cf.as_completed(futures)):
                 np.maximum(worst, f.result(), out=worst)
@@ -482,8 +506,7 @@ def calibrate_after(sc: Scenario, progress: Any = None,
         for s in seeds:
             merge(_after_of_seed(free, never, s, lam, trans, t_drops, sequences, tick))
     else:
-        with cf.ProcessPoolExecutor(max_workers=n_jobs,
-                                    mp_context=multiprocessing.get_context("spawn")) as ex:
+        with _pool(n_jobs) as ex:
             futures = [ex.submit(_after_of_seed, free, never, s, lam, trans, t_drops,
                                  sequences) for s in seeds]
             for n, f in enumerate(cf.as_completed(futures)):
