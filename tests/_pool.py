@@ -13,7 +13,6 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 from collections.abc import Callable, Iterable
-from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
 from fdir.cli.scenario.calibrate import calibration_jobs
@@ -24,10 +23,11 @@ _pool: cf.ProcessPoolExecutor | None = None
 
 
 def pool() -> cf.ProcessPoolExecutor:
-    """The session's pool (one worker per core, ``FDIR_JOBS`` caps it); a new one if a worker
-    died and broke the last."""
+    """The session's pool (one worker per core, ``FDIR_JOBS`` caps it); a new one if the last
+    was shut down (a failed or interrupted calibration does that) or a worker died."""
     global _pool
-    if _pool is None or getattr(_pool, "_broken", False):
+    if (_pool is None or getattr(_pool, "_broken", False)
+            or getattr(_pool, "_shutdown_thread", False)):
         _pool = cf.ProcessPoolExecutor(max_workers=calibration_jobs(os.cpu_count() or 1),
                                        mp_context=multiprocessing.get_context("spawn"))
     return _pool
@@ -48,6 +48,6 @@ def pmap(fn: Callable[..., T], calls: Iterable[tuple[Any, ...]]) -> list[T]:
         return [fn(*args) for args in todo]
     try:
         return list(pool().map(fn, *zip(*todo, strict=True)))
-    except BrokenProcessPool:
+    except BaseException:  # a failure, a timeout: nothing of it may run on into later tests
         shutdown()
         raise

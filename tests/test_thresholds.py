@@ -235,9 +235,17 @@ def test_calibration_on_two_processes_equals_one_process() -> None:
     sc = load_scenario(SCENARIOS / "team.toml").with_overrides(
         **{"duration": 4.0, "thresholds.seeds": 3, "thresholds.duration": 4.0,
            "thresholds.values": None, "thresholds.fingerprint": None})
+    from fdir.cli.scenario.calibrate import share_pool
+
+    from tests import _pool
+
     seen: list[tuple[int, int]] = []
     one = calibrate(sc, jobs=1)
-    two = calibrate(sc, progress=lambda n, of: seen.append((n, of)), jobs=2)
-    assert one == two
+    share_pool(None)  # a pool of its own, as `fdir calibrate` has (conftest.py shares one)
+    try:
+        two = calibrate(sc, progress=lambda n, of: seen.append((n, of)), jobs=2)
+    finally:
+        share_pool(_pool.pool)
+    assert one == two == calibrate(sc, jobs=2)  # and on the session's shared pool
     assert seen == [(1, 3), (2, 3), (3, 3)]
     assert all(v > 0 for row in one.values for v in row)

@@ -163,9 +163,16 @@ def share_pool(pool: Callable[[], cf.Executor] | None) -> None:
 
 @contextlib.contextmanager
 def _pool(n_jobs: int) -> Iterator[cf.Executor]:
-    """The shared pool (:func:`share_pool`) or a new one of ``n_jobs`` processes."""
+    """The shared pool (:func:`share_pool`) or a new one of ``n_jobs`` processes. A
+    calibration that fails or is interrupted leaves nothing running on the shared pool: it
+    is shut down (its queued runs cancelled), and ``pool()`` must then give a new one."""
     if _shared_pool is not None:
-        yield _shared_pool()
+        ex = _shared_pool()
+        try:
+            yield ex
+        except BaseException:
+            ex.shutdown(wait=True, cancel_futures=True)
+            raise
         return
     # spawn: the caller may run threads (a progress display, zenoh), unsafe to fork.
     with cf.ProcessPoolExecutor(max_workers=n_jobs,
