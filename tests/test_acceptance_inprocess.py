@@ -95,6 +95,10 @@ REPEAT = (11, 12)
 
 VARIANT_SEEDS = (0, 1)
 
+#: The first test to ask for ``runs`` computes them all (about 200 s of CPU on the two
+#: cores): generous, since beside other work (a load average of 25-30) it took over 20 min.
+RUNS_TIMEOUT = 2400
+
 VARIANTS: dict[str, tuple[dict[str, Any], int]] = {
     "star of 6, a leaf stops": (
         {"robots": 6, "topology": TopologyKind.STAR, "faults": ["4:stop@60"]}, 4),
@@ -167,7 +171,7 @@ def _without_timing(s: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in s.items() if k not in ("wall_s", "rtf")}
 
 
-@pytest.mark.timeout(1200)
+@pytest.mark.timeout(RUNS_TIMEOUT)
 @pytest.mark.parametrize("which", ["paper_sim", "experiment"])
 def test_one_seed_gives_one_run(which: str, runs: dict[str, list[Run]]) -> None:
     """Seed 11 twice (in the pool's processes, wherever each ran): the very same run, to the
@@ -193,7 +197,7 @@ def test_one_seed_gives_one_run(which: str, runs: dict[str, list[Run]]) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1200)
+@pytest.mark.timeout(RUNS_TIMEOUT)
 def test_experiment_every_healthy_robot_isolates_robot_5(runs: dict[str, list[Run]]) -> None:
     assert [s["seed"] for s in experiment_summaries(runs)] == list(SEEDS)
     for s in experiment_summaries(runs):
@@ -207,7 +211,7 @@ def test_experiment_every_healthy_robot_isolates_robot_5(runs: dict[str, list[Ru
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1200)
+@pytest.mark.timeout(RUNS_TIMEOUT)
 def test_experiment_robots_not_connected_to_5_isolate_it(runs: dict[str, list[Run]]) -> None:
     topo = experiment().topology()
     assert topo.neighbours(5) == (1, 4)  # so 2 and 3 only ever hear 1, 3 / 2, 4
@@ -217,7 +221,7 @@ def test_experiment_robots_not_connected_to_5_isolate_it(runs: dict[str, list[Ru
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1200)
+@pytest.mark.timeout(RUNS_TIMEOUT)
 def test_experiment_resizes_delta_d_max_after_each_detection(
     runs: dict[str, list[Run]],
 ) -> None:
@@ -232,7 +236,7 @@ def test_experiment_resizes_delta_d_max_after_each_detection(
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1200)
+@pytest.mark.timeout(RUNS_TIMEOUT)
 def test_experiment_task_errors_after_the_resize(runs: dict[str, list[Run]]) -> None:
     for s in experiment_summaries(runs):
         te = s["task_error"]
@@ -243,7 +247,7 @@ def test_experiment_task_errors_after_the_resize(runs: dict[str, list[Run]]) -> 
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1200)
+@pytest.mark.timeout(RUNS_TIMEOUT)
 def test_paper_sim_compensates_both_faults_and_isolates_nobody(
     runs: dict[str, list[Run]],
 ) -> None:
@@ -263,7 +267,7 @@ def test_paper_sim_compensates_both_faults_and_isolates_nobody(
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1200)
+@pytest.mark.timeout(RUNS_TIMEOUT)
 @pytest.mark.parametrize("label", list(VARIANTS))
 def test_variants(label: str, runs: dict[str, list[Run]]) -> None:
     faulty = VARIANTS[label][1]
