@@ -56,3 +56,40 @@ def test_start_team_ready_start_stop(tmp_path: object) -> None:
     assert set(codes) == {"plant", *(f"robot {i}" for i in range(1, 6))}
     assert not any(st.pid_alive(c.pid) for c in handle.children)
     ln.check_port(port)  # the router is closed
+
+
+@pytest.mark.timeout(60)
+def test_lockstep_children_link_directly_secure_and_realtime_through_the_router() -> None:
+    from fdir.cli.procs.runspec import Mode
+    from fdir.netem.zconfig import Mode as ZMode
+    from fdir.netem.zenoh_transport import ZenohTransport
+
+    spec = _spec("tlinks")
+    endpoint = ln.router_endpoint(free_port())
+    lockstep = spec.model_copy(update={"mode": Mode.LOCKSTEP})
+    direct = ln.prepare_spec(lockstep, endpoint).zenoh
+    assert direct.mode is ZMode.PEER and direct.listen == (ln.DIRECT_LISTEN,)
+    assert direct.connect == (endpoint,)
+    # The router's access control applies only to the sessions it carries.
+    assert ln.prepare_spec(lockstep, endpoint, secure=True).zenoh.mode is ZMode.CLIENT
+    realtime = spec.model_copy(update={"mode": Mode.REALTIME})
+    assert ln.prepare_spec(realtime, endpoint).zenoh.mode is ZMode.CLIENT
+    # Two direct children of one router find each other through it and link directly.
+    port = free_port()
+    router = ZenohTransport.open(ln.router_settings(port), name="router")
+    peers = [ZenohTransport.open(ln.child_settings(ln.router_endpoint(port), direct=True))
+             for _ in range(2)]
+    try:
+        deadline = time.monotonic() + 20.0
+        zids = [str(p.session.zid()) for p in peers]
+        while time.monotonic() < deadline:
+            seen = [{str(z) for z in p.session.info.peers_zid()} for p in peers]
+            if zids[1] in seen[0] and zids[0] in seen[1]:
+                break
+            time.sleep(0.05)  # polling a link table (not a readiness sleep of a process)
+        assert zids[1] in seen[0] and zids[0] in seen[1], seen
+        assert all(p.session.info.routers_zid() for p in peers)  # the router stays linked
+    finally:
+        for p in peers:
+            p.close()
+        router.close()
