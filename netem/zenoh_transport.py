@@ -29,6 +29,7 @@ from fdir.netem.errors import (
     TransportError,
     WireError,
 )
+from fdir.netem.linger import GUARD
 from fdir.netem.transport import (
     Callback,
     LivelinessCallback,
@@ -163,6 +164,7 @@ class ZenohTransport:
         self._rejects = RejectCounter(name or "zenoh")
         self._callback_errors = 0
         self._quick = quick
+        self._guarded = False  # holds GUARD (opened by :meth:`open`)
 
     @classmethod
     def open(cls, settings: ZenohSettings | zenoh.Config, **kwargs: Any) -> ZenohTransport:
@@ -172,7 +174,12 @@ class ZenohTransport:
             session = zenoh.open(conf)
         except zenoh.ZError as exc:
             raise TransportError(f"cannot open a zenoh session: {exc}") from exc
-        return cls(session, owns_session=True, **kwargs)
+        # zenoh's TCP links linger 10 s on close: one silent peer would block a thread
+        # that every other session needs (fdir.netem.linger)
+        GUARD.acquire()
+        transport = cls(session, owns_session=True, **kwargs)
+        transport._guarded = True
+        return transport
 
     @property
     def state(self) -> TransportState:
@@ -462,7 +469,13 @@ class ZenohTransport:
             except zenoh.ZError as exc:
                 _log.debug("undeclare publisher: %s", exc)
         if self._owns:
-            self._session.close()  # type: ignore[no-untyped-call]  # stub lacks "-> None"
+            GUARD.sweep()
+            try:
+                self._session.close()  # type: ignore[no-untyped-call]  # stub lacks "-> None"
+            finally:
+                if self._guarded:
+                    self._guarded = False
+                    GUARD.release()
 
     def __enter__(self) -> ZenohTransport:
         return self
