@@ -1,11 +1,12 @@
-"""Across hosts: how soon a robot whose cable is pulled is excluded, per Zenoh lease.
+"""Across hosts: how soon a robot whose cable is pulled is excluded, per lease.
 
-For each lease L it makes a lab of network namespaces (fdir.netem.netns: a router host, a
+For each lease L (``--lease L``: the deadline for the exclusion, cli/procs/lease.py) it makes a lab of network namespaces (fdir.netem.netns: a router host, a
 plant host and five robot hosts on a bridge; root only), starts the router (lease 2 L) and
 the team (`scenarios/team.toml`, realtime, every process with lease L) exactly as the
 README's *Across machines* section does, waits until every robot reports, sets robot 4's
 interface down, and reads from the robots' own logs (same machine clock) when each
-teammate excluded it (its liveliness token gone), then sets the link up again and times
+teammate excluded it (its liveliness token gone) and when robot 4 knew it was cut off
+(its "cut off from the team" line), then sets the link up again and times
 until robot 4 is refused (its process exits with code 3) or, with ``--rule rejoin``, until
 it is a member again (its log says it rejoined). Every process is reaped and every
 namespace deleted, whatever happens.
@@ -14,8 +15,9 @@ namespace deleted, whatever happens.
     sudo .venv/bin/python bench/bench_netns.py --leases 2,10 --json
     sudo .venv/bin/python bench/bench_netns.py --leases 2 --rule rejoin
 
-Expected: exclusion one lease after the pull plus about 0.3 s (the router's keep-alive
-interval, 0.1 s, a teammate's 0.2 s confirmation, a tick).
+Expected: exclusion within the lease, about 0.2 s before it: zenoh's session lease is
+L - 0.5 s, then the router's close (at most its keep-alive interval, 0.1 s), a teammate's
+0.2 s confirmation and a tick; robot 4 holds about 1 s after the pull (nothing came).
 
 Each row prints the load average: a busy machine delays every figure.
 """
@@ -42,6 +44,8 @@ from fdir.netem.netns import Lab, LineReader, Procs
 FDIR = [sys.executable, "-m", "fdir.cli"]
 _SILENT = re.compile(r"^(\S+ \S+) fdir\.agent WARNING robot (\d+): robot 4 went silent")
 _DROPS = re.compile(r"^(\S+ \S+) fdir\.agent INFO robot (\d+) drops robot 4 at")
+_CUT_OFF = re.compile(r"^(\S+ \S+) fdir\.agent WARNING robot 4: cut off from the team",
+                      re.M)
 _REJOINED = re.compile(r"^(\S+ \S+) fdir\.agent WARNING robot 4: rejoined the team", re.M)
 
 
@@ -55,6 +59,8 @@ class Row:
     #                             or to its "rejoined" (rejoin)
     robot4_exit: int | None  # None: still running (as it should under rejoin)
     load: str
+    cut_off_after_s: float | None = None  # s from the cut to robot 4's own "cut off"
+    within_lease: bool = False  # every teammate excluded it before L had passed
 
 
 def _stamp(text: str) -> float:
@@ -144,7 +150,10 @@ def run_one(lease: float, workdir: Path, rule: str) -> Row:
                     after = round(_stamp(m.group(1)) - back, 3)
                 time.sleep(0.1)  # polling a log file; not a readiness signal
             code = r4.popen.poll()
-        return Row(lease, excluded, reformed, rule, after, code, _load())
+        m = _CUT_OFF.search(r4.log())
+        cut_off = round(_stamp(m.group(1)) - cut, 3) if m else None
+        within = len(excluded) == 4 and max(excluded.values()) < lease
+        return Row(lease, excluded, reformed, rule, after, code, _load(), cut_off, within)
     finally:
         procs.reap()
         lab.close()
@@ -156,7 +165,8 @@ def _load() -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--leases", default="1,2,4", help="client leases in s, comma-separated")
+    ap.add_argument("--leases", default="1,2,4",
+                    help="the processes' --lease in s (at least 1), comma-separated")
     ap.add_argument("--rule", choices=("refuse", "rejoin"), default="refuse",
                     help="the scenario's [team] rejoin rule (default: refuse)")
     ap.add_argument("--json", action="store_true")
@@ -180,7 +190,8 @@ def main() -> int:
                 worst = max(ex.values()) if ex else float("nan")
                 print(f"lease {lease:4g} s: robot 4 excluded by {sorted(ex)} after "
                       f"{min(ex.values()) if ex else float('nan'):.2f}..{worst:.2f} s "
-                      f"({worst / lease:.2f} leases, {worst - lease:+.2f} s), re-formed "
+                      f"({worst - lease:+.2f} s: {'within' if row.within_lease else 'PAST'}"
+                      f" the lease), robot 4 cut off after {row.cut_off_after_s} s, re-formed "
                       f"without it after {max(row.reformed_after_s.values(), default=0):.2f} s"
                       f"; link back -> "
                       f"{'refused' if args.rule == 'refuse' else 'rejoined'} after "
@@ -194,6 +205,11 @@ def main() -> int:
         print(f"bench_netns: some run did not exclude robot 4 and then "
               f"{'refuse' if args.rule == 'refuse' else 're-admit'} it (see rows)",
               file=sys.stderr)
+    late = [r.lease_s for r in rows if not r.within_lease]
+    if late:
+        print(f"bench_netns: with --lease {late}, robot 4 was not excluded within the lease "
+              "(a busy machine?)", file=sys.stderr)
+        ok = False
     return 0 if ok else 1
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from fdir.cli.procs.lease import session_lease
 from fdir.cli.scenario.calibrate import resolve_thresholds
 from fdir.cli.scenario.model import load_scenario
 from fdir.netem import netns
@@ -161,11 +162,12 @@ def _pull_cable(t: NsTeam, w: Watch, robot: int, teammates: Sequence[int],
         assert at is not None, (i, _why(t, w))
         after[i] = round(at - cut, 3)
     print(f"robot {robot}'s link down: excluded after {after} s (lease {LEASE} s)")
-    # One lease after its last message (zenoh's), plus what the router takes to drop the
-    # link (at most its keep-alive interval, 0.1 s) and each teammate to confirm the loss
-    # (0.2 s) and act on it (one tick): measured 2.3 s. The bound leaves room for a busy
-    # machine; zenoh's default lease alone is 10 s, and before this the same took 3-3.5 s.
-    assert all(LEASE - 0.5 < a < LEASE + 0.75 for a in after.values()), after
+    # --lease is the deadline for the exclusion: zenoh's session lease is shorter by what
+    # the router's drop, each teammate's confirmation and its next tick take (cli/procs/
+    # lease.py). Not before the session lease: until then nobody can tell a pulled cable
+    # from a quiet one (the lower bound shows that the lease did it, nothing sooner).
+    session = session_lease(LEASE)
+    assert all(session - 0.05 < a < LEASE for a in after.values()), (after, session)
     # Re-formed without it (only that: a realtime team on a busy machine may make more
     # decisions of its own meanwhile, which this test does not judge).
     assert w.wait_for(lambda d: all(robot not in (_robot(d, i).get("members") or [robot])
@@ -216,11 +218,25 @@ def test_paper_experiment_across_seven_hosts_status_inject_a_pulled_cable_refuse
     robot = {p.name: p for p in t.procs.procs}
     assert robot["robot 4"].popen.wait(40) == 3, robot["robot 4"].tail()
     log4 = robot["robot 4"].log()
-    assert "holding until it is back" in log4
+    # It knew it was the one cut off (nothing came: no measurement, no estimate) and held
+    # long before its own session noticed (the router's lease): no verdict on the others.
+    assert re.search(r"robot 4: cut off from the team at t=[\d.]+: no measurement and no "
+                     r"teammate's estimate for 1\.\d s", log4), log4
+    decided = {(int(a), int(b)) for a, b in _ISOLATES.findall(log4)}
+    assert decided == {(4, FAULTY)}, (decided, log4)
     assert re.search(r"robots \[1, 2, 3, 5\] excluded it while it was cut off: refused "
                      r"\(rejoin rule 'refuse'\); leaving the team", log4), log4
     assert w.wait_for(lambda d: all(_robot(d, i).get("members") == [1, 2, 3]
                                     for i in (1, 2, 3)), 20), _why(t, w)
+
+    # Its process started again on its host (its own command line): a new process of a
+    # running team, which excluded it; the same rule refuses it, and it says why.
+    again = t.start("robot 4 restarted", "r4", command("fdir agent", SCENARIO=str(
+        scenarios["refuse"]), ROUTER=router, ID="4"))
+    assert again.popen.wait(60) == 3, again.tail()
+    assert re.search(r"robot 4: restarted as a new process of a running team, but robots "
+                     r"\[[\d, ]+\] excluded it when its old process went: refused \(rejoin "
+                     r"rule 'refuse'\); leaving the team", again.log()), again.log()
 
     # A fault through the router: the plant acts on it (its Truth shows phi_3 on).
     [(irc, iout, ierr)] = t.run("router", command("fdir inject", ROUTER=router))
@@ -280,3 +296,38 @@ def test_two_routers_a_pulled_cable_and_the_robot_rejoins(
 
     _down(t, "sitea", a, ["plant", *(f"robot {i}" for i in range(1, 6))])
     assert sorted(p.name for p in t.procs.running()) == ["router A", "router B", "watch"]
+
+    # The same hosts as a lockstep team (each step waits for the plant's measurement and
+    # every neighbour's estimate): robot 4's cable pulled mid-run. Its teammates exclude it
+    # through its token and step on without it; robot 4 itself, once its session notices
+    # (the link is back: its router closed its side), says that a lockstep team cannot go on
+    # without the plant and stops (exit 4) instead of waiting forever.
+    def lockstep(argv: list[str]) -> list[str]:
+        assert "--until-stopped" in argv
+        return [*(x for x in argv if x != "--until-stopped"), "--mode", "lockstep"]
+
+    sc_path = str(scenarios["rejoin"])
+    t.start("lockstep plant", "plant", lockstep(command("fdir plant", SCENARIO=sc_path,
+                                                        ROUTER=b)))
+    for i, router in {1: a, 2: a, 3: a, 4: b, 5: b}.items():
+        t.start(f"lockstep robot {i}", f"r{i}", lockstep(command(
+            "fdir agent", SCENARIO=sc_path, ROUTER=router, ID=str(i))))
+    # (the last Status of each robot of the team before stays in the view until a new one)
+    old = {i: float(_counters(w.last, i).get("t") or 0) for i in range(1, 6)}
+    assert w.wait_for(lambda d: _running(d) and all(
+        1.0 < float(_counters(d, i).get("t") or 0) < old[i] for i in range(1, 6)), 60), \
+        _why(t, w)
+    t.lab.link("r4", up=False)
+    assert w.wait_for(lambda d: all(4 in (_robot(d, i).get("isolated") or ()) and float(
+        _counters(d, i).get("t") or 0) > float(_counters(d, 4).get("t") or 0) + 0.5
+        for i in (1, 2, 3)), 30), _why(t, w)
+    t.lab.link("r4", up=True)
+    robot = {p.name: p for p in t.procs.procs}
+    r4 = robot["lockstep robot 4"]
+    assert r4.popen.wait(30) == 4, r4.tail()
+    assert re.search(r"robot 4: lost the plant at step \d+ \(t=[\d.]+\): "
+                     r"this host is cut off, or the plant stopped; a lockstep team cannot go "
+                     r"on without it", r4.log()), r4.log()
+    for i in (1, 2, 3):
+        assert "robot 4 went silent (liveliness lost)" in robot[f"lockstep robot {i}"].log()
+    _down(t, "sitea", a, ["lockstep plant", *(f"lockstep robot {i}" for i in (1, 2, 3, 5))])

@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import os
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 from fdir.cli.launch import remote as rm
@@ -101,6 +102,33 @@ def test_lease_setting_reaches_the_zenoh_config() -> None:
     assert mine.get_json("transport/link/tx/keep_alive") == "8"
     with pytest.raises(ValueError):
         ZenohSettings(lease=0.0)
+
+
+def test_a_host_lease_is_the_deadline_of_its_exclusion() -> None:
+    """``fdir agent|plant --lease L``: zenoh's session lease is L minus what the router's
+    close, a teammate's confirmation and its tick take, so the exclusion lands within L
+    (tests/test_netns_team.py measures it); a router's --lease stays zenoh's own."""
+    from fdir.cli.commands import app
+    from fdir.cli.procs.agent import QUICK_LOSS_S
+    from fdir.cli.procs.lease import MARGIN_S, MIN_LEASE_S, session_lease
+    from typer.testing import CliRunner
+
+    assert MARGIN_S >= 0.1 + QUICK_LOSS_S + 0.01  # keep-alive interval, confirmation, a tick
+    assert session_lease(2.0) == pytest.approx(2.0 - MARGIN_S)
+    assert session_lease(MIN_LEASE_S) >= MARGIN_S
+    with pytest.raises(ValueError, match="at least"):
+        session_lease(MIN_LEASE_S - 0.01)
+    res = CliRunner().invoke(app, ["agent", "--id", "1", "--scenario", "team", "--lease",
+                                   "0.5"])
+    assert res.exit_code == 2, res.output
+    from fdir.cli.commands.proc import _spec
+    from fdir.cli.procs.runspec import Mode
+
+    rs = _spec(spec=None, scenario=Path("team"), team=T, connect=None, mode=Mode.REALTIME,
+               speed=1.0, seed=None, robots=None, topology=None, zenoh_config=None,
+               allow_remote=False, until_stopped=True, lease=2.0)
+    assert rs.zenoh.lease == pytest.approx(2.0 - MARGIN_S)
+    assert rs.zenoh.to_config().get_json("transport/link/tx/lease") == "1500"
 
 
 @pytest.mark.timeout(60)

@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 from fdir.agents.topology import TopologyKind
+from fdir.cli.procs.lease import MARGIN_S, MIN_LEASE_S, session_lease
 from fdir.cli.procs.runspec import Mode, RunSpec
 from fdir.cli.scenario.model import ScenarioError, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
@@ -67,10 +68,16 @@ def _with_credentials(rs: RunSpec, path: Path | None, tls: bool = False) -> RunS
     zs = rs.zenoh.model_copy(update={"extra": {**rs.zenoh.extra, **extra}})
     return rs.model_copy(update={"zenoh": zs})
 LeaseOpt = Annotated[float | None, typer.Option(
+    "--lease", min=MIN_LEASE_S, max=3600,
+    help="seconds within which the team has excluded this host once it goes silent (its "
+         "cable pulled): zenoh's session lease is set that much shorter that its router's "
+         f"drop and each teammate's confirmation fit in ({MARGIN_S:g} s); without it, "
+         "zenoh's 10 s session lease, and the exclusion about 0.3 s after it")]
+RouterLeaseOpt = Annotated[float | None, typer.Option(
     "--lease", min=0.1, max=3600,
-    help="seconds of silence after which a link counts as down (zenoh's lease, 10 s by "
-         "default); it is announced to the other end: a process with --lease 2 whose cable "
-         "is pulled loses its tokens at its router 2 s after its last message")]
+    help="seconds of silence after which this router's links count as down at the other "
+         "end (zenoh's session lease, 10 s by default; a host's own --lease decides when "
+         "this router drops it)")]
 
 
 def _spec(
@@ -105,7 +112,7 @@ def _spec(
             connect=tuple(connect or ()),
             config_file=zenoh_config,
             allow_remote=allow_remote,
-            lease=lease,
+            lease=None if lease is None else session_lease(lease),
         )
     except (ScenarioError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -209,7 +216,7 @@ def router(
                       ] = None,
     connect: Annotated[list[str] | None, typer.Option(
         "--connect", help="another router to join (repeatable): a team over two sites")] = None,
-    lease: LeaseOpt = None,
+    lease: RouterLeaseOpt = None,
     tls: Annotated[bool, typer.Option(
         "--tls", help="with --secure: listen on tls/ only (default tls/127.0.0.1:7447) and "
         "require a certificate of the team's CA from every process (mutual TLS); the "

@@ -44,6 +44,7 @@ from fdir.cli.procs.base import (
     run_process,
     team_epoch,
 )
+from fdir.cli.procs.lease import CONFIRM_S
 from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.record.trace import RobotTrace, est_every, used_steps
@@ -78,10 +79,14 @@ FloatArray = NDArray[np.float64]
 EventKind = Literal["isolate", "resize", "local_fault", "refused", "rejoined", "cut_off",
                     "ambiguous", "unconfirmed", "excluded", "cut", "healed"]
 EXIT_REFUSED = 3
+EXIT_CUT_OFF = 4  # lockstep: lost the plant mid-run (cut off, or the plant stopped)
 QUERY_TRIES = 3  # ... asked again while a teammate whose token is up has not answered
 # A teammate's token gone while the plant's is up counts as gone after this long: the
 # burst of undeclarations of a router restart (the plant's among them) takes milliseconds.
-QUICK_LOSS_S = 0.2
+# It is part of what --lease covers (cli/procs/lease.py).
+QUICK_LOSS_S = CONFIRM_S
+# Realtime: neither a measurement nor any neighbour's estimate for this long: cut off.
+CUT_OFF_S = 1.0
 # After it rejoined, a neighbour's estimate without its block is one sent before that
 # neighbour took it back (its first new estimate has to reach them), for this long.
 REJOIN_WINDOW_S = 3.0
@@ -123,6 +128,7 @@ class AgentProcess(ProcessBase):
         self.plant_gone: float | None = None  # wall time the plant's token went
         self.plant_losses = 0  # times it went (a loss and a return between two ticks count)
         self.refused = False  # excluded while cut off: the rejoin rule keeps this robot out
+        self.cut_off = False  # lockstep: lost the plant mid-run, stopped (EXIT_CUT_OFF)
         self.rule = spec.scenario.team.rejoin
         self.rejoins = 0  # times this robot was excluded, came back and was re-admitted
         self._rejoin_at: float | None = None  # agreed: re-initialise at this step's time
@@ -138,6 +144,12 @@ class AgentProcess(ProcessBase):
         self._meas_box: Mailbox | None = None  # realtime: the newest measurement, read per tick
         self._ids: tuple[int, ...] = ()  # the ids of the last Measurements, and our row in them
         self._at = -1
+        # Realtime: nothing new (measurement, estimate) this long means this host is cut off
+        # (see _quiet_for); before a teammate's silence verdict (silence_s) would come.
+        silence = sc.detection.silence_s
+        self.cut_off_s = min(CUT_OFF_S, silence / 2) if silence > 0 else CUT_OFF_S
+        self._mark: tuple[int, int] = (-1, -1)
+        self._fresh_at = self._tick_at = time.monotonic()
 
     # ------------------------------------------------------------------ callbacks
     def _row(self, msg: Measurements) -> FloatArray | None:
@@ -408,19 +420,26 @@ class AgentProcess(ProcessBase):
         while (forever or k < steps) and not self.stop:
 
             def ready(k: int = k) -> bool:
-                return self.stop or (k in meas
-                                     and emu.has_step(k, self._waiting(brain.neighbours, k)))
+                # (lockstep; realtime does not wait) A plant's token that went, even for a
+                # moment, means measurements lost: the step would wait forever.
+                return self.stop or bool(self.plant_losses) or (
+                    k in meas and emu.has_step(k, self._waiting(brain.neighbours, k)))
 
             await clock.wait_step(k, ready, self.waker)
             if self.stopping():
                 break
+            if lockstep and self.plant_losses:
+                self._lost_lockstep(transport, brain, event_key, k)
+                break
             t = self.t = k * dt
-            if not lockstep and self.plant_losses > losses_handled:
+            quiet = None if lockstep else self._quiet_for()
+            if not lockstep and (self.plant_losses > losses_handled or quiet is not None):
                 # Also when the link came back before this tick: the team may have
                 # excluded this robot meanwhile, so it asks.
                 losses_handled = self.plant_losses
-                if not await self._hold_while_cut_off(transport, brain, event_key, t):
+                if not await self._hold_while_cut_off(transport, brain, event_key, t, quiet):
                     break
+                losses_handled = self.plant_losses  # (a loss while it held: asked already)
                 assert isinstance(clock, RealtimeClock)
                 k = max(k, int(clock.now() / dt))  # no burst of catch-up ticks
                 if self._rejoin_at is not None:
@@ -589,6 +608,23 @@ class AgentProcess(ProcessBase):
             transport.publish(keys.report(team, i), report)
             await self.linger()
 
+    def _lost_lockstep(self, transport: Transport, brain: Brain, event_key: str, k: int
+                       ) -> None:
+        """Lockstep, the plant's token went (at step ``k``): this host's link (or its
+        router) is down, or the plant stopped. A lockstep step waits for the plant's
+        measurement and its neighbours' estimates, and what they sent meanwhile is lost (a
+        lockstep team has no plant resume nor rejoin): say so and stop
+        (:data:`EXIT_CUT_OFF`) rather than wait forever."""
+        t = k * self.spec.scenario.dt
+        _log.error("robot %d: lost the plant at step %d (t=%.2f): this host is cut off, or "
+                   "the plant stopped; a lockstep team cannot go on without it (each step "
+                   "waits for the plant's measurement): stopping", self.robot, k, t)
+        self._event(transport, event_key, "cut_off", self.robot, t, brain.members,
+                    "lockstep")
+        self.cut_off = self.stop = True
+        transport.publish(keys.status(self.spec.team, self.robot),
+                          self._status(brain, transport, k, t))
+
     def _force(self, brain: Brain, transport: Transport, event_key: str, robot: int,
                t: float) -> None:
         """A drill: isolate ``robot`` now as if (24) had held; reported like any isolation
@@ -611,20 +647,59 @@ class AgentProcess(ProcessBase):
         trace.start(x0)
         return trace
 
+    def _quiet_for(self) -> float | None:
+        """(realtime, once a tick) How long nothing has come, neither a measurement nor any
+        neighbour's estimate, if that is :attr:`cut_off_s` or more (else None): this
+        host's own link (or its router) is down. It notices that long before its session
+        does (the router's lease): a plant that lags, or teammates that go, leave the
+        other source. A tick that comes late by half of it does not count (this process
+        was the one held up: what it has not read yet is no silence)."""
+        self._take_meas()
+        mark = (self.latest_step, max(self.inbox.newest.values(), default=-1))
+        now = time.monotonic()
+        if mark != self._mark or now - self._tick_at > self.cut_off_s / 2:
+            self._mark, self._fresh_at = mark, now
+        self._tick_at = now
+        quiet = now - self._fresh_at
+        return quiet if quiet >= self.cut_off_s else None
+
+    async def _until_back(self, quiet: float | None) -> None:
+        """Wait until the plant's token is up (``quiet``: and a measurement newer than the
+        last one has come: this host's link is back), or told to stop."""
+        pause = self.spec.scenario.dt / self.spec.speed
+        step = self.latest_step
+        while not self.stop:
+            await self.waker.wait(lambda: self.stop or self.plant_gone is None)
+            if self.stop or quiet is None:
+                return
+            self._take_meas()
+            if self.latest_step > step:
+                return
+            await asyncio.sleep(pause)
+
     async def _hold_while_cut_off(
-        self, transport: Transport, brain: Brain, event_key: str, t: float
+        self, transport: Transport, brain: Brain, event_key: str, t: float,
+        quiet: float | None = None
     ) -> bool:
-        """The plant's token went: this host is cut off (its teammates' tokens went with
-        it, which is no reason to exclude them), the router restarted, or the plant
-        stopped. Hold (no step) until it is back; then ask the teammates whether they
+        """This host is cut off (its teammates' tokens went with it, which is no reason to
+        exclude them), the router restarted, or the plant stopped: the plant's token went,
+        or (``quiet``) nothing at all has come for that long. Hold (no step: no input, no
+        decision about anyone) until it is back; then ask the teammates whether they
         excluded this robot meanwhile, and apply the rejoin rule. False: leave the team
         (refused, or stopped)."""
         i = self.robot
-        _log.warning(
-            "robot %d: lost the plant (and %d teammates) at t=%.2f: this host is cut off, "
-            "or the plant stopped; holding until it is back%s",
-            i, len(self.gone), t, "" if self.plant_gone is not None else " (it is)",
-        )
+        if quiet is not None:
+            _log.warning(
+                "robot %d: cut off from the team at t=%.2f: no measurement and no "
+                "teammate's estimate for %.1f s (this host's link or its router is down); "
+                "holding (no step, no verdict on its teammates) until the link is back",
+                i, t, quiet)
+        else:
+            _log.warning(
+                "robot %d: lost the plant (and %d teammates) at t=%.2f: this host is cut off, "
+                "or the plant stopped; holding until it is back%s",
+                i, len(self.gone), t, "" if self.plant_gone is not None else " (it is)",
+            )
         self._event(transport, event_key, "cut_off", i, t, brain.members)
         k = round(t / self.spec.scenario.dt)
         self.holding = True  # said in the status (plant_down, holding) before it waits
@@ -632,12 +707,12 @@ class AgentProcess(ProcessBase):
         # waiting on a full queue (real time), so one sent once can be lost.
         self._status_beat(transport, brain, k, t)
         try:
-            await self.waker.wait(lambda: self.stop or self.plant_gone is None)
+            await self._until_back(quiet)
             if self.stop:
                 return False
             # Not a step on the measurement from before the hold: its input would move the
             # local observer (16) away from a body that has not moved.
-            if not self.lockstep and not await self._measurement_after(self.latest_step,
+            if quiet is None and not await self._measurement_after(self.latest_step,
                                                                        RECONNECT_GRACE_S):
                 _log.warning("robot %d: no measurement newer than step %d within %g s of "
                              "the plant's return (a plant that could not resume the team?): "
@@ -651,6 +726,7 @@ class AgentProcess(ProcessBase):
         finally:
             self.holding = False
             self._stop_beat()
+            self._fresh_at = self._tick_at = time.monotonic()
         self.back.clear()
         return await self._return(transport, brain, event_key, t, infos, "the link is back",
                                   "while it was cut off")
@@ -882,7 +958,8 @@ class AgentProcess(ProcessBase):
 def main(spec: RunSpec, robot: int) -> int:
     """Entry point of ``fdir agent``: run until done, stopped, SIGTERM or SIGINT. Exit code
     0, or :data:`EXIT_REFUSED` when the team refused this robot back after its link was
-    down or its process was restarted."""
+    down or its process was restarted, or :data:`EXIT_CUT_OFF` when a lockstep robot lost
+    the plant mid-run."""
     proc = AgentProcess(spec, robot)
     code = run_process(proc)
-    return EXIT_REFUSED if proc.refused else code
+    return EXIT_REFUSED if proc.refused else EXIT_CUT_OFF if proc.cut_off else code
