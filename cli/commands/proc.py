@@ -155,7 +155,8 @@ def agent(
     """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped.
     Started while its team runs (after its old process died), it joins the running team.
     Exit code 3: its link was down or its process was restarted, the team excluded it
-    meanwhile and refused it back (the scenario's rejoin rule)."""
+    meanwhile and refused it back (the scenario's rejoin rule). Exit code 4: a lockstep
+    robot lost the plant mid-run (its link was down, or the plant stopped)."""
     options = dict(locals())
     del options["robot"], options["credentials"], options["tls"]
     rs = _with_credentials(_spec(**options), credentials, tls).with_thresholds()
