@@ -126,12 +126,16 @@ class NsTeam:
 
     def watch(self, host: str, router: str, team: str = "lab") -> Watch:
         """``fdir status`` as the README has it, through ``router`` (an address), with
-        ``--watch --json``, run on ``host``."""
+        ``--watch --json``, run on ``host`` (for ``team``: the README's is "lab").
+        :attr:`watched` is the first one started."""
         base = command("fdir status", ROUTER=router)
-        assert base[-2:] == ["--team", team], base
-        p = self.start("watch", host, [*base, "--watch", "--json"], pipe=True, nice=0)
-        self.watched = Watch(p, LineReader(p.popen))
-        return self.watched
+        assert base[-2:] == ["--team", "lab"], base
+        name = "watch" if team == "lab" else f"watch {team}"
+        p = self.start(name, host, [*base[:-1], team, "--watch", "--json"], pipe=True, nice=0)
+        w = Watch(p, LineReader(p.popen))
+        if self.watched is None:
+            self.watched = w
+        return w
 
     def run(self, host: str, *argvs: Sequence[str], timeout: float = 60.0
             ) -> list[tuple[int, str, str]]:
