@@ -70,9 +70,9 @@ def _with_credentials(rs: RunSpec, path: Path | None, tls: bool = False) -> RunS
 LeaseOpt = Annotated[float | None, typer.Option(
     "--lease", min=MIN_LEASE_S, max=3600,
     help="seconds within which the team has excluded this host once it goes silent (its "
-         "cable pulled): zenoh's session lease is set that much shorter that its router's "
-         f"drop and each teammate's confirmation fit in ({MARGIN_S:g} s); without it, "
-         "zenoh's 10 s session lease, and the exclusion about 0.3 s after it")]
+         f"cable pulled): zenoh's session lease is set {MARGIN_S:g} s shorter, so that its "
+         "router's drop and each teammate's confirmation fit in; without it, zenoh's 10 s "
+         "session lease applies, and the exclusion comes about 0.3 s after it")]
 RouterLeaseOpt = Annotated[float | None, typer.Option(
     "--lease", min=0.1, max=3600,
     help="seconds of silence after which this router's links count as down at the other "
