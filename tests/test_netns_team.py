@@ -192,7 +192,9 @@ def _down(t: NsTeam, host: str, router: str, expect: Sequence[str], team: str = 
         print(f"lateness p50/p99 ms per robot: {late}, load {os.getloadavg()[0]:.1f}")
     down = command("fdir down", ROUTER=router)
     assert down[-2:] == ["--team", "lab"], down
+    t0 = time.monotonic()
     [(rc, out, err)] = t.run(host, [*down[:-1], team])
+    print(f"fdir down --team {team}: {time.monotonic() - t0:.1f} s")
     assert rc == 0, out + err
     assert "none left" in out, out + err
     for p in t.procs.procs:
