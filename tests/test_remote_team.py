@@ -154,3 +154,39 @@ def test_lab_makes_hosts_on_a_bridge_and_removes_everything() -> None:
     finally:
         assert lab.close() == []
     assert not made & set(netns.namespaces())
+
+
+def test_a_robot_knows_it_is_cut_off_only_when_nothing_comes(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """AgentProcess._quiet_for (once a tick, realtime): cut off once neither a measurement
+    nor any neighbour's estimate came for cut_off_s; either one alone keeps it going, and a
+    tick that came late (this process held up) starts the count again."""
+    from types import SimpleNamespace
+    from typing import cast
+
+    from fdir.cli.procs import agent as ag
+
+    now = [100.0]
+    monkeypatch.setattr("fdir.cli.procs.agent.time", SimpleNamespace(monotonic=lambda: now[0]))
+    p = SimpleNamespace(latest_step=5, inbox=SimpleNamespace(newest={2: 5, 5: 5}),
+                        _mark=(-1, -1), _fresh_at=0.0, _tick_at=0.0, cut_off_s=1.0,
+                        _take_meas=lambda: None)
+    quiet = functools.partial(ag.AgentProcess._quiet_for, cast(ag.AgentProcess, p))
+
+    def ticks(n: int, meas: bool = False, est: bool = False) -> list[float | None]:
+        out = []
+        for _ in range(n):
+            now[0] += 0.01
+            p.latest_step += meas
+            p.inbox.newest[2] += est
+            out.append(quiet())
+        return out
+
+    assert ticks(1) == [None]  # (the first tick marks what has come so far)
+    assert ticks(150, meas=True) == [None] * 150  # teammates silent, the plant talks
+    assert ticks(150, est=True) == [None] * 150  # the plant silent, a neighbour talks
+    got = ticks(100)
+    assert got[:98] == [None] * 98 and got[-1] == pytest.approx(1.0)  # nothing: cut off
+    now[0] += 0.6  # this process was held up longer than half of it: not a silence
+    assert quiet() is None
+    assert ticks(99)[-1] is None and ticks(2)[-1] is not None
