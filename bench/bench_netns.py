@@ -17,7 +17,7 @@ namespace deleted, whatever happens.
 
 Expected: exclusion within the lease, about 0.2 s before it: zenoh's session lease is
 L - 0.5 s, then the router's close (at most its keep-alive interval, 0.1 s), a teammate's
-0.2 s confirmation and a tick; robot 4 holds about 1 s after the pull (nothing came).
+0.2 s confirmation and a tick; robot 4 holds about 2 s after the pull (nothing came).
 
 Each row prints the load average: a busy machine delays every figure.
 """

@@ -237,7 +237,7 @@ def test_paper_experiment_across_seven_hosts_status_inject_a_pulled_cable_refuse
     # It knew it was the one cut off (nothing came: no measurement, no estimate) and held
     # long before its own session noticed (the router's lease): no verdict on the others.
     assert re.search(r"robot 4: cut off from the team at t=[\d.]+: no measurement and no "
-                     r"teammate's estimate for 1\.\d s", log4), log4
+                     r"teammate's estimate for \d\.\d s", log4), log4
     decided = {(int(a), int(b)) for a, b in _ISOLATES.findall(log4)}
     assert decided == {(4, FAULTY)}, (decided, log4)
     assert re.search(r"robots \[1, 2, 3, 5\] excluded it while it was cut off: refused "

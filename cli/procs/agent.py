@@ -85,8 +85,10 @@ QUERY_TRIES = 3  # ... asked again while a teammate whose token is up has not an
 # burst of undeclarations of a router restart (the plant's among them) takes milliseconds.
 # It is part of what --lease covers (cli/procs/lease.py).
 QUICK_LOSS_S = CONFIRM_S
-# Realtime: neither a measurement nor any neighbour's estimate for this long: cut off.
-CUT_OFF_S = 1.0
+# Realtime: neither a measurement nor any neighbour's estimate for this long: cut off. (At
+# 1 s, a robot of a team on a machine at load 30 once held at its start for nothing, and its
+# halt disturbed the team: a false hold costs more than the stale steps it saves.)
+CUT_OFF_S = 2.0
 # After it rejoined, a neighbour's estimate without its block is one sent before that
 # neighbour took it back (its first new estimate has to reach them), for this long.
 REJOIN_WINDOW_S = 3.0
@@ -145,9 +147,9 @@ class AgentProcess(ProcessBase):
         self._ids: tuple[int, ...] = ()  # the ids of the last Measurements, and our row in them
         self._at = -1
         # Realtime: nothing new (measurement, estimate) this long means this host is cut off
-        # (see _quiet_for); before a teammate's silence verdict (silence_s) would come.
+        # (see _quiet_for); before its own silence verdict (silence_s) would come.
         silence = sc.detection.silence_s
-        self.cut_off_s = min(CUT_OFF_S, silence / 2) if silence > 0 else CUT_OFF_S
+        self.cut_off_s = min(CUT_OFF_S, silence * 2 / 3) if silence > 0 else CUT_OFF_S
         self._mark: tuple[int, int] = (-1, -1)
         self._fresh_at = self._tick_at = time.monotonic()
 
