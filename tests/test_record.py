@@ -33,6 +33,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 from typer.testing import CliRunner
 
+from tests._layout import THREE_D_SCHEMAS, check_value, layout_refs, load_layout
 from tests._short import short_experiment, short_sim
 
 runner = CliRunner()
@@ -103,6 +104,38 @@ def test_mcaps_own_reader_reads_every_message_with_its_schema(
     assert [a.name for a in summary.attachment_indexes] == [ARRAYS]
     names = {s.name for s in summary.schemas.values()}
     assert {"foxglove.SceneUpdate", "foxglove.PosesInFrame"} <= names
+
+
+@pytest.mark.parametrize("name", ["experiment", "sim"])
+def test_the_foxglove_layout_reads_channels_the_recording_has(
+        recorded: dict[str, tuple[Path, dict[str, Any]]], name: str) -> None:
+    """Every topic a panel of the shipped layout uses is a channel of the recording, with the
+    schema that panel draws (3D: foxglove.SceneUpdate / PosesInFrame); every Plot and State
+    Transitions path is a field of that channel's schema, and a message mid-run gives it a
+    value of the kind the panel draws (a number; a scalar). The layout is `fdir layout
+    FILE.mcap`'s (for the recording's team); the shipped one is the paper experiment's. The
+    live server: see tests/test_record_foxglove.py."""
+    mcap, _printed = recorded[name]
+    assert _run(["layout", "paper_experiment"]) == json.dumps(load_layout(), indent=1) + "\n"
+    refs = layout_refs(json.loads(_run(["layout", str(mcap)])))
+    assert {r.panel.split("!")[0] for r in refs} == {"3D", "Plot", "StateTransitions",
+                                                    "RawMessages"}
+    with open(mcap, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        channels = {c.topic: c for c in summary.channels.values()}
+        schemas = {c.topic: summary.schemas[c.schema_id] for c in channels.values()}
+        msgs: dict[str, list[dict[str, Any]]] = {}
+        for _s, ch, m in reader.iter_messages(topics=sorted({r.topic for r in refs})):
+            msgs.setdefault(ch.topic, []).append(json.loads(m.data))
+    for ref in refs:
+        assert ref.topic in channels, ref
+        if ref.panel.startswith("3D"):
+            assert schemas[ref.topic].name in THREE_D_SCHEMAS, ref
+        assert msgs.get(ref.topic), f"{ref.topic}: no message"
+        mid = msgs[ref.topic][len(msgs[ref.topic]) // 2]
+        check_value(ref, json.loads(schemas[ref.topic].data), mid)
 
 
 def test_replay_of_an_inprocess_run_reproduces_it(

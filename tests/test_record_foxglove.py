@@ -1,5 +1,6 @@
 """Multi-process: a Foxglove WebSocket client subscribes to `fdir up --foxglove` and receives
-the robots' poses and residuals; the same session, recorded with `--record`, replays.
+the robots' poses and residuals, and every channel the shipped layout's panels use, with the
+fields they draw; the same session, recorded with `--record`, replays.
 
 Readiness is the line `fdir up` prints once the server listens; the client then waits for
 the server's advertisements and for a message on each subscribed channel (never a sleep).
@@ -26,6 +27,7 @@ from fdir.cli.record import schema as sch
 from fdir.cli.record.recording import read_mcap
 from fdir.cli.record.replay import replay
 
+from tests._layout import THREE_D_SCHEMAS, check_value, layout_refs, load_layout
 from tests.test_team_cli import TeamEnv, _kill_everything, team_env  # noqa: F401
 
 pytestmark = pytest.mark.multiprocess
@@ -49,7 +51,9 @@ def _wait_line(p: subprocess.Popen[bytes], needle: bytes, timeout: float) -> byt
     return buf
 
 
-async def _client(port: int, want: list[str], timeout: float) -> dict[str, dict[str, Any]]:
+async def _client(port: int, want: list[str], timeout: float
+                  ) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    """The first message on each of ``want``, and every channel the server advertised."""
     got: dict[str, dict[str, Any]] = {}
     async with websockets.connect(
         f"ws://127.0.0.1:{port}", subprotocols=[websockets.Subprotocol("foxglove.sdk.v1"),
@@ -79,7 +83,7 @@ async def _client(port: int, want: list[str], timeout: float) -> dict[str, dict[
                     if topic is not None:
                         got.setdefault(topic, json.loads(raw[13:]) | {
                             "_schema": channels[topic]["schemaName"]})
-    return got
+    return got, channels
 
 
 @pytest.mark.timeout(180)
@@ -95,8 +99,18 @@ def test_foxglove_client_receives_poses_and_residuals(team_env: TeamEnv,  # noqa
     try:
         line = _wait_line(p, b"foxglove: serving on ws://127.0.0.1:", 90.0)
         port = int(line.split(b"ws://127.0.0.1:")[1].split()[0])
-        want = [sch.T_POSES, sch.t_residuals(1), sch.T_SCENE]
-        got = asyncio.run(_client(port, want, 60.0))
+        # The layout's topics (tests/_layout.py), the shipped one: the team is the paper's.
+        refs = layout_refs(load_layout())
+        want = sorted({r.topic for r in refs if "/robot/" not in r.topic or "/robot/1/" in r.topic}
+                      | {sch.T_POSES, sch.t_residuals(1), sch.T_SCENE})
+        want = [t for t in want if t != sch.T_EVENTS]  # events come only with an isolation
+        got, channels = asyncio.run(_client(port, want, 60.0))
+        for ref in refs:  # every panel's topic is served, with its schema; robot 1's paths
+            assert ref.topic in channels, ref
+            if ref.panel.startswith("3D"):
+                assert channels[ref.topic]["schemaName"] in THREE_D_SCHEMAS, ref
+            if ref.topic in got:
+                check_value(ref, json.loads(channels[ref.topic]["schema"]), got[ref.topic])
         poses = got[sch.T_POSES]
         assert poses["_schema"] == "foxglove.PosesInFrame"
         assert len(poses["poses"]) == 5

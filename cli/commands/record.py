@@ -155,14 +155,21 @@ def report_cmd(
 
 @app.command("layout")
 def layout_cmd(
+    source: Annotated[str | None, typer.Argument(
+        help="a scenario (name or .toml) or a recording (.mcap): the layout for its team; "
+             "default: the paper's experiment (robot 5 faulty, robot 3 healthy)")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="write the layout to this file")
                    ] = None,
 ) -> None:
-    """The Foxglove layout for fdir's channels (3D team, residual plots, members, events):
-    import it in Foxglove (Layouts > Import) with a recording or `fdir up --foxglove`."""
+    """The Foxglove layout for fdir's channels (3D team, residual plots about the faulty and
+    a healthy robot, members, events): import it in Foxglove (Layouts > Import) with a
+    recording or `fdir up --foxglove`."""
     from importlib import resources
 
-    text = (resources.files("fdir.cli.record") / "foxglove_layout.json").read_text("utf-8")
+    if source is None:
+        text = (resources.files("fdir.cli.record") / "foxglove_layout.json").read_text("utf-8")
+    else:
+        text = json.dumps(_layout_for(source), indent=1) + "\n"
     if out is None:
         sys.stdout.write(text)
         return
@@ -171,3 +178,25 @@ def layout_cmd(
     except OSError as exc:
         raise _fail(f"cannot write {out}: {exc}") from None
     typer.echo(str(out))
+
+
+def _layout_for(source: str) -> dict[str, Any]:
+    from fdir.cli.record.layout import foxglove_layout, robots_to_show
+    from fdir.cli.record.recording import RecordingError, read_meta, scenario_faults
+    from fdir.cli.scenario.model import ScenarioError, load_scenario, validate_scenario
+
+    try:
+        if source.endswith(".mcap"):
+            if not Path(source).is_file():
+                raise _fail(f"{source}: no such file", 2)
+            meta = read_meta(source)
+            if "scenario" not in meta:
+                raise _fail(f"{source}: the recording names no scenario")
+            sc = validate_scenario(meta["scenario"], source=f"{source} (scenario)")
+        else:
+            sc = load_scenario(source)
+    except (RecordingError, ScenarioError) as exc:
+        raise _fail(str(exc), 2) from None
+    faults = [(int(f["robot"]), str(f["expect"])) for f in scenario_faults(sc)]
+    faulty, healthy = robots_to_show(sc.ids, faults)
+    return foxglove_layout(sc.ids, faulty, healthy)

@@ -7,7 +7,8 @@ up` holds) and logs, on the recording's topics and schemas (cli/record/schema.py
   ``/fdir/team/scene``;
 - from each robot's Status (``status_hz``): ``/fdir/robot/<i>/residuals`` (the norms are the
   status's residual/threshold ratios times the thresholds (28) the bridge computes from the
-  run's spec), and ``/fdir/links``;
+  run's spec), ``/fdir/robot/<i>/state`` (its members only: a Status carries no x, u, phi),
+  and ``/fdir/links``;
 - from each robot's Events: ``/fdir/events``.
 
 The server is foxglove-sdk's (on 127.0.0.1 only). Zenoh callbacks only build a small dict and
@@ -136,10 +137,12 @@ class FoxgloveBridge:
                 sink.channel(topic, schema)
             for i in self.ids:
                 sink.channel(sch.t_residuals(i), sch.RESIDUALS)
+                sink.channel(sch.t_state(i), sch.ROBOT_STATE)
         self._schemas: dict[str, dict[str, Any]] = {
             sch.T_POSES: sch.POSES_IN_FRAME, sch.T_DESIRED: sch.POSES_IN_FRAME,
             sch.T_SCENE: sch.SCENE_UPDATE, sch.T_EVENTS: sch.EVENT, sch.T_LINKS: sch.LINKS,
             **{sch.t_residuals(i): sch.RESIDUALS for i in self.ids},
+            **{sch.t_state(i): sch.ROBOT_STATE for i in self.ids},
         }
         team = spec.team
         self._subs = [
@@ -195,6 +198,9 @@ class FoxgloveBridge:
         self._log(sch.t_residuals(msg.robot), t, {
             "t": t, "robot": msg.robot, "robots": list(self.ids), "norm": norm,
             "threshold": thr, "ratio": ratio})
+        self._log(sch.t_state(msg.robot), t, {  # what a Status says of the robot's state
+            "t": t, "robot": msg.robot, "members": list(msg.members),
+            "members_text": sch.members_text(list(msg.members))})
         links = {k: v for k, v in msg.counters.items() if ">" in k}
         if links:
             self._log(sch.T_LINKS, t, {"t": t, "links": links})

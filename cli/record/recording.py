@@ -559,7 +559,8 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
         team = rec.team_at(t)
         members = members_json.get(team)
         if members is None:
-            members = members_json[team] = _ENC.encode(list(team))
+            members = members_json[team] = (f'{_ENC.encode(list(team))},"members_text":'
+                                             f'{_ENC.encode(sch.members_text(team))}')
         ticks.append((repr(t), ns(t), members))
     put = out.put_raw
     for i, tr in rec.robots.items():

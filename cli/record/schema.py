@@ -97,7 +97,17 @@ RESIDUALS = _obj(
 ROBOT_STATE = _obj(
     "fdir.RobotState", t=_num(), robot={"type": "integer"}, x=_NUMS, x_m=_NUMS, u=_NUMS,
     phi=_NUMS, phi_hat=_NUMS, members=_IDS,
+    members_text={"type": "string", "description": "the members as one value, e.g. '1 2 3 4' "
+                  "(Foxglove's State Transitions panel shows scalars only, not arrays)"},
 )
+ROBOT_STATE["description"] = (
+    "Live (fdir up --foxglove) only t, robot, members and members_text: a live robot's "
+    "Status carries no x, x_m, u or phi.")
+
+
+def members_text(members: tuple[int, ...] | list[int]) -> str:
+    """A team as one string value (the ``members_text`` field)."""
+    return " ".join(str(m) for m in members)
 ESTIMATE = _obj(
     "fdir.Estimate", t=_num(), robot={"type": "integer"}, robots=_IDS,
     x_hat=_arr(_NUMS), error=_NUMS,

@@ -20,6 +20,7 @@ from typing import Any
 import matplotlib
 import numpy as np
 from fdir.agents.formation import CentroidPath
+from fdir.cli.record.layout import robots_to_show
 from fdir.cli.record.recording import Recording
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
@@ -51,20 +52,17 @@ def _fault_times(rec: Recording) -> list[tuple[float, int]]:
 
 def faulty_robot(rec: Recording) -> int | None:
     """The robot the paper's residual figure is about: the first isolated-to-be, else the
-    first faulty one."""
-    iso = [int(f["robot"]) for f in rec.faults if f.get("expect") == "isolate"]
-    if iso:
-        return iso[0]
-    any_f = [int(f["robot"]) for f in rec.faults]
-    return any_f[0] if any_f else None
+    first faulty one (the same as the Foxglove layout's, cli/record/layout.py)."""
+    return robots_to_show(rec.ids, _faults(rec))[0]
 
 
 def healthy_robot(rec: Recording) -> int:
-    bad = {int(f["robot"]) for f in rec.faults}
-    ok = [i for i in rec.ids if i not in bad]
-    if 3 in ok:
-        return 3  # the paper's Fig. 6 shows robot 3
-    return ok[0] if ok else rec.ids[0]
+    """Robot 3 if healthy (the paper's Fig. 6 shows it), else the first healthy one."""
+    return robots_to_show(rec.ids, _faults(rec))[1]
+
+
+def _faults(rec: Recording) -> list[tuple[int, str]]:
+    return [(int(f["robot"]), str(f.get("expect"))) for f in rec.faults]
 
 
 def _mark_faults(ax: Axes, rec: Recording, label: bool = True) -> None:
