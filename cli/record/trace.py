@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import array
 import itertools
-from collections.abc import Mapping
+import operator
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, TypeVar, get_args
 
@@ -198,6 +199,11 @@ class RobotTrace:
         return out
 
 
+_JOIN: Callable[[list[Any]], bytes] = b"".join  # arrays' buffers (ndarray is not typed a Buffer)
+_RESIDUAL = operator.attrgetter("last_residual")
+_PHI_HAT = operator.attrgetter("phi_hat")
+
+
 def used_steps(received: Mapping[int, EstimateLike]) -> dict[int, int]:
     """The wire step of each estimate a robot is about to use (a process's snapshot)."""
     return {j: e.step for j, e in received.items() if isinstance(e, YHat)}
@@ -239,21 +245,20 @@ class RunTrace:
         self.ids = ids
         self.dim = dim
         self.every = every
-        self.phi = np.full((steps, n, dim), np.nan)
-        # The rows written during the run are filled here, at once: left to np.empty, their
-        # pages would fault in one by one during the run, which costs more (measured: ~0.1
-        # s per 160 s run under load) than this fill.
-        self.x_m = np.full((steps, n, dim), np.nan)  # the plant's measurements
-        self.u = np.full((steps, n, dim), np.nan)  # the inputs the robots sent
+        # One row per step holds the whole team's step, in this order: the plant's
+        # measurements x_m, the inputs u the robots sent, the plant's fault phi, every
+        # brain's phi_hat, then every brain's residual rows (members) one after another.
+        # It is filled here, at once: left to np.empty, its pages would fault in one by one
+        # during the run, which costs more (measured: ~0.1 s per 160 s run under load).
+        nd = n * dim
+        self._row = np.full((steps, 4 * nd + n * n * dim), np.nan)
+        self._views()
+        self._stride = self._row.shape[1] * 8  # bytes per step
+        self._head = 4 * nd * 8  # bytes of a row before its residual rows
+        self._nbytes = self._head  # bytes of a row in the current layout
         self.links: list[tuple[float, dict[str, dict[str, int]]]] = []
-        # Team-wide rows: every brain's residual rows (members) one after another, its
-        # phi_hat, its x_hat at every est_every-th step, the steps of its inbox's senders.
-        self._res = np.full((steps, n * n, dim), np.nan)
-        self._ph = np.full((steps, n * dim), np.nan)
+        # Every est_every-th step: every brain's x_hat (members).
         self._xh = np.full(((steps + every - 1) // every, n * n, dim), np.nan)
-        self._nn, self._nd = n * n, n * dim  # flat views: row k at k * _nn, k * _nd
-        self._res_flat = self._res.reshape(-1, dim)
-        self._ph_flat = self._ph.reshape(-1)
         self._used = array.array("q")  # steps _k0.._k1-1, each robot's senders in order
         self._members: list[tuple[int, ...]] = []  # every brain's members, the current layout
         self._rows = 0  # residual rows of the current layout
@@ -265,6 +270,27 @@ class RunTrace:
         self._brains: list[Brain] = []
         self._inboxes: list[Mapping[int, int]] = []
         self._unnoticed: list[tuple[RobotTrace, Brain]] = []
+
+    def _views(self) -> None:
+        """The team's arrays, as views of the rows' columns; the rows as bytes."""
+        steps, n, d = self._row.shape[0], len(self.ids), self.dim
+        nd = n * d
+        self._bytes = self._row.data.cast("B")
+        self.x_m = self._row[:, :nd].reshape(steps, n, d)  # the plant's measurements
+        self.u = self._row[:, nd:2 * nd].reshape(steps, n, d)  # the inputs the robots sent
+        self._phi = self._row[:, 2 * nd:3 * nd].reshape(steps, n, d)
+        self._ph = self._row[:, 3 * nd:4 * nd]
+        self._res = self._row[:, 4 * nd:].reshape(steps, n * n, d)
+
+    def __getstate__(self) -> dict[str, Any]:  # copy.deepcopy (InProcessRun.fork)
+        state = dict(self.__dict__)
+        for name in ("_bytes", "x_m", "u", "_phi", "_ph", "_res"):
+            del state[name]  # views of _row: made again from the copy's own _row
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._views()
 
     def attach(self, brains: Mapping[int, Brain], used: Mapping[int, Mapping[int, int]]) -> None:
         """The runner's brains and each robot's inbox steps per sender (``used[i]``: the
@@ -281,19 +307,21 @@ class RunTrace:
         """After step ``k`` (t = k dt) of every robot and of the plant: ``x_m`` the
         measurements the robots were stepped on, ``u`` their inputs, ``phi`` the plant's
         fault (rows in ``ids`` order)."""
-        self.x_m[k] = x_m
-        self.u[k] = u
-        self.phi[k] = phi
         brains = self._brains
         members = [b.members for b in brains]
         if members != self._members:  # a tuple equals itself at once: cheap while unchanged
             self._members = members
             self._rows = sum(len(m) for m in members)
+            self._nbytes = self._head + self._rows * self.dim * 8
             self._layouts.append((k, tuple(members)))
-        o = k * self._nn
-        np.concatenate([b.last_residual for b in brains], out=self._res_flat[o:o + self._rows])
-        o = k * self._nd
-        np.concatenate([b.phi_hat for b in brains], out=self._ph_flat[o:o + self._nd])
+        # The step's row, made by one bytes.join of the arrays' buffers and copied with one
+        # memoryview assignment: one array operation per step instead of one per array (a
+        # numpy assignment costs some 5,000 instructions, whatever its size). A buffer of
+        # another size than the layout's (an array not float64) is a ValueError here, and a
+        # non-contiguous array a BufferError: never a silently wrong row.
+        o = k * self._stride
+        self._bytes[o:o + self._nbytes] = _JOIN(
+            [x_m, u, phi, *map(_PHI_HAT, brains), *map(_RESIDUAL, brains)])
         if self._unnoticed:  # t_fault: the first local fault each robot noticed
             for tr, b in list(self._unnoticed):
                 if b.t_fault is not None:
@@ -311,6 +339,11 @@ class RunTrace:
             np.concatenate([b.y_hat for b in brains], out=row)
             row += np.concatenate([b.U for b in brains])
         self._k1 = k + 1
+
+    @property
+    def phi(self) -> FloatArray:
+        """The plant's fault after each step (steps, robots, dim)."""
+        return np.ascontiguousarray(self._phi)
 
     def flush(self) -> None:
         """Cut the team's rows since the last flush into the robots' traces."""
