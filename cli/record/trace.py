@@ -220,19 +220,23 @@ class RunTrace:
     (the value the summary's phi_hat tracking compares with).
 
     It is called once per step (:meth:`team_step`), after every robot and the plant have
-    stepped, and writes one row per quantity for the whole team: the measurements, the
-    inputs, the plant's phi, every brain's residual rows, phi_hat and (every ``est_every``
-    steps) x_hat, each gathered with one ``np.concatenate`` into its row (a slice of a
-    flat buffer, cheaper to make than a ``[k, :rows]`` view), and the inbox steps of every
-    robot, appended to one growing ``array('q')`` (a C loop over the dicts' values, not a
-    numpy row assigned from a list). Robot by robot (:meth:`flush`, before the traces are
-    read) those rows are cut into each :class:`RobotTrace`. Rows of a brain follow its
-    members: each step where any brain's members changed (a resize, a rejoin) starts a new
-    layout.
+    stepped, and writes the whole team's step as one row: the measurements, the inputs,
+    the plant's phi, every brain's phi_hat and residual rows, joined from the arrays'
+    buffers (``bytes.join``) and copied with one memoryview assignment; every ``est_every``
+    steps x_hat (one ``np.concatenate`` into its row); and the inbox steps of every robot,
+    appended to one growing ``array('q')`` (a C loop over the dicts' values, not a numpy
+    row assigned from a list). Robot by robot (:meth:`flush`, before the traces are read)
+    those rows are cut into each :class:`RobotTrace`. Rows of a brain follow its members:
+    each step where any brain's members changed (a resize, a rejoin) starts a new layout.
 
-    Measured (Dec 13, 2-core machine under load): about 6 us per step cache-hot, 8 to 10
-    us within a run; keeping references and concatenating every 256 steps instead, or
-    writing every step into the same row, cost the same within a run.
+    Measured (Dec 13, cachegrind's instruction counts, which load does not change): a
+    numpy assignment costs some 3,000 to 5,000 instructions whatever its size, so the
+    cost is the number of array operations per step, not the bytes. The previous version
+    (3 row assignments and 2 concatenates of 5 arrays: 13 copies) added 69,700
+    instructions per step to the plain run's 1,581,500 (4.4 %); its copies alone cost
+    about 37,000, the join about 7,800. Keeping references and copying them every 64 steps
+    saved only 5,000 instructions per step and doubled the extra D1 cache misses (each
+    kept array is new memory): dropped.
     """
 
     def __init__(self, ids: tuple[int, ...], dim: int, dt: float, steps: int) -> None:
