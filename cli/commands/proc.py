@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 from fdir.agents.topology import TopologyKind
+from fdir.cli.procs.lease import MARGIN_S, MIN_LEASE_S, session_lease
 from fdir.cli.procs.runspec import Mode, RunSpec
 from fdir.cli.scenario.model import ScenarioError, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
@@ -67,10 +68,16 @@ def _with_credentials(rs: RunSpec, path: Path | None, tls: bool = False) -> RunS
     zs = rs.zenoh.model_copy(update={"extra": {**rs.zenoh.extra, **extra}})
     return rs.model_copy(update={"zenoh": zs})
 LeaseOpt = Annotated[float | None, typer.Option(
+    "--lease", min=MIN_LEASE_S, max=3600,
+    help="seconds within which the team has excluded this host once it goes silent (its "
+         f"cable pulled): zenoh's session lease is set {MARGIN_S:g} s shorter, so that its "
+         "router's drop and each teammate's confirmation fit in; without it, zenoh's 10 s "
+         "session lease applies, and the exclusion comes about 0.3 s after it")]
+RouterLeaseOpt = Annotated[float | None, typer.Option(
     "--lease", min=0.1, max=3600,
-    help="seconds of silence after which a link counts as down (zenoh's lease, 10 s by "
-         "default); it is announced to the other end: a process with --lease 2 whose cable "
-         "is pulled loses its tokens at its router 2 s after its last message")]
+    help="seconds of silence after which this router's links count as down at the other "
+         "end (zenoh's session lease, 10 s by default; a host's own --lease decides when "
+         "this router drops it)")]
 
 
 def _spec(
@@ -105,7 +112,7 @@ def _spec(
             connect=tuple(connect or ()),
             config_file=zenoh_config,
             allow_remote=allow_remote,
-            lease=lease,
+            lease=None if lease is None else session_lease(lease),
         )
     except (ScenarioError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -148,7 +155,8 @@ def agent(
     """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped.
     Started while its team runs (after its old process died), it joins the running team.
     Exit code 3: its link was down or its process was restarted, the team excluded it
-    meanwhile and refused it back (the scenario's rejoin rule)."""
+    meanwhile and refused it back (the scenario's rejoin rule). Exit code 4: a lockstep
+    robot lost the plant mid-run (its link was down, or the plant stopped)."""
     options = dict(locals())
     del options["robot"], options["credentials"], options["tls"]
     rs = _with_credentials(_spec(**options), credentials, tls).with_thresholds()
@@ -209,7 +217,7 @@ def router(
                       ] = None,
     connect: Annotated[list[str] | None, typer.Option(
         "--connect", help="another router to join (repeatable): a team over two sites")] = None,
-    lease: LeaseOpt = None,
+    lease: RouterLeaseOpt = None,
     tls: Annotated[bool, typer.Option(
         "--tls", help="with --secure: listen on tls/ only (default tls/127.0.0.1:7447) and "
         "require a certificate of the team's CA from every process (mutual TLS); the "
