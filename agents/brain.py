@@ -58,7 +58,9 @@ What the paper does not model, closed here (SPEC 7, "known gaps"):
   teammate told (:meth:`Brain.expect`) inserts that block at the first step a neighbour's
   estimate holds it with a heartbeat from the new start on (so blocks never mix: a block
   held before the exclusion is never taken for the new one). Verdicts about the robot from
-  before its return are ignored; the thresholds are the calibrated ones for the larger
+  before its return are ignored: a neighbour's verdicts on it count from the first estimate
+  that holds its new block (taking it back, that neighbour forgot its old ones), so a second
+  exclusion spreads past teammates that already dropped it again; the thresholds are the calibrated ones for the larger
   member set; no isolation for ``warmup_s`` while the new block's consensus settles.
   The other rows of U only shape x_hat of the others, never u_i or any residual, so they
   need no agreement.
@@ -321,6 +323,10 @@ class Brain:
         # expected back, and (this robot, after its own return) until when a neighbour's
         # estimate without its block is taken for one sent before the team took it back.
         self.rejoined: dict[int, float] = {}
+        # l -> the neighbours seen holding l's new block (they forgot their verdicts on l
+        # from before its return when they took it back, so every verdict on l they carry
+        # since is about the new member, also once they dropped it again).
+        self._back: dict[int, set[int]] = {}
         self.expected: dict[int, float] = {}
         self._rejoining_until = -math.inf
         self._ids0 = frozenset(members)
@@ -472,8 +478,13 @@ class Brain:
                 dropped_me += 1
             hb = est.heard
             if rejoined:
+                back = self._back
                 for l, since in rejoined.items():
-                    if l != j and not _holds_since(est, l, since):
+                    if l == j or j in back[l]:
+                        continue
+                    if _holds_since(est, l, since):
+                        back[l].add(j)  # it took l back: its verdicts on l are new from now
+                    else:
                         est = _without_verdicts_on(est, l)
             if len(hb) == len(est.members):
                 for k, h in zip(est.members, hb, strict=True):
@@ -771,6 +782,7 @@ class Brain:
         self.y_hat, self.U, self.last_residual = y, U, r
         self._forget(k)
         self.rejoined[k] = since
+        self._back[k] = set()
         self.heard[k] = heard
         if k in self._topology_neighbours and k not in self.neighbours:
             self.neighbours = tuple(sorted(set(self.neighbours) | {k}))
@@ -855,6 +867,7 @@ class Brain:
         self._multi = frozenset()
         self._multi_streak = 0
         self.rejoined = {self.id: t}
+        self._back = {self.id: set()}
         self._rejoining_until = t + window
         self._quiet_until = t + self._warmup
         self._set_members(members)

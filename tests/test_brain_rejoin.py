@@ -26,9 +26,12 @@ from fdir.plant.dynamics import Plant
 
 GONE, BACK, END = 6.0, 12.0, 22.0
 VICTIM = 3
+#: The second stop ("excluded twice"): robot 1 sees the token go one step after the others.
+AGAIN, LATE = 15.0, 1
 
 
-def _run(rejoin: bool) -> tuple[dict[int, Brain], Plant, list[Isolation], list[Note], float]:
+def _run(rejoin: bool, again: bool = False,
+         end: float = END) -> tuple[dict[int, Brain], Plant, list[Isolation], list[Note], float]:
     sc = load_scenario("scenarios/team.toml")
     topo = sc.topology()
     assert sc.thresholds.values is not None  # type: ignore[union-attr]
@@ -45,10 +48,10 @@ def _run(rejoin: bool) -> tuple[dict[int, Brain], Plant, list[Isolation], list[N
     dt = sc.dt
     u = np.zeros((len(topo.ids), sc.dim))
     t_back = -1.0
-    for k in range(round(END / dt)):
+    for k in range(round(end / dt)):
         t = k * dt
         xm = plant.measure(t)
-        stopped = GONE <= t < BACK
+        gone = GONE <= t < BACK or (again and t >= AGAIN) or (not rejoin and t >= BACK)
         if rejoin and t_back < 0 and t >= BACK:
             t_back = t
             # Excluded first: every teammate dropped its block, and it learnt so.
@@ -62,14 +65,15 @@ def _run(rejoin: bool) -> tuple[dict[int, Brain], Plant, list[Isolation], list[N
         out: dict[int, Estimate] = {}
         for p, i in enumerate(topo.ids):
             b = brains[i]
-            if i == VICTIM and (stopped or (not rejoin and t >= BACK)):
+            if i == VICTIM and gone:
                 u[p] = 0.0  # stopped: its body stops (the plant's on_gone)
                 continue
-            if i != VICTIM and t == GONE + 0.5:
+            if i != VICTIM and (t == GONE + 0.5 or (
+                    again and k == round((AGAIN + 0.5) / dt) + (LATE if i == 1 else 0))):
                 isolations.extend(b.exclude(VICTIM, t))  # its liveliness token went
             # What its process is subscribed to: its graph neighbours, dropped ones too.
             inbox = {j: published[j] for j in topo.neighbours(i) if j in published
-                     and not (j == VICTIM and t >= GONE and (not rejoin or t < t_back))}
+                     and not (j == VICTIM and gone)}
             res = b.step(t, xm[p], inbox)
             u[p] = res.u
             isolations.extend(res.isolations)
@@ -121,8 +125,30 @@ def test_the_formation_is_the_pentagon_again_and_no_false_alarm(
     assert err.max() < 0.05, err  # every robot back on its slot of the pentagon
 
 
+def test_excluded_twice() -> None:
+    """Stopped, rejoined, stopped again: everybody excludes it both times and drops it at
+    once, with the same members everywhere. Robot 1 sees the second token loss one step
+    late, so robot 5 learns its confirmation in the step it drops robot 3's block, and
+    robot 4 (its other neighbour is robot 3) hears of it only from an estimate of robot 5
+    that no longer holds robot 3. Before the fix in Brain._listen, robot 4 took that for a
+    verdict from before robot 3's return, ignored it, and kept robot 3 ("unconfirmed" at
+    Delta_d,max: no majority); robot 2 dropped it only at Delta_d,max."""
+    brains, _plant, isolations, notes, t_back = _run(rejoin=True, again=True, end=AGAIN + 1.5)
+    first = {iso.by for iso in isolations if iso.robot == VICTIM and iso.t < t_back}
+    second = [iso for iso in isolations if iso.robot == VICTIM and iso.t > AGAIN]
+    assert first == {1, 2, 4, 5}
+    assert {iso.by for iso in second} == {1, 2, 4, 5}
+    assert {iso.cause for iso in second} == {"liveliness"}
+    assert not [n for n in notes if n.kind == "unconfirmed"], notes
+    for i, b in brains.items():
+        if i != VICTIM:
+            assert b.members == (1, 2, 4, 5), (i, b.members)
+            # Dropped on the team's agreement, long before Delta_d,max (3 s) could do it.
+            assert AGAIN + 0.5 < b.dropped[VICTIM] < AGAIN + 0.7, (i, b.dropped)
+
+
 def test_refused_robot_stays_out_and_the_rest_keep_four() -> None:
-    brains, _plant, _isolations, notes, _t = _run(rejoin=False)
+    brains, _plant, _isolations, notes, _t = _run(rejoin=False, end=BACK + 2.0)
     assert all(b.members == (1, 2, 4, 5) for i, b in brains.items() if i != VICTIM)
     assert not [n for n in notes if n.kind == "rejoined"]
 
