@@ -233,6 +233,26 @@ def test_hand_started_tls_team_comes_up_refuses_intruders_and_goes_down(
         with pytest.raises(TransportError):
             _client(endpoint, extra).close()
 
+    # The operator's commands over TLS (side by side): the plant acknowledges the fault,
+    # and every robot applies the net command and reports it.
+    def run(argv: list[str]) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(argv, cwd=tmp_path, env=procs.env, capture_output=True,
+                              text=True, timeout=60, check=False)
+
+    net = _readme("fdir net", port, without="tcp/")
+    box: dict[str, subprocess.CompletedProcess[str]] = {}
+    inject = threading.Thread(
+        target=lambda: box.update(inj=run(_readme("fdir inject", port, without="tcp/"))))
+    inject.start()
+    sent = run(net)
+    inject.join()
+    assert sent.returncode == 0 and "sent 1 net command" in sent.stdout, sent.stderr
+    inj = box["inj"]
+    assert inj.returncode == 0 and "injected stop on robot 3" in inj.stdout, inj.stderr
+    shown = run([*net[:-1], "--show", "--json"])  # the settings a robot reports
+    assert shown.returncode == 0, shown.stderr
+    assert json.loads(shown.stdout)["settings"]["default"]["delay"] == 0.01, shown.stdout
+
     down = subprocess.run(_readme("fdir down", port, without="tcp/"), cwd=tmp_path,
                           env=procs.env, capture_output=True, text=True, timeout=60,
                           check=False)

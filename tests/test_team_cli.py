@@ -238,9 +238,12 @@ def test_a_second_up_on_a_busy_port_fails_clearly(team_env: TeamEnv) -> None:
 
 @pytest.mark.timeout(120)
 def test_attached_up_prints_plain_lines_and_ctrl_c_stops_everything(team_env: TeamEnv) -> None:
+    # Secure over TLS (the plain attached `fdir up` runs in tests/test_record_foxglove.py):
+    # the live lines come through the TLS router, `inject` uses the operator's certificate
+    # from the state, and Ctrl-C leaves no key behind.
     p = subprocess.Popen(
         [sys.executable, "-m", "fdir.cli", "up", "--team", team_env.team, "--port",
-         str(team_env.port)],
+         str(team_env.port), "--secure", "--tls"],
         env=team_env.env, stdout=subprocess.PIPE,
         stderr=subprocess.PIPE, text=True, start_new_session=True,
     )
@@ -251,6 +254,10 @@ def test_attached_up_prints_plain_lines_and_ctrl_c_stops_everything(team_env: Te
                                                               else "")
         state = team_env.state()
         assert not state.detached
+        assert state.endpoint == f"tls/127.0.0.1:{team_env.port}"
+        assert state.credentials_dir is not None
+        creds = Path(state.credentials_dir)
+        assert (creds / "operator.pem").is_file()
         r = team_env.fdir("inject", str(FAULTY), "stop")
         assert r.returncode == 0, r.stderr
         for line in p.stdout:  # plain event lines, not a live view
@@ -260,6 +267,7 @@ def test_attached_up_prints_plain_lines_and_ctrl_c_stops_everything(team_env: Te
         assert p.wait(60) == 0
         assert [q for q in team_env.all_pids(state)[1:] if st.pid_alive(q)] == []
         assert not (team_env.state_dir / f"{team_env.team}.json").exists()
+        assert not creds.exists(), "the team's keys outlived it"
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
