@@ -2,8 +2,9 @@
 *Secure teams* commands (multi-process, real Zenoh on loopback).
 
 The quick tests open a router in this process (no child): who gets a link, and whose
-messages the router lets through. The team test starts the router, the plant and five
-robots exactly as the README says (``HOST=127.0.0.1``, a free port for 7447), waits for
+messages the router lets through (also from a second router joined to it). The team test
+starts both routers, the plant and five robots exactly as the README says
+(``HOST=HOST_B=127.0.0.1``, free ports for 7447; robots 4 and 5 on the second router), waits for
 ``fdir status --watch --json`` to show every robot a member (a signal, never a sleep), tries
 intruders, and stops the team with ``fdir down``; every process group is killed and reaped in
 a ``finally``.
@@ -12,8 +13,10 @@ a ``finally``.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import os
+import shutil
 import signal
 import stat
 import subprocess
@@ -80,11 +83,13 @@ class _Router:
             return self.cond.wait_for(lambda: any(s == seq for _k, s in self.got), timeout)
 
 
-def _accepts(router: _Router, tc: TeamCredentials, user: str, extra: dict[str, Any]) -> None:
-    """``user``'s y_hat reaches the router; robot 1's key from ``user`` (a forgery) does
-    not: the forgery goes first on the same session, the genuine one after it."""
+def _accepts(router: _Router, tc: TeamCredentials, user: str, extra: dict[str, Any],
+             via: str | None = None) -> None:
+    """``user``'s y_hat reaches the router (from ``via``, another router joined to it);
+    robot 1's key from ``user`` (a forgery) does not: the forgery goes first on the same
+    session, the genuine one after it."""
     me = int(user.split("-")[1])
-    with contextlib.closing(_client(router.endpoint, extra)) as c:
+    with contextlib.closing(_client(via or router.endpoint, extra)) as c:
         c.publish(keys.yhat(TEAM, 1), _yhat(1, 100 + me))
         c.publish(keys.yhat(TEAM, me), _yhat(me, me))
         assert router.wait_seq(me), router.got
@@ -135,6 +140,21 @@ def test_mutual_tls_needs_a_certificate_of_the_team_and_the_matching_password(
             m.publish(keys.yhat(TEAM, 2), _yhat(2, 200))
         _accepts(router, tc, robot_user(3), c3.zenoh_extra())
         assert not any(s in (200, 300) for _k, s in router.got), router.got
+        # A second router joined to it (two sites): robot 2's y_hat crosses, its forgery
+        # is dropped where it enters; the routers' password opens nothing to a client.
+        b = free_port()
+        site_b = ZenohTransport.open(ZenohSettings(
+            mode=Mode.ROUTER, listen=(f"tls/127.0.0.1:{b}",), connect=(router.endpoint,),
+            extra=tc.router_extra([f"tls/127.0.0.1:{b}"], joining=True)), name="router-b")
+        with contextlib.closing(site_b):
+            router.got.clear()
+            _accepts(router, tc, robot_user(2), c2.zenoh_extra(), via=f"tls/127.0.0.1:{b}")
+        own = tc.router_credential()
+        with contextlib.closing(_client(router.endpoint, Credential(
+                own.user, own.password, c2.tls).zenoh_extra())) as m:
+            m.publish(keys.yhat(TEAM, 2), _yhat(2, 222))
+        _accepts(router, tc, robot_user(3), c3.zenoh_extra())
+        assert not any(s == 222 for _k, s in router.got), router.got
     finally:
         router.tr.close()
 
@@ -192,6 +212,19 @@ def _readme(prefix: str, port: int, *, without: str | None = None, **subs: str) 
     return [a.replace(":7447", f":{port}") for a in argv]
 
 
+def _second_router(port: int, port_b: int, creds: Path) -> list[str]:
+    """The README's second router: listening on ``port_b``, joined to ``port``."""
+    argv = command("fdir router --secure --tls --connect", section=SECURE, HOST="127.0.0.1",
+                   HOST_B="127.0.0.1")
+    swap = {"--listen": f":{port_b}", "--connect": f":{port}"}
+    out = argv[:1]
+    for prev, a in itertools.pairwise(argv):
+        if prev == "--credentials":
+            a = str(creds)
+        out.append(a.replace(":7447", swap.get(prev, ":7447")))
+    return out
+
+
 def _all_members(doc: dict[str, Any]) -> bool:
     robots = doc.get("robots", {})
     return bool(doc.get("plant_alive")) and all(
@@ -203,8 +236,9 @@ def _all_members(doc: dict[str, Any]) -> bool:
 @pytest.mark.timeout(150)
 def test_hand_started_tls_team_comes_up_refuses_intruders_and_goes_down(
         procs: _Procs, tmp_path: Path) -> None:
-    port = free_port()
-    router = procs.start("router", _readme("fdir router --secure --tls", port), pipe=True)
+    port, port_b = free_port(), free_port()
+    router = procs.start("router", _readme("fdir router --secure --tls --credentials", port),
+                         pipe=True)
     lines = LineReader(router)
     said: list[str] = []
     while not any("listening on" in ln for ln in said):
@@ -214,9 +248,16 @@ def test_hand_started_tls_team_comes_up_refuses_intruders_and_goes_down(
     # It said which files go to which process.
     assert any("robot-3.json" in ln and "robot-3.key" in ln and "ca.pem" in ln
                for ln in said), said
+    # The second site's router, with its copy of the directory; robots 4 and 5 use it.
+    shutil.copytree(tmp_path / "lab-creds", tmp_path / "site-b" / "lab-creds")
+    router_b = LineReader(procs.start("router b", _second_router(
+        port, port_b, tmp_path / "site-b" / "lab-creds"), pipe=True))
+    while "listening on" not in (line := router_b.next(60.0) or "?"):
+        assert line != "?", procs.logs()
     procs.start("plant", _readme("fdir plant", port, without="tcp/"))
     for i in range(1, 6):
-        procs.start(f"robot {i}", _readme("fdir agent", port, without="tcp/", ID=str(i)))
+        procs.start(f"robot {i}", _readme("fdir agent", port if i < 4 else port_b,
+                                          without="tcp/", ID=str(i)))
     watch = procs.start("status", [*_readme("fdir status", port, without="tcp/"), "--watch",
                                    "--json"], pipe=True)
     snaps = LineReader(watch)
@@ -273,6 +314,8 @@ def test_hand_started_tls_team_comes_up_refuses_intruders_and_goes_down(
       "--credentials", "{d}/plant.json", "--tls"], "names no TLS certificate"),
     (["status", "--tls"], "--credentials and --tls are for --connect"),
     (["up", "--tls"], "--tls is an option of --secure"),
+    (["router", "--secure", "--connect", "tcp/127.0.0.1:7447"], "--connect (a router joining "
+     "another) needs --tls"),
     (["run", "paper_experiment", "--mode", "lockstep", "--tls"], "--tls is an option of --secure"),
 ])
 def test_tls_options_refused_with_the_reason(tmp_path: Path, args: list[str], says: str) -> None:

@@ -239,9 +239,10 @@ def router(
         if plain:
             raise _usage(f"--tls: every --listen endpoint must be tls/ (a {plain[0]} beside "
                          "it would let processes in without a certificate)")
-        if connect:
-            raise _usage("--tls with --connect (a router joining another) is not supported; "
-                         "run the team on one router")
+    if secure and connect and not tls:
+        raise _usage("--secure with --connect (a router joining another) needs --tls: the "
+                     "access control of the router joined can tell this router's link from "
+                     "a client's only by its certificate")
     if secure:
         if credentials is None:
             typer.echo("error: --secure needs --credentials DIR", err=True)
@@ -273,13 +274,15 @@ def router(
                            "process only its own files (--credentials is the .json):")
                 for user in tc.users:
                     typer.echo(f"  {user:>10}: {' '.join(str(p) for p in tc.files_of(user))}")
-            extra = tc.router_extra(listen, tls_name or ())
+            extra = tc.router_extra(listen, tls_name or (), joining=bool(connect))
             if tc.tls:
                 from fdir.cli.launch.tls import router_names
 
                 typer.echo("TLS: the router's certificate is for "
                            f"{', '.join(router_names(listen, tls_name or ()))}; processes on "
-                           "other machines connect by one of those (else add --tls-name)")
+                           "other machines connect by one of those (else add --tls-name); a "
+                           "second router of the team (--connect) needs a copy of "
+                           f"{tc.directory}")
         except ValueError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(code=2) from None

@@ -20,7 +20,11 @@ written with mode 0600. Without ``--secure`` none of this exists and nothing cha
 ``--tls`` adds a team CA and a certificate per process (cli/launch/tls.py): the router
 listens on ``tls/`` with mutual TLS, so a process without a certificate of the team's CA
 cannot open a link at all, and each access-control subject is a user name and the common
-name of its certificate together.
+name of its certificate together. A second router of the team (two sites, ``fdir router
+--connect``) joins the first with a password of its own (``router.json``) and its router
+certificate; each router lets the other's link carry everything on the team's keys and
+applies the rules to its own clients. That needs TLS: without a certificate, the joined
+router's link could not be told from a client's by the other side.
 """
 
 from __future__ import annotations
@@ -37,6 +41,9 @@ from fdir.netem import keys
 
 OPERATOR = "operator"
 PLANT = "plant"
+#: A router joining another (``fdir router --secure --tls --connect``): its user name, and
+#: the common name of every router's certificate (cli/launch/tls.py issues it as ROUTER).
+ROUTER_USER = "router"
 
 _ALL_MESSAGES = ["put", "delete", "query", "reply", "declare_subscriber", "declare_queryable",
                  "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"]
@@ -225,20 +232,47 @@ class TeamCredentials:
     def credential(self, user: str) -> Credential:
         return Credential.read(self.path(user))
 
-    def router_extra(self, listen: Iterable[str] = (), names: Iterable[str] = ()
-                     ) -> dict[str, Any]:
+    def router_credential(self) -> Credential:
+        """The password a router joining another (``--connect``) authenticates with,
+        made (and added to the dictionary) the first time; ``router.json`` in the
+        directory. Only with TLS: without a certificate, the joined router's link could
+        not be told from a client's by the other side's access control."""
+        path = self.path(ROUTER_USER)
+        if path.is_file():
+            return Credential.read(path)
+        cred = Credential(ROUTER_USER, secrets.token_urlsafe(24))
+        lines = [ln for ln in self.dictionary.read_text(encoding="utf-8").splitlines()
+                 if ln and not ln.startswith(f"{ROUTER_USER}:")]
+        write_private(self.dictionary, "".join(f"{ln}\n" for ln in
+                                               [*lines, f"{cred.user}:{cred.password}"]))
+        return Credential.read(cred.write(path))
+
+    def router_extra(self, listen: Iterable[str] = (), names: Iterable[str] = (), *,
+                     joining: bool = False) -> dict[str, Any]:
         """The router's zenoh config: authentication and access control; with TLS, a
         router certificate issued now for the names clients reach it by (``listen``'s
-        hosts, loopback, this host, ``names``) and mutual TLS."""
+        hosts, loopback, this host, ``names``) and mutual TLS. ``joining`` (TLS only):
+        this router connects to another of the team (``--connect``), with the router's
+        password and its certificate as a client's."""
+        if joining and not self.tls:
+            raise ValueError("--secure between routers needs --tls: the access control of "
+                             "the router joined can tell the joining router's link from a "
+                             "client's only by its certificate")
         extra: dict[str, Any] = {
             "transport/auth/usrpwd/dictionary_file": str(self.dictionary),
             "access_control": access_control(self.team, self.robots, tls=self.tls)}
         if self.tls:
             from fdir.cli.launch import tls
 
+            cred = self.router_credential()  # in the dictionary of every router of the team
             files = tls.issue(self.directory, tls.ROUTER, self.team,
                               server_names=tls.router_names(listen, names))
             extra.update(files.router_extra())
+            if joining:
+                extra.update({"transport/auth/usrpwd/user": cred.user,
+                              "transport/auth/usrpwd/password": cred.password,
+                              f"{_TLS}/connect_certificate": str(files.cert),
+                              f"{_TLS}/connect_private_key": str(files.key)})
         return extra
 
 
@@ -268,6 +302,14 @@ def access_control(team: str, robots: Iterable[int], *, tls: bool = False) -> di
          "messages": ["put", "query"],
          "key_exprs": [keys.net_cmd(team), keys.fault(team), keys.proc_all(team)]},
     ]
+    if tls:
+        # Another router of the team (two sites): everything on the team's keys, both ways;
+        # each router applies the rules above to its own clients. Recognised by its
+        # certificate alone: the router it joined sent no password on that link.
+        rules.append({"id": "router-link", "permission": "allow",
+                      "flows": ["ingress", "egress"], "messages": _ALL_MESSAGES,
+                      "key_exprs": [f"{p}/**"]})
+
     def subject(user: str) -> dict[str, Any]:
         return {"id": user, "usernames": [user], **({"cert_common_names": [user]} if tls else {})}
 
@@ -279,6 +321,9 @@ def access_control(team: str, robots: Iterable[int], *, tls: bool = False) -> di
         {"id": "plant", "rules": ["plant", "plant-token", "ask-teammates"], "subjects": [PLANT]},
         {"id": "operator", "rules": ["operator"], "subjects": [OPERATOR]},
     ]
+    if tls:
+        subjects.append({"id": ROUTER_USER, "cert_common_names": [ROUTER_USER]})
+        policies.append({"id": ROUTER_USER, "rules": ["router-link"], "subjects": [ROUTER_USER]})
     own = (keys.Channel.YHAT, keys.Channel.INPUT, keys.Channel.STATUS, keys.Channel.EVENT,
            keys.Channel.REPORT)
     for i in robots:

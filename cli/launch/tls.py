@@ -1,7 +1,8 @@
 """``--secure --tls``: a private certificate authority per team, and one certificate per process.
 
 The team's CA signs one certificate for the router (server authentication, its names: the
-loopback address, ``localhost``, this host's name and whatever ``--tls-name`` adds) and one
+loopback address, ``localhost``, this host's name and whatever ``--tls-name`` adds; client
+authentication too, for a router that joins another with ``--connect``) and one
 per process (client authentication, common name = the process's user: ``robot-<i>``,
 ``plant``, ``operator``). Zenoh's TLS transport (``transport/link/tls``) then runs with
 ``enable_mtls``: a client that has no certificate of this team's CA cannot even open a
@@ -25,11 +26,11 @@ from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-from fdir.cli.launch.secure import TlsFiles, write_private
+from fdir.cli.launch.secure import ROUTER_USER, TlsFiles, write_private
 
 CA_CERT = "ca.pem"
 CA_KEY = "ca.key"
-ROUTER = "router"
+ROUTER = ROUTER_USER
 VALID_DAYS = 365
 
 def _key() -> ec.EllipticCurvePrivateKey:
@@ -100,13 +101,13 @@ def issue(directory: Path, user: str, team: str, *, server_names: Iterable[str] 
          .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(
              ca_key.public_key()), critical=False))
     names = list(dict.fromkeys(server_names))
+    usage = [ExtendedKeyUsageOID.CLIENT_AUTH]
     if names:
         b = b.add_extension(x509.SubjectAlternativeName([_general_name(n) for n in names]),
                             critical=False)
-        usage = ExtendedKeyUsageOID.SERVER_AUTH
-    else:
-        usage = ExtendedKeyUsageOID.CLIENT_AUTH
-    b = b.add_extension(x509.ExtendedKeyUsage([usage]), critical=False)
+        # A router also joins another router with it (fdir router --connect): a client too.
+        usage.insert(0, ExtendedKeyUsageOID.SERVER_AUTH)
+    b = b.add_extension(x509.ExtendedKeyUsage(usage), critical=False)
     cert = b.sign(ca_key, hashes.SHA256())
     files = TlsFiles(directory / CA_CERT, directory / f"{user}.pem", directory / f"{user}.key")
     _write_key(key, files.key)
