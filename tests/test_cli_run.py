@@ -200,3 +200,28 @@ def test_calibrate_bad_path(tmp_path: Path) -> None:
     res = runner.invoke(app, ["calibrate", str(tmp_path / "x.toml"), "--json"])
     assert res.exit_code != 0 and res.stdout == ""
     assert "cannot read scenario file" in flat(res.stderr)
+
+
+def test_a_failed_distributed_run_says_which_process_broke_it_in_its_json(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A lockstep run whose plant died: exit 1, the reason on stderr, and with --json one
+    object on stdout that a script can read (outcome, the processes that broke it)."""
+    import fdir.cli.commands.run as run_module
+    from fdir.cli.runners.distributed import LOCKSTEP_NO_RESUME, DistributedRunError
+
+    def died(*_a: object, **_k: object) -> None:
+        raise DistributedRunError(f"lockstep run failed: plant (exit -9, log p.log); "
+                                  f"{LOCKSTEP_NO_RESUME}",
+                                  [{"name": "plant", "exit": -9, "log": "p.log",
+                                    "what": "exited"}])
+
+    monkeypatch.setattr(run_module, "run_distributed", died)
+    # team.toml as it is: its stored thresholds, no calibration before the (failed) run
+    res = runner.invoke(app, ["run", str(SCENARIOS / "team.toml"), "--mode", "lockstep",
+                              "--json"])
+    assert res.exit_code == 1
+    assert "no plant resume" in flat(res.stderr)
+    out = one_json(res.stdout)
+    assert out["outcome"] == "failed" and out["exit_code"] == 1 and out["mode"] == "lockstep"
+    assert out["failed_processes"] == [{"name": "plant", "exit": -9, "log": "p.log",
+                                        "what": "exited"}]

@@ -23,7 +23,7 @@ from fdir.cli.scenario.model import Scenario, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.netem import keys
 from fdir.netem.transport import MemoryBus, Transport
-from fdir.netem.wire import Control, Limits, Message, PlantReport, Report
+from fdir.netem.wire import Control, Event, Limits, Message, PlantReport, Report, Status
 
 TEAM = "mem"
 
@@ -120,3 +120,62 @@ def test_realtime_processes_on_the_memory_bus_finish_every_tick() -> None:
     for r in reports.values():
         assert r.steps == steps and not r.isolations
         assert len(r.lateness) == 3 and r.lateness[2] >= 0.0
+
+
+@pytest.mark.timeout(60)
+def test_lockstep_robots_leave_when_the_plant_goes_instead_of_waiting() -> None:
+    """No plant resume in lockstep (each step waits for every process): when the plant's
+    token goes mid-run, every robot says why and leaves (exit code 3) instead of waiting for
+    a measurement that never comes."""
+    spec = _spec(Mode.LOCKSTEP, duration=30.0, clear_faults=True)
+    sc = spec.scenario
+    bus = MemoryBus()
+    limits = Limits(max_robot=sc.team.robots, dim=sc.dim)
+
+    def factory(name: str) -> Transport:
+        return bus.transport(wire=True, limits=limits, name=name)
+
+    plant = PlantProcess(spec, factory)
+    robots = [AgentProcess(spec, i, factory) for i in sc.ids]
+    ctl = bus.transport(name="launcher")
+    want = {keys.alive(TEAM, "plant", 0)} | {keys.alive(TEAM, "robot", i) for i in sc.ids}
+    up: set[str] = set()
+    ready, running = asyncio.Event(), asyncio.Event()
+    events: list[Event] = []
+
+    def on_alive(key: str, alive: bool) -> None:
+        if alive:
+            up.add(key)
+        if up >= want:
+            ready.set()
+
+    def on_msg(_key: str, msg: Message) -> None:
+        if isinstance(msg, Status) and msg.stamp >= 0.5:
+            running.set()  # the team steps
+        elif isinstance(msg, Event):
+            events.append(msg)
+
+    ctl.subscribe_liveliness(keys.alive_all(TEAM), on_alive)
+    ctl.subscribe(keys.prefix(TEAM) + "/**", on_msg)
+
+    async def main() -> None:
+        ptask = asyncio.create_task(plant.run())
+        tasks = [asyncio.create_task(p.run()) for p in robots]
+        try:
+            async with asyncio.timeout(40):
+                await ready.wait()
+                ctl.publish(keys.control(TEAM), Control(action="start", epoch=time.time()))
+                await running.wait()
+                ptask.cancel()  # the plant's process is gone: its token goes with it
+                await asyncio.gather(ptask, return_exceptions=True)
+                await asyncio.gather(*tasks)  # every robot leaves by itself
+        finally:
+            for t in [ptask, *tasks]:
+                t.cancel()
+            await asyncio.gather(ptask, *tasks, return_exceptions=True)
+            ctl.close()
+
+    asyncio.run(main())
+    assert all(r.refused for r in robots)  # fdir agent exits with EXIT_REFUSED
+    lost = {e.sender for e in events if e.kind == "cut_off" and "lockstep" in e.cause}
+    assert lost == set(sc.ids), events

@@ -267,6 +267,11 @@ def run(
         raise typer.Exit(code=2) from None
     except (DistributedRunError, LauncherError) as exc:
         err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
+        if json_out:  # a script reads stdout: the run failed, and which process broke it
+            failed = exc.processes if isinstance(exc, DistributedRunError) else []
+            sys.stdout.write(json.dumps({"scenario": sc.name, "mode": mode.value,
+                                         "outcome": "failed", "exit_code": 1,
+                                         "error": str(exc), "failed_processes": failed}) + "\n")
         raise typer.Exit(code=1) from None
     summary = summarise(sc, res, mode=mode.value)
     # wall_s and rtf are the run's; the thresholds' calibration before it is stated apart.

@@ -247,6 +247,20 @@ class AgentProcess(ProcessBase):
             x = b.z
         return tuple(float(v) for v in x)
 
+    def _lockstep_lost(self, transport: Transport, brain: Brain, event_key: str,
+                       t: float) -> None:
+        """Lockstep: the plant's token went (its process died, or this robot's own session
+        lapsed: stopped past its lease, or its link cut). A lockstep step waits for every
+        process, so there is no plant resume and no rejoin: it says so and leaves (exit 3)
+        instead of waiting for a measurement that never comes."""
+        _log.error("robot %d: lost the plant at t=%.2f (its process died, or this robot was "
+                   "stopped or cut off past its lease): a lockstep team has no plant resume "
+                   "and cannot take a robot back (each step waits for every process); "
+                   "leaving", self.robot, t)
+        self._event(transport, event_key, "cut_off", self.robot, t, brain.members,
+                    "lockstep: lost the plant")
+        self.refused = self.stop = True
+
     async def join_running(self, transport: Transport) -> Control | None:
         """A robot process started while its team runs (restarted after a crash: ``kill
         -9``, then ``fdir agent`` again): it learns the team's epoch from its teammates and
@@ -409,12 +423,16 @@ class AgentProcess(ProcessBase):
 
             def ready(k: int = k) -> bool:
                 return self.stop or (k in meas
-                                     and emu.has_step(k, self._waiting(brain.neighbours, k)))
+                                     and emu.has_step(k, self._waiting(brain.neighbours, k))
+                                     ) or (lockstep and self.plant_losses > 0)
 
             await clock.wait_step(k, ready, self.waker)
             if self.stopping():
                 break
             t = self.t = k * dt
+            if lockstep and self.plant_losses:
+                self._lockstep_lost(transport, brain, event_key, t)
+                break
             if not lockstep and self.plant_losses > losses_handled:
                 # Also when the link came back before this tick: the team may have
                 # excluded this robot meanwhile, so it asks.

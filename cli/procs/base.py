@@ -153,6 +153,12 @@ class ProcessBase:
         if rid is None or (self.role == "robot" and rid == self.ident):
             return
         if alive:
+            if self.lockstep and rid in self.gone:
+                # No rejoin in lockstep (each step waits for every live process, and this
+                # one's steps are long past): it stays out, and leaves by itself.
+                _log.warning("%s: robot %d is back, but a lockstep team cannot take it back",
+                             self.name, rid)
+                return
             self.alive.add(rid)
             self.gone.pop(rid, None)
             self._vanished.pop(rid, None)

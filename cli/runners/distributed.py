@@ -25,7 +25,21 @@ from fdir.netem.wire import Message, PlantReport, Report, Status
 
 
 class DistributedRunError(RuntimeError):
-    """A distributed run that did not finish (a process died, a report never came)."""
+    """A distributed run that did not finish (a process died, a report never came).
+    ``processes``: the ones that broke it (name, exit code or None while it still runs,
+    log, what happened), for the run's JSON."""
+
+    def __init__(self, message: str, processes: list[dict[str, object]] | None = None) -> None:
+        super().__init__(message)
+        self.processes = processes or []
+
+
+#: A lockstep run whose process went: why it cannot go on (said with the process's name).
+LOCKSTEP_NO_RESUME = ("a lockstep run has no plant resume and no robot rejoin: each step "
+                      "waits for every process")
+#: How long a process's liveliness token may be gone while the process still runs before a
+#: lockstep run gives up on it (a process that leaves closes its session just before exiting).
+LOST_GRACE_S = 2.0
 
 
 def run_distributed(
@@ -100,6 +114,8 @@ def run_distributed(
         t0 = time.perf_counter()
         handle.start()
         deadline = time.monotonic() + budget
+        lockstep = mode is Mode.LOCKSTEP
+        lost_since: dict[str, float] = {}
         with done:
             while len(reports) < len(ids) or not plant_report:
                 dead = [c for c in handle.children if c.popen.poll() not in (None, 0)]
@@ -110,10 +126,36 @@ def run_distributed(
                         f"robots {missing}" + ("" if plant_report else " and the plant")
                     )
                 if dead:
+                    # The first to go is the cause (a lockstep robot that lost its plant
+                    # leaves after it, with exit code 3).
+                    dead.sort(key=lambda c: c.name != "plant")
                     names = ", ".join(
                         f"{c.name} (exit {c.popen.returncode}, log {c.log_path})" for c in dead
                     )
-                    raise DistributedRunError(f"{mode} run failed: {names}")
+                    why = f"; {LOCKSTEP_NO_RESUME}" if lockstep else ""
+                    raise DistributedRunError(
+                        f"{mode} run failed: {names}{why}",
+                        [{"name": c.name, "exit": c.popen.returncode, "log": str(c.log_path),
+                          "what": "exited"} for c in dead])
+                if lockstep:
+                    now = time.monotonic()
+                    alive = handle.alive_keys()
+                    for c in handle.children:
+                        if c.alive_key in alive or c.popen.poll() is not None:
+                            lost_since.pop(c.name, None)
+                        else:
+                            lost_since.setdefault(c.name, now)
+                    stuck = [c for c in handle.children
+                             if now - lost_since.get(c.name, now) > LOST_GRACE_S]
+                    if stuck:
+                        names = ", ".join(f"{c.name} (pid {c.pid}, log {c.log_path})"
+                                          for c in stuck)
+                        raise DistributedRunError(
+                            f"{mode} run failed: {names} stopped taking part (its liveliness "
+                            f"token went while the process still runs: stopped, hung or cut "
+                            f"off); {LOCKSTEP_NO_RESUME}",
+                            [{"name": c.name, "exit": None, "log": str(c.log_path),
+                              "what": "stopped taking part"} for c in stuck])
                 left = deadline - time.monotonic()
                 if left <= 0:
                     missing = [i for i in ids if i not in reports]
@@ -121,7 +163,7 @@ def run_distributed(
                         f"{mode} run: no report after {budget:.0f} s from robots {missing}"
                         + ("" if plant_report else " and the plant")
                     )
-                done.wait(min(left, 0.5))
+                done.wait(min(left, 0.5 if not lost_since else 0.25))
         wall = time.perf_counter() - t0
         handle.stop()  # Control(stop): the processes waited for it, reports delivered
     pr = plant_report[0]
