@@ -27,6 +27,7 @@ from typing import Any
 
 import pytest
 from fdir.cli.launch import launcher as ln
+from fdir.cli.launch.remote import find_team
 from fdir.cli.launch.secure import OPERATOR, Credential, TeamCredentials, robot_user
 from fdir.netem import keys
 from fdir.netem.errors import TransportError
@@ -290,9 +291,10 @@ def test_hand_started_tls_team_comes_up_refuses_intruders_and_goes_down(
     assert sent.returncode == 0 and "sent 1 net command" in sent.stdout, sent.stderr
     inj = box["inj"]
     assert inj.returncode == 0 and "injected stop on robot 3" in inj.stdout, inj.stderr
-    shown = run([*net[:-1], "--show", "--json"])  # the settings a robot reports
-    assert shown.returncode == 0, shown.stderr
-    assert json.loads(shown.stdout)["settings"]["default"]["delay"] == 0.01, shown.stdout
+    # The settings the robots report (what `fdir net --show` prints), asked from here.
+    with contextlib.closing(_client(endpoint, tc.credential(OPERATOR).zenoh_extra())) as op:
+        found = find_team(op, TEAM, endpoint)
+        assert found.network.default.delay == 0.01, found.network
 
     down = subprocess.run(_readme("fdir down", port, without="tcp/"), cwd=tmp_path,
                           env=procs.env, capture_output=True, text=True, timeout=60,
