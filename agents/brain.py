@@ -480,10 +480,11 @@ class Brain:
             if rejoined:
                 back = self._back
                 for l, since in rejoined.items():
-                    if l == j or j in back[l]:
+                    seen = back.setdefault(l, set())
+                    if l == j or j in seen:
                         continue
                     if _holds_since(est, l, since):
-                        back[l].add(j)  # it took l back: its verdicts on l are new from now
+                        seen.add(j)  # it took l back: its verdicts on l are new from now
                     else:
                         est = _without_verdicts_on(est, l)
             if len(hb) == len(est.members):
