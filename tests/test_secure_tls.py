@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from fdir.cli.commands import app
 from fdir.cli.launch import launcher as ln
 from fdir.cli.launch.remote import find_team
 from fdir.cli.launch.secure import OPERATOR, Credential, TeamCredentials, robot_user
@@ -35,8 +36,9 @@ from fdir.netem.netns import LineReader
 from fdir.netem.wire import Limits, Message, YHat
 from fdir.netem.zconfig import Mode, ZenohSettings, free_port
 from fdir.netem.zenoh_transport import ZenohTransport
+from typer.testing import CliRunner
 
-from tests.netns import SECURE, command
+from tests.netns import FDIR, SECURE, command
 
 TEAM = "lab"
 
@@ -236,7 +238,7 @@ def _all_members(doc: dict[str, Any]) -> bool:
 @pytest.mark.multiprocess
 @pytest.mark.timeout(150)
 def test_hand_started_tls_team_comes_up_refuses_intruders_and_goes_down(
-        procs: _Procs, tmp_path: Path) -> None:
+        procs: _Procs, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     port, port_b = free_port(), free_port()
     router = procs.start("router", _readme("fdir router --secure --tls --credentials", port),
                          pipe=True)
@@ -253,8 +255,8 @@ def test_hand_started_tls_team_comes_up_refuses_intruders_and_goes_down(
     shutil.copytree(tmp_path / "lab-creds", tmp_path / "site-b" / "lab-creds")
     router_b = LineReader(procs.start("router b", _second_router(
         port, port_b, tmp_path / "site-b" / "lab-creds"), pipe=True))
-    while "listening on" not in (line := router_b.next(60.0) or "?"):
-        assert line != "?", procs.logs()
+    while "joined the team's router at" not in (line := router_b.next(60.0) or "?"):
+        assert line != "?" and "warning" not in line, procs.logs()
     procs.start("plant", _readme("fdir plant", port, without="tcp/"))
     for i in range(1, 6):
         procs.start(f"robot {i}", _readme("fdir agent", port if i < 4 else port_b,
@@ -275,22 +277,15 @@ def test_hand_started_tls_team_comes_up_refuses_intruders_and_goes_down(
         with pytest.raises(TransportError):
             _client(endpoint, extra).close()
 
-    # The operator's commands over TLS (side by side): the plant acknowledges the fault,
-    # and every robot applies the net command and reports it.
-    def run(argv: list[str]) -> subprocess.CompletedProcess[str]:
-        return subprocess.run(argv, cwd=tmp_path, env=procs.env, capture_output=True,
-                              text=True, timeout=60, check=False)
-
-    net = _readme("fdir net", port, without="tcp/")
-    box: dict[str, subprocess.CompletedProcess[str]] = {}
-    inject = threading.Thread(
-        target=lambda: box.update(inj=run(_readme("fdir inject", port, without="tcp/"))))
-    inject.start()
-    sent = run(net)
-    inject.join()
-    assert sent.returncode == 0 and "sent 1 net command" in sent.stdout, sent.stderr
-    inj = box["inj"]
-    assert inj.returncode == 0 and "injected stop on robot 3" in inj.stdout, inj.stderr
+    # The operator's commands over TLS: the plant acknowledges the fault, and every robot
+    # applies the net command and reports it. The README's lines run in this process (the
+    # same command, no interpreter start: under load each start cost seconds).
+    monkeypatch.chdir(tmp_path)
+    cli = CliRunner()
+    for line, says in (("fdir inject", "injected stop on robot 3"),
+                       ("fdir net", "sent 1 net command")):
+        r = cli.invoke(app, _readme(line, port, without="tcp/")[len(FDIR):])
+        assert r.exit_code == 0 and says in r.stdout, r.stdout + r.stderr
     # The settings the robots report (what `fdir net --show` prints), asked from here.
     with contextlib.closing(_client(endpoint, tc.credential(OPERATOR).zenoh_extra())) as op:
         found = find_team(op, TEAM, endpoint)

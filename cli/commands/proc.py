@@ -45,6 +45,10 @@ TlsOpt = Annotated[bool, typer.Option(
     "the certificate named in the credentials file (fdir router --secure --tls)")]
 
 
+#: How long ``fdir router --connect`` waits to see the other router before it warns.
+JOIN_WAIT_S = 5.0
+
+
 def _usage(message: str) -> typer.Exit:
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(code=2)
@@ -302,10 +306,28 @@ def router(
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    joined = f", joined to {', '.join(zs.connect)}" if zs.connect else ""
+    joined = f", joining {', '.join(zs.connect)}" if zs.connect else ""
     typer.echo(f"zenoh router listening on {', '.join(zs.listen)}{joined}; Ctrl-C stops it",
                )
     try:
+        if zs.connect:
+            # Say whether it did join: zenoh retries a refused or unreachable router
+            # silently, and two sites apart look like one that is merely quiet.
+            def joined_any() -> bool:
+                return bool(list(transport.session.info.routers_zid()))
+
+            waited = 0.0
+            while not joined_any() and waited < JOIN_WAIT_S and not done.is_set():
+                done.wait(0.1)  # the pace of the check, not a readiness signal
+                waited += 0.1
+            if joined_any():
+                typer.echo(f"joined the team's router at {', '.join(zs.connect)}")
+            elif not done.is_set():
+                hint = (" (--secure: does that router's directory hold this router's password? "
+                        "copy the directory after the first router's first start)"
+                        if secure else "")
+                typer.echo(f"warning: not joined to {', '.join(zs.connect)} after "
+                           f"{JOIN_WAIT_S:g} s{hint}; zenoh keeps trying", err=True)
         done.wait()
     finally:
         transport.close()
