@@ -125,7 +125,7 @@ def test_realtime_processes_on_the_memory_bus_finish_every_tick() -> None:
 @pytest.mark.timeout(60)
 def test_lockstep_robots_leave_when_the_plant_goes_instead_of_waiting() -> None:
     """No plant resume in lockstep (each step waits for every process): when the plant's
-    token goes mid-run, every robot says why and leaves (exit code 3) instead of waiting for
+    token goes mid-run, every robot says why and stops (exit code 4) instead of waiting for
     a measurement that never comes."""
     spec = _spec(Mode.LOCKSTEP, duration=30.0, clear_faults=True)
     sc = spec.scenario
@@ -176,6 +176,6 @@ def test_lockstep_robots_leave_when_the_plant_goes_instead_of_waiting() -> None:
             ctl.close()
 
     asyncio.run(main())
-    assert all(r.refused for r in robots)  # fdir agent exits with EXIT_REFUSED
+    assert all(r.cut_off for r in robots)  # fdir agent exits with EXIT_CUT_OFF
     lost = {e.sender for e in events if e.kind == "cut_off" and "lockstep" in e.cause}
     assert lost == set(sc.ids), events
