@@ -46,6 +46,10 @@ TlsOpt = Annotated[bool, typer.Option(
     "the certificate named in the credentials file (fdir router --secure --tls)")]
 
 
+#: How long ``fdir router --connect`` waits to see the other router before it warns.
+JOIN_WAIT_S = 5.0
+
+
 def _usage(message: str) -> typer.Exit:
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(code=2)
@@ -247,9 +251,10 @@ def router(
         if plain:
             raise _usage(f"--tls: every --listen endpoint must be tls/ (a {plain[0]} beside "
                          "it would let processes in without a certificate)")
-        if connect:
-            raise _usage("--tls with --connect (a router joining another) is not supported; "
-                         "run the team on one router")
+    if secure and connect and not tls:
+        raise _usage("--secure with --connect (a router joining another) needs --tls: the "
+                     "access control of the router joined can tell this router's link from "
+                     "a client's only by its certificate")
     if secure:
         if credentials is None:
             typer.echo("error: --secure needs --credentials DIR", err=True)
@@ -281,13 +286,15 @@ def router(
                            "process only its own files (--credentials is the .json):")
                 for user in tc.users:
                     typer.echo(f"  {user:>10}: {' '.join(str(p) for p in tc.files_of(user))}")
-            extra = tc.router_extra(listen, tls_name or ())
+            extra = tc.router_extra(listen, tls_name or (), joining=bool(connect))
             if tc.tls:
                 from fdir.cli.launch.tls import router_names
 
                 typer.echo("TLS: the router's certificate is for "
                            f"{', '.join(router_names(listen, tls_name or ()))}; processes on "
-                           "other machines connect by one of those (else add --tls-name)")
+                           "other machines connect by one of those (else add --tls-name); a "
+                           "second router of the team (--connect) needs a copy of "
+                           f"{tc.directory}")
         except ValueError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(code=2) from None
@@ -307,10 +314,28 @@ def router(
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    joined = f", joined to {', '.join(zs.connect)}" if zs.connect else ""
+    joined = f", joining {', '.join(zs.connect)}" if zs.connect else ""
     typer.echo(f"zenoh router listening on {', '.join(zs.listen)}{joined}; Ctrl-C stops it",
                )
     try:
+        if zs.connect:
+            # Say whether it did join: zenoh retries a refused or unreachable router
+            # silently, and two sites apart look like one that is merely quiet.
+            def joined_any() -> bool:
+                return bool(list(transport.session.info.routers_zid()))
+
+            waited = 0.0
+            while not joined_any() and waited < JOIN_WAIT_S and not done.is_set():
+                done.wait(0.1)  # the pace of the check, not a readiness signal
+                waited += 0.1
+            if joined_any():
+                typer.echo(f"joined the team's router at {', '.join(zs.connect)}")
+            elif not done.is_set():
+                hint = (" (--secure: does that router's directory hold this router's password? "
+                        "copy the directory after the first router's first start)"
+                        if secure else "")
+                typer.echo(f"warning: not joined to {', '.join(zs.connect)} after "
+                           f"{JOIN_WAIT_S:g} s{hint}; zenoh keeps trying", err=True)
         done.wait()
     finally:
         transport.close()
