@@ -93,3 +93,17 @@ def test_calibration_shows_progress_without_a_terminal_and_states_its_time(
     again = runner.invoke(app, ["run", "paper_sim", "--duration", "1", "--json"])
     assert json.loads(again.stdout)["calibration_s"] == 0.0
     assert "fault-free run" not in again.stderr
+
+
+@pytest.mark.parametrize("command", [["agent", "--id", "1"], ["plant"]])
+def test_a_process_started_before_its_router_says_so(command: list[str]) -> None:
+    from fdir.netem.zconfig import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"  # nobody listens there
+    res = runner.invoke(app, [*command, "--scenario", "team", "--team", "early",
+                              "--connect", endpoint])
+    assert res.exit_code == 1, res.output
+    assert res.exception is None or isinstance(res.exception, SystemExit)
+    err = flat(res.stderr)
+    assert f"cannot join team 'early' through {endpoint}" in err
+    assert "start it first" in err and "Traceback" not in res.output

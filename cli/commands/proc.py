@@ -4,6 +4,7 @@ by hand to spread a team over several machines, each connecting to a Zenoh route
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
@@ -133,6 +134,22 @@ def _spec(
     )  # thresholds (perhaps a calibration) once the credentials are checked
 
 
+def _reaching(rs: RunSpec, run: Callable[[], int]) -> int:
+    """``run()``, with a session that cannot be opened (no router listening at the
+    address yet, a refused certificate) said in one line and exit code 1, not a traceback."""
+    from fdir.netem.errors import TransportError
+
+    try:
+        return run()
+    except TransportError as exc:
+        where = ", ".join(rs.zenoh.connect) or "its peers"
+        why = str(exc).split("  at /")[0].rstrip(".!")  # not zenoh's source location
+        typer.echo(f"error: cannot join team {rs.team!r} through {where}: {why} (is the "
+                   "router running and listening there? start it first: fdir router "
+                   "--listen ENDPOINT)", err=True)
+        return 1
+
+
 def _logging() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
 
@@ -168,10 +185,11 @@ def agent(
     from fdir.cli.procs.agent import main
 
     try:
-        raise typer.Exit(code=main(rs, robot))
+        code = _reaching(rs, lambda: main(rs, robot))
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
+    raise typer.Exit(code=code)
 
 
 @app.command("plant")
@@ -199,7 +217,7 @@ def plant(
     _logging()
     from fdir.cli.procs.plant import main
 
-    raise typer.Exit(code=main(rs))
+    raise typer.Exit(code=_reaching(rs, lambda: main(rs)))
 
 
 @app.command("router")
