@@ -4,11 +4,13 @@ by hand to spread a team over several machines, each connecting to a Zenoh route
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from fdir.agents.topology import TopologyKind
+from fdir.cli.procs.lease import MARGIN_S, MIN_LEASE_S, session_lease
 from fdir.cli.procs.runspec import Mode, RunSpec
 from fdir.cli.scenario.model import ScenarioError, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
@@ -45,6 +47,10 @@ TlsOpt = Annotated[bool, typer.Option(
     "the certificate named in the credentials file (fdir router --secure --tls)")]
 
 
+#: How long ``fdir router --connect`` waits to see the other router before it warns.
+JOIN_WAIT_S = 5.0
+
+
 def _usage(message: str) -> typer.Exit:
     typer.echo(f"error: {message}", err=True)
     return typer.Exit(code=2)
@@ -67,10 +73,16 @@ def _with_credentials(rs: RunSpec, path: Path | None, tls: bool = False) -> RunS
     zs = rs.zenoh.model_copy(update={"extra": {**rs.zenoh.extra, **extra}})
     return rs.model_copy(update={"zenoh": zs})
 LeaseOpt = Annotated[float | None, typer.Option(
+    "--lease", min=MIN_LEASE_S, max=3600,
+    help="seconds within which the team has excluded this host once it goes silent (its "
+         f"cable pulled): zenoh's session lease is set {MARGIN_S:g} s shorter, so that its "
+         "router's drop and each teammate's confirmation fit in; without it, zenoh's 10 s "
+         "session lease applies, and the exclusion comes about 0.3 s after it")]
+RouterLeaseOpt = Annotated[float | None, typer.Option(
     "--lease", min=0.1, max=3600,
-    help="seconds of silence after which a link counts as down (zenoh's lease, 10 s by "
-         "default); it is announced to the other end: a process with --lease 2 whose cable "
-         "is pulled loses its tokens at its router 2 s after its last message")]
+    help="seconds of silence after which this router's links count as down at the other "
+         "end (zenoh's session lease, 10 s by default; a host's own --lease decides when "
+         "this router drops it)")]
 
 
 def _spec(
@@ -105,7 +117,7 @@ def _spec(
             connect=tuple(connect or ()),
             config_file=zenoh_config,
             allow_remote=allow_remote,
-            lease=lease,
+            lease=None if lease is None else session_lease(lease),
         )
     except (ScenarioError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
@@ -120,6 +132,22 @@ def _spec(
         zenoh=zs,
         until_stopped=until_stopped,
     )  # thresholds (perhaps a calibration) once the credentials are checked
+
+
+def _reaching(rs: RunSpec, run: Callable[[], int]) -> int:
+    """``run()``, with a session that cannot be opened (no router listening at the
+    address yet, a refused certificate) said in one line and exit code 1, not a traceback."""
+    from fdir.netem.errors import TransportError
+
+    try:
+        return run()
+    except TransportError as exc:
+        where = ", ".join(rs.zenoh.connect) or "its peers"
+        why = str(exc).split("  at /")[0].rstrip(".!")  # not zenoh's source location
+        typer.echo(f"error: cannot join team {rs.team!r} through {where}: {why} (is the "
+                   "router running and listening there? start it first: fdir router "
+                   "--listen ENDPOINT)", err=True)
+        return 1
 
 
 def _logging() -> None:
@@ -148,7 +176,8 @@ def agent(
     """Run one robot (its brain in an asyncio loop) until the run ends or it is stopped.
     Started while its team runs (after its old process died), it joins the running team.
     Exit code 3: its link was down or its process was restarted, the team excluded it
-    meanwhile and refused it back (the scenario's rejoin rule)."""
+    meanwhile and refused it back (the scenario's rejoin rule). Exit code 4: a lockstep
+    robot lost the plant mid-run (its link was down, or the plant stopped)."""
     options = dict(locals())
     del options["robot"], options["credentials"], options["tls"]
     rs = _with_credentials(_spec(**options), credentials, tls).with_thresholds()
@@ -156,10 +185,11 @@ def agent(
     from fdir.cli.procs.agent import main
 
     try:
-        raise typer.Exit(code=main(rs, robot))
+        code = _reaching(rs, lambda: main(rs, robot))
     except ValueError as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from None
+    raise typer.Exit(code=code)
 
 
 @app.command("plant")
@@ -187,7 +217,7 @@ def plant(
     _logging()
     from fdir.cli.procs.plant import main
 
-    raise typer.Exit(code=main(rs))
+    raise typer.Exit(code=_reaching(rs, lambda: main(rs)))
 
 
 @app.command("router")
@@ -209,7 +239,7 @@ def router(
                       ] = None,
     connect: Annotated[list[str] | None, typer.Option(
         "--connect", help="another router to join (repeatable): a team over two sites")] = None,
-    lease: LeaseOpt = None,
+    lease: RouterLeaseOpt = None,
     tls: Annotated[bool, typer.Option(
         "--tls", help="with --secure: listen on tls/ only (default tls/127.0.0.1:7447) and "
         "require a certificate of the team's CA from every process (mutual TLS); the "
@@ -239,9 +269,10 @@ def router(
         if plain:
             raise _usage(f"--tls: every --listen endpoint must be tls/ (a {plain[0]} beside "
                          "it would let processes in without a certificate)")
-        if connect:
-            raise _usage("--tls with --connect (a router joining another) is not supported; "
-                         "run the team on one router")
+    if secure and connect and not tls:
+        raise _usage("--secure with --connect (a router joining another) needs --tls: the "
+                     "access control of the router joined can tell this router's link from "
+                     "a client's only by its certificate")
     if secure:
         if credentials is None:
             typer.echo("error: --secure needs --credentials DIR", err=True)
@@ -273,13 +304,15 @@ def router(
                            "process only its own files (--credentials is the .json):")
                 for user in tc.users:
                     typer.echo(f"  {user:>10}: {' '.join(str(p) for p in tc.files_of(user))}")
-            extra = tc.router_extra(listen, tls_name or ())
+            extra = tc.router_extra(listen, tls_name or (), joining=bool(connect))
             if tc.tls:
                 from fdir.cli.launch.tls import router_names
 
                 typer.echo("TLS: the router's certificate is for "
                            f"{', '.join(router_names(listen, tls_name or ()))}; processes on "
-                           "other machines connect by one of those (else add --tls-name)")
+                           "other machines connect by one of those (else add --tls-name); a "
+                           "second router of the team (--connect) needs a copy of "
+                           f"{tc.directory}")
         except ValueError as exc:
             typer.echo(f"error: {exc}", err=True)
             raise typer.Exit(code=2) from None
@@ -299,10 +332,28 @@ def router(
     done = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    joined = f", joined to {', '.join(zs.connect)}" if zs.connect else ""
+    joined = f", joining {', '.join(zs.connect)}" if zs.connect else ""
     typer.echo(f"zenoh router listening on {', '.join(zs.listen)}{joined}; Ctrl-C stops it",
                )
     try:
+        if zs.connect:
+            # Say whether it did join: zenoh retries a refused or unreachable router
+            # silently, and two sites apart look like one that is merely quiet.
+            def joined_any() -> bool:
+                return bool(list(transport.session.info.routers_zid()))
+
+            waited = 0.0
+            while not joined_any() and waited < JOIN_WAIT_S and not done.is_set():
+                done.wait(0.1)  # the pace of the check, not a readiness signal
+                waited += 0.1
+            if joined_any():
+                typer.echo(f"joined the team's router at {', '.join(zs.connect)}")
+            elif not done.is_set():
+                hint = (" (--secure: does that router's directory hold this router's password? "
+                        "copy the directory after the first router's first start)"
+                        if secure else "")
+                typer.echo(f"warning: not joined to {', '.join(zs.connect)} after "
+                           f"{JOIN_WAIT_S:g} s{hint}; zenoh keeps trying", err=True)
         done.wait()
     finally:
         transport.close()
