@@ -8,9 +8,7 @@
     # __exit__: Control(stop), then SIGTERM to the group, then SIGKILL; every child reaped
 
 The router is a zenoh session in router mode in this process, listening on
-``tcp/127.0.0.1:<port>`` (``tls/`` with ``--secure --tls``) with multicast scouting off; the children connect to it as clients
-(a lockstep team without ``--secure``: as peers that also link to each other directly, see
-:func:`child_settings`).
+``tcp/127.0.0.1:<port>`` (``tls/`` with ``--secure --tls``) with multicast scouting off; the children connect to it as clients.
 The children run ``python -m fdir.cli agent|plant --spec FILE`` in one process group of their
 own (the plant leads it), so a terminal's Ctrl-C reaches only the launcher, which then stops
 them in order. Signals go only to that group or to pids this module started.
@@ -44,7 +42,6 @@ from fdir.agents.params import CalibratedThresholds
 from fdir.cli.launch import lifeline
 from fdir.cli.launch import state as st
 from fdir.cli.launch.secure import PLANT, TeamCredentials, robot_user
-from fdir.cli.procs.runspec import Mode as RunMode
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.scenario.calibrate import _cache_dir, fingerprint, needs_after_calibration
 from fdir.cli.scenario.model import Scenario
@@ -101,30 +98,12 @@ def needs_calibration(sc: Scenario) -> bool:
 
 
 LEASE_KEY = "transport/link/tx/lease"
-# A direct child (child_settings) listens here: port 0, a free one the system picks; the
-# router's gossip tells the team's other processes which.
-DIRECT_LISTEN = "tcp/127.0.0.1:0"
 
 
-def child_settings(endpoint: str, lease_ms: int | None = None, *,
-                   direct: bool = False) -> ZenohSettings:
+def child_settings(endpoint: str, lease_ms: int | None = None) -> ZenohSettings:
     """How every child reaches the launcher's router. ``lease_ms``: zenoh's session lease
-    (default 10 s): how long a silent process (stopped, hung) keeps its liveliness token.
-
-    ``direct``: a zenoh peer, not a client: it also listens on a free loopback port
-    (:data:`DIRECT_LISTEN`), the router's gossip tells every peer the others' endpoints and
-    they connect to each other, so a message takes one hop instead of two through the
-    router. The router stays the rendezvous: discovery, the launcher's subscriptions and
-    queries, and every process's liveliness token (a peer's token is also seen directly, and
-    goes with its link). A lockstep step waits on two such messages (the inputs to the
-    plant, the measurements back): measured side by side, direct lockstep runs 1.2-1.5x
-    faster. Not for real time, where the full mesh cost each robot more CPU per tick than
-    the hop saved (16 robots), nor for a ``--secure`` team, whose access control is
-    enforced by the router on the sessions it carries (direct links would bypass it)."""
+    (default 10 s): how long a silent process (stopped, hung) keeps its liveliness token."""
     extra: dict[str, object] = {} if lease_ms is None else {LEASE_KEY: int(lease_ms)}
-    if direct:
-        return ZenohSettings(mode=Mode.PEER, connect=(endpoint,), listen=(DIRECT_LISTEN,),
-                             multicast_scouting=False, extra=extra)
     return ZenohSettings(mode=Mode.CLIENT, connect=(endpoint,), multicast_scouting=False,
                          extra=extra)
 
@@ -144,14 +123,11 @@ def router_settings(port: int, credentials: TeamCredentials | None = None) -> Ze
                          extra=extra)
 
 
-def prepare_spec(spec: RunSpec, endpoint: str, lease_ms: int | None = None, *,
-                 secure: bool = False) -> RunSpec:
+def prepare_spec(spec: RunSpec, endpoint: str, lease_ms: int | None = None) -> RunSpec:
     """The spec handed to every child: thresholds resolved once, zenoh pointed at the
-    router; a lockstep team that is not ``secure`` links its processes directly too
-    (:func:`child_settings` ``direct``)."""
-    direct = spec.mode is RunMode.LOCKSTEP and not secure
+    router."""
     return spec.with_thresholds().model_copy(
-        update={"zenoh": child_settings(endpoint, lease_ms, direct=direct)})
+        update={"zenoh": child_settings(endpoint, lease_ms)})
 
 
 @dataclass
@@ -421,7 +397,7 @@ def start_team(
                                     tls=tls)
              if secure else None)
     endpoint = router_endpoint(port, creds)
-    child_spec = prepare_spec(spec, endpoint, lease_ms, secure=creds is not None)
+    child_spec = prepare_spec(spec, endpoint, lease_ms)
     team = child_spec.team
     spec_file = workdir / f"{team}.spec.json"
     child_spec.write(spec_file)
