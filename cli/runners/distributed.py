@@ -126,8 +126,8 @@ def run_distributed(
                         f"robots {missing}" + ("" if plant_report else " and the plant")
                     )
                 if dead:
-                    # The first to go is the cause (a lockstep robot that lost its plant
-                    # leaves after it, with exit code 3).
+                    # The plant named first: a lockstep robot that lost its plant leaves
+                    # after it (exit code 4, EXIT_CUT_OFF), so the plant is the cause.
                     dead.sort(key=lambda c: c.name != "plant")
                     names = ", ".join(
                         f"{c.name} (exit {c.popen.returncode}, log {c.log_path})" for c in dead
