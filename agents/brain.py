@@ -208,6 +208,8 @@ class StepResult:
 
 _NO_ESTIMATE = Estimate((), np.zeros((0, 0)))
 _ZERO = np.zeros(0)
+_add_reduce = np.add.reduce
+_count_nonzero = np.count_nonzero
 
 
 class Brain:
@@ -384,7 +386,7 @@ class Brain:
 
     def estimate(self) -> Estimate:
         return Estimate(self.members, self.y_hat, self._verdicts,
-                        tuple(self.heard[k] for k in self.members), self.neighbours)
+                        tuple(map(self.heard.__getitem__, self.members)), self.neighbours)
 
     # ----------------------------------------------------------------- the step
     def step(self, t: float, x_m: FloatArray, received: Mapping[int, EstimateLike]) -> StepResult:
@@ -455,8 +457,9 @@ class Brain:
 
         if self._pending:
             self._apply_resizes(t + self.dt, result)
-        result.estimate = Estimate(self.members, self.y_hat, self._verdicts,
-                                   tuple(self.heard[k] for k in self.members), self.neighbours)
+        members = self.members
+        result.estimate = Estimate(members, self.y_hat, self._verdicts,
+                                   tuple(map(self.heard.__getitem__, members)), self.neighbours)
         return result
 
     def _listen(self, t: float, received: Mapping[int, EstimateLike], result: StepResult) -> bool:
@@ -469,12 +472,15 @@ class Brain:
         dropped_me = 0
         present = 0
         rejoined = self.rejoined
+        me_id = self.id
+        members = self.members
         for j in self.neighbours:
             est = received.get(j)
             if est is None:
                 continue
             present += 1
-            if self.id not in est.members:
+            est_members = est.members
+            if me_id not in est_members:
                 dropped_me += 1
             hb = est.heard
             if rejoined:
@@ -488,9 +494,16 @@ class Brain:
                     else:
                         est = _without_verdicts_on(est, l)
             if len(hb) == len(est.members):
-                for k, h in zip(est.members, hb, strict=True):
-                    if h > heard.get(k, math.inf):
-                        heard[k] = h
+                if est_members == members and len(heard) == len(members):
+                    # The common case: the same members as this robot's (heard holds
+                    # exactly them). max(mine, h) is h only if h > mine, as below.
+                    heard.update(zip(members, map(max, map(heard.__getitem__, members), hb),
+                                     strict=True))
+                else:
+                    inf = math.inf
+                    for k, h in zip(est.members, hb, strict=True):
+                        if h > heard.get(k, inf):
+                            heard[k] = h
             elif t > heard[j]:
                 heard[j] = t  # an estimate without heartbeats (hand-made): heard of now
             for l, conf, comm in est.verdicts:
@@ -535,6 +548,9 @@ class Brain:
     def _check_silence(self, t: float, result: StepResult) -> None:
         """Members not heard of for ``silence_s``: a communication fault (module docstring)."""
         limit = t - self._silence
+        heard = self.heard
+        if min(heard.values()) >= limit:
+            return  # nobody (this robot included) last heard of before the limit
         silent = [
             k for k in self.members
             if k != self.id and self.heard[k] < limit and k not in self.isolated
@@ -625,19 +641,21 @@ class Brain:
 
     def _isolate(self, t: float, r: FloatArray, result: StepResult) -> None:
         """(24) with persistence: one watched residual over its threshold, all others under."""
-        sq = (r * r).sum(axis=1)
+        # np.add.reduce is what ndarray.sum calls (the same sums), without its wrapper.
+        sq = _add_reduce(r * r, 1)
         if t < self._transient_end:
             mu = self._mu_c + self._mu_a * math.exp(-self._decay * t)
             over = (sq > mu * mu) & self._watch
         else:
             over = sq > self._mu_sq_watch
-        if not over.any():
+        n_over = _count_nonzero(over)
+        if not n_over:
             if self._streaking:
                 self._reset_streaks()
             self._multi_streak = 0
             return
         hits = np.flatnonzero(over)
-        if len(hits) > 1:
+        if n_over > 1:
             self._reset_streaks()
             group = frozenset(self.members[int(h)] for h in hits)
             if group == self._multi:

@@ -87,6 +87,10 @@ class CentroidPath:
 
         self._last_t = math.nan
         self._last: tuple[NDArray[np.float64], NDArray[np.float64]] = (self._base, self._base)
+        # The circle's per-step arithmetic on Python floats (the same IEEE operations, in the
+        # same order, as on numpy's float64 elements; no numpy call per element).
+        self._w = 2 * math.pi / spec.period_s if not isinstance(spec, HoldPath) else 0.0
+        self._base_list: list[float] = self._base.tolist()
 
     def __call__(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(sigma_1d(t), d sigma_1d/dt (t)); the arrays returned must not be modified.
@@ -102,17 +106,21 @@ class CentroidPath:
 
     def _evaluate(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         s = self.spec
+        if isinstance(s, CirclePath):
+            w = self._w
+            c, sn = math.cos(w * t), math.sin(w * t)
+            rad = s.radius
+            p = self._base_list.copy()
+            v = [0.0] * self.dim
+            p[0] += rad * c
+            v[0] = -rad * w * sn
+            if self.dim >= 2:
+                p[1] += rad * sn
+                v[1] = rad * w * c
+            return np.array(p), np.array(v)
         pos = self._base.copy()
         vel = np.zeros(self.dim)
-        if isinstance(s, CirclePath):
-            w = 2 * math.pi / s.period_s
-            c, sn = math.cos(w * t), math.sin(w * t)
-            pos[0] += s.radius * c
-            vel[0] = -s.radius * w * sn
-            if self.dim >= 2:
-                pos[1] += s.radius * sn
-                vel[1] = s.radius * w * c
-        elif isinstance(s, Figure8Path):
+        if isinstance(s, Figure8Path):
             w = 2 * math.pi / s.period_s
             pos[0] += s.a * math.sin(w * t)
             vel[0] = s.a * w * math.cos(w * t)

@@ -1,0 +1,286 @@
+"""The brain's share of a step: a bit-for-bit checker and an instruction-count harness.
+
+Three subcommands:
+
+``hash``: runs in-process paper_sim, paper_experiment (seed 3), team.toml (40 s with a
+stop fault, and again with healing and with ``--net delay=50ms,loss=10%``) and the rejoin
+drill of tests/test_brain_rejoin.py, and hashes every brain's per-step outputs (u, y_hat,
+U, z, phi_hat, residuals, thresholds, the published estimate with its verdicts,
+heartbeats and links, the decisions and their times) and each run's summary JSON (less the
+wall-clock fields). A change that only removes Python overhead must print the same hashes.
+Thresholds are saved to ``--thresholds`` on the first run and reused, so a change to the
+calibration fingerprint's files does not recalibrate (``--fresh`` recalibrates and hashes
+the thresholds too: they are fault-free brain runs).
+
+``replay``: records every brain's inputs (t, x_m, the neighbours' estimates) in one
+in-process run, then steps deep copies of the brains on them again (``--replay 0``:
+record only). Under ``valgrind --tool=cachegrind --cache-sim=no`` the difference between
+``--replay 1`` and ``--replay 0`` is the instructions of ``Brain.step`` alone, free of the
+machine's load. It also prints the replay's wall time per step (hot caches, load noted).
+
+``profile``: cProfile of the replay, per function (tottime per brain step).
+
+    python bench/bench_brain.py hash
+    python bench/bench_brain.py replay --robots 5 --steps 2000 --replay 1
+    valgrind --tool=cachegrind --cache-sim=no --cachegrind-out-file=/dev/null \\
+        python bench/bench_brain.py replay --robots 16 --steps 1000 --replay 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import cProfile
+import hashlib
+import json
+import os
+import pickle
+import pstats
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from fdir.agents.brain import Brain, EstimateLike, StepResult, Thresholds
+from fdir.agents.topology import TopologyKind
+from fdir.cli.runners.inprocess import InProcessRun
+from fdir.cli.runners.summary import summarise
+from fdir.cli.scenario.calibrate import resolve_thresholds
+from fdir.cli.scenario.model import Scenario, load_scenario, packaged_scenario
+from fdir.cli.scenario.overrides import apply_overrides
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+
+RUNS: dict[str, tuple[str, dict[str, Any]]] = {
+    "paper_sim": ("paper_sim", {}),
+    "paper_experiment_s3": ("paper_experiment", {"seed": 3}),
+    "team_stop": ("team", {"duration": 40.0, "faults": ["3:stop@10"]}),
+    "team_heal": ("team", {"duration": 40.0, "faults": ["3:stop@10"], "heal": True}),
+    "team_net": ("team", {"duration": 40.0, "faults": ["3:stop@10"],
+                          "net": ["delay=50ms,loss=10%"]}),
+    "paper_experiment_net": ("paper_experiment", {"net": ["delay=50ms,loss=10%"]}),
+}
+
+_WALL = ("wall_s", "rtf")
+
+
+def _scenario(name: str, over: dict[str, Any]) -> Scenario:
+    sc = load_scenario(packaged_scenario(name))
+    return apply_overrides(sc, **over) if over else sc
+
+
+def _feed(h: Any, *items: object) -> None:
+    for it in items:
+        if isinstance(it, np.ndarray):
+            h.update(str(it.shape).encode())
+            h.update(np.ascontiguousarray(it).tobytes())
+        else:
+            h.update(repr(it).encode())
+
+
+class StepHasher:
+    """Wraps ``Brain.step`` (whatever its code) and hashes what each step produced."""
+
+    def __init__(self) -> None:
+        self.h: dict[int, Any] = {}
+        self._orig = Brain.step
+
+    def __enter__(self) -> StepHasher:
+        orig = self._orig
+        hashes = self.h
+
+        def step(b: Brain, t: float, x_m: FloatArray,
+                 received: Mapping[int, EstimateLike]) -> StepResult:
+            res = orig(b, t, x_m, received)
+            h = hashes.get(b.id)
+            if h is None:
+                h = hashes[b.id] = hashlib.sha256()
+            est = res.estimate
+            _feed(h, t, res.u, est.members, est.y_hat, est.verdicts, est.heard, est.links,
+                  res.isolations, res.resizes, res.notes, res.neighbours_changed,
+                  b.U, b.z, b.phi_hat, b.last_residual, b.threshold(t), b.members,
+                  b.neighbours, sorted(b.isolated.items()), sorted(b.heard.items()),
+                  b.t_fault, b.excluded_at, b.cut)
+            return res
+
+        Brain.step = step  # type: ignore[method-assign,assignment]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        Brain.step = self._orig  # type: ignore[method-assign]
+
+    def digest(self) -> str:
+        top = hashlib.sha256()
+        for i in sorted(self.h):
+            top.update(self.h[i].digest())
+        return top.hexdigest()[:16]
+
+
+def _thresholds(sc: Scenario, key: str, store: dict[str, Any], fresh: bool) -> dict[int, Thresholds]:
+    if not fresh and key in store:
+        th: dict[int, Thresholds] = store[key]
+        return th
+    th = resolve_thresholds(sc)
+    store[key] = th
+    return th
+
+
+def _summary_hash(sc: Scenario, run: InProcessRun) -> str:
+    s = summarise(sc, run.result())
+    for k in _WALL:
+        s.pop(k, None)
+    return hashlib.sha256(json.dumps(s, sort_keys=True, default=repr).encode()).hexdigest()[:16]
+
+
+def _rejoin_hash() -> str:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "_rejoin", Path(__file__).resolve().parent.parent / "tests" / "test_brain_rejoin.py")
+    assert spec is not None and spec.loader is not None
+    rj = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rj)
+
+    with StepHasher() as hs:
+        brains, plant, isolations, notes, t_back = rj._run(rejoin=True, again=True,
+                                                          end=rj.AGAIN + 1.5)
+    h = hashlib.sha256(hs.digest().encode())
+    _feed(h, isolations, notes, t_back, plant.x, {i: b.members for i, b in brains.items()})
+    return h.hexdigest()[:16]
+
+
+def cmd_hash(args: argparse.Namespace) -> None:
+    path = Path(args.thresholds)
+    store: dict[str, Any] = pickle.loads(path.read_bytes()) if path.exists() else {}
+    out: dict[str, dict[str, str]] = {}
+    for label, (name, over) in RUNS.items():
+        if args.only and label not in args.only:
+            continue
+        sc = _scenario(name, over)
+        th = _thresholds(sc, name, store, args.fresh)
+        t0 = time.perf_counter()
+        with StepHasher() as hs:
+            run = InProcessRun(sc, th, sc.seed)
+            run.advance()
+        row = {"steps": hs.digest(), "summary": _summary_hash(sc, run)}
+        if args.fresh:
+            h = hashlib.sha256()
+            for i in sorted(th):
+                t = th[i]
+                _feed(h, sorted(t.constant.items()), sorted(t.transient.items()), t.decay,
+                      t.source, sorted((sorted(k), sorted(v.items())) for k, v in t.after.items()))
+            row["thresholds"] = h.hexdigest()[:16]
+        out[label] = row
+        print(f"{label:24s} {json.dumps(row)}  ({time.perf_counter() - t0:.1f} s)", flush=True)
+    if not args.only or "rejoin" in args.only:
+        out["rejoin"] = {"steps": _rejoin_hash()}
+        print(f"{'rejoin':24s} {json.dumps(out['rejoin'])}", flush=True)
+    if not path.exists():
+        path.write_bytes(pickle.dumps(store))
+    total = hashlib.sha256(json.dumps(out, sort_keys=True).encode()).hexdigest()[:16]
+    print(f"ALL {total}")
+
+
+def _fake_thresholds(sc: Scenario) -> dict[int, Thresholds]:
+    """Large constant thresholds (no calibration for a bench team of any size): the brain
+    runs every line of a fault-free step; nobody isolates anybody."""
+    ids = sc.topology().ids
+    # decay 7: the transient of (28) ends after about 5 s, as a real team's does in 20 s.
+    return {i: Thresholds(dict.fromkeys(ids, 1.0), dict.fromkeys(ids, 1.0), 7.0) for i in ids}
+
+
+def _bench_scenario(robots: int, steps: int) -> Scenario:
+    sc = load_scenario(packaged_scenario("team"))
+    return apply_overrides(sc, robots=robots, topology=TopologyKind.RING,
+                           duration=steps * sc.dt)
+
+
+Tape = list[tuple[int, float, FloatArray, dict[int, EstimateLike]]]
+
+
+def record(robots: int, steps: int) -> tuple[dict[int, Brain], Tape]:
+    sc = _bench_scenario(robots, steps)
+    run = InProcessRun(sc, _fake_thresholds(sc), sc.seed, record_truth=False)
+    start = copy.deepcopy(run.brains)
+    tape: Tape = []
+    orig = Brain.step
+
+    def step(b: Brain, t: float, x_m: FloatArray,
+             received: Mapping[int, EstimateLike]) -> StepResult:
+        tape.append((b.id, t, x_m.copy(), dict(received)))
+        return orig(b, t, x_m, received)
+
+    Brain.step = step  # type: ignore[method-assign,assignment]
+    try:
+        run.advance()
+    finally:
+        Brain.step = orig  # type: ignore[method-assign]
+    return start, tape
+
+
+def replay(brains: dict[int, Brain], tape: Tape) -> None:
+    for i, t, xm, rec in tape:
+        brains[i].step(t, xm, rec)
+
+
+def cmd_replay(args: argparse.Namespace) -> None:
+    start, tape = record(args.robots, args.steps)
+    if not args.replay:
+        print(f"recorded {len(tape)} brain steps (no replay)")
+        return
+    best = float("inf")
+    for _ in range(args.replay):
+        brains = copy.deepcopy(start)
+        t0 = time.perf_counter()
+        replay(brains, tape)
+        best = min(best, time.perf_counter() - t0)
+    print(f"{args.robots} robots, {len(tape)} brain steps replayed: "
+          f"{1e6 * best / len(tape):.1f} us per Brain.step (best of {args.replay}, hot caches; "
+          f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())})")
+
+
+def cmd_profile(args: argparse.Namespace) -> None:
+    start, tape = record(args.robots, args.steps)
+    brains = copy.deepcopy(start)
+    prof = cProfile.Profile()
+    prof.enable()
+    replay(brains, tape)
+    prof.disable()
+    st = pstats.Stats(prof)
+    rows: list[tuple[float, int, str]] = []
+    stats: dict[tuple[str, int, str], tuple[int, int, float, float, Any]] = st.stats  # type: ignore[attr-defined]
+    for (fn, line, name), (_cc, nc, tt, _ct, _callers) in stats.items():
+        rows.append((tt, nc, f"{os.path.basename(fn)}:{line}({name})"))
+    rows.sort(reverse=True)
+    n = len(tape)
+    print(f"cProfile of {n} brain steps ({args.robots} robots); tottime per brain step "
+          "(cProfile inflates small calls):")
+    for tt, nc, where in rows[: args.top]:
+        print(f"  {1e6 * tt / n:7.2f} us  {nc / n:6.2f} calls/step  {where}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    h = sub.add_parser("hash", help="hash every brain's per-step outputs")
+    h.add_argument("--thresholds", default="/tmp/bench_brain_thresholds.pkl")
+    h.add_argument("--fresh", action="store_true", help="recalibrate, hash the thresholds")
+    h.add_argument("--only", nargs="*", default=[])
+    for name in ("replay", "profile"):
+        r = sub.add_parser(name)
+        r.add_argument("--robots", type=int, default=5)
+        r.add_argument("--steps", type=int, default=2000)
+        if name == "replay":
+            r.add_argument("--replay", type=int, default=1, help="replays (0: record only)")
+        else:
+            r.add_argument("--top", type=int, default=25)
+    args = ap.parse_args()
+    cmds: dict[str, Callable[[argparse.Namespace], None]] = {
+        "hash": cmd_hash, "replay": cmd_replay, "profile": cmd_profile}
+    cmds[args.cmd](args)
+
+
+if __name__ == "__main__":
+    main()
