@@ -209,7 +209,7 @@ class StepResult:
 _NO_ESTIMATE = Estimate((), np.zeros((0, 0)))
 _ZERO = np.zeros(0)
 _add_reduce = np.add.reduce
-_count_nonzero = np.count_nonzero
+_or_reduce = np.logical_or.reduce
 
 
 class Brain:
@@ -648,14 +648,13 @@ class Brain:
             over = (sq > mu * mu) & self._watch
         else:
             over = sq > self._mu_sq_watch
-        n_over = _count_nonzero(over)
-        if not n_over:
+        if not _or_reduce(over):  # what ndarray.any calls, without its wrapper
             if self._streaking:
                 self._reset_streaks()
             self._multi_streak = 0
             return
-        hits = np.flatnonzero(over)
-        if n_over > 1:
+        hits = over.nonzero()[0]
+        if len(hits) > 1:
             self._reset_streaks()
             group = frozenset(self.members[int(h)] for h in hits)
             if group == self._multi:

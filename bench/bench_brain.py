@@ -200,10 +200,15 @@ def _bench_scenario(robots: int, steps: int) -> Scenario:
 Tape = list[tuple[int, float, FloatArray, dict[int, EstimateLike]]]
 
 
-def record(robots: int, steps: int) -> tuple[dict[int, Brain], Tape]:
+def record(robots: int, steps: int, own: bool = False) -> tuple[dict[int, Brain], Tape]:
+    """``own``: each replayed brain gets its own Reference, as in a robot process (the
+    in-process runner's brains share one, which computes the feed-forward once a step)."""
     sc = _bench_scenario(robots, steps)
     run = InProcessRun(sc, _fake_thresholds(sc), sc.seed, record_truth=False)
     start = copy.deepcopy(run.brains)
+    if own:
+        for b in start.values():
+            b.reference = copy.deepcopy(b.reference)
     tape: Tape = []
     orig = Brain.step
 
@@ -226,7 +231,7 @@ def replay(brains: dict[int, Brain], tape: Tape) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> None:
-    start, tape = record(args.robots, args.steps)
+    start, tape = record(args.robots, args.steps, args.own_reference)
     if not args.replay:
         print(f"recorded {len(tape)} brain steps (no replay)")
         return
@@ -236,13 +241,14 @@ def cmd_replay(args: argparse.Namespace) -> None:
         t0 = time.perf_counter()
         replay(brains, tape)
         best = min(best, time.perf_counter() - t0)
-    print(f"{args.robots} robots, {len(tape)} brain steps replayed: "
+    ref = "own Reference each" if args.own_reference else "one shared Reference"
+    print(f"{args.robots} robots ({ref}), {len(tape)} brain steps replayed: "
           f"{1e6 * best / len(tape):.1f} us per Brain.step (best of {args.replay}, hot caches; "
           f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())})")
 
 
 def cmd_profile(args: argparse.Namespace) -> None:
-    start, tape = record(args.robots, args.steps)
+    start, tape = record(args.robots, args.steps, args.own_reference)
     brains = copy.deepcopy(start)
     prof = cProfile.Profile()
     prof.enable()
@@ -272,6 +278,8 @@ def main() -> None:
         r = sub.add_parser(name)
         r.add_argument("--robots", type=int, default=5)
         r.add_argument("--steps", type=int, default=2000)
+        r.add_argument("--own-reference", action="store_true",
+                       help="one Reference per brain, as in a robot process")
         if name == "replay":
             r.add_argument("--replay", type=int, default=1, help="replays (0: record only)")
         else:
