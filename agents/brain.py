@@ -209,7 +209,9 @@ class StepResult:
 _NO_ESTIMATE = Estimate((), np.zeros((0, 0)))
 _ZERO = np.zeros(0)
 _add_reduce = np.add.reduce
-_or_reduce = np.logical_or.reduce
+#: Relative margin of the Python-float screening in Brain._over: a comparison closer than
+#: this is left to numpy (the two sums of squares differ by 1e-15 relative at most).
+_SCREEN = 1e-9
 
 
 class Brain:
@@ -369,6 +371,10 @@ class Brain:
         self._transient_end = (
             math.log(worst) / self._decay if worst > 1.0 and self._decay > 0 else 0.0
         )
+        # The same values as Python floats, for the screening in _isolate.
+        self._mu_sq_list: list[float] = self._mu_sq_watch.tolist()
+        self._mu_ca_list: list[tuple[float, float, bool]] = list(
+            zip(self._mu_c.tolist(), self._mu_a.tolist(), self._watch.tolist(), strict=True))
 
     def threshold(self, t: float) -> FloatArray:
         """mu_k(t) of (28) for every current member, in member order."""
@@ -424,7 +430,7 @@ class Brain:
         # Not before warmup_s: z starts at one noisy measurement, so e carries -eta(0), which
         # decays at rate K only and which no low-pass removes; a third of healthy robots would
         # otherwise "notice" a fault in their first tenths of a second.
-        if self.t_fault is None and t >= self._warmup and float(ef @ ef) > self._lt_sq:
+        if self.t_fault is None and t >= self._warmup and self._local_fault(ef):
             self.t_fault = t
         if self.t_fault is None:
             u = u_nom  # a row of this step's fresh u_hat, never written to afterwards
@@ -473,7 +479,6 @@ class Brain:
         present = 0
         rejoined = self.rejoined
         me_id = self.id
-        members = self.members
         for j in self.neighbours:
             est = received.get(j)
             if est is None:
@@ -494,16 +499,10 @@ class Brain:
                     else:
                         est = _without_verdicts_on(est, l)
             if len(hb) == len(est.members):
-                if est_members == members and len(heard) == len(members):
-                    # The common case: the same members as this robot's (heard holds
-                    # exactly them). max(mine, h) is h only if h > mine, as below.
-                    heard.update(zip(members, map(max, map(heard.__getitem__, members), hb),
-                                     strict=True))
-                else:
-                    inf = math.inf
-                    for k, h in zip(est.members, hb, strict=True):
-                        if h > heard.get(k, inf):
-                            heard[k] = h
+                inf = math.inf
+                for k, h in zip(est_members, hb, strict=True):
+                    if h > heard.get(k, inf):
+                        heard[k] = h
             elif t > heard[j]:
                 heard[j] = t  # an estimate without heartbeats (hand-made): heard of now
             for l, conf, comm in est.verdicts:
@@ -614,18 +613,21 @@ class Brain:
         """sum_{j in N_i} (^j y_hat - ^i y_hat), block by block over the blocks j holds."""
         total: FloatArray | None = None
         count = 0
-        partial: list[EstimateLike] = []
+        partial: list[EstimateLike] | None = None
+        members = self.members
         for j in self.neighbours:
             est = received.get(j)
             if est is None:
                 continue
-            if est.members == self.members:
+            if est.members == members:
                 # No copy: the sums below always make new arrays.
                 total = est.y_hat if total is None else total + est.y_hat
                 count += 1
+            elif partial is None:
+                partial = [est]
             else:
                 partial.append(est)
-        if not partial:
+        if partial is None:
             if total is None:
                 return np.zeros_like(y)
             return total - count * y
@@ -639,21 +641,65 @@ class Brain:
                 acc[dst] += est.y_hat[src] - y[dst]
         return acc
 
-    def _isolate(self, t: float, r: FloatArray, result: StepResult) -> None:
-        """(24) with persistence: one watched residual over its threshold, all others under."""
-        # np.add.reduce is what ndarray.sum calls (the same sums), without its wrapper.
-        sq = _add_reduce(r * r, 1)
+    def _local_fault(self, ef: FloatArray) -> bool:
+        """float(ef @ ef) > local_threshold^2, screened on Python floats as in :meth:`_over`
+        (numpy's dot goes to BLAS, whose rounding a Python sum does not reproduce: a close
+        call is left to it)."""
+        q = 0.0
+        for v in ef.tolist():
+            q += v * v
+        lt = self._lt_sq
+        if q > lt * (1.0 + _SCREEN):
+            return True
+        if q < lt * (1.0 - _SCREEN):
+            return False
+        return float(ef @ ef) > lt
+
+    def _over(self, t: float, r: FloatArray) -> list[int]:
+        """Positions of the watched members whose ||r_k||^2 exceeds mu_k(t)^2 (24).
+
+        Screened on Python floats (a numpy call on these tiny arrays costs as much as a
+        whole row of Python arithmetic): the sum of squares is computed in another order
+        than numpy's, so it may differ from numpy's by a few ulps (relative 1e-15 at most
+        for dim <= 6), and only a comparison that is clear by far more than that
+        (``_SCREEN``) is decided here. Any closer call is decided by the numpy expression
+        itself, so the decisions are numpy's, bit for bit.
+        """
+        rows = r.tolist()
+        if self.dim == 2:
+            sq = [a * a + b * b for a, b in rows]
+        else:
+            sq = [sum([v * v for v in row]) for row in rows]
+        if t < self._transient_end:
+            ex = math.exp(-self._decay * t)
+            mu_sq = [(c + a * ex) * (c + a * ex) if w else math.inf
+                     for c, a, w in self._mu_ca_list]
+        else:
+            mu_sq = self._mu_sq_list
+        lo = 1.0 - _SCREEN
+        cand = [p for p, (q, m2) in enumerate(zip(sq, mu_sq, strict=True)) if q >= m2 * lo]
+        if not cand:
+            return cand
+        hi = 1.0 + _SCREEN
+        if all(sq[p] > mu_sq[p] * hi for p in cand):
+            return cand
+        exact = _add_reduce(r * r, 1)  # what ndarray.sum calls
         if t < self._transient_end:
             mu = self._mu_c + self._mu_a * math.exp(-self._decay * t)
-            over = (sq > mu * mu) & self._watch
+            over = (exact > mu * mu) & self._watch
         else:
-            over = sq > self._mu_sq_watch
-        if not _or_reduce(over):  # what ndarray.any calls, without its wrapper
+            over = exact > self._mu_sq_watch
+        out: list[int] = over.nonzero()[0].tolist()
+        return out
+
+    def _isolate(self, t: float, r: FloatArray, result: StepResult) -> None:
+        """(24) with persistence: one watched residual over its threshold, all others under."""
+        hits = self._over(t, r)
+        if not hits:
             if self._streaking:
                 self._reset_streaks()
             self._multi_streak = 0
             return
-        hits = over.nonzero()[0]
         if len(hits) > 1:
             self._reset_streaks()
             group = frozenset(self.members[int(h)] for h in hits)

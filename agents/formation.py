@@ -110,7 +110,11 @@ class CentroidPath:
             w = self._w
             c, sn = math.cos(w * t), math.sin(w * t)
             rad = s.radius
-            p = self._base_list.copy()
+            b = self._base_list
+            if self.dim == 2:
+                return (np.array((b[0] + rad * c, b[1] + rad * sn)),
+                        np.array((-rad * w * sn, rad * w * c)))
+            p = b.copy()
             v = [0.0] * self.dim
             p[0] += rad * c
             v[0] = -rad * w * sn
@@ -198,7 +202,10 @@ class Reference:
         if last is not None and last[0] == t:
             return last[1]
         c, cd = self.path(t)
-        ff = self.k_c * (self.offsets(members) + c) + cd
+        off = self._offsets.get(members)
+        if off is None:
+            off = self.offsets(members)
+        ff = self.k_c * (off + c) + cd
         ff.setflags(write=False)
         self._last[members] = (t, ff)
         return ff
