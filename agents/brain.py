@@ -288,9 +288,10 @@ class Brain:
         self.y_hat: FloatArray = y0
         self.U: FloatArray = np.zeros((m, self.dim))
         # Local fault accommodation (15)-(18).
-        self.z: FloatArray = x0.copy()
+        # z of (16) and the low-passed x_m - z: Python floats (see step).
+        self._z: list[float] = x0.tolist()
         self._e_int: FloatArray = np.zeros(self.dim)
-        self._e_filt: FloatArray = np.zeros(self.dim)
+        self._e_filt: list[float] = [0.0] * self.dim
         self._phi_raw: FloatArray = np.zeros(self.dim)
         self.phi_hat: FloatArray = np.zeros(self.dim)
         self.t_fault: float | None = None
@@ -376,6 +377,11 @@ class Brain:
         self._mu_ca_list: list[tuple[float, float, bool]] = list(
             zip(self._mu_c.tolist(), self._mu_a.tolist(), self._watch.tolist(), strict=True))
 
+    @property
+    def z(self) -> FloatArray:
+        """z of (16), the local observer's estimate of this robot's state (a copy)."""
+        return np.array(self._z)
+
     def threshold(self, t: float) -> FloatArray:
         """mu_k(t) of (28) for every current member, in member order."""
         return self._mu_c + self._mu_a * math.exp(-self._decay * t)
@@ -423,10 +429,19 @@ class Brain:
         u_hat = self.reference.feedforward(t, self.members) - kc * x_hat
         u_nom = u_hat[s]
 
-        # (16)-(18) with the noise filter.
-        e = x_m - self.z
+        # (16)-(18) with the noise filter. The vectors of this robot's own state are a few
+        # floats: on Python floats, element by element, the same IEEE operations in the
+        # same order as numpy's elementwise ones (so the same bits), without a numpy call
+        # (about 5,000 instructions each) per operation.
+        xm = x_m.tolist()
+        un = u_nom.tolist()
+        z = self._z
         ef = self._e_filt
-        ef += self._ef_alpha * (e - ef)
+        a_ef, dt, dtK = self._ef_alpha, self.dt, self._dtK
+        e = [p - q for p, q in zip(xm, z, strict=True)]
+        for d, ed in enumerate(e):
+            ef[d] += a_ef * (ed - ef[d])
+            z[d] = (z[d] + dt * un[d]) + dtK * ed  # z += dt u_nom; z += dt K e
         # Not before warmup_s: z starts at one noisy measurement, so e carries -eta(0), which
         # decays at rate K only and which no low-pass removes; a third of healthy robots would
         # otherwise "notice" a fault in their first tenths of a second.
@@ -435,13 +450,11 @@ class Brain:
         if self.t_fault is None:
             u = u_nom  # a row of this step's fresh u_hat, never written to afterwards
         else:
-            self._e_int += self.dt * e
-            self._phi_raw = self._ginv * (e + self.gains.K * self._e_int)
+            ea = np.array(e)
+            self._e_int += self.dt * ea
+            self._phi_raw = self._ginv * (ea + self.gains.K * self._e_int)
             self.phi_hat = self.phi_hat + self._phi_alpha * (self._phi_raw - self.phi_hat)
             u = u_nom - self.phi_hat  # (15)
-        z = self.z
-        z += self.dt * u_nom
-        z += self._dtK * e
 
         # (22): consensus over the neighbours' aligned blocks, plus the own-block innovation
         # y_{m,i} - y_hat_i = x_{i,m} - x_hat_i (since x_hat = y_hat + U).
@@ -641,19 +654,20 @@ class Brain:
                 acc[dst] += est.y_hat[src] - y[dst]
         return acc
 
-    def _local_fault(self, ef: FloatArray) -> bool:
-        """float(ef @ ef) > local_threshold^2, screened on Python floats as in :meth:`_over`
-        (numpy's dot goes to BLAS, whose rounding a Python sum does not reproduce: a close
-        call is left to it)."""
+    def _local_fault(self, ef: list[float]) -> bool:
+        """float(ef @ ef) > local_threshold^2 (ef as a numpy vector), screened on Python
+        floats as in :meth:`_over` (numpy's dot goes to BLAS, whose rounding a Python sum
+        does not reproduce: a close call is left to it)."""
         q = 0.0
-        for v in ef.tolist():
+        for v in ef:
             q += v * v
         lt = self._lt_sq
         if q > lt * (1.0 + _SCREEN):
             return True
         if q < lt * (1.0 - _SCREEN):
             return False
-        return float(ef @ ef) > lt
+        a = np.array(ef)
+        return float(a @ a) > lt
 
     def _over(self, t: float, r: FloatArray) -> list[int]:
         """Positions of the watched members whose ||r_k||^2 exceeds mu_k(t)^2 (24).
@@ -922,9 +936,9 @@ class Brain:
         self.neighbours = tuple(j for j in self._topology_neighbours if j in members)
         self.cut = not self.neighbours and len(members) > 1
         self._scale = max(1.0, len(self.neighbours) / self._degree0) if self.heal else 1.0
-        self.z = x0.copy()
+        self._z = x0.tolist()
         self._e_int = np.zeros(self.dim)
-        self._e_filt = np.zeros(self.dim)
+        self._e_filt = [0.0] * self.dim
         self._phi_raw = np.zeros(self.dim)
         self.phi_hat = np.zeros(self.dim)
         self.t_fault = None
