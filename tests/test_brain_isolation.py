@@ -7,6 +7,8 @@ exactly D, row by row. Every threshold is 1.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from fdir.agents.brain import Brain, Estimate, Isolation, StepResult, Thresholds
@@ -125,3 +127,46 @@ def test_threshold_transient_delays_isolation() -> None:
     # mu(t) = 1 + 8 e^{-t} < 2 from t = ln 8 = 2.079 s on, then 0.5 s of persistence.
     assert [i.robot for i in found] == [2]
     assert found[0].t == pytest.approx(np.log(8.0) + 0.5, abs=2 * DT)
+
+
+@pytest.mark.parametrize("dim", [1, 2, 3])
+def test_the_python_screening_decides_as_numpy_does(dim: int,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Brain._over and Brain._local_fault screen on Python floats and leave close calls to
+    numpy: on residuals at, next to and far from the thresholds (the transient of (28)
+    included, and an unwatched member) they name exactly what the numpy expressions name,
+    and the close calls did go to numpy."""
+    import fdir.agents.brain as brain_mod
+
+    exact = [0]
+
+    def counting(a: np.ndarray, axis: int) -> np.ndarray:
+        exact[0] += 1
+        out: np.ndarray = np.add.reduce(a, axis)
+        return out
+
+    monkeypatch.setattr(brain_mod, "_add_reduce", counting)
+    rng = np.random.default_rng(dim)
+    topo = make_topology("ring", 5)
+    th = Thresholds(dict(zip(IDS, (0.3, 0.5, 0.7, 0.2, 0.4), strict=True)),
+                    dict.fromkeys(IDS, 2.0), 1.5)
+    b = team(topo, rng.normal(size=(5, dim)), thresholds=th)[1]
+    b._watch[3] = False
+    b._refresh_watch()
+    for trial in range(400):
+        t = float(rng.choice([0.5, 3.0, 30.0]))
+        mu = b.threshold(t)
+        scale = rng.choice([0.1, 1.0, 1.0 + 1e-15, 1.0 - 1e-15, 1.0 + 1e-10, 3.0], size=5)
+        r = rng.normal(size=(5, dim))
+        r *= (mu * scale / np.linalg.norm(r, axis=1))[:, None]
+        if trial % 7 == 0:  # exactly on the threshold: r_k = (mu_k, 0, ...)
+            r[trial % 5] = 0.0
+            r[trial % 5, 0] = mu[trial % 5]
+        sq = (r * r).sum(axis=1)
+        over = (sq > mu * mu) & b._watch if t < b._transient_end else sq > b._mu_sq_watch
+        assert b._over(t, r) == np.flatnonzero(over).tolist()
+        v = r[trial % 5]
+        lt = float(v @ v)
+        for b._lt_sq in (lt, math.nextafter(lt, 0.0), math.nextafter(lt, 1.0), 2 * lt, lt / 2):
+            assert b._local_fault(v.tolist()) == (float(v @ v) > b._lt_sq)
+    assert 0 < exact[0] < 400
