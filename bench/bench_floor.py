@@ -13,16 +13,23 @@ client of it on 127.0.0.1 with the settings ``fdir up`` gives its children):
   one Measurements payload per tick. No brain, no decoding, no asyncio.
 * ``wire``: the same, plus what the wire costs: every payload received is decoded and
   validated (``fdir.netem.wire.decode``) and every payload sent is encoded from its message.
+* ``core``: the same, plus the real work: each robot steps its real brain (the team
+  scenario's, thresholds fixed as in bench_realtime) on what it decoded and sends its real
+  Input and y_hat; the plant steps the real plant on the Inputs. What any robot process of
+  this design must do, without the asyncio loop, the link emulation, the Status or the
+  bookkeeping.
 * ``robots``: the real team (``bench_realtime.measure``: what ``fdir up`` runs).
 
 For each it prints the CPU a robot process costs per tick (all its threads: the median over
 the robots), the plant's and the router's, and the load average. With ``--lockstep`` it also
 runs the lockstep floor: skeleton robots that wait (blocking, no asyncio) for the plant's
 measurement of each step and their neighbours' y_hat, and a plant that waits for every
-Input, as fast as they go, against the real lockstep run of the same team (``fdir run
---mode lockstep``); it prints the real-time factor of each.
+Input, as fast as they go (bare, wire, core as above; ``--direct``: also bare and wire as
+zenoh peers linked directly, not through the router), against the real lockstep run of the
+same team (``fdir run --mode lockstep``); it prints the real-time factor of each.
 
-    python bench/bench_floor.py [--sizes 5,16] [--seconds 10] [--rounds 2] [--lockstep] [--json]
+    python bench/bench_floor.py [--sizes 5,16] [--seconds 10] [--rounds 2] [--lockstep [--direct]]
+        [--no-real] [--json]
 
 Everything stays on 127.0.0.1; every child is this script (``--child``), started and reaped
 here.
@@ -45,6 +52,9 @@ from typing import Any
 import numpy as np
 import zenoh
 from fdir.cli.launch import launcher as ln
+from fdir.cli.scenario.build import Streams, make_brain, make_plant, thresholds_from_table
+from fdir.cli.scenario.model import load_scenario, packaged_scenario
+from fdir.cli.scenario.overrides import apply_overrides
 from fdir.netem import keys
 from fdir.netem.wire import (
     Input,
@@ -56,11 +66,12 @@ from fdir.netem.wire import (
     trusted_measurements,
     trusted_yhat,
 )
-from fdir.netem.zconfig import free_port
+from fdir.netem.zconfig import Mode as ZMode
+from fdir.netem.zconfig import ZenohSettings, free_port
 
 HERE = Path(__file__).resolve()
 TEAM = "floor"
-DIM = 4
+DIM = 2  # the team scenario's
 
 
 def _key(kind: str, i: int | str) -> str:
@@ -79,8 +90,12 @@ def _messages(n: int, i: int, k: int) -> tuple[Input, YHat, Measurements]:
             trusted_measurements(k, 0.01 * k, k, ids, y))
 
 
-def _open(endpoint: str) -> zenoh.Session:
-    return zenoh.open(ln.child_settings(endpoint).to_config())
+def _open(endpoint: str, direct: bool = False) -> zenoh.Session:
+    if not direct:
+        return zenoh.open(ln.child_settings(endpoint).to_config())
+    # a zenoh peer that also listens: the router's gossip links the team's peers directly
+    return zenoh.open(ZenohSettings(mode=ZMode.PEER, connect=(endpoint,),
+                                    listen=("tcp/127.0.0.1:0",)).to_config())
 
 
 def _pub(s: zenoh.Session, key: str, lockstep: bool, best_effort: bool) -> zenoh.Publisher:
@@ -92,7 +107,7 @@ def _pub(s: zenoh.Session, key: str, lockstep: bool, best_effort: bool) -> zenoh
 
 def _child(args: argparse.Namespace) -> int:
     n, i, role, wire, lockstep = args.n, args.i, args.role, args.wire, args.lockstep
-    s = _open(args.endpoint)
+    s = _open(args.endpoint, args.direct)
     ring: Any = zenoh.handlers.FifoChannel(1024) if lockstep else zenoh.handlers.RingChannel(1)
     if role == "robot":
         left, right = (i - 2) % n + 1, i % n + 1
@@ -106,6 +121,7 @@ def _child(args: argparse.Namespace) -> int:
         subs = [s.declare_subscriber(_key("input", "*"), zenoh.handlers.FifoChannel(1024)
                                      if lockstep else zenoh.handlers.RingChannel(n))]
         pubs = [_pub(s, _key("meas", "all"), lockstep, False)]
+    core = _Core(n, i, role, args.hz) if args.core else None
     inp, yh, ms = _messages(n, i, 0)
     payloads = [encode(inp), encode(yh)] if role == "robot" else [encode(ms)]
     print("ready", flush=True)
@@ -122,7 +138,10 @@ def _child(args: argparse.Namespace) -> int:
             got += 1
 
     def put() -> None:
-        if wire:
+        if core is not None:
+            for p, b in zip(pubs, core.out(), strict=False):  # none before a measurement
+                p.put(b)
+        elif wire:
             if role == "robot":
                 pubs[0].put(encode(inp))
                 pubs[1].put(encode(yh))
@@ -135,24 +154,36 @@ def _child(args: argparse.Namespace) -> int:
     cpu0, wall0 = time.process_time(), time.monotonic()
     late: list[float] = []
     if lockstep:
+        def take(x: Any) -> None:
+            nonlocal got
+            got += 1
+            if core is not None:
+                core.take(decode(x.payload.to_bytes(), str(x.key_expr)))
+            elif wire:
+                decode(x.payload.to_bytes(), str(x.key_expr))
+
         if role == "plant":
             put()
+        elif core is not None:  # the first measurement makes the brain, then its y_hat 0
+            take(subs[0].recv())
+            core.step(0, first=True)
+            pubs[1].put(core.out()[0])
         else:  # y_hat 0: each robot's step k waits for its neighbours' y_hat k
             pubs[1].put(encode(yh) if wire else payloads[1])
-        for _k in range(ticks):
+        for k in range(ticks):
             if role == "robot":
-                for sub in subs:  # the measurement of this step, each neighbour's y_hat
-                    x = sub.recv()
-                    if wire:
-                        decode(x.payload.to_bytes(), str(x.key_expr))
-                    got += 1
+                # the measurement of this step (step 0's is in already with a brain), each
+                # neighbour's y_hat
+                for sub in subs[1:] if core is not None and k == 0 else subs:
+                    take(sub.recv())
+                if core is not None:
+                    core.step(k)
                 put()
             else:
                 for _r in range(n):
-                    x = subs[0].recv()
-                    if wire:
-                        decode(x.payload.to_bytes(), str(x.key_expr))
-                    got += 1
+                    take(subs[0].recv())
+                if core is not None:
+                    core.step(k + 1)
                 put()
     else:
         for k in range(ticks):
@@ -161,8 +192,15 @@ def _child(args: argparse.Namespace) -> int:
                 time.sleep(wait)
             else:
                 late.append(-wait)
-            for sub in subs:
-                drain(sub)
+            if core is not None:
+                for sub in subs:
+                    while (y := sub.try_recv()) is not None:
+                        core.take(decode(y.payload.to_bytes(), str(y.key_expr)))
+                        got += 1
+                core.step(k)
+            else:
+                for sub in subs:
+                    drain(sub)
             put()
     cpu, wall = time.process_time() - cpu0, time.monotonic() - wall0
     late_sorted = sorted(late) + [0.0] * (ticks - len(late))
@@ -175,7 +213,66 @@ def _child(args: argparse.Namespace) -> int:
     return 0
 
 
-def _team(n: int, ticks: int, hz: float, wire: bool, lockstep: bool) -> dict[str, Any]:
+class _Core:
+    """What every robot (plant) process of this design must do, and no more: decode what
+    arrived, step the real brain (plant) of the team scenario, encode and send; thresholds
+    fixed as in bench_realtime (the bench measures time, not decisions)."""
+
+    def __init__(self, n: int, i: int, role: str, hz: float) -> None:
+        sc = apply_overrides(load_scenario(packaged_scenario("team")), robots=n)
+        self.sc = sc.with_overrides(**{"dt": 1.0 / hz})
+        self.topo = self.sc.topology()
+        self.i, self.role, self.dt = i, role, self.sc.dt
+        self.th = thresholds_from_table(self.sc, self.topo, [[1.0] * n for _ in range(n)])
+        self.plant = make_plant(self.sc, Streams.from_seed(1)) if role == "plant" else None
+        self.brain: Any = None
+        self.x_m: Any = None
+        self.received: dict[int, Any] = {}
+        self.u = np.zeros((n, self.sc.dim))
+        self.k = 0
+        self.res: Any = None
+        self.first: bytes | None = None
+
+    def take(self, msg: Any) -> None:
+        if isinstance(msg, Measurements):
+            self.x_m = msg.x_m[msg.ids.index(self.i)]
+        elif isinstance(msg, YHat):
+            self.received[msg.sender] = msg
+        elif isinstance(msg, Input):
+            self.u[msg.sender - 1] = msg.u
+
+    def step(self, k: int, first: bool = False) -> None:
+        """Step ``k`` (the plant: to step ``k``); ``first``: only make the brain."""
+        self.k, t = k, k * self.dt
+        if self.plant is not None:
+            if k:
+                self.plant.step(t - self.dt, self.dt, self.u)
+            return
+        if self.x_m is None:
+            return
+        if self.brain is None:
+            self.brain = make_brain(self.sc, self.topo, self.i, self.th[self.i], self.x_m)
+        if first:
+            est = self.brain.estimate()
+            self.first = encode(trusted_yhat(self.i, 0, 0.0, 0, est.members, est.y_hat,
+                                             est.verdicts, est.heard, est.links))
+            return
+        self.res = self.brain.step(t, self.x_m, self.received)
+
+    def out(self) -> list[bytes]:
+        k, t = self.k, self.k * self.dt
+        if self.plant is not None:
+            return [encode(trusted_measurements(k, t, k, self.sc.ids, self.plant.measure(t)))]
+        if self.res is None:
+            return [] if self.first is None else [self.first]
+        est = self.brain.estimate()
+        return [encode(trusted_input(self.i, k, t, k, self.res.u)),
+                encode(trusted_yhat(self.i, k + 1, t + self.dt, k + 1, est.members, est.y_hat,
+                                    est.verdicts, est.heard, est.links))]
+
+
+def _team(n: int, ticks: int, hz: float, wire: bool, lockstep: bool,
+          direct: bool = False, core: bool = False) -> dict[str, Any]:
     port = free_port()
     router = zenoh.open(ln.router_settings(port).to_config())
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -185,7 +282,8 @@ def _team(n: int, ticks: int, hz: float, wire: bool, lockstep: bool) -> dict[str
         for role, i in [("plant", 0)] + [("robot", i) for i in range(1, n + 1)]:
             cmd = [sys.executable, str(HERE), "--child", "--role", role, "--i", str(i),
                    "--n", str(n), "--endpoint", endpoint, "--hz", str(hz)]
-            cmd += ["--wire"] * wire + ["--lockstep"] * lockstep
+            cmd += ["--wire"] * wire + ["--lockstep"] * lockstep + ["--direct"] * direct
+            cmd += ["--core"] * core
             procs.append(subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                           text=True, start_new_session=True))
         for p in procs:
@@ -247,8 +345,6 @@ def _real_lockstep(n: int, seconds: float) -> dict[str, Any]:
     from fdir.cli.procs.runspec import Mode
     from fdir.cli.runners.distributed import run_distributed
     from fdir.cli.scenario.calibrate import resolve_thresholds
-    from fdir.cli.scenario.model import load_scenario, packaged_scenario
-    from fdir.cli.scenario.overrides import apply_overrides
 
     sc = apply_overrides(load_scenario(packaged_scenario("team")), robots=n, duration=seconds)
     th = resolve_thresholds(sc)
@@ -275,6 +371,9 @@ def main() -> int:
     ap.add_argument("--n", type=int, default=5, help=argparse.SUPPRESS)
     ap.add_argument("--endpoint", default="", help=argparse.SUPPRESS)
     ap.add_argument("--wire", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--core", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--direct", action="store_true",
+                    help="also the lockstep skeletons as zenoh peers linked directly")
     args = ap.parse_args()
     if args.child:
         return _child(args)
@@ -293,23 +392,26 @@ def main() -> int:
                    f"{'-' if plant is None else round(plant):>6} us  router "
                    f"{row['router_cpu_us']:6.0f} us per tick{late}"
                    if "robot_cpu_us" in row else "")
-            print(f"{row['robots']:>3} robots  round {row['round']}  {row['kind']:<16} "
+            print(f"{row['robots']:>3} robots  round {row['round']}  {row['kind']:<20} "
                   f"{cpu}{extra}  load {row['load']:.2f}", flush=True)
 
     for n in [int(s) for s in args.sizes.split(",")]:
         for rnd in range(args.rounds):
-            kinds = ["bare", "wire"] + ([] if args.no_real else ["robots"])
+            kinds = ["bare", "wire", "core"] + ([] if args.no_real else ["robots"])
             if rnd % 2:
                 kinds.reverse()
             for kind in kinds:
                 row = (_real_realtime(n, args.seconds, args.hz) if kind == "robots"
-                       else _team(n, ticks, args.hz, kind == "wire", False))
+                       else _team(n, ticks, args.hz, kind == "wire", False,
+                                  core=kind == "core"))
                 show({"robots": n, "round": rnd, "kind": kind, **row})
             if args.lockstep:
-                for kind in ["lockstep bare", "lockstep wire"] + (
+                for kind in ["lockstep bare", "lockstep wire", "lockstep core"] + (
+                        ["lockstep bare direct", "lockstep wire direct"] * args.direct) + (
                         [] if args.no_real else ["lockstep robots"]):
                     row = (_real_lockstep(n, args.seconds) if kind == "lockstep robots"
-                           else _team(n, ticks, args.hz, kind == "lockstep wire", True))
+                           else _team(n, ticks, args.hz, "wire" in kind, True,
+                                      "direct" in kind, core="core" in kind))
                     show({"robots": n, "round": rnd, "kind": kind, **row})
     if args.json:
         print(json.dumps(out))
