@@ -8,7 +8,8 @@ drill of tests/test_brain_rejoin.py, and hashes every brain's per-step outputs (
 U, z, phi_hat, residuals, thresholds, the published estimate with its verdicts,
 heartbeats and links, the decisions and their times) and each run's summary JSON (less the
 wall-clock fields). A change that only removes Python overhead must print the same hashes.
-Thresholds are saved to ``--thresholds`` on the first run and reused, so a change to the
+Thresholds (one set per run, by label) are saved to ``--thresholds`` on the first run
+(delete the file to start afresh) and reused, so a change to the
 calibration fingerprint's files does not recalibrate (``--fresh`` recalibrates and hashes
 the thresholds too: they are fault-free brain runs).
 
@@ -159,7 +160,7 @@ def cmd_hash(args: argparse.Namespace) -> None:
         if args.only and label not in args.only:
             continue
         sc = _scenario(name, over)
-        th = _thresholds(sc, name, store, args.fresh)
+        th = _thresholds(sc, label, store, args.fresh)
         t0 = time.perf_counter()
         with StepHasher() as hs:
             run = InProcessRun(sc, th, sc.seed)
