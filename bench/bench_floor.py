@@ -124,6 +124,14 @@ def _child(args: argparse.Namespace) -> int:
     core = _Core(n, i, role, args.hz) if args.core else None
     inp, yh, ms = _messages(n, i, 0)
     payloads = [encode(inp), encode(yh)] if role == "robot" else [encode(ms)]
+    # Ready once every publisher reaches a subscriber (zenoh's matching status: a client
+    # sends nothing on a key before it knows of a subscriber, so a put before that is lost).
+    deadline = time.monotonic() + 30.0
+    while not all(getattr(p.matching_status, "matching", False) for p in pubs):
+        if time.monotonic() > deadline:
+            print("no subscriber matched", flush=True)
+            return 1
+        time.sleep(0.005)
     print("ready", flush=True)
     line = sys.stdin.readline().split()  # "go EPOCH TICKS"
     epoch, ticks, dt = float(line[1]), int(line[2]), 1.0 / args.hz
@@ -290,12 +298,7 @@ def _team(n: int, ticks: int, hz: float, wire: bool, lockstep: bool,
             assert p.stdout is not None
             if p.stdout.readline().strip() != "ready":
                 raise RuntimeError("a child did not start")
-        # Lockstep: every declaration must have reached the router before the plant's first
-        # put (a lost first message would stall the skeletons): a second of margin after every
-        # child has declared. A bench's shortcut; the product waits on liveliness tokens.
-        epoch = time.time() + (1.0 if lockstep else 0.5)
-        if lockstep:
-            time.sleep(1.0)
+        epoch = time.time() + 0.5
         cpu0, wall0 = time.process_time(), time.monotonic()
         for p in procs:
             assert p.stdin is not None
