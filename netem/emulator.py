@@ -102,12 +102,17 @@ class _Link:
     extra: dict[str, int] = field(default_factory=dict)
 
     def stats(self) -> LinkStats:
+        return LinkStats(**self.stats_dict())
+
+    def stats_dict(self) -> dict[str, int]:
+        """:meth:`stats` as ``LinkStats.model_dump()`` gives it, without building the model
+        (a robot's Status carries these 5 times a second)."""
         sent = 0 if self.first_seq is None else self.max_seq - self.first_seq + 1
-        return LinkStats(sent=sent, arrived=self.arrived, delivered=self.delivered,
-                         dropped=self.dropped, dropped_down=self.dropped_down,
-                         duplicated=self.duplicated, reordered=self.reordered,
-                         out_of_order=self.out_of_order, seq_gaps=max(0, sent - self.arrived),
-                         in_flight=self.in_flight)
+        return {"sent": sent, "arrived": self.arrived, "delivered": self.delivered,
+                "dropped": self.dropped, "dropped_down": self.dropped_down,
+                "duplicated": self.duplicated, "reordered": self.reordered,
+                "out_of_order": self.out_of_order, "seq_gaps": max(0, sent - self.arrived),
+                "in_flight": self.in_flight}
 
 
 class _LocalSub:
@@ -272,9 +277,9 @@ class EmulatedTransport:
         links now (its arrival time is now: a realtime robot pumps once per tick). Returns
         how many."""
         n = 0
-        for box in tuple(self._boxes.values()):
+        for src, box in tuple(self._boxes.items()):
             for key, msg in box.drain():
-                self._arrive(key, msg)
+                self._arrive(key, msg, src)  # its box is on src's key: no parse per message
                 n += 1
         return n
 
@@ -349,16 +354,18 @@ class EmulatedTransport:
         for s in targets:
             s.callback(key, msg)
 
-    def _arrive(self, key: str, msg: Message) -> None:
+    def _arrive(self, key: str, msg: Message, src: int | None = None) -> None:
+        """A raw arrival on ``key`` (``src``: the robot it is from, when the caller knows
+        it from its subscription) enters its link."""
         if self._state is not TransportState.OPEN:
             return
-        src = keys.robot_id(key)
+        if src is None:
+            src = keys.robot_id(key)
         if type(msg) is not YHat or src is None or src == self.robot:
             self._dispatch(key, msg)  # own loopback (or not y_hat): no link in between
             return
         if self._from_step and msg.step < self._from_step.get(src, 0):
             return  # from before this link was made (add_source)
-        now = self._scheduler.now()
         seq = msg.seq
         with self._lock:
             link = self._links.get(src) or self._link(src)
@@ -397,6 +404,7 @@ class EmulatedTransport:
                 fn(src, msg)
             return
         deliver_now = 0
+        now = self._scheduler.now()  # (an ideal link, above, needs no time)
         with self._lock:
             t = msg.stamp if self._use_stamp else now
             size = self._size_of(msg) if link.model.settings.rate is not None else 0
@@ -489,7 +497,9 @@ class EmulatedTransport:
             return {f"{k.src}>{k.dst}": k.stats() for k in self._links.values()}
 
     def counters_dict(self) -> dict[str, dict[str, int]]:
-        return {k: v.model_dump() for k, v in self.counters().items()}
+        """:meth:`counters` as plain dicts (``LinkStats.model_dump()``)."""
+        with self._lock:
+            return {f"{k.src}>{k.dst}": k.stats_dict() for k in self._links.values()}
 
     def settings_for(self, src: int) -> LinkSettings:
         return self._config.settings_for(src, self.robot)

@@ -723,16 +723,27 @@ def _array(v: object, name: str) -> FloatArray:
 
 
 _new = object.__new__
-_set = object.__setattr__
+# BaseModel's slots, set through their descriptors: what object.__setattr__ would find by a
+# lookup along the model's MRO per call. A robot builds five messages a tick, each time
+# with caches gone cold after its sleep (about 12 us each there, bench/bench_floor.py).
+_SLOTS = BaseModel.__dict__
+_set_dict = _SLOTS["__dict__"].__set__
+_set_fields_set = _SLOTS["__pydantic_fields_set__"].__set__
+_set_extra = _SLOTS["__pydantic_extra__"].__set__
+_set_private = _SLOTS["__pydantic_private__"].__set__
+# A float array of the wire in one call (a read-only view of the payload, as
+# np.frombuffer(...).reshape(...) gives, at about a third of its cold cost).
+_ndarray = np.ndarray
+_F8 = np.dtype("<f8")
 
 
 def _build(cls: type[Message], fields: dict[str, Any]) -> Message:
     # The fields were checked by the same functions the validators call: skip pydantic.
     m = _new(cls)
-    _set(m, "__dict__", fields)
-    _set(m, "__pydantic_fields_set__", set(fields))
-    _set(m, "__pydantic_extra__", None)
-    _set(m, "__pydantic_private__", None)
+    _set_dict(m, fields)
+    _set_fields_set(m, set(fields))
+    _set_extra(m, None)
+    _set_private(m, None)
     return m
 
 
@@ -778,7 +789,7 @@ def _fast_vector(v: object, lim: Limits) -> FloatArray | None:
             (c,) = shape
             if (type(c) is int and 1 <= c <= _MAX_DIM and (lim.dim is None or c == lim.dim)
                     and len(data) == 8 * c and _finite(data, c)):
-                return np.frombuffer(data, dtype="<f8")
+                return _ndarray((c,), _F8, data)
     return None
 
 
@@ -791,7 +802,7 @@ def _fast_matrix(v: object, rows: int, lim: Limits) -> FloatArray | None:
             if (r == rows and type(c) is int and 1 <= c <= _MAX_DIM
                     and (lim.dim is None or c == lim.dim) and len(data) == 8 * r * c
                     and _finite(data, r * c)):
-                return np.frombuffer(data, dtype="<f8").reshape(r, c)
+                return _ndarray((r, c), _F8, data)
     return None
 
 

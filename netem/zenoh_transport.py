@@ -99,20 +99,29 @@ class _Handle:
 
 class _ZenohMailbox:
     """A zenoh subscriber on a ring channel: zenoh's thread only pushes the sample (no
-    Python, no GIL); :meth:`drain` decodes on the reader's thread."""
+    Python, no GIL); :meth:`drain` decodes on the reader's thread.
 
-    __slots__ = ("_handle", "_limits", "_rejects", "_sub")
+    A realtime robot drains its mailboxes once per tick, with caches gone cold after its
+    sleep: every call into zenoh costs there (bench/bench_floor.py). So a mailbox on a
+    concrete key takes that key for its samples' (a concrete key only matches itself)
+    instead of asking each sample, and a ring of one stops at its sample instead of
+    asking for a second (one arriving meanwhile is the next drain's)."""
+
+    __slots__ = ("_handle", "_key", "_limits", "_one", "_recv", "_rejects", "_sub")
 
     def __init__(self, owner: ZenohTransport, sub: zenoh.Subscriber[zenoh.handlers.Handler[
-            zenoh.Sample]]) -> None:
+            zenoh.Sample]], keyexpr: str = "*", capacity: int = 0) -> None:
         self._sub = sub
+        self._recv = sub.try_recv
         self._handle = owner._keep(sub)
         self._rejects = owner._rejects
         self._limits = owner.limits
+        self._key = None if ("*" in keyexpr or "$" in keyexpr) else keyexpr
+        self._one = capacity == 1
 
     def drain(self) -> list[tuple[str, Message]]:
         out: list[tuple[str, Message]] = []
-        recv, decode_, limits = self._sub.try_recv, self._rejects.decode, self._limits
+        recv, fixed, one = self._recv, self._key, self._one
         while True:
             try:
                 sample = recv()
@@ -120,10 +129,13 @@ class _ZenohMailbox:
                 return out
             if sample is None:
                 return out
-            key = str(sample.key_expr)
-            msg = decode_(sample.payload.to_bytes(), key, limits)
-            if msg is not None:
-                out.append((key, msg))
+            key = fixed or str(sample.key_expr)
+            try:  # (RejectCounter.decode, without its frame)
+                out.append((key, decode(sample.payload.to_bytes(), key, self._limits)))
+            except WireError as exc:
+                self._rejects.reject(exc, key)
+            if one:
+                return out
 
     def close(self) -> None:
         self._handle.close()
@@ -228,10 +240,15 @@ class ZenohTransport:
         return pub
 
     def publish(self, key: str, msg: Message) -> None:
-        self._open()
+        if self._state is not TransportState.OPEN:
+            self._open()  # raises
         payload = encode(msg)
+        # (a robot puts twice a tick: the declared publisher without a call to find it)
+        pub = self._publishers.get(key)
+        if pub is None:
+            pub = self._publisher(key)
         try:
-            self._publisher(key).put(payload)
+            pub.put(payload)
         except zenoh.ZError as exc:
             raise TransportError(f"put on {key!r}: {exc}") from exc
 
@@ -282,7 +299,7 @@ class ZenohTransport:
             sub = self._session.declare_subscriber(keyexpr, zenoh.handlers.RingChannel(capacity))
         except zenoh.ZError as exc:
             raise TransportError(f"declare_subscriber({keyexpr!r}): {exc}") from exc
-        return _ZenohMailbox(self, sub)
+        return _ZenohMailbox(self, sub, keyexpr, capacity)
 
     def rejected(self) -> dict[str, int]:
         return self._rejects.counts()

@@ -461,7 +461,7 @@ class AgentProcess(ProcessBase):
                 x_m = meas.pop(k)
                 received = estimates
             else:
-                self._take_meas()
+                # The newest measurement, taken once this tick (by _quiet_for, above).
                 assert self.latest is not None
                 x_m = self.latest
                 received = estimates
