@@ -64,6 +64,10 @@ def test_zenoh_mailbox_drains_decoded_messages() -> None:
     with ZenohTransport.open(a_conf, limits=Limits(5, 2)) as a, \
             ZenohTransport.open(b_conf, limits=Limits(5, 2)) as b:
         box = b.mailbox(keys.meas(T, 1), capacity=8)
+        # A ring of one (a robot's measurement) and one on a key expression (its samples'
+        # keys are asked for, not taken from the mailbox's).
+        one = b.mailbox(keys.meas(T, 1), capacity=1)
+        wild = b.mailbox(keys.all_robots(T, keys.Channel.MEAS), capacity=8)
         last = threading.Event()
 
         def on(_key: str, msg: Message) -> None:
@@ -72,6 +76,7 @@ def test_zenoh_mailbox_drains_decoded_messages() -> None:
 
         b.subscribe(keys.meas(T, 1), on)
         assert a.wait_matching(keys.meas(T, 1), timeout=20)
+        a.session.put(keys.meas(T, 1), b"\x00junk")  # rejected and counted, nothing else
         for k in range(5):
             a.publish(keys.meas(T, 1), _meas(k))
         assert last.wait(20)
@@ -84,4 +89,18 @@ def test_zenoh_mailbox_drains_decoded_messages() -> None:
             steps += [m.step for _, m in more if isinstance(m, Measurement)]
         assert steps == [0, 1, 2, 3, 4]
         assert all(k == keys.meas(T, 1) for k, _ in got)
+        # Each subscriber decodes the junk on its own: the callback's and the ring of 8 saw it.
+        assert sum(b.rejected().values()) >= 2
+        newest: list[int] = []
+        while (not newest or newest[-1] != 4) and time.monotonic() < deadline:
+            drained = one.drain()
+            assert len(drained) <= 1
+            newest += [m.step for _, m in drained if isinstance(m, Measurement)]
+        assert newest and newest[-1] == 4 and newest == sorted(newest)
+        wild_steps: list[int] = []
+        while len(wild_steps) < 5 and time.monotonic() < deadline:
+            drained = wild.drain()
+            assert all(k == keys.meas(T, 1) for k, _ in drained)
+            wild_steps += [m.step for _, m in drained if isinstance(m, Measurement)]
+        assert wild_steps == [0, 1, 2, 3, 4]
         box.close()
