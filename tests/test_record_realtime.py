@@ -29,6 +29,14 @@ pytestmark = pytest.mark.multiprocess
 def realtime_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     d = tmp_path_factory.mktemp("rt")
     scenario = short_experiment(d, duration=15.0)
+    # Robot 5 stops at 6 s, not 10 s: in-process, the first robot isolates it 1.7 s later
+    # and the last resize comes 4.4 s after the fault, so under delay and loss, and late
+    # steps on a loaded machine, a 15 s run still ends with its isolations and resizes
+    # done (at 10 s the last resize came 0.56 s before the end). Faults are not part of
+    # the calibration's fingerprint: the thresholds stay those of the short experiment.
+    text = scenario.read_text(encoding="utf-8")
+    assert "t_start = 10.0" in text
+    scenario.write_text(text.replace("t_start = 10.0", "t_start = 6.0"), encoding="utf-8")
     mcap = d / "rt.mcap"
     r = subprocess.run(
         [sys.executable, "-m", "fdir.cli", "run", str(scenario), "--mode", "realtime",
@@ -72,8 +80,14 @@ def test_realtime_recording_scores_and_replays(
     from fdir.cli.commands.record import score_of
 
     assert score_of(rec) == printed
+    # Decisions worth reproducing, whatever the load: at least one robot isolated robot 5
+    # (the faulty one) and the team resized (else "the replay reproduces them" is vacuous).
+    assert any(d.robot == 5 for d in rec.isolations), (rec.isolations, printed["notes"])
+    assert rec.resizes, (rec.isolations, printed["notes"])
+    assert any(d["robot"] == 5 for d in printed["isolations"]) and printed["resizes"]
     res = replay(rec)
     assert res.isolations_match and res.resizes_match, (res.isolations, rec.isolations)
+    assert any(d.robot == 5 for d in res.isolations) and res.resizes  # the replay's own
     assert not res.first_u_mismatch
     # In real time robots step on whatever has arrived: the estimates they used were not
     # all of the step before (else this would be a lockstep run in disguise).
@@ -81,6 +95,7 @@ def test_realtime_recording_scores_and_replays(
                 for tr in rec.robots.values())
     assert stale > 0
     if printed.get("kept_up"):
-        # A machine that kept up gives the paper's outcome; under load it may not, and the
-        # replay must then reproduce whatever happened (checked above).
+        # A machine that kept up gives the paper's outcome; under load, robots may also
+        # isolate one another on late estimates, and the replay must then reproduce
+        # whatever happened (checked above), robot 5's isolation included.
         assert {d["by"] for d in printed["isolations"] if d["robot"] == 5} == {1, 2, 3, 4}
