@@ -1,7 +1,7 @@
 """A run's recording: one object in memory (:class:`Recording`), one MCAP file on disk.
 
-``write_mcap(path, rec)`` writes it with the ``mcap`` library (lz4 chunks, indexed, every
-channel with its JSON schema); ``read_mcap(path)`` gives it back as arrays, bit for bit
+``write_mcap(path, rec)`` writes it with foxglove-sdk's MCAP writer (lz4 chunks, indexed,
+every channel with its JSON schema); ``read_mcap(path)`` gives it back as arrays, bit for bit
 (``fdir score``, ``fdir replay``, ``fdir plot``); ``read_channels(path)`` gives any channel as
 arrays per field (the small reading API for users' own analysis).
 """
@@ -12,11 +12,12 @@ import io
 import json
 import math
 import time
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, Protocol
 
+import foxglove
 import numpy as np
 import orjson
 from fdir.agents.brain import Isolation, Note, Resize, Thresholds
@@ -26,8 +27,9 @@ from fdir.cli.record.trace import RobotTrace, RunTrace
 from fdir.cli.runners.result import RunResult
 from fdir.cli.scenario.build import thresholds_from_table
 from fdir.cli.scenario.model import Scenario, validate_scenario
+from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from mcap.reader import make_reader
-from mcap.writer import CompressionType, Writer
+from mcap.writer import Writer
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -279,7 +281,24 @@ EXCLUDED = _color(0.5, 0.5, 0.5, 0.6)
 DESIRED = _color(0.17, 0.63, 0.17, 0.5)
 
 
+Log = Callable[[bytes, int], None]  # (message data, log time in ns)
+
+
+class _Sink(Protocol):
+    """Where the readable channels go: :class:`_SdkOut` (``write_mcap``) or :class:`_Out`
+    (the mcap library's writer, for ``fdir record``)."""
+
+    def logger(self, topic: str, schema: dict[str, Any]) -> Log: ...
+
+    def put(self, topic: str, schema: dict[str, Any], t_ns: int, msg: dict[str, Any]) -> None:
+        ...
+
+    def put_raw(self, topic: str, schema: dict[str, Any], t_ns: int, data: bytes) -> None: ...
+
+
 class _Out:
+    """The mcap library's :class:`Writer` (pure Python: ``fdir record``'s live channels)."""
+
     def __init__(self, w: Writer) -> None:
         self.w = w
         self.ids: dict[str, int] = {}
@@ -298,6 +317,11 @@ class _Out:
             self.ids[topic] = ch
         return ch
 
+    def logger(self, topic: str, schema: dict[str, Any]) -> Log:
+        def log(data: bytes, t_ns: int) -> None:
+            self.put_raw(topic, schema, t_ns, data)
+        return log
+
     def put(self, topic: str, schema: dict[str, Any], t_ns: int, msg: dict[str, Any]) -> None:
         self.put_raw(topic, schema, t_ns, orjson.dumps(msg, option=_ORJSON))
 
@@ -306,6 +330,46 @@ class _Out:
         n = self.seq.get(ch, 0)
         self.seq[ch] = n + 1
         self.w.add_message(ch, t_ns, data, t_ns, n)
+
+
+class _SdkOut:
+    """foxglove-sdk's MCAP writer (Rust): a message costs one call into it, about a third of
+    the mcap library's pure-Python ``add_message`` (measured Dec 13: 6,400 messages in 15 ms
+    against 32 ms), and the 16 MB attachment is written without the library's three copies
+    (15 against 32 to 53 ms). Its own :class:`foxglove.Context`: no other sink (a live
+    server in the same process) sees these channels. Each channel numbers its messages
+    from 1 (``sequence``), and publish time = log time, as before."""
+
+    def __init__(self, w: foxglove.MCAPWriter, ctx: foxglove.Context) -> None:
+        self.w = w
+        self.ctx = ctx
+        self.schemas: dict[str, foxglove.Schema] = {}
+        self.logs: dict[str, Log] = {}
+        self.channels: list[foxglove.Channel] = []
+
+    def logger(self, topic: str, schema: dict[str, Any]) -> Log:
+        log = self.logs.get(topic)
+        if log is None:
+            name = schema["title"]
+            sdk_schema = self.schemas.get(name)
+            if sdk_schema is None:
+                sdk_schema = self.schemas[name] = foxglove.Schema(
+                    name=name, encoding="jsonschema", data=sch.schema_bytes(schema))
+            ch = foxglove.Channel(topic, schema=sdk_schema, message_encoding="json",
+                                  context=self.ctx)
+            self.channels.append(ch)
+            log = self.logs[topic] = ch.base.log
+        return log
+
+    def put(self, topic: str, schema: dict[str, Any], t_ns: int, msg: dict[str, Any]) -> None:
+        self.logger(topic, schema)(orjson.dumps(msg, option=_ORJSON), t_ns)
+
+    def put_raw(self, topic: str, schema: dict[str, Any], t_ns: int, data: bytes) -> None:
+        self.logger(topic, schema)(data, t_ns)
+
+    def close(self) -> None:
+        for ch in self.channels:
+            ch.close()
 
 
 _ENC = json.JSONEncoder(separators=(",", ":"))  # json.dumps(..., separators=...) without
@@ -375,20 +439,23 @@ def write_mcap(path: Path | str, rec: Recording, display_hz: float = sch.DISPLAY
     """Write ``rec`` as one MCAP file (written to a temporary name, then moved)."""
     path = Path(path)
     tmp = path.with_name(path.name + ".part")
-    with open(tmp, "wb") as f:
-        # lz4 chunks: the readable channels are 5.3 MB of JSON; zstd made them 0.15 MB but
-        # cost 5 to 10 ms more CPU per recording than lz4 (0.7 MB; none: 5 ms less than
-        # lz4, for 5.3 MB). The arrays' attachment is not compressed.
-        w = Writer(f, compression=CompressionType.LZ4)
-        w.start(profile=sch.PROFILE, library="fdir")
-        out = _Out(w)
+    # lz4 chunks: the readable channels are 5.3 MB of JSON; zstd made them 0.15 MB but
+    # cost 5 to 10 ms more CPU per recording than lz4 (0.7 MB; none: 5 ms less than
+    # lz4, for 5.3 MB). The arrays' attachment is not compressed.
+    ctx = foxglove.Context()
+    w = foxglove.open_mcap(tmp, allow_overwrite=True, context=ctx, writer_options=MCAPWriteOptions(
+        compression=MCAPCompression.Lz4, profile=sch.PROFILE))
+    out = _SdkOut(w, ctx)
+    try:
         _write_all(out, rec, display_hz)
-        w.add_metadata("fdir.run", {"run": json.dumps(_meta(rec))})
-        w.finish()  # type: ignore[no-untyped-call]
+        w.write_metadata("fdir.run", {"run": json.dumps(_meta(rec))})
+    finally:
+        out.close()
+        w.close()
     tmp.replace(path)
 
 
-def _write_all(out: _Out, rec: Recording, display_hz: float) -> None:
+def _write_all(out: _SdkOut, rec: Recording, display_hz: float) -> None:
     dt = rec.dt
     e0 = rec.epoch_ns
 
@@ -400,10 +467,9 @@ def _write_all(out: _Out, rec: Recording, display_hz: float) -> None:
     # uncompressed (pack_arrays: little-endian float64 / int32 / int64), not a channel:
     # Foxglove has no use for them and a JSON message per step would cost more than the
     # run itself. (Not a .npz: its zip layer cost a quarter of writing the file.)
-    # mcap only takes len() of the data and writes it: a bytearray does, without the copy
-    # that bytes() would make of ~16 MB.
-    out.w.add_attachment(rec.epoch_ns, ns(0.0), ARRAYS, ARRAYS_MEDIA,
-                         cast(bytes, _arrays(rec)))
+    # The SDK takes a bytearray as it is (no copy of ~16 MB; a memoryview it would iterate).
+    out.w.attach(log_time=ns(0.0), create_time=rec.epoch_ns, name=ARRAYS,
+                 media_type=ARRAYS_MEDIA, data=_arrays(rec))  # type: ignore[arg-type]
     # Events, faults, network, links.
     for d in rec.isolations:
         out.put(sch.T_EVENTS, sch.EVENT, ns(d.t), {"t": d.t, "kind": "isolate", "by": d.by,
@@ -513,7 +579,7 @@ def _team_json(
 _ORIGIN_POSE = _pose_json([0.0, 0.0, 0.0])
 
 
-def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> None:
+def _write_display(out: _Sink, rec: Recording, display_hz: float, ns: Any) -> None:
     """The readable channels, decimated: what Foxglove shows (and ``read_channels`` gives).
 
     Numbers are formatted a whole array at a time (one JSON encoder call per array, split
@@ -562,7 +628,6 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
             members = members_json[team] = (f'{_ENC.encode(list(team))},"members_text":'
                                              f'{_ENC.encode(sch.members_text(team))}')
         ticks.append((repr(t), ns(t), members))
-    put = out.put_raw
     for i, tr in rec.robots.items():
         p = col[i]
         kk = np.arange(0, min(tr.count, rec.steps), rstride)
@@ -576,14 +641,16 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
             rec.x[kk, p], tr.x_m[kk], tr.u[kk], rec.phi[kk, p], tr.phi_hat[kk]))
         t_res, t_state = sch.t_residuals(i), sch.t_state(i)
         res_head, state_head = f',"robot":{i},"robots":{ids_json},"norm":[', f',"robot":{i},"x":['
+        log_res, log_state = out.logger(t_res, sch.RESIDUALS), out.logger(t_state,
+                                                                           sch.ROBOT_STATE)
         for n in range(len(kk)):
             t_json, t_ns, members = ticks[n]
-            put(t_res, sch.RESIDUALS, t_ns, (
+            log_res((
                 f'{{"t":{t_json}{res_head}{n0[n]}],"threshold":[{n1[n]}],"ratio":[{n2[n]}]}}'
-            ).encode())
-            put(t_state, sch.ROBOT_STATE, t_ns, (
+            ).encode(), t_ns)
+            log_state((
                 f'{{"t":{t_json}{state_head}{s0[n]}],"x_m":[{s1[n]}],"u":[{s2[n]}],'
-                f'"phi":[{s3[n]}],"phi_hat":[{s4[n]}],"members":{members}}}').encode())
+                f'"phi":[{s3[n]}],"phi_hat":[{s4[n]}],"members":{members}}}').encode(), t_ns)
     est_stride = max(1, round(1.0 / (sch.ESTIMATE_HZ * dt)))
     for i, tr in rec.robots.items():
         stride = max(1, est_stride // tr.est_every)
@@ -597,11 +664,11 @@ def _write_display(out: _Out, rec: Recording, display_hz: float, ns: Any) -> Non
         es = _rows_inner(err)
         # x_hat is (members, n) in the JSON: nested rows; a non-member's numbers are null.
         xrows = _nested_rows(xh)
+        log_est = out.logger(sch.t_estimate(i), sch.ESTIMATE)
         for n, k in enumerate(kk.tolist()):
             t = k * dt
-            out.put_raw(sch.t_estimate(i), sch.ESTIMATE, ns(t), (
-                f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"x_hat":{xrows[n]},'
-                f'"error":[{es[n]}]}}').encode())
+            log_est((f'{{"t":{t!r},"robot":{i},"robots":{ids_json},"x_hat":{xrows[n]},'
+                     f'"error":[{es[n]}]}}').encode(), ns(t))
 
 
 # ------------------------------------------------------------------------------- reading
