@@ -81,6 +81,9 @@ class LinkStats(BaseModel):
     in_flight: int = 0
 
 
+LINK_STATS_FIELDS: tuple[str, ...] = tuple(LinkStats.model_fields)
+
+
 @dataclass(slots=True)
 class _Link:
     src: int
@@ -100,6 +103,13 @@ class _Link:
     max_delivered_seq: int = -1
     ideal: bool = False
     extra: dict[str, int] = field(default_factory=dict)
+
+    def values(self) -> tuple[int, ...]:
+        """:meth:`stats` as a plain tuple, in :class:`LinkStats`' field order."""
+        sent = 0 if self.first_seq is None else self.max_seq - self.first_seq + 1
+        return (sent, self.arrived, self.delivered, self.dropped, self.dropped_down,
+                self.duplicated, self.reordered, self.out_of_order, max(0, sent - self.arrived),
+                self.in_flight)
 
     def stats(self) -> LinkStats:
         sent = 0 if self.first_seq is None else self.max_seq - self.first_seq + 1
@@ -490,6 +500,13 @@ class EmulatedTransport:
 
     def counters_dict(self) -> dict[str, dict[str, int]]:
         return {k: v.model_dump() for k, v in self.counters().items()}
+
+    def counter_rows(self) -> list[tuple[str, tuple[int, ...]]]:
+        """:meth:`counters` as plain tuples (:data:`LINK_STATS_FIELDS` order), without a
+        pydantic model per link: a recording samples them every simulated second, and
+        ``counters_dict`` cost some 48,000 instructions per link (Dec 13, cachegrind)."""
+        with self._lock:
+            return [(f"{k.src}>{k.dst}", k.values()) for k in self._links.values()]
 
     def settings_for(self, src: int) -> LinkSettings:
         return self._config.settings_for(src, self.robot)

@@ -20,15 +20,16 @@ and, for the figures and the score: the input u_i, phi_hat_i, the residual rows 
 
 from __future__ import annotations
 
-import array
 import itertools
 import operator
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from itertools import chain as _chain
 from typing import Any, TypeVar, get_args
 
 import numpy as np
 from fdir.agents.brain import Brain, Cause, EstimateLike, Isolation, Resize
+from fdir.netem.emulator import LINK_STATS_FIELDS
 from fdir.netem.wire import YHat
 from numpy.typing import NDArray
 
@@ -224,8 +225,8 @@ class RunTrace:
     the plant's phi, every brain's phi_hat and residual rows, joined from the arrays'
     buffers (``bytes.join``) and copied with one memoryview assignment; every ``est_every``
     steps x_hat (one ``np.concatenate`` into its row); and the inbox steps of every robot,
-    appended to one growing ``array('q')`` (a C loop over the dicts' values, not a numpy
-    row assigned from a list). Robot by robot (:meth:`flush`, before the traces are read)
+    appended to one growing list (one ``list.extend`` of a chain of the inboxes' live value
+    views). Robot by robot (:meth:`flush`, before the traces are read)
     those rows are cut into each :class:`RobotTrace`. Rows of a brain follow its members:
     each step where any brain's members changed (a resize, a rejoin) starts a new layout.
 
@@ -236,7 +237,12 @@ class RunTrace:
     instructions per step to the plain run's 1,581,500 (4.4 %); its copies alone cost
     about 37,000, the join about 7,800. Keeping references and copying them every 64 steps
     saved only 5,000 instructions per step and doubled the extra D1 cache misses (each
-    kept array is new memory): dropped.
+    kept array is new memory): dropped. Then (second pass, same measure, 1,000 steps from
+    step 500 of the paper experiment, plain run 1,580,700 per step): the sink added 44,400;
+    the link counters as plain tuples (``counter_rows``, not a pydantic model per link
+    every simulated second), the inbox steps onto a list, and the t_fault watch as a plain
+    loop bring it to 35,800. What is left: the join (about 17,700: numpy builds the buffer
+    info of each fresh array), the inboxes (5,500), the call and the plant's phi copy.
     """
 
     def __init__(self, ids: tuple[int, ...], dim: int, dt: float, steps: int) -> None:
@@ -260,10 +266,11 @@ class RunTrace:
         self._stride = self._row.shape[1] * 8  # bytes per step
         self._head = 4 * nd * 8  # bytes of a row before its residual rows
         self._nbytes = self._head  # bytes of a row in the current layout
-        self.links: list[tuple[float, dict[str, dict[str, int]]]] = []
+        self._links: list[tuple[float, dict[str, dict[str, int]]]] = []
+        self._link_rows: list[tuple[float, list[tuple[str, tuple[int, ...]]]]] = []
         # Every est_every-th step: every brain's x_hat (members).
         self._xh = np.full(((steps + every - 1) // every, n * n, dim), np.nan)
-        self._used = array.array("q")  # steps _k0.._k1-1, each robot's senders in order
+        self._used: list[int] = []  # steps _k0.._k1-1, each robot's senders in order
         self._members: list[tuple[int, ...]] = []  # every brain's members, the current layout
         self._rows = 0  # residual rows of the current layout
         self._layouts: list[tuple[int, tuple[tuple[int, ...], ...]]] = []  # (from step, members)
@@ -274,6 +281,8 @@ class RunTrace:
         self._brains: list[Brain] = []
         self._inboxes: list[Mapping[int, int]] = []
         self._unnoticed: list[tuple[RobotTrace, Brain]] = []
+        self._watched: list[Brain] = []
+        self._values: list[Any] = []
 
     def _views(self) -> None:
         """The team's arrays, as views of the rows' columns; the rows as bytes."""
@@ -290,6 +299,7 @@ class RunTrace:
         state = dict(self.__dict__)
         for name in ("_bytes", "x_m", "u", "_phi", "_ph", "_res"):
             del state[name]  # views of _row: made again from the copy's own _row
+        state["_values"] = []  # dict views (no copy of them): remade by attach()
         return state
 
     def __setstate__(self, state: dict[str, Any]) -> None:
@@ -304,15 +314,17 @@ class RunTrace:
         ``used[i]`` is still what robot i used."""
         self._brains = [brains[i] for i in self.ids]
         self._inboxes = [used[i] for i in self.ids]
+        self._values = [d.values() for d in self._inboxes]  # live views of the mappings
         self._unnoticed = [(tr, b) for tr, b in zip(self.robots.values(), self._brains,
                                                     strict=True) if tr.t_fault is None]
+        self._watched = [b for _tr, b in self._unnoticed]
 
     def team_step(self, k: int, x_m: FloatArray, u: FloatArray, phi: FloatArray) -> None:
         """After step ``k`` (t = k dt) of every robot and of the plant: ``x_m`` the
         measurements the robots were stepped on, ``u`` their inputs, ``phi`` the plant's
         fault (rows in ``ids`` order)."""
         brains = self._brains
-        members = [b.members for b in brains]
+        members = [b.members for b in brains]  # (cheaper than a map of an attrgetter)
         if members != self._members:  # a tuple equals itself at once: cheap while unchanged
             self._members = members
             self._rows = sum(len(m) for m in members)
@@ -326,15 +338,17 @@ class RunTrace:
         o = k * self._stride
         self._bytes[o:o + self._nbytes] = _JOIN(
             [x_m, u, phi, *map(_PHI_HAT, brains), *map(_RESIDUAL, brains)])
-        if self._unnoticed:  # t_fault: the first local fault each robot noticed
-            for tr, b in list(self._unnoticed):
-                if b.t_fault is not None:
-                    tr.t_fault = b.t_fault
-                    self._unnoticed.remove((tr, b))
+        # t_fault: the first local fault each robot noticed (a plain loop over the robots
+        # that have not: 1,300 instructions, against 4,000 for a map and a list compare).
+        for b in self._watched:
+            if b.t_fault is not None:
+                self._noticed()
+                break
         used = self._used
         n0 = len(used)
-        for d in self._inboxes:
-            used.extend(d.values())
+        # Every robot's inbox steps, in ids order, onto a list (the ints themselves are the
+        # inboxes'): 5,500 instructions a step, against 9,900 for array('q').extend.
+        used.extend(_chain(*self._values))
         if len(used) - n0 != self._width:
             self._width = len(used) - n0
             self._widths.append((k, tuple(len(d) for d in self._inboxes)))
@@ -343,6 +357,13 @@ class RunTrace:
             np.concatenate([b.y_hat for b in brains], out=row)
             row += np.concatenate([b.U for b in brains])
         self._k1 = k + 1
+
+    def _noticed(self) -> None:
+        for tr, b in list(self._unnoticed):
+            if b.t_fault is not None:
+                tr.t_fault = b.t_fault
+                self._unnoticed.remove((tr, b))
+        self._watched = [b for _tr, b in self._unnoticed]
 
     @property
     def phi(self) -> FloatArray:
@@ -378,7 +399,7 @@ class RunTrace:
                     tr.x_hat[qs:qe, cols] = self._xh[qs:qe, off:off + len(m)]
                     tr.x_hat[qs:qe, rest] = np.nan
                 off += len(m)
-        logged = np.frombuffer(self._used, dtype=np.int64)  # steps a..b-1
+        logged = np.array(self._used, dtype=np.int64)  # steps a..b-1
         q = 0
         for s, e, widths in _spans(self._widths, a, b):
             total = sum(widths)
@@ -392,13 +413,33 @@ class RunTrace:
                 rest = [c for c in range(len(tr.ids)) if c not in senders]
                 tr.used[s:e, rest] = -1  # not heard from (yet): no message used
                 off += w
-        self._used = array.array("q")  # a new one: numpy views hold the old one's buffer
+        self._used = []
         for tr in traces:
             tr.count = b
         self._k0 = b
 
     def link_sample(self, t: float, counters: dict[str, dict[str, int]]) -> None:
-        self.links.append((t, counters))
+        self._links.append((t, counters))
+
+    def link_rows(self, t: float, rows: list[tuple[str, tuple[int, ...]]]) -> None:
+        """:meth:`link_sample` from ``TransportExchange.counter_rows`` (made into dicts
+        when read: the runner samples every simulated second)."""
+        self._link_rows.append((t, rows))
+
+    @property
+    def links(self) -> list[tuple[float, dict[str, dict[str, int]]]]:
+        """The link counters sampled during the run, (t, {link: counters}) in time order."""
+        if self._link_rows:
+            names = LINK_STATS_FIELDS
+            self._links.extend((t, {k: dict(zip(names, v, strict=True)) for k, v in rows})
+                               for t, rows in self._link_rows)
+            self._links.sort(key=_first_float)
+            self._link_rows = []
+        return self._links
+
+
+def _first_float(row: tuple[float, Any]) -> float:
+    return row[0]
 
 
 _Layout = TypeVar("_Layout")

@@ -111,11 +111,24 @@ class TransportExchange:
             out.update(emu.counters_dict())
         return dict(sorted(out.items()))
 
+    def counter_rows(self) -> list[tuple[str, tuple[int, ...]]]:
+        """:meth:`counters` as sorted (link, values) rows, values in
+        ``fdir.netem.emulator.LINK_STATS_FIELDS`` order (cheap: no model per link)."""
+        rows: list[tuple[str, tuple[int, ...]]] = []
+        for emu in self._emu.values():
+            rows.extend(emu.counter_rows())
+        rows.sort(key=_first)
+        return rows
+
     def close(self) -> None:
         for emu in self._emu.values():
             emu.close()
         for pub in self._pub.values():
             pub.close()
+
+
+def _first(row: tuple[str, tuple[int, ...]]) -> str:
+    return row[0]
 
 
 def make_exchange(sc: Scenario, topology: Topology, net_seed: int) -> TransportExchange:

@@ -182,7 +182,7 @@ class InProcessRun:
             if sink is not None:
                 sink.team_step(k, xm, u, plant.phi)
                 if k % sample_links == 0:
-                    sink.link_sample(t, ex.counters())
+                    sink.link_rows(t, ex.counter_rows())
             for r in comp:
                 phi_hat[r][k] = brains[r].phi_hat
                 phi[r][k] = plant.phi[plant.row(r)]
