@@ -29,11 +29,11 @@ pytestmark = pytest.mark.multiprocess
 def realtime_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     d = tmp_path_factory.mktemp("rt")
     scenario = short_experiment(d, duration=15.0)
-    # Robot 5 stops at 6 s, not 10 s: in-process, the first robot isolates it 1.7 s later
-    # and the last resize comes 4.4 s after the fault, so under delay and loss, and late
-    # steps on a loaded machine, a 15 s run still ends with its isolations and resizes
-    # done (at 10 s the last resize came 0.56 s before the end). Faults are not part of
-    # the calibration's fingerprint: the thresholds stay those of the short experiment.
+    # Robot 5 stops at 6 s, not 10 s. In-process under the same delay and loss, its four
+    # teammates isolate it at 9.49 to 9.94 s and the last resize comes at 11.94 s, 3 s
+    # before the end (with the fault at 10 s: at 14.44 s, 0.56 s before the end), so
+    # late steps on a loaded machine still leave the run with its decisions done. Faults
+    # are not part of the calibration's fingerprint: the thresholds stay the same.
     text = scenario.read_text(encoding="utf-8")
     assert "t_start = 10.0" in text
     scenario.write_text(text.replace("t_start = 10.0", "t_start = 6.0"), encoding="utf-8")
