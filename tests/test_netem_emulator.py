@@ -10,7 +10,7 @@ import pytest
 from fdir.netem import keys
 from fdir.netem.clock import Clock, RealtimeClock, quantise
 from fdir.netem.config import NetworkConfig, combine, parse_net_spec, partition
-from fdir.netem.emulator import EmulatedTransport
+from fdir.netem.emulator import LINK_STATS_FIELDS, EmulatedTransport
 from fdir.netem.errors import NetSpecError, TransportClosedError
 from fdir.netem.links import LinkSettings
 from fdir.netem.transport import MemoryBus, keyexpr_matches
@@ -47,7 +47,11 @@ def _run(seed: int, wire: bool = False, specs: tuple[str, ...] = (
             if (j, k) not in {(2, s) for s in skip}:
                 tx.publish(keys.yhat(T, j), _yhat(j, k))
     sched.run_until(steps * DT + 1.0)
-    return got, rx.counters_dict()
+    counters = rx.counters_dict()
+    # The recording's cheap sample (plain tuples) says the same as the models.
+    assert {k: dict(zip(LINK_STATS_FIELDS, v, strict=True))
+            for k, v in rx.counter_rows()} == counters
+    return got, counters
 
 
 def test_bit_for_bit_reproducible_and_codec_path_identical() -> None:
