@@ -29,7 +29,7 @@ from fdir.netem.wire import (
     encode,
     encode_generic,
 )
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 LIM = Limits(max_robot=5, dim=2)
@@ -183,9 +183,21 @@ _KEYS = [keys.yhat(T, 2), keys.yhat(T, 3), keys.meas(T, 4), keys.input_(T, 3),
          keys.truth(T), keys.net_cmd(T), keys.status(T, 1), "fdir/w/robot/2/other"]
 
 
-@settings(max_examples=10_000, deadline=None, derandomize=True,
+def _with_verdicts(verdicts: list[Any]) -> bytes:
+    """_y_team()'s payload with its verdicts (item 8) replaced."""
+    o = msgpack.unpackb(encode(_y_team()))
+    o[8] = verdicts
+    return bytes(msgpack.packb(o))
+
+
+# 7000 examples and the two below reach every line and branch of fdir.netem (wire.py, its
+# fast and pydantic paths, units.py, transport) that 10_000 examples alone reached, and every
+# rejection reason (measured with coverage.py, derandomized as here); 10_000 alone took 16 s.
+@settings(max_examples=7000, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(payload=_mutations(), key=st.sampled_from(_KEYS))
+@example(payload=encode(_y_team()), key=keys.yhat(T, 2))  # verdicts through the fast path
+@example(payload=_with_verdicts([[0, [], []]]), key=keys.yhat(T, 2))  # verdict robot 0: refused
 def test_malformed_payloads_never_escape(payload: bytes, key: str) -> None:
     """Decoder: WireError or a valid message, nothing else. Receiving path: the same
     payload injected on the bus is either delivered (valid) or counted, never raised."""
