@@ -60,6 +60,23 @@ def fdir_json(
     return result
 
 
+def inprocess_json(*args: str, codes: tuple[int, ...] = (0,)) -> dict[str, Any]:
+    """``fdir run ... --mode inprocess --json`` in this process (typer's CliRunner: the same
+    command, without a fresh interpreter; a calibration it needs runs on the session's warm
+    pool, and lands in the session's cache, where the distributed run then finds it)."""
+    from fdir.cli.commands import app
+    from typer.testing import CliRunner
+
+    res = CliRunner().invoke(app, ["run", *args, "--mode", "inprocess", "--json"])
+    assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
+    assert res.exit_code in codes, res.stderr[-3000:]
+    lines = [ln for ln in res.stdout.splitlines() if ln.strip()]
+    assert len(lines) == 1, res.stdout[-2000:]
+    result: dict[str, Any] = json.loads(lines[0])
+    assert result["exit_code"] == res.exit_code, result.get("problems")
+    return result
+
+
 @pytest.mark.multiprocess
 @pytest.mark.timeout(300)
 def test_lockstep_equals_inprocess_on_the_paper_experiment(tmp_path: Path) -> None:
@@ -69,7 +86,7 @@ def test_lockstep_equals_inprocess_on_the_paper_experiment(tmp_path: Path) -> No
     lockstep)."""
     args = (str(EXPERIMENT), "--seed", "3", "--duration", "30", "--clear-faults",
             "--fault", "5:stop@8")
-    inproc = fdir_json(*args, "--mode", "inprocess", timeout=200, env_dir=tmp_path)
+    inproc = inprocess_json(*args)
     lock = fdir_json(*args, "--mode", "lockstep", "--port", str(free_port()), timeout=250,
                      env_dir=tmp_path)
     assert inproc["mode"] == "inprocess" and lock["mode"] == "lockstep"
@@ -103,7 +120,7 @@ def test_lockstep_with_impairments_equals_inprocess(tmp_path: Path) -> None:
         "--net",
         "delay=30ms,jitter=20ms,loss=10%,duplicate=2%,reorder=5%",
     )
-    inproc = fdir_json(*args, "--mode", "inprocess", timeout=200, env_dir=tmp_path, codes=(0, 4))
+    inproc = inprocess_json(*args, codes=(0, 4))
     lock = fdir_json(
         *args, "--mode", "lockstep", "--port", str(free_port()), timeout=250, env_dir=tmp_path,
         codes=(0, 4),
@@ -147,7 +164,7 @@ def test_realtime_run_gives_the_same_summary(tmp_path: Path) -> None:
     in-process run of the same seed, value for value, within the tolerances above."""
     args = (str(EXPERIMENT), "--duration", "20", "--clear-faults", "--fault", "5:stop@8")
     # 4 (not clean): the run ends before the paper's resize, 18 s after the stop.
-    inproc = fdir_json(*args, "--mode", "inprocess", timeout=120, env_dir=tmp_path, codes=(0, 4))
+    inproc = inprocess_json(*args, codes=(0, 4))
     rt = fdir_json(*args, "--mode", "realtime", "--speed", "1", "--port", str(free_port()),
                    timeout=200, env_dir=tmp_path, codes=(0, 4))
     assert rt["mode"] == "realtime"
@@ -204,7 +221,7 @@ def test_lockstep_with_healing_equals_inprocess(tmp_path: Path) -> None:
     args = (str(ROOT / "scenarios" / "team.toml"), "--robots", "6", "--topology", "star",
             "--heal", "--clear-faults", "--fault", "1:stop@4", "--fault", "3:stop@12",
             "--duration", "18")
-    inproc = fdir_json(*args, "--mode", "inprocess", timeout=200, env_dir=tmp_path)
+    inproc = inprocess_json(*args)
     lock = fdir_json(*args, "--mode", "lockstep", "--port", str(free_port()), timeout=250,
                      env_dir=tmp_path)
     assert inproc["final_members"] == {str(i): [2, 4, 5, 6] for i in (2, 4, 5, 6)}
