@@ -228,7 +228,7 @@ def test_lockstep_on_the_smaller_teams_thresholds_equals_inprocess(tmp_path: Pat
     """Two sequential stops: the processes get the teams of four and three's tables through
     the run's spec and decide bit for bit as the in-process run does (one short calibration,
     1 seed of 12 s, made by the first run and taken from the session's cache by the second)."""
-    from tests.test_distributed import SAME, fdir_json
+    from tests.test_distributed import SAME, fdir_json, inprocess_json
 
     text = (ROOT / "scenarios" / "team.toml").read_text()
     head, _, _ = text.partition("[thresholds]")
@@ -237,7 +237,7 @@ def test_lockstep_on_the_smaller_teams_thresholds_equals_inprocess(tmp_path: Pat
                     'seed_base = 10000\nduration = 12\nafter_resize = "calibrate"\n')
     args = (str(path), "--fault", "5:stop@4", "--fault", "4:stop@8", "--duration", "11",
             "--resize", "agreement")
-    inproc = fdir_json(*args, "--mode", "inprocess", timeout=200, env_dir=tmp_path)
+    inproc = inprocess_json(*args)
     lock = fdir_json(*args, "--mode", "lockstep", "--port", str(free_port()), timeout=250,
                      env_dir=tmp_path)
     assert inproc["thresholds_after_resize"]["own_thresholds"] == [[5], [4, 5]]
