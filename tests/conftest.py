@@ -17,6 +17,8 @@ the source tree, and each module compiled once.
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -32,12 +34,32 @@ def fdir_cache(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
     path = tmp_path_factory.mktemp("fdir_cache")
     mp = pytest.MonkeyPatch()
     mp.setenv("FDIR_CACHE", str(path))
+    warm: subprocess.Popen[bytes] | None = None
     if os.environ.get("PYTHONDONTWRITEBYTECODE") and not os.environ.get("PYTHONPYCACHEPREFIX"):
         mp.delenv("PYTHONDONTWRITEBYTECODE")
         mp.setenv("PYTHONPYCACHEPREFIX", str(tmp_path_factory.mktemp("pycache")))
+        # The prefix holds no bytecode yet, of fdir nor of the standard library and the
+        # dependencies (their own __pycache__ is not read under a prefix): one process
+        # compiles what the children import, beside the first tests, so that a team's
+        # processes starting together do not each compile it all.
+        warm = subprocess.Popen([sys.executable, "-c", _WARM], stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
     # After FDIR_CACHE (and the bytecode cache) is set: the pool's workers inherit it.
     share_pool(_pool.pool)
     yield path
     share_pool(None)
     _pool.shutdown()
+    if warm is not None:
+        try:
+            warm.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            warm.kill()
+            warm.wait()
     mp.undo()
+
+
+#: What the session's children import (`python -m fdir.cli ...`: every command, the robot,
+#: plant and launcher code, the runners), so the warm-up child compiles it into the prefix.
+_WARM = ("import fdir.cli.launch.lifeline, fdir.cli.commands as c, fdir.cli.procs.agent, "
+         "fdir.cli.procs.plant, fdir.cli.launch.launcher, fdir.cli.runners.inprocess, "
+         "fdir.cli.runners.distributed; c.app")
