@@ -25,7 +25,8 @@ the robots), the plant's and the router's, and the load average. With ``--lockst
 runs the lockstep floor: skeleton robots that wait (blocking, no asyncio) for the plant's
 measurement of each step and their neighbours' y_hat, and a plant that waits for every
 Input, as fast as they go (bare, wire, core as above; ``--direct``: also bare and wire as
-zenoh peers linked directly, not through the router), against the real lockstep run of the
+zenoh peers linked directly, not through the router: their first messages can be lost while
+the peers' links form, and such a team is reported STALLED), against the real lockstep run of the
 same team (``fdir run --mode lockstep``); it prints the real-time factor of each.
 
     python bench/bench_floor.py [--sizes 5,16] [--seconds 10] [--rounds 2] [--lockstep [--direct]]
@@ -45,6 +46,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -304,10 +306,19 @@ def _team(n: int, ticks: int, hz: float, wire: bool, lockstep: bool,
             assert p.stdin is not None
             p.stdin.write(f"go {epoch} {ticks}\n")
             p.stdin.flush()
-        rows = []
-        for p in procs:
-            assert p.stdout is not None
-            rows.append(json.loads(p.stdout.readline()))
+        # A team that has not finished in 20x its time plus 30 s is stalled (in lockstep: a
+        # message lost, so somebody waits for ever): reported as such, its processes killed.
+        limit = wall0 + 20.0 * ticks / hz + 30.0
+        lines: list[str] = []
+        readers = [threading.Thread(target=lambda p=p: lines.append(p.stdout.readline()),
+                                    daemon=True) for p in procs]
+        for t in readers:
+            t.start()
+        for t in readers:
+            t.join(max(0.0, limit - time.monotonic()))
+        if len(lines) < len(procs) or not all(lines):
+            return {"stalled": True, "load": round(load0, 2)}
+        rows = [json.loads(line) for line in lines]
         wall = time.monotonic() - wall0
         router_us = 1e6 * (time.process_time() - cpu0) / ticks
         for p in procs:
@@ -386,6 +397,11 @@ def main() -> int:
     def show(row: dict[str, Any]) -> None:
         out.append(row)
         if not args.json:
+            if row.get("stalled"):
+                print(f"{row['robots']:>3} robots  round {row['round']}  {row['kind']:<20} "
+                      f"STALLED (not done in 20x its time: a message lost)  load "
+                      f"{row['load']:.2f}", flush=True)
+                return
             extra = (f"  {row['rtf']:6.1f}x real time" if "rtf" in row and args.lockstep
                      and row["kind"].startswith("lockstep") else "")
             plant = row.get("plant_cpu_us")
