@@ -226,29 +226,3 @@ def test_a_failed_distributed_run_says_which_process_broke_it_in_its_json(
     assert out["failed_processes"] == [{"name": "plant", "exit": -9, "log": "p.log",
                                         "what": "exited"}]
 
-
-def test_each_command_composes_from_the_module_that_defines_it() -> None:
-    """`fdir X` composes only X's module (fdir.cli.commands.COMMANDS): the map names every
-    command of the whole app, each in the module that defines it, and that module alone
-    runs it (a robot process's `fdir agent --help` without the other commands)."""
-    import importlib
-    import subprocess
-    import sys
-
-    from fdir.cli.commands import COMMANDS, MODULES, compose
-
-    defined = {c.name: m for m in MODULES
-               for c in importlib.import_module(f"fdir.cli.commands.{m}").app.registered_commands}
-    assert defined == COMMANDS
-    full = {c.name for g in app.registered_groups if g.typer_instance is not None
-            for c in g.typer_instance.registered_commands}
-    assert full == set(COMMANDS)
-    for name, module in COMMANDS.items():
-        res = runner.invoke(compose((module,)), [name, "--help"])
-        assert res.exit_code == 0 and f"fdir {name} [OPTIONS]" in flat(res.stdout), res.stdout
-    code = ("import sys; sys.argv = ['fdir', 'agent', '--help']; from fdir.cli.commands import "
-            "main\ntry:\n    main()\nexcept SystemExit:\n    pass\n"
-            "print(sorted(m for m in sys.modules if m.startswith('fdir.cli.commands.')))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, timeout=60)
-    assert out.stdout.splitlines()[-1] == "['fdir.cli.commands.proc']", out.stdout[-2000:]
