@@ -53,10 +53,15 @@ def fdir_json(
         check=False,
     )
     assert out.returncode in codes, out.stderr[-3000:]
-    lines = [ln for ln in out.stdout.splitlines() if ln.strip()]
-    assert len(lines) == 1, out.stdout[-2000:]
+    return _one_result(out.stdout, out.returncode)
+
+
+def _one_result(stdout: str, code: int) -> dict[str, Any]:
+    """The run's one JSON line, whose exit code is the command's."""
+    lines = [ln for ln in stdout.splitlines() if ln.strip()]
+    assert len(lines) == 1, stdout[-2000:]
     result: dict[str, Any] = json.loads(lines[0])
-    assert result["exit_code"] == out.returncode, result.get("problems")
+    assert result["exit_code"] == code, result.get("problems")
     return result
 
 
@@ -70,11 +75,7 @@ def inprocess_json(*args: str, codes: tuple[int, ...] = (0,)) -> dict[str, Any]:
     res = CliRunner().invoke(app, ["run", *args, "--mode", "inprocess", "--json"])
     assert res.exception is None or isinstance(res.exception, SystemExit), res.exception
     assert res.exit_code in codes, res.stderr[-3000:]
-    lines = [ln for ln in res.stdout.splitlines() if ln.strip()]
-    assert len(lines) == 1, res.stdout[-2000:]
-    result: dict[str, Any] = json.loads(lines[0])
-    assert result["exit_code"] == res.exit_code, result.get("problems")
-    return result
+    return _one_result(res.stdout, res.exit_code)
 
 
 @pytest.mark.multiprocess
