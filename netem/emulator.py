@@ -117,12 +117,7 @@ class _Link:
     def stats_dict(self) -> dict[str, int]:
         """:meth:`stats` as ``LinkStats.model_dump()`` gives it, without building the model
         (a robot's Status carries these 5 times a second)."""
-        sent = 0 if self.first_seq is None else self.max_seq - self.first_seq + 1
-        return {"sent": sent, "arrived": self.arrived, "delivered": self.delivered,
-                "dropped": self.dropped, "dropped_down": self.dropped_down,
-                "duplicated": self.duplicated, "reordered": self.reordered,
-                "out_of_order": self.out_of_order, "seq_gaps": max(0, sent - self.arrived),
-                "in_flight": self.in_flight}
+        return dict(zip(LINK_STATS_FIELDS, self.values(), strict=True))
 
 
 class _LocalSub:
@@ -513,8 +508,7 @@ class EmulatedTransport:
 
     def counter_rows(self) -> list[tuple[str, tuple[int, ...]]]:
         """:meth:`counters` as plain tuples (:data:`LINK_STATS_FIELDS` order), without a
-        pydantic model per link: a recording samples them every simulated second, and
-        ``counters_dict`` cost some 48,000 instructions per link (Dec 13, cachegrind)."""
+        pydantic model or a dict per link: what a recording samples every simulated second."""
         with self._lock:
             return [(f"{k.src}>{k.dst}", k.values()) for k in self._links.values()]
 
