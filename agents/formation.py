@@ -84,6 +84,8 @@ class CentroidPath:
             if dim >= 2 and speed > 0:
                 perp[0], perp[1] = -self._vel[1] / speed, self._vel[0] / speed
             self._perp = perp
+            self._vel_list: list[float] = self._vel.tolist()
+            self._perp_list: list[float] = perp.tolist()
 
         self._last_t = math.nan
         self._last: tuple[NDArray[np.float64], NDArray[np.float64]] = (self._base, self._base)
@@ -105,37 +107,46 @@ class CentroidPath:
         return out
 
     def _evaluate(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        # Every path on Python floats: the same IEEE operations, in the same order, as the
+        # numpy expressions in the comments (so the same bits), without a numpy call per
+        # operation (about 5,000 instructions each; this runs once a step).
         s = self.spec
+        b = self._base_list
+        dim = self.dim
         if isinstance(s, CirclePath):
             w = self._w
             c, sn = math.cos(w * t), math.sin(w * t)
             rad = s.radius
-            b = self._base_list
-            if self.dim == 2:
+            if dim == 2:
                 return (np.array((b[0] + rad * c, b[1] + rad * sn)),
                         np.array((-rad * w * sn, rad * w * c)))
             p = b.copy()
-            v = [0.0] * self.dim
+            v = [0.0] * dim
             p[0] += rad * c
             v[0] = -rad * w * sn
-            if self.dim >= 2:
+            if dim >= 2:
                 p[1] += rad * sn
                 v[1] = rad * w * c
             return np.array(p), np.array(v)
-        pos = self._base.copy()
-        vel = np.zeros(self.dim)
+        if isinstance(s, SinePath):
+            # pos = base + (vel t + perp (amplitude sin(w t))),
+            # vel' = vel + perp (amplitude w cos(w t))
+            w = 2 * math.pi / s.period_s
+            a = s.amplitude * math.sin(w * t)
+            aw = s.amplitude * w * math.cos(w * t)
+            vl, pl = self._vel_list, self._perp_list
+            return (np.array([bc + (vc * t + pc * a) for bc, vc, pc in zip(b, vl, pl, strict=True)]),
+                    np.array([vc + pc * aw for vc, pc in zip(vl, pl, strict=True)]))
+        p = b.copy()
+        v = [0.0] * dim
         if isinstance(s, Figure8Path):
             w = 2 * math.pi / s.period_s
-            pos[0] += s.a * math.sin(w * t)
-            vel[0] = s.a * w * math.cos(w * t)
-            if self.dim >= 2:
-                pos[1] += 0.5 * s.b * math.sin(2 * w * t)
-                vel[1] = s.b * w * math.cos(2 * w * t)
-        elif isinstance(s, SinePath):
-            w = 2 * math.pi / s.period_s
-            pos += self._vel * t + self._perp * (s.amplitude * math.sin(w * t))
-            vel = self._vel + self._perp * (s.amplitude * w * math.cos(w * t))
-        return pos, vel
+            p[0] += s.a * math.sin(w * t)
+            v[0] = s.a * w * math.cos(w * t)
+            if dim >= 2:
+                p[1] += 0.5 * s.b * math.sin(2 * w * t)
+                v[1] = s.b * w * math.cos(2 * w * t)
+        return np.array(p), np.array(v)
 
 
 class Formation(_Frozen):

@@ -64,7 +64,7 @@ RUNS: dict[str, tuple[str, dict[str, Any]]] = {
     "paper_experiment_net": ("paper_experiment", {"net": ["delay=50ms,loss=10%"]}),
 }
 
-_WALL = ("wall_s", "rtf")
+_WALL = ("wall_s", "rtf", "engine")  # how fast, and which path ran: not what it decided
 
 
 def _scenario(name: str, over: dict[str, Any]) -> Scenario:
@@ -163,7 +163,10 @@ def cmd_hash(args: argparse.Namespace) -> None:
         th = _thresholds(sc, label, store, args.fresh)
         t0 = time.perf_counter()
         with StepHasher() as hs:
-            run = InProcessRun(sc, th, sc.seed)
+            # The reference path: every robot's Brain.step, each one hashed (the batch,
+            # cli/engine/batch.py, leaves most steps to its arrays; tests/test_batch.py
+            # holds it to this path bit for bit).
+            run = InProcessRun(sc, th, sc.seed, reference=True)
             run.advance()
         row = {"steps": hs.digest(), "summary": _summary_hash(sc, run)}
         if args.fresh:
@@ -205,7 +208,7 @@ def record(robots: int, steps: int, own: bool = False) -> tuple[dict[int, Brain]
     """``own``: each replayed brain gets its own Reference, as in a robot process (the
     in-process runner's brains share one, which computes the feed-forward once a step)."""
     sc = _bench_scenario(robots, steps)
-    run = InProcessRun(sc, _fake_thresholds(sc), sc.seed, record_truth=False)
+    run = InProcessRun(sc, _fake_thresholds(sc), sc.seed, record_truth=False, reference=True)
     start = copy.deepcopy(run.brains)
     if own:
         for b in start.values():

@@ -27,7 +27,9 @@ def experiment(**kw: object) -> Scenario:
 
 
 def strip(s: dict[str, object]) -> dict[str, object]:
-    return {k: v for k, v in s.items() if k not in ("wall_s", "rtf")}
+    """The summary less how the run went: its timing and which in-process path ran (the
+    batch, or the reference path that a given exchange takes: the same run)."""
+    return {k: v for k, v in s.items() if k not in ("wall_s", "rtf", "engine")}
 
 
 def impaired() -> Scenario:

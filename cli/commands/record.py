@@ -45,9 +45,11 @@ def score_of(rec: Recording) -> dict[str, Any]:
 
     summary = summarise(rec.scenario, rec.to_result(), mode=rec.mode)
     # The calibration before the run is a measured time (like wall_s, which the recording
-    # keeps), not something the recorded steps can give back: carried over as printed.
-    if rec.summary is not None and "calibration_s" in rec.summary:
-        summary["calibration_s"] = rec.summary["calibration_s"]
+    # keeps), and the engine says which in-process path stepped the team: neither is
+    # something the recorded steps can give back, so both are carried over as printed.
+    for key in ("calibration_s", "engine"):
+        if rec.summary is not None and key in rec.summary:
+            summary[key] = rec.summary[key]
     return summary
 
 

@@ -190,6 +190,9 @@ def run(
     tls: Annotated[bool, typer.Option(
         "--tls", help="with --secure: over mutual TLS, a certificate per process (see fdir up "
         "--secure --tls)")] = False,
+    reference: Annotated[bool, typer.Option(
+        "--reference", help="inprocess: step each robot's Brain on its own (the reference "
+        "path) instead of the whole team as one batch; the same run, bit for bit, slower")] = False,
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
     sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net,
@@ -197,6 +200,11 @@ def run(
     if secure and mode is RunMode.INPROCESS:
         err.print("[red]error:[/red] --secure is for --mode lockstep or realtime (processes "
                   "over zenoh); an in-process run has no network to secure",
+                  markup=True, highlight=False)
+        raise typer.Exit(code=2)
+    if reference and mode is not RunMode.INPROCESS:
+        err.print("[red]error:[/red] --reference is for --mode inprocess: the robot processes "
+                  "of lockstep and realtime runs always step each robot's own Brain",
                   markup=True, highlight=False)
         raise typer.Exit(code=2)
     if tls and not secure:
@@ -244,7 +252,8 @@ def run(
             trace = None
             if mode is RunMode.INPROCESS:
                 trace = RunTrace(sc.ids, sc.dim, sc.dt, round(sc.duration / sc.dt)) if record else None
-                res = run_inprocess(sc, thresholds, progress=progress, sink=trace)
+                res = run_inprocess(sc, thresholds, progress=progress, sink=trace,
+                                    reference=reference)
             else:
                 ids = sc.ids
                 table = tuple(tuple(thresholds[i].constant[k] for k in ids) for i in ids)

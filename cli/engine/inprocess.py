@@ -8,7 +8,11 @@ Per step k (t = k dt), exactly what the distributed lockstep version does:
    sends u_i(t) to the plant and publishes y_hat(t + dt) to its neighbours;
 4. the plant integrates to t + dt with the inputs and the active faults.
 
-Seeded (one SeedSequence split per concern) and bit-for-bit reproducible.
+Seeded (one SeedSequence split per concern) and bit-for-bit reproducible. Two paths run it:
+the batch (fdir.cli.engine.batch: the whole team's arithmetic as arrays, every decision by
+the robots' own Brains; the default) and the reference (each robot's ``Brain.step`` and the
+emulated in-memory transport, as the robot processes run them; ``reference=True``, and
+whatever the batch does not support). Both give the same run bit for bit.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from fdir.agents.brain import Brain, Estimate, Isolation, Note, Resize, Thresholds
+from fdir.cli.engine.batch import TeamBatch, brains_unsupported, unsupported
 from fdir.cli.engine.exchange import TransportExchange, make_exchange
 from fdir.cli.engine.result import (
     RunResult,
@@ -43,7 +48,13 @@ FloatArray = NDArray[np.float64]
 
 @dataclass
 class Recorder:
-    """Optional per-step hook (calibration, plots); ``every`` thins the calls."""
+    """Optional per-step hook (calibration, plots); ``every`` thins the calls.
+
+    On the batch path the callback sees every Brain's decision state, its ``members``,
+    ``y_hat``, ``U``, ``last_residual``, ``phi_hat`` and ``t_fault`` as of the step; the
+    rest of a Brain's arithmetic state (``heard``, ``z``, ``links``) is written back at the
+    end of each advance. It must not change the brains (do that between advances).
+    """
 
     callback: Callable[[float, dict[int, Brain]], None]
     every: int = 1
@@ -59,14 +70,17 @@ def run_inprocess(
     exchange: TransportExchange | None = None,
     stop: Callable[[float], bool] | None = None,
     sink: RunTrace | None = None,
+    reference: bool = False,
 ) -> RunResult:
     """Run ``sc`` with ``thresholds``.
 
     ``stop(t)``, when given, is asked after each step (``t`` the time reached, after the
     recorder saw that step): True ends the run there, and the result holds the steps done
     (``stopped_at`` says when); everything up to ``t`` is exactly what the full run has.
+    ``reference``: each robot's Brain steps itself (not the batch); the same run.
     """
-    run = InProcessRun(sc, thresholds, seed, recorder, record_truth, exchange, sink)
+    run = InProcessRun(sc, thresholds, seed, recorder, record_truth, exchange, sink,
+                       reference)
     run.advance(progress=progress, stop=stop)
     return run.result()
 
@@ -85,8 +99,11 @@ class InProcessRun:
         record_truth: bool = True,
         exchange: TransportExchange | None = None,
         sink: RunTrace | None = None,
+        reference: bool = False,
     ) -> None:
-        """``sink`` (optional) records every robot step for ``--record`` (cli/record/)."""
+        """``sink`` (optional) records every robot step for ``--record`` (cli/record/);
+        ``reference``: step each Brain itself instead of the batch (see the module
+        docstring)."""
         self.sc = sc
         self.seed = sc.seed if seed is None else seed
         topo = sc.topology()
@@ -102,16 +119,26 @@ class InProcessRun:
             sc.speed_limit,
         )
         self.steps = steps = round(sc.duration / sc.dt)
-        self.exchange = ex = (
-            exchange if exchange is not None else make_exchange(sc, topo, streams.net_seed)
-        )
         self._xm = xm = plant.measure(0.0)
         shared = make_reference(sc)
         self.brains = {
             i: make_brain(sc, topo, i, thresholds[i], xm[p], shared) for p, i in enumerate(ids)
         }
-        for i, b in self.brains.items():
-            ex.publish(i, 0, 0.0, b.estimate())
+        why = ("asked for" if reference else "a recording sink" if sink is not None
+               else "an exchange given by the caller" if exchange is not None
+               else unsupported(sc, topo) or brains_unsupported(self.brains))
+        self.engine: dict[str, object] = {"path": "reference" if why else "batch"}
+        self.batch: TeamBatch | None = None
+        self.exchange: TransportExchange | TeamBatch
+        if why:
+            self.engine["why"] = why
+            self.exchange = ex = (
+                exchange if exchange is not None else make_exchange(sc, topo, streams.net_seed)
+            )
+            for i, b in self.brains.items():
+                ex.publish(i, 0, 0.0, b.estimate())
+        else:
+            self.exchange = self.batch = TeamBatch(sc, topo, self.brains, streams.net_seed)
         self.sink = sink
         if sink is not None:
             for p, i in enumerate(ids):
@@ -144,7 +171,12 @@ class InProcessRun:
         stop: Callable[[float], bool] | None = None,
     ) -> None:
         """Step up to step ``until`` (default: the end), or until ``stop(t)`` is True."""
-        sc, plant, ex, brains = self.sc, self.plant, self.exchange, self.brains
+        if self.batch is not None:
+            self._advance_batch(self.batch, until, progress, stop)
+            return
+        sc, plant, brains = self.sc, self.plant, self.brains
+        ex = self.exchange
+        assert isinstance(ex, TransportExchange)
         dt = sc.dt
         end = self.steps if until is None else min(until, self.steps)
         xs, u, recorder = self.xs, self._u, self.recorder
@@ -202,6 +234,54 @@ class InProcessRun:
         if progress is not None:
             progress(self.t)
 
+    def _advance_batch(
+        self,
+        batch: TeamBatch,
+        until: int | None,
+        progress: Callable[[float], None] | None,
+        stop: Callable[[float], bool] | None,
+    ) -> None:
+        """:meth:`advance` on the batch: the same loop, the team's step as one call."""
+        sc, plant, brains = self.sc, self.plant, self.brains
+        dt = sc.dt
+        end = self.steps if until is None else min(until, self.steps)
+        xs, u, recorder = self.xs, self._u, self.recorder
+        phi_hat, phi, comp = self.phi_hat, self.phi, self._comp
+        isolations, resizes, notes = self.isolations, self.resizes, self.notes
+        record_truth = self.record_truth
+        tick = max(1, self.steps // 200)
+        xm = self._xm
+        batch.refresh()
+        t0 = time.perf_counter()
+        try:
+            for k in range(self.k, end):
+                t = k * dt
+                if k:
+                    xm = plant.measure(t)
+                batch.step(k, t, xm, u, isolations, resizes, notes)
+                plant.step(t, dt, u)
+                for r in comp:
+                    phi_hat[r][k] = batch.phi_hat(r)
+                    phi[r][k] = plant.phi[plant.row(r)]
+                if record_truth:
+                    xs[k + 1] = plant.x
+                if recorder is not None and k % recorder.every == 0:
+                    batch.sync(light=True)
+                    recorder.callback(t, brains)
+                if progress is not None and k % tick == 0:
+                    progress(t)
+                self.k = k + 1
+                if stop is not None and k + 1 < self.steps and stop(t + dt):
+                    self.stopped_at = (k + 1) * dt
+                    self._resize_arrays(k + 1)
+                    break
+        finally:
+            batch.sync()
+        self._xm = xm
+        self.wall_s += time.perf_counter() - t0
+        if progress is not None:
+            progress(self.t)
+
     def _resize_arrays(self, steps: int) -> None:
         """Cut (or grow) the recorded arrays to ``steps`` steps, keeping the steps done."""
         k, dim, n_rob = self.k, self.sc.dim, len(self.ids)
@@ -252,6 +332,9 @@ class InProcessRun:
             final_neighbours={i: self.brains[i].neighbours for i in self.ids},
         )
         res.stopped_at = self.stopped_at
+        res.engine = dict(self.engine)
+        if self.batch is not None:
+            res.engine.update(self.batch.stats())
         return res
 
 

@@ -49,6 +49,9 @@ class RunResult:
     final_neighbours: dict[int, tuple[int, ...]] = field(default_factory=dict)
     # In-process runs ended by a ``stop`` hook before ``scenario.duration``: the time reached.
     stopped_at: float | None = None
+    # In-process runs: which path stepped the team ("batch" or "reference", and why), and
+    # on the batch how many robot-steps its Brains took (cli/engine/batch.py).
+    engine: dict[str, object] = field(default_factory=dict)
 
 
 def expected_faulty(sc: Scenario) -> list[int]:

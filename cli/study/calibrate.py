@@ -75,7 +75,7 @@ _CODE = (
     "fdir.agents.brain", "fdir.agents.formation", "fdir.agents.params",
     "fdir.agents.thresholds", "fdir.agents.topology", "fdir.plant.dynamics",
     "fdir.cli.scenario.build", "fdir.cli.engine.exchange", "fdir.cli.engine.inprocess",
-    "fdir.netem.emulator", "fdir.netem.links", "fdir.netem.clock",
+    "fdir.cli.engine.batch", "fdir.netem.emulator", "fdir.netem.links", "fdir.netem.clock",
 )
 
 

@@ -193,7 +193,20 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         **_lateness(sc, res),
         "wall_s": round(res.wall_s, 4),
         "rtf": round(sc.duration / res.wall_s, 2) if res.wall_s > 0 else None,
+        **({"engine": dict(res.engine)} if res.engine else {}),
     }
+
+
+def _engine_text(engine: dict[str, Any] | None) -> str:
+    """Which in-process path ran (cli/engine/batch.py), for the wall-time line."""
+    if not engine:
+        return ""
+    if engine.get("path") == "batch":
+        steps, brain = engine.get("robot_steps", 0), engine.get("brain_steps", 0)
+        share = f"{100 * brain / steps:.1f} %" if steps else "none"
+        return (f", batch path ({share} of the robot-steps by their Brains; "
+                "--reference for each Brain alone)")
+    return f", reference path ({engine.get('why', '')})"
 
 
 def _silence_hints(sc: Scenario, false_alarms: list[dict[str, Any]],
@@ -363,7 +376,8 @@ def render(summary: dict[str, Any]) -> str:
                " (more than one step: the machine did not keep up; results may not be meaningful)")
         )
     if s["rtf"] is not None:
-        lines.append(f"wall {s['wall_s']:.2f} s, {s['rtf']:.0f}x real time")
+        lines.append(f"wall {s['wall_s']:.2f} s, {s['rtf']:.0f}x real time"
+                     + _engine_text(s.get("engine")))
     if s.get("calibration_s"):
         lines.append(f"calibrating the thresholds took {s['calibration_s']:.1f} s before the run "
                      "(not in wall_s)")

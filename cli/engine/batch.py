@@ -1,0 +1,1022 @@
+"""The in-process team stepped as one batch: every robot's arithmetic as arrays over robots.
+
+The per-robot :class:`~fdir.agents.brain.Brain` stays the reference (lockstep, the robot
+processes and replay run it, and ``fdir run --reference`` runs it in process). This module
+computes the same numbers for the whole team at once, with the same IEEE operations in the
+same order, so that each robot's state is the reference's bit for bit:
+
+- (6), (22)-(23): ``r_i = sum_{j in N_i} (^j y_hat - ^i y_hat)`` (a left fold over the
+  neighbours in id order, then ``- |N_i| ^i y_hat``), plus ``x_{i,m} - x_hat_i`` on the own
+  block; ``y_hat <- y_hat + k_o dt r``; the heartbeats merged as the element-wise maximum;
+- (13): ``u_hat = k_c x_d + x_d_dot - k_c x_hat`` for every robot at once (one shared
+  :class:`~fdir.agents.formation.Reference`), ``U <- U + dt u_hat``;
+- (15)-(18): ``e = x_m - z``, its low-pass, ``z <- (z + dt u_nom) + dt K e``, the local
+  fault test on ``|e_f|^2`` (screened as the Brain screens it), and once it holds
+  ``int e``, ``phi_raw``, ``phi_hat`` and ``u = u_nom - phi_hat``;
+- the links: each ideal link delivers the step's estimate at the next step; each netem link
+  asks its own :class:`~fdir.netem.links.LinkModel` (the emulator's, with the same seeded
+  generator and the same calls in the same order) and counts as the emulator does.
+
+**The decisions are never computed here.** Isolation (24), silence, verdicts, agreement,
+the resize, healing and rejoining are the Brain's own code. For each robot and step the
+batch checks, on its outputs, whether any of them could change anything; where one could, that
+robot's step is done by ``Brain.step`` itself, on the robot's exact state written back into
+its Brain and on the estimates its inbox holds. A robot's step goes to its Brain when:
+
+- it is not in the batch's group: parked (excluded or cut off), expecting a robot back or
+  rejoined, or holding other members than the group (a resize in progress);
+- some estimate it receives holds other members (the consensus aligns blocks by id), would
+  teach it a verdict, or has not arrived yet from a neighbour;
+- a residual is within ``_SCREEN`` (relative) of its threshold, or a streak of (24) is
+  running, or an ambiguous set is suspected;
+- a member has not been heard of for close to ``silence_s``, a resize is due, or under
+  ``agreement`` some isolation or verdict is still open;
+- its local fault test is too close to call on the screen.
+
+So every decision is the reference's by construction, and the batch inherits whatever rule
+the Brain implements. The summary says how many robot-steps went to the Brain.
+
+What the batch does not do (the whole run then takes the reference path, and says why): a
+recording sink, an exchange given by the caller, rate-limited links (their delays depend on
+each message's encoded size), link models other than netem's, brains that do not share one
+Reference or one set of gains.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections import Counter
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from fdir.agents.brain import (
+    Brain,
+    EstimateLike,
+    Isolation,
+    Note,
+    Resize,
+    StepResult,
+    Verdicts,
+)
+from fdir.agents.topology import Topology
+from fdir.cli.scenario.model import Scenario
+from fdir.netem.emulator import LINK_STATS_FIELDS
+from fdir.netem.links import LinkModel, LinkSettings, link_rng
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+#: The residual screen: a robot with a component r_c of some watched member's residual whose
+#: square comes within this fraction of mu_k^2 / dim has its step done by its Brain (any
+#: ||r_k|| >= mu_k has one). Far wider than the Brain's own screening (1e-9) and than any
+#: difference of summation order, so no decision is ever made here.
+_SCREEN = 1e-6
+#: The local fault test is decided here only when it is clear by the Brain's own margin.
+_LOCAL_SCREEN = 1e-9
+#: Silence: a robot whose oldest heartbeat is within this many seconds of silence_s goes to
+#: its Brain (the Brain compares the very same floats; the margin only keeps clear of them).
+_SILENCE_MARGIN = 1e-6
+_EPS = 1e-9  # netem.clock's slack: an event at k dt is run by run_until(k dt)
+
+#: The LinkSettings fields this module knows how to emulate (rate needs each message's
+#: encoded size: such links make the run take the reference path).
+_KNOWN_SETTINGS = frozenset({"delay", "jitter", "jitter_dist", "loss", "ge_p", "ge_r",
+                             "ge_bad", "ge_good", "reorder", "duplicate", "rate", "down"})
+
+
+def unsupported(sc: Scenario, topology: Topology) -> str | None:
+    """Why the batch cannot run ``sc`` (None: it can)."""
+    if set(LinkSettings.model_fields) - _KNOWN_SETTINGS:
+        return "link settings this batch does not know"
+    for i in topology.ids:
+        for j in topology.neighbours(i):
+            s = sc.network.settings_for(j, i)
+            if s.rate is not None:
+                return "rate-limited links (delays depend on each message's size)"
+    return None
+
+
+def brains_unsupported(brains: Mapping[int, Brain]) -> str | None:
+    """Why the batch cannot step these brains together (None: it can)."""
+    first = next(iter(brains.values()))
+    for b in brains.values():
+        if b.reference is not first.reference:
+            return "brains without one shared Reference"
+        if (b.gains != first.gains or b.dt != first.dt
+                or b.detection.local_threshold != first.detection.local_threshold
+                or b.detection.local_filter_tau != first.detection.local_filter_tau
+                or b.dim != first.dim):
+            return "brains with different gains"
+    return None
+
+
+# ------------------------------------------------------------------------ publications
+class _Msg:
+    """One published estimate, read from the batch's arrays (an EstimateLike). The
+    heartbeats become a tuple only when a Brain reads them."""
+
+    __slots__ = ("_h", "_heard", "links", "members", "verdicts", "y_hat")
+
+    def __init__(self, members: tuple[int, ...], y_hat: FloatArray, verdicts: Verdicts,
+                 links: tuple[int, ...], h: FloatArray) -> None:
+        self.members = members
+        self.y_hat = y_hat
+        self.verdicts = verdicts
+        self.links = links
+        self._h = h
+        self._heard: tuple[float, ...] | None = None
+
+    @property
+    def heard(self) -> tuple[float, ...]:
+        if self._heard is None:
+            self._heard = tuple(self._h.tolist())
+        return self._heard
+
+
+@dataclass(frozen=True, slots=True)
+class _Version:
+    """What an estimate carries besides its arrays (the same for many steps)."""
+
+    members: tuple[int, ...]
+    verdicts: Verdicts
+    links: tuple[int, ...]
+
+
+class _Step:
+    """Every robot's estimate published for one step. ``y`` (members, members, dim) and
+    ``h`` (members, members) hold, row by row, the estimates of the group's members
+    ``members`` (``index``: id -> row), ``ver`` each row's version; ``objs`` the estimates of
+    the robots stepped by their Brains, which stand for those robots (a row's arrays also
+    hold one when its members are the group's)."""
+
+    __slots__ = ("h", "index", "members", "msgs", "objs", "ver", "y")
+
+    def __init__(self, members: tuple[int, ...], index: dict[int, int], y: FloatArray,
+                 h: FloatArray, ver: IntArray, objs: dict[int, EstimateLike]) -> None:
+        self.members = members
+        self.index = index
+        self.y = y
+        self.h = h
+        self.ver = ver
+        self.objs = objs
+        self.msgs: dict[int, EstimateLike] = {}
+
+
+@dataclass(slots=True)
+class _Link:
+    """Link ``src -> dst`` as the receiver's emulator sees it (its counters and, for a netem
+    link, its model and the copies in flight)."""
+
+    src: int
+    dst: int
+    index: int
+    from_step: int
+    ideal: bool
+    model: LinkModel | None = None
+    # netem links only:
+    first_seq: int | None = None
+    max_seq: int = -1
+    arrived: int = 0
+    delivered: int = 0
+    dropped: int = 0
+    dropped_down: int = 0
+    duplicated: int = 0
+    reordered: int = 0
+    out_of_order: int = 0
+    in_flight: int = 0
+    max_delivered_seq: int = -1
+    newest: int = -1
+    first: int = -1  # the step of its first delivery
+    cur: _Step | None = None
+    heap: list[tuple[int, int, int, _Step]] | None = None
+
+
+class _Inbox(Mapping[int, EstimateLike]):
+    """Robot ``dst``'s inbox as the reference's would hold it: the newest estimate that
+    arrived from each source (made into an estimate object only when read)."""
+
+    __slots__ = ("_batch", "_links")
+
+    def __init__(self, batch: TeamBatch, links: list[_Link]) -> None:
+        self._batch = batch
+        self._links = links
+
+    def _rec(self, j: object) -> _Step | None:
+        for link in self._links:
+            if link.src == j:
+                return self._batch._current(link)
+        return None
+
+    def __getitem__(self, j: int) -> EstimateLike:
+        rec = self._rec(j)
+        if rec is None:
+            raise KeyError(j)
+        return self._batch._message(rec, j)
+
+    def __contains__(self, j: object) -> bool:
+        return self._rec(j) is not None
+
+    def __iter__(self) -> Iterator[int]:
+        return (ln.src for ln in self._links if self._batch._current(ln) is not None)
+
+    def __len__(self) -> int:
+        return sum(1 for _ in self)
+
+
+# ------------------------------------------------------------------------ the batch
+class TeamBatch:
+    """The team's brains, the links and their counters, stepped as arrays.
+
+    The brains (``brains``, id order) hold every decision. The batch holds the arithmetic
+    state of the robots in its group (those that hold the most common member list), one row
+    per member, and writes it back into their Brains (:meth:`sync`) before anything reads
+    them. It offers what the runner reads of an exchange: ``inbox``, ``counters``,
+    ``counter_rows``.
+    """
+
+    def __init__(self, sc: Scenario, topology: Topology, brains: Mapping[int, Brain],
+                 net_seed: int) -> None:
+        self.ids = ids = topology.ids
+        self.brains = [brains[i] for i in ids]
+        self.by_id = {i: brains[i] for i in ids}
+        self.row = {i: p for p, i in enumerate(ids)}  # robot id -> plant row
+        self.n = len(ids)
+        b0 = self.brains[0]
+        self.dim = b0.dim
+        self.dt = b0.dt
+        self.reference = b0.reference
+        self._network = sc.network
+        self._net_seed = net_seed
+        # Links: one per (source, receiver), as each receiver's emulator subscribes.
+        self.links: list[_Link] = []
+        self._into: dict[int, list[_Link]] = {i: [] for i in ids}
+        self._by_pair: dict[tuple[int, int], _Link] = {}
+        self._lossy = False
+        for i in ids:
+            for j in topology.neighbours(i):
+                self._add_link(j, i, 0)
+        # Counts for the summary.
+        self.robot_steps = 0
+        self.brain_steps = 0
+        self.regroups = 0
+        self._versions: list[_Version] = []
+        self._version_ids: dict[_Version, int] = {}
+        self._last_ver: dict[int, tuple[Verdicts, tuple[int, ...], tuple[int, ...], int]] = {}
+        self._seq = 0  # insertion order of the copies in flight (the clock's tie-break)
+        self._published = 0  # the newest step published (the initial estimates: step 0)
+        self._delivered = -1  # the newest step delivered (none yet)
+        self._form([b.estimate() for b in self.brains])
+        self._used = self._rec  # what the inboxes hold (step k's estimates, during step k)
+        self._transmit(self._rec, 0, 0.0)
+
+    # ---------------------------------------------------------------- links
+    def _add_link(self, src: int, dst: int, from_step: int) -> _Link:
+        settings = self._network.settings_for(src, dst)
+        link = _Link(src, dst, len(self.links), from_step, settings.is_ideal)
+        if not link.ideal:
+            link.model = LinkModel(settings, link_rng(self._net_seed, src, dst))
+            link.heap = []
+            self._lossy = True
+        self.links.append(link)
+        self._into[dst].append(link)
+        self._by_pair[(src, dst)] = link
+        return link
+
+    def listen(self, robot: int, neighbours: tuple[int, ...], from_step: int) -> None:
+        """Healing: ``robot`` receives the new ``neighbours``' estimates from ``from_step``
+        on (as TransportExchange.listen)."""
+        for j in neighbours:
+            if (j, robot) not in self._by_pair:
+                self._add_link(j, robot, from_step)
+
+    def _transmit(self, rec: _Step, s: int, stamp: float) -> None:
+        """Step ``s``'s estimates (``rec``) enter the netem links, as the emulator's arrival
+        does (an ideal link needs nothing: it delivers at step ``s``, see :meth:`_current`)."""
+        if not self._lossy:
+            return
+        dt = self.dt
+        for link in self.links:
+            if link.ideal or s < link.from_step:
+                continue
+            assert link.model is not None and link.heap is not None
+            link.arrived += 1
+            if link.first_seq is None or s < link.first_seq:
+                link.first_seq = s
+            if s > link.max_seq:
+                link.max_seq = s
+            d = link.model.transmit(stamp, 0)
+            if d.lost:
+                link.dropped += 1
+                link.dropped_down += d.down
+            link.duplicated += d.duplicated
+            link.reordered += d.reordered
+            for when in d.times:
+                kq = -int(-(when - _EPS) // dt)  # netem.clock.quantise, as a step
+                link.in_flight += 1
+                self._seq += 1
+                heapq.heappush(link.heap, (kq, self._seq, s, rec))
+
+    def _deliver(self, k: int) -> None:
+        """Step ``k``'s deliveries on the netem links (the reference's run_until(k dt))."""
+        for link in self.links:
+            heap = link.heap
+            if not heap:
+                continue
+            while heap and heap[0][0] <= k:
+                _, _, s, rec = heapq.heappop(heap)
+                link.in_flight -= 1
+                link.delivered += 1
+                if s < link.max_delivered_seq:
+                    link.out_of_order += 1
+                else:
+                    link.max_delivered_seq = s
+                if s > link.newest:
+                    if link.cur is None:
+                        link.first = k
+                        if link.index in self._absent_lossy:
+                            self._presence_changed = True
+                    link.newest = s
+                    link.cur = rec
+                    self._load_link(link)
+
+    def _load_link(self, link: _Link) -> None:
+        """A netem link's current estimate into the receive arrays (or marked unusable)."""
+        rec = link.cur
+        li = link.index
+        if rec is None:
+            self._rv[li] = -1
+            return
+        r = rec.index.get(link.src)
+        if rec.members == self.members and r is not None and link.src not in rec.objs:
+            self._ry[li] = rec.y[r]
+            self._rh[li] = rec.h[r]
+            self._rv[li] = rec.ver[r]
+            return
+        msg = self._message(rec, link.src)
+        if msg.members == self.members:
+            self._ry[li] = msg.y_hat
+            self._rh[li] = msg.heard
+        self._rv[li] = self._version(msg.members, msg.verdicts, msg.links)
+
+    def _current(self, link: _Link) -> _Step | None:
+        """The step whose estimate from link's source is in its receiver's inbox now."""
+        if link.ideal:
+            return self._used if self._delivered >= link.from_step else None
+        return link.cur
+
+    def _message(self, rec: _Step, robot: int) -> EstimateLike:
+        """Robot ``robot``'s estimate of step ``rec`` as an estimate object."""
+        obj = rec.objs.get(robot)
+        if obj is not None:
+            return obj
+        msg = rec.msgs.get(robot)
+        if msg is None:
+            r = rec.index[robot]
+            v = self._versions[int(rec.ver[r])]
+            msg = _Msg(v.members, rec.y[r], v.verdicts, v.links, rec.h[r])
+            rec.msgs[robot] = msg
+        return msg
+
+    def inbox(self, robot: int) -> Mapping[int, EstimateLike]:
+        """Robot ``robot``'s inbox (what it used at the last step taken)."""
+        return _Inbox(self, self._into[robot])
+
+    def used(self, robot: int) -> dict[int, int]:
+        """The step of each source's estimate in ``robot``'s inbox, in the order first heard
+        (as TransportExchange.used, but a snapshot: it does not follow the run)."""
+        heard = []
+        for link in self._into[robot]:
+            if link.ideal and self._delivered >= link.from_step:
+                heard.append((link.from_step, link.src, self._delivered))
+            elif not link.ideal and link.cur is not None:
+                heard.append((link.first, link.src, link.newest))
+        return {src: newest for _, src, newest in sorted(heard)}
+
+    def counter_rows(self) -> list[tuple[str, tuple[int, ...]]]:
+        """As TransportExchange.counter_rows: (link, values) sorted, links with traffic."""
+        rows: list[tuple[str, tuple[int, ...]]] = []
+        for link in self.links:
+            vals = self._values(link)
+            if vals is not None:
+                rows.append((f"{link.src}>{link.dst}", vals))
+        rows.sort(key=_first)
+        return rows
+
+    def counters(self) -> dict[str, dict[str, int]]:
+        return {k: dict(zip(LINK_STATS_FIELDS, v, strict=True)) for k, v in self.counter_rows()}
+
+    def _values(self, link: _Link) -> tuple[int, ...] | None:
+        if link.ideal:
+            s0, last = link.from_step, self._published
+            if last < s0:
+                return None
+            arrived = last - s0 + 1
+            delivered = max(0, self._delivered - s0 + 1)
+            return (arrived, arrived, delivered, 0, 0, 0, 0, 0, 0, arrived - delivered)
+        if link.first_seq is None:
+            return None
+        sent = link.max_seq - link.first_seq + 1
+        return (sent, link.arrived, link.delivered, link.dropped, link.dropped_down,
+                link.duplicated, link.reordered, link.out_of_order,
+                max(0, sent - link.arrived), link.in_flight)
+
+    # ---------------------------------------------------------------- versions
+    def _version(self, members: tuple[int, ...], verdicts: Verdicts,
+                 links: tuple[int, ...]) -> int:
+        v = _Version(members, verdicts, links)
+        vid = self._version_ids.get(v)
+        if vid is None:
+            vid = len(self._versions)
+            self._versions.append(v)
+            self._version_ids[v] = vid
+        return vid
+
+    def _robot_version(self, robot: int, est: EstimateLike) -> int:
+        """The version of robot's estimate, cheaply when nothing changed since its last."""
+        last = self._last_ver.get(robot)
+        verdicts, links, members = est.verdicts, est.links, est.members
+        if (last is not None and last[0] is verdicts and last[1] is links
+                and last[2] == members):
+            return last[3]
+        vid = self._version(members, verdicts, links)
+        self._last_ver[robot] = (verdicts, links, members, vid)
+        return vid
+
+    def _compatible(self, b: Brain, vid: int) -> bool:
+        """Whether Brain b, taking an estimate of version ``vid`` from a neighbour, would do
+        nothing the batch does not: the same members (no alignment by id), no verdict new
+        to it."""
+        v = self._versions[vid]
+        if v.members != self.members:
+            return False
+        known, comm = b.known, b.known_comm
+        for l, conf, cm in v.verdicts:
+            mine = known.get(l)
+            if mine is None or not mine.issuperset(conf):
+                return False
+            if cm:
+                mc = comm.get(l)
+                if mc is None or not mc.issuperset(cm):
+                    return False
+        return True
+
+    # ---------------------------------------------------------------- the group
+    def _form(self, ests: list[EstimateLike]) -> None:
+        """(Re)build the arrays for the member list that most of the robots the batch can
+        hold share. ``ests``: every robot's newest estimate (id order); the brains hold the
+        rest of their state."""
+        self.regroups += 1
+        counts = Counter(b.members for b in self.brains if _batchable(b))
+        members = (max(counts, key=lambda m: (counts[m], len(m), m)) if counts
+                   else self.brains[0].members)
+        self.members = members
+        m, d = len(members), self.dim
+        self.m = m
+        self.index = index = {k: r for r, k in enumerate(members)}
+        self._full = members == self.ids
+        self._mrows = np.array([self.row[k] for k in members], dtype=np.int64)
+        y = np.zeros((m, m, d))
+        h = np.zeros((m, m))
+        ver = np.zeros(m, dtype=np.int64)
+        objs: dict[int, EstimateLike] = {}
+        self.group = np.zeros(m, dtype=bool)
+        for b, est in zip(self.brains, ests, strict=True):
+            vid = self._robot_version(b.id, est)
+            r = index.get(b.id)
+            if r is not None:
+                ver[r] = vid
+                if est.members == members:
+                    y[r] = est.y_hat
+                    h[r] = est.heard
+            if r is not None and self._fits(b):
+                self.group[r] = True
+            else:
+                objs[b.id] = est
+        self._rec = _Step(members, index, y, h, ver, objs)
+        self._ver_seen: IntArray | None = None
+        self.U = np.zeros((m, m, d))
+        self.R = np.zeros((m, m, d))
+        self.Z = np.zeros((m, d))
+        self.EF = np.zeros((m, d))
+        self.EI = np.zeros((m, d))
+        self.PR = np.zeros((m, d))
+        self.PH = np.zeros((m, d))
+        self.TF = np.full(m, np.nan)
+        self._pend = np.full(m, math.inf)
+        self._isol_from = np.full(m, math.inf)
+        self._silence = np.zeros(m)
+        self._mu2 = np.full((m, m), math.inf)
+        self._mu_c = np.zeros((m, m))
+        self._mu_a = np.zeros((m, m))
+        self._watch = np.zeros((m, m), dtype=bool)
+        self._decay = np.zeros(m)
+        self._tr_end = np.full(m, -math.inf)
+        self._group_changed = self._flags_changed = self._presence_changed = False
+        self._slots()
+        for r in np.flatnonzero(self.group).tolist():
+            self._pull(r)
+            self._flags(r)
+        # Receive arrays of the links (netem links and, beside them, ideal ones): one row
+        # per link, and one more that padding slots point at (no heartbeat, no estimate).
+        nl = len(self.links)
+        self._ry = np.zeros((nl + 1, m, d))
+        self._rh = np.full((nl + 1, m), -math.inf)
+        self._rv = np.full(nl + 1, -1, dtype=np.int64)
+        for link in self.links:
+            if not link.ideal:
+                self._load_link(link)
+        self._params()
+        self._summarise_flags()
+
+    def _params(self) -> None:
+        b = self.brains[0]
+        self._kodt = b._kodt
+        self._kc = b._kc
+        self._a_ef = b._ef_alpha
+        self._dtK = b._dtK
+        self._ginv = b._ginv
+        self._K = b.gains.K
+        self._a_phi = b._phi_alpha
+        self._lt_sq = b._lt_sq
+        self._warmup = b._warmup
+
+    def _slots(self) -> None:
+        """Each group robot's neighbours that it has heard from (its Brain's, in id order:
+        the consensus leaves out a neighbour whose estimate has not arrived yet, and so does
+        the Brain) as flat index arrays, padded: ``_nflat`` into the rows, ``_lflat`` into
+        the links' receive arrays (padding: the row itself, and a row of no heartbeat)."""
+        m = self.m
+        pad = len(self.links)
+        present: list[list[_Link]] = []
+        self._absent_at = math.inf  # the first step an ideal link absent now delivers
+        self._absent_lossy: set[int] = set()
+        for r, k in enumerate(self.members):
+            row: list[_Link] = []
+            if self.group[r]:
+                for j in self.by_id[k].neighbours:
+                    link = self._by_pair[(j, k)]
+                    if self._current(link) is not None:
+                        row.append(link)
+                    elif link.ideal:
+                        self._absent_at = min(self._absent_at, link.from_step)
+                    else:
+                        self._absent_lossy.add(link.index)
+            present.append(row)
+        deg = [len(x) for x in present]
+        width = max(deg) if deg else 0
+        w1 = max(width, 1)
+        self._width = width
+        nidx = np.repeat(np.arange(m), w1).reshape(m, w1)
+        lidx = np.full((m, w1), pad, dtype=np.int64)
+        self._valid = np.zeros((m, w1), dtype=bool)
+        for r, links in enumerate(present):
+            for s, link in enumerate(links):
+                nidx[r, s] = self.index[link.src]
+                lidx[r, s] = link.index
+                self._valid[r, s] = True
+        self._slot_links = present
+        self._nidx = nidx
+        self._lidx = lidx
+        self._nflat = nidx.reshape(-1)
+        self._lflat = lidx.reshape(-1)
+        grows = np.flatnonzero(self.group).tolist()
+        degs = {deg[r] for r in grows}
+        self._uniform = len(degs) <= 1
+        self._deg_scalar = float(next(iter(degs))) if len(degs) == 1 else 0.0
+        self._deg = np.array(deg, dtype=np.float64)[:, None, None]
+        self._valid_cols = [self._valid[:, s][:, None, None] for s in range(width)]
+        self._watched = self._valid & self.group[:, None]
+        # Group robots that have heard from no neighbour yet: their Brains step them.
+        self._lonely = [r for r in grows if deg[r] == 0]
+        # The version each slot was last found compatible at (-2: none yet; -1 is "nothing
+        # received", which is never compatible).
+        self._checked = np.full((m, w1), -2, dtype=np.int64)
+        self._recheck = True
+
+    def _fits(self, b: Brain) -> bool:
+        """Whether the batch steps Brain b's robot: it holds the group's members, is not
+        parked, expects nobody back, has no decision open that may move with time alone
+        (:func:`_must_step`), and has a link from each of its neighbours."""
+        return (_batchable(b) and b.members == self.members and not _must_step(b)
+                and all((j, b.id) in self._by_pair for j in b.neighbours))
+
+    def _flags(self, r: int) -> None:
+        """What the screens need of group row r's Brain (read again after each of its Brain
+        steps, and before each advance: a caller may have changed it)."""
+        b = self.by_id[self.members[r]]
+        self._pend[r] = min(b._pending.values()) if b._pending else math.inf
+        self._isol_from[r] = max(b._warmup, b._quiet_until)
+        self._silence[r] = b._silence
+        self._mu2[r] = b._mu_sq_watch
+        self._mu_c[r] = b._mu_c
+        self._mu_a[r] = b._mu_a
+        self._watch[r] = b._watch
+        self._decay[r] = b._decay
+        self._tr_end[r] = b._transient_end
+        if b._self != r:
+            raise AssertionError(f"robot {b.id}: own block {b._self}, row {r}")
+
+    def _summarise_flags(self) -> None:
+        """The screens' constants, from the rows' flags: which robots always step by their
+        Brains, when the next resize is due, the thresholds in force."""
+        group = self.group
+        always = [self.row[k] for r, k in enumerate(self.members) if not group[r]]
+        always += [self.row[b.id] for b in self.brains if b.id not in self.index]
+        self._always = sorted(always)
+        g = np.flatnonzero(group)
+        self._pend_min = float(self._pend[g].min()) if g.size else math.inf
+        self._gmask2 = None if group.all() else np.repeat(group, self.m).reshape(self.m, self.m)
+        sil = self._silence[g]
+        on = sil[sil > 0]
+        self._sil_any = bool(on.size)
+        self._sil = float(on.min()) if on.size else 0.0  # the shortest: the screen is wide
+        # Local fault test: rows still unnoticed (nan t_fault) and batched.
+        unnoticed = group & np.isnan(self.TF)
+        lt = self._lt_sq
+        self._lf_lo = np.where(unnoticed, lt * (1.0 - 2.0 * _LOCAL_SCREEN), math.inf)
+        self._lf_hi = lt * (1.0 + 2.0 * _LOCAL_SCREEN)
+        self._n_unnoticed = int(unnoticed.sum())
+        self._faulted = ~np.isnan(self.TF)
+        self._fc = self._faulted[:, None]
+        self._any_faulted = bool(self._faulted.any())
+        self._mu_until = -math.inf  # the residual screen's thresholds, remade at the next step
+
+    def _screen_thresholds(self, t: float) -> None:
+        """mu^2 (1 - _SCREEN) for the batched rows that run (24) at t (+inf elsewhere),
+        valid until ``_mu_until``: past the transient of (28) they are constant; within it
+        mu falls with time, so its value at the end of the next half second is a lower
+        bound until then (a screen may be low, never high)."""
+        group = self.group
+        live = group & (self._isol_from <= t)
+        later = self._isol_from[group & (self._isol_from > t)]
+        until = float(later.min()) if later.size else math.inf
+        if t < float(self._tr_end[group].max(initial=-math.inf)):
+            horizon = t + 0.5
+            mu = self._mu_c + self._mu_a * np.exp(-self._decay * horizon)[:, None]
+            mu2 = np.where(self._watch, mu * mu, math.inf)
+            mu2 = np.where((self._tr_end > t)[:, None], mu2, self._mu2)
+            until = min(until, horizon)
+        else:
+            mu2 = self._mu2
+        lo = (1.0 - _SCREEN) / self.dim
+        self._mu2lo = np.where(live[:, None], mu2 * lo, math.inf)[:, :, None]
+        self._mu_live = bool(live.any())
+        self._mu_until = until
+
+    def refresh(self) -> None:
+        """Read the Brains' decision state again before an advance (a caller may have
+        changed it: ``Brain.drop``, a fork's resize policy, ``Brain.expect``)."""
+        self._params()
+        if any(bool(self.group[r]) != self._fits(self.by_id[k])
+               for r, k in enumerate(self.members)):
+            self._regroup()
+            return
+        for r in np.flatnonzero(self.group).tolist():
+            self._flags(r)
+        self._checked[:] = -2
+        self._ver_seen = None
+        self._summarise_flags()
+
+    def _pull(self, r: int) -> None:
+        """Row r's Brain's arithmetic state into the arrays (its estimate is in _rec)."""
+        b = self.by_id[self.members[r]]
+        self.U[r] = b.U
+        self.R[r] = b.last_residual
+        self.Z[r] = b._z
+        self.EF[r] = b._e_filt
+        self.EI[r] = b._e_int
+        self.PR[r] = b._phi_raw
+        self.PH[r] = b.phi_hat
+        self.TF[r] = math.nan if b.t_fault is None else b.t_fault
+
+    def _push(self, r: int) -> None:
+        """The arrays' state of row r into its Brain, exactly (before its Brain steps, and
+        for whoever reads the brains)."""
+        b = self.by_id[self.members[r]]
+        rec = self._rec
+        b.y_hat = rec.y[r]
+        b.U = self.U[r].copy()
+        b.last_residual = self.R[r]
+        b._z = self.Z[r].tolist()
+        b._e_filt = self.EF[r].tolist()
+        b._e_int = self.EI[r].copy()
+        b._phi_raw = self.PR[r].copy()
+        b.phi_hat = self.PH[r]
+        tf = float(self.TF[r])
+        b.t_fault = None if math.isnan(tf) else tf
+        b.heard.update(zip(self.members, rec.h[r].tolist(), strict=True))
+        for link in self._slot_links[r]:
+            if link is not None:
+                got = self._current(link)
+                if got is not None:
+                    links = self._message(got, link.src).links
+                    if links:
+                        b.links[link.src] = links
+
+    def sync(self, light: bool = False) -> None:
+        """Write the group's state into its brains. ``light``: only what is an array (y_hat,
+        U, the residuals, phi_hat) and t_fault, as views: what recorders read each step."""
+        rec = self._rec
+        for r in np.flatnonzero(self.group).tolist():
+            if light:
+                b = self.by_id[self.members[r]]
+                b.y_hat = rec.y[r]
+                b.U = self.U[r]
+                b.last_residual = self.R[r]
+                b.phi_hat = self.PH[r]
+                tf = float(self.TF[r])
+                b.t_fault = None if math.isnan(tf) else tf
+            else:
+                self._push(r)
+
+    def phi_hat(self, robot: int) -> FloatArray:
+        r = self.index.get(robot)
+        return self.PH[r] if r is not None and self.group[r] else self.by_id[robot].phi_hat
+
+    # ---------------------------------------------------------------- the step
+    def step(self, k: int, t: float, xm: FloatArray, u: FloatArray,
+             isolations: list[Isolation], resizes: list[Resize], notes: list[Note]) -> None:
+        """Step every robot from ``t = k dt`` on the measurements ``xm`` (plant rows, id
+        order): their inputs into ``u``, their decisions onto the lists, their estimates
+        published for step k + 1."""
+        dt = self.dt
+        if self._lossy:
+            self._deliver(k)
+        self._delivered = k
+        if k >= self._absent_at or self._presence_changed:
+            self._presence_changed = False
+            self._slots()  # a neighbour heard from for the first time
+        rec = self._used = self._rec
+        Y, H = rec.y, rec.h
+        m, d, width = self.m, self.dim, self._width
+        diag = m + 1
+        dyn: list[int] = list(self._lonely)  # member rows whose Brains step this time
+
+        # What the neighbours sent: step k's estimates (ideal links), or the newest each
+        # netem link delivered, all slots at once.
+        if self._lossy:
+            for ln in self.links:
+                if ln.ideal and k >= ln.from_step:
+                    r = rec.index.get(ln.src)
+                    if r is not None and ln.src not in rec.objs:
+                        self._ry[ln.index] = Y[r]
+                        self._rh[ln.index] = H[r]
+                        self._rv[ln.index] = rec.ver[r]
+                    else:
+                        ln.cur = rec
+                        self._load_link(ln)
+            if width:
+                self._check(self._rv.take(self._lidx), dyn)
+                Yg = self._ry.take(self._lflat, 0).reshape(m, width, m, d)
+                Hg = self._rh.take(self._lflat, 0).reshape(m, width, m)
+        elif width:
+            if rec.ver is not self._ver_seen or self._recheck:
+                self._check(rec.ver.take(self._nidx), dyn)
+                self._ver_seen = rec.ver
+            Yg = Y.take(self._nflat, 0).reshape(m, width, m, d)
+            Hg = H.take(self._nflat, 0).reshape(m, width, m)
+
+        # Heartbeats: the element-wise maximum with the neighbours', then the own one.
+        if width:
+            Hn = np.maximum(H, Hg[:, 0])
+            for s in range(1, width):
+                np.maximum(Hn, Hg[:, s], out=Hn)
+        else:
+            Hn = H.copy()
+        Hn.reshape(-1)[::diag] = t + dt
+
+        # (13)
+        XH = Y + self.U
+        UH = self.reference.feedforward(t, self.members) - self._kc * XH
+        UN = UH.reshape(-1, d)[::diag]
+        # (16)-(18)
+        xg = xm if self._full else xm.take(self._mrows, 0)
+        E = xg - self.Z
+        EF = self.EF + self._a_ef * (E - self.EF)
+        Z = (self.Z + dt * UN) + self._dtK * E
+        TF = self.TF
+        if self._n_unnoticed and t >= self._warmup:
+            sq = EF * EF
+            q = sq[:, 0]
+            for c in range(1, d):
+                q = q + sq[:, c]
+            if True in np.greater_equal(q, self._lf_lo).tolist():
+                TF = TF.copy()
+                for r in np.flatnonzero(q >= self._lf_lo).tolist():
+                    if q[r] > self._lf_hi:
+                        TF[r] = t  # noticed: (18) from now on, as the Brain would
+                    else:
+                        dyn.append(r)  # too close to call here: the Brain's own test
+        if self._any_faulted or TF is not self.TF:
+            faulted = ~np.isnan(TF)
+            fc = faulted[:, None]
+            EI = np.where(fc, self.EI + dt * E, self.EI)
+            PR = np.where(fc, self._ginv * (E + self._K * EI), self.PR)
+            PH = np.where(fc, self.PH + self._a_phi * (PR - self.PH), self.PH)
+            uo = np.where(fc, UN - PH, UN)
+        else:
+            EI, PR, PH, uo = self.EI, self.PR, self.PH, UN
+
+        # (22): the consensus, a left fold over the neighbours, then the own block.
+        if width:
+            tot = Yg[:, 0]
+            if self._uniform:
+                for s in range(1, width):
+                    tot = tot + Yg[:, s]
+                R = tot - self._deg_scalar * Y
+            else:
+                for s in range(1, width):
+                    tot = np.where(self._valid_cols[s], tot + Yg[:, s], tot)
+                R = tot - self._deg * Y
+        else:
+            R = np.zeros_like(Y)
+        R.reshape(-1, d)[::diag] += xg - XH.reshape(-1, d)[::diag]
+
+        # The screens: (24), silence, a resize due.
+        if t >= self._mu_until:
+            self._screen_thresholds(t)
+        if self._mu_live:
+            # ||r_k||^2 >= mu_k^2 needs some component with r_c^2 >= mu_k^2 / dim.
+            over = np.greater_equal(R * R, self._mu2lo)
+            if True in over.reshape(-1).tolist():
+                dyn.extend(np.flatnonzero(over.any(axis=(1, 2))).tolist())
+        if self._sil_any:
+            late = np.less(Hn, t - self._sil + _SILENCE_MARGIN)
+            if self._gmask2 is not None:
+                late &= self._gmask2
+            if True in late.reshape(-1).tolist():
+                dyn.extend(np.flatnonzero(late.any(axis=1)).tolist())
+        if t + dt + 1e-6 >= self._pend_min:
+            dyn.extend(np.flatnonzero(self.group & (self._pend <= t + dt + 1e-6)).tolist())
+
+        Yn = Y + self._kodt * R
+        Un = self.U + dt * UH
+        if self._full:
+            u[:] = uo
+        else:
+            u[self._mrows] = uo
+        self.robot_steps += self.n
+        objs: dict[int, EstimateLike] = {}
+        ver = rec.ver
+        regroup = False
+        if dyn or self._always:
+            rows = set(self._always)
+            group = self.group
+            mrows = self._mrows
+            rows.update(int(mrows[r]) for r in dyn if group[r])
+            if dyn:
+                # Fresh arrays for the rows the Brains replace (the old ones may be held).
+                EI, PR, PH, TF = EI.copy(), PR.copy(), PH.copy(), TF.copy()
+            ver = ver.copy()
+            regroup = self._brain_steps(sorted(rows), k, t, xm, u,
+                                        (Yn, Hn, Un, R, Z, EF, EI, PR, PH, TF), objs, ver,
+                                        isolations, resizes, notes)
+        self.U, self.R, self.Z, self.EF = Un, R, Z, EF
+        self.EI, self.PR, self.PH = EI, PR, PH
+        if TF is not self.TF or self._flags_changed or self._group_changed:
+            if self._group_changed:
+                self._slots()
+            self.TF = TF
+            self._group_changed = self._flags_changed = False
+            self._summarise_flags()
+        new = _Step(self.members, self.index, Yn, Hn, ver, objs)
+        self._rec = new
+        self._published = k + 1
+        self._transmit(new, k + 1, t + dt)
+        if regroup:
+            self._regroup()
+
+    def _check(self, got: IntArray, dyn: list[int]) -> None:
+        """The estimate versions the group robots receive: each new one checked once
+        (:meth:`_compatible`); a robot with one it cannot take steps by its Brain."""
+        self._recheck = False
+        diff = (got != self._checked) & self._watched
+        if True not in diff.reshape(-1).tolist():
+            return
+        for r, s in zip(*np.nonzero(diff), strict=True):
+            r, s = int(r), int(s)
+            link = self._slot_links[r][s]
+            vid = int(got[r, s])
+            b = self.by_id[self.members[r]]
+            if link is None or vid < 0 or self._current(link) is None:
+                dyn.append(r)  # nothing from this neighbour yet: its Brain leaves it out
+                self._recheck = True
+            elif self._compatible(b, vid):
+                self._checked[r, s] = vid
+                links = self._versions[vid].links
+                if links:
+                    b.links[link.src] = links  # what Brain._listen records
+            else:
+                dyn.append(r)
+                self._recheck = True
+
+    def _brain_steps(self, rows: list[int], k: int, t: float, xm: FloatArray, u: FloatArray,
+                     arrays: tuple[FloatArray, ...], objs: dict[int, EstimateLike],
+                     ver: IntArray, isolations: list[Isolation], resizes: list[Resize],
+                     notes: list[Note]) -> bool:
+        """The robots of plant rows ``rows`` (id order) step by their Brains; the results
+        of the group's replace the batch's in ``arrays`` (the step's new state). True when
+        the group must be remade (some robot's members, neighbours or standing changed)."""
+        Yn, Hn, Un, R, Z, EF, EI, PR, PH, TF = arrays
+        regroup = False
+        members, index, group = self.members, self.index, self.group
+        for p in rows:
+            b = self.brains[p]
+            r = index.get(b.id)
+            in_group = r is not None and bool(group[r])
+            if in_group:
+                assert r is not None
+                self._push(r)
+            res: StepResult = b.step(t, xm[p], _Inbox(self, self._into[b.id]))
+            self.brain_steps += 1
+            u[p] = res.u
+            if res.isolations:
+                isolations.extend(res.isolations)
+            if res.resizes:
+                resizes.extend(res.resizes)
+            if res.notes:
+                notes.extend(res.notes)
+            if res.neighbours_changed:
+                self.listen(b.id, b.neighbours, k + 2)
+                regroup = True
+            est = res.estimate
+            vid = self._robot_version(b.id, est)
+            if r is not None:
+                ver[r] = vid
+                if est.members == members:
+                    Yn[r] = est.y_hat
+                    Hn[r] = est.heard
+            fits = r is not None and self._fits(b)
+            if fits:
+                assert r is not None
+                Un[r] = b.U
+                R[r] = b.last_residual
+                Z[r] = b._z
+                EF[r] = b._e_filt
+                EI[r] = b._e_int
+                PR[r] = b._phi_raw
+                PH[r] = b.phi_hat
+                TF[r] = math.nan if b.t_fault is None else b.t_fault
+                self._flags(r)
+                self._checked[r] = -2
+                self._recheck = True
+                self._flags_changed = True
+                if not in_group:
+                    group[r] = True  # its open decisions are settled: back into the batch
+                    self._group_changed = True
+            else:
+                objs[b.id] = est
+                if in_group:
+                    assert r is not None
+                    group[r] = False  # a decision open for some steps: its Brain steps it
+                    self._group_changed = True
+                    if not (_batchable(b) and b.members == members):
+                        regroup = True  # its members or standing changed
+        return regroup
+
+    def _regroup(self) -> None:
+        """Remake the group (after a resize, healing, or a change made by a caller) from
+        every robot's newest estimate."""
+        rec = self._rec
+        for r in np.flatnonzero(self.group).tolist():
+            if self.members[r] not in rec.objs:  # one that left the group holds its own
+                self._push(r)
+        self._form([self._message(rec, i) for i in self.ids])
+
+    def stats(self) -> dict[str, Any]:
+        """What ran: the robot-steps done by the batch and by the Brains."""
+        return {"path": "batch", "robot_steps": self.robot_steps,
+                "brain_steps": self.brain_steps, "regroups": self.regroups}
+
+
+def _batchable(b: Brain) -> bool:
+    """Whether the batch can hold Brain b's arithmetic state at all."""
+    return b.excluded_at is None and not b.cut and not b.expected and not b.rejoined
+
+
+def _must_step(b: Brain) -> bool:
+    """Whether Brain b's next step may change a decision whatever the residuals do: a streak
+    of (24) or an ambiguous set running, a suspicion open, or under 'agreement' an isolation
+    or verdict it has not settled (every one that :meth:`Brain._agree` would look at)."""
+    multi: int = getattr(b, "_multi_streak", 0)  # (24)'s ambiguous sets (the exclusive rule)
+    if b._streaking or multi:
+        return True
+    if b.suspects:
+        return True
+    if b._agreement:
+        if b.id in b.known:
+            return True
+        index, pending, unconfirmed = b._index, b._pending, b.unconfirmed
+        for l in (*b.isolated, *b.suspects, *b.known):
+            if l != b.id and l in index and l not in pending and l not in unconfirmed:
+                return True
+    return False
+
+
+def _first(row: tuple[str, tuple[int, ...]]) -> str:
+    return row[0]

@@ -1,0 +1,214 @@
+"""The in-process batch (cli/engine/batch.py) against the reference path (each robot's
+Brain.step and the emulated transport): the same run bit for bit, on the paper's scenarios,
+other shapes (star, line, complete, 3-D), several faults, healing and netem links.
+
+Every comparison covers the true states at every step (so every input u_i(t)), the
+decisions and their order, phi_hat, the link counters and each Brain's whole state at the
+end. Short runs, thresholds from one short fault-free run of each shape (not a calibration:
+the two paths get the same ones, which is all the comparison needs)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fdir.agents.brain import Brain, Thresholds
+from fdir.cli.engine import batch as batch_module
+from fdir.cli.engine.inprocess import InProcessRun, Recorder, run_inprocess
+from fdir.cli.scenario.build import transient_and_decay
+from fdir.cli.scenario.model import Scenario, load_scenario
+from fdir.cli.scenario.overrides import apply_overrides
+from fdir.cli.study.summary import summarise
+
+from tests._pool import pmap
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: Each case: (scenario file, overrides). Faults early, runs short.
+CASES: dict[str, tuple[str, dict[str, Any]]] = {
+    # The paper's experiment: robot 5 stops; the paper's resize (Delta 2 s), robot 5 parks.
+    "experiment": ("paper_experiment", {"duration": 12.0, "clear_faults": True,
+                                        "faults": ["5:stop@3"], "delta_d_max": 2.0}),
+    # The paper's simulation: two onset faults, compensated (phi_hat, (15)-(18)).
+    "simulation": ("paper_sim", {"duration": 10.0, "clear_faults": True,
+                                 "faults": ["2:onset@3:value=0.02,0.01:tau=1",
+                                            "4:onset@4:value=-0.01,0.02:tau=1"]}),
+    "star": ("team", {"duration": 10.0, "topology": "star", "faults": ["3:stop@3"]}),
+    "line": ("team", {"duration": 12.0, "topology": "line", "faults": ["2:stop@2"],
+                      "resize": "immediate"}),
+    "complete_3d": ("paper_experiment", {"duration": 10.0, "topology": "complete", "dim": 3,
+                                         "clear_faults": True, "faults": ["2:stop@3"],
+                                         "resize": "agreement"}),
+    # Two faults at once (ambiguous under (24)), on a lossy, delayed network.
+    "two_faults_net": ("paper_experiment", {
+        "duration": 14.0, "topology": "complete", "clear_faults": True,
+        "faults": ["1:stop@3", "2:stop@3"], "resize": "agreement",
+        "net": ["delay=40ms,jitter=20ms,loss=15%,duplicate=3%,reorder=10%"]}),
+    # Healing on a ring of 6 (new links at run time), Gilbert-Elliott bursts, a link down.
+    "heal_bursts": ("team", {"duration": 12.0, "robots": 6, "heal": True,
+                             "faults": ["2:stop@2"], "net": ["ge=0.05/0.3/1/0", "4-5:down"]}),
+}
+
+
+def _scenario(name: str, over: dict[str, Any]) -> Scenario:
+    over = dict(over)
+    delta = over.pop("delta_d_max", None)
+    sc = apply_overrides(load_scenario(ROOT / "scenarios" / f"{name}.toml"), **over)
+    if delta is not None:
+        sc = sc.model_copy(update={"detection": sc.detection.model_copy(
+            update={"delta_d_max": delta})})
+    return sc
+
+
+def _thresholds(case: str) -> dict[int, Thresholds]:
+    """2.5 times the largest fault-free residual of a 6 s reference run past 2.5 s (the
+    calibration's margin, one seed), plus the transient of (28)."""
+    sc = _scenario(*CASES[case])
+    free = sc.model_copy(update={"faults": (), "duration": 6.0})
+    ids = sc.ids
+    worst = np.zeros((len(ids), len(ids)))
+
+    def record(t: float, brains: dict[int, Brain]) -> None:
+        if t >= 2.5:
+            for p, i in enumerate(ids):
+                np.maximum(worst[p], brains[i].residual_norms(), out=worst[p])
+
+    never = {i: Thresholds(dict.fromkeys(ids, math.inf), {}, 0.0) for i in ids}
+    run_inprocess(free, never, recorder=Recorder(record), record_truth=False, reference=True)
+    trans, lam = transient_and_decay(sc, sc.topology())
+    return {i: Thresholds({k: 2.5 * float(worst[p, q]) for q, k in enumerate(ids)}, trans[i],
+                          lam) for p, i in enumerate(ids)}
+
+
+_STATE = ("y_hat", "U", "last_residual", "phi_hat", "_e_int", "_phi_raw")
+_PLAIN = ("_z", "_e_filt", "t_fault", "members", "neighbours", "isolated", "cause", "heard",
+          "links", "known", "known_comm", "excluded_at", "cut", "_pending", "suspects",
+          "unconfirmed", "dropped", "_verdicts", "_scale", "_quiet_until")
+
+
+def _outcome(run: InProcessRun) -> dict[str, Any]:
+    """Everything a run produced and every Brain's state at its end."""
+    out: dict[str, Any] = {
+        "x": run.xs, "isolations": run.isolations, "resizes": run.resizes, "notes": run.notes,
+        "phi_hat": run.phi_hat, "counters": run.exchange.counters(), "steps": run.k,
+        "engine": run.result().engine,
+    }
+    for i, b in run.brains.items():
+        for name in _STATE:
+            out[f"{i}.{name}"] = np.array(getattr(b, name))
+        for name in _PLAIN:
+            out[f"{i}.{name}"] = getattr(b, name, None)
+    return out
+
+
+def _run(case: str, th: dict[int, Thresholds], reference: bool) -> dict[str, Any]:
+    sc = _scenario(*CASES[case])
+    run = InProcessRun(sc, th, sc.seed, reference=reference)
+    run.advance()
+    return _outcome(run)
+
+
+def _differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    bad = []
+    for key, va in a.items():
+        if key == "engine":
+            continue
+        vb = b[key]
+        if isinstance(va, np.ndarray):
+            same = va.dtype == vb.dtype and va.shape == vb.shape and va.tobytes() == vb.tobytes()
+        elif isinstance(va, dict) and va and isinstance(next(iter(va.values())), np.ndarray):
+            same = va.keys() == vb.keys() and all(va[k].tobytes() == vb[k].tobytes() for k in va)
+        else:
+            same = va == vb
+        if not same:
+            bad.append(key)
+    return bad
+
+
+@pytest.fixture(scope="module")
+def outcomes() -> dict[str, tuple[dict[str, Any], dict[str, Any]]]:
+    names = list(CASES)
+    ths = pmap(_thresholds, [(c,) for c in names])
+    runs = pmap(_run, [(c, th, ref) for c, th in zip(names, ths, strict=True)
+                       for ref in (False, True)])
+    return {c: (runs[2 * n], runs[2 * n + 1]) for n, c in enumerate(names)}
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("case", list(CASES))
+def test_batch_equals_reference(case: str,
+                                outcomes: dict[str, tuple[dict[str, Any], dict[str, Any]]]) -> None:
+    batch, ref = outcomes[case]
+    assert batch["engine"]["path"] == "batch" and ref["engine"]["path"] == "reference"
+    assert _differences(batch, ref) == []
+    # It batched: most robot-steps were arrays, and the decisions went to the Brains.
+    eng = batch["engine"]
+    assert eng["brain_steps"] < 0.6 * eng["robot_steps"], eng
+    if ref["isolations"] or ref["notes"]:
+        assert eng["brain_steps"] > 0
+
+
+@pytest.mark.timeout(240)
+def test_the_cases_decide(outcomes: dict[str, tuple[dict[str, Any], dict[str, Any]]]) -> None:
+    """The comparison covers decisions: isolations, resizes, healing, netem's drops."""
+    ref = {c: r for c, (_, r) in outcomes.items()}
+    assert all(ref[c]["isolations"] for c in CASES if c != "simulation")
+    assert ref["experiment"]["resizes"] and ref["line"]["resizes"]
+    assert any(n.kind == "healed" for n in ref["heal_bursts"]["notes"])
+    assert any(v["dropped"] for v in ref["two_faults_net"]["counters"].values())
+    assert any(v["dropped_down"] for v in ref["heal_bursts"]["counters"].values())
+    assert not np.allclose(ref["simulation"]["phi_hat"][2], 0.0)
+
+
+@pytest.mark.timeout(240)
+def test_the_comparison_sees_a_batch_that_decides(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With its residual screen off, the batch misses the decisions, and the comparison says
+    so: the equality above is not vacuous."""
+    th = _thresholds("experiment")
+    ref = _run("experiment", th, True)
+    # mu^2 (1 - _SCREEN) far above any residual: no residual is ever near its threshold
+    monkeypatch.setattr(batch_module, "_SCREEN", -1e9)
+    blind = _run("experiment", th, False)
+    assert "isolations" in _differences(blind, ref)
+
+
+@pytest.mark.timeout(240)
+def test_fork_drop_and_recorder_on_the_batch() -> None:
+    """What sweeps and calibrations do between and during advances: a fork continued, a
+    ``Brain.drop``, a recorder reading residuals every step; the same as the reference."""
+    case = "experiment"
+    th = _thresholds(case)
+    sc = _scenario(*CASES[case])
+    sc = sc.model_copy(update={"faults": ()})
+    seen: dict[bool, list[float]] = {False: [], True: []}
+    outs = {}
+    for reference in (False, True):
+        run = InProcessRun(sc, th, sc.seed, reference=reference, record_truth=False)
+        run.advance(until=300)
+
+        def look(t: float, brains: dict[int, Brain], r: bool = reference) -> None:
+            seen[r].append(float(brains[2].residual_norms().sum()))
+
+        twin = run.fork(recorder=Recorder(look))
+        for i in sc.ids:
+            if i != 4:
+                twin.brains[i].drop(4, twin.t)
+        twin.advance(until=700)
+        run.advance()
+        outs[reference] = (_outcome(run), _outcome(twin))
+        assert twin.resizes and all(r.removed == 4 for r in twin.resizes)
+    assert _differences(outs[False][0], outs[True][0]) == []
+    assert _differences(outs[False][1], outs[True][1]) == []
+    assert seen[False] == seen[True] and len(seen[False]) == 400
+
+
+def test_the_summary_says_which_path_ran() -> None:
+    sc = _scenario(*CASES["line"]).model_copy(update={"duration": 0.5})
+    th = {i: Thresholds(dict.fromkeys(sc.ids, math.inf), {}, 0.0) for i in sc.ids}
+    fast = summarise(sc, run_inprocess(sc, th))["engine"]
+    slow = summarise(sc, run_inprocess(sc, th, reference=True))["engine"]
+    assert fast["path"] == "batch" and fast["robot_steps"] == 50 * len(sc.ids)
+    assert slow == {"path": "reference", "why": "asked for"}
