@@ -107,6 +107,16 @@ class CentroidPath:
         return out
 
     def _evaluate(self, t: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        p, v = self._floats(t)
+        return np.array(p), np.array(v)
+
+    def block(self, ts: list[float]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(sigma_1d, its derivative) at each of ``ts``, as (len(ts), dim) arrays: the same
+        values as one call per time (in-process runs ask for a block of steps at once)."""
+        rows = [self._floats(t) for t in ts]
+        return np.array([p for p, _ in rows]), np.array([v for _, v in rows])
+
+    def _floats(self, t: float) -> tuple[list[float], list[float]]:
         # Every path on Python floats: the same IEEE operations, in the same order, as the
         # numpy expressions in the comments (so the same bits), without a numpy call per
         # operation (about 5,000 instructions each; this runs once a step).
@@ -118,8 +128,7 @@ class CentroidPath:
             c, sn = math.cos(w * t), math.sin(w * t)
             rad = s.radius
             if dim == 2:
-                return (np.array((b[0] + rad * c, b[1] + rad * sn)),
-                        np.array((-rad * w * sn, rad * w * c)))
+                return [b[0] + rad * c, b[1] + rad * sn], [-rad * w * sn, rad * w * c]
             p = b.copy()
             v = [0.0] * dim
             p[0] += rad * c
@@ -127,7 +136,7 @@ class CentroidPath:
             if dim >= 2:
                 p[1] += rad * sn
                 v[1] = rad * w * c
-            return np.array(p), np.array(v)
+            return p, v
         if isinstance(s, SinePath):
             # pos = base + (vel t + perp (amplitude sin(w t))),
             # vel' = vel + perp (amplitude w cos(w t))
@@ -135,8 +144,8 @@ class CentroidPath:
             a = s.amplitude * math.sin(w * t)
             aw = s.amplitude * w * math.cos(w * t)
             vl, pl = self._vel_list, self._perp_list
-            return (np.array([bc + (vc * t + pc * a) for bc, vc, pc in zip(b, vl, pl, strict=True)]),
-                    np.array([vc + pc * aw for vc, pc in zip(vl, pl, strict=True)]))
+            return ([bc + (vc * t + pc * a) for bc, vc, pc in zip(b, vl, pl, strict=True)],
+                    [vc + pc * aw for vc, pc in zip(vl, pl, strict=True)])
         p = b.copy()
         v = [0.0] * dim
         if isinstance(s, Figure8Path):
@@ -146,7 +155,7 @@ class CentroidPath:
             if dim >= 2:
                 p[1] += 0.5 * s.b * math.sin(2 * w * t)
                 v[1] = s.b * w * math.cos(2 * w * t)
-        return np.array(p), np.array(v)
+        return p, v
 
 
 class Formation(_Frozen):
@@ -219,4 +228,14 @@ class Reference:
         ff = self.k_c * (off + c) + cd
         ff.setflags(write=False)
         self._last[members] = (t, ff)
+        return ff
+
+    def feedforward_block(self, ts: list[float], members: tuple[int, ...]
+                          ) -> NDArray[np.float64]:
+        """:meth:`feedforward` at each of ``ts``, as one (len(ts), members, dim) array (the
+        same values: the same operations element by element, broadcast)."""
+        c, cd = self.path.block(ts)
+        off = self.offsets(members)
+        ff = self.k_c * (off[None, :, :] + c[:, None, :]) + cd[:, None, :]
+        ff.setflags(write=False)
         return ff

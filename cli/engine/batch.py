@@ -82,6 +82,7 @@ _LOCAL_SCREEN = 1e-9
 #: its Brain (the Brain compares the very same floats; the margin only keeps clear of them).
 _SILENCE_MARGIN = 1e-6
 _EPS = 1e-9  # netem.clock's slack: an event at k dt is run by run_until(k dt)
+_FF_BLOCK = 128  # steps of the feed-forward computed at once
 
 #: The LinkSettings fields this module knows how to emulate (rate needs each message's
 #: encoded size: such links make the run take the reference path).
@@ -499,6 +500,8 @@ class TeamBatch:
                 objs[b.id] = est
         self._rec = _Step(members, index, y, h, ver, objs)
         self._ver_seen: IntArray | None = None
+        self._ff_k0 = 0
+        self._ff: FloatArray = np.zeros((0, m, d))  # the feed-forward from step _ff_k0 on
         self.U = np.zeros((m, m, d))
         self.R = np.zeros((m, m, d))
         self.Z = np.zeros((m, d))
@@ -548,8 +551,8 @@ class TeamBatch:
     def _slots(self) -> None:
         """Each group robot's neighbours that it has heard from (its Brain's, in id order:
         the consensus leaves out a neighbour whose estimate has not arrived yet, and so does
-        the Brain) as flat index arrays, padded: ``_nflat`` into the rows, ``_lflat`` into
-        the links' receive arrays (padding: the row itself, and a row of no heartbeat)."""
+        the Brain) as index arrays (row, slot), padded: ``_nidx`` into the rows, ``_lidx``
+        into the links' receive arrays (padding: the row itself, and a row of no heartbeat)."""
         m = self.m
         pad = len(self.links)
         present: list[list[_Link]] = []
@@ -582,8 +585,6 @@ class TeamBatch:
         self._slot_links = present
         self._nidx = nidx
         self._lidx = lidx
-        self._nflat = nidx.reshape(-1)
-        self._lflat = lidx.reshape(-1)
         grows = np.flatnonzero(self.group).tolist()
         degs = {deg[r] for r in grows}
         self._uniform = len(degs) <= 1
@@ -635,10 +636,12 @@ class TeamBatch:
         on = sil[sil > 0]
         self._sil_any = bool(on.size)
         self._sil = float(on.min()) if on.size else 0.0  # the shortest: the screen is wide
+        self._sil_next = -math.inf  # when the silence screen looks next
         # Local fault test: rows still unnoticed (nan t_fault) and batched.
         unnoticed = group & np.isnan(self.TF)
         lt = self._lt_sq
-        self._lf_lo = np.where(unnoticed, lt * (1.0 - 2.0 * _LOCAL_SCREEN), math.inf)
+        self._lf_lo_sum = lt * (1.0 - 2.0 * _LOCAL_SCREEN)
+        self._lf_lo = np.where(unnoticed, self._lf_lo_sum / self.dim, math.inf)[:, None]
         self._lf_hi = lt * (1.0 + 2.0 * _LOCAL_SCREEN)
         self._n_unnoticed = int(unnoticed.sum())
         self._faulted = ~np.isnan(self.TF)
@@ -772,14 +775,14 @@ class TeamBatch:
                         self._load_link(ln)
             if width:
                 self._check(self._rv.take(self._lidx), dyn)
-                Yg = self._ry.take(self._lflat, 0).reshape(m, width, m, d)
-                Hg = self._rh.take(self._lflat, 0).reshape(m, width, m)
+                Yg = self._ry.take(self._lidx, 0)  # (m, width, m, d)
+                Hg = self._rh.take(self._lidx, 0)
         elif width:
             if rec.ver is not self._ver_seen or self._recheck:
                 self._check(rec.ver.take(self._nidx), dyn)
                 self._ver_seen = rec.ver
-            Yg = Y.take(self._nflat, 0).reshape(m, width, m, d)
-            Hg = H.take(self._nflat, 0).reshape(m, width, m)
+            Yg = Y.take(self._nidx, 0)  # (m, width, m, d)
+            Hg = H.take(self._nidx, 0)
 
         # Heartbeats: the element-wise maximum with the neighbours', then the own one.
         if width:
@@ -790,9 +793,14 @@ class TeamBatch:
             Hn = H.copy()
         Hn.reshape(-1)[::diag] = t + dt
 
-        # (13)
+        # (13), the feed-forward of a block of steps at a time (the Reference's values)
+        q = k - self._ff_k0
+        if not 0 <= q < len(self._ff):
+            self._ff_k0, q = k, 0
+            self._ff = self.reference.feedforward_block(
+                [s * dt for s in range(k, k + _FF_BLOCK)], self.members)
         XH = Y + self.U
-        UH = self.reference.feedforward(t, self.members) - self._kc * XH
+        UH = self._ff[q] - self._kc * XH
         UN = UH.reshape(-1, d)[::diag]
         # (16)-(18)
         xg = xm if self._full else xm.take(self._mrows, 0)
@@ -801,16 +809,17 @@ class TeamBatch:
         Z = (self.Z + dt * UN) + self._dtK * E
         TF = self.TF
         if self._n_unnoticed and t >= self._warmup:
-            sq = EF * EF
-            q = sq[:, 0]
-            for c in range(1, d):
-                q = q + sq[:, c]
-            if True in np.greater_equal(q, self._lf_lo).tolist():
+            # |e_f|^2 >= lt^2 (1 - 2 screen) needs some e_c^2 >= that / dim: then the sum.
+            near = np.greater_equal(EF * EF, self._lf_lo)
+            if True in near.reshape(-1).tolist():
                 TF = TF.copy()
-                for r in np.flatnonzero(q >= self._lf_lo).tolist():
-                    if q[r] > self._lf_hi:
+                for r in np.flatnonzero(near.any(axis=1)).tolist():
+                    ef2 = 0.0
+                    for v in EF[r].tolist():
+                        ef2 += v * v  # the Brain's own sum (Brain._local_fault)
+                    if ef2 > self._lf_hi:
                         TF[r] = t  # noticed: (18) from now on, as the Brain would
-                    else:
+                    elif ef2 >= self._lf_lo_sum:
                         dyn.append(r)  # too close to call here: the Brain's own test
         if self._any_faulted or TF is not self.TF:
             faulted = ~np.isnan(TF)
@@ -845,12 +854,18 @@ class TeamBatch:
             over = np.greater_equal(R * R, self._mu2lo)
             if True in over.reshape(-1).tolist():
                 dyn.extend(np.flatnonzero(over.any(axis=(1, 2))).tolist())
-        if self._sil_any:
-            late = np.less(Hn, t - self._sil + _SILENCE_MARGIN)
-            if self._gmask2 is not None:
-                late &= self._gmask2
-            if True in late.reshape(-1).tolist():
-                dyn.extend(np.flatnonzero(late.any(axis=1)).tolist())
+        if self._sil_any and t >= self._sil_next:
+            # A batched robot's heartbeats only grow (the maximum of its own and what it
+            # hears), so its oldest one tells when the next silence could start.
+            oldest = (Hn if self._gmask2 is None
+                      else np.where(self._gmask2, Hn, math.inf)).min(axis=1)
+            limit = t - self._sil + _SILENCE_MARGIN
+            late = np.flatnonzero(oldest < limit).tolist()
+            if late:
+                dyn.extend(late)
+                self._sil_next = t + dt
+            else:
+                self._sil_next = float(oldest.min()) + self._sil - _SILENCE_MARGIN
         if t + dt + 1e-6 >= self._pend_min:
             dyn.extend(np.flatnonzero(self.group & (self._pend <= t + dt + 1e-6)).tolist())
 
