@@ -36,10 +36,10 @@ its Brain and on the estimates its inbox holds. A robot's step goes to its Brain
 So every decision is the reference's by construction, and the batch inherits whatever rule
 the Brain implements. The summary says how many robot-steps went to the Brain.
 
-What the batch does not do (the whole run then takes the reference path, and says why): a
-recording sink, an exchange given by the caller, rate-limited links (their delays depend on
-each message's encoded size), link models other than netem's, brains that do not share one
-Reference or one set of gains.
+What the batch does not do (the whole run then takes the reference path, and says why): an
+exchange given by the caller, rate-limited links (their delays depend on each message's
+encoded size), link models other than netem's, brains that do not share one Reference or
+one set of gains.
 """
 
 from __future__ import annotations
@@ -269,6 +269,7 @@ class TeamBatch:
         self._version_ids: dict[_Version, int] = {}
         self._last_ver: dict[int, tuple[Verdicts, tuple[int, ...], tuple[int, ...], int]] = {}
         self._seq = 0  # insertion order of the copies in flight (the clock's tie-break)
+        self._used_maps: dict[int, dict[int, int]] | None = None  # see used()
         self._published = 0  # the newest step published (the initial estimates: step 0)
         self._delivered = -1  # the newest step delivered (none yet)
         self._form([b.estimate() for b in self.brains])
@@ -389,14 +390,43 @@ class TeamBatch:
 
     def used(self, robot: int) -> dict[int, int]:
         """The step of each source's estimate in ``robot``'s inbox, in the order first heard
-        (as TransportExchange.used, but a snapshot: it does not follow the run)."""
-        heard = []
-        for link in self._into[robot]:
-            if link.ideal and self._delivered >= link.from_step:
-                heard.append((link.from_step, link.src, self._delivered))
-            elif not link.ideal and link.cur is not None:
-                heard.append((link.first, link.src, link.newest))
-        return {src: newest for _, src, newest in sorted(heard)}
+        (as TransportExchange.used: the same mapping for the rest of the run, updated in
+        place at each step's delivery)."""
+        if self._used_maps is None:
+            self._used_maps = {}
+        d = self._used_maps.get(robot)
+        if d is None:
+            heard = []
+            for link in self._into[robot]:
+                if link.ideal and self._delivered >= link.from_step:
+                    heard.append((link.from_step, link.src, self._delivered))
+                elif not link.ideal and link.cur is not None:
+                    heard.append((link.first, link.src, link.newest))
+            d = self._used_maps[robot] = {src: newest for _, src, newest in sorted(heard)}
+        return d
+
+    def _update_used(self, k: int) -> None:
+        """Step k's deliveries into the inbox-step maps handed out by :meth:`used` (a
+        source first heard now goes last, the step's new ones in id order, as the clock
+        delivers them)."""
+        assert self._used_maps is not None
+        for dst, d in self._used_maps.items():
+            new = []
+            for link in self._into[dst]:
+                if link.ideal:
+                    if k < link.from_step:
+                        continue
+                    newest = k
+                elif link.cur is None:
+                    continue
+                else:
+                    newest = link.newest
+                if link.src in d:
+                    d[link.src] = newest
+                else:
+                    new.append((link.src, newest))
+            for src, newest in sorted(new):
+                d[src] = newest
 
     def counter_rows(self) -> list[tuple[str, tuple[int, ...]]]:
         """As TransportExchange.counter_rows: (link, values) sorted, links with traffic."""
@@ -644,9 +674,9 @@ class TeamBatch:
         self._lf_lo = np.where(unnoticed, self._lf_lo_sum / self.dim, math.inf)[:, None]
         self._lf_hi = lt * (1.0 + 2.0 * _LOCAL_SCREEN)
         self._n_unnoticed = int(unnoticed.sum())
-        self._faulted = ~np.isnan(self.TF)
-        self._fc = self._faulted[:, None]
-        self._any_faulted = bool(self._faulted.any())
+        # Rows that noticed a local fault: (17)-(18) run for them (batched ones only: the
+        # Brains do it for the others).
+        self._faulted_rows = np.flatnonzero(group & ~np.isnan(self.TF)).tolist()
         self._mu_until = -math.inf  # the residual screen's thresholds, remade at the next step
 
     def _screen_thresholds(self, t: float) -> None:
@@ -751,6 +781,8 @@ class TeamBatch:
         if self._lossy:
             self._deliver(k)
         self._delivered = k
+        if self._used_maps is not None:
+            self._update_used(k)
         if k >= self._absent_at or self._presence_changed:
             self._presence_changed = False
             self._slots()  # a neighbour heard from for the first time
@@ -812,22 +844,21 @@ class TeamBatch:
             # |e_f|^2 >= lt^2 (1 - 2 screen) needs some e_c^2 >= that / dim: then the sum.
             near = np.greater_equal(EF * EF, self._lf_lo)
             if True in near.reshape(-1).tolist():
-                TF = TF.copy()
+                noticed = []
                 for r in np.flatnonzero(near.any(axis=1)).tolist():
                     ef2 = 0.0
                     for v in EF[r].tolist():
                         ef2 += v * v  # the Brain's own sum (Brain._local_fault)
                     if ef2 > self._lf_hi:
-                        TF[r] = t  # noticed: (18) from now on, as the Brain would
+                        noticed.append(r)  # (18) from now on, as the Brain would
                     elif ef2 >= self._lf_lo_sum:
                         dyn.append(r)  # too close to call here: the Brain's own test
-        if self._any_faulted or TF is not self.TF:
-            faulted = ~np.isnan(TF)
-            fc = faulted[:, None]
-            EI = np.where(fc, self.EI + dt * E, self.EI)
-            PR = np.where(fc, self._ginv * (E + self._K * EI), self.PR)
-            PH = np.where(fc, self.PH + self._a_phi * (PR - self.PH), self.PH)
-            uo = np.where(fc, UN - PH, UN)
+                if noticed:
+                    TF = TF.copy()
+                    TF[noticed] = t
+                    self._faulted_rows = sorted(set(self._faulted_rows) | set(noticed))
+        if self._faulted_rows:
+            EI, PR, PH, uo = self._accommodate(E, UN)
         else:
             EI, PR, PH, uo = self.EI, self.PR, self.PH, UN
 
@@ -905,6 +936,23 @@ class TeamBatch:
         self._transmit(new, k + 1, t + dt)
         if regroup:
             self._regroup()
+
+    def _accommodate(self, E: FloatArray, UN: FloatArray
+                     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(17)-(18) and (15) for the rows that noticed a local fault (a few), on Python
+        floats as the Brain's element-wise numpy: e_int += dt e; phi_raw = G^-1 (e + K
+        e_int); phi_hat += alpha (phi_raw - phi_hat); u = u_nom - phi_hat. New arrays (the
+        old ones may be held by a Brain or a message)."""
+        dt, ginv, K, a = self.dt, self._ginv, self._K, self._a_phi
+        EI, PR, PH, uo = self.EI.copy(), self.PR.copy(), self.PH.copy(), UN.copy()
+        for r in self._faulted_rows:
+            e = E[r].tolist()
+            ei = [x + dt * y for x, y in zip(EI[r].tolist(), e, strict=True)]
+            pr = [ginv * (y + K * x) for x, y in zip(ei, e, strict=True)]
+            ph = [p + a * (q - p) for p, q in zip(PH[r].tolist(), pr, strict=True)]
+            EI[r], PR[r], PH[r] = ei, pr, ph
+            uo[r] = [x - y for x, y in zip(UN[r].tolist(), ph, strict=True)]
+        return EI, PR, PH, uo
 
     def _check(self, got: IntArray, dyn: list[int]) -> None:
         """The estimate versions the group robots receive: each new one checked once

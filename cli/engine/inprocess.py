@@ -124,7 +124,7 @@ class InProcessRun:
         self.brains = {
             i: make_brain(sc, topo, i, thresholds[i], xm[p], shared) for p, i in enumerate(ids)
         }
-        why = ("asked for" if reference else "a recording sink" if sink is not None
+        why = ("asked for" if reference
                else "an exchange given by the caller" if exchange is not None
                else unsupported(sc, topo) or brains_unsupported(self.brains))
         self.engine: dict[str, object] = {"path": "reference" if why else "batch"}
@@ -251,6 +251,10 @@ class InProcessRun:
         record_truth = self.record_truth
         tick = max(1, self.steps // 200)
         xm = self._xm
+        sink = self.sink
+        if sink is not None:
+            sink.attach(brains, {i: batch.used(i) for i in self.ids})
+        sample_links = max(1, round(1.0 / dt))
         batch.refresh()
         t0 = time.perf_counter()
         try:
@@ -260,13 +264,19 @@ class InProcessRun:
                     xm = plant.measure(t)
                 batch.step(k, t, xm, u, isolations, resizes, notes)
                 plant.step(t, dt, u)
+                if sink is not None:
+                    batch.sync(light=True)
+                    sink.team_step(k, xm, u, plant.phi)
+                    if k % sample_links == 0:
+                        sink.link_rows(t, batch.counter_rows())
                 for r in comp:
                     phi_hat[r][k] = batch.phi_hat(r)
                     phi[r][k] = plant.phi[plant.row(r)]
                 if record_truth:
                     xs[k + 1] = plant.x
                 if recorder is not None and k % recorder.every == 0:
-                    batch.sync(light=True)
+                    if sink is None:
+                        batch.sync(light=True)
                     recorder.callback(t, brains)
                 if progress is not None and k % tick == 0:
                     progress(t)
