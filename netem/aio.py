@@ -12,6 +12,7 @@ import collections
 import contextlib
 import logging
 import threading
+import time
 from collections.abc import AsyncIterator, Callable
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
@@ -84,9 +85,15 @@ class Waker:
     on the poking thread), and a wake-up already under way absorbs the next ones: a lockstep
     step costs one wake-up however many messages it waits for, and an arrival nobody waits
     for (a realtime y_hat overwriting its slot) costs none.
+
+    :meth:`block` waits on the loop's thread without giving the loop a pass: the thread
+    sleeps in the kernel (the GIL released) and the poke that makes the condition true
+    wakes it directly, with no pass of the loop (its self-pipe, its selector and the
+    task's resumption cost more than everything else a lockstep step waits for).
     """
 
-    __slots__ = ("_event", "_lock", "_loop", "_scheduled", "_thread", "_until", "wakeups")
+    __slots__ = ("_blocked", "_event", "_in_block", "_lock", "_loop", "_scheduled", "_thread",
+                 "_until", "wakeups")
 
     def __init__(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
         self._loop = loop or asyncio.get_running_loop()
@@ -95,6 +102,8 @@ class Waker:
         self._lock = threading.Lock()
         self._scheduled = False
         self._until: Callable[[], bool] | None = None
+        self._blocked = threading.Event()  # set by wake() while the thread is in block()
+        self._in_block = False
         self.wakeups = 0
 
     def poke(self) -> None:
@@ -111,6 +120,9 @@ class Waker:
 
     def wake(self) -> None:
         """Wake the loop whatever it waits for (it re-checks its condition)."""
+        if self._in_block:  # the loop's thread waits in block(): no pass of the loop needed
+            self._blocked.set()
+            return
         if threading.get_ident() == self._thread:
             self._event.set()
             return
@@ -128,6 +140,28 @@ class Waker:
         with self._lock:
             self._scheduled = False
         self._event.set()
+
+    def block(self, until: Callable[[], bool], timeout: float) -> bool:
+        """On the loop's thread: wait until ``until()`` (re-checked on every wake-up) without
+        yielding to the loop, at most ``timeout`` s. Returns whether it holds. Only for a
+        loop that nothing else must run on meanwhile (a process that owns its loop, for
+        waits far shorter than what its timers tolerate)."""
+        deadline = time.monotonic() + timeout
+        self._until = until
+        blocked = self._blocked
+        self._in_block = True
+        try:
+            while True:
+                blocked.clear()
+                if until():
+                    return True
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                blocked.wait(left)
+        finally:
+            self._in_block = False
+            self._until = None
 
     async def wait(self, until: Callable[[], bool], timeout: float | None = None) -> bool:
         """Wait until ``until()`` (re-checked on every wake-up), at most ``timeout`` s.

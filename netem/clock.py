@@ -51,10 +51,15 @@ class Clock:
     The emulator's ``tie`` is the source robot, so equal-time deliveries do not depend on
     which of two processes' messages happened to arrive first. ``call_at`` may be called from
     any thread (zenoh's callbacks); everything else belongs to the owner's thread.
+    ``block``: the caller owns its loop (as :class:`RealtimeClock`'s ``block``):
+    :meth:`wait_step` waits in the kernel (:meth:`Waker.block`), giving the loop a pass
+    when it has work, and at least every :data:`YIELD_EVERY_S`.
     """
 
-    def __init__(self, dt: float = 0.0, start: float = 0.0) -> None:
+    def __init__(self, dt: float = 0.0, start: float = 0.0, *, block: bool = False) -> None:
         self.dt = dt
+        self.block = block
+        self._next_yield = 0.0
         self._now = start
         self._heap: list[tuple[float, tuple[int, ...], int, Callable[[], None]]] = []
         self._counter = itertools.count()
@@ -105,7 +110,19 @@ class Clock:
 
     async def wait_step(self, k: int, ready: Callable[[], bool], waker: Waker) -> None:
         """Wait until step ``k`` may start: here, until ``ready()``."""
-        await waker.wait(ready)
+        if not self.block:
+            await waker.wait(ready)
+            return
+        loop = asyncio.get_running_loop()
+        while not waker.block(ready, BLOCK_MAX_S):
+            # A long wait (the team's start, a slow teammate): the loop's timers, signals
+            # and callbacks get a pass between blocks.
+            self._next_yield = loop.time() + YIELD_EVERY_S
+            await asyncio.sleep(0)
+        now = loop.time()
+        if now >= self._next_yield or _loop_has_work(loop, now):
+            self._next_yield = now + YIELD_EVERY_S
+            await asyncio.sleep(0)
 
     def lateness(self) -> tuple[float, float, float]:
         """(p50, p99, max) tick lateness in seconds (zeros in virtual time)."""

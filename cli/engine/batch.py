@@ -549,6 +549,7 @@ class TeamBatch:
         self._watch = np.zeros((m, m), dtype=bool)
         self._decay = np.zeros(m)
         self._tr_end = np.full(m, -math.inf)
+        self._flag_keys: dict[int, tuple[Any, ...]] = {}
         self._group_changed = self._flags_changed = self._presence_changed = False
         self._slots()
         for r in np.flatnonzero(self.group).tolist():
@@ -636,13 +637,21 @@ class TeamBatch:
         return (_batchable(b) and b.members == self.members and not _must_step(b)
                 and all((j, b.id) in self._by_pair for j in b.neighbours))
 
-    def _flags(self, r: int) -> None:
+    def _flags(self, r: int) -> bool:
         """What the screens need of group row r's Brain (read again after each of its Brain
-        steps, and before each advance: a caller may have changed it)."""
+        steps, and before each advance: a caller may have changed it). True if any of it
+        changed (the Brain makes new threshold arrays whenever it changes them)."""
         b = self.by_id[self.members[r]]
-        self._pend[r] = min(b._pending.values()) if b._pending else math.inf
-        self._isol_from[r] = max(b._warmup, b._quiet_until)
-        self._silence[r] = b._silence
+        key = (min(b._pending.values()) if b._pending else math.inf,
+               max(b._warmup, b._quiet_until), b._silence, b._mu_sq_watch, b._decay,
+               b._transient_end)
+        last = self._flag_keys.get(r)
+        if (last is not None and last[0] == key[0] and last[1] == key[1]
+                and last[2] == key[2] and last[3] is key[3] and last[4] == key[4]
+                and last[5] == key[5]):
+            return False
+        self._flag_keys[r] = key
+        self._pend[r], self._isol_from[r], self._silence[r] = key[0], key[1], key[2]
         self._mu2[r] = b._mu_sq_watch
         self._mu_c[r] = b._mu_c
         self._mu_a[r] = b._mu_a
@@ -651,6 +660,7 @@ class TeamBatch:
         self._tr_end[r] = b._transient_end
         if b._self != r:
             raise AssertionError(f"robot {b.id}: own block {b._self}, row {r}")
+        return True
 
     def _summarise_flags(self) -> None:
         """The screens' constants, from the rows' flags: which robots always step by their
@@ -856,6 +866,7 @@ class TeamBatch:
                 if noticed:
                     TF = TF.copy()
                     TF[noticed] = t
+                    self._flags_changed = True
                     self._faulted_rows = sorted(set(self._faulted_rows) | set(noticed))
         if self._faulted_rows:
             EI, PR, PH, uo = self._accommodate(E, UN)
@@ -924,10 +935,10 @@ class TeamBatch:
                                         isolations, resizes, notes)
         self.U, self.R, self.Z, self.EF = Un, R, Z, EF
         self.EI, self.PR, self.PH = EI, PR, PH
-        if TF is not self.TF or self._flags_changed or self._group_changed:
+        self.TF = TF
+        if self._flags_changed or self._group_changed:
             if self._group_changed:
                 self._slots()
-            self.TF = TF
             self._group_changed = self._flags_changed = False
             self._summarise_flags()
         new = _Step(self.members, self.index, Yn, Hn, ver, objs)
@@ -1024,11 +1035,13 @@ class TeamBatch:
                 EI[r] = b._e_int
                 PR[r] = b._phi_raw
                 PH[r] = b.phi_hat
+                if math.isnan(TF[r]) != (b.t_fault is None):
+                    self._flags_changed = True  # it noticed a local fault in this step
                 TF[r] = math.nan if b.t_fault is None else b.t_fault
-                self._flags(r)
+                if self._flags(r):
+                    self._flags_changed = True
                 self._checked[r] = -2
                 self._recheck = True
-                self._flags_changed = True
                 if not in_group:
                     group[r] = True  # its open decisions are settled: back into the batch
                     self._group_changed = True
