@@ -14,7 +14,6 @@ that overwrites its slot costs no wake-up; in lockstep a step costs one.
 from __future__ import annotations
 
 import asyncio
-import os
 import contextlib
 import logging
 import signal
@@ -281,7 +280,7 @@ class ProcessBase:
         self._waker = Waker(loop)
         self._loop = loop
         self.clock: Clock = (
-            Clock(sc.dt, block=self.owns_loop and not os.environ.get("SPEED_NOBLOCK")) if self.lockstep
+            Clock(sc.dt, block=self.owns_loop) if self.lockstep
             else RealtimeClock(sc.dt, speed=spec.speed, loop=loop, block=self.owns_loop)
         )
         transport = self._transport = self._factory(self.name)
