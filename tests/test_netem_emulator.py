@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -190,6 +191,52 @@ def test_blocking_realtime_clock_still_runs_the_loop() -> None:
 
     handed, timer, count = asyncio.run(main())
     assert handed == list(range(20)) and timer == [0] and count == 20
+
+
+def test_blocking_lockstep_clock_is_woken_by_the_poke_alone() -> None:
+    """Clock(block=True): a lockstep step waits in the kernel and the poke that completes it
+    (from another thread, as zenoh's) wakes it with no pass of the loop (Waker.wakeups stays
+    0); what other threads hand the loop still runs, and a wait longer than BLOCK_MAX_S
+    gives the loop its passes (its timers run)."""
+    import threading
+
+    from fdir.netem.aio import Waker
+    from fdir.netem.clock import BLOCK_MAX_S
+
+    async def main() -> tuple[int, list[int], list[int]]:
+        loop = asyncio.get_running_loop()
+        clock = Clock(DT, block=True)
+        waker = Waker(loop)
+        arrived: set[int] = set()
+        handed: list[int] = []
+        timer: list[int] = []
+        def deliver(k: int) -> None:
+            arrived.add(k)
+            waker.poke()
+
+        def came(k: int) -> Callable[[], bool]:
+            return lambda: k in arrived
+
+        for k in range(20):
+            threading.Timer(0.002, deliver, (k,)).start()
+            loop.call_soon_threadsafe(handed.append, k)
+            await clock.wait_step(k, came(k), waker)
+            assert k in arrived
+        # A long wait: the loop's timer, due meanwhile, runs.
+        loop.call_later(BLOCK_MAX_S / 2, lambda: timer.append(1))
+        threading.Timer(3 * BLOCK_MAX_S, deliver, (99,)).start()
+        await clock.wait_step(99, came(99), waker)
+        await asyncio.sleep(0)
+        return waker.wakeups, handed, timer
+
+    wakeups, handed, timer = asyncio.run(main())
+    assert wakeups == 0, "a blocked step needs no pass of the loop to wake"
+    assert handed == list(range(20)) and timer == [1]
+    # And a plain wait that nothing completes returns at its timeout.
+    async def alone() -> bool:
+        return Waker(asyncio.get_running_loop()).block(lambda: False, 0.01)
+
+    assert asyncio.run(alone()) is False
 
 
 def test_spec_parsing_and_combining() -> None:
