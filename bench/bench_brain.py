@@ -21,8 +21,12 @@ machine's load. It also prints the replay's wall time per step (hot caches, load
 
 ``profile``: cProfile of the replay, per function (tottime per brain step).
 
+``cold``: one robot's Brain.step timed hot (back to back), after a tick's sleep and after
+evicting the caches, side by side: why the same step costs more in a robot process.
+
     python bench/bench_brain.py hash
     python bench/bench_brain.py replay --robots 5 --steps 2000 --replay 1
+    python bench/bench_brain.py cold --robots 16 --steps 1000 --rounds 5
     valgrind --tool=cachegrind --cache-sim=no --cachegrind-out-file=/dev/null \\
         python bench/bench_brain.py replay --robots 16 --steps 1000 --replay 1
 """
@@ -37,6 +41,7 @@ import json
 import os
 import pickle
 import pstats
+import statistics
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -251,6 +256,49 @@ def cmd_replay(args: argparse.Namespace) -> None:
           f"load average {' '.join(f'{v:.2f}' for v in os.getloadavg())})")
 
 
+def cmd_cold(args: argparse.Namespace) -> None:
+    """One robot's Brain.step (robot 1, its own Reference, as in a robot process) on its
+    recorded inputs, timed (the thread's CPU clock) four ways side by side, round after
+    round: back to back (hot caches, as in process); with a sleep of one tick between
+    steps (as a realtime robot: whatever else the machine runs meanwhile takes the caches);
+    with a sweep of ``--evict-mb`` MB of memory between steps (the caches taken for sure,
+    by this thread); and the sweep alone (its own cost, subtracted). The instructions are
+    the same every way (the same code on the same inputs): a difference in time is cycles
+    per instruction, i.e. the caches and the core's state."""
+    start, tape = record(args.robots, args.steps, own=True)
+    mine = [(t, xm, rec) for i, t, xm, rec in tape if i == 1]
+    buf = np.zeros(args.evict_mb * (1 << 20) // 8)
+    dt = 0.01
+
+    def run(mode: str) -> float:
+        b = copy.deepcopy(start[1])
+        spent = 0.0
+        for t, xm, rec in mine:
+            if mode == "sleep":
+                time.sleep(dt)
+            elif mode in ("evict", "evict_only"):
+                np.add(buf, 1.0, out=buf)  # every cache line of the buffer, read and written
+            if mode == "evict_only":
+                continue
+            c0 = time.thread_time()
+            b.step(t, xm, rec)
+            spent += time.thread_time() - c0
+        return 1e6 * spent / len(mine)
+
+    rows: dict[str, list[float]] = {m: [] for m in ("hot", "sleep", "evict")}
+    for r in range(args.rounds):
+        for mode in (list(rows) if r % 2 == 0 else list(rows)[::-1]):
+            rows[mode].append(run(mode))
+        load = " ".join(f"{v:.2f}" for v in os.getloadavg())
+        print(f"round {r}: " + ", ".join(f"{m} {v[-1]:.1f} us" for m, v in rows.items())
+              + f" per Brain.step  (load average {load})", flush=True)
+    med = {m: statistics.median(v) for m, v in rows.items()}
+    print(f"{args.robots} robots, robot 1's {len(mine)} steps, median of {args.rounds} rounds: "
+          f"hot {med['hot']:.1f} us, after a {1e3 * dt:g} ms sleep {med['sleep']:.1f} us "
+          f"({med['sleep'] / med['hot']:.2f}x), after evicting {args.evict_mb} MB "
+          f"{med['evict']:.1f} us ({med['evict'] / med['hot']:.2f}x)")
+
+
 def cmd_profile(args: argparse.Namespace) -> None:
     start, tape = record(args.robots, args.steps, args.own_reference)
     brains = copy.deepcopy(start)
@@ -278,7 +326,7 @@ def main() -> None:
     h.add_argument("--thresholds", default="/tmp/bench_brain_thresholds.pkl")
     h.add_argument("--fresh", action="store_true", help="recalibrate, hash the thresholds")
     h.add_argument("--only", nargs="*", default=[])
-    for name in ("replay", "profile"):
+    for name in ("replay", "profile", "cold"):
         r = sub.add_parser(name)
         r.add_argument("--robots", type=int, default=5)
         r.add_argument("--steps", type=int, default=2000)
@@ -286,11 +334,14 @@ def main() -> None:
                        help="one Reference per brain, as in a robot process")
         if name == "replay":
             r.add_argument("--replay", type=int, default=1, help="replays (0: record only)")
+        elif name == "cold":
+            r.add_argument("--rounds", type=int, default=5)
+            r.add_argument("--evict-mb", type=int, default=8)
         else:
             r.add_argument("--top", type=int, default=25)
     args = ap.parse_args()
     cmds: dict[str, Callable[[argparse.Namespace], None]] = {
-        "hash": cmd_hash, "replay": cmd_replay, "profile": cmd_profile}
+        "hash": cmd_hash, "replay": cmd_replay, "profile": cmd_profile, "cold": cmd_cold}
     cmds[args.cmd](args)
 
 
