@@ -241,8 +241,9 @@ class EmulatedTransport:
                 self._boxes[src] = self._inner.mailbox(keys.yhat(self.team, src), POLL_KEEP)
             return
         if src not in self._source_subs:
+            # (the source given: no parse of the key per arrival)
             self._source_subs[src] = self._inner.subscribe(keys.yhat(self.team, src),
-                                                           self._arrive)
+                                                           partial(self._arrive, src=src))
 
     def drop_source(self, src: int) -> None:
         """Stop receiving robot ``src``'s y_hat (an excluded teammate)."""
@@ -522,8 +523,16 @@ class EmulatedTransport:
             return -1 if link is None else link.max_step
 
     def has_step(self, step: int, sources: Iterable[int]) -> bool:
-        """True once every source's raw y_hat of ``step`` (or later) has arrived."""
-        return all(self.arrived_step(s) >= step for s in sources if s != self.robot)
+        """True once every source's raw y_hat of ``step`` (or later) has arrived. (Asked at
+        every arrival in lockstep: the links' newest steps are read without the lock, each
+        an int the arrival writes whole; an arrival after the read pokes again.)"""
+        links, robot = self._links, self.robot
+        for s in sources:
+            if s != robot:
+                link = links.get(s)
+                if link is None or link.max_step < step:
+                    return False
+        return True
 
     def add_arrival_listener(self, fn: Callable[[int, Message], None]) -> None:
         """Call ``fn(src, msg)`` after every raw y_hat arrival (e.g. to wake a lockstep loop

@@ -332,8 +332,11 @@ class AgentProcess(ProcessBase):
         if self._emu is not None:
             self._emu.close()
 
-    def _waiting(self, brain_neighbours: tuple[int, ...] | list[int], k: int) -> list[int]:
+    def _waiting(self, brain_neighbours: tuple[int, ...] | list[int], k: int
+                 ) -> tuple[int, ...] | list[int]:
         gone, healed = self.gone, self._healed_from
+        if not gone and not healed:
+            return brain_neighbours  # (asked at every arrival in lockstep)
         # A neighbour gained by healing at step h is waited for from step h + 2 on: its
         # messages of earlier steps are ignored (see _heal), in-process as well.
         return [j for j in brain_neighbours if j not in gone
