@@ -264,7 +264,9 @@ class TeamBatch:
         # Counts for the summary.
         self.robot_steps = 0
         self.brain_steps = 0
+        self.parked_steps = 0  # steps of a parked robot that were its last one again
         self.regroups = 0
+        self._parked: dict[int, tuple[tuple[int, ...], EstimateLike]] = {}
         self._versions: list[_Version] = []
         self._version_ids: dict[_Version, int] = {}
         self._last_ver: dict[int, tuple[Verdicts, tuple[int, ...], tuple[int, ...], int]] = {}
@@ -929,10 +931,9 @@ class TeamBatch:
             if dyn:
                 # Fresh arrays for the rows the Brains replace (the old ones may be held).
                 EI, PR, PH, TF = EI.copy(), PR.copy(), PH.copy(), TF.copy()
-            ver = ver.copy()
-            regroup = self._brain_steps(sorted(rows), k, t, xm, u,
-                                        (Yn, Hn, Un, R, Z, EF, EI, PR, PH, TF), objs, ver,
-                                        isolations, resizes, notes)
+            regroup, ver = self._brain_steps(sorted(rows), k, t, xm, u,
+                                             (Yn, Hn, Un, R, Z, EF, EI, PR, PH, TF), objs, ver,
+                                             isolations, resizes, notes)
         self.U, self.R, self.Z, self.EF = Un, R, Z, EF
         self.EI, self.PR, self.PH = EI, PR, PH
         self.TF = TF
@@ -992,23 +993,44 @@ class TeamBatch:
     def _brain_steps(self, rows: list[int], k: int, t: float, xm: FloatArray, u: FloatArray,
                      arrays: tuple[FloatArray, ...], objs: dict[int, EstimateLike],
                      ver: IntArray, isolations: list[Isolation], resizes: list[Resize],
-                     notes: list[Note]) -> bool:
+                     notes: list[Note]) -> tuple[bool, IntArray]:
         """The robots of plant rows ``rows`` (id order) step by their Brains; the results
-        of the group's replace the batch's in ``arrays`` (the step's new state). True when
-        the group must be remade (some robot's members, neighbours or standing changed)."""
+        of the group's replace the batch's in ``arrays`` (the step's new state). Returns
+        whether the group must be remade (some robot's members, neighbours or standing
+        changed), and the rows' versions (``ver``, or a new array if one changed)."""
         Yn, Hn, Un, R, Z, EF, EI, PR, PH, TF = arrays
         regroup = False
         members, index, group = self.members, self.index, self.group
+        fresh = False  # ver copied already
         for p in rows:
             b = self.brains[p]
             r = index.get(b.id)
             in_group = r is not None and bool(group[r])
+            parked = b.excluded_at is not None or b.cut
+            if parked:
+                # A parked Brain's step reads nothing but its neighbours' verdicts (it
+                # passes them on: Brain._relay) and returns u = 0 and its estimate, which
+                # does not change while it is parked: with the same verdicts in its inbox
+                # as at its last step, that step is its last one again.
+                seen = self._inbox_versions(b)
+                last = self._parked.get(b.id)
+                if last is not None and last[0] == seen:
+                    self.parked_steps += 1
+                    u[p] = 0.0
+                    est = last[1]
+                    objs[b.id] = est
+                    if r is not None and est.members == members:
+                        Yn[r] = est.y_hat
+                        Hn[r] = est.heard
+                    continue
             if in_group:
                 assert r is not None
                 self._push(r)
             res: StepResult = b.step(t, xm[p], _Inbox(self, self._into[b.id]))
             self.brain_steps += 1
             u[p] = res.u
+            if parked and (b.excluded_at is not None or b.cut):
+                self._parked[b.id] = (seen, res.estimate)
             if res.isolations:
                 isolations.extend(res.isolations)
             if res.resizes:
@@ -1021,7 +1043,10 @@ class TeamBatch:
             est = res.estimate
             vid = self._robot_version(b.id, est)
             if r is not None:
-                ver[r] = vid
+                if ver[r] != vid:
+                    if not fresh:
+                        ver, fresh = ver.copy(), True
+                    ver[r] = vid
                 if est.members == members:
                     Yn[r] = est.y_hat
                     Hn[r] = est.heard
@@ -1053,7 +1078,22 @@ class TeamBatch:
                     self._group_changed = True
                     if not (_batchable(b) and b.members == members):
                         regroup = True  # its members or standing changed
-        return regroup
+        return regroup, ver
+
+    def _inbox_versions(self, b: Brain) -> tuple[int, ...]:
+        """The versions (members, verdicts, links) of what Brain b's neighbours' estimates
+        in its inbox carry now (-1: none yet)."""
+        out = []
+        for j in b.neighbours:
+            link = self._by_pair.get((j, b.id))
+            rec = None if link is None else self._current(link)
+            if rec is None:
+                out.append(-1)
+                continue
+            obj = rec.objs.get(j)
+            out.append(self._robot_version(j, obj) if obj is not None
+                       else int(rec.ver[rec.index[j]]))
+        return tuple(out)
 
     def _regroup(self) -> None:
         """Remake the group (after a resize, healing, or a change made by a caller) from
@@ -1067,7 +1107,8 @@ class TeamBatch:
     def stats(self) -> dict[str, Any]:
         """What ran: the robot-steps done by the batch and by the Brains."""
         return {"path": "batch", "robot_steps": self.robot_steps,
-                "brain_steps": self.brain_steps, "regroups": self.regroups}
+                "brain_steps": self.brain_steps, "parked_steps": self.parked_steps,
+                "regroups": self.regroups}
 
 
 def _batchable(b: Brain) -> bool:

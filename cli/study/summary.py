@@ -194,13 +194,15 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         **_lateness(sc, res),
         "wall_s": round(res.wall_s, 4),
         "rtf": round(sc.duration / res.wall_s, 2) if res.wall_s > 0 else None,
-        **({"engine": dict(res.engine)} if res.engine else {}),
+        # Which path stepped the team: in process the batch or the reference (and how many
+        # robot-steps the batch left to the Brains); the processes always run each Brain.
+        "engine": dict(res.engine) if res.engine else {"path": "processes"},
     }
 
 
 def _engine_text(engine: dict[str, Any] | None) -> str:
     """Which in-process path ran (cli/engine/batch.py), for the wall-time line."""
-    if not engine:
+    if not engine or engine.get("path") == "processes":
         return ""
     if engine.get("path") == "batch":
         steps, brain = engine.get("robot_steps", 0), engine.get("brain_steps", 0)
