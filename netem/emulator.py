@@ -26,7 +26,7 @@ import threading
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from functools import partial
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 from fdir.netem import keys
 from fdir.netem.clock import Clock, quantise
@@ -41,14 +41,12 @@ from fdir.netem.transport import (
     RingMailbox,
     Subscription,
     Transport,
+    TransportBase,
     TransportState,
     keyexpr_matches,
 )
 from fdir.netem.wire import Message, NetCommand, YHat, encode
 from pydantic import BaseModel, ConfigDict
-
-if TYPE_CHECKING:
-    from fdir.netem.aio import MessageStream
 
 _log = logging.getLogger(__name__)
 _EPS = 1e-9
@@ -63,8 +61,11 @@ class LinkStats(BaseModel):
     ``sent``: from the sender's sequence numbers (highest seen - first seen + 1);
     ``arrived``: reached the emulator; ``seq_gaps``: sent but never arrived (the transport's
     own losses); ``dropped``: dropped by emulation (``dropped_down`` of them: link down);
+    ``tail_drops``: copies dropped because the link already held its ``limit`` of messages
+    (a full queue, netem's tail drop; not in ``dropped``);
     ``duplicated``/``reordered``: emulation decisions; ``out_of_order``: delivered after a
-    message with a higher seq; ``in_flight``: scheduled, not yet delivered.
+    message with a higher seq; ``in_flight``: scheduled, not yet delivered. Every copy is
+    accounted for: ``arrived + duplicated = delivered + dropped + tail_drops + in_flight``.
     """
 
     model_config = ConfigDict(frozen=True)
@@ -74,6 +75,7 @@ class LinkStats(BaseModel):
     delivered: int = 0
     dropped: int = 0
     dropped_down: int = 0
+    tail_drops: int = 0
     duplicated: int = 0
     reordered: int = 0
     out_of_order: int = 0
@@ -82,6 +84,10 @@ class LinkStats(BaseModel):
 
 
 LINK_STATS_FIELDS: tuple[str, ...] = tuple(LinkStats.model_fields)
+#: The counters of each link that a robot's Status carries (``"j>i.<name>"``) and the live
+#: view and ``fdir net --show`` print.
+STATUS_LINK_FIELDS: tuple[str, ...] = ("sent", "delivered", "dropped", "tail_drops", "seq_gaps",
+                                       "duplicated", "reordered")
 
 
 @dataclass(slots=True)
@@ -96,6 +102,7 @@ class _Link:
     delivered: int = 0
     dropped: int = 0
     dropped_down: int = 0
+    tail_drops: int = 0
     duplicated: int = 0
     reordered: int = 0
     out_of_order: int = 0
@@ -108,8 +115,8 @@ class _Link:
         """:meth:`stats` as a plain tuple, in :class:`LinkStats`' field order."""
         sent = 0 if self.first_seq is None else self.max_seq - self.first_seq + 1
         return (sent, self.arrived, self.delivered, self.dropped, self.dropped_down,
-                self.duplicated, self.reordered, self.out_of_order, max(0, sent - self.arrived),
-                self.in_flight)
+                self.tail_drops, self.duplicated, self.reordered, self.out_of_order,
+                max(0, sent - self.arrived), self.in_flight)
 
     def stats(self) -> LinkStats:
         return LinkStats(**self.stats_dict())
@@ -142,7 +149,7 @@ class _LocalSub:
 LinkRef = str | tuple[int, int]
 
 
-class EmulatedTransport:
+class EmulatedTransport(TransportBase):
     """``inner`` with link emulation on the y_hat traffic into robot ``robot``.
 
     ``clock="arrival"``: a message enters the link when it arrives (real time, netem's
@@ -153,6 +160,8 @@ class EmulatedTransport:
     ``poll`` (with ``sources``): the sources' y_hat wait in mailboxes until :meth:`pump`
     (no callback per arrival; a realtime robot pumps once per tick).
     """
+
+    _closed = "this emulated transport is closed"
 
     def __init__(
         self,
@@ -207,20 +216,12 @@ class EmulatedTransport:
     # ---- Transport -----------------------------------------------------------------------
 
     @property
-    def state(self) -> TransportState:
-        return self._state
-
-    @property
     def inner(self) -> Transport:
         return self._inner
 
     @property
     def config(self) -> NetworkConfig:
         return self._config
-
-    def _open(self) -> None:
-        if self._state is not TransportState.OPEN:
-            raise TransportClosedError("this emulated transport is closed")
 
     def publish(self, key: str, msg: Message) -> None:
         self._open()
@@ -268,11 +269,6 @@ class EmulatedTransport:
             sub.inner = self._inner.subscribe(keyexpr, partial(self._passthrough, sub))
         return sub
 
-    def stream(self, keyexpr: str) -> MessageStream:
-        from fdir.netem.aio import MessageStream
-
-        return MessageStream(self, keyexpr)
-
     def mailbox(self, keyexpr: str, capacity: int = 1) -> Mailbox:
         # What comes out of the links (y_hat) as well as what passes: a ring on ourselves.
         self._open()
@@ -297,6 +293,31 @@ class EmulatedTransport:
         self._open()
         return self._inner.declare_queryable(key, handler)
 
+    def query(self, key: str, msg: Message, timeout: float = 5.0) -> Message:
+        self._open()
+        return self._inner.query(key, msg, timeout)
+
+    def query_all(self, keyexpr: str, msg: Message, timeout: float = 5.0
+                  ) -> tuple[list[tuple[str, Message]], list[str]]:
+        self._open()
+        return self._inner.query_all(keyexpr, msg, timeout)
+
+    def wait_matching(self, key: str, timeout: float = 5.0) -> bool:
+        self._open()
+        return self._inner.wait_matching(key, timeout)
+
+    def alive(self, keyexpr: str, timeout: float = 2.0) -> list[str]:
+        self._open()
+        return self._inner.alive(keyexpr, timeout)
+
+    def wait_alive(self, keyexprs: list[str], timeout: float = 10.0) -> bool:
+        self._open()
+        return self._inner.wait_alive(keyexprs, timeout)
+
+    def links(self) -> tuple[str, ...]:
+        self._open()
+        return self._inner.links()
+
     def declare_token(self, key: str) -> Subscription:
         self._open()
         return self._inner.declare_token(key)
@@ -319,12 +340,6 @@ class EmulatedTransport:
         self._boxes.clear()
         self._inner.close()
 
-    def __enter__(self) -> EmulatedTransport:
-        return self
-
-    def __exit__(self, *_exc: object) -> None:
-        self.close()
-
     def _remove(self, sub: _LocalSub) -> None:
         with self._lock:
             if sub in self._subs:
@@ -346,8 +361,8 @@ class EmulatedTransport:
         if link is None:
             settings = self._config.settings_for(src, self.robot)
             link = _Link(src, self.robot, LinkModel(settings, link_rng(self._seed, src,
-                                                                       self.robot)),
-                         ideal=settings.is_ideal)
+                                                                       self.robot),
+                                                    self._quantum), ideal=settings.is_ideal)
             self._links[src] = link
         return link
 
@@ -418,6 +433,7 @@ class EmulatedTransport:
             if d.lost:
                 link.dropped += 1
                 link.dropped_down += d.down
+            link.tail_drops += d.tail_dropped
             link.duplicated += d.duplicated
             link.reordered += d.reordered
             for when in d.times:

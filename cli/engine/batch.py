@@ -87,13 +87,20 @@ _FF_BLOCK = 128  # steps of the feed-forward computed at once
 #: The LinkSettings fields this module knows how to emulate (rate needs each message's
 #: encoded size: such links make the run take the reference path).
 _KNOWN_SETTINGS = frozenset({"delay", "jitter", "jitter_dist", "loss", "ge_p", "ge_r",
-                             "ge_bad", "ge_good", "reorder", "duplicate", "rate", "down"})
+                             "ge_bad", "ge_good", "reorder", "duplicate", "rate", "limit",
+                             "down"})
+#: The link counters this module keeps (LinkStats' fields, whatever their order).
+_KNOWN_COUNTERS = frozenset({"sent", "arrived", "delivered", "dropped", "dropped_down",
+                             "tail_drops", "duplicated", "reordered", "out_of_order",
+                             "seq_gaps", "in_flight"})
 
 
 def unsupported(sc: Scenario, topology: Topology) -> str | None:
     """Why the batch cannot run ``sc`` (None: it can)."""
     if set(LinkSettings.model_fields) - _KNOWN_SETTINGS:
         return "link settings this batch does not know"
+    if set(LINK_STATS_FIELDS) != _KNOWN_COUNTERS:
+        return "link counters this batch does not know"
     for i in topology.ids:
         for j in topology.neighbours(i):
             s = sc.network.settings_for(j, i)
@@ -186,6 +193,7 @@ class _Link:
     delivered: int = 0
     dropped: int = 0
     dropped_down: int = 0
+    tail_drops: int = 0
     duplicated: int = 0
     reordered: int = 0
     out_of_order: int = 0
@@ -283,7 +291,7 @@ class TeamBatch:
         settings = self._network.settings_for(src, dst)
         link = _Link(src, dst, len(self.links), from_step, settings.is_ideal)
         if not link.ideal:
-            link.model = LinkModel(settings, link_rng(self._net_seed, src, dst))
+            link.model = LinkModel(settings, link_rng(self._net_seed, src, dst), self.dt)
             link.heap = []
             self._lossy = True
         self.links.append(link)
@@ -317,6 +325,7 @@ class TeamBatch:
             if d.lost:
                 link.dropped += 1
                 link.dropped_down += d.down
+            link.tail_drops += d.tail_dropped
             link.duplicated += d.duplicated
             link.reordered += d.reordered
             for when in d.times:
@@ -444,19 +453,26 @@ class TeamBatch:
         return {k: dict(zip(LINK_STATS_FIELDS, v, strict=True)) for k, v in self.counter_rows()}
 
     def _values(self, link: _Link) -> tuple[int, ...] | None:
+        """The link's counters in LINK_STATS_FIELDS' order (None: no traffic yet)."""
         if link.ideal:
             s0, last = link.from_step, self._published
             if last < s0:
                 return None
             arrived = last - s0 + 1
             delivered = max(0, self._delivered - s0 + 1)
-            return (arrived, arrived, delivered, 0, 0, 0, 0, 0, 0, arrived - delivered)
-        if link.first_seq is None:
-            return None
-        sent = link.max_seq - link.first_seq + 1
-        return (sent, link.arrived, link.delivered, link.dropped, link.dropped_down,
-                link.duplicated, link.reordered, link.out_of_order,
-                max(0, sent - link.arrived), link.in_flight)
+            v = dict.fromkeys(LINK_STATS_FIELDS, 0)
+            v.update(sent=arrived, arrived=arrived, delivered=delivered,
+                     in_flight=arrived - delivered)
+        else:
+            if link.first_seq is None:
+                return None
+            sent = link.max_seq - link.first_seq + 1
+            v = {"sent": sent, "arrived": link.arrived, "delivered": link.delivered,
+                 "dropped": link.dropped, "dropped_down": link.dropped_down,
+                 "tail_drops": link.tail_drops, "duplicated": link.duplicated,
+                 "reordered": link.reordered, "out_of_order": link.out_of_order,
+                 "seq_gaps": max(0, sent - link.arrived), "in_flight": link.in_flight}
+        return tuple(v[name] for name in LINK_STATS_FIELDS)
 
     # ---------------------------------------------------------------- versions
     def _version(self, members: tuple[int, ...], verdicts: Verdicts,
