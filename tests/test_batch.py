@@ -42,11 +42,12 @@ CASES: dict[str, tuple[str, dict[str, Any]]] = {
     "complete_3d": ("paper_experiment", {"duration": 10.0, "topology": "complete", "dim": 3,
                                          "clear_faults": True, "faults": ["2:stop@3"],
                                          "resize": "agreement"}),
-    # Two faults at once (ambiguous under (24)), on a lossy, delayed network.
+    # Two faults at once (ambiguous under (24)), on a lossy, delayed network whose queues
+    # are short enough to tail-drop.
     "two_faults_net": ("paper_experiment", {
         "duration": 14.0, "topology": "complete", "clear_faults": True,
         "faults": ["1:stop@3", "2:stop@3"], "resize": "agreement",
-        "net": ["delay=40ms,jitter=20ms,loss=15%,duplicate=3%,reorder=10%"]}),
+        "net": ["delay=40ms,jitter=20ms,loss=15%,duplicate=3%,reorder=10%,limit=5"]}),
     # Healing on a ring of 6 (new links at run time), Gilbert-Elliott bursts, a link down.
     "heal_bursts": ("team", {"duration": 12.0, "robots": 6, "heal": True,
                              "faults": ["2:stop@2"], "net": ["ge=0.05/0.3/1/0", "4-5:down"]}),
@@ -153,12 +154,14 @@ def test_batch_equals_reference(case: str,
 
 @pytest.mark.timeout(240)
 def test_the_cases_decide(outcomes: dict[str, tuple[dict[str, Any], dict[str, Any]]]) -> None:
-    """The comparison covers decisions: isolations, resizes, healing, netem's drops."""
+    """The comparison covers decisions: isolations, resizes, healing, netem's drops (loss,
+    a link down, full queues)."""
     ref = {c: r for c, (_, r) in outcomes.items()}
     assert all(ref[c]["isolations"] for c in CASES if c != "simulation")
     assert ref["experiment"]["resizes"] and ref["line"]["resizes"]
     assert any(n.kind == "healed" for n in ref["heal_bursts"]["notes"])
     assert any(v["dropped"] for v in ref["two_faults_net"]["counters"].values())
+    assert any(v["tail_drops"] for v in ref["two_faults_net"]["counters"].values())
     assert any(v["dropped_down"] for v in ref["heal_bursts"]["counters"].values())
     assert not np.allclose(ref["simulation"]["phi_hat"][2], 0.0)
 
