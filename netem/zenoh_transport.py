@@ -107,21 +107,22 @@ class _ZenohMailbox:
     instead of asking each sample, and a ring of one stops at its sample instead of
     asking for a second (one arriving meanwhile is the next drain's)."""
 
-    __slots__ = ("_handle", "_key", "_limits", "_one", "_recv", "_rejects", "_sub")
+    __slots__ = ("_decode", "_handle", "_key", "_limits", "_one", "_recv", "_sub")
 
     def __init__(self, owner: ZenohTransport, sub: zenoh.Subscriber[zenoh.handlers.Handler[
             zenoh.Sample]], keyexpr: str = "*", capacity: int = 0) -> None:
         self._sub = sub
         self._recv = sub.try_recv
         self._handle = owner._keep(sub)
-        self._rejects = owner._rejects
+        self._decode = owner._rejects.decode
         self._limits = owner.limits
         self._key = None if ("*" in keyexpr or "$" in keyexpr) else keyexpr
         self._one = capacity == 1
 
     def drain(self) -> list[tuple[str, Message]]:
         out: list[tuple[str, Message]] = []
-        recv, fixed, one = self._recv, self._key, self._one
+        recv, fixed, one, decode, limits = (self._recv, self._key, self._one, self._decode,
+                                            self._limits)
         while True:
             try:
                 sample = recv()
@@ -130,10 +131,9 @@ class _ZenohMailbox:
             if sample is None:
                 return out
             key = fixed or str(sample.key_expr)
-            try:  # (RejectCounter.decode, without its frame)
-                out.append((key, decode(sample.payload.to_bytes(), key, self._limits)))
-            except WireError as exc:
-                self._rejects.reject(exc, key)
+            msg = decode(sample.payload.to_bytes(), key, limits)
+            if msg is not None:
+                out.append((key, msg))
             if one:
                 return out
 

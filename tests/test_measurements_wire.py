@@ -1,5 +1,5 @@
-"""The plant's one-put-a-step Measurements: round trip, key check, and its fast decoder
-agreeing with the schema path (as tests/test_netem_wire.py proves for the other hot kinds)."""
+"""The plant's one-put-a-step Measurements: round trip, key check, and its decoder agreeing
+with the schema (as tests/test_netem_wire.py proves for the other kinds of the tick)."""
 
 from __future__ import annotations
 
@@ -12,19 +12,20 @@ import pytest
 from fdir.netem import keys
 from fdir.netem.errors import WireError
 from fdir.netem.wire import (
-    _FAST,
+    DECODERS,
+    REASONS,
     Input,
     Limits,
     Measurements,
-    Message,
     decode,
-    decode_generic,
     encode,
     trusted_input,
     trusted_measurements,
 )
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
+from tests._wire import by_schema, outcome
 
 LIM = Limits(max_robot=5, dim=2)
 T = "w"
@@ -44,7 +45,7 @@ def test_round_trip_key_and_trusted_builder() -> None:
     assert encode(trusted_measurements(4, 0.04, 4, (1, 2, 5), x)) == encode(msg)
     back = decode(encode(msg), keys.measurements(T), LIM)
     assert back == msg and isinstance(back, Measurements) and not back.x_m.flags.writeable
-    assert decode_generic(msgpack.unpackb(encode(msg)), LIM) == back
+    assert by_schema(msgpack.unpackb(encode(msg)), LIM) == back
     with pytest.raises(WireError, match=r"kind_mismatch|sender"):
         decode(encode(msg), keys.meas(T, 1), LIM)
     for bad in (Measurements.model_construct(sender=3, seq=0, stamp=0.0, step=0, ids=(1, 2, 3),
@@ -75,11 +76,10 @@ def _variants() -> st.SearchStrategy[list[Any]]:
 @settings(max_examples=400, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(o=_variants())
-def test_fast_decoder_accepts_exactly_what_pydantic_accepts(o: list[Any]) -> None:
+def test_decoder_accepts_exactly_what_the_schema_accepts(o: list[Any]) -> None:
     for lim in (LIM, Limits(max_robot=40)):
-        fast = _FAST[13](o, lim)
-        try:
-            ref: Message | None = decode_generic(o, lim)
-        except WireError:
-            ref = None
-        assert fast == ref, lim
+        hand, ref = outcome(DECODERS[13], o, lim), outcome(by_schema, o, lim)
+        if isinstance(ref, str):
+            assert isinstance(hand, str) and hand in REASONS, (lim, hand, ref)
+        else:
+            assert hand == ref, lim

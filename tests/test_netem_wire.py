@@ -1,4 +1,4 @@
-"""The codec: round trips, fast path == schema path, and a flood of malformed payloads."""
+"""The codec: round trips, each hand decoder == the schema, and a flood of malformed payloads."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from fdir.netem import keys
 from fdir.netem.errors import WireError
 from fdir.netem.transport import MemoryBus
 from fdir.netem.wire import (
-    _FAST,
+    DECODERS,
     REASONS,
     FaultAck,
     FaultCommand,
@@ -25,12 +25,14 @@ from fdir.netem.wire import (
     Truth,
     YHat,
     decode,
-    decode_generic,
     encode,
-    encode_generic,
+    trusted_yhat,
 )
+from fdir.netem.wire.base import wire_array
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+
+from tests._wire import by_schema, outcome
 
 LIM = Limits(max_robot=5, dim=2)
 T = "w"
@@ -67,12 +69,11 @@ SAMPLES: list[tuple[str, Message]] = [
 
 
 @pytest.mark.parametrize(("key", "msg"), SAMPLES, ids=[type(m).__name__ for _, m in SAMPLES])
-def test_round_trip_and_fast_path_agree(key: str, msg: Message) -> None:
+def test_round_trip_and_the_schema_agree(key: str, msg: Message) -> None:
     data = encode(msg)
-    assert data == encode_generic(msg)
     back = decode(data, key, LIM)
     assert back == msg and type(back) is type(msg)
-    assert decode_generic(msgpack.unpackb(data), LIM) == back
+    assert by_schema(msgpack.unpackb(data), LIM) == back
     # A decoded array is read-only: the message is frozen all the way down.
     for v in back.__dict__.values():
         if isinstance(v, np.ndarray):
@@ -100,6 +101,127 @@ def test_bad_team_info_is_rejected(index: int, value: object) -> None:
     o[index] = value
     with pytest.raises(WireError):
         decode(msgpack.packb(o), keys.yhat(T, 2), LIM)
+
+
+def _f8(*values: float) -> bytes:
+    return np.array(values, dtype="<f8").tobytes()
+
+
+# One fault each, on the arrays robots 2 (YHat, with heartbeats and links), the plant
+# (Measurement, Measurements) and robot 3 (Input) send: (kind, item, value, reason).
+_TICK = {
+    1: [1, 1, 2, 7, 0.25, 25, [1, 2, 3, 4, 5], [[5, 2], _f8(*range(10))], [],
+        [0.25, 0.24, 0.25, 0.2, 0.25], [1, 3]],
+    2: [1, 2, 0, 3, 0.1, 10, 4, [[2], _f8(0.5, -1.0)]],
+    13: [1, 13, 0, 3, 0.03, 3, [1, 2, 5], [[3, 2], _f8(*range(6))]],
+    3: [1, 3, 3, 1, 0.1, 10, [[2], _f8(0.1, 0.2)]],
+}
+_FAULTS = [
+    (1, 2, "2", "bad_field"), (1, 2, True, "bad_field"), (1, 2, 70000, "bad_field"),
+    (1, 2, 0, "id_out_of_range"), (1, 2, 9, "id_out_of_range"),
+    (1, 3, -1, "bad_field"), (1, 3, 2**63, "bad_field"), (1, 3, 0.5, "bad_field"),
+    (1, 4, math.nan, "not_finite"), (1, 4, -math.inf, "not_finite"), (1, 4, "0", "bad_field"),
+    (1, 4, None, "bad_field"), (1, 5, -1, "bad_field"), (1, 5, 2**63, "bad_field"),
+    (1, 6, [], "bad_field"), (1, 6, (1, 2), "size_mismatch"), (1, 6, "12345", "bad_field"),
+    (1, 6, [1, 2.0, 3, 4, 5], "bad_field"), (1, 6, [2, 1, 3, 4, 5], "id_out_of_range"),
+    (1, 6, [1, 3, 4, 5, 6], "id_out_of_range"), (1, 6, [1, 3, 4, 5], "sender_mismatch"),
+    (1, 7, [[5, 3], _f8(*range(15))], "size_mismatch"),
+    (1, 7, [[4, 2], _f8(*range(8))], "size_mismatch"),
+    (1, 7, [[10], _f8(*range(10))], "size_mismatch"),
+    (1, 7, [[5, 2], _f8(*range(9))], "size_mismatch"),
+    (1, 7, [[5, 2, 1], _f8(*range(10))], "bad_field"),
+    (1, 7, [[5, -2], b""], "bad_field"), (1, 7, [[5, 2.0], _f8(*range(10))], "bad_field"),
+    (1, 7, [[5, 2], list(range(10))], "bad_field"), (1, 7, [[5, 2]], "bad_field"),
+    (1, 7, [[5, 2], _f8(*range(9), math.inf)], "not_finite"),
+    (1, 8, [[3, [1], [1]], [3, [2], []]], "bad_field"), (1, 8, {}, "bad_field"),
+    (1, 9, [0.25] * 4, "size_mismatch"), (1, 9, [0.25, True, 0.25, 0.2, 0.25], "bad_field"),
+    (1, 9, [0.25, math.inf, 0.25, 0.2, 0.25], "not_finite"), (1, 9, "abcde", "bad_field"),
+    (1, 10, [2, 3], "bad_field"), (1, 10, [3, 1], "id_out_of_range"),
+    (1, 10, [1, 6], "id_out_of_range"), (1, 10, {"a": 3}, "bad_field"),
+    (2, 2, 1, "sender_mismatch"), (2, 2, 70000, "sender_mismatch"), (2, 2, -1, "sender_mismatch"),
+    (13, 2, 2**64 - 1, "sender_mismatch"), (3, 2, 70000, "bad_field"), (3, 2, -1, "bad_field"),
+    (3, 2, "3", "bad_field"), (2, 5, "10", "bad_field"), (2, 6, 0, "id_out_of_range"),
+    (2, 6, 6, "id_out_of_range"), (2, 6, 4.0, "bad_field"),
+    (2, 7, [[3], _f8(1, 2, 3)], "size_mismatch"), (2, 7, [[1, 2], _f8(1, 2)], "size_mismatch"),
+    (2, 7, [[0], b""], "size_mismatch"), (2, 7, [[2], _f8(math.nan, 0)], "not_finite"),
+    (13, 2, 1, "sender_mismatch"), (13, 6, [], "bad_field"), (13, 6, [2, 1, 5], "id_out_of_range"),
+    (13, 6, [1, 2], "size_mismatch"), (13, 6, [1, 2, 7], "id_out_of_range"),
+    (13, 7, [[3, 1], _f8(1, 2, 3)], "size_mismatch"), (13, 7, [[6], _f8(*range(6))], "size_mismatch"),
+    (3, 2, 0, "id_out_of_range"), (3, 2, 6, "id_out_of_range"),
+    (3, 6, [[3], _f8(1, 2, 3)], "size_mismatch"), (3, 6, [[2], _f8(0, math.inf)], "not_finite"),
+]
+
+
+@pytest.mark.parametrize(("kind", "item", "value", "reason"), _FAULTS)
+def test_each_fault_of_the_tick_kinds_is_named(kind: int, item: int, value: Any,
+                                               reason: str) -> None:
+    """The hand decoders name a lone fault as the schema does (ids are 1..5, dim 2)."""
+    o = list(_TICK[kind])
+    assert not isinstance(outcome(DECODERS[kind], o, LIM), str)  # the base is valid
+    o[item] = list(value) if isinstance(value, tuple) else value
+    assert outcome(by_schema, o, LIM) == reason
+    assert outcome(DECODERS[kind], o, LIM) == reason
+    with pytest.raises(WireError) as info:
+        decode(msgpack.packb(o), None, LIM)
+    assert info.value.reason == reason
+
+
+@pytest.mark.parametrize(("kind", "items"), [(1, 9), (1, 12), (2, 7), (2, 9), (13, 9), (3, 8)])
+def test_a_tick_kind_of_another_length_is_refused(kind: int, items: int) -> None:
+    o = (_TICK[kind] + [[]] * 3)[:items]
+    assert outcome(DECODERS[kind], o, LIM) == outcome(by_schema, o, LIM) == "bad_field"
+
+
+def test_a_yhat_without_team_info_is_read_as_one_with_none() -> None:
+    """Eight items (the form before heartbeats, verdicts and links were added)."""
+    got = DECODERS[1](_TICK[1][:8], LIM)
+    assert isinstance(got, YHat) and (got.verdicts, got.heard, got.links) == ((), (), ())
+    assert got == by_schema(_TICK[1][:8], LIM)
+
+
+def test_heartbeats_sent_as_ints_are_floats() -> None:
+    o = list(_TICK[1])
+    o[9] = [1, 2, 3, 4, 5]
+    got = DECODERS[1](o, LIM)
+    assert isinstance(got, YHat) and got.heard == (1.0, 2.0, 3.0, 4.0, 5.0)
+    assert all(type(h) is float for h in got.heard) and got == by_schema(o, LIM)
+
+
+def _finite(data: bytes, count: int) -> bool:
+    try:
+        wire_array([[count], data], "a")
+    except WireError as exc:
+        assert exc.reason == "not_finite"
+        return False
+    return True
+
+
+def test_an_array_is_finite_when_isfinite_says_so() -> None:
+    """The arrays' finiteness (on the payload's bits up to 64 values, numpy beyond) against
+    math.isfinite: every NaN and inf at the first, middle and last position, beside the
+    extreme finite values."""
+    special = [math.nan, -math.nan, math.inf, -math.inf]
+    finite = [0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, 1.7976931348623157e308,
+              -1.7976931348623157e308, 1.0, -2.5]
+    raw_nans = [b"\x01\0\0\0\0\0\xf0\x7f", b"\xff" * 8, b"\0\0\0\0\0\0\xf8\xff"]
+    rng = np.random.default_rng(7)
+    for count in [*range(1, 66), 80, 200]:
+        values = rng.choice(finite, size=count)
+        assert all(map(math.isfinite, values))
+        data = values.astype("<f8").tobytes()
+        assert _finite(data, count)
+        for at in {0, count // 2, count - 1}:
+            for bad in special:
+                v = values.copy()
+                v[at] = bad
+                assert not _finite(v.astype("<f8").tobytes(), count), (count, at, bad)
+            for raw in raw_nans:
+                b = bytearray(data)
+                b[8 * at: 8 * at + 8] = raw
+                assert not _finite(bytes(b), count), (count, at, raw)
+        edge = bytearray(data)  # the largest exponent below inf's, every mantissa bit set
+        edge[0:8] = b"\xff\xff\xff\xff\xff\xff\xef\x7f"
+        assert _finite(bytes(edge), count)
 
 
 def test_arrays_are_raw_little_endian_float64() -> None:
@@ -215,7 +337,7 @@ def test_malformed_payloads_never_escape(payload: bytes, key: str) -> None:
         assert got == [] and sum(rx.rejected().values()) == 1
     else:
         assert got == [msg] and rx.rejected() == {}
-        assert encode(msg) == encode_generic(msg)
+        assert decode(encode(msg), key, LIM) == msg
 
 
 def _hot_arrays() -> st.SearchStrategy[list[Any]]:
@@ -281,17 +403,18 @@ def _hot_arrays() -> st.SearchStrategy[list[Any]]:
 @settings(max_examples=2000, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(o=_hot_arrays())
-def test_fast_path_accepts_exactly_what_pydantic_accepts(o: list[Any]) -> None:
-    """The hot kinds' predicate and the models' validators agree, message for message: the
-    predicate never lets through what pydantic rejects, nor sends pydantic what it accepts
-    (under the small test limits and under a 40-robot team without a fixed dimension)."""
+def test_hand_decoders_accept_exactly_what_the_schema_accepts(o: list[Any]) -> None:
+    """The tick kinds' decoders and the models' validators agree, message for message: a
+    decoder never lets through what the schema refuses, nor refuses what it accepts (under
+    the small test limits and under a 40-robot team without a fixed dimension). Of a payload
+    with several faults each may name a different one first (pydantic checks every field's
+    type before any rule); tests/test_wire_decoders.py pins the reason of each single fault."""
     for lim in (LIM, Limits(max_robot=40)):
-        fast = _FAST[o[1]](o, lim)
-        try:
-            ref: Message | None = decode_generic(o, lim)
-        except WireError:
-            ref = None
-        assert fast == ref, lim
+        hand, ref = outcome(DECODERS[o[1]], o, lim), outcome(by_schema, o, lim)
+        if isinstance(ref, str):
+            assert isinstance(hand, str) and hand in REASONS, (lim, hand, ref)
+        else:
+            assert hand == ref, lim
 
 
 def test_reject_counter_logs_once_per_reason(caplog: pytest.LogCaptureFixture) -> None:
@@ -304,6 +427,13 @@ def test_reject_counter_logs_once_per_reason(caplog: pytest.LogCaptureFixture) -
         tx.inject(keys.yhat(T, 2), encode(_y(sender=3, members=(3,))))
     assert rx.rejected() == {"not_msgpack": 5, "sender_mismatch": 5}
     assert len([r for r in caplog.records if "dropped a message" in r.message]) == 2
+
+
+def test_trusted_yhat_is_the_validated_yhat() -> None:
+    m = _y_team()
+    built = trusted_yhat(m.sender, m.seq, m.stamp, m.step, m.members, m.y_hat, m.verdicts,
+                         m.heard, m.links)
+    assert built == m and encode(built) == encode(m)
 
 
 def test_constructing_a_bad_message_raises_a_value_error() -> None:

@@ -66,7 +66,7 @@ def test_the_wheel_holds_only_the_fdir_package(wheel: Path) -> None:
     # [tool.setuptools] packages in pyproject.toml would be missing here.
     missing = [m for m in source_modules() if m not in names]
     assert not missing, f"not in the wheel (add the sub-package to pyproject.toml): {missing}"
-    assert "fdir/cli/engine/result.py" in names and "fdir/netem/wire.py" in names
+    assert "fdir/cli/engine/result.py" in names and "fdir/netem/wire/codec.py" in names
     assert "fdir/__init__.py" not in names  # a namespace package: no code of its own
     for scenario in ("paper_experiment", "paper_sim", "team"):
         assert f"fdir/scenarios/{scenario}.toml" in names, scenario
