@@ -24,6 +24,7 @@ from fdir.netem.wire import (
     Status,
     Truth,
     YHat,
+    check_key,
     decode,
     encode,
     trusted_yhat,
@@ -408,7 +409,7 @@ def test_hand_decoders_accept_exactly_what_the_schema_accepts(o: list[Any]) -> N
     decoder never lets through what the schema refuses, nor refuses what it accepts (under
     the small test limits and under a 40-robot team without a fixed dimension). Of a payload
     with several faults each may name a different one first (pydantic checks every field's
-    type before any rule); tests/test_wire_decoders.py pins the reason of each single fault."""
+    type before any rule); test_each_fault_of_the_tick_kinds_is_named pins each lone fault."""
     for lim in (LIM, Limits(max_robot=40)):
         hand, ref = outcome(DECODERS[o[1]], o, lim), outcome(by_schema, o, lim)
         if isinstance(ref, str):
@@ -427,6 +428,21 @@ def test_reject_counter_logs_once_per_reason(caplog: pytest.LogCaptureFixture) -
         tx.inject(keys.yhat(T, 2), encode(_y(sender=3, members=(3,))))
     assert rx.rejected() == {"not_msgpack": 5, "sender_mismatch": 5}
     assert len([r for r in caplog.records if "dropped a message" in r.message]) == 2
+
+
+def test_any_bytes_like_decodes_and_check_key_names_a_mismatch() -> None:
+    key, msg = keys.yhat(T, 2), _y()
+    data = encode(msg)
+    assert decode(bytearray(data), key, LIM) == decode(memoryview(data), key, LIM) == msg
+    check_key(msg, key)
+    for bad, reason in ((keys.yhat(T, 3), "sender_mismatch"), (keys.input_(T, 2), "kind_mismatch"),
+                        ("fdir/w/alive/robot/2", "kind_mismatch")):
+        with pytest.raises(WireError, match=reason):
+            check_key(msg, bad)
+    m = Measurement(seq=3, stamp=0.1, step=10, robot=4, x_m=[0.5, -1.0])
+    check_key(m, keys.meas(T, 4))
+    with pytest.raises(WireError, match="sender_mismatch"):
+        check_key(m, keys.meas(T, 3))
 
 
 def test_trusted_yhat_is_the_validated_yhat() -> None:

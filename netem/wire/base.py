@@ -1,8 +1,9 @@
 """What every message kind shares: the header, the rules' building blocks, the array form.
 
 A kind's rules (its invariants: ids in range, sizes that agree, finite values) are written
-once, as its model's ``_check``. Two things call it: pydantic, when a message is made by
-keyword (``YHat(sender=2, ...)``), and the kind's decoder, when one arrives as bytes
+once, in its model's ``_check`` (for the tick's kinds, a function of the values that
+``_check`` calls). pydantic runs them when a message is made by keyword
+(``YHat(sender=2, ...)``), and the kind's decoder when one arrives as bytes
 (:mod:`fdir.netem.wire.codec`). Messages a process builds for itself on a hot path are made
 by :func:`build`, which runs neither: the receiver validates what it gets.
 """

@@ -1,12 +1,13 @@
 """The kinds of a robot's tick: several per robot and step, so each has a decoder of its own.
 
 YHat (robot -> neighbours), Measurement and Measurements (plant -> robots) and Input (robot
--> plant). Each decoder turns the unpacked array into the message's values (checking the
-types and the array form on the way), builds the message without pydantic and runs the
-kind's ``_check``, the same rules pydantic runs when the message is made by keyword.
-tests/test_netem_wire.py proves that a decoder accepts exactly what the schema accepts,
-with the same messages. The ``trusted_*`` functions build a message from values a process
-made itself, with no check at all: the receiver decodes and validates it.
+-> plant). A kind's rules are one function of its values (``yhat_rules``, ...), which its
+model's ``_check`` calls when a message is made by keyword. Its decoder turns the unpacked
+array into those values (checking the items' types and the array form on the way), calls
+the same function, and builds the message without pydantic. tests/test_netem_wire.py proves
+that each decoder accepts exactly what the schema accepts, with the same messages. The
+``trusted_*`` functions build a message from values a process made itself, with no check at
+all: the receiver decodes and validates it.
 """
 
 from __future__ import annotations
@@ -181,12 +182,6 @@ class Input(Message):
 # ---- decoders: the unpacked array -> a validated message -----------------------------------
 
 
-def _ids(v: object, name: str) -> tuple[int, ...]:
-    if type(v) is not list:
-        raise WireError("bad_field", f"{name} = {v!r}: expected a list of robot ids")
-    return tuple(v)
-
-
 def _verdicts(v: object) -> Verdicts:
     if type(v) is not list:
         raise WireError("bad_field", f"verdicts = {v!r}: expected a list")
@@ -201,9 +196,8 @@ def _verdicts(v: object) -> Verdicts:
 _FLOAT, _NUMBERS = frozenset((float,)), frozenset((float, int))  # (bool: neither)
 
 
-def _items(o: list[Any], n: int, name: str) -> None:
-    if len(o) != n:
-        raise WireError("bad_field", f"{name} has {n} items, got {len(o)}")
+def _length(o: list[Any], n: int, name: str) -> WireError:
+    return WireError("bad_field", f"{name} has {n} items, got {len(o)}")
 
 
 def decode_yhat(o: list[Any], lim: Limits) -> YHat:
@@ -219,7 +213,8 @@ def decode_yhat(o: list[Any], lim: Limits) -> YHat:
             raise WireError("bad_field", f"links = {n!r}: expected a list of robot ids")
         heard, links = tuple(h), tuple(n)
     else:
-        _items(o, 8, "YHat (11 with team info)")
+        if len(o) != 8:
+            raise _length(o, 11, "YHat (8 without team info)")
         verdicts, heard, links = (), (), ()
     sender, seq, stamp, step = header(o)
     if not 0 <= sender <= MAX_ROBOT_ID:
@@ -236,7 +231,7 @@ def decode_yhat(o: list[Any], lim: Limits) -> YHat:
 
 def decode_measurement(o: list[Any], lim: Limits) -> Measurement:
     if len(o) != 8:
-        _items(o, 8, "Measurement")
+        raise _length(o, 8, "Measurement")
     sender, seq, stamp, step = header(o)
     robot, x_m = o[6], wire_array(o[7], "x_m")
     measurement_rules(sender, robot, x_m, lim)
@@ -246,7 +241,7 @@ def decode_measurement(o: list[Any], lim: Limits) -> Measurement:
 
 def decode_measurements(o: list[Any], lim: Limits) -> Measurements:
     if len(o) != 8:
-        _items(o, 8, "Measurements")
+        raise _length(o, 8, "Measurements")
     sender, seq, stamp, step = header(o)
     ids = o[6]
     if type(ids) is not list:
@@ -259,7 +254,7 @@ def decode_measurements(o: list[Any], lim: Limits) -> Measurements:
 
 def decode_input(o: list[Any], lim: Limits) -> Input:
     if len(o) != 7:
-        _items(o, 7, "Input")
+        raise _length(o, 7, "Input")
     sender, seq, stamp, step = header(o)
     if not 0 <= sender <= MAX_ROBOT_ID:
         robot_sender(sender)
