@@ -30,41 +30,17 @@ from fdir.netem.wire.base import (
     check_stamp,
     wire_array,
 )
-from fdir.netem.wire.team import (
-    Control,
-    Event,
-    FaultAck,
-    FaultCommand,
-    NetCommand,
-    PlantReport,
-    ProcCommand,
-    ProcInfo,
-    Report,
-    Status,
-    Truth,
-)
-from fdir.netem.wire.tick import (
-    Input,
-    Measurement,
-    Measurements,
-    YHat,
-    decode_input,
-    decode_measurement,
-    decode_measurements,
-    decode_yhat,
-)
+from fdir.netem.wire.team import SCHEMA_KINDS
+from fdir.netem.wire.tick import HAND_DECODERS, Measurement
 from pydantic import PlainValidator, ValidationError
 
 _log = logging.getLogger("fdir.netem.wire")
 _LITTLE = sys.byteorder == "little"
 _HEADER = ("version", "sender", "seq", "stamp")
 
+#: Every kind, by its code.
 KINDS: dict[int, type[Message]] = {
-    cls.KIND: cls
-    for cls in (
-        YHat, Measurement, Input, Truth, FaultCommand, FaultAck, NetCommand, Status,
-        Control, Event, Report, PlantReport, Measurements, ProcCommand, ProcInfo,
-    )
+    cls.KIND: cls for cls in sorted((*HAND_DECODERS, *SCHEMA_KINDS), key=lambda c: c.KIND)
 }
 #: Per kind, its own fields in wire order (after the header).
 FIELDS: dict[type[Message], tuple[str, ...]] = {
@@ -191,14 +167,10 @@ def schema_decoder(cls: type[Message]) -> Decoder:
     return decode_kind
 
 
-_HOT: dict[type[Message], Decoder] = {
-    YHat: decode_yhat, Measurement: decode_measurement, Measurements: decode_measurements,
-    Input: decode_input,
-}
 #: The one decoder of each kind code: the tick's kinds by hand (fdir.netem.wire.tick), the
 #: others by the schema.
 DECODERS: dict[int, Decoder] = {
-    k: _HOT.get(cls) or schema_decoder(cls) for k, cls in KINDS.items()
+    k: HAND_DECODERS.get(cls) or schema_decoder(cls) for k, cls in KINDS.items()
 }
 
 

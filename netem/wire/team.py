@@ -322,3 +322,8 @@ class ProcInfo(Message):
                 raise WireError("not_finite", f"{name} is not finite")
 
 
+#: The kinds decoded by the schema (fdir.netem.wire.codec.schema_decoder).
+SCHEMA_KINDS: tuple[type[Message], ...] = (
+    Truth, FaultCommand, FaultAck, NetCommand, Status, Control, Event, Report, PlantReport,
+    ProcCommand, ProcInfo,
+)

@@ -13,6 +13,7 @@ all: the receiver decodes and validates it.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 from fdir.netem import keys
@@ -288,3 +289,10 @@ def trusted_input(sender: int, seq: int, stamp: float, step: int, u: FloatArray)
     """An Input from values this robot made itself (no validation; the plant validates)."""
     return build(Input, {"version": WIRE_VERSION, "sender": sender, "seq": seq, "stamp": stamp,
                          "step": step, "u": u})
+
+
+#: The tick's kinds and their decoders (fdir.netem.wire.codec.DECODERS takes them as they are).
+HAND_DECODERS: dict[type[Message], Callable[[list[Any], Limits], Message]] = {
+    YHat: decode_yhat, Measurement: decode_measurement, Measurements: decode_measurements,
+    Input: decode_input,
+}
