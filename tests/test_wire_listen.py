@@ -60,6 +60,14 @@ def test_it_reads_a_yhat_without_team_info(listen: ModuleType) -> None:
     assert listen.decode(short) == {**plain(y), "verdicts": [], "heard": [], "links": []}
 
 
+@pytest.mark.parametrize("payload", [b"", b"\xc1", b"\x93\x01\x02", b"\x95\x02\x01\x02\x00\x00",
+                                     b"\x95\x01\x63\x00\x00\x00", b"\x96\x01\x03\x03\x07\x00\x07"])
+def test_what_it_cannot_read_is_a_value_error(listen: ModuleType, payload: bytes) -> None:
+    """Not msgpack, not a message, another version, an unknown kind, too few fields."""
+    with pytest.raises(ValueError):
+        listen.decode(payload)
+
+
 def _doc_fields() -> dict[str, list[str]]:
     """Per ``### Name (kind K)`` section of docs/wire.md, the field column of its table."""
     out: dict[str, list[str]] = {}

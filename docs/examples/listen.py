@@ -74,7 +74,10 @@ def decode(payload: bytes) -> dict[str, Any]:
     """One payload -> ``{"type": its kind's name, "sender": ..., "seq": ..., "stamp": ...,
     field: value, ...}`` (ValueError if it is not a message of a kind known here). ("type",
     not "kind": an Event has a field ``kind`` of its own.)"""
-    o = msgpack.unpackb(payload)
+    try:
+        o = msgpack.unpackb(payload)
+    except Exception as exc:  # msgpack raises ValueError, TypeError, ... on odd bytes
+        raise ValueError(f"not msgpack: {exc}") from None
     if not isinstance(o, list) or len(o) < 5 or o[0] != WIRE_VERSION or o[1] not in KINDS:
         raise ValueError(f"not an fdir message of version {WIRE_VERSION}: {o!r:.80}")
     name, fields = KINDS[o[1]]
@@ -128,10 +131,18 @@ def main(conf: zenoh.Config, team: str, kinds: set[str], as_json: bool, count: i
                                   target=zenoh.QueryTarget.ALL,
                                   consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0)
             for reply in replies:
-                if reply.ok is not None:
-                    key = str(reply.ok.key_expr)
+                if reply.ok is None:
+                    err = reply.err
+                    print(f"error reply: {err.payload.to_string() if err else '?'}",
+                          file=sys.stderr)
+                    continue
+                key = str(reply.ok.key_expr)
+                try:
                     msg = decode(reply.ok.payload.to_bytes())
-                    print(json.dumps({"key": key, **msg}) if as_json else line(key, msg))
+                except ValueError as exc:
+                    print(f"{key}: {exc}", file=sys.stderr)
+                    continue
+                print(json.dumps({"key": key, **msg}) if as_json else line(key, msg))
             return 0
         lock, done, seen = threading.Lock(), threading.Event(), [0]
 
