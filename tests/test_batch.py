@@ -18,6 +18,8 @@ import pytest
 from fdir.agents.brain import Brain, Thresholds
 from fdir.cli.engine import batch as batch_module
 from fdir.cli.engine.inprocess import InProcessRun, Recorder, run_inprocess
+from fdir.cli.engine.trace import RunTrace
+from fdir.cli.record.recording import _arrays, from_inprocess
 from fdir.cli.scenario.build import transient_and_decay
 from fdir.cli.scenario.model import Scenario, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
@@ -206,6 +208,28 @@ def test_fork_drop_and_recorder_on_the_batch() -> None:
     assert _differences(outs[False][0], outs[True][0]) == []
     assert _differences(outs[False][1], outs[True][1]) == []
     assert seen[False] == seen[True] and len(seen[False]) == 400
+
+
+@pytest.mark.timeout(240)
+def test_a_recording_on_the_batch_is_the_references() -> None:
+    """``--record`` on the batch: every recorded array (measurements, inputs, phi_hat,
+    residuals, x_hat, the inbox steps), the link samples and the decisions are the
+    reference's recording, byte for byte."""
+    case = "experiment"
+    th = _thresholds(case)
+    sc = _scenario(*CASES[case])
+    recs = {}
+    for reference in (False, True):
+        trace = RunTrace(sc.ids, sc.dim, sc.dt, round(sc.duration / sc.dt))
+        res = run_inprocess(sc, th, sink=trace, reference=reference)
+        recs[reference] = from_inprocess(sc, res, trace, th)
+        assert res.engine["path"] == ("reference" if reference else "batch")
+    batch, ref = recs[False], recs[True]
+    assert ref.isolations and ref.resizes
+    assert bytes(_arrays(batch)) == bytes(_arrays(ref))
+    assert batch.link_samples == ref.link_samples
+    assert (batch.isolations, batch.resizes, batch.brain_notes, batch.team_members) == (
+        ref.isolations, ref.resizes, ref.brain_notes, ref.team_members)
 
 
 def test_the_summary_says_which_path_ran() -> None:
