@@ -211,6 +211,29 @@ def test_fork_drop_and_recorder_on_the_batch() -> None:
 
 
 @pytest.mark.timeout(240)
+def test_a_recorder_that_decides_is_seen_by_the_batch() -> None:
+    """A recorder that changes a decision in the middle of an advance (a drill's
+    ``force_isolation``): the batch reads the Brains again, and the run is the reference's."""
+    case = "experiment"
+    th = _thresholds(case)
+    sc = _scenario(*CASES[case]).model_copy(update={"faults": (), "duration": 8.0})
+    outs = []
+    for reference in (False, True):
+        forced: list[float] = []
+
+        def force(t: float, brains: dict[int, Brain], forced: list[float] = forced) -> None:
+            if not forced and t >= 4.0:
+                forced.append(t)
+                brains[1].force_isolation(3, t)
+
+        run = InProcessRun(sc, th, sc.seed, recorder=Recorder(force), reference=reference)
+        run.advance()
+        outs.append(_outcome(run))
+    assert outs[1]["resizes"], "the forced isolation must lead to a resize"
+    assert _differences(outs[0], outs[1]) == []
+
+
+@pytest.mark.timeout(240)
 def test_a_recording_on_the_batch_is_the_references() -> None:
     """``--record`` on the batch: every recorded array (measurements, inputs, phi_hat,
     residuals, x_hat, the inbox steps), the link samples and the decisions are the

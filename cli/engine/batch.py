@@ -743,6 +743,14 @@ class TeamBatch:
         self._ver_seen = None
         self._summarise_flags()
 
+    def decisions(self) -> list[tuple[object, ...]]:
+        """What a caller can change of the Brains' decisions between two steps (a recorder
+        that calls ``force_isolation``, ``drop``, ``expect``): compared before and after,
+        a change makes the batch read the Brains again (:meth:`refresh`)."""
+        return [(b._verdicts, len(b.isolated), len(b._pending), len(b.expected),
+                 len(b.suspects), b.excluded_at, b.members, b.neighbours)
+                for b in self.brains]
+
     def _pull(self, r: int) -> None:
         """Row r's Brain's arithmetic state into the arrays (its estimate is in _rec)."""
         b = self.by_id[self.members[r]]
@@ -820,32 +828,10 @@ class TeamBatch:
         diag = m + 1
         dyn: list[int] = list(self._lonely)  # member rows whose Brains step this time
 
-        # What the neighbours sent: step k's estimates (ideal links), or the newest each
-        # netem link delivered, all slots at once.
-        if self._lossy:
-            for ln in self.links:
-                if ln.ideal and k >= ln.from_step:
-                    r = rec.index.get(ln.src)
-                    if r is not None and ln.src not in rec.objs:
-                        self._ry[ln.index] = Y[r]
-                        self._rh[ln.index] = H[r]
-                        self._rv[ln.index] = rec.ver[r]
-                    else:
-                        ln.cur = rec
-                        self._load_link(ln)
-            if width:
-                self._check(self._rv.take(self._lidx), dyn)
-                Yg = self._ry.take(self._lidx, 0)  # (m, width, m, d)
-                Hg = self._rh.take(self._lidx, 0)
-        elif width:
-            if rec.ver is not self._ver_seen or self._recheck:
-                self._check(rec.ver.take(self._nidx), dyn)
-                self._ver_seen = rec.ver
-            Yg = Y.take(self._nidx, 0)  # (m, width, m, d)
-            Hg = H.take(self._nidx, 0)
+        Yg, Hg = self._receive(k, rec, dyn)
 
         # Heartbeats: the element-wise maximum with the neighbours', then the own one.
-        if width:
+        if Hg is not None:
             Hn = np.maximum(H, Hg[:, 0])
             for s in range(1, width):
                 np.maximum(Hn, Hg[:, s], out=Hn)
@@ -869,65 +855,17 @@ class TeamBatch:
         Z = (self.Z + dt * UN) + self._dtK * E
         TF = self.TF
         if self._n_unnoticed and t >= self._warmup:
-            # |e_f|^2 >= lt^2 (1 - 2 screen) needs some e_c^2 >= that / dim: then the sum.
-            near = np.greater_equal(EF * EF, self._lf_lo)
-            if True in near.reshape(-1).tolist():
-                noticed = []
-                for r in np.flatnonzero(near.any(axis=1)).tolist():
-                    ef2 = 0.0
-                    for v in EF[r].tolist():
-                        ef2 += v * v  # the Brain's own sum (Brain._local_fault)
-                    if ef2 > self._lf_hi:
-                        noticed.append(r)  # (18) from now on, as the Brain would
-                    elif ef2 >= self._lf_lo_sum:
-                        dyn.append(r)  # too close to call here: the Brain's own test
-                if noticed:
-                    TF = TF.copy()
-                    TF[noticed] = t
-                    self._flags_changed = True
-                    self._faulted_rows = sorted(set(self._faulted_rows) | set(noticed))
+            TF = self._local_screen(t, EF, TF, dyn)
         if self._faulted_rows:
             EI, PR, PH, uo = self._accommodate(E, UN)
         else:
             EI, PR, PH, uo = self.EI, self.PR, self.PH, UN
 
         # (22): the consensus, a left fold over the neighbours, then the own block.
-        if width:
-            tot = Yg[:, 0]
-            if self._uniform:
-                for s in range(1, width):
-                    tot = tot + Yg[:, s]
-                R = tot - self._deg_scalar * Y
-            else:
-                for s in range(1, width):
-                    tot = np.where(self._valid_cols[s], tot + Yg[:, s], tot)
-                R = tot - self._deg * Y
-        else:
-            R = np.zeros_like(Y)
+        R = self._consensus(Y, Yg)
         R.reshape(-1, d)[::diag] += xg - XH.reshape(-1, d)[::diag]
 
-        # The screens: (24), silence, a resize due.
-        if t >= self._mu_until:
-            self._screen_thresholds(t)
-        if self._mu_live:
-            # ||r_k||^2 >= mu_k^2 needs some component with r_c^2 >= mu_k^2 / dim.
-            over = np.greater_equal(R * R, self._mu2lo)
-            if True in over.reshape(-1).tolist():
-                dyn.extend(np.flatnonzero(over.any(axis=(1, 2))).tolist())
-        if self._sil_any and t >= self._sil_next:
-            # A batched robot's heartbeats only grow (the maximum of its own and what it
-            # hears), so its oldest one tells when the next silence could start.
-            oldest = (Hn if self._gmask2 is None
-                      else np.where(self._gmask2, Hn, math.inf)).min(axis=1)
-            limit = t - self._sil + _SILENCE_MARGIN
-            late = np.flatnonzero(oldest < limit).tolist()
-            if late:
-                dyn.extend(late)
-                self._sil_next = t + dt
-            else:
-                self._sil_next = float(oldest.min()) + self._sil - _SILENCE_MARGIN
-        if t + dt + 1e-6 >= self._pend_min:
-            dyn.extend(np.flatnonzero(self.group & (self._pend <= t + dt + 1e-6)).tolist())
+        self._screens(t, R, Hn, Hg, dyn)
 
         Yn = Y + self._kodt * R
         Un = self.U + dt * UH
@@ -964,6 +902,104 @@ class TeamBatch:
         self._transmit(new, k + 1, t + dt)
         if regroup:
             self._regroup()
+
+    def _receive(self, k: int, rec: _Step, dyn: list[int]
+                 ) -> tuple[FloatArray | None, FloatArray | None]:
+        """What the neighbours sent, all slots at once: step k's estimates (ideal links), or
+        the newest each netem link delivered, as (m, width, m, d) and (m, width, m) arrays
+        (None: no robot has heard from a neighbour yet); new versions checked."""
+        width = self._width
+        if self._lossy:
+            Y, H = rec.y, rec.h
+            for ln in self.links:
+                if ln.ideal and k >= ln.from_step:
+                    r = rec.index.get(ln.src)
+                    if r is not None and ln.src not in rec.objs:
+                        self._ry[ln.index] = Y[r]
+                        self._rh[ln.index] = H[r]
+                        self._rv[ln.index] = rec.ver[r]
+                    else:
+                        ln.cur = rec
+                        self._load_link(ln)
+            if not width:
+                return None, None
+            self._check(self._rv.take(self._lidx), dyn)
+            return self._ry.take(self._lidx, 0), self._rh.take(self._lidx, 0)
+        if not width:
+            return None, None
+        if rec.ver is not self._ver_seen or self._recheck:
+            self._check(rec.ver.take(self._nidx), dyn)
+            self._ver_seen = rec.ver
+        return rec.y.take(self._nidx, 0), rec.h.take(self._nidx, 0)
+
+    def _local_screen(self, t: float, EF: FloatArray, TF: FloatArray,
+                      dyn: list[int]) -> FloatArray:
+        """The local fault test of the unnoticed rows on the screen: rows clear of it by the
+        Brain's margin are decided here (t_fault set: TF, a new array), rows too close to
+        call go to their Brains."""
+        # |e_f|^2 >= lt^2 (1 - 2 screen) needs some e_c^2 >= that / dim: then the sum.
+        near = np.greater_equal(EF * EF, self._lf_lo)
+        if True not in near.reshape(-1).tolist():
+            return TF
+        noticed = []
+        for r in np.flatnonzero(near.any(axis=1)).tolist():
+            ef2 = 0.0
+            for v in EF[r].tolist():
+                ef2 += v * v  # the Brain's own sum (Brain._local_fault)
+            if ef2 > self._lf_hi:
+                noticed.append(r)  # (18) from now on, as the Brain would
+            elif ef2 >= self._lf_lo_sum:
+                dyn.append(r)  # too close to call here: the Brain's own test
+        if noticed:
+            TF = TF.copy()
+            TF[noticed] = t
+            self._flags_changed = True
+            self._faulted_rows = sorted(set(self._faulted_rows) | set(noticed))
+        return TF
+
+    def _consensus(self, Y: FloatArray, Yg: FloatArray | None) -> FloatArray:
+        """(22) without the own block: a left fold over the neighbours' estimates in id
+        order, then ``- |N_i| ^i y_hat`` (Brain._consensus's operations, in its order)."""
+        if Yg is None:
+            return np.zeros_like(Y)
+        width = self._width
+        tot = Yg[:, 0]
+        if self._uniform:
+            for s in range(1, width):
+                tot = tot + Yg[:, s]
+            out: FloatArray = tot - self._deg_scalar * Y
+            return out
+        for s in range(1, width):
+            tot = np.where(self._valid_cols[s], tot + Yg[:, s], tot)
+        out = tot - self._deg * Y
+        return out
+
+    def _screens(self, t: float, R: FloatArray, Hn: FloatArray, Hg: FloatArray | None,
+                 dyn: list[int]) -> None:
+        """The rows whose Brains must step at t onto ``dyn``: a residual near its threshold
+        (24), a member close to silence, a resize due."""
+        dt = self.dt
+        if t >= self._mu_until:
+            self._screen_thresholds(t)
+        if self._mu_live:
+            # ||r_k||^2 >= mu_k^2 needs some component with r_c^2 >= mu_k^2 / dim.
+            over = np.greater_equal(R * R, self._mu2lo)
+            if True in over.reshape(-1).tolist():
+                dyn.extend(np.flatnonzero(over.any(axis=(1, 2))).tolist())
+        if self._sil_any and t >= self._sil_next:
+            # A batched robot's heartbeats only grow (the maximum of its own and what it
+            # hears), so its oldest one tells when the next silence could start.
+            oldest = (Hn if self._gmask2 is None
+                      else np.where(self._gmask2, Hn, math.inf)).min(axis=1)
+            limit = t - self._sil + _SILENCE_MARGIN
+            late = np.flatnonzero(oldest < limit).tolist()
+            if late:
+                dyn.extend(late)
+                self._sil_next = t + dt
+            else:
+                self._sil_next = float(oldest.min()) + self._sil - _SILENCE_MARGIN
+        if t + dt + 1e-6 >= self._pend_min:
+            dyn.extend(np.flatnonzero(self.group & (self._pend <= t + dt + 1e-6)).tolist())
 
     def _accommodate(self, E: FloatArray, UN: FloatArray
                      ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:

@@ -53,7 +53,9 @@ class Recorder:
     On the batch path the callback sees every Brain's decision state, its ``members``,
     ``y_hat``, ``U``, ``last_residual``, ``phi_hat`` and ``t_fault`` as of the step; the
     rest of a Brain's arithmetic state (``heard``, ``z``, ``links``) is written back at the
-    end of each advance. It must not change the brains (do that between advances).
+    end of each advance. It must not change the brains' arithmetic state; a decision it
+    makes through a Brain's methods (``force_isolation``, ``drop``, ``expect``) is seen
+    (:meth:`TeamBatch.decisions`) and the batch reads the Brains again.
     """
 
     callback: Callable[[float, dict[int, Brain]], None]
@@ -277,7 +279,10 @@ class InProcessRun:
                 if recorder is not None and k % recorder.every == 0:
                     if sink is None:
                         batch.sync(light=True)
+                    before = batch.decisions()
                     recorder.callback(t, brains)
+                    if batch.decisions() != before:
+                        batch.refresh()  # the callback changed a Brain's decisions
                 if progress is not None and k % tick == 0:
                     progress(t)
                 self.k = k + 1
