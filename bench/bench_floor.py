@@ -432,9 +432,36 @@ def main() -> int:
                            else _team(n, ticks, args.hz, "wire" in kind, True,
                                       "direct" in kind, core="core" in kind))
                     show({"robots": n, "round": rnd, "kind": kind, **row})
+    ratios = _ratios(out)
     if args.json:
-        print(json.dumps(out))
+        print(json.dumps({"rows": out, "ratios": ratios}))
+        return 0
+    for r in ratios:
+        print(f"{r['robots']:>3} robots  round {r['round']}  {r['what']}: {r['ratio']:.3f}"
+              f"{r['aim']}", flush=True)
     return 0
+
+
+def _ratios(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The real team against its core floor, per size and round, from one run's rows: in
+    lockstep the real-time factors (issue 21's aim: 0.85 or more), in real time the robot
+    CPU per tick (core over real: 1 would be the floor)."""
+    out: list[dict[str, Any]] = []
+    keys = sorted({(r["robots"], r["round"]) for r in rows})
+    for n, rnd in keys:
+        got = {r["kind"]: r for r in rows if r["robots"] == n and r["round"] == rnd
+               and not r.get("stalled")}
+        real, core = got.get("lockstep robots"), got.get("lockstep core")
+        if real and core and "rtf" in real and "rtf" in core:
+            out.append({"robots": n, "round": rnd, "what": "lockstep: real team / core floor "
+                        "(real-time factors)", "ratio": real["rtf"] / core["rtf"],
+                        "aim": "  (aim: 0.85 or more)"})
+        real, core = got.get("robots"), got.get("core")
+        if real and core and real.get("robot_cpu_us") and core.get("robot_cpu_us"):
+            out.append({"robots": n, "round": rnd, "what": "realtime: core floor / real "
+                        "robot (CPU per tick)", "ratio": core["robot_cpu_us"] /
+                        real["robot_cpu_us"], "aim": ""})
+    return out
 
 
 if __name__ == "__main__":
