@@ -234,11 +234,12 @@ def test_a_recorder_that_decides_is_seen_by_the_batch() -> None:
 
 
 @pytest.mark.timeout(240)
-def test_a_recording_on_the_batch_is_the_references() -> None:
+@pytest.mark.parametrize("case", ["experiment", "simulation"])
+def test_a_recording_on_the_batch_is_the_references(case: str) -> None:
     """``--record`` on the batch: every recorded array (measurements, inputs, phi_hat,
-    residuals, x_hat, the inbox steps), the link samples and the decisions are the
-    reference's recording, byte for byte."""
-    case = "experiment"
+    residuals, x_hat, the inbox steps), t_fault, the link samples and the decisions are
+    the reference's recording, byte for byte: from the batch's arrays while every robot is
+    in them, from the brains after (a resize), and with local faults noticed (simulation)."""
     th = _thresholds(case)
     sc = _scenario(*CASES[case])
     recs = {}
@@ -248,7 +249,12 @@ def test_a_recording_on_the_batch_is_the_references() -> None:
         recs[reference] = from_inprocess(sc, res, trace, th)
         assert res.engine["path"] == ("reference" if reference else "batch")
     batch, ref = recs[False], recs[True]
-    assert ref.isolations and ref.resizes
+    if case == "experiment":
+        assert ref.isolations and ref.resizes
+    else:
+        assert {i for i, tr in ref.robots.items() if tr.t_fault is not None} >= {2, 4}
+    assert {i: tr.t_fault for i, tr in batch.robots.items()} == {
+        i: tr.t_fault for i, tr in ref.robots.items()}
     assert bytes(_arrays(batch)) == bytes(_arrays(ref))
     assert batch.link_samples == ref.link_samples
     assert (batch.isolations, batch.resizes, batch.brain_notes, batch.team_members) == (

@@ -705,6 +705,7 @@ class TeamBatch:
         # Rows that noticed a local fault: (17)-(18) run for them (batched ones only: the
         # Brains do it for the others).
         self._faulted_rows = np.flatnonzero(group & ~np.isnan(self.TF)).tolist()
+        self._whole = self._full and bool(group.all())
         self._mu_until = -math.inf  # the residual screen's thresholds, remade at the next step
 
     def _screen_thresholds(self, t: float) -> None:
@@ -802,6 +803,14 @@ class TeamBatch:
                 b.t_fault = None if math.isnan(tf) else tf
             else:
                 self._push(r)
+
+    def team_arrays(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None:
+        """Every brain's phi_hat, residuals, y_hat and U after the step, as the batch's
+        arrays (id order), when every robot holds every member and is in the group (what
+        RunTrace.team_step reads, without writing them into the brains); None otherwise."""
+        if not self._whole:
+            return None
+        return self.PH, self.R, self._rec.y, self.U
 
     def phi_hat(self, robot: int) -> FloatArray:
         r = self.index.get(robot)
@@ -953,6 +962,8 @@ class TeamBatch:
         if noticed:
             TF = TF.copy()
             TF[noticed] = t
+            for r in noticed:  # what its Brain holds from now on (readers watch it)
+                self.by_id[self.members[r]].t_fault = t
             self._flags_changed = True
             self._faulted_rows = sorted(set(self._faulted_rows) | set(noticed))
         return TF

@@ -266,9 +266,12 @@ class InProcessRun:
                     xm = plant.measure(t)
                 batch.step(k, t, xm, u, isolations, resizes, notes)
                 plant.step(t, dt, u)
+                team = None
                 if sink is not None:
-                    batch.sync(light=True)
-                    sink.team_step(k, xm, u, plant.phi)
+                    team = batch.team_arrays()
+                    if team is None:
+                        batch.sync(light=True)
+                    sink.team_step(k, xm, u, plant.phi, team)
                     if k % sample_links == 0:
                         sink.link_rows(t, batch.counter_rows())
                 for r in comp:
@@ -277,7 +280,7 @@ class InProcessRun:
                 if record_truth:
                     xs[k + 1] = plant.x
                 if recorder is not None and k % recorder.every == 0:
-                    if sink is None:
+                    if sink is None or team is not None:
                         batch.sync(light=True)
                     before = batch.decisions()
                     recorder.callback(t, brains)

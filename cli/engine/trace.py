@@ -319,10 +319,16 @@ class RunTrace:
                                                     strict=True) if tr.t_fault is None]
         self._watched = [b for _tr, b in self._unnoticed]
 
-    def team_step(self, k: int, x_m: FloatArray, u: FloatArray, phi: FloatArray) -> None:
+    def team_step(self, k: int, x_m: FloatArray, u: FloatArray, phi: FloatArray,
+                  team: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None,
+                  ) -> None:
         """After step ``k`` (t = k dt) of every robot and of the plant: ``x_m`` the
         measurements the robots were stepped on, ``u`` their inputs, ``phi`` the plant's
-        fault (rows in ``ids`` order)."""
+        fault (rows in ``ids`` order). ``team`` (the in-process batch, when every robot
+        holds every member and is in its arrays): every brain's phi_hat, residuals, y_hat
+        and U as (N, n), (N, N, n), (N, N, n), (N, N, n) arrays in id order, the very values
+        the brains hold, so the row is made from 5 buffers instead of 2 N + 3 and nothing
+        needs writing back into the brains."""
         brains = self._brains
         members = [b.members for b in brains]  # (cheaper than a map of an attrgetter)
         if members != self._members:  # a tuple equals itself at once: cheap while unchanged
@@ -337,7 +343,8 @@ class RunTrace:
         # non-contiguous array a BufferError: never a silently wrong row.
         o = k * self._stride
         self._bytes[o:o + self._nbytes] = _JOIN(
-            [x_m, u, phi, *map(_PHI_HAT, brains), *map(_RESIDUAL, brains)])
+            [x_m, u, phi, *map(_PHI_HAT, brains), *map(_RESIDUAL, brains)] if team is None
+            else [x_m, u, phi, team[0], team[1]])
         # t_fault: the first local fault each robot noticed (a plain loop over the robots
         # that have not: 1,300 instructions, against 4,000 for a map and a list compare).
         for b in self._watched:
@@ -354,8 +361,11 @@ class RunTrace:
             self._widths.append((k, tuple(len(d) for d in self._inboxes)))
         if k % self.every == 0:  # x_hat = y_hat + U, and U is updated in place: sum it now
             row = self._xh[k // self.every, : self._rows]
-            np.concatenate([b.y_hat for b in brains], out=row)
-            row += np.concatenate([b.U for b in brains])
+            if team is None:
+                np.concatenate([b.y_hat for b in brains], out=row)
+                row += np.concatenate([b.U for b in brains])
+            else:
+                np.add(team[2].reshape(row.shape), team[3].reshape(row.shape), out=row)
         self._k1 = k + 1
 
     def _noticed(self) -> None:
