@@ -7,7 +7,8 @@ stop fault, and again with healing and with ``--net delay=50ms,loss=10%``) and t
 drill of tests/test_brain_rejoin.py, and hashes every brain's per-step outputs (u, y_hat,
 U, z, phi_hat, residuals, thresholds, the published estimate with its verdicts,
 heartbeats and links, the decisions and their times) and each run's summary JSON (less the
-wall-clock fields). A change that only removes Python overhead must print the same hashes.
+wall-clock fields, and the fields listed in ``_ADDED``). A change that only removes Python
+overhead must print the same hashes.
 Thresholds (one set per run, by label) are saved to ``--thresholds`` on the first run
 (delete the file to start afresh) and reused, so a change to the
 calibration fingerprint's files does not recalibrate (``--fresh`` recalibrates and hashes
@@ -65,6 +66,11 @@ RUNS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 
 _WALL = ("wall_s", "rtf")
+# Summary fields added after these hashes were first taken (issue 20: the plant model, the
+# team's message loss, the radio's drop counter): left out, so the hash of the same outputs
+# stays comparable across the change. Everything else of the summary is hashed.
+_ADDED = ("plant", "messages")
+_ADDED_LINK = ("dropped_radio",)
 
 
 def _scenario(name: str, over: dict[str, Any]) -> Scenario:
@@ -130,8 +136,11 @@ def _thresholds(sc: Scenario, key: str, store: dict[str, Any], fresh: bool) -> d
 
 def _summary_hash(sc: Scenario, run: InProcessRun) -> str:
     s = summarise(sc, run.result())
-    for k in _WALL:
+    for k in (*_WALL, *_ADDED):
         s.pop(k, None)
+    for counters in s.get("links", {}).values():
+        for k in _ADDED_LINK:
+            counters.pop(k, None)
     return hashlib.sha256(json.dumps(s, sort_keys=True, default=repr).encode()).hexdigest()[:16]
 
 

@@ -9,6 +9,8 @@ TOML::
     [[network.links]]
     link = "1-2"         # both directions; "1>2" one direction; "*>3" every link into 3
     down = true
+    [network.radio]      # a radio whose loss follows the distance (fdir.netem.radio)
+    range = 2.5          # m: 50 % packet error rate here (then exponent, width, shadowing)
 
 A selector must name robots of the team and, with two ids, an edge of the topology (only
 edges carry y_hat, so a setting on a non-edge would change nothing): ``pair:1-3`` says the
@@ -36,6 +38,7 @@ from typing import Any
 
 from fdir.netem.errors import NetSpecError
 from fdir.netem.links import IDEAL, LinkSettings
+from fdir.netem.radio import RadioConfig
 from pydantic import BaseModel, ConfigDict, ValidationError, field_validator
 
 _SELECTOR = re.compile(r"^\s*(?:(pair)\s*:\s*)?(\d+|\*)\s*([->])\s*(\d+|\*)\s*$",
@@ -140,7 +143,8 @@ class LinkOverride(LinkSettings):
 
 
 class NetworkConfig(BaseModel):
-    """Per-link impairments: a default for every link, then overrides in order.
+    """Per-link impairments: a default for every link, then overrides in order; and the
+    radio under them all (``radio``: None, no radio; its losses add to every link's).
 
     ``NetworkConfig()`` is an ideal network.
     """
@@ -149,6 +153,7 @@ class NetworkConfig(BaseModel):
 
     default: LinkSettings = IDEAL
     links: tuple[LinkOverride, ...] = ()
+    radio: RadioConfig | None = None
 
     def settings_for(self, src: int, dst: int) -> LinkSettings:
         """The effective settings of link ``src -> dst``."""
@@ -160,7 +165,7 @@ class NetworkConfig(BaseModel):
 
     @property
     def is_ideal(self) -> bool:
-        return self.default.is_ideal and all(
+        return self.radio is None and self.default.is_ideal and all(
             self.default.model_copy(update=o.changes).is_ideal for o in self.links
         )
 
@@ -174,7 +179,8 @@ class NetworkConfig(BaseModel):
         """A new config with ``changes`` (validated setting values) applied.
 
         ``link=None``: every link, the given fields replace the same fields of every override;
-        ``replace=True`` first forgets all settings (of those links) for an ideal link.
+        ``replace=True`` first forgets all settings (of those links) for an ideal link. The
+        radio is the robots' physics, not a setting: it stays.
         """
         try:
             LinkSettings(**changes)
@@ -182,19 +188,21 @@ class NetworkConfig(BaseModel):
             raise NetSpecError(_describe(exc)) from None
         if link is None:
             if replace:
-                return NetworkConfig(default=LinkSettings(**changes))
+                return NetworkConfig(default=LinkSettings(**changes), radio=self.radio)
             kept = []
             for o in self.links:
                 rest = {k: v for k, v in o.changes.items() if k not in changes}
                 if rest:
                     kept.append(LinkOverride(link=o.link, **rest))
             return NetworkConfig(
-                default=self.default.model_copy(update=dict(changes)), links=tuple(kept)
+                default=self.default.model_copy(update=dict(changes)), links=tuple(kept),
+                radio=self.radio,
             )
         parse_selector(link)
         full = LinkSettings(**changes).model_dump() if replace else dict(changes)
         return NetworkConfig(
-            default=self.default, links=(*self.links, LinkOverride(link=link, **full))
+            default=self.default, links=(*self.links, LinkOverride(link=link, **full)),
+            radio=self.radio,
         )
 
 

@@ -12,6 +12,13 @@ Per link it counts (see :class:`LinkStats`) what the sender sent (from its seque
 what arrived at the emulator, what the emulation did with it, and separately the sequence
 gaps: messages the transport itself lost, which are never counted as emulated drops.
 
+Each link is a :class:`~fdir.netem.links.LinkModel` (the seam): a
+:class:`~fdir.netem.links.NetemLink`, or with a ``[network.radio]`` a
+:class:`~fdir.netem.radio.RadioLink`, which asks the radio, as each copy leaves the link,
+whether it is received at the robots' current true positions (``radio.positions``, handed to
+the emulator by the process, from the plant; never seen by a brain). Radio losses count in
+``dropped`` (and ``dropped_radio``).
+
 Lockstep: the receiver of step ``k`` waits until :meth:`EmulatedTransport.has_step` says every
 neighbour's raw step-``k`` message has arrived (whatever the emulation then does to it), then
 runs its clock to ``t_k``; with ``clock="stamp"`` the delivery time depends only on
@@ -32,7 +39,8 @@ from fdir.netem import keys
 from fdir.netem.clock import Clock, quantise
 from fdir.netem.config import NetworkConfig
 from fdir.netem.errors import NetSpecError, TransportClosedError
-from fdir.netem.links import LinkModel, LinkSettings, link_rng
+from fdir.netem.links import LinkModel, LinkSettings, NetemLink, link_rng
+from fdir.netem.radio import RadioChannel, RadioLink, radio_rng
 from fdir.netem.transport import (
     Callback,
     LivelinessCallback,
@@ -62,7 +70,8 @@ class LinkStats(BaseModel):
 
     ``sent``: from the sender's sequence numbers (highest seen - first seen + 1);
     ``arrived``: reached the emulator; ``seq_gaps``: sent but never arrived (the transport's
-    own losses); ``dropped``: dropped by emulation (``dropped_down`` of them: link down);
+    own losses); ``dropped``: dropped by emulation (``dropped_down`` of them: link down;
+    ``dropped_radio``: lost by the radio as they left the link);
     ``duplicated``/``reordered``: emulation decisions; ``out_of_order``: delivered after a
     message with a higher seq; ``in_flight``: scheduled, not yet delivered.
     """
@@ -74,6 +83,7 @@ class LinkStats(BaseModel):
     delivered: int = 0
     dropped: int = 0
     dropped_down: int = 0
+    dropped_radio: int = 0
     duplicated: int = 0
     reordered: int = 0
     out_of_order: int = 0
@@ -96,6 +106,7 @@ class _Link:
     delivered: int = 0
     dropped: int = 0
     dropped_down: int = 0
+    dropped_radio: int = 0
     duplicated: int = 0
     reordered: int = 0
     out_of_order: int = 0
@@ -108,7 +119,7 @@ class _Link:
         """:meth:`stats` as a plain tuple, in :class:`LinkStats`' field order."""
         sent = 0 if self.first_seq is None else self.max_seq - self.first_seq + 1
         return (sent, self.arrived, self.delivered, self.dropped, self.dropped_down,
-                self.duplicated, self.reordered, self.out_of_order, max(0, sent - self.arrived),
+                self.dropped_radio, self.duplicated, self.reordered, self.out_of_order, max(0, sent - self.arrived),
                 self.in_flight)
 
     def stats(self) -> LinkStats:
@@ -151,7 +162,10 @@ class EmulatedTransport:
     after the computed time. ``seed``: with (src, dst), the seed of each link's generator.
     ``listen_commands``: apply NetCommands arriving on ``fdir/<team>/net/cmd``.
     ``poll`` (with ``sources``): the sources' y_hat wait in mailboxes until :meth:`pump`
-    (no callback per arrival; a realtime robot pumps once per tick).
+    (no callback per arrival; a realtime robot pumps once per tick). ``radio``: the radio
+    channel the links go through (several emulators of one process may share one); by
+    default one of its own when ``config.radio`` is set (its ``positions`` are then fed by
+    the owner, see :attr:`radio`).
     """
 
     def __init__(
@@ -169,6 +183,7 @@ class EmulatedTransport:
         size_of: Callable[[Message], int] | None = None,
         sources: Iterable[int] | None = None,
         poll: bool = False,
+        radio: RadioChannel | None = None,
     ) -> None:
         if quantum is not None and not quantum > 0:
             raise ValueError(f"quantum = {quantum!r}: must be > 0")
@@ -178,6 +193,9 @@ class EmulatedTransport:
         self._scheduler = scheduler
         self._config = config or NetworkConfig()
         self._seed = seed
+        if radio is None and self._config.radio is not None:
+            radio = RadioChannel(self._config.radio, seed)
+        self.radio = radio
         self._quantum = quantum
         self._use_stamp = clock == "stamp"
         self._size_of = size_of or (lambda m: len(encode(m)))
@@ -343,10 +361,12 @@ class EmulatedTransport:
     def _link(self, src: int) -> _Link:
         link = self._links.get(src)
         if link is None:
-            settings = self._config.settings_for(src, self.robot)
-            link = _Link(src, self.robot, LinkModel(settings, link_rng(self._seed, src,
-                                                                       self.robot)),
-                         ideal=settings.is_ideal)
+            dst = self.robot
+            netem = NetemLink(self._config.settings_for(src, dst), link_rng(self._seed, src, dst))
+            model: LinkModel = netem
+            if self.radio is not None:
+                model = RadioLink(netem, self.radio, src, dst, radio_rng(self._seed, src, dst))
+            link = _Link(src, dst, model, ideal=model.is_ideal)
             self._links[src] = link
         return link
 
@@ -440,6 +460,10 @@ class EmulatedTransport:
             return
         with self._lock:
             link.in_flight -= scheduled
+            if link.model.exit_stage and not link.model.arrives(self._scheduler.now()):
+                link.dropped += 1
+                link.dropped_radio += 1
+                return
             link.delivered += 1
             if msg.seq < link.max_delivered_seq:
                 link.out_of_order += 1
@@ -484,7 +508,7 @@ class EmulatedTransport:
             self._config = config
             for link in self._links.values():
                 link.model.settings = config.settings_for(link.src, link.dst)
-                link.ideal = link.model.settings.is_ideal
+                link.ideal = link.model.is_ideal
 
     def _on_command(self, _key: str, msg: Message) -> None:
         if not isinstance(msg, NetCommand):
@@ -514,6 +538,18 @@ class EmulatedTransport:
 
     def settings_for(self, src: int) -> LinkSettings:
         return self._config.settings_for(src, self.robot)
+
+    def link_states(self) -> dict[str, dict[str, float]]:
+        """What each link that has seen traffic is like now, ``"j>i"`` -> its model's
+        state (the radio: ``distance`` in m, ``loss`` the PER at the current positions)."""
+        with self._lock:
+            links = list(self._links.values())
+        out = {}
+        for k in links:
+            st = k.model.state()
+            if st:
+                out[f"{k.src}>{k.dst}"] = st
+        return out
 
     def arrived_step(self, src: int) -> int:
         """The highest step of a raw y_hat from ``src`` that reached the emulator (-1: none)."""

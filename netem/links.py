@@ -1,6 +1,12 @@
 """Pure models of one directed link's impairments, with ``tc netem`` semantics.
 
-A :class:`LinkModel` decides, for each message offered to it at time ``t``, the times at which
+The link-model seam: :class:`LinkModel` is what the emulator (fdir.netem.emulator) asks about
+every message on a link: at entry, when its copies come out (``transmit``); at exit, whether
+a copy that comes out is received (``arrives``). Two implementations: :class:`NetemLink`
+here (every stage at entry, ``arrives`` always true) and fdir.netem.radio.RadioLink (a
+NetemLink, then a radio whose losses follow the distance between the robots).
+
+A :class:`NetemLink` decides, for each message offered to it at time ``t``, the times at which
 copies of it come out of the link (none: lost; two: duplicated). It owns its random generator,
 seeded from ``(seed, src, dst)`` by :func:`link_rng`, so one link's decisions never depend on
 another link's traffic or on the order links are evaluated in. Every message consumes exactly
@@ -16,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated, Literal, Protocol
 
 import numpy as np
 from fdir.netem.units import parse_duration, parse_fraction, parse_rate
@@ -94,8 +100,40 @@ def _normal(u1: float, u2: float) -> float:
     return math.sqrt(-2.0 * math.log(1.0 - u1)) * math.cos(2.0 * math.pi * u2)
 
 
-class LinkModel:
+class LinkModel(Protocol):
+    """One directed link, as the emulator sees it (the seam; see the module docstring).
+
+    ``settings``: its netem settings (the emulator replaces them on ``fdir net``);
+    ``is_ideal``: every message leaves at once, exactly once, received (no draws: the
+    emulator's fast path); ``exit_stage``: ``arrives`` must be asked for every copy.
+    """
+
+    settings: LinkSettings
+
+    @property
+    def is_ideal(self) -> bool: ...
+
+    @property
+    def exit_stage(self) -> bool: ...
+
+    def transmit(self, t: float, size: int) -> Decision:
+        """Offer a message of ``size`` bytes at ``t``: the exit times of its copies."""
+        ...
+
+    def arrives(self, t: float) -> bool:
+        """Whether a copy leaving the link at ``t`` is received (asked only when
+        ``exit_stage``)."""
+        ...
+
+    def state(self) -> dict[str, float]:
+        """What the link is like now, for ``fdir status`` (the radio: distance, loss)."""
+        ...
+
+
+class NetemLink:
     """One directed link: settings (replaceable while running), generator, GE and queue state."""
+
+    exit_stage = False
 
     def __init__(self, settings: LinkSettings, rng: np.random.Generator) -> None:
         self.settings = settings
@@ -143,3 +181,13 @@ class LinkModel:
             reordered = reordered or skipped
             times.append(start + d)
         return Decision(tuple(times), duplicated=copies == 2, reordered=reordered)
+
+    @property
+    def is_ideal(self) -> bool:
+        return self.settings.is_ideal
+
+    def arrives(self, t: float) -> bool:
+        return True
+
+    def state(self) -> dict[str, float]:
+        return {}

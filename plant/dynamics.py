@@ -4,13 +4,22 @@
                                       x_{k+1} = x_k + dt v_k,  v_k = u_k + phi_k
     (3)  x_{i,m} = x_i + eta_i        eta_i ~ Normal(0, sigma) per component, uncorrelated
 
+That is the default body, the :class:`~fdir.plant.models.Integrator`; the body is a
+:class:`~fdir.plant.models.PlantModel` (the seam: fdir.plant.models also has the
+:class:`~fdir.plant.models.Unicycle`, whose output x_i is a point ahead of its axle). The
+plant itself is the same for every body: it turns the commanded input into the velocity v_i
+the body is driven with, and the body moves (``advance``) and reports the velocity it really
+had, so phi_i = v_real - u_i.
+
 Only the plant knows x; robots see ``measure``. The fault formulas are in plant/faults.py.
 Optional actuator saturation: the commanded input is first clipped to
 ||u_i|| <= speed_limit, then the faults act on it (so phi_i = v_i - u_i includes the clipping,
-and an additive fault larger than the limit can no longer be cancelled by the input).
+and an additive fault larger than the limit can no longer be cancelled by the input). Wheel
+faults (a wheeled body only) act inside the body, on its wheel speeds.
 
 Randomness: exactly one ``rng.standard_normal((N, n))`` draw per ``measure`` call, whatever
-faults exist, so runs with one seed are identical and adding a fault does not shift the noise.
+faults exist, so runs with one seed are identical and adding a fault does not shift the noise
+(a body with ``sense_width`` w > 0, the unicycle's heading, draws (N, n + w) instead).
 """
 
 from __future__ import annotations
@@ -20,7 +29,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from fdir.plant.faults import FaultError, FaultKind, FaultSpec, check_fault
+from fdir.plant.faults import WHEEL_KINDS, FaultError, FaultKind, FaultSpec, check_fault
+from fdir.plant.models import WHEELS, Integrator, PlantModel, PlantModelError, WheelFaults
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
@@ -52,9 +62,11 @@ class Plant:
     """N robots of dimension n following (1), measured through (3).
 
     ``ids`` are the robot ids (rows of every array are in this order); ``x0`` the initial
-    states (N, n); ``noise_sigma`` the std of eta per component; ``rng`` the Generator all
+    outputs (N, n); ``noise_sigma`` the std of eta per component; ``rng`` the Generator all
     noise comes from; ``faults`` the scheduled faults; ``speed_limit`` the actuator saturation
-    (None: none). Everything is validated here; errors name the bad argument.
+    (None: none); ``model`` the body (default: the integrator (1) of dimension n);
+    ``heading0`` the start headings of a body that has one. Everything is validated here;
+    errors name the bad argument.
     """
 
     def __init__(
@@ -65,6 +77,8 @@ class Plant:
         rng: np.random.Generator,
         faults: Sequence[FaultSpec] = (),
         speed_limit: float | None = None,
+        model: PlantModel | None = None,
+        heading0: ArrayLike | None = None,
     ) -> None:
         ids = tuple(ids)
         if not ids:
@@ -96,11 +110,27 @@ class Plant:
             isinstance(speed_limit, int | float) and math.isfinite(speed_limit) and speed_limit > 0
         ):
             raise PlantError(f"speed_limit = {speed_limit!r} must be a finite number > 0 or None")
+        if model is None:
+            model = Integrator(x.shape[1])
+        if not isinstance(model, PlantModel):
+            raise PlantError(f"model must be a PlantModel, got {type(model).__name__}")
+        if model.dim != x.shape[1]:
+            raise PlantError(f"x0 has n = {x.shape[1]} columns: the {model.name} model "
+                             f"needs n = {model.dim}")
+        try:
+            state = model.initial_state(
+                x, None if heading0 is None else np.asarray(heading0, dtype=np.float64))
+        except PlantModelError as exc:
+            raise PlantError(str(exc)) from None
 
         self._ids = tuple(int(r) for r in ids)
         self._row = {r: k for k, r in enumerate(self._ids)}
         self._shape: tuple[int, int] = (x.shape[0], x.shape[1])
-        self._x: FloatArray = x
+        self._model = model
+        self._plain = isinstance(model, Integrator)  # the state is the output: no copy, no h
+        self._s: FloatArray = state
+        self._sensed: FloatArray | None = None  # the body's own measurement errors (sense)
+        self._wheels: WheelFaults | None = None
         self._phi: FloatArray = np.zeros(self._shape)
         self._u_last: FloatArray = np.zeros(self._shape)  # last (clipped) command, for stuck
         self._sigma = float(noise_sigma)
@@ -134,8 +164,23 @@ class Plant:
 
     @property
     def x(self) -> FloatArray:
-        """A copy of the true states (N, n)."""
-        return self._x.copy()
+        """A copy of the true outputs (N, n): the points the robots measure and steer."""
+        y = self._model.output(self._s)
+        return y.copy() if y is self._s else y
+
+    @property
+    def model(self) -> PlantModel:
+        return self._model
+
+    @property
+    def state(self) -> FloatArray:
+        """A copy of the body states (N, model.n_states) (the integrator's: ``x``)."""
+        return self._s.copy()
+
+    @property
+    def heading(self) -> FloatArray | None:
+        """Each robot's true heading (rad), None for a body without one."""
+        return self._model.heading(self._s)
 
     @property
     def phi(self) -> FloatArray:
@@ -171,6 +216,10 @@ class Plant:
         holds the input of the last step taken.
         """
         check_fault(fault, self.dim)
+        if fault.kind in WHEEL_KINDS and not self._model.wheeled:
+            raise FaultError(f"fault {fault.label}: {fault.kind.value} acts on a wheel, and "
+                             f"the {self._model.name} plant has none ([plant] model = "
+                             "'unicycle' has)")
         if fault.robot not in self._row:
             raise FaultError(
                 f"fault {fault.label}: robot = {fault.robot} is not in the plant {list(self._ids)}"
@@ -218,6 +267,7 @@ class Plant:
     def _refresh(self, t: float) -> None:
         motion: list[_Active] = []
         sensor: list[_Active] = []
+        wheel: list[_Active] = []
         lo, hi = -math.inf, math.inf
         for a in self._faults:
             for edge in (a.t_start, a.t_end):
@@ -226,17 +276,47 @@ class Plant:
                 else:
                     hi = min(hi, edge)
             if a.t_start <= t < a.t_end:
-                (sensor if a.spec.kind is FaultKind.SENSOR_BIAS else motion).append(a)
+                kind = a.spec.kind
+                (sensor if kind is FaultKind.SENSOR_BIAS else
+                 wheel if kind in WHEEL_KINDS else motion).append(a)
         self._motion, self._sensor = motion, sensor
+        self._wheels = self._wheel_faults(wheel) if wheel else None
         self._valid_from, self._valid_until = lo, hi
+
+    def _wheel_faults(self, active: list[_Active]) -> WheelFaults:
+        """The active wheel faults, composed in start order on each wheel's speed w:
+        stop w <- 0 (for good), gain w <- (1 - a) w, bias w <- w + b."""
+        wf = WheelFaults.none(self._shape[0])
+        for a in active:
+            spec = a.spec
+            assert spec.wheel is not None
+            r, c = a.row, WHEELS[spec.wheel]
+            if spec.kind is FaultKind.WHEEL_STOP:
+                wf.stopped[r, c] = True
+            elif spec.kind is FaultKind.WHEEL_GAIN:
+                assert spec.gain is not None
+                wf.gain[r, c] *= 1.0 - spec.gain
+                wf.bias[r, c] *= 1.0 - spec.gain
+            else:
+                assert a.value is not None
+                wf.bias[r, c] += a.value[0]
+        return wf
 
     # ---- (1) and (3) -------------------------------------------------------------------------
 
     def measure(self, t: float) -> FloatArray:
         """x_{i,m} = x_i + eta_i (3), plus the offset of any active sensor_bias (N, n)."""
-        y: FloatArray = self._rng.standard_normal(self._shape)
-        y *= self._sigma
-        y += self._x
+        model = self._model
+        if self._plain:
+            y: FloatArray = self._rng.standard_normal(self._shape)
+            y *= self._sigma
+            y += self._s
+        else:
+            n_rob, n = self._shape
+            z = self._rng.standard_normal((n_rob, n + model.sense_width))
+            y = z[:, :n] * self._sigma
+            y += model.output(self._s)
+            self._sensed = model.sense(self._s, z[:, n:])
         if not self._valid_from <= t < self._valid_until:
             self._refresh(t)
         for a in self._sensor:
@@ -265,8 +345,8 @@ class Plant:
             self._refresh(t)
         v = self._faulted(t, u_sat) if self._motion else u_sat
         np.copyto(self._u_last, u_sat)  # after _faulted: stuck holds the previous step's
-        self._x += dt * v
-        np.subtract(v, uc, out=self._phi)
+        v_real = self._model.advance(self._s, v, dt, self._sensed, self._wheels)
+        np.subtract(v_real, uc, out=self._phi)
 
     def _faulted(self, t: float, u_sat: FloatArray) -> FloatArray:
         """Apply the active motion faults, in start order, to the (clipped) input."""

@@ -4,7 +4,7 @@ CONTRACT (owned by the plant helper; fields may be added, not renamed):
   FaultSpec(robot, kind, t_start, t_end=None, expect=None, value=None, tau=None,
             rate=None, gain=None, period=None, duty=None)
   FaultSpec.expected -> "isolate" | "compensate"   (kind default unless ``expect`` is set)
-  FaultSpec.expected_with(speed_limit) -> "isolate" | "compensate"
+  FaultSpec.expected_with(speed_limit, wheels=None) -> "isolate" | "compensate"
   check_fault(fault, dim) -> fault                 (raises FaultError)
   fault_from_fields({"robot": 5, "kind": "stop", "t_start": 60}, dim) -> FaultSpec
   parse_fault_spec("5:stop@60", dim) -> FaultSpec   (raises FaultSpecError)
@@ -27,6 +27,16 @@ start order, each one on the velocity the previous ones left:
                                                                           on and off)
   sensor_bias   x_{i,m} <- x_i + eta_i + value  in (3); no effect on the motion
 
+Wheel faults (a unicycle plant only, fdir.plant.models): they act on one wheel's rim speed w,
+after the low-level controller mapped the (faulted) point velocity to wheel speeds, so the
+point-velocity faults above compose with them (those first):
+
+  wheel_stop    w <- 0                      (``wheel = left|right``: that wheel no longer turns)
+  wheel_gain    w <- (1 - gain) w           (loss of effectiveness of one motor)
+  wheel_bias    w <- w + value              (``value`` in m/s at the rim, one number)
+
+and a wheel never turns faster than its limit, |w| <= w_max.
+
 ``FaultSpec.expected`` says what the scheme should do about a fault: "compensate" it locally
 (Section 5 of SPEC, (15)-(18)) or "isolate" the robot (Sections 6 and 7).
 """
@@ -35,6 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any, Literal
 
@@ -65,6 +76,9 @@ class FaultKind(StrEnum):
     GAIN = "gain"
     INTERMITTENT = "intermittent"
     SENSOR_BIAS = "sensor_bias"
+    WHEEL_STOP = "wheel_stop"
+    WHEEL_GAIN = "wheel_gain"
+    WHEEL_BIAS = "wheel_bias"
 
 
 #: "undetectable": no scheme that sees only x_{i,m} and u_i can tell the fault from a
@@ -82,15 +96,29 @@ KIND_PARAMS: Mapping[FaultKind, tuple[str, ...]] = {
     FaultKind.GAIN: ("gain",),
     FaultKind.INTERMITTENT: ("value", "period", "duty"),
     FaultKind.SENSOR_BIAS: ("value",),
+    FaultKind.WHEEL_STOP: ("wheel",),
+    FaultKind.WHEEL_GAIN: ("wheel", "gain"),
+    FaultKind.WHEEL_BIAS: ("wheel", "value"),
 }
 
-#: Parameters that are vectors of ``dim`` components; the others are scalars.
+#: Parameters that are vectors of ``dim`` components (but see :func:`components`).
 VECTOR_PARAMS: frozenset[str] = frozenset({"value", "rate"})
 
-#: Faults that change the motion (all but the measurement fault).
-MOTION_KINDS: frozenset[FaultKind] = frozenset(set(FaultKind) - {FaultKind.SENSOR_BIAS})
+#: Faults that act on one wheel's speed (a wheeled plant only).
+WHEEL_KINDS: frozenset[FaultKind] = frozenset(
+    {FaultKind.WHEEL_STOP, FaultKind.WHEEL_GAIN, FaultKind.WHEEL_BIAS})
 
-_ALL_PARAMS: tuple[str, ...] = ("value", "tau", "rate", "gain", "period", "duty")
+#: Faults that change the commanded point velocity (all but the measurement and wheel faults).
+MOTION_KINDS: frozenset[FaultKind] = frozenset(
+    set(FaultKind) - {FaultKind.SENSOR_BIAS} - WHEEL_KINDS)
+
+_ALL_PARAMS: tuple[str, ...] = ("value", "tau", "rate", "gain", "period", "duty", "wheel")
+
+
+def components(kind: FaultKind, param: str, dim: int) -> int:
+    """How many components a vector parameter of ``kind`` has: ``dim``, but one for a wheel
+    bias (a rim speed)."""
+    return 1 if kind is FaultKind.WHEEL_BIAS and param == "value" else dim
 
 _PARAM_HELP: Mapping[str, str] = {
     "value": "a vector, one component per dimension",
@@ -99,6 +127,7 @@ _PARAM_HELP: Mapping[str, str] = {
     "gain": "the lost fraction a, 0 < a <= 1",
     "period": "a period > 0 (s)",
     "duty": "the fraction of each period the fault is on, 0 < duty <= 1",
+    "wheel": "left or right",
 }
 
 
@@ -129,6 +158,7 @@ class FaultSpec(BaseModel):
     gain: float | None = None
     period: float | None = Field(None, gt=0, allow_inf_nan=False)
     duty: float | None = Field(None, gt=0, le=1)
+    wheel: Literal["left", "right"] | None = None
 
     @field_validator("value", "rate", mode="before")
     @classmethod
@@ -177,17 +207,18 @@ class FaultSpec(BaseModel):
     def expected(self) -> Expect:
         """``expect`` if set, else the kind's default.
 
-        stop, stuck, and gain with a = 1 (the robot no longer moves): "isolate"; gain with
-        a < 1 and every additive fault: "compensate"; sensor_bias: "undetectable" (see
-        :data:`Expect`).
+        stop, stuck, wheel_stop, and gain (or wheel_gain) with a = 1 (the robot, or the
+        wheel, no longer moves): "isolate"; gain with a < 1, wheel_gain, wheel_bias and
+        every additive fault: "compensate"; sensor_bias: "undetectable" (see
+        :data:`Expect`). :meth:`expected_with` refines it with the actuator limits.
         """
         if self.expect is not None:
             return self.expect
         if self.kind is FaultKind.SENSOR_BIAS:
             return "undetectable"
-        if self.kind in (FaultKind.STOP, FaultKind.STUCK):
+        if self.kind in (FaultKind.STOP, FaultKind.STUCK, FaultKind.WHEEL_STOP):
             return "isolate"
-        if self.kind is FaultKind.GAIN:
+        if self.kind in (FaultKind.GAIN, FaultKind.WHEEL_GAIN):
             return "isolate" if self.gain is not None and self.gain >= 1.0 else "compensate"
         return "compensate"
 
@@ -207,18 +238,74 @@ class FaultSpec(BaseModel):
             return math.hypot(*self.rate) * (self.t_end - self.t_start)
         return None
 
-    def expected_with(self, speed_limit: float | None) -> Expect:
-        """:attr:`expected` under actuator saturation ||u_i|| <= ``speed_limit``.
+    def expected_with(self, speed_limit: float | None,
+                      wheels: WheelEnvelope | None = None) -> Expect:
+        """:attr:`expected` under actuator saturation: ||u_i|| <= ``speed_limit``, and on a
+        wheeled plant the wheels' limit (``wheels``, see :class:`WheelEnvelope`).
 
         An additive fault larger than the limit cannot be cancelled by u_i = ... - phi_hat_i
-        (15), so it is "isolate" unless ``expect`` says otherwise.
+        (15), so it is "isolate" unless ``expect`` says otherwise. On wheels, a fault is
+        compensated only if the wheel speeds its cancellation needs along the commanded
+        path stay within w_max (:meth:`WheelEnvelope.allows`).
         """
-        if self.expect is not None or speed_limit is None:
+        if self.expect is not None:
             return self.expected
         size = self.additive_size()
-        if size is not None and size > speed_limit:
+        if speed_limit is not None and size is not None and size > speed_limit:
             return "isolate"
-        return self.expected
+        base = self.expected
+        if wheels is None or base != "compensate":
+            return base
+        return "compensate" if wheels.allows(self) else "isolate"
+
+
+@dataclass(frozen=True, slots=True)
+class WheelEnvelope:
+    """What a wheeled robot's wheels allow along the commanded path (the ``expect`` rule).
+
+    ``w_max``: the top rim speed; ``k``: the rim speed per unit point speed in the worst
+    heading, sqrt(1 + (L / (2 o))^2) (fdir.plant.models, (U4)); ``path_speed``: the largest point
+    speed the commanded path asks of a healthy robot in formation (its centroid speed; the
+    formation is rigid). A healthy robot then needs rim speeds up to
+    ``w_need = k path_speed``. The rule, per fault (docs/robots.md derives it):
+
+    - wheel_stop: isolate (one wheel left: dp/dt is confined to one direction of the body,
+      no command follows a path in the plane);
+    - wheel_gain a: the wheel gives (1 - a) of its command, so the command must reach
+      w_need / (1 - a): compensate iff (1 - a) w_max >= w_need, else isolate;
+    - wheel_bias b: the command must be w - b for every needed w: compensate iff
+      w_need + |b| <= w_max, else isolate;
+    - an additive point fault of size f (bias, onset, ramp, intermittent): cancelling it
+      asks the point for path_speed + f: compensate iff k (path_speed + f) <= w_max;
+    - gain a on the point velocity: the command must reach path_speed / (1 - a):
+      compensate iff k path_speed <= (1 - a) w_max.
+
+    It bounds steady formation tracking, not the start's transient or a resize's.
+    """
+
+    w_max: float
+    k: float
+    path_speed: float
+
+    @property
+    def w_need(self) -> float:
+        return self.k * self.path_speed
+
+    def allows(self, fault: FaultSpec) -> bool:
+        """Whether the wheels leave room to cancel ``fault`` (see the class docstring)."""
+        kind = fault.kind
+        if kind is FaultKind.WHEEL_STOP:
+            return False
+        if kind in (FaultKind.WHEEL_GAIN, FaultKind.GAIN):
+            assert fault.gain is not None
+            return (1.0 - fault.gain) * self.w_max >= self.w_need
+        if kind is FaultKind.WHEEL_BIAS:
+            assert fault.value is not None
+            return self.w_need + abs(fault.value[0]) <= self.w_max
+        size = fault.additive_size()
+        if size is not None:
+            return self.k * (self.path_speed + size) <= self.w_max
+        return True
 
 
 def _validation_message(exc: ValidationError, name: str) -> str:
@@ -245,9 +332,11 @@ def check_fault(fault: FaultSpec, dim: int) -> FaultSpec:
         raise FaultError(_validation_message(exc, fault.label)) from None
     for p in VECTOR_PARAMS:
         vec = getattr(fault, p)
-        if vec is not None and len(vec) != dim:
+        want = components(fault.kind, p, dim)
+        if vec is not None and len(vec) != want:
+            what = "one number (a rim speed, m/s)" if want != dim else f"{dim} components"
             raise FaultError(
-                f"fault {fault.label}: {p} = {list(vec)} needs {dim} components (dim = {dim})"
+                f"fault {fault.label}: {p} = {list(vec)} needs {what} (dim = {dim})"
             )
     return fault
 
@@ -342,11 +431,17 @@ def fault_from_params(
             if key == "for" and not x > 0:
                 raise FaultSpecError(f"for = {text!r} must be a duration > 0; expected {form}")
         elif key in needed:
-            if key in VECTOR_PARAMS:
+            if key == "wheel":
+                if text.lower() not in ("left", "right"):
+                    raise FaultSpecError(f"wheel = {text!r} must be left or right; "
+                                         f"expected {form}")
+                fields[key] = text.lower()
+            elif key in VECTOR_PARAMS:
                 vec = tuple(_float(c.strip(), f"{key} component", form) for c in text.split(","))
-                if len(vec) != dim:
+                want = components(k, key, dim)
+                if len(vec) != want:
                     raise FaultSpecError(
-                        f"{key} = {text!r} has {len(vec)} components, needs {dim} "
+                        f"{key} = {text!r} has {len(vec)} components, needs {want} "
                         f"(dim = {dim}); expected {form}"
                     )
                 fields[key] = vec
@@ -417,6 +512,8 @@ def format_fault_spec(fault: FaultSpec) -> str:
         v = getattr(fault, p)
         if isinstance(v, tuple):
             parts.append(f"{p}=" + ",".join(_num(c) for c in v))
+        elif isinstance(v, str):
+            parts.append(f"{p}={v}")
         elif v is not None:
             parts.append(f"{p}={_num(v)}")
     if fault.t_end is not None:

@@ -14,6 +14,7 @@ from fdir.plant.faults import (
     FaultSpec,
     FaultSpecError,
     check_fault,
+    components,
     fault_from_fields,
     fault_from_params,
     format_fault_spec,
@@ -145,7 +146,10 @@ def faults(draw: st.DrawFn, dim: int = 2) -> FaultSpec:
     kw: dict[str, Any] = {}
     for p in KIND_PARAMS[kind]:
         if p in VECTOR_PARAMS:
-            kw[p] = tuple(draw(st.lists(_floats, min_size=dim, max_size=dim)))
+            size = components(kind, p, dim)
+            kw[p] = tuple(draw(st.lists(_floats, min_size=size, max_size=size)))
+        elif p == "wheel":
+            kw[p] = draw(st.sampled_from(["left", "right"]))
         elif p == "gain" or p == "duty":
             kw[p] = draw(st.floats(1e-3, 1.0))
         else:

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from fdir.netem.links import LinkModel, LinkSettings, link_rng
+from fdir.netem.links import LinkSettings, NetemLink, link_rng
 
 N = 20_000
 
 
 def _run(settings: LinkSettings, n: int = N, seed: int = 1, gap: float = 0.01,
          size: int = 0) -> list[tuple[float, tuple[float, ...], bool, bool]]:
-    model = LinkModel(settings, link_rng(seed, 1, 2))
+    model = NetemLink(settings, link_rng(seed, 1, 2))
     out = []
     for k in range(n):
         t = k * gap

@@ -37,7 +37,7 @@ from fdir.cli.launch.state import state_dir
 from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process, team_epoch
 from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
-from fdir.cli.scenario.build import Streams, make_plant
+from fdir.cli.scenario.build import Streams, make_plant, plant_from
 from fdir.netem import keys
 from fdir.netem.commands import CommandGate, fault_command_spec
 from fdir.netem.transport import Mailbox, Transport
@@ -52,7 +52,6 @@ from fdir.netem.wire import (
     Truth,
     trusted_measurements,
 )
-from fdir.plant.dynamics import Plant
 from fdir.plant.faults import FaultError, FaultKind, FaultSpec
 from numpy.typing import NDArray
 
@@ -195,7 +194,8 @@ class PlantProcess(ProcessBase):
         kept = self._journal_faults(epoch)
         faults = kept if kept is not None else list(sc.faults)
         x = self.plant.x  # the scenario's start positions, for whoever does not answer
-        probe = Plant(self.ids, x, 0.0, np.random.default_rng(0), faults, sc.speed_limit)
+        heading0 = self.plant.heading  # (a body's heading is not told: the start's)
+        probe = plant_from(sc, x, np.random.default_rng(0), faults, heading0, sigma=0.0)
         bias = {f.robot: np.asarray(f.value) for f in probe.active_faults(t0)
                 if f.kind is FaultKind.SENSOR_BIAS and f.value is not None}
         told = []
@@ -205,8 +205,7 @@ class PlantProcess(ProcessBase):
                 told.append(r)
         missing = [r for r in self.ids if r not in told]
         # The run's noise stream goes on in the new plant; its start stream is spent above.
-        self.plant = Plant(self.ids, x, sc.noise.sigma, self._streams.noise, faults,
-                           sc.speed_limit)
+        self.plant = plant_from(sc, x, self._streams.noise, faults, heading0)
         self.k0, self.t = k0, t0
         self.resumed = {"t": t0, "from_robots": told, "at_start": missing,
                         "faults": len(faults), "journal": kept is not None}
@@ -389,7 +388,7 @@ class PlantProcess(ProcessBase):
 
         sc = self.spec.scenario
         with self._lock:
-            faults = fault_rows(self.plant.faults, sc.speed_limit)
+            faults = fault_rows(self.plant.faults, sc)
         epoch = self.start.epoch if self.start is not None else time.time()
         save_plant(Path(folder), xs, phis, faults, epoch)
 

@@ -47,10 +47,10 @@ def save_plant(folder: Path, x: FloatArray, phi: FloatArray, faults: list[dict[s
     tmp.replace(plant_part(folder))
 
 
-def fault_rows(faults: Iterable[FaultSpec], speed_limit: float | None) -> list[dict[str, Any]]:
+def fault_rows(faults: Iterable[FaultSpec], sc: Scenario) -> list[dict[str, Any]]:
     return [
         {"t": f.t_start, "robot": f.robot, "kind": f.kind.value, "label": f.label,
-         "t_start": f.t_start, "t_end": f.t_end, "expect": f.expected_with(speed_limit)}
+         "t_start": f.t_start, "t_end": f.t_end, "expect": sc.expect(f)}
         for f in faults
     ]
 

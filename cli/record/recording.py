@@ -109,7 +109,7 @@ class Recording:
         comp = {
             f.robot: f.t_start + 5.0
             for f in sc.faults
-            if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
+            if sc.expect(f) == "compensate" and f.kind != "sensor_bias"
         }
         row = {r: p for p, r in enumerate(self.ids)}
         phi_err = {}
@@ -137,7 +137,7 @@ def table_of(thresholds: dict[int, Thresholds], ids: tuple[int, ...]) -> tuple[
 def scenario_faults(sc: Scenario) -> list[dict[str, Any]]:
     return [
         {"t": f.t_start, "robot": f.robot, "kind": f.kind.value, "label": f.label,
-         "t_start": f.t_start, "t_end": f.t_end, "expect": f.expected_with(sc.speed_limit)}
+         "t_start": f.t_start, "t_end": f.t_end, "expect": sc.expect(f)}
         for f in sc.faults
     ]  # the same rows as cli/record/parts.py's fault_rows
 

@@ -2,6 +2,9 @@
 transport, each robot behind its own receiver-side link emulator, exactly as in the
 distributed lockstep run (stamp clock, delays quantised to whole steps, one seeded generator
 per link), so an in-process run and a lockstep run over Zenoh make the same decisions.
+With a ``[network.radio]`` every emulator goes through one shared radio channel, whose
+positions the runner hands over from the plant once a step (:meth:`TransportExchange.
+positions`), before that step's deliveries, as the plant process does to each robot process.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ from fdir.cli.scenario.model import Scenario
 from fdir.netem import keys
 from fdir.netem.clock import Clock
 from fdir.netem.emulator import EmulatedTransport
+from fdir.netem.radio import RadioChannel
 from fdir.netem.transport import MemoryBus, MemoryTransport
 from fdir.netem.wire import Message, YHat, trusted_yhat
 
@@ -59,6 +63,8 @@ class TransportExchange:
         self._inbox: dict[int, Inbox] = {}
         self._key = {i: keys.yhat(TEAM, i) for i in topology.ids}
         self._sources: dict[int, set[int]] = {}
+        radio = sc.network.radio
+        self.radio = None if radio is None else RadioChannel(radio, net_seed)
         for i in topology.ids:
             self._pub[i] = self.bus.transport(wire=wire, name=f"robot{i}")
             emu = EmulatedTransport(
@@ -72,6 +78,7 @@ class TransportExchange:
                 clock="stamp",
                 listen_commands=False,
                 sources=topology.neighbours(i),
+                radio=self.radio,
             )
             box = Inbox()
             for j in topology.neighbours(i):
@@ -96,6 +103,13 @@ class TransportExchange:
 
     def deliver_until(self, t: float) -> None:
         self.scheduler.run_until(t)
+
+    def link_states(self) -> dict[str, dict[str, float]]:
+        """Each link's state now (the radio's distance and loss), ``"j>i"`` -> fields."""
+        out: dict[str, dict[str, float]] = {}
+        for emu in self._emu.values():
+            out.update(emu.link_states())
+        return dict(sorted(out.items()))
 
     def inbox(self, robot: int) -> Mapping[int, EstimateLike]:
         return self._inbox[robot].estimates

@@ -33,9 +33,8 @@ from fdir.cli.runners.result import (
     healthy_ids,
     task_errors,
 )
-from fdir.cli.scenario.build import Streams, initial_positions, make_brain, make_reference
+from fdir.cli.scenario.build import Streams, make_brain, make_plant, make_reference
 from fdir.cli.scenario.model import Scenario
-from fdir.plant.dynamics import Plant
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -93,14 +92,7 @@ class InProcessRun:
         self.ids = ids = topo.ids
         n_rob, dim = len(ids), sc.dim
         streams = Streams.from_seed(self.seed)
-        self.plant = plant = Plant(
-            ids,
-            initial_positions(sc, streams.start),
-            sc.noise.sigma,
-            streams.noise,
-            sc.faults,
-            sc.speed_limit,
-        )
+        self.plant = plant = make_plant(sc, streams)
         self.steps = steps = round(sc.duration / sc.dt)
         self.exchange = ex = (
             exchange if exchange is not None else make_exchange(sc, topo, streams.net_seed)
@@ -157,12 +149,17 @@ class InProcessRun:
         sink = self.sink
         if sink is not None:
             sink.attach(brains, {i: ex.used(i) for i in self.ids})
+        # The radio reads the plant's true positions (never a brain): step k's, before its
+        # deliveries, as a robot process gets them from the plant process.
+        positions = ex.radio.positions if ex.radio is not None else None
         sample_links = max(1, round(1.0 / dt))
         t0 = time.perf_counter()
         for k in range(self.k, end):
             t = k * dt
             if k:
                 xm = plant.measure(t)
+            if positions is not None:
+                positions.update(k, self.ids, plant.x)
             ex.deliver_until(t)
             for p, i in order:
                 res = brains[i].step(t, xm[p], ex.inbox(i))

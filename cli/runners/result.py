@@ -53,7 +53,7 @@ class RunResult:
 
 def expected_faulty(sc: Scenario) -> list[int]:
     """Robots whose faults the scheme should isolate (not compensate)."""
-    return sorted({f.robot for f in sc.faults if f.expected_with(sc.speed_limit) == "isolate"})
+    return sorted({f.robot for f in sc.faults if sc.expect(f) == "isolate"})
 
 
 def healthy_ids(sc: Scenario) -> list[int]:
@@ -73,7 +73,7 @@ def compensated(sc: Scenario) -> dict[int, float]:
     return {
         f.robot: f.t_start + COMPENSATION_SETTLE_S
         for f in sc.faults
-        if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
+        if sc.expect(f) == "compensate" and f.kind != "sensor_bias"
     }
 
 

@@ -95,7 +95,7 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
     undetectable = [
         {"robot": f.robot, "kind": f.kind.value, "t_start": f.t_start,
          "why": _UNDETECTABLE_WHY.get(f.kind.value, "the scheme cannot see this fault")}
-        for f in started_faults if f.expected_with(sc.speed_limit) == "undetectable"
+        for f in started_faults if sc.expect(f) == "undetectable"
     ]
     problems: list[str] = []
     if not agree:
@@ -148,7 +148,7 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
                 "kind": f.kind.value,
                 "t_start": f.t_start,
                 "t_end": f.t_end,
-                "expect": f.expected_with(sc.speed_limit),
+                "expect": sc.expect(f),
             }
             for f in sc.faults
         ],

@@ -19,7 +19,9 @@ from fdir.agents.thresholds import (
 from fdir.agents.topology import Topology
 from fdir.cli.scenario.model import Scenario, ScenarioError
 from fdir.plant.dynamics import Plant
-from numpy.typing import NDArray
+from fdir.plant.faults import FaultSpec
+from fdir.plant.models import PlantModel, UnicycleConfig, make_model
+from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
 
@@ -67,11 +69,40 @@ def initial_positions(sc: Scenario, rng: np.random.Generator) -> FloatArray:
     return np.asarray(x0 + d * radius, dtype=np.float64)
 
 
+def initial_headings(sc: Scenario, rng: np.random.Generator) -> FloatArray | None:
+    """A unicycle's start headings: the path's direction at t = 0 (0 when it holds still)
+    plus a uniform offset up to ``[plant] heading_spread``; None for a body without one.
+    Drawn from the start stream after the positions (an integrator draws nothing more)."""
+    cfg = sc.plant
+    if not isinstance(cfg, UnicycleConfig):
+        return None
+    _, v0 = CentroidPath(sc.path, sc.dim)(0.0)
+    base = math.atan2(float(v0[1]), float(v0[0])) if np.any(v0[:2]) else 0.0
+    spread = rng.uniform(-1.0, 1.0, sc.team.robots) * cfg.heading_spread
+    out: FloatArray = base + spread
+    return out
+
+
+def plant_model(sc: Scenario) -> PlantModel:
+    """The body of the scenario's robots (``[plant]``; fdir.plant.models)."""
+    return make_model(sc.plant, sc.dim)
+
+
+def plant_from(sc: Scenario, x0: ArrayLike, rng: np.random.Generator,
+               faults: tuple[FaultSpec, ...] | list[FaultSpec] | None = None,
+               heading0: ArrayLike | None = None, sigma: float | None = None) -> Plant:
+    """A plant of ``sc``'s body, speed limit and noise (``sigma`` overrides it), from the
+    outputs ``x0`` (and headings ``heading0``, for a body that has them)."""
+    return Plant(sc.ids, x0, sc.noise.sigma if sigma is None else sigma, rng,
+                 sc.faults if faults is None else faults, sc.speed_limit,
+                 model=plant_model(sc), heading0=heading0)
+
+
 def make_plant(sc: Scenario, streams: Streams) -> Plant:
-    """The team's plant (dynamics (1), faults, measurements (3)) from the run's streams: the
-    same one in the in-process runner and the plant process."""
-    return Plant(sc.ids, initial_positions(sc, streams.start), sc.noise.sigma, streams.noise,
-                 sc.faults, sc.speed_limit)
+    """The team's plant (its body's dynamics, faults, measurements (3)) from the run's
+    streams: the same one in the in-process runner and the plant process."""
+    x0 = initial_positions(sc, streams.start)
+    return plant_from(sc, x0, streams.noise, heading0=initial_headings(sc, streams.start))
 
 
 def transient_and_decay(sc: Scenario, topo: Topology) -> tuple[dict[int, dict[int, float]], float]:

@@ -74,6 +74,7 @@ class Calibration:
 _CODE = (
     "fdir.agents.brain", "fdir.agents.formation", "fdir.agents.params",
     "fdir.agents.thresholds", "fdir.agents.topology", "fdir.plant.dynamics",
+    "fdir.plant.models", "fdir.netem.radio",
     "fdir.cli.scenario.build", "fdir.cli.runners.exchange", "fdir.cli.runners.inprocess",
     "fdir.netem.emulator", "fdir.netem.links", "fdir.netem.clock",
 )

@@ -1,23 +1,26 @@
 """Scenario files: one TOML file, one frozen pydantic model, errors that name the field.
 
 A scenario holds everything a run needs: team, topology, gains, noise, step, duration,
-formation, centroid path, thresholds, faults, network, seed.
+formation, centroid path, thresholds, faults, network, seed, and the robots' body
+(``[plant]``: the paper's integrator by default, or a unicycle; fdir.plant.models).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from fdir.agents.formation import Formation, HoldPath, PathSpec
+from fdir.agents.formation import CentroidPath, Formation, HoldPath, PathSpec
 from fdir.agents.params import AnalyticThresholds, CalibratedThresholds, Detection, Gains
 from fdir.agents.topology import Topology, TopologyKind, make_topology
 from fdir.netem.config import NetworkConfig, check_links
 from fdir.netem.errors import NetSpecError
-from fdir.plant.faults import FaultSpec
+from fdir.plant.faults import WHEEL_KINDS, Expect, FaultSpec, WheelEnvelope, components
+from fdir.plant.models import IntegratorConfig, PlantConfig, UnicycleConfig
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 MAX_STEPS = 10_000_000
@@ -110,6 +113,7 @@ class Scenario(_Frozen):
     speed_limit: float | None = Field(
         None, gt=0, description="actuator saturation: ||u|| <= this (m/s); none by default"
     )
+    plant: PlantConfig = IntegratorConfig()
 
     @model_validator(mode="after")
     def _consistent(self) -> Scenario:
@@ -122,14 +126,22 @@ class Scenario(_Frozen):
                 f"duration = {self.duration:g}: {steps:.3g} steps of dt = {self.dt:g} s; at most "
                 f"{MAX_STEPS:.0e} steps per run (a run keeps its trajectory in memory)")
         n = self.team.robots
+        wheeled = isinstance(self.plant, UnicycleConfig)
+        if wheeled and self.dim != 2:
+            raise ValueError(f"plant.model = 'unicycle' moves in the plane: dim = {self.dim}, "
+                             "needs dim = 2")
         for k, f in enumerate(self.faults):
             if f.robot > n:
                 raise ValueError(f"faults[{k}].robot = {f.robot}: the team has robots 1..{n}")
+            if f.kind in WHEEL_KINDS and not wheeled:
+                raise ValueError(f"faults[{k}].kind = {f.kind.value!r} acts on a wheel: it "
+                                 "needs [plant] model = 'unicycle'")
             for name in ("value", "rate"):
                 v = getattr(f, name)
-                if v is not None and len(v) != self.dim:
+                want = components(f.kind, name, self.dim)
+                if v is not None and len(v) != want:
                     raise ValueError(
-                        f"faults[{k}].{name} = {list(v)}: needs {self.dim} components (dim = {self.dim})"
+                        f"faults[{k}].{name} = {list(v)}: needs {want} components (dim = {self.dim})"
                     )
         try:
             check_links(self.network, self.ids, self.topology().edges)
@@ -145,6 +157,21 @@ class Scenario(_Frozen):
     def ids(self) -> tuple[int, ...]:
         return tuple(range(1, self.team.robots + 1))
 
+    @property
+    def wheel_envelope(self) -> WheelEnvelope | None:
+        """What a wheeled body's wheels allow along this scenario's path (None: no wheels);
+        see fdir.plant.faults.WheelEnvelope."""
+        cfg = self.plant
+        if not isinstance(cfg, UnicycleConfig):
+            return None
+        return WheelEnvelope(cfg.wheel_speed_max, cfg.rim_speed_bound(1.0),
+                             path_speed(self.path, self.dim, self.duration))
+
+    def expect(self, fault: FaultSpec) -> Expect:
+        """What the scheme should do about ``fault`` here: its ``expect`` rule under this
+        scenario's speed limit and, on wheels, the wheels' limit along the path."""
+        return fault.expected_with(self.speed_limit, self.wheel_envelope)
+
     def with_overrides(self, **changes: Any) -> Scenario:
         """A validated copy with dotted-path overrides, e.g. ``{"team.robots": 6}``."""
         data = self.model_dump(mode="python")
@@ -155,6 +182,18 @@ class Scenario(_Frozen):
                 node = node[p]
             node[leaf] = value
         return validate_scenario(data, source=f"{self.name} (overridden)")
+
+
+@functools.lru_cache(maxsize=64)
+def path_speed(path: PathSpec, dim: int, duration: float) -> float:
+    """The largest centroid speed ||d sigma_1d/dt|| over [0, duration] (sampled at 0.05 s,
+    every quarter period at least 200 times)."""
+    p = CentroidPath(path, dim)
+    period = getattr(path, "period_s", None)
+    step = 0.05 if period is None else min(0.05, period / 800.0)
+    n = max(2, min(200_000, math.ceil(duration / step) + 1))
+    return max(float(math.hypot(*p(float(t))[1])) for t in
+               [duration * q / (n - 1) for q in range(n)])
 
 
 def _describe(exc: ValidationError, source: str) -> str:
