@@ -5,6 +5,8 @@
     fdir/<team>/robot/<id>/meas      Measurement plant -> robot
     fdir/<team>/robot/<id>/status    Status      robot -> CLI / recorder
     fdir/<team>/plant/truth          Truth       plant -> recorder / display
+    fdir/<team>/plant/positions      Measurements plant -> robots' link emulators (radio): the
+                                     true x (no noise), every step; never read by a brain
     fdir/<team>/plant/fault          queryable: FaultCommand -> FaultAck
     fdir/<team>/net/cmd              NetCommand  CLI -> every emulator
     fdir/<team>/robot/<id>/event     Event       robot -> CLI / recorder (isolations, resizes)
@@ -111,6 +113,12 @@ def truth(team: str) -> str:
     return f"{prefix(team)}/plant/truth"
 
 
+def positions(team: str) -> str:
+    """The plant's true positions, every step, for the link emulators' radio: a
+    Measurements message whose ``x_m`` is the noise-free x (its hot, fast-decoded kind)."""
+    return f"{prefix(team)}/plant/positions"
+
+
 def measurements(team: str) -> str:
     """Every robot's measurement of one step, in one message (the plant's one put a step)."""
     return f"{prefix(team)}/plant/measurements"
@@ -179,6 +187,8 @@ def parse(key: str) -> KeyInfo | None:
         return KeyInfo(team, channel, int(ident)) if channel in _PER_ROBOT else None
     if kind == "plant" and len(parts) == 4 and parts[3] in ("truth", "fault", "measurements"):
         return KeyInfo(team, Channel(parts[3]))
+    if kind == "plant" and len(parts) == 4 and parts[3] == "positions":
+        return KeyInfo(team, Channel.MEAS_ALL)
     if kind == "plant" and len(parts) == 4 and parts[3] == "report":
         return KeyInfo(team, Channel.PLANT_REPORT)
     if kind == "net" and len(parts) == 4 and parts[3] == "cmd":

@@ -112,7 +112,10 @@ class Shadowing:
 
     def __call__(self, q: FloatArray) -> float:
         """S(q) in dB, q = (x_a, x_b) with a < b."""
-        return self._scale * float(np.cos(self._omega @ q + self._phase).sum())
+        v = self._omega @ q
+        v += self._phase
+        np.cos(v, out=v)
+        return self._scale * float(v.sum())
 
 
 class Positions:
@@ -123,18 +126,18 @@ class Positions:
     def __init__(self) -> None:
         self.step = -1
         self.version = 0
-        self._rows: dict[int, FloatArray] = {}
+        self._rows: dict[int, list[float]] = {}
         self._lock = threading.Lock()
 
     def update(self, step: int, ids: Iterable[int], x: ArrayLike) -> None:
-        a = np.array(x, dtype=np.float64)
-        rows = {int(r): a[p] for p, r in enumerate(ids)}
+        rows = dict(zip(ids, np.asarray(x, dtype=np.float64).tolist(), strict=True))
         with self._lock:
             self._rows = rows
             self.step = step
             self.version += 1
 
-    def of(self, robot: int) -> FloatArray | None:
+    def of(self, robot: int) -> list[float] | None:
+        """Robot ``robot``'s position (a list of n floats), None if not handed over."""
         return self._rows.get(robot)
 
 
@@ -169,8 +172,10 @@ class RadioChannel:
         xa, xb = pos.of(a), pos.of(b)
         if xa is None or xb is None:
             return None
-        d = float(np.linalg.norm(xb - xa))
-        s = self._field(a, b, len(xa))(np.concatenate((xa, xb))) if self.config.shadowing else 0.0
+        d = math.dist(xa, xb)
+        s = 0.0
+        if self.config.shadowing:
+            s = self._field(a, b, len(xa))(np.array(xa + xb))
         per = self.config.per(d, s)
         self._cache[(a, b)] = (version, d, per)
         return d, per

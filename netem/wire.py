@@ -321,7 +321,9 @@ class Input(Message):
 
 
 class Truth(Message):
-    """The plant's true state and faults, for recording and display only."""
+    """The plant's true state and faults, for recording and display only (and, on the
+    positions key, for the link emulators' radio: never for a brain). ``heading``: each
+    robot's heading (rad) when the body has one (a unicycle), else empty."""
 
     KIND: ClassVar[int] = 4
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.TRUTH
@@ -331,6 +333,7 @@ class Truth(Message):
     ids: tuple[int, ...]
     x: Array
     phi: Array
+    heading: tuple[float, ...] = ()
 
     def _check(self, lim: Limits) -> None:
         if self.sender != 0:
@@ -341,6 +344,11 @@ class Truth(Message):
         if self.phi.shape != self.x.shape:
             raise WireError("size_mismatch", f"phi.shape {self.phi.shape} != x.shape "
                             f"{self.x.shape}")
+        if self.heading and len(self.heading) != len(self.ids):
+            raise WireError("size_mismatch", f"{len(self.heading)} headings for "
+                            f"{len(self.ids)} robots")
+        if not all(map(math.isfinite, self.heading)):
+            raise WireError("not_finite", "heading holds NaN or inf")
 
 
 Scalar = int | float | str | bool | None
@@ -621,7 +629,7 @@ _FIELDS: dict[type[Message], tuple[str, ...]] = {
 }
 _TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes",
                  "robots", "heard", "causes", "neighbours", "readmitting",
-                 "position"}
+                 "position", "heading"}
 _DEEP_TUPLE_FIELDS = {"verdicts", "notes"}
 
 

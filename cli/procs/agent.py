@@ -114,6 +114,11 @@ class AgentProcess(ProcessBase):
         self.streams = Streams.from_seed(spec.seed)
         self._eta_bar = eta_bar(sc)  # the measurement noise bound (thresholds use it too)
         self.meas: dict[int, FloatArray] = {}  # lockstep: step -> measurement
+        # The radio's true positions (the plant's, for the link emulator only: never the
+        # brain's): lockstep, step -> Truth; realtime, the newest, read once per tick.
+        self._radio = sc.network.radio is not None
+        self._pos: dict[int, Measurements] = {}
+        self._pos_box: Mailbox | None = None
         self.latest: FloatArray | None = None  # realtime: the newest measurement
         self.latest_step = -1
         self.inbox = Inbox()
@@ -171,6 +176,30 @@ class AgentProcess(ProcessBase):
 
     def _on_arrival(self, _src: int, _msg: Message) -> None:
         self.poke()
+
+    def _on_positions(self, _key: str, msg: Message) -> None:  # lockstep, radio
+        if isinstance(msg, Measurements):
+            self._pos[msg.step] = msg
+            self.poke()
+
+    def _radio_positions(self, k: int) -> None:
+        """Hand the plant's true positions of step ``k`` (lockstep; realtime: the newest)
+        to the link emulator's radio, before this step's deliveries."""
+        radio = self.emu.radio
+        if radio is None:
+            return
+        msg: Message | None
+        if self._pos_box is not None:
+            msgs = self._pos_box.drain()
+            if not msgs:
+                return
+            msg = msgs[-1][1]
+        else:
+            msg = self._pos.pop(k, None)
+            for old in [s for s in self._pos if s < k]:
+                del self._pos[old]
+        if isinstance(msg, Measurements):  # (the true x: the plant's positions key)
+            radio.positions.update(msg.step, msg.ids, msg.x_m)
 
     def _on_alive(self, key: str, alive: bool) -> None:
         rid = keys.robot_id(key)
@@ -321,8 +350,12 @@ class AgentProcess(ProcessBase):
         if lockstep:
             emu.add_arrival_listener(self._on_arrival)
             transport.subscribe(keys.measurements(spec.team), self._on_meas)
+            if self._radio:
+                transport.subscribe(keys.positions(spec.team), self._on_positions)
         else:
             self._meas_box = transport.mailbox(keys.measurements(spec.team), 1)
+            if self._radio:
+                self._pos_box = transport.mailbox(keys.positions(spec.team), 1)
         transport.subscribe_liveliness(keys.alive(spec.team, "plant", 0), self._on_plant)
         transport.subscribe(keys.net_cmd(spec.team), self._on_net)
         declare_proc_queryable(transport, spec, i, self._proc_state, self._stop_asked,
@@ -414,6 +447,7 @@ class AgentProcess(ProcessBase):
         status_every = 1.0 / spec.status_hz
         next_status = time.monotonic()
         meas, estimates = self.meas, self.inbox.estimates
+        radio, positions = self._radio, self._pos
         dead_handled = self._dead_handled
         losses_handled = 0
         # Test drills (RunSpec.forced_isolations): this robot's forced mistaken verdicts.
@@ -425,7 +459,8 @@ class AgentProcess(ProcessBase):
                 # (lockstep; realtime does not wait) A plant's token that went, even for a
                 # moment, means measurements lost: the step would wait forever.
                 return self.stop or bool(self.plant_losses) or (
-                    k in meas and emu.has_step(k, self._waiting(brain.neighbours, k)))
+                    k in meas and (not radio or k in positions)
+                    and emu.has_step(k, self._waiting(brain.neighbours, k)))
 
             await clock.wait_step(k, ready, self.waker)
             if self.stopping():
@@ -454,6 +489,8 @@ class AgentProcess(ProcessBase):
             if self._heard_until and time.time() < self._heard_until:
                 for member in brain.heard:
                     brain.heard[member] = max(brain.heard[member], t)
+            if radio:
+                self._radio_positions(k)
             if not lockstep:
                 emu.pump()
             clock.run_until(t)
@@ -942,6 +979,9 @@ class AgentProcess(ProcessBase):
         for link, stats in self.emu.counters_dict().items():
             for name in ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered"):
                 counters[f"{link}.{name}"] = stats.get(name, 0)
+        for link, state in self.emu.link_states().items():  # the radio: distance, loss now
+            for name, value in state.items():
+                counters[f"{link}.{name}"] = round(value, 4)
         return Status(
             sender=self.robot,
             seq=k,

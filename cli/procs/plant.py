@@ -77,6 +77,8 @@ class PlantProcess(ProcessBase):
         self._announced = False
         self._inputs_box: Mailbox | None = None
         self._meas_key = keys.measurements(spec.team)
+        self._pos_key = keys.positions(spec.team)
+        self._radio = sc.network.radio is not None  # the robots' radio reads the positions
         # Fault commands come on zenoh's thread; the plant steps on the loop's.
         self._lock = threading.Lock()
         self.gate = CommandGate("plant", _log)
@@ -270,11 +272,20 @@ class PlantProcess(ProcessBase):
         transport.publish(self._meas_key, trusted_measurements(
             k, k * self.spec.scenario.dt, k, self.ids, xm))
 
+    def _truth_msg(self, k: int) -> Truth:
+        h = self.plant.heading
+        return Truth(seq=k, stamp=self.t, step=k, ids=self.ids, x=self.plant.x,
+                     phi=self.plant.phi, heading=() if h is None else tuple(h.tolist()))
+
     def _truth(self, transport: Transport, k: int) -> None:
-        transport.publish(
-            keys.truth(self.spec.team),
-            Truth(seq=k, stamp=self.t, step=k, ids=self.ids, x=self.plant.x, phi=self.plant.phi),
-        )
+        transport.publish(keys.truth(self.spec.team), self._truth_msg(k))
+
+    def _positions(self, transport: Transport, k: int) -> None:
+        """(a radio only) Step k's true positions for the robots' link emulators, before
+        step k's measurements (a lockstep robot waits for both)."""
+        if self._radio:
+            transport.publish(self._pos_key, trusted_measurements(
+                k, k * self.spec.scenario.dt, k, self.ids, self.plant.x))
 
     async def _lockstep(self, transport: Transport) -> None:
         sc = self.spec.scenario
@@ -283,6 +294,7 @@ class PlantProcess(ProcessBase):
         xs = np.empty((steps + 1, n * sc.dim))
         phis = np.empty((steps, n * sc.dim))
         xs[0] = self.plant.x.ravel()
+        self._positions(transport, 0)
         self._publish_meas(transport, 0, self.plant.measure(0.0))
         u = np.zeros((n, sc.dim))
         truth_every = 1.0 / self.spec.truth_hz
@@ -313,6 +325,7 @@ class PlantProcess(ProcessBase):
                 if k + 1 < steps:
                     xm = self.plant.measure(self.t)
             if k + 1 < steps:
+                self._positions(transport, k + 1)
                 self._publish_meas(transport, k + 1, xm)
             now = time.monotonic()
             if now >= next_truth:
@@ -352,6 +365,8 @@ class PlantProcess(ProcessBase):
             with lock:
                 self.t = k * dt
                 xm = self.plant.measure(self.t)
+                if self._radio:
+                    self._positions(transport, k)
             self._publish_meas(transport, k, xm)
             with lock:
                 self.plant.step(self.t, dt, self.u)
