@@ -94,6 +94,18 @@ class LinkStats(BaseModel):
 LINK_STATS_FIELDS: tuple[str, ...] = tuple(LinkStats.model_fields)
 
 
+def message_totals(counters: Mapping[str, Mapping[str, int]]) -> dict[str, float]:
+    """The team's messages over every link, from per-link counters (:class:`LinkStats`
+    fields): sent, delivered, lost (dropped by the emulation, the radio's included, plus the
+    transport's own sequence gaps), lost_radio, and lost as a percentage of sent."""
+    sent = sum(int(c.get("sent", 0)) for c in counters.values())
+    delivered = sum(int(c.get("delivered", 0)) for c in counters.values())
+    lost = sum(int(c.get("dropped", 0)) + int(c.get("seq_gaps", 0)) for c in counters.values())
+    radio = sum(int(c.get("dropped_radio", 0)) for c in counters.values())
+    return {"sent": sent, "delivered": delivered, "lost": lost, "lost_radio": radio,
+            "loss_pct": round(100.0 * lost / sent, 3) if sent else 0.0}
+
+
 @dataclass(slots=True)
 class _Link:
     src: int

@@ -702,6 +702,8 @@ def _settings_table(net: NetworkConfig) -> Table:
         # Only what differs from the default (a spec read back from JSON names every field).
         t.add_row(o.link, _settings_text({k: v for k, v in o.changes.items()
                                           if v != base.get(k)}))
+    if net.radio is not None:  # under every link: losses that follow the distance
+        t.add_row("radio", _settings_text(net.radio.model_dump()))
     return t
 
 
@@ -761,6 +763,7 @@ def net(
             if json_out:
                 sys.stdout.write(json.dumps({
                     "team": team, "links": snap.link_counters(),
+                    "radio": snap.link_states(),  # distance (m), loss now, per link
                     "settings": config.model_dump(mode="json"),
                     "fields": list(LINK_FIELDS)}) + "\n")
             else:

@@ -294,6 +294,7 @@ class PlantProcess(ProcessBase):
         xs = np.empty((steps + 1, n * sc.dim))
         phis = np.empty((steps, n * sc.dim))
         xs[0] = self.plant.x.ravel()
+        hs = self._headings(steps + 1)
         self._positions(transport, 0)
         self._publish_meas(transport, 0, self.plant.measure(0.0))
         u = np.zeros((n, sc.dim))
@@ -321,6 +322,8 @@ class PlantProcess(ProcessBase):
                 self.plant.step(self.t, dt, u)
                 xs[k + 1] = self.plant.x.ravel()
                 phis[k] = self.plant.phi.ravel()
+                if hs is not None:
+                    hs[k + 1] = self.plant.heading
                 self.t = (k + 1) * dt
                 if k + 1 < steps:
                     xm = self.plant.measure(self.t)
@@ -334,7 +337,7 @@ class PlantProcess(ProcessBase):
         else:
             k = steps
         done = k if self.stopping() else steps
-        self._save_part(xs[: done + 1], phis[:done])
+        self._save_part(xs[: done + 1], phis[:done], None if hs is None else hs[: done + 1])
         transport.publish(
             keys.plant_report(self.spec.team),
             PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: done + 1], phi=phis[:done]),
@@ -350,8 +353,11 @@ class PlantProcess(ProcessBase):
         xs = np.empty((0 if forever else steps + 1, n * sc.dim))
         phis = np.empty((0 if forever else steps, n * sc.dim))
         k = self.k0
+        hs = None if forever else self._headings(steps + 1)
         if not forever:
             xs[: k + 1] = self.plant.x.ravel()  # resumed at step k: its rows until then
+            if hs is not None:
+                hs[: k + 1] = self.plant.heading
         # `fdir up --record`: a team that runs until stopped keeps its rows in lists.
         keep = forever and self.spec.record_dir is not None
         x_rows: list[FloatArray] = [self.plant.x.ravel().copy()] if keep else []
@@ -373,6 +379,8 @@ class PlantProcess(ProcessBase):
                 if not forever:
                     xs[k + 1] = self.plant.x.ravel()
                     phis[k] = self.plant.phi.ravel()
+                    if hs is not None:
+                        hs[k + 1] = self.plant.heading
                 elif keep:
                     x_rows.append(self.plant.x.ravel().copy())
                     phi_rows.append(self.plant.phi.ravel().copy())
@@ -386,7 +394,7 @@ class PlantProcess(ProcessBase):
             self._save_part(np.array(x_rows).reshape(-1, width),
                             np.array(phi_rows).reshape(-1, width))
         if not forever:
-            self._save_part(xs[: k + 1], phis[:k])
+            self._save_part(xs[: k + 1], phis[:k], None if hs is None else hs[: k + 1])
             transport.publish(
                 keys.plant_report(self.spec.team),
                 PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: k + 1], phi=phis[:k]),
@@ -394,8 +402,19 @@ class PlantProcess(ProcessBase):
             await self.linger()
 
 
-    def _save_part(self, xs: FloatArray, phis: FloatArray) -> None:
-        """``--record``: the plant's part of the recording (truth, faults incl. live ones)."""
+    def _headings(self, rows: int) -> FloatArray | None:
+        """``--record`` of a body with headings: their rows (row 0 now), else None."""
+        h = self.plant.heading
+        if h is None or self.spec.record_dir is None:
+            return None
+        out = np.empty((rows, len(h)))
+        out[0] = h
+        return out
+
+    def _save_part(self, xs: FloatArray, phis: FloatArray,
+                   hs: FloatArray | None = None) -> None:
+        """``--record``: the plant's part of the recording (truth, faults incl. live ones,
+        the headings of a body that has them)."""
         folder = self.spec.record_dir
         if folder is None:
             return
@@ -405,7 +424,7 @@ class PlantProcess(ProcessBase):
         with self._lock:
             faults = fault_rows(self.plant.faults, sc)
         epoch = self.start.epoch if self.start is not None else time.time()
-        save_plant(Path(folder), xs, phis, faults, epoch)
+        save_plant(Path(folder), xs, phis, faults, epoch, hs)
 
 
 def _always() -> bool:

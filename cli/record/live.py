@@ -4,7 +4,8 @@ A :class:`FoxgloveBridge` follows a team over any Zenoh session on its router (t
 up` holds) and logs, on the recording's topics and schemas (cli/record/schema.py):
 
 - from the plant's Truth (``truth_hz``): ``/fdir/team/poses``, ``/fdir/team/desired``,
-  ``/fdir/team/scene``;
+  ``/fdir/team/scene`` (with each robot's heading when the body has one, and with a radio
+  each link coloured by its loss, as the robots' latest Status gives it);
 - from each robot's Status (``status_hz``): ``/fdir/robot/<i>/residuals`` (the norms are the
   status's residual/threshold ratios times the thresholds (28) the bridge computes from the
   run's spec), ``/fdir/robot/<i>/state`` (its members only: a Status carries no x, u, phi),
@@ -128,6 +129,8 @@ class FoxgloveBridge:
         self._team: tuple[int, ...] = self.ids
         self._members: dict[int, tuple[int, ...]] = {i: self.ids for i in self.ids}
         self._isolated_at: dict[int, float] = {}
+        self._edges = sc.topology().edges
+        self._loss: dict[tuple[int, int], float] = {}  # a radio: each link's loss now
         self._epoch_ns: int | None = None
         self.sink = sink
         if isinstance(sink, FoxgloveSink):  # advertise every channel from the start
@@ -168,9 +171,13 @@ class FoxgloveBridge:
         x = np.asarray(msg.x, dtype=np.float64).reshape(len(self.ids), self._dim)
         with self._lock:
             team, iso = self._team, dict(self._isolated_at)
+            loss = dict(self._loss)
         desired = self._path(t)[0] + self._formation.offsets(len(team), self._dim)
         t_ns = self._ns(t)
-        for topic, schema, data in team_messages(t_ns, self.ids, x, desired, team, iso, t):
+        heading = np.asarray(msg.heading) if len(msg.heading) == len(self.ids) else None
+        links = [(a, b, loss[(a, b)]) for a, b in self._edges if (a, b) in loss] or None
+        for topic, schema, data in team_messages(t_ns, self.ids, x, desired, team, iso, t,
+                                                 heading, links):
             self.sink.log(topic, schema, t_ns, data)
 
     def _on_status(self, _key: str, msg: Message) -> None:
@@ -204,6 +211,13 @@ class FoxgloveBridge:
         links = {k: v for k, v in msg.counters.items() if ">" in k}
         if links:
             self._log(sch.T_LINKS, t, {"t": t, "links": links})
+        for name, v in links.items():
+            link, _, field = name.rpartition(".")
+            src, _, dst = link.partition(">")
+            if field == "loss" and isinstance(v, int | float) and src.isdigit() and dst.isdigit():
+                lo, hi = sorted((int(src), int(dst)))
+                with self._lock:
+                    self._loss[(lo, hi)] = float(v)
 
     def _on_event(self, _key: str, msg: Message) -> None:
         if not isinstance(msg, Event):

@@ -41,9 +41,15 @@ def save_robot(folder: Path, trace: RobotTrace) -> None:
 
 
 def save_plant(folder: Path, x: FloatArray, phi: FloatArray, faults: list[dict[str, Any]],
-               epoch: float) -> None:
+               epoch: float, heading: FloatArray | None = None) -> None:
+    """The plant's part: truth ``x`` and ``phi``, the faults, the epoch, and the headings of
+    a body that has them."""
     tmp = folder / "plant.tmp.npz"
-    np.savez(tmp, x=x, phi=phi, faults=np.array(json.dumps(faults)), epoch=np.array([epoch]))
+    arrays: dict[str, Any] = {"x": x, "phi": phi, "faults": np.array(json.dumps(faults)),
+                              "epoch": np.array([epoch])}
+    if heading is not None:
+        arrays["heading"] = heading
+    np.savez(tmp, **arrays)
     tmp.replace(plant_part(folder))
 
 
@@ -76,11 +82,14 @@ def from_parts(sc: Scenario, res: RunResult, folder: Path, thresholds: dict[int,
             phi = np.asarray(z["phi"], dtype=np.float64).reshape(-1, len(ids), dim)
             live = json.loads(str(z["faults"][()]))
             epoch_ns = round(float(z["epoch"][0]) * 1e9)
+            heading = (np.asarray(z["heading"], dtype=np.float64) if "heading" in z.files
+                       else None)
         known = {(f["robot"], f["label"]) for f in faults}
         faults += [f for f in live if (f["robot"], f["label"]) not in known]
     else:
         notes.append("the plant's part is missing")
         x, phi = res.x, np.full((res.x.shape[0] - 1, len(ids), dim), np.nan)
+        heading = None
     steps = round(sc.duration / sc.dt)
     short = [i for i, t in robots.items() if t.count < steps]
     if short and not sc.duration <= 0:
@@ -94,6 +103,7 @@ def from_parts(sc: Scenario, res: RunResult, folder: Path, thresholds: dict[int,
         faults=faults, network=[(0.0, sc.network.model_dump(mode="json"))],
         epoch_ns=epoch_ns, complete=not notes, notes=notes, brain_notes=list(res.notes),
         final_neighbours=dict(res.final_neighbours), stopped_at=res.stopped_at,
+        heading=heading,
     )
 
 

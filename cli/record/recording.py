@@ -25,8 +25,9 @@ from fdir.agents.formation import CentroidPath
 from fdir.cli.record import schema as sch
 from fdir.cli.record.trace import RobotTrace, RunTrace
 from fdir.cli.runners.result import RunResult
-from fdir.cli.scenario.build import thresholds_from_table
+from fdir.cli.scenario.build import Streams, thresholds_from_table
 from fdir.cli.scenario.model import Scenario, validate_scenario
+from fdir.netem.radio import RadioChannel
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from mcap.reader import make_reader
 from mcap.writer import Writer
@@ -69,6 +70,7 @@ class Recording:
     brain_notes: list[Note] = field(default_factory=list)  # the run's Notes (RunResult.notes)
     final_neighbours: dict[int, tuple[int, ...]] = field(default_factory=dict)
     stopped_at: float | None = None
+    heading: FloatArray | None = None  # (steps + 1, N) true headings, a body with one
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -154,7 +156,7 @@ def from_inprocess(sc: Scenario, res: RunResult, trace: RunTrace,
         link_samples=list(trace.links), faults=scenario_faults(sc),
         network=[(0.0, sc.network.model_dump(mode="json"))], epoch_ns=time.time_ns(),
         brain_notes=list(res.notes), final_neighbours=dict(res.final_neighbours),
-        stopped_at=res.stopped_at,
+        stopped_at=res.stopped_at, heading=res.heading,
     )
 
 
@@ -167,6 +169,8 @@ _INT32 = np.iinfo(np.int32)
 
 def _arrays(rec: Recording) -> bytearray:
     arrays: dict[str, AnyArray] = {"x": rec.x, "phi": rec.phi}
+    if rec.heading is not None:
+        arrays["heading"] = rec.heading
     for i, tr in rec.robots.items():
         for name, a in tr.to_npz().items():
             arrays[f"robot{i}/{name}"] = a
@@ -233,9 +237,9 @@ def unpack_arrays(data: bytes | bytearray) -> dict[str, AnyArray]:
 
 
 def _unarrays(data: bytes, packed: bool = True) -> tuple[
-        FloatArray, FloatArray, dict[int, RobotTrace]]:
-    """x, phi and every robot's trace from the attachment (``packed``: ``fdir/arrays.bin``,
-    else a format-1 ``fdir/arrays.npz``)."""
+        FloatArray, FloatArray, dict[int, RobotTrace], FloatArray | None]:
+    """x, phi, every robot's trace and the headings (None: the body has none) from the
+    attachment (``packed``: ``fdir/arrays.bin``, else a format-1 ``fdir/arrays.npz``)."""
     if packed:
         z: Mapping[str, AnyArray] = unpack_arrays(data)
     else:
@@ -243,12 +247,13 @@ def _unarrays(data: bytes, packed: bool = True) -> tuple[
             z = {name: npz[name] for name in npz.files}
     x = np.asarray(z["x"], dtype=np.float64)
     phi = np.asarray(z["phi"], dtype=np.float64)
+    heading = np.asarray(z["heading"], dtype=np.float64) if "heading" in z else None
     per: dict[int, dict[str, AnyArray]] = {}
     for name in z:
         if name.startswith("robot"):
             head, field_name = name.split("/", 1)
             per.setdefault(int(head[5:]), {})[field_name] = z[name]
-    return x, phi, {i: RobotTrace.from_npz(d) for i, d in sorted(per.items())}
+    return x, phi, {i: RobotTrace.from_npz(d) for i, d in sorted(per.items())}, heading
 
 
 def _vec3(v: Iterable[float]) -> dict[str, float]:
@@ -532,20 +537,57 @@ LABEL_OFFSET = 0.07  # m: a robot's id is drawn this far from it on every axis
 
 def team_messages(
     t_ns: int, ids: tuple[int, ...], x: FloatArray, desired: FloatArray, team: tuple[int, ...],
-    isolated_at: dict[int, float], t: float,
+    isolated_at: dict[int, float], t: float, heading: FloatArray | None = None,
+    links: list[tuple[int, int, float]] | None = None,
 ) -> list[tuple[str, dict[str, Any], bytes]]:
     """The team's readable messages at one instant, as JSON: true poses, desired poses, the
-    3D scene (robots coloured healthy / isolated / excluded, their ids, the desired polygon).
-    Written as text templates: these are the most numerous large messages of a recording."""
+    3D scene (robots coloured healthy / isolated / excluded, their ids, the desired polygon;
+    with ``heading`` an arrow along each robot's heading, with ``links`` (a, b, loss) each
+    link coloured by its loss, :func:`loss_colour`). Written as text templates: these are
+    the most numerous large messages of a recording."""
+    extra = scene_extras(ids, x, heading, links)
     return _team_json(t_ns, ids, _p3_rows(x), _p3_rows(desired), _p3_rows(x + LABEL_OFFSET),
-                      team, isolated_at, t)
+                      team, isolated_at, t, extra)
+
+
+def loss_colour(loss: float) -> dict[str, float]:
+    """A link's colour by its loss: green (none), yellow (half), red (all)."""
+    p = min(1.0, max(0.0, loss))
+    return _color(min(1.0, 2.0 * p), min(1.0, 2.0 * (1.0 - p)), 0.0)
+
+
+def scene_extras(ids: tuple[int, ...], x: FloatArray, heading: FloatArray | None,
+                 links: list[tuple[int, int, float]] | None) -> tuple[str, str]:
+    """The scene's heading arrows and loss-coloured link lines as JSON list items
+    (``arrows``, ``lines``), "" where there are none."""
+    arrows: list[str] = []
+    if heading is not None:
+        colour = _COLOURS["text"]
+        for r, (px, py, *_rest), th in zip(ids, x.tolist(), heading.tolist(), strict=True):
+            del r
+            q = f'"orientation":{{"x":0.0,"y":0.0,"z":{math.sin(th / 2)!r},"w":{math.cos(th / 2)!r}}}'
+            arrows.append(f'{{"pose":{{"position":{_p3([px, py])},{q}}},"shaft_length":0.06,'
+                          f'"shaft_diameter":0.012,"head_length":0.03,"head_diameter":0.03,'
+                          f'"color":{colour}}}')
+    lines: list[str] = []
+    if links:
+        row = {r: p for p, r in enumerate(ids)}
+        xl = x.tolist()
+        for a, b, loss in links:
+            pts = f"{_p3(xl[row[a]])},{_p3(xl[row[b]])}"
+            lines.append(f'{{"type":0,"pose":{_ORIGIN_POSE},"thickness":3.0,'
+                         f'"scale_invariant":true,"points":[{pts}],'
+                         f'"color":{_color_json(loss_colour(loss))},"colors":[],"indices":[]}}')
+    return ",".join(arrows), ",".join(lines)
 
 
 def _team_json(
     t_ns: int, ids: tuple[int, ...], xs: list[str], ds: list[str], labels: list[str],
     team: tuple[int, ...], isolated_at: dict[int, float], t: float,
+    extra: tuple[str, str] = ("", ""),
 ) -> list[tuple[str, dict[str, Any], bytes]]:
-    """:func:`team_messages` from the positions already formatted (``_p3`` strings)."""
+    """:func:`team_messages` from the positions already formatted (``_p3`` strings);
+    ``extra``: :func:`scene_extras`'s arrows and link lines."""
     stamp = sch.stamp(t_ns)
     ts = f'{{"sec":{stamp["sec"]},"nsec":{stamp["nsec"]}}}'
     poses_l = [f'{{"position":{v},{_Q}}}' for v in xs]
@@ -564,10 +606,13 @@ def _team_json(
     line = (f'{{"type":1,"pose":{_ORIGIN_POSE},"thickness":2.0,'
             f'"scale_invariant":true,"points":[{points}],"color":{desired_colour},'
             '"colors":[],"indices":[]}')
+    arrows, links = extra
+    lines = f"{line},{links}" if links else line
     entity = (f'{{"timestamp":{ts},"frame_id":"{sch.FRAME}","id":"team",'
-              '"lifetime":{"sec":0,"nsec":0},"frame_locked":false,"metadata":[],"arrows":[],'
+              '"lifetime":{"sec":0,"nsec":0},"frame_locked":false,"metadata":[],'
+              f'"arrows":[{arrows}],'
               f'"cubes":[{cubes}],"spheres":[{",".join(spheres)}],"cylinders":[],'
-              f'"lines":[{line}],"triangles":[],"texts":[{",".join(texts)}],"models":[]}}')
+              f'"lines":[{lines}],"triangles":[],"texts":[{",".join(texts)}],"models":[]}}')
     head = f'{{"timestamp":{ts},"frame_id":"{sch.FRAME}","poses":['
     return [
         (sch.T_POSES, sch.POSES_IN_FRAME, (head + ",".join(poses_l) + "]}").encode()),
@@ -577,6 +622,26 @@ def _team_json(
 
 
 _ORIGIN_POSE = _pose_json([0.0, 0.0, 0.0])
+
+
+def _link_losses(rec: Recording, ks: list[int]) -> list[list[tuple[int, int, float]]]:
+    """With a radio: each topology link's loss at the steps ``ks``, from the recorded true
+    positions (the radio is a function of them and the run's seed: the run's own values);
+    [] without one."""
+    sc = rec.scenario
+    if sc.network.radio is None:
+        return []
+    ch = RadioChannel(sc.network.radio, Streams.from_seed(rec.seed).net_seed)
+    edges = sc.topology().edges
+    out = []
+    for k in ks:
+        ch.positions.update(k, rec.ids, rec.x[k])
+        row = []
+        for a, b in edges:
+            st = ch.state(a, b)
+            row.append((a, b, st[1] if st is not None else 0.0))
+        out.append(row)
+    return out
 
 
 def _write_display(out: _Sink, rec: Recording, display_hz: float, ns: Any) -> None:
@@ -608,12 +673,16 @@ def _write_display(out: _Sink, rec: Recording, display_hz: float, ns: Any) -> No
     xs = _p3_rows(xk.reshape(-1, dim))
     labels = _p3_rows((xk + LABEL_OFFSET).reshape(-1, dim))
     ds = _p3_rows(desired.reshape(-1, dim))
+    losses = _link_losses(rec, kl)
     for q, (k, team) in enumerate(zip(kl, teams, strict=True)):
         t = k * dt
         t_ns = ns(t)
         a, b = q * n_rob, (q + 1) * n_rob
+        heading = rec.heading[k] if rec.heading is not None else None
+        extra = (scene_extras(ids, xk[q], heading, losses[q])
+                 if heading is not None or losses else ("", ""))
         for topic, schema, data in _team_json(t_ns, ids, xs[a:b], ds[a:a + len(team)],
-                                              labels[a:b], team, isolated_at, t):
+                                              labels[a:b], team, isolated_at, t, extra):
             out.put_raw(topic, schema, t_ns, data)
     # Per robot: every field of every tick as ready JSON fragments.
     ids_json = _ENC.encode(list(ids))
@@ -716,7 +785,7 @@ def read_mcap(path: Path | str) -> Recording:
                              "record` holds the live channels only; score, replay and plot "
                              "need one made with --record)")
     try:
-        x, phi, robots = _unarrays(data, packed)
+        x, phi, robots, heading = _unarrays(data, packed)
     except (KeyError, ValueError, TypeError, OSError) as exc:
         raise RecordingError(f"{path}: damaged per-step arrays ({exc})") from None
     if x.shape[1:] != (len(sc.ids), sc.dim) or phi.shape[0] != int(meta["steps"]):
@@ -741,7 +810,7 @@ def read_mcap(path: Path | str) -> Recording:
         lateness={int(i): (v[0], v[1], v[2]) for i, v in meta["lateness"].items()},
         link_samples=samples, faults=faults, network=net, summary=meta["summary"],
         epoch_ns=int(meta["epoch_ns"]), complete=bool(meta["complete"]),
-        notes=list(meta["notes"]),
+        notes=list(meta["notes"]), heading=heading,
     )
 
 

@@ -115,6 +115,12 @@ class InProcessRun:
         self.xs = np.empty((steps + 1, n_rob, dim)) if record_truth else np.empty((0, n_rob, dim))
         if record_truth:
             self.xs[0] = plant.x
+        h0 = plant.heading
+        # A body with a heading (the unicycle): its headings beside x, for the recording.
+        self.hs = (np.empty((steps + 1, n_rob)) if record_truth and h0 is not None
+                   else None)
+        if self.hs is not None and h0 is not None:
+            self.hs[0] = h0
         self.isolations: list[Isolation] = []
         self.resizes: list[Resize] = []
         self.notes: list[Note] = []
@@ -139,7 +145,7 @@ class InProcessRun:
         sc, plant, ex, brains = self.sc, self.plant, self.exchange, self.brains
         dt = sc.dt
         end = self.steps if until is None else min(until, self.steps)
-        xs, u, recorder = self.xs, self._u, self.recorder
+        xs, u, recorder, hs = self.xs, self._u, self.recorder, self.hs
         phi_hat, phi, comp = self.phi_hat, self.phi, self._comp
         isolations, resizes, notes = self.isolations, self.resizes, self.notes
         record_truth = self.record_truth
@@ -185,6 +191,8 @@ class InProcessRun:
                 phi[r][k] = plant.phi[plant.row(r)]
             if record_truth:
                 xs[k + 1] = plant.x
+                if hs is not None:
+                    hs[k + 1] = plant.heading
             if recorder is not None and k % recorder.every == 0:
                 recorder.callback(t, brains)
             if progress is not None and k % tick == 0:
@@ -206,6 +214,10 @@ class InProcessRun:
             xs = np.empty((steps + 1, n_rob, dim))
             xs[: k + 1] = self.xs[: k + 1]
             self.xs = xs
+        if self.hs is not None:
+            hs = np.empty((steps + 1, n_rob))
+            hs[: k + 1] = self.hs[: k + 1]
+            self.hs = hs
         for arrays in (self.phi_hat, self.phi):
             for r, arr in arrays.items():
                 grown = np.empty((steps, dim))
@@ -247,6 +259,7 @@ class InProcessRun:
             thresholds_source=self._source,
             notes=self.notes,
             final_neighbours={i: self.brains[i].neighbours for i in self.ids},
+            heading=self.hs,
         )
         res.stopped_at = self.stopped_at
         return res

@@ -49,6 +49,8 @@ class RunResult:
     final_neighbours: dict[int, tuple[int, ...]] = field(default_factory=dict)
     # In-process runs ended by a ``stop`` hook before ``scenario.duration``: the time reached.
     stopped_at: float | None = None
+    # (steps + 1, N) true headings, for a body that has them (the unicycle), when recorded.
+    heading: FloatArray | None = None
 
 
 def expected_faulty(sc: Scenario) -> list[int]:
@@ -94,6 +96,7 @@ def build_result(
     lateness: Mapping[int, tuple[float, float, float]] | None = None,
     notes: Iterable[Note] = (),
     final_neighbours: Mapping[int, tuple[int, ...]] | None = None,
+    heading: FloatArray | None = None,
 ) -> RunResult:
     """The RunResult of a run of ``steps`` steps.
 
@@ -128,6 +131,7 @@ def build_result(
         lateness=dict(sorted((lateness or {}).items())),
         notes=sorted(notes, key=lambda n: (n.t, n.by)),
         final_neighbours=dict(final_neighbours or {}),
+        heading=heading,
     )
 
 

@@ -11,6 +11,7 @@ from fdir.agents.topology import Topology
 from fdir.cli.runners.result import RunResult, expected_faulty, healthy_ids, task_errors
 from fdir.cli.scenario.calibrate import after_teams
 from fdir.cli.scenario.model import Scenario
+from fdir.netem.emulator import message_totals
 
 #: ``fdir run``'s exit codes (also ``exit_code`` in the summary). 1 and 2 are errors (the run
 #: could not be done, bad input).
@@ -138,6 +139,7 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "seed": res.seed,
         "robots": list(res.ids),
         "topology": sc.team.topology.value,
+        "plant": sc.plant.summary(),
         "dim": sc.dim,
         "duration_s": sc.duration,
         "dt_s": sc.dt,
@@ -190,6 +192,7 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         },
         "phi_hat_rms": phi_rms,
         "links": res.link_counters,
+        "messages": message_totals(res.link_counters),
         **_lateness(sc, res),
         "wall_s": round(res.wall_s, 4),
         "rtf": round(sc.duration / res.wall_s, 2) if res.wall_s > 0 else None,
@@ -278,6 +281,11 @@ def render(summary: dict[str, Any]) -> str:
         f"robots {s['robots']}  {s['topology']}  n={s['dim']}  "
         f"{s['duration_s']:g} s at dt={s['dt_s']:g} s  thresholds: {s['thresholds']}",
     ]
+    plant = s.get("plant", {"model": "integrator"})
+    if plant["model"] != "integrator":
+        lines.append(f"plant: {plant['model']} " + ", ".join(
+            f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+            for k, v in plant.items() if k != "model"))
     if s["faults"]:
         lines.append("faults:")
         for f in s["faults"]:
@@ -351,6 +359,10 @@ def render(summary: dict[str, Any]) -> str:
         f"task error (last {te['window_s']:g} s): centroid {te['centroid_rms']:.4f} m, "
         f"formation {te['formation_rms']:.4f} m"
     )
+    msgs = s.get("messages")
+    if msgs and msgs["lost"]:
+        lines.append(f"messages: {msgs['lost']} of {msgs['sent']} lost ({msgs['loss_pct']:.2f} %)"
+                     + (f", {msgs['lost_radio']} by the radio" if msgs["lost_radio"] else ""))
     for robot, rms in s["phi_hat_rms"].items():
         lines.append(
             f"phi_hat tracking, robot {robot}: RMS " + ", ".join(f"{v:.4f}" for v in rms) + " m/s"

@@ -27,6 +27,8 @@ from rich.text import Text
 
 _FAULT_ON = 1e-6  # ||phi_i|| above this (m/s): a fault acts on robot i
 LINK_FIELDS = ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered")
+# A radio's links also say how far apart their robots are (m) and their loss now (the PER).
+RADIO_FIELDS = ("distance", "loss")
 
 
 @dataclass
@@ -61,8 +63,23 @@ class Snapshot:
                 if ">" not in name or "." not in name:
                     continue
                 link, counter = name.rsplit(".", 1)
+                if counter in RADIO_FIELDS:
+                    continue
                 if isinstance(value, int | float) and not isinstance(value, bool):
                     out.setdefault(link, {})[counter] = int(value)
+        return dict(sorted(out.items(), key=lambda kv: _link_order(kv[0])))
+
+    def link_states(self) -> dict[str, dict[str, float]]:
+        """``"j>i"`` -> the radio's ``distance`` (m) and ``loss`` (PER) now, from each
+        receiver's latest Status; empty without a radio."""
+        out: dict[str, dict[str, float]] = {}
+        for rv in self.robots.values():
+            if rv.status is None:
+                continue
+            for name, value in rv.status.counters.items():
+                link, _, field = name.rpartition(".")
+                if field in RADIO_FIELDS and ">" in link and isinstance(value, int | float):
+                    out.setdefault(link, {})[field] = float(value)
         return dict(sorted(out.items(), key=lambda kv: _link_order(kv[0])))
 
     def to_json(self) -> dict[str, Any]:
@@ -81,9 +98,11 @@ class Snapshot:
                 "isolations": [[k, t] for k, t in rv.isolations],
                 "resizes": [[k, t, list(m)] for k, t, m in rv.resizes],
             }
+        radio = self.link_states()
         return {"team": self.team, "plant_alive": self.plant_alive,
                 "launcher_alive": self.launcher_alive, "t": self.sim_t, "robots": robots,
-                "links": self.link_counters(), "events": self.events}
+                "links": self.link_counters(), "events": self.events,
+                **({"radio": radio} if radio else {})}
 
 
 def _link_order(link: str) -> tuple[int, int]:
@@ -405,15 +424,23 @@ def robots_table(snap: Snapshot) -> Table:
 def links_table(snap: Snapshot, limit: int = 24) -> Table:
     t = Table(title="links (at the receiver)", title_justify="left", pad_edge=False)
     t.add_column("link")
-    for name in LINK_FIELDS:
-        t.add_column(name, justify="right")
     links = snap.link_counters()
+    states = snap.link_states()
+    radio = bool(states)
+    names = (*LINK_FIELDS, *RADIO_FIELDS) if radio else LINK_FIELDS
+    for name in names:
+        t.add_column({"distance": "distance m", "loss": "loss now"}.get(name, name),
+                     justify="right")
     for link, c in list(links.items())[:limit]:
         cells = [str(c.get(n, 0)) for n in LINK_FIELDS]
+        if radio:
+            st = states.get(link, {})
+            d, p = st.get("distance"), st.get("loss")
+            cells += ["" if d is None else f"{d:.2f}", "" if p is None else f"{100 * p:.1f} %"]
         style = "yellow" if c.get("dropped", 0) or c.get("seq_gaps", 0) else ""
         t.add_row(link, *cells, style=style)
     if len(links) > limit:
-        t.add_row(f"... {len(links) - limit} more", *[""] * len(LINK_FIELDS))
+        t.add_row(f"... {len(links) - limit} more", *[""] * len(names))
     return t
 
 

@@ -1,0 +1,137 @@
+"""The link-model seam's second implementation: the log-distance radio (fdir.netem.radio),
+(R1)-(R3), through the link emulator (pure math and the in-memory bus, no socket)."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from fdir.netem import keys
+from fdir.netem.clock import Clock
+from fdir.netem.config import NetworkConfig, combine
+from fdir.netem.emulator import EmulatedTransport, message_totals
+from fdir.netem.links import LinkSettings, NetemLink, link_rng
+from fdir.netem.radio import RadioChannel, RadioConfig, RadioLink, Shadowing, radio_rng
+from fdir.netem.transport import MemoryBus
+from fdir.netem.wire import Message, trusted_yhat
+
+RADIO = RadioConfig(range=2.0, exponent=3.0, width=2.0)
+
+
+def test_per_is_half_at_the_range_and_grows_with_distance() -> None:
+    assert RADIO.per(2.0) == pytest.approx(0.5)
+    ds = np.linspace(0.01, 10.0, 200)
+    pers = [RADIO.per(float(d)) for d in ds]
+    assert all(b >= a for a, b in itertools.pairwise(pers))
+    # (R1)-(R2): at 10 eta log10(d / R) = w the PER is 1 / (1 + e^-1).
+    d1 = 2.0 * 10 ** (2.0 / 30.0)
+    assert RADIO.per(d1) == pytest.approx(1 / (1 + math.exp(-1)))
+    # Shadowing adds to the margin: +9 dB at 1 m (margin -9.03 dB) is about the 50 % point.
+    assert RADIO.per(1.0, s=30 * math.log10(2.0)) == pytest.approx(0.5)
+    for p in (0.01, 0.5, 0.9):
+        assert RADIO.per(RADIO.distance_for(p)) == pytest.approx(p)
+    assert RADIO.per(0.0) < 1e-9  # d floored: log10(0) never reached
+
+
+def test_shadowing_is_reciprocal_seeded_and_of_the_stated_law() -> None:
+    cfg = RadioConfig(range=2.0, shadowing=4.0, decorrelation=0.5)
+    q = np.array([0.1, 0.2, 0.9, -0.3])
+    a = Shadowing(cfg, 7, 1, 2, 2)
+    assert Shadowing(cfg, 7, 2, 1, 2)(q) == a(q)  # one field per pair
+    assert Shadowing(cfg, 8, 1, 2, 2)(q) != a(q)
+    # Across seeds: std sigma, and corr exp(-||dq|| / d_c) at ||dq|| = d_c (R3).
+    dq = np.array([0.3, 0.0, 0.0, 0.4])  # ||dq|| = 0.5
+    vals = np.array([[Shadowing(cfg, s, 1, 2, 2)(q), Shadowing(cfg, s, 1, 2, 2)(q + dq)]
+                     for s in range(2000)])
+    assert vals[:, 0].std() == pytest.approx(4.0, rel=0.08)
+    assert np.corrcoef(vals.T)[0, 1] == pytest.approx(math.exp(-1), abs=0.06)
+
+
+def test_channel_state_follows_the_positions() -> None:
+    ch = RadioChannel(RADIO, 3)
+    assert ch.state(1, 2) is None  # no positions yet
+    ch.positions.update(0, (1, 2), [[0.0, 0.0], [0.5, 0.0]])
+    d, p = ch.state(2, 1) or (0, 0)
+    assert d == pytest.approx(0.5) and p == pytest.approx(RADIO.per(0.5))
+    ch.positions.update(1, (1, 2), [[0.0, 0.0], [3.0, 4.0]])
+    assert ch.state(1, 2) == pytest.approx((5.0, RADIO.per(5.0)))
+
+
+class Rig:
+    """Robot 1's emulator (stamp clock, as in lockstep) and robot 2 sending to it."""
+
+    def __init__(self, config: NetworkConfig, seed: int = 1) -> None:
+        bus = MemoryBus()
+        self.clock = Clock(0.01)
+        self.emu = EmulatedTransport(bus.transport(), team="t", robot=1, scheduler=self.clock,
+                                     config=config, seed=seed, quantum=0.01, clock="stamp",
+                                     listen_commands=False, sources=(2,))
+        self.got: list[int] = []
+        self.emu.subscribe(keys.yhat("t", 2), self._got)
+        self._pub = bus.transport()
+
+    def _got(self, _key: str, msg: Message) -> None:
+        self.got.append(msg.seq)
+
+    def step(self, k: int, x2: float) -> None:
+        """Step k: the positions (robot 2 at (x2, 0)), robot 2's y_hat, the deliveries."""
+        radio = self.emu.radio
+        assert radio is not None
+        radio.positions.update(k, (1, 2), [[0.0, 0.0], [x2, 0.0]])
+        self._pub.publish(keys.yhat("t", 2), trusted_yhat(2, k, k * 0.01, k, (1, 2),
+                                                          np.zeros(4)))
+        self.clock.run_until(k * 0.01 + 0.01)
+
+
+def test_the_emulator_drops_by_distance_and_counts_it() -> None:
+    rig = Rig(NetworkConfig(radio=RADIO))
+    for k in range(2000):
+        rig.step(k, 0.002 * k)  # robot 2 drives away from robot 1: 0 to 4 m
+    emu = rig.emu
+    c = emu.counters()["2>1"]
+    assert c.sent == 2000 and c.dropped == c.dropped_radio > 0
+    assert c.delivered + c.dropped == 2000
+    steps = rig.got
+    near = sum(1 for s in steps if s < 500)  # d < 1 m: PER < 1.5 %
+    far = sum(1 for s in steps if s >= 1500)  # d > 3 m: PER > 93 %
+    assert near > 480 and far < 60
+    assert emu.link_states()["2>1"]["distance"] == pytest.approx(0.002 * 1999)
+    totals = message_totals(emu.counters_dict())
+    assert totals["lost_radio"] == c.dropped_radio
+    assert totals["loss_pct"] == pytest.approx(100 * c.dropped / 2000, abs=1e-3)
+
+
+def test_the_radio_adds_to_the_links_netem_without_shifting_its_draws() -> None:
+    """A lossy, jittery link through the radio makes the netem decisions it makes without
+    it (the radio has its own generator), then loses some of the survivors."""
+    lossy = LinkSettings(loss=0.2, delay=0.05, jitter=0.02)
+    plain = NetemLink(lossy, link_rng(5, 2, 1))
+    ch = RadioChannel(RADIO, 5)
+    ch.positions.update(0, (1, 2), [[0.0, 0.0], [2.0, 0.0]])  # PER 0.5
+    radio = RadioLink(NetemLink(lossy, link_rng(5, 2, 1)), ch, 2, 1, radio_rng(5, 2, 1))
+    kept = lost = 0
+    for k in range(1000):
+        a, b = plain.transmit(k * 0.01, 100), radio.transmit(k * 0.01, 100)
+        assert a == b
+        for t in b.times:
+            if radio.arrives(t):
+                kept += 1
+            else:
+                lost += 1
+    assert 0.4 < lost / (kept + lost) < 0.6
+    # ``fdir net`` changes the netem settings under the radio; the radio stays.
+    net = combine(NetworkConfig(radio=RADIO), ["delay=10ms", "reset", "1-2:loss=5%"])
+    assert net.radio == RADIO and not net.is_ideal
+
+
+def test_same_seed_same_losses() -> None:
+    def run(seed: int) -> list[int]:
+        rig = Rig(NetworkConfig(radio=RadioConfig(range=1.0, shadowing=3.0)), seed)
+        for k in range(400):
+            rig.step(k, 1.0 + 0.001 * k)
+        return rig.got
+
+    assert run(4) == run(4)
+    assert run(4) != run(5)
