@@ -44,8 +44,8 @@ def _fail(msg: str, code: int = 2) -> typer.Exit:
 @app.command("sweep")
 def sweep_cmd(
     scenario: Annotated[Path, typer.Argument(help="scenario TOML file, e.g. scenarios/paper_experiment.toml")],
-    delay: Annotated[str, typer.Option("--delay", help="one-way delays on every link, e.g. 0,50,100,200ms")] = "0,50,100,200ms",
-    loss: Annotated[str, typer.Option("--loss", help="loss rates on every link, e.g. 0,10,20,30%")] = "0,10,20,30%",
+    delay: Annotated[str | None, typer.Option("--delay", help="one-way delays on every link, e.g. 0,50,100,200ms (default that; 0 in a sweep over the radio)")] = None,
+    loss: Annotated[str | None, typer.Option("--loss", help="loss rates on every link, e.g. 0,10,20,30% (default that; 0 in a sweep over the radio)")] = None,
     jitter: Annotated[str, typer.Option("--jitter", help="jitter values, e.g. 0,10ms")] = "0ms",
     burst: Annotated[
         str | None,
@@ -60,6 +60,8 @@ def sweep_cmd(
     after_resize: Annotated[
         str | None, typer.Option("--after-resize", help="thresholds after a resize: carry or calibrate (every team down to N - \\[thresholds] after_resize_depth; default: the file's)")
     ] = None,
+    radio_range: Annotated[str | None, typer.Option("--range", help="the radio's range (m, 50 % loss), e.g. 1,2,3 (a scenario with [network.radio])")] = None,
+    exponent: Annotated[str | None, typer.Option("--exponent", help="the radio's path-loss exponent, e.g. 2,3,4")] = None,
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="seeded runs per grid point (seeds S..S+n-1, S the file's seed)")] = 10,
     jobs: Annotated[int | None, typer.Option("--jobs", min=1, help="local worker processes (default: every core)")] = None,
     cluster: Annotated[str | None, typer.Option("--cluster", help="address of a running Dask distributed scheduler, e.g. tcp://host:8786")] = None,
@@ -81,8 +83,12 @@ def sweep_cmd(
                 raise SweepError("--after-resize needs calibrated thresholds; this scenario's "
                                  "are analytic")
             sc = sc.with_overrides(**{"thresholds.after_resize": after_resize})
-        delays = parse_list(delay, "ms", "--delay")
-        losses = parse_list(loss, "%", "--loss")
+        radio = radio_range is not None or exponent is not None
+        # A sweep over the radio adds no netem delay or loss unless asked.
+        delays = parse_list(delay or ("0" if radio else "0,50,100,200ms"), "ms", "--delay")
+        losses = parse_list(loss or ("0" if radio else "0,10,20,30%"), "%", "--loss")
+        ranges = parse_list(radio_range, "m", "--range") if radio_range else ()
+        exponents = parse_list(exponent, "", "--exponent") if exponent else ()
         jitters = parse_list(jitter, "ms", "--jitter")
         margins = parse_list(margin, "", "--margin") if margin else ()
         bursts = ("",) if burst is None else tuple(
@@ -94,7 +100,7 @@ def sweep_cmd(
         unknown = [p for p in pols if p not in known_policies()]
         if unknown:
             raise SweepError(f"--policy: unknown {unknown}; this fdir has {', '.join(known_policies())}")
-        grid = Grid(delays, losses, jitters, bursts, pols, margins, seeds)
+        grid = Grid(delays, losses, jitters, bursts, pols, margins, seeds, ranges, exponents)
     except (ScenarioError, SweepError) as exc:
         raise _fail(str(exc)) from None
     dest = out if out is not None else Path(f"sweep-{sc.name}")
@@ -154,7 +160,11 @@ def _report(cells: list[dict[str, Any]], meta: dict[str, Any]) -> None:
     for (pol, m, j, b), cs in by.items():
         head = f"{pol}" + (f", margin {m:g}" if m == m else "") + (f", jitter {j:g} ms" if j else "") + (f", GE {b}" if b else "")
         typer.echo(f"{head}: delay / loss -> false alarms, correct isolation, resized p95 (s), consistent")
-        for c in sorted(cs, key=lambda c: (c["delay_ms"], c["loss_pct"])):
+        for c in sorted(cs, key=lambda c: (c["delay_ms"], c["loss_pct"], c.get("radio_range") or 0, c.get("radio_exponent") or 0)):
+            if c.get("radio_range") is not None or c.get("radio_exponent") is not None:
+                typer.echo(f"    radio range {c.get('radio_range') or 'file'} m, exponent "
+                           f"{c.get('radio_exponent') or 'file'}: messages lost p50 "
+                           f"{c.get('messages_lost_pct_p50')} %")
             p95 = "never" if c["resized_all_p95_never"] else (
                 "n/a" if c["resized_all_p95"] is None else f"{c['resized_all_p95']:.2f}")
             typer.echo(

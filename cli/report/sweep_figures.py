@@ -1,11 +1,13 @@
 """The sweep's figures: one heat-map PNG per metric (rows = delay, columns = loss, the value
-written in each cell; one panel per policy, margin, jitter and burst setting) and, when the
-sweep has several margins, the trade-off curve (false-alarm rate against detection time,
-one point per margin)."""
+written in each cell; one panel per policy, margin, jitter and burst setting; a sweep over
+the radio's range and exponent has rows = exponent, columns = range instead, one panel per
+network condition) and, when the sweep has several margins, the trade-off curve
+(false-alarm rate against detection time, one point per margin)."""
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +27,10 @@ HEATMAPS: tuple[tuple[str, str, str], ...] = (
     ("consistency_rate", "runs consistent (same members, no misaligned block)", "rate"),
     ("formation_rms_p50", "formation error after recovery, p50 over runs", "m"),
 )
+# Only in a sweep over the radio: how much the distance costs.
+RADIO_HEATMAPS: tuple[tuple[str, str, str], ...] = (
+    ("messages_lost_pct_p50", "messages lost on the links, p50 over runs", "%"),
+)
 
 
 def _text(c: dict[str, Any], metric: str, unit: str) -> tuple[float, str]:
@@ -37,6 +43,8 @@ def _text(c: dict[str, Any], metric: str, unit: str) -> tuple[float, str]:
         return float(v), f"{100 * v:.0f}%"
     if unit == "m":
         return float(v), f"{v * 1000:.1f} mm"
+    if unit == "%":
+        return float(v), f"{v:.1f}%"
     base = metric.rsplit("_p", 1)[0]
     n, runs = c.get(f"{base}_n"), c.get("runs")
     extra = "" if n == runs else f"\n({n}/{runs})"
@@ -44,7 +52,7 @@ def _text(c: dict[str, Any], metric: str, unit: str) -> tuple[float, str]:
 
 
 def _panel_title(key: tuple[Any, ...]) -> str:
-    policy, margin, jitter, burst = key
+    policy, margin, jitter, burst, *radio = key
     t = f"{policy}"
     if margin == margin:  # not NaN (analytic thresholds)
         t += f", margin {margin:g}"
@@ -52,6 +60,46 @@ def _panel_title(key: tuple[Any, ...]) -> str:
         t += f", jitter {jitter:g} ms"
     if burst:
         t += f", GE {burst}"
+    if len(radio) == 2 and radio[0] is not None:
+        t += f", range {radio[0]:g} m"
+    if len(radio) == 2 and radio[1] is not None:
+        t += f", exponent {radio[1]:g}"
+    return t
+
+
+@dataclass(frozen=True)
+class _Axes:
+    """Which cell fields are a heat map's rows and columns, and how panels group."""
+
+    row: str
+    col: str
+    row_tick: str
+    col_tick: str
+    row_label: str
+    col_label: str
+    prefix: str  # of the PNG's name
+
+
+_NETWORK = _Axes("delay_ms", "loss_pct", "{:g} ms", "{:g}%", "delay (every link)",
+                 "loss (every link)", "heat_")
+_RADIO = _Axes("radio_exponent", "radio_range", "{:g}", "{:g} m", "path-loss exponent",
+               "radio range (m, 50 % loss)", "radio_heat_")
+
+
+def _radio_panels(cells: list[dict[str, Any]]) -> list[tuple[tuple[Any, ...], list[dict[str, Any]]]]:
+    """Cells grouped by everything but the radio's range and exponent."""
+    seen: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
+    for c in cells:
+        seen.setdefault((c["policy"], c["margin"], c["jitter_ms"], c["burst"], c["delay_ms"],
+                         c["loss_pct"]), []).append(c)
+    return list(seen.items())
+
+
+def _radio_title(key: tuple[Any, ...]) -> str:
+    policy, margin, jitter, burst, delay, loss = key
+    t = _panel_title((policy, margin, jitter, burst))
+    if delay or loss:
+        t += f", {delay:g} ms, {loss:g}%"
     return t
 
 
@@ -65,12 +113,33 @@ def draw(out: Path, cells: list[dict[str, Any]], scenario: str, note: str = "") 
     written: list[Path] = []
     if not cells:
         return written
-    panels = list(iter_groups_of(cells))
-    delays = sorted({c["delay_ms"] for c in cells})
-    losses = sorted({c["loss_pct"] for c in cells})
+    if any(c.get("radio_range") is not None or c.get("radio_exponent") is not None
+           for c in cells):
+        for c in cells:  # an axis the sweep left alone is the scenario's: one value
+            c.setdefault("radio_range", None)
+            c.setdefault("radio_exponent", None)
+        panels = _radio_panels(cells)
+        written += _heatmaps(out, cells, scenario, note, plt, _RADIO, panels, _radio_title,
+                             (*HEATMAPS, *RADIO_HEATMAPS))
+    else:
+        written += _heatmaps(out, cells, scenario, note, plt, _NETWORK,
+                             list(iter_groups_of(cells)), _panel_title, HEATMAPS)
+    margins = sorted({c["margin"] for c in cells if c["margin"] == c["margin"]})
+    if len(margins) > 1:
+        written.append(_tradeoff(out, cells, margins, scenario, note, plt))
+    return written
+
+
+def _heatmaps(out: Path, cells: list[dict[str, Any]], scenario: str, note: str, plt: Any,
+              axes_of: _Axes, panels: list[tuple[tuple[Any, ...], list[dict[str, Any]]]],
+              title_of: Any, metrics: tuple[tuple[str, str, str], ...]) -> list[Path]:
+    """One PNG per metric: a panel per group, ``axes_of.row`` x ``axes_of.col``."""
+    written: list[Path] = []
+    delays = sorted({c[axes_of.row] for c in cells}, key=lambda v: (v is None, v or 0))
+    losses = sorted({c[axes_of.col] for c in cells}, key=lambda v: (v is None, v or 0))
     ncol = min(len(panels), 3)
     nrow = math.ceil(len(panels) / ncol)
-    for metric, title, unit in HEATMAPS:
+    for metric, title, unit in metrics:
         fig, axes = plt.subplots(
             nrow, ncol, squeeze=False, layout="constrained",
             figsize=(1.6 + ncol * (1.3 + 1.0 * len(losses)), 1.2 + nrow * (0.9 + 0.55 * len(delays))),
@@ -89,7 +158,7 @@ def draw(out: Path, cells: list[dict[str, Any]], scenario: str, note: str = "") 
             grid = np.full((len(delays), len(losses)), np.nan)
             labels: dict[tuple[int, int], str] = {}
             for c in group:
-                r, k = delays.index(c["delay_ms"]), losses.index(c["loss_pct"])
+                r, k = delays.index(c[axes_of.row]), losses.index(c[axes_of.col])
                 grid[r, k], labels[(r, k)] = _text(c, metric, unit)
             im = ax.imshow(grid, cmap=cmap, vmin=vmin, vmax=vmax, aspect="auto")
             for (r, k), text in labels.items():
@@ -101,24 +170,23 @@ def draw(out: Path, cells: list[dict[str, Any]], scenario: str, note: str = "") 
                     light = True  # NaN cells are drawn white
                 ax.text(k, r, text, ha="center", va="center", fontsize=8,
                         color="black" if light else "white")
-            ax.set_xticks(range(len(losses)), [f"{v:g}%" for v in losses])
-            ax.set_yticks(range(len(delays)), [f"{v:g} ms" for v in delays])
-            ax.set_xlabel("loss (every link)")
-            ax.set_ylabel("delay (every link)")
-            ax.set_title(_panel_title(key), fontsize=9)
+            ax.set_xticks(range(len(losses)), [
+                "file's" if v is None else axes_of.col_tick.format(v) for v in losses])
+            ax.set_yticks(range(len(delays)), [
+                "file's" if v is None else axes_of.row_tick.format(v) for v in delays])
+            ax.set_xlabel(axes_of.col_label)
+            ax.set_ylabel(axes_of.row_label)
+            ax.set_title(title_of(key), fontsize=9)
         for n in range(len(panels), nrow * ncol):
             axes[n // ncol][n % ncol].axis("off")
-        unit_txt = {"rate": "", "s": " (s)", "m": ""}[unit]
+        unit_txt = {"rate": "", "s": " (s)", "m": "", "%": ""}[unit]
         fig.suptitle(f"{scenario}: {title}{unit_txt}" + (f"\n{note}" if note else ""), fontsize=10)
         if im is not None:
             fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.8)
-        path = out / f"heat_{metric}.png"
+        path = out / f"{axes_of.prefix}{metric}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)
         written.append(path)
-    margins = sorted({c["margin"] for c in cells if c["margin"] == c["margin"]})
-    if len(margins) > 1:
-        written.append(_tradeoff(out, cells, margins, scenario, note, plt))
     return written
 
 

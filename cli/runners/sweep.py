@@ -69,6 +69,7 @@ from fdir.cli.scenario.calibrate import (
 )
 from fdir.cli.scenario.model import Scenario, ScenarioError
 from fdir.netem.config import combine
+from fdir.netem.emulator import message_totals
 from fdir.netem.errors import NetSpecError
 
 SCHEMA = 1
@@ -81,17 +82,29 @@ class SweepError(ValueError):
 # ----------------------------------------------------------------------------- the grid
 @dataclass(frozen=True, order=True)
 class Cell:
-    """One network condition, applied to every link."""
+    """One network condition, applied to every link; with a ``[network.radio]``, the
+    radio's ``range`` (m) and path-loss ``exponent`` too (None: the scenario's)."""
 
     delay_ms: float
     loss_pct: float
     jitter_ms: float = 0.0
     burst: str = ""  # a Gilbert-Elliott spec p/r[/1-h[/1-k]] (the --net ge= value), "" for none
+    radio_range: float | None = None
+    radio_exponent: float | None = None
+
+    @property
+    def radio(self) -> dict[str, float]:
+        """The radio settings this cell changes (``range``, ``exponent``)."""
+        out = {"range": self.radio_range, "exponent": self.radio_exponent}
+        return {k: v for k, v in out.items() if v is not None}
 
     @property
     def key(self) -> str:
         b = self.burst.replace("/", "-").replace("%", "pct") if self.burst else "none"
-        return f"d{self.delay_ms:g}_l{self.loss_pct:g}_j{self.jitter_ms:g}_ge{b}"
+        key = f"d{self.delay_ms:g}_l{self.loss_pct:g}_j{self.jitter_ms:g}_ge{b}"
+        if self.radio:
+            key += "".join(f"_{k[0]}{v:g}" for k, v in self.radio.items())  # _r2_e3
+        return key
 
     @property
     def net_spec(self) -> str:
@@ -104,6 +117,10 @@ class Cell:
             s += f", jitter {self.jitter_ms:g} ms"
         if self.burst:
             s += f", GE {self.burst}"
+        if self.radio_range is not None:
+            s += f", radio range {self.radio_range:g} m"
+        if self.radio_exponent is not None:
+            s += f", exponent {self.radio_exponent:g}"
         return s
 
 
@@ -144,14 +161,21 @@ class Grid:
     policies: tuple[str, ...] = ("paper",)
     margins: tuple[float, ...] = ()  # empty: the scenario's own margin
     seeds: int = 10
+    # The radio's range (m) and exponent ([network.radio]); empty: the scenario's.
+    ranges: tuple[float, ...] = ()
+    exponents: tuple[float, ...] = ()
 
     def cells(self) -> list[Cell]:
+        ranges: tuple[float | None, ...] = self.ranges or (None,)
+        exponents: tuple[float | None, ...] = self.exponents or (None,)
         return [
-            Cell(d, lo, j, b)
+            Cell(d, lo, j, b, r, e)
             for d in self.delays_ms
             for lo in self.losses_pct
             for j in self.jitters_ms
             for b in self.bursts
+            for r in ranges
+            for e in exponents
         ]
 
 
@@ -170,11 +194,17 @@ def run_seeds(sc: Scenario, grid: Grid) -> list[int]:
 
 
 def cell_scenario(sc: Scenario, cell: Cell) -> Scenario:
-    """The scenario with the cell's network on every link (as ``fdir run --net SPEC``)."""
+    """The scenario with the cell's network on every link (as ``fdir run --net SPEC``),
+    and the cell's radio range and exponent."""
     try:
         net = combine(sc.network, [cell.net_spec])
     except NetSpecError as exc:
         raise SweepError(f"network cell {cell.label()}: {exc}") from None
+    if cell.radio:
+        if net.radio is None:
+            raise SweepError(f"--range / --exponent: scenario {sc.name!r} has no "
+                             "[network.radio]")
+        net = net.model_copy(update={"radio": net.radio.model_copy(update=cell.radio)})
     return sc.model_copy(update={"network": net})
 
 
@@ -190,6 +220,11 @@ def validate(sc: Scenario, grid: Grid) -> None:
             raise SweepError(f"{name}: values must be finite and >= 0, got {list(vals)}")
     if any(v > 100 for v in grid.losses_pct):
         raise SweepError(f"--loss: a loss rate is at most 100%, got {list(grid.losses_pct)}")
+    for name, vals in (("--range", grid.ranges), ("--exponent", grid.exponents)):
+        if any(not math.isfinite(v) or v <= 0 for v in vals):
+            raise SweepError(f"{name}: values must be finite and > 0, got {list(vals)}")
+    if (grid.ranges or grid.exponents) and sc.network.radio is None:
+        raise SweepError(f"--range / --exponent: scenario {sc.name!r} has no [network.radio]")
     if not isinstance(sc.thresholds, CalibratedThresholds) and grid.margins:
         raise SweepError("--margin needs calibrated thresholds; this scenario's are analytic")
     if any(not math.isfinite(m) or m < 1.0 for m in grid.margins):
@@ -519,6 +554,8 @@ def _row(
         "centroid_rms": round(centroid, 6),
         "formation_rms": round(formation, 6),
         "observed_s": round(end, 3),
+        # Messages lost on the links (netem and radio), percent of those sent.
+        "messages_lost_pct": message_totals(res.link_counters)["loss_pct"],
         "stopped_early": res.stopped_at is not None,
         "cap_s": cap,
         "wall_s": round(res.wall_s, 3),
@@ -539,6 +576,8 @@ def group_fields(group: Group) -> dict[str, Any]:
         "loss_pct": group.cell.loss_pct,
         "jitter_ms": group.cell.jitter_ms,
         "burst": group.cell.burst,
+        **({"radio_range": group.cell.radio_range, "radio_exponent": group.cell.radio_exponent}
+           if group.cell.radio else {}),
         "policy": group.policy,
         "margin": group.margin,
     }
@@ -579,6 +618,8 @@ def aggregate(group: Group, rows: list[dict[str, Any]]) -> dict[str, Any]:
     out["formation_rms_max"] = round(float(np.max(form)), 6) if form else None
     out["centroid_rms_p50"] = round(float(np.median(cent)), 6) if cent else None
     out["observed_s_mean"] = round(float(np.mean([r["observed_s"] for r in rows])), 2)
+    lost = [r["messages_lost_pct"] for r in rows if r.get("messages_lost_pct") is not None]
+    out["messages_lost_pct_p50"] = round(float(np.median(lost)), 3) if lost else None
     return out
 
 
@@ -943,7 +984,8 @@ def parse_list(text: str, unit: str, name: str) -> tuple[float, ...]:
 def iter_groups_of(cells: list[dict[str, Any]]) -> Iterator[tuple[tuple[Any, ...], list[dict[str, Any]]]]:
     """Cells grouped by everything but delay and loss (one heat-map panel each)."""
     def keyf(c: dict[str, Any]) -> tuple[Any, ...]:
-        return (c["policy"], c["margin"], c["jitter_ms"], c["burst"])
+        return (c["policy"], c["margin"], c["jitter_ms"], c["burst"],
+                c.get("radio_range"), c.get("radio_exponent"))
 
     seen: dict[tuple[Any, ...], list[dict[str, Any]]] = {}
     for c in cells:
