@@ -206,7 +206,7 @@ class EmulatedTransport:
         self._config = config or NetworkConfig()
         self._seed = seed
         if radio is None and self._config.radio is not None:
-            radio = RadioChannel(self._config.radio, seed)
+            radio = RadioChannel(self._config.radio, seed, dt=quantum)
         self.radio = radio
         self._quantum = quantum
         self._use_stamp = clock == "stamp"
@@ -420,7 +420,7 @@ class EmulatedTransport:
                 # runs stay reproducible), one delivery at the stamp's step.
                 when = msg.stamp if self._quantum is None else quantise(msg.stamp, self._quantum)
                 link.in_flight += 1
-                self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True),
+                self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True, when),
                                         (src,))
             elif ideal:
                 # Delivered now, from here (_deliver's bookkeeping, under the same lock).
@@ -460,19 +460,23 @@ class EmulatedTransport:
                     deliver_now += 1
                 else:
                     link.in_flight += 1
-                    self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True),
+                    self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True, when),
                                             (src,))
         for _ in range(deliver_now):
             self._deliver(link, key, msg, False)
         for fn in self._listeners:
             fn(src, msg)
 
-    def _deliver(self, link: _Link, key: str, msg: Message, scheduled: bool) -> None:
+    def _deliver(self, link: _Link, key: str, msg: Message, scheduled: bool,
+                 when: float | None = None) -> None:
+        """A copy leaves the link: at ``when``, the time it was scheduled for (its clock
+        may run it later: a lockstep robot runs late arrivals at its next step), else now."""
         if self._state is not TransportState.OPEN:
             return
         with self._lock:
             link.in_flight -= scheduled
-            if link.model.exit_stage and not link.model.arrives(self._scheduler.now()):
+            if link.model.exit_stage and not link.model.arrives(
+                    self._scheduler.now() if when is None else when):
                 link.dropped += 1
                 link.dropped_radio += 1
                 return

@@ -31,7 +31,9 @@ process and in lockstep alike, and nothing depends on the order of evaluation.
 A frame's fate: the link's netem stages first (fdir.netem.links), then, as it leaves the
 link at time t, the radio: received with probability 1 - PER_ij at the positions of t
 (:class:`RadioLink`), one uniform of the link's own radio generator per frame, so the netem
-draws are the same with and without the radio.
+draws are the same with and without the radio. "The positions of t": those of step
+round(t / dt) when the channel knows its step dt (in process and in lockstep, where a frame
+may be run a step after it was due: its verdict does not depend on that), else the newest.
 """
 
 from __future__ import annotations
@@ -119,25 +121,37 @@ class Shadowing:
 
 
 class Positions:
-    """The true positions the plant hands to the link emulators (never to a brain), and the
-    step they are of. ``update`` is called once a step (in process: from the plant itself;
-    a robot process: from the plant's positions message), before that step's deliveries."""
+    """The true positions the plant hands to the link emulators (never to a brain), by the
+    step they are of (the last :data:`KEEP` steps). ``update`` is called once a step (in
+    process: from the plant itself; a robot process: from the plant's positions message),
+    before that step's deliveries."""
+
+    KEEP = 256
 
     def __init__(self) -> None:
         self.step = -1
-        self.version = 0
         self._rows: dict[int, list[float]] = {}
+        self._by_step: dict[int, dict[int, list[float]]] = {}
         self._lock = threading.Lock()
 
     def update(self, step: int, ids: Iterable[int], x: ArrayLike) -> None:
         rows = dict(zip(ids, np.asarray(x, dtype=np.float64).tolist(), strict=True))
         with self._lock:
-            self._rows = rows
-            self.step = step
-            self.version += 1
+            self._by_step[step] = rows
+            self._by_step.pop(step - self.KEEP, None)
+            if step >= self.step:
+                self._rows, self.step = rows, step
+
+    def at(self, step: int | None) -> tuple[int, dict[int, list[float]]]:
+        """The positions of ``step`` (the newest when None or not held) and their step."""
+        if step is not None:
+            rows = self._by_step.get(step)
+            if rows is not None:
+                return step, rows
+        return self.step, self._rows
 
     def of(self, robot: int) -> list[float] | None:
-        """Robot ``robot``'s position (a list of n floats), None if not handed over."""
+        """Robot ``robot``'s newest position (a list of n floats), None if not handed over."""
         return self._rows.get(robot)
 
 
@@ -146,11 +160,12 @@ class RadioChannel:
     handed, and each link's shadowing field. Losses are cached per positions update and
     shared by both directions of a link."""
 
-    def __init__(self, config: RadioConfig, seed: int, positions: Positions | None = None
-                 ) -> None:
+    def __init__(self, config: RadioConfig, seed: int, positions: Positions | None = None,
+                 dt: float | None = None) -> None:
         self.config = config
         self.seed = seed
         self.positions = positions if positions is not None else Positions()
+        self.dt = dt  # the step of the positions' steps (None: always the newest)
         self._fields: dict[tuple[int, int], Shadowing] = {}
         self._cache: dict[tuple[int, int], tuple[int, float, float]] = {}
 
@@ -160,16 +175,17 @@ class RadioChannel:
             f = self._fields[(a, b)] = Shadowing(self.config, self.seed, a, b, dim)
         return f
 
-    def state(self, src: int, dst: int) -> tuple[float, float] | None:
-        """(distance in m, PER) of link ``src -> dst`` at the latest positions; None before
-        the first positions (or for a robot they do not hold)."""
+    def state(self, src: int, dst: int, t: float | None = None) -> tuple[float, float] | None:
+        """(distance in m, PER) of link ``src -> dst`` at the positions of time ``t`` (see
+        the module docstring; None: the newest); None before the first positions (or for a
+        robot they do not hold)."""
         a, b = (src, dst) if src < dst else (dst, src)
-        pos = self.positions
-        version = pos.version
+        want = None if t is None or self.dt is None else round(t / self.dt)
+        step, rows = self.positions.at(want)
         hit = self._cache.get((a, b))
-        if hit is not None and hit[0] == version:
+        if hit is not None and hit[0] == step:
             return hit[1], hit[2]
-        xa, xb = pos.of(a), pos.of(b)
+        xa, xb = rows.get(a), rows.get(b)
         if xa is None or xb is None:
             return None
         d = math.dist(xa, xb)
@@ -177,7 +193,7 @@ class RadioChannel:
         if self.config.shadowing:
             s = self._field(a, b, len(xa))(np.array(xa + xb))
         per = self.config.per(d, s)
-        self._cache[(a, b)] = (version, d, per)
+        self._cache[(a, b)] = (step, d, per)
         return d, per
 
 
@@ -213,7 +229,7 @@ class RadioLink:
         """The radio's verdict on a frame leaving the link at ``t``: one uniform, received
         when it is at least PER at the current positions (all received before any)."""
         u = float(self._rng.random())
-        st = self.channel.state(self.src, self.dst)
+        st = self.channel.state(self.src, self.dst, t)
         return st is None or u >= st[1]
 
     def state(self) -> dict[str, float]:

@@ -624,24 +624,35 @@ def _team_json(
 _ORIGIN_POSE = _pose_json([0.0, 0.0, 0.0])
 
 
-def _link_losses(rec: Recording, ks: list[int]) -> list[list[tuple[int, int, float]]]:
-    """With a radio: each topology link's loss at the steps ``ks``, from the recorded true
-    positions (the radio is a function of them and the run's seed: the run's own values);
-    [] without one."""
+def radio_series(rec: Recording, ks: list[int]) -> tuple[
+        list[tuple[int, int]], FloatArray, FloatArray] | None:
+    """With a radio: the topology's links, and each one's distance (m) and loss (the PER)
+    at the steps ``ks`` (K, links), from the recorded true positions (the radio is a
+    function of them and the run's seed: the run's own values); None without one."""
     sc = rec.scenario
     if sc.network.radio is None:
-        return []
+        return None
     ch = RadioChannel(sc.network.radio, Streams.from_seed(rec.seed).net_seed)
-    edges = sc.topology().edges
-    out = []
-    for k in ks:
+    edges = list(sc.topology().edges)
+    dist = np.full((len(ks), len(edges)), np.nan)
+    loss = np.full((len(ks), len(edges)), np.nan)
+    for q, k in enumerate(ks):
         ch.positions.update(k, rec.ids, rec.x[k])
-        row = []
-        for a, b in edges:
+        for e, (a, b) in enumerate(edges):
             st = ch.state(a, b)
-            row.append((a, b, st[1] if st is not None else 0.0))
-        out.append(row)
-    return out
+            if st is not None:
+                dist[q, e], loss[q, e] = st
+    return edges, dist, loss
+
+
+def _link_losses(rec: Recording, ks: list[int]) -> list[list[tuple[int, int, float]]]:
+    """:func:`radio_series`'s losses as the scene's (a, b, loss) per step; [] without one."""
+    series = radio_series(rec, ks)
+    if series is None:
+        return []
+    edges, _dist, loss = series
+    return [[(a, b, float(loss[q, e])) for e, (a, b) in enumerate(edges)]
+            for q in range(len(ks))]
 
 
 def _write_display(out: _Sink, rec: Recording, display_hz: float, ns: Any) -> None:

@@ -7,7 +7,10 @@
   fault times marked;
 - ``residuals_faulty_robot<f>.png`` (Figs. 4 and 6 bottom): ||^i r_f|| as every robot i
   computed it, with its threshold ^i mu_f, isolations marked;
-- ``residuals_healthy_robot<h>.png`` (Fig. 6 top): the same about a healthy robot.
+- ``residuals_healthy_robot<h>.png`` (Fig. 6 top): the same about a healthy robot;
+- ``radio.png`` (a scenario with a ``[network.radio]``): each link's distance and its loss
+  over time (the radio's PER at the true positions, and the share of messages the link
+  really lost, per recorded second), fault times marked.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import matplotlib
 import numpy as np
 from fdir.agents.formation import CentroidPath
 from fdir.cli.record.layout import robots_to_show
-from fdir.cli.record.recording import Recording
+from fdir.cli.record.recording import Recording, radio_series
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
@@ -255,6 +258,53 @@ def plot_residuals(rec: Recording, about: int, out: Path, healthy: bool) -> Path
     return _save(fig, out)
 
 
+def plot_radio(rec: Recording, out: Path) -> Path | None:
+    """Each topology link's distance and loss over the run (None without a radio)."""
+    every = max(1, round(0.1 / rec.dt))
+    ks = list(range(0, rec.steps + 1, every))
+    series = radio_series(rec, ks)
+    if series is None:
+        return None
+    edges, dist, loss = series
+    t = np.array(ks, dtype=np.float64) * rec.dt
+    radio = rec.scenario.network.radio
+    assert radio is not None
+    fig = _figure(8.0, 6.0)
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    cmap = matplotlib.colormaps["tab10"]
+    for e, (a, b) in enumerate(edges):
+        c = cmap(e % 10)
+        ax1.plot(t, dist[:, e], color=c, lw=1.2, label=f"{a}-{b}")
+        ax2.plot(t, loss[:, e], color=c, lw=1.0)
+    # What the links really lost, per recorded second: dropped / arrived, both directions.
+    prev: dict[str, dict[str, int]] = {}
+    for ts, links in rec.link_samples:
+        for e, (a, b) in enumerate(edges):
+            got = lost = 0
+            for name in (f"{a}>{b}", f"{b}>{a}"):
+                now, was = links.get(name), prev.get(name)
+                if now is not None and was is not None:
+                    got += now.get("arrived", 0) - was.get("arrived", 0)
+                    lost += now.get("dropped", 0) - was.get("dropped", 0)
+            if got > 0:
+                ax2.plot(ts, lost / got, ".", color=cmap(e % 10), ms=3)
+        prev = links
+    ax1.axhline(radio.range, color="grey", ls=":", lw=1)
+    ax1.annotate(f"range {radio.range:g} m (50 % loss)", (float(t[-1]), radio.range),
+                 xytext=(-3, 3), textcoords="offset points", fontsize=8, color="grey",
+                 ha="right")
+    ax1.set_ylabel("distance between the robots (m)")
+    ax1.legend(ncol=5, loc="upper left", fontsize=8)
+    ax2.set_ylabel("loss: radio PER (line), lost share (dots)")
+    ax2.set_ylim(-0.02, 1.02)
+    ax2.set_xlabel("t (s)")
+    for ax in (ax1, ax2):
+        _mark_faults(ax, rec, label=False)
+    fig.suptitle(f"{rec.scenario.name}: the links as the robots move (log-distance radio, "
+                 f"exponent {radio.exponent:g}, shadowing {radio.shadowing:g} dB)")
+    return _save(fig, out)
+
+
 def plot_all(rec: Recording, out_dir: Path) -> list[Path]:
     with matplotlib.rc_context(STYLE):  # type: ignore[arg-type]
         return _plot_all(rec, out_dir)
@@ -272,4 +322,7 @@ def _plot_all(rec: Recording, out_dir: Path) -> list[Path]:
         made.append(plot_residuals(rec, f, out_dir / f"residuals_faulty_robot{f}.png", False))
     h = healthy_robot(rec)
     made.append(plot_residuals(rec, h, out_dir / f"residuals_healthy_robot{h}.png", True))
+    radio = plot_radio(rec, out_dir / "radio.png")
+    if radio is not None:
+        made.append(radio)
     return made

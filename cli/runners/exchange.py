@@ -64,7 +64,7 @@ class TransportExchange:
         self._key = {i: keys.yhat(TEAM, i) for i in topology.ids}
         self._sources: dict[int, set[int]] = {}
         radio = sc.network.radio
-        self.radio = None if radio is None else RadioChannel(radio, net_seed)
+        self.radio = None if radio is None else RadioChannel(radio, net_seed, dt=sc.dt)
         for i in topology.ids:
             self._pub[i] = self.bus.transport(wire=wire, name=f"robot{i}")
             emu = EmulatedTransport(
