@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -39,7 +40,10 @@ def _spec(mode: Mode, speed: float = 1.0, **overrides: object) -> RunSpec:
     return RunSpec(scenario=sc, thresholds=table, team=TEAM, mode=mode, speed=speed, seed=4)
 
 
-async def _run_team(spec: RunSpec) -> tuple[dict[int, Report], PlantReport]:
+async def _run_team(spec: RunSpec, before_start: Callable[[Transport], None] | None = None
+                    ) -> tuple[dict[int, Report], PlantReport]:
+    """Run the team to its end; ``before_start(launcher)``, when given, once every process
+    is up and before the start (e.g. a live fault command)."""
     sc = spec.scenario
     bus = MemoryBus()
     limits = Limits(max_robot=sc.team.robots, dim=sc.dim)
@@ -77,6 +81,8 @@ async def _run_team(spec: RunSpec) -> tuple[dict[int, Report], PlantReport]:
     try:
         async with asyncio.timeout(60):
             await ready.wait()
+            if before_start is not None:
+                before_start(ctl)
             ctl.publish(keys.control(TEAM), Control(action="start", epoch=time.time()))
             await done.wait()
             ctl.publish(keys.control(TEAM), Control(action="stop"))
