@@ -135,3 +135,31 @@ def test_same_seed_same_losses() -> None:
 
     assert run(4) == run(4)
     assert run(4) != run(5)
+
+
+def test_status_and_net_show_give_each_links_distance_and_loss() -> None:
+    """What ``fdir status`` and ``fdir net --show`` print: the counters, and with a radio
+    each link's distance and loss now (from the receivers' Status counters)."""
+    from fdir.cli.view.live import RobotView, Snapshot, links_table
+    from fdir.netem.wire import Status
+    from rich.console import Console
+
+    def status(robot: int, counters: dict[str, float | int]) -> Status:
+        return Status(sender=robot, robot=robot, step=10, members=(1, 2), ratio=np.zeros(2),
+                      counters=counters)
+
+    snap = Snapshot("t", {
+        1: RobotView(1, True, True, status(1, {"2>1.sent": 100, "2>1.dropped": 7,
+                                               "2>1.distance": 1.8513, "2>1.loss": 0.3417})),
+        2: RobotView(2, True, True, status(2, {"1>2.sent": 100, "1>2.dropped": 5,
+                                               "1>2.distance": 1.8513, "1>2.loss": 0.3417})),
+    }, True, True, 0.1, [])
+    assert snap.link_counters() == {"1>2": {"sent": 100, "dropped": 5},
+                                    "2>1": {"sent": 100, "dropped": 7}}
+    assert snap.link_states()["2>1"] == {"distance": 1.8513, "loss": 0.3417}
+    assert snap.to_json()["radio"]["1>2"]["loss"] == 0.3417
+    console = Console(width=160, record=True)
+    console.print(links_table(snap))
+    text = console.export_text()
+    assert "distance m" in text and "loss now" in text
+    assert "1.85" in text and "34.2 %" in text

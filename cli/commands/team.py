@@ -467,9 +467,11 @@ def _now(transport: ZenohTransport, team: str, dt: float, timeout: float = 3.0) 
 def inject(
     robot: Annotated[int, typer.Argument(help="robot id (1..N)", min=1)],
     kind: Annotated[str | None, typer.Argument(
-        help="bias, onset, ramp, stop, stuck, gain, intermittent, sensor_bias")] = None,
+        help="bias, onset, ramp, stop, stuck, gain, intermittent, sensor_bias; on a unicycle "
+             "plant also wheel_stop, wheel_gain, wheel_bias (wheel=left|right)")] = None,
     params: Annotated[list[str] | None, typer.Argument(
-        help="the kind's parameters as key=value, e.g. value=0.1,0 (also until=, for=)")
+        help="the kind's parameters as key=value, e.g. value=0.1,0 or wheel=left gain=0.5 "
+             "(also until=, for=)")
     ] = None,
     at: Annotated[float | None, typer.Option("--at", min=0,
                                              help="simulated start time (default: now)")
