@@ -163,3 +163,23 @@ def test_status_and_net_show_give_each_links_distance_and_loss() -> None:
     text = console.export_text()
     assert "distance m" in text and "loss now" in text
     assert "1.85" in text and "34.2 %" in text
+
+
+def test_a_sweep_cell_sets_the_radios_range_and_exponent() -> None:
+    from fdir.cli.scenario.model import load_scenario
+    from fdir.cli.study.sweep import Cell, Grid, SweepError, cell_scenario, validate
+
+    sc = load_scenario("khepera")
+    grid = Grid((0.0,), (0.0,), ranges=(1.0, 3.0), exponents=(2.5,), seeds=1)
+    cells = grid.cells()
+    assert [(c.radio_range, c.radio_exponent) for c in cells] == [(1.0, 2.5), (3.0, 2.5)]
+    assert cells[0].key.endswith("_r1_e2.5") and "radio range 1 m" in cells[0].label()
+    cs = cell_scenario(sc, cells[1])
+    assert cs.network.radio is not None and sc.network.radio is not None
+    assert (cs.network.radio.range, cs.network.radio.exponent) == (3.0, 2.5)
+    assert cs.network.radio.shadowing == sc.network.radio.shadowing  # the rest: the file's
+    assert Cell(0.0, 0.0).key == "d0_l0_j0_genone"  # a sweep without the radio: unchanged
+    with pytest.raises(SweepError, match=r"no \[network\.radio\]"):
+        validate(load_scenario("paper_experiment"), grid)
+    with pytest.raises(SweepError, match="> 0"):
+        validate(sc, Grid((0.0,), (0.0,), ranges=(0.0,), seeds=1))
