@@ -99,6 +99,8 @@ class RobotTrace:
     def step(self, k: int, x_m: FloatArray, used: Mapping[int, int], brain: Brain,
              u: FloatArray) -> None:
         """After ``brain.step(k dt, x_m, inbox)``: ``used`` is the inbox's step per sender."""
+        if k >= self.steps:  # a run until stopped (fdir up --record) outgrew its arrays
+            self._grow(k)
         self.x_m[k] = x_m
         self.u[k] = u
         self.phi_hat[k] = brain.phi_hat

@@ -26,6 +26,10 @@ from rich.table import Table
 from rich.text import Text
 
 _FAULT_ON = 1e-6  # ||phi_i|| above this (m/s): a fault acts on robot i
+# A body with a heading (the unicycle) never realises its command exactly: its step-held
+# controller and heading noise leave ||phi|| up to about 2e-3 m/s when healthy (measured,
+# tests/test_plant_models.py); a wheel at half speed gives about 0.02 m/s.
+_FAULT_ON_WHEELED = 0.01
 LINK_FIELDS = ("sent", "delivered", "dropped", "seq_gaps", "duplicated", "reordered")
 # A radio's links also say how far apart their robots are (m) and their loss now (the PER).
 RADIO_FIELDS = ("distance", "loss")
@@ -52,6 +56,7 @@ class Snapshot:
     launcher_alive: bool
     sim_t: float | None
     events: list[str]
+    fault_on: float = _FAULT_ON  # ||phi|| above this marks a robot as faulty (the body's)
 
     def link_counters(self) -> dict[str, dict[str, int]]:
         """``"j>i"`` -> counter name -> value, from each receiver i's latest Status."""
@@ -160,6 +165,7 @@ class TeamMonitor:
         self._plant_alive = False
         self._launcher_alive = False
         self._sim_t: float | None = None
+        self._fault_on = _FAULT_ON
         self._events: deque[str] = deque(maxlen=max_events)
         self._pending: deque[str] = deque()
         self._subs: list[Subscription] = [
@@ -263,16 +269,18 @@ class TeamMonitor:
         if not isinstance(msg, Truth):
             return
         phi = np.linalg.norm(msg.phi, axis=1)
+        on = _FAULT_ON_WHEELED if msg.heading else _FAULT_ON
         with self._changed:
+            self._fault_on = on
             self._sim_t = max(self._sim_t or 0.0, msg.step * self.dt)
             for i, x, p in zip(msg.ids, msg.x.tolist(), phi.tolist(), strict=True):
                 rv = self._robot(i)
                 rv.position = tuple(x)
-                was = rv.phi_norm > _FAULT_ON
+                was = rv.phi_norm > on
                 rv.phi_norm = float(p)
-                if rv.phi_norm > _FAULT_ON and not was:
+                if rv.phi_norm > on and not was:
                     self._add(f"fault acting on robot {i} (||phi|| = {p:.3f} m/s)")
-                elif was and rv.phi_norm <= _FAULT_ON:
+                elif was and rv.phi_norm <= on:
                     self._add(f"fault on robot {i} ended")
             self._changed.notify_all()
 
@@ -304,7 +312,7 @@ class TeamMonitor:
                                    list(rv.isolations), list(rv.resizes))
                       for i, rv in self._robots.items()}
             return Snapshot(self.team, robots, self._plant_alive, self._launcher_alive,
-                            self._sim_t, list(self._events))
+                            self._sim_t, list(self._events), self._fault_on)
 
     def drain(self) -> list[str]:
         """Event lines not handed out yet."""
@@ -415,7 +423,7 @@ def robots_table(snap: Snapshot) -> Table:
             ",".join(map(str, s.isolated)) if s and s.isolated else "")
         late = s.counters.get("lateness_p99_ms") if s else None
         late_txt = f"{late:.1f} ms" if isinstance(late, int | float) else "-"
-        fault = Text(" fault", "bold magenta") if rv.phi_norm > _FAULT_ON else Text("")
+        fault = Text(" fault", "bold magenta") if rv.phi_norm > snap.fault_on else Text("")
         t.add_row(Text(str(i)) + fault, proc, _fmt_pos(rv.position), members, *cells,
                   Text(iso, "bold red") if iso else "", late_txt)
     return t
