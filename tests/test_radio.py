@@ -183,3 +183,29 @@ def test_a_sweep_cell_sets_the_radios_range_and_exponent() -> None:
         validate(load_scenario("paper_experiment"), grid)
     with pytest.raises(SweepError, match="> 0"):
         validate(sc, Grid((0.0,), (0.0,), ranges=(0.0,), seeds=1))
+
+
+def test_the_scene_draws_headings_and_links_coloured_by_loss() -> None:
+    import json
+
+    from fdir.cli.record import schema as sch
+    from fdir.cli.record.recording import loss_colour, team_messages
+
+    x = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])
+    msgs = team_messages(0, (1, 2, 3), x, x, (1, 2, 3), {}, 0.0,
+                         heading=np.array([0.0, math.pi / 2, math.pi]),
+                         links=[(1, 2, 0.0), (2, 3, 0.5), (1, 3, 1.0)])
+    scene = json.loads(next(d for topic, _s, d in msgs if topic == sch.T_SCENE))
+    entity = scene["entities"][0]
+    arrows = entity["arrows"]
+    assert len(arrows) == 3
+    q = arrows[1]["pose"]["orientation"]  # heading pi/2: a quarter turn about z
+    assert (q["z"], q["w"]) == pytest.approx((math.sin(math.pi / 4), math.cos(math.pi / 4)))
+    links = entity["lines"][1:]  # after the desired polygon
+    assert [ln["color"] for ln in links] == [loss_colour(0.0), loss_colour(0.5), loss_colour(1.0)]
+    assert loss_colour(0.0)["g"] == 1.0 and loss_colour(1.0)["r"] == 1.0
+    assert links[2]["points"][1] == {"x": 0.0, "y": 1.0, "z": 0.0}
+    # Without a heading or a radio the scene is what it was: no arrow, one line.
+    plain = json.loads(next(d for topic, _s, d in team_messages(0, (1, 2, 3), x, x, (1, 2, 3),
+                                                                {}, 0.0) if topic == sch.T_SCENE))
+    assert plain["entities"][0]["arrows"] == [] and len(plain["entities"][0]["lines"]) == 1
