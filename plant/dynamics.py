@@ -325,7 +325,9 @@ class Plant:
         return y
 
     def step(self, t: float, dt: float, u: ArrayLike) -> None:
-        """Advance (1) from t to t + dt: x <- x + dt v, v = faulted(saturated(u)) at time t.
+        """Advance from t to t + dt: v = faulted(saturated(u)) at time t, then the body
+        moves under v (the integrator: x <- x + dt v, (1); the unicycle: (U1)-(U5) with the
+        wheel faults), and phi = the velocity it really had - u.
 
         ``u`` holds the commanded inputs (N, n), rows in ``ids`` order.
         """
