@@ -38,7 +38,7 @@ point-velocity faults above compose with them (those first):
 and a wheel never turns faster than its limit, |w| <= w_max.
 
 ``FaultSpec.expected`` says what the scheme should do about a fault: "compensate" it locally
-(Section 5 of SPEC, (15)-(18)) or "isolate" the robot (Sections 6 and 7).
+(docs/scheme.md §5, (15)-(18)) or "isolate" the robot (Sections 6 and 7).
 """
 
 from __future__ import annotations

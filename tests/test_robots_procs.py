@@ -6,6 +6,7 @@ run, every message encoded and decoded)."""
 from __future__ import annotations
 
 import asyncio
+import time
 
 import numpy as np
 import pytest
@@ -17,10 +18,10 @@ from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.study.summary import render, summarise
 from fdir.netem import keys
 from fdir.netem.transport import MemoryTransport, Transport
-from fdir.netem.wire import FaultAck, FaultCommand
+from fdir.netem.wire import Control, FaultAck, FaultCommand, PlantReport, Report
 from fdir.plant.faults import parse_fault_spec
 
-from tests.test_procs_memory import TEAM, _run_team
+from tests.test_procs_memory import TEAM, _team
 
 WHEEL = "3:wheel_stop@3:wheel=left"
 
@@ -42,7 +43,24 @@ def test_khepera_lockstep_on_the_memory_bus_is_the_inprocess_run() -> None:
         assert isinstance(ctl, MemoryTransport)
         acks.append(ctl.query(keys.fault(TEAM), cmd))
 
-    reports, plant = asyncio.run(_run_team(spec, inject))
+    async def run() -> tuple[dict[int, Report], PlantReport]:
+        team, procs = _team(spec)
+        want = {keys.alive(TEAM, "plant", 0)} | {keys.alive(TEAM, "robot", i) for i in sc.ids}
+        try:
+            async with asyncio.timeout(90):
+                for p in procs:
+                    team.run(p)
+                await team.until(lambda: team.tokens >= want)
+                inject(team.ctl)  # live, before the start: t_start = 3 s is still to come
+                team.ctl.publish(keys.control(TEAM), Control(action="start", epoch=time.time()))
+                await team.until(lambda: len(team.reports) == len(sc.ids) and bool(team.plant))
+                team.stop()
+                await asyncio.gather(*team.tasks)
+        finally:
+            await team.reap()
+        return team.reports, team.plant[0]
+
+    reports, plant = asyncio.run(run())
     assert isinstance(acks[0], FaultAck) and acks[0].ok, acks
     ref = apply_overrides(sc, faults=[WHEEL])
     res = run_inprocess(ref, spec.resolved_thresholds(), seed=spec.seed)
