@@ -87,3 +87,16 @@ def test_khepera_lockstep_on_the_memory_bus_is_the_inprocess_run() -> None:
     assert msgs["lost_radio"] == lost == msgs["lost"]
     assert msgs["loss_pct"] == pytest.approx(100 * lost / msgs["sent"], abs=1e-3)
     assert "unicycle" in render(summary) and "by the radio" in render(summary)
+
+
+def test_a_session_counts_the_faults_injected_live() -> None:
+    """``fdir up --record``: the plant's part keeps every fault it ran, the scenario's and the
+    live ones; the session's summary expects the live ones too (else their isolations would
+    be false alarms)."""
+    from fdir.cli.record.parts import _live_faults, fault_rows
+
+    sc = load_scenario("khepera")
+    live = parse_fault_spec("3:wheel_stop@9.1:wheel=left", 2)
+    rows = fault_rows([*sc.faults, live], sc)
+    assert rows[1]["expect"] == "isolate" and rows[1]["label"] == "3:wheel_stop@9.1"
+    assert _live_faults(sc, rows) == (live,)

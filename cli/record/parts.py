@@ -20,7 +20,7 @@ from fdir.cli.engine.result import RunResult, healthy_ids
 from fdir.cli.engine.trace import RobotTrace
 from fdir.cli.record.recording import Recording, scenario_faults, table_of
 from fdir.cli.scenario.model import Scenario
-from fdir.plant.faults import FaultSpec
+from fdir.plant.faults import FaultError, FaultSpec, fault_from_fields
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -54,11 +54,28 @@ def save_plant(folder: Path, x: FloatArray, phi: FloatArray, faults: list[dict[s
 
 
 def fault_rows(faults: Iterable[FaultSpec], sc: Scenario) -> list[dict[str, Any]]:
+    """The plant's faults (the scenario's and those injected live) as the recording's rows;
+    ``spec``: the fault itself, so a session's summary can count a live one."""
     return [
         {"t": f.t_start, "robot": f.robot, "kind": f.kind.value, "label": f.label,
-         "t_start": f.t_start, "t_end": f.t_end, "expect": sc.expect(f)}
+         "t_start": f.t_start, "t_end": f.t_end, "expect": sc.expect(f),
+         "spec": f.model_dump(mode="json", exclude_none=True)}
         for f in faults
     ]
+
+
+def _live_faults(sc: Scenario, rows: list[dict[str, Any]]) -> tuple[FaultSpec, ...]:
+    """The faults of the plant's rows that are not the scenario's (injected live)."""
+    known = {(f.robot, f.label) for f in sc.faults}
+    out = []
+    for r in rows:
+        spec = r.get("spec")
+        if isinstance(spec, dict) and (r["robot"], r["label"]) not in known:
+            try:
+                out.append(fault_from_fields(spec, sc.dim))
+            except FaultError:
+                continue  # (a row this fdir cannot read: the summary goes without it)
+    return tuple(out)
 
 
 def from_parts(sc: Scenario, res: RunResult, folder: Path, thresholds: dict[int, Thresholds],
@@ -120,15 +137,19 @@ def result_from_parts(sc: Scenario, folder: Path, thresholds_source: str, wall_s
                 robots[i] = RobotTrace.from_npz(z)
     steps = min((t.count for t in robots.values()), default=0)
     pp = plant_part(folder)
+    live: tuple[FaultSpec, ...] = ()
     if pp.is_file():
         with np.load(pp) as z:
             x = np.asarray(z["x"], dtype=np.float64).reshape(-1, len(ids), dim)
+            live = _live_faults(sc, json.loads(str(z["faults"][()])))
         steps = min(steps, x.shape[0] - 1)
     else:
         x = np.full((steps + 1, len(ids), dim), np.nan)
     if steps <= 0:
         raise ValueError("the team stopped before its first step: nothing to record")
-    sc = sc.model_copy(update={"duration": steps * sc.dt})
+    # The session's own faults: the scenario's and those injected live (fdir inject), so
+    # that the summary expects what the team was asked to find.
+    sc = sc.model_copy(update={"duration": steps * sc.dt, "faults": (*sc.faults, *live)})
     isolations = sorted((d for t in robots.values() for d in t.isolations),
                         key=lambda d: (d.t, d.by))
     resizes = sorted((z for t in robots.values() for z in t.resizes), key=lambda z: (z.t, z.by))
