@@ -70,8 +70,11 @@ class LinkStats(BaseModel):
     ``arrived``: reached the emulator; ``seq_gaps``: sent but never arrived (the transport's
     own losses); ``dropped``: dropped by emulation (``dropped_down`` of them: link down;
     ``dropped_radio``: lost by the radio as they left the link);
+    ``tail_drops``: copies dropped because the link already held its ``limit`` of messages
+    (a full queue, netem's tail drop; not in ``dropped``);
     ``duplicated``/``reordered``: emulation decisions; ``out_of_order``: delivered after a
-    message with a higher seq; ``in_flight``: scheduled, not yet delivered.
+    message with a higher seq; ``in_flight``: scheduled, not yet delivered. Every copy is
+    accounted for: ``arrived + duplicated = delivered + dropped + tail_drops + in_flight``.
     """
 
     model_config = ConfigDict(frozen=True)
@@ -82,6 +85,7 @@ class LinkStats(BaseModel):
     dropped: int = 0
     dropped_down: int = 0
     dropped_radio: int = 0
+    tail_drops: int = 0
     duplicated: int = 0
     reordered: int = 0
     out_of_order: int = 0
@@ -90,15 +94,21 @@ class LinkStats(BaseModel):
 
 
 LINK_STATS_FIELDS: tuple[str, ...] = tuple(LinkStats.model_fields)
+#: The counters of each link that a robot's Status carries (``"j>i.<name>"``) and the live
+#: view and ``fdir net --show`` print.
+STATUS_LINK_FIELDS: tuple[str, ...] = ("sent", "delivered", "dropped", "tail_drops", "seq_gaps",
+                                       "duplicated", "reordered")
 
 
 def message_totals(counters: Mapping[str, Mapping[str, int]]) -> dict[str, float]:
     """The team's messages over every link, from per-link counters (:class:`LinkStats`
     fields): sent, delivered, lost (dropped by the emulation, the radio's included, plus the
-    transport's own sequence gaps), lost_radio, and lost as a percentage of sent."""
+    copies a full queue dropped and the transport's own sequence gaps), lost_radio, and lost
+    as a percentage of sent."""
     sent = sum(int(c.get("sent", 0)) for c in counters.values())
     delivered = sum(int(c.get("delivered", 0)) for c in counters.values())
-    lost = sum(int(c.get("dropped", 0)) + int(c.get("seq_gaps", 0)) for c in counters.values())
+    lost = sum(int(c.get("dropped", 0)) + int(c.get("tail_drops", 0)) + int(c.get("seq_gaps", 0))
+               for c in counters.values())
     radio = sum(int(c.get("dropped_radio", 0)) for c in counters.values())
     return {"sent": sent, "delivered": delivered, "lost": lost, "lost_radio": radio,
             "loss_pct": round(100.0 * lost / sent, 3) if sent else 0.0}
@@ -117,6 +127,7 @@ class _Link:
     dropped: int = 0
     dropped_down: int = 0
     dropped_radio: int = 0
+    tail_drops: int = 0
     duplicated: int = 0
     reordered: int = 0
     out_of_order: int = 0
@@ -129,8 +140,8 @@ class _Link:
         """:meth:`stats` as a plain tuple, in :class:`LinkStats`' field order."""
         sent = 0 if self.first_seq is None else self.max_seq - self.first_seq + 1
         return (sent, self.arrived, self.delivered, self.dropped, self.dropped_down,
-                self.dropped_radio, self.duplicated, self.reordered, self.out_of_order, max(0, sent - self.arrived),
-                self.in_flight)
+                self.dropped_radio, self.tail_drops, self.duplicated, self.reordered,
+                self.out_of_order, max(0, sent - self.arrived), self.in_flight)
 
     def stats(self) -> LinkStats:
         return LinkStats(**self.stats_dict())
@@ -380,7 +391,8 @@ class EmulatedTransport(TransportBase):
         link = self._links.get(src)
         if link is None:
             dst = self.robot
-            netem = NetemLink(self._config.settings_for(src, dst), link_rng(self._seed, src, dst))
+            netem = NetemLink(self._config.settings_for(src, dst), link_rng(self._seed, src, dst),
+                              self._quantum)
             model: LinkModel = netem
             if self.radio is not None:
                 model = RadioLink(netem, self.radio, src, dst, radio_rng(self._seed, src, dst))
@@ -455,6 +467,7 @@ class EmulatedTransport(TransportBase):
             if d.lost:
                 link.dropped += 1
                 link.dropped_down += d.down
+            link.tail_drops += d.tail_dropped
             link.duplicated += d.duplicated
             link.reordered += d.reordered
             for when in d.times:

@@ -23,8 +23,6 @@ KNOWN: dict[str, str] = {
     "fdir.agents.brain:Brain.__init__": "multifault",
     "fdir.cli.study.summary:summarise": "multifault",
     "fdir.cli.study.sweep:sweep": "multifault",
-    "fdir.cli.commands.run:run": "contact",
-    "fdir.cli.launch.distributed:run_distributed": "contact",
 }
 
 

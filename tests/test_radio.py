@@ -158,11 +158,11 @@ def test_status_and_net_show_give_each_links_distance_and_loss() -> None:
                                     "2>1": {"sent": 100, "dropped": 7}}
     assert snap.link_states()["2>1"] == {"distance": 1.8513, "loss": 0.3417}
     assert snap.to_json()["radio"]["1>2"]["loss"] == 0.3417
-    console = Console(width=160, record=True)
+    console = Console(width=100, record=True)
     console.print(links_table(snap))
     text = console.export_text()
-    assert "distance m" in text and "loss now" in text
-    assert "1.85" in text and "34.2 %" in text
+    assert "radio" in text and "1.85 m 34 %" in text and "tail_drops" in text
+    assert max(map(len, text.splitlines())) <= 100
 
 
 def test_a_sweep_cell_sets_the_radios_range_and_exponent() -> None:
