@@ -161,7 +161,7 @@ def test_status_and_net_show_give_each_links_distance_and_loss() -> None:
     console = Console(width=100, record=True)
     console.print(links_table(snap))
     text = console.export_text()
-    assert "radio" in text and "1.85 m 34 %" in text and "tail_drops" in text
+    assert "radio" in text and "1.85 m 34.2 %" in text and "tail_drops" in text
     assert max(map(len, text.splitlines())) <= 100
 
 

@@ -651,7 +651,7 @@ def links_table(snap: Snapshot, limit: int = 24) -> Table:
             st = states.get(link, {})
             d, p = st.get("distance"), st.get("loss")
             cells.append(" ".join(([] if d is None else [f"{d:.2f} m"])
-                                  + ([] if p is None else [f"{100 * p:.0f} %"])))
+                                  + ([] if p is None else [f"{100 * p:.1f} %"])))
         style = "yellow" if _link_lost(c) else ""
         t.add_row(link, *cells, style=style)
     if len(shown) < len(links):
