@@ -16,7 +16,7 @@ from fdir.netem.clock import Clock
 from fdir.netem.config import NetworkConfig, combine, parse_net_spec
 from fdir.netem.emulator import EmulatedTransport
 from fdir.netem.errors import NetSpecError
-from fdir.netem.links import LinkModel, LinkSettings, link_rng
+from fdir.netem.links import LinkSettings, NetemLink, link_rng
 from fdir.netem.load import overloads, tail_drop_problem, yhat_bytes
 from fdir.netem.transport import MemoryBus
 from fdir.netem.wire import YHat
@@ -28,7 +28,7 @@ DT = 0.01
 
 
 def test_a_full_link_drops_at_its_tail_until_a_message_leaves() -> None:
-    model = LinkModel(LinkSettings(delay=1.0, limit=5), link_rng(0, 2, 1))
+    model = NetemLink(LinkSettings(delay=1.0, limit=5), link_rng(0, 2, 1))
     first = [model.transmit(0.0, 100) for _ in range(8)]
     assert [len(d.times) for d in first] == [1] * 5 + [0] * 3
     assert [d.tail_dropped for d in first] == [0] * 5 + [1] * 3
@@ -43,7 +43,7 @@ def test_the_queue_counts_what_waits_for_the_rate_and_what_is_delayed() -> None:
     """1000 B/s for 100 B messages: 10 a second leave; 100 a second come, for 5 s. The
     link never holds more than its limit, and what it drops is what came beyond it."""
     s = LinkSettings(rate=1000, delay=0.2, limit=20)
-    model = LinkModel(s, link_rng(0, 2, 1))
+    model = NetemLink(s, link_rng(0, 2, 1))
     kept = dropped = 0
     most = 0
     for k in range(500):
@@ -59,8 +59,8 @@ def test_the_queue_counts_what_waits_for_the_rate_and_what_is_delayed() -> None:
 def test_a_tail_drop_spends_its_draws() -> None:
     """The jitter drawn for the k-th message does not depend on how many were dropped
     before it (every message consumes the same draws), as for every other setting."""
-    wide = LinkModel(LinkSettings(delay=0.5, jitter=0.1, limit=1000), link_rng(7, 2, 1))
-    tight = LinkModel(LinkSettings(delay=0.5, jitter=0.1, limit=3), link_rng(7, 2, 1))
+    wide = NetemLink(LinkSettings(delay=0.5, jitter=0.1, limit=1000), link_rng(7, 2, 1))
+    tight = NetemLink(LinkSettings(delay=0.5, jitter=0.1, limit=3), link_rng(7, 2, 1))
     for k in range(200):
         a, b = wide.transmit(k * DT, 100), tight.transmit(k * DT, 100)
         if b.times:

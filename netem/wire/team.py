@@ -34,16 +34,20 @@ from pydantic import Field
 
 
 class Truth(Message):
-    """The plant's true state and faults, for recording and display only."""
+    """The plant's true state and faults, for recording and display only. ``heading``: each
+    robot's heading (rad) when the body has one (a unicycle), else empty."""
 
     KIND: ClassVar[int] = 4
     CHANNEL: ClassVar[keys.Channel | None] = keys.Channel.TRUTH
+    #: ``heading`` came with the unicycle (issue 20): a Truth without it reads as ().
+    APPENDED: ClassVar[tuple[tuple[str, ...], ...]] = (("heading",),)
 
     sender: int = 0
     step: int = Field(ge=0, lt=U63)
     ids: tuple[int, ...]
     x: Array
     phi: Array
+    heading: tuple[float, ...] = ()
 
     def _check(self, lim: Limits) -> None:
         if self.sender != 0:
@@ -54,6 +58,11 @@ class Truth(Message):
         if self.phi.shape != self.x.shape:
             raise WireError("size_mismatch", f"phi.shape {self.phi.shape} != x.shape "
                             f"{self.x.shape}")
+        if self.heading and len(self.heading) != len(self.ids):
+            raise WireError("size_mismatch", f"{len(self.heading)} headings for "
+                            f"{len(self.ids)} robots")
+        if not all(map(math.isfinite, self.heading)):
+            raise WireError("not_finite", "heading holds NaN or inf")
 
 
 Scalar = int | float | str | bool | None
