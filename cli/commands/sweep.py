@@ -68,7 +68,7 @@ def sweep_cmd(
     after_resize: Annotated[
         str | None, typer.Option("--after-resize", help="thresholds after a resize: carry or calibrate (every team down to N - \\[thresholds] after_resize_depth; default: the file's)")
     ] = None,
-    radio_range: Annotated[str | None, typer.Option("--range", help="the radio's range (m, 50 % loss), e.g. 1,2,3 (a scenario with [network.radio])")] = None,
+    radio_range: Annotated[str | None, typer.Option("--range", help="the radio's range (m, 50 % loss), e.g. 1,2,3 (the scenario needs a network.radio section)")] = None,
     exponent: Annotated[str | None, typer.Option("--exponent", help="the radio's path-loss exponent, e.g. 2,3,4")] = None,
     seeds: Annotated[int, typer.Option("--seeds", min=1, help="seeded runs per grid point (seeds S..S+n-1, S the file's seed)")] = 10,
     jobs: Annotated[int | None, typer.Option("--jobs", min=1, help="local worker processes (default: every core)")] = None,
