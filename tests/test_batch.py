@@ -50,6 +50,10 @@ CASES: dict[str, tuple[str, dict[str, Any]]] = {
         "duration": 14.0, "topology": "complete", "clear_faults": True,
         "faults": ["1:stop@3", "2:stop@3"], "resize": "agreement",
         "net": ["delay=40ms,jitter=20ms,loss=15%,duplicate=3%,reorder=10%,limit=5"]}),
+    # The Khepera III unicycles through the plant-model seam, on lossy netem links (no
+    # radio): the arithmetic and the drops (these short thresholds see no decision here).
+    "unicycle": ("khepera", {"duration": 10.0, "clear_faults": True, "faults": ["5:stop@3"],
+                             "net": ["delay=20ms,loss=5%"], "no_radio": True}),
     # Healing on a ring of 6 (new links at run time), Gilbert-Elliott bursts, a link down.
     "heal_bursts": ("team", {"duration": 12.0, "robots": 6, "heal": True,
                              "faults": ["2:stop@2"], "net": ["ge=0.05/0.3/1/0", "4-5:down"]}),
@@ -59,7 +63,10 @@ CASES: dict[str, tuple[str, dict[str, Any]]] = {
 def _scenario(name: str, over: dict[str, Any]) -> Scenario:
     over = dict(over)
     delta = over.pop("delta_d_max", None)
+    no_radio = over.pop("no_radio", False)
     sc = apply_overrides(load_scenario(ROOT / "scenarios" / f"{name}.toml"), **over)
+    if no_radio:  # the batch refuses the radio (the reference path runs it)
+        sc = sc.model_copy(update={"network": sc.network.model_copy(update={"radio": None})})
     if delta is not None:
         sc = sc.model_copy(update={"detection": sc.detection.model_copy(
             update={"delta_d_max": delta})})
@@ -159,7 +166,8 @@ def test_the_cases_decide(outcomes: dict[str, tuple[dict[str, Any], dict[str, An
     """The comparison covers decisions: isolations, resizes, healing, netem's drops (loss,
     a link down, full queues)."""
     ref = {c: r for c, (_, r) in outcomes.items()}
-    assert all(ref[c]["isolations"] for c in CASES if c != "simulation")
+    assert all(ref[c]["isolations"] for c in CASES if c not in ("simulation", "unicycle"))
+    assert any(v["dropped"] for v in ref["unicycle"]["counters"].values())
     assert ref["experiment"]["resizes"] and ref["line"]["resizes"]
     assert any(n.kind == "healed" for n in ref["heal_bursts"]["notes"])
     assert any(v["dropped"] for v in ref["two_faults_net"]["counters"].values())
@@ -268,3 +276,9 @@ def test_the_summary_says_which_path_ran() -> None:
     slow = summarise(sc, run_inprocess(sc, th, reference=True))["engine"]
     assert fast["path"] == "batch" and fast["robot_steps"] == 50 * len(sc.ids)
     assert slow == {"path": "reference", "why": "asked for"}
+    # The radio (its losses follow the true positions) runs on the reference, which says so.
+    radio = load_scenario(ROOT / "scenarios" / "khepera.toml").model_copy(update={"duration": 0.3})
+    assert radio.network.radio is not None
+    th = {i: Thresholds(dict.fromkeys(radio.ids, math.inf), {}, 0.0) for i in radio.ids}
+    eng = summarise(radio, run_inprocess(radio, th))["engine"]
+    assert eng["path"] == "reference" and "[network.radio]" in eng["why"]

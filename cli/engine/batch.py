@@ -14,7 +14,7 @@ same order, so that each robot's state is the reference's bit for bit:
   fault test on ``|e_f|^2`` (screened as the Brain screens it), and once it holds
   ``int e``, ``phi_raw``, ``phi_hat`` and ``u = u_nom - phi_hat``;
 - the links: each ideal link delivers the step's estimate at the next step; each netem link
-  asks its own :class:`~fdir.netem.links.LinkModel` (the emulator's, with the same seeded
+  asks its own :class:`~fdir.netem.links.NetemLink` (the emulator's, with the same seeded
   generator and the same calls in the same order) and counts as the emulator does.
 
 **The decisions are never computed here.** Isolation (24), silence, verdicts, agreement,
@@ -38,8 +38,10 @@ the Brain implements. The summary says how many robot-steps went to the Brain.
 
 What the batch does not do (the whole run then takes the reference path, and says why): an
 exchange given by the caller, rate-limited links (their delays depend on each message's
-encoded size), link models other than netem's, brains that do not share one Reference or
-one set of gains.
+encoded size), the radio ([network.radio]: its losses follow the true positions), brains
+that do not share one Reference or one set of gains. The plant is the runner's, whatever its
+model (plant/models.py: the integrator, the unicycle): the batch sees only the measurements
+and gives the inputs, as each Brain does.
 """
 
 from __future__ import annotations
@@ -64,7 +66,7 @@ from fdir.agents.brain import (
 from fdir.agents.topology import Topology
 from fdir.cli.scenario.model import Scenario
 from fdir.netem.emulator import LINK_STATS_FIELDS
-from fdir.netem.links import LinkModel, LinkSettings, link_rng
+from fdir.netem.links import LinkSettings, NetemLink, link_rng
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -91,12 +93,15 @@ _KNOWN_SETTINGS = frozenset({"delay", "jitter", "jitter_dist", "loss", "ge_p", "
                              "down"})
 #: The link counters this module keeps (LinkStats' fields, whatever their order).
 _KNOWN_COUNTERS = frozenset({"sent", "arrived", "delivered", "dropped", "dropped_down",
-                             "tail_drops", "duplicated", "reordered", "out_of_order",
+                             "dropped_radio", "tail_drops", "duplicated", "reordered", "out_of_order",
                              "seq_gaps", "in_flight"})
 
 
 def unsupported(sc: Scenario, topology: Topology) -> str | None:
     """Why the batch cannot run ``sc`` (None: it can)."""
+    if sc.network.radio is not None:
+        return ("[network.radio] (the radio's losses follow the robots' true positions, "
+                "step by step)")
     if set(LinkSettings.model_fields) - _KNOWN_SETTINGS:
         return "link settings this batch does not know"
     if set(LINK_STATS_FIELDS) != _KNOWN_COUNTERS:
@@ -185,7 +190,7 @@ class _Link:
     index: int
     from_step: int
     ideal: bool
-    model: LinkModel | None = None
+    model: NetemLink | None = None
     # netem links only:
     first_seq: int | None = None
     max_seq: int = -1
@@ -291,7 +296,7 @@ class TeamBatch:
         settings = self._network.settings_for(src, dst)
         link = _Link(src, dst, len(self.links), from_step, settings.is_ideal)
         if not link.ideal:
-            link.model = LinkModel(settings, link_rng(self._net_seed, src, dst), self.dt)
+            link.model = NetemLink(settings, link_rng(self._net_seed, src, dst), self.dt)
             link.heap = []
             self._lossy = True
         self.links.append(link)
@@ -469,6 +474,7 @@ class TeamBatch:
             sent = link.max_seq - link.first_seq + 1
             v = {"sent": sent, "arrived": link.arrived, "delivered": link.delivered,
                  "dropped": link.dropped, "dropped_down": link.dropped_down,
+                 "dropped_radio": 0,
                  "tail_drops": link.tail_drops, "duplicated": link.duplicated,
                  "reordered": link.reordered, "out_of_order": link.out_of_order,
                  "seq_gaps": max(0, sent - link.arrived), "in_flight": link.in_flight}

@@ -38,9 +38,8 @@ from fdir.cli.engine.result import (
     task_errors,
 )
 from fdir.cli.engine.trace import RunTrace
-from fdir.cli.scenario.build import Streams, initial_positions, make_brain, make_reference
+from fdir.cli.scenario.build import Streams, make_brain, make_plant, make_reference
 from fdir.cli.scenario.model import Scenario
-from fdir.plant.dynamics import Plant
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -112,14 +111,7 @@ class InProcessRun:
         self.ids = ids = topo.ids
         n_rob, dim = len(ids), sc.dim
         streams = Streams.from_seed(self.seed)
-        self.plant = plant = Plant(
-            ids,
-            initial_positions(sc, streams.start),
-            sc.noise.sigma,
-            streams.noise,
-            sc.faults,
-            sc.speed_limit,
-        )
+        self.plant = plant = make_plant(sc, streams)
         self.steps = steps = round(sc.duration / sc.dt)
         self._xm = xm = plant.measure(0.0)
         shared = make_reference(sc)
@@ -152,6 +144,12 @@ class InProcessRun:
         self.xs = np.empty((steps + 1, n_rob, dim)) if record_truth else np.empty((0, n_rob, dim))
         if record_truth:
             self.xs[0] = plant.x
+        h0 = plant.heading
+        # A body with a heading (the unicycle): its headings beside x, for the recording.
+        self.hs = (np.empty((steps + 1, n_rob)) if record_truth and h0 is not None
+                   else None)
+        if self.hs is not None and h0 is not None:
+            self.hs[0] = h0
         self.isolations: list[Isolation] = []
         self.resizes: list[Resize] = []
         self.notes: list[Note] = []
@@ -181,7 +179,7 @@ class InProcessRun:
         assert isinstance(ex, TransportExchange)
         dt = sc.dt
         end = self.steps if until is None else min(until, self.steps)
-        xs, u, recorder = self.xs, self._u, self.recorder
+        xs, u, recorder, hs = self.xs, self._u, self.recorder, self.hs
         phi_hat, phi, comp = self.phi_hat, self.phi, self._comp
         isolations, resizes, notes = self.isolations, self.resizes, self.notes
         record_truth = self.record_truth
@@ -191,12 +189,17 @@ class InProcessRun:
         sink = self.sink
         if sink is not None:
             sink.attach(brains, {i: ex.used(i) for i in self.ids})
+        # The radio reads the plant's true positions (never a brain): step k's, before its
+        # deliveries, as a robot process gets them from the plant process.
+        positions = ex.radio.positions if ex.radio is not None else None
         sample_links = max(1, round(1.0 / dt))
         t0 = time.perf_counter()
         for k in range(self.k, end):
             t = k * dt
             if k:
                 xm = plant.measure(t)
+            if positions is not None:
+                positions.update(k, self.ids, plant.x)
             ex.deliver_until(t)
             for p, i in order:
                 res = brains[i].step(t, xm[p], ex.inbox(i))
@@ -222,6 +225,8 @@ class InProcessRun:
                 phi[r][k] = plant.phi[plant.row(r)]
             if record_truth:
                 xs[k + 1] = plant.x
+                if hs is not None:
+                    hs[k + 1] = plant.heading
             if recorder is not None and k % recorder.every == 0:
                 recorder.callback(t, brains)
             if progress is not None and k % tick == 0:
@@ -307,6 +312,10 @@ class InProcessRun:
             xs = np.empty((steps + 1, n_rob, dim))
             xs[: k + 1] = self.xs[: k + 1]
             self.xs = xs
+        if self.hs is not None:
+            hs = np.empty((steps + 1, n_rob))
+            hs[: k + 1] = self.hs[: k + 1]
+            self.hs = hs
         for arrays in (self.phi_hat, self.phi):
             for r, arr in arrays.items():
                 grown = np.empty((steps, dim))
@@ -348,6 +357,7 @@ class InProcessRun:
             thresholds_source=self._source,
             notes=self.notes,
             final_neighbours={i: self.brains[i].neighbours for i in self.ids},
+            heading=self.hs,
         )
         res.stopped_at = self.stopped_at
         res.engine = dict(self.engine)

@@ -52,11 +52,13 @@ class RunResult:
     # In-process runs: which path stepped the team ("batch" or "reference", and why), and
     # on the batch how many robot-steps its Brains took (cli/engine/batch.py).
     engine: dict[str, object] = field(default_factory=dict)
+    # (steps + 1, N) true headings, for a body that has them (the unicycle), when recorded.
+    heading: FloatArray | None = None
 
 
 def expected_faulty(sc: Scenario) -> list[int]:
     """Robots whose faults the scheme should isolate (not compensate)."""
-    return sorted({f.robot for f in sc.faults if f.expected_with(sc.speed_limit) == "isolate"})
+    return sorted({f.robot for f in sc.faults if sc.expect(f) == "isolate"})
 
 
 def healthy_ids(sc: Scenario) -> list[int]:
@@ -76,7 +78,7 @@ def compensated(sc: Scenario) -> dict[int, float]:
     return {
         f.robot: f.t_start + COMPENSATION_SETTLE_S
         for f in sc.faults
-        if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
+        if sc.expect(f) == "compensate" and f.kind != "sensor_bias"
     }
 
 
@@ -97,6 +99,7 @@ def build_result(
     lateness: Mapping[int, tuple[float, float, float]] | None = None,
     notes: Iterable[Note] = (),
     final_neighbours: Mapping[int, tuple[int, ...]] | None = None,
+    heading: FloatArray | None = None,
 ) -> RunResult:
     """The RunResult of a run of ``steps`` steps.
 
@@ -131,6 +134,7 @@ def build_result(
         lateness=dict(sorted((lateness or {}).items())),
         notes=sorted(notes, key=lambda n: (n.t, n.by)),
         final_neighbours=dict(final_neighbours or {}),
+        heading=heading,
     )
 
 

@@ -37,7 +37,7 @@ from fdir.cli.procs.base import ProcessBase, TransportFactory, run_process, team
 from fdir.cli.procs.remote import declare_proc_queryable
 from fdir.cli.procs.runspec import RunSpec
 from fdir.cli.procs.state import state_dir
-from fdir.cli.scenario.build import Streams, make_plant
+from fdir.cli.scenario.build import Streams, make_plant, plant_from
 from fdir.netem import keys
 from fdir.netem.commands import CommandGate, fault_command_spec
 from fdir.netem.transport import Mailbox, Transport
@@ -52,7 +52,6 @@ from fdir.netem.wire import (
     Truth,
     trusted_measurements,
 )
-from fdir.plant.dynamics import Plant
 from fdir.plant.faults import FaultError, FaultKind, FaultSpec
 from numpy.typing import NDArray
 
@@ -78,6 +77,8 @@ class PlantProcess(ProcessBase):
         self._announced = False
         self._inputs_box: Mailbox | None = None
         self._meas_key = keys.measurements(spec.team)
+        self._pos_key = keys.positions(spec.team)
+        self._radio = sc.network.radio is not None  # the robots' radio reads the positions
         # Fault commands come on zenoh's thread; the plant steps on the loop's.
         self._lock = threading.Lock()
         self.gate = CommandGate("plant", _log)
@@ -195,7 +196,8 @@ class PlantProcess(ProcessBase):
         kept = self._journal_faults(epoch)
         faults = kept if kept is not None else list(sc.faults)
         x = self.plant.x  # the scenario's start positions, for whoever does not answer
-        probe = Plant(self.ids, x, 0.0, np.random.default_rng(0), faults, sc.speed_limit)
+        heading0 = self.plant.heading  # (a body's heading is not told: the start's)
+        probe = plant_from(sc, x, np.random.default_rng(0), faults, heading0, sigma=0.0)
         bias = {f.robot: np.asarray(f.value) for f in probe.active_faults(t0)
                 if f.kind is FaultKind.SENSOR_BIAS and f.value is not None}
         told = []
@@ -205,8 +207,7 @@ class PlantProcess(ProcessBase):
                 told.append(r)
         missing = [r for r in self.ids if r not in told]
         # The run's noise stream goes on in the new plant; its start stream is spent above.
-        self.plant = Plant(self.ids, x, sc.noise.sigma, self._streams.noise, faults,
-                           sc.speed_limit)
+        self.plant = plant_from(sc, x, self._streams.noise, faults, heading0)
         self.k0, self.t = k0, t0
         self.resumed = {"t": t0, "from_robots": told, "at_start": missing,
                         "faults": len(faults), "journal": kept is not None}
@@ -271,11 +272,20 @@ class PlantProcess(ProcessBase):
         transport.publish(self._meas_key, trusted_measurements(
             k, k * self.spec.scenario.dt, k, self.ids, xm))
 
+    def _truth_msg(self, k: int) -> Truth:
+        h = self.plant.heading
+        return Truth(seq=k, stamp=self.t, step=k, ids=self.ids, x=self.plant.x,
+                     phi=self.plant.phi, heading=() if h is None else tuple(h.tolist()))
+
     def _truth(self, transport: Transport, k: int) -> None:
-        transport.publish(
-            keys.truth(self.spec.team),
-            Truth(seq=k, stamp=self.t, step=k, ids=self.ids, x=self.plant.x, phi=self.plant.phi),
-        )
+        transport.publish(keys.truth(self.spec.team), self._truth_msg(k))
+
+    def _positions(self, transport: Transport, k: int) -> None:
+        """(a radio only) Step k's true positions for the robots' link emulators, before
+        step k's measurements (a lockstep robot waits for both)."""
+        if self._radio:
+            transport.publish(self._pos_key, trusted_measurements(
+                k, k * self.spec.scenario.dt, k, self.ids, self.plant.x))
 
     async def _lockstep(self, transport: Transport) -> None:
         sc = self.spec.scenario
@@ -284,6 +294,8 @@ class PlantProcess(ProcessBase):
         xs = np.empty((steps + 1, n * sc.dim))
         phis = np.empty((steps, n * sc.dim))
         xs[0] = self.plant.x.ravel()
+        hs = self._headings(steps + 1)
+        self._positions(transport, 0)
         self._publish_meas(transport, 0, self.plant.measure(0.0))
         u = np.zeros((n, sc.dim))
         truth_every = 1.0 / self.spec.truth_hz
@@ -310,10 +322,13 @@ class PlantProcess(ProcessBase):
                 self.plant.step(self.t, dt, u)
                 xs[k + 1] = self.plant.x.ravel()
                 phis[k] = self.plant.phi.ravel()
+                if hs is not None:
+                    hs[k + 1] = self.plant.heading
                 self.t = (k + 1) * dt
                 if k + 1 < steps:
                     xm = self.plant.measure(self.t)
             if k + 1 < steps:
+                self._positions(transport, k + 1)
                 self._publish_meas(transport, k + 1, xm)
             now = time.monotonic()
             if now >= next_truth:
@@ -322,7 +337,7 @@ class PlantProcess(ProcessBase):
         else:
             k = steps
         done = k if self.stopping() else steps
-        self._save_part(xs[: done + 1], phis[:done])
+        self._save_part(xs[: done + 1], phis[:done], None if hs is None else hs[: done + 1])
         transport.publish(
             keys.plant_report(self.spec.team),
             PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: done + 1], phi=phis[:done]),
@@ -338,8 +353,11 @@ class PlantProcess(ProcessBase):
         xs = np.empty((0 if forever else steps + 1, n * sc.dim))
         phis = np.empty((0 if forever else steps, n * sc.dim))
         k = self.k0
+        hs = None if forever else self._headings(steps + 1)
         if not forever:
             xs[: k + 1] = self.plant.x.ravel()  # resumed at step k: its rows until then
+            if hs is not None:
+                hs[: k + 1] = self.plant.heading
         # `fdir up --record`: a team that runs until stopped keeps its rows in lists.
         keep = forever and self.spec.record_dir is not None
         x_rows: list[FloatArray] = [self.plant.x.ravel().copy()] if keep else []
@@ -353,12 +371,16 @@ class PlantProcess(ProcessBase):
             with lock:
                 self.t = k * dt
                 xm = self.plant.measure(self.t)
+                if self._radio:
+                    self._positions(transport, k)
             self._publish_meas(transport, k, xm)
             with lock:
                 self.plant.step(self.t, dt, self.u)
                 if not forever:
                     xs[k + 1] = self.plant.x.ravel()
                     phis[k] = self.plant.phi.ravel()
+                    if hs is not None:
+                        hs[k + 1] = self.plant.heading
                 elif keep:
                     x_rows.append(self.plant.x.ravel().copy())
                     phi_rows.append(self.plant.phi.ravel().copy())
@@ -372,7 +394,7 @@ class PlantProcess(ProcessBase):
             self._save_part(np.array(x_rows).reshape(-1, width),
                             np.array(phi_rows).reshape(-1, width))
         if not forever:
-            self._save_part(xs[: k + 1], phis[:k])
+            self._save_part(xs[: k + 1], phis[:k], None if hs is None else hs[: k + 1])
             transport.publish(
                 keys.plant_report(self.spec.team),
                 PlantReport(seq=0, stamp=self.t, ids=self.ids, x=xs[: k + 1], phi=phis[:k]),
@@ -380,8 +402,19 @@ class PlantProcess(ProcessBase):
             await self.linger()
 
 
-    def _save_part(self, xs: FloatArray, phis: FloatArray) -> None:
-        """``--record``: the plant's part of the recording (truth, faults incl. live ones)."""
+    def _headings(self, rows: int) -> FloatArray | None:
+        """``--record`` of a body with headings: their rows (row 0 now), else None."""
+        h = self.plant.heading
+        if h is None or self.spec.record_dir is None:
+            return None
+        out = np.empty((rows, len(h)))
+        out[0] = h
+        return out
+
+    def _save_part(self, xs: FloatArray, phis: FloatArray,
+                   hs: FloatArray | None = None) -> None:
+        """``--record``: the plant's part of the recording (truth, faults incl. live ones,
+        the headings of a body that has them)."""
         folder = self.spec.record_dir
         if folder is None:
             return
@@ -389,9 +422,9 @@ class PlantProcess(ProcessBase):
 
         sc = self.spec.scenario
         with self._lock:
-            faults = fault_rows(self.plant.faults, sc.speed_limit)
+            faults = fault_rows(self.plant.faults, sc)
         epoch = self.start.epoch if self.start is not None else time.time()
-        save_plant(Path(folder), xs, phis, faults, epoch)
+        save_plant(Path(folder), xs, phis, faults, epoch, hs)
 
 
 def _always() -> bool:

@@ -77,6 +77,7 @@ class Calibration:
 _CODE = (
     "fdir.agents.brain", "fdir.agents.formation", "fdir.agents.params",
     "fdir.agents.thresholds", "fdir.agents.topology", "fdir.plant.dynamics",
+    "fdir.plant.models", "fdir.netem.radio",
     "fdir.cli.scenario.build", "fdir.cli.engine.exchange", "fdir.cli.engine.inprocess",
     "fdir.cli.engine.batch", "fdir.netem.emulator", "fdir.netem.links", "fdir.netem.clock",
 )

@@ -28,7 +28,13 @@ from rich.table import Table
 from rich.text import Text
 
 _FAULT_ON = 1e-6  # ||phi_i|| above this (m/s): a fault acts on robot i
+# A body with a heading (the unicycle) never realises its command exactly: its step-held
+# controller and heading noise leave ||phi|| up to about 2e-3 m/s when healthy (measured,
+# tests/test_plant_models.py); a wheel at half speed gives about 0.02 m/s.
+_FAULT_ON_WHEELED = 0.01
 LINK_FIELDS = STATUS_LINK_FIELDS
+# A radio's links also say how far apart their robots are (m) and their loss now (the PER).
+RADIO_FIELDS = ("distance", "loss")
 
 
 @dataclass
@@ -55,6 +61,7 @@ class Snapshot:
     #: The topology's edges and whether the team heals (for :func:`components`).
     edges: tuple[tuple[int, int], ...] = ()
     heal: bool = False
+    fault_on: float = _FAULT_ON  # ||phi|| above this marks a robot as faulty (the body's)
 
     def link_counters(self) -> dict[str, dict[str, int]]:
         """``"j>i"`` -> counter name -> value, from each receiver i's latest Status."""
@@ -66,8 +73,23 @@ class Snapshot:
                 if ">" not in name or "." not in name:
                     continue
                 link, counter = name.rsplit(".", 1)
+                if counter in RADIO_FIELDS:
+                    continue
                 if isinstance(value, int | float) and not isinstance(value, bool):
                     out.setdefault(link, {})[counter] = int(value)
+        return dict(sorted(out.items(), key=lambda kv: _link_order(kv[0])))
+
+    def link_states(self) -> dict[str, dict[str, float]]:
+        """``"j>i"`` -> the radio's ``distance`` (m) and ``loss`` (PER) now, from each
+        receiver's latest Status; empty without a radio."""
+        out: dict[str, dict[str, float]] = {}
+        for rv in self.robots.values():
+            if rv.status is None:
+                continue
+            for name, value in rv.status.counters.items():
+                link, _, field = name.rpartition(".")
+                if field in RADIO_FIELDS and ">" in link and isinstance(value, int | float):
+                    out.setdefault(link, {})[field] = float(value)
         return dict(sorted(out.items(), key=lambda kv: _link_order(kv[0])))
 
     def components(self) -> list[tuple[int, ...]]:
@@ -111,10 +133,12 @@ class Snapshot:
                 "isolations": [[k, t] for k, t in rv.isolations],
                 "resizes": [[k, t, list(m)] for k, t, m in rv.resizes],
             }
+        radio = self.link_states()
         return {"team": self.team, "plant_alive": self.plant_alive,
                 "launcher_alive": self.launcher_alive, "t": self.sim_t, "robots": robots,
                 "links": self.link_counters(), "events": self.events,
-                "components": [list(c) for c in self.components()]}
+                "components": [list(c) for c in self.components()],
+                **({"radio": radio} if radio else {})}
 
 
 def _link_order(link: str) -> tuple[int, int]:
@@ -175,6 +199,7 @@ class TeamMonitor:
         self._plant_alive = False
         self._launcher_alive = False
         self._sim_t: float | None = None
+        self._fault_on = _FAULT_ON
         self._events: deque[str] = deque(maxlen=max_events)
         self._pending: deque[str] = deque()
         self._subs: list[Subscription] = [
@@ -278,16 +303,18 @@ class TeamMonitor:
         if not isinstance(msg, Truth):
             return
         phi = np.linalg.norm(msg.phi, axis=1)
+        on = _FAULT_ON_WHEELED if msg.heading else _FAULT_ON
         with self._changed:
+            self._fault_on = on
             self._sim_t = max(self._sim_t or 0.0, msg.step * self.dt)
             for i, x, p in zip(msg.ids, msg.x.tolist(), phi.tolist(), strict=True):
                 rv = self._robot(i)
                 rv.position = tuple(x)
-                was = rv.phi_norm > _FAULT_ON
+                was = rv.phi_norm > on
                 rv.phi_norm = float(p)
-                if rv.phi_norm > _FAULT_ON and not was:
+                if rv.phi_norm > on and not was:
                     self._add(f"fault acting on robot {i} (||phi|| = {p:.3f} m/s)")
-                elif was and rv.phi_norm <= _FAULT_ON:
+                elif was and rv.phi_norm <= on:
                     self._add(f"fault on robot {i} ended")
             self._changed.notify_all()
 
@@ -319,7 +346,8 @@ class TeamMonitor:
                                    list(rv.isolations), list(rv.resizes))
                       for i, rv in self._robots.items()}
             return Snapshot(self.team, robots, self._plant_alive, self._launcher_alive,
-                            self._sim_t, list(self._events), self.edges, self.heal)
+                            self._sim_t, list(self._events), self.edges, self.heal,
+                            self._fault_on)
 
     def drain(self) -> list[str]:
         """Event lines not handed out yet."""
@@ -502,7 +530,7 @@ def _cells(snap: Snapshot, i: int, out: set[int]) -> _Cells:
     iso = " ".join(f"{k}@{tt:.1f}" for k, tt in rv.isolations) or (
         " ".join(map(str, s.isolated)) if s and s.isolated else "")
     late = s.counters.get("lateness_p99_ms") if s else None
-    fault = Text(" fault", "bold magenta") if rv.phi_norm > _FAULT_ON else Text("")
+    fault = Text(" fault", "bold magenta") if rv.phi_norm > snap.fault_on else Text("")
     gone = Text(" out", "bold red") if i in out else Text("")  # the team dropped it
     return _Cells(
         robot=Text(str(i)) + fault + gone,
@@ -609,16 +637,25 @@ def links_table(snap: Snapshot, limit: int = 24) -> Table:
     t = Table(title="links (at the receiver)", title_justify="left", box=None, padding=(0, 1),
               pad_edge=False, show_edge=False, header_style="bold")
     t.add_column("link")
+    links = snap.link_counters()
+    states = snap.link_states()
+    radio = bool(states)
     for name in LINK_FIELDS:
         t.add_column(name, justify="right")
-    links = snap.link_counters()
+    if radio:  # one column (the narrowest): distance (m), loss now
+        t.add_column("radio", justify="right")
     shown = list(links.items())[:limit if len(links) <= limit else max(limit - 1, 0)]
     for link, c in shown:
         cells = [str(c.get(n, 0)) for n in LINK_FIELDS]
+        if radio:
+            st = states.get(link, {})
+            d, p = st.get("distance"), st.get("loss")
+            cells.append(" ".join(([] if d is None else [f"{d:.2f} m"])
+                                  + ([] if p is None else [f"{100 * p:.1f} %"])))
         style = "yellow" if _link_lost(c) else ""
         t.add_row(link, *cells, style=style)
     if len(shown) < len(links):
-        t.add_row(f"+{len(links) - len(shown)}", "more", *[""] * (len(LINK_FIELDS) - 1))
+        t.add_row(f"+{len(links) - len(shown)}", "more", *[""] * (len(LINK_FIELDS) - 1 + radio))
     return t
 
 
