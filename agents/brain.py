@@ -69,7 +69,7 @@ What the paper does not model, closed here (SPEC 7, "known gaps"):
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -232,7 +232,33 @@ class Brain:
         prior: FloatArray,
         reference: Reference | None = None,
         heal: bool = False,
+        graph: Mapping[int, Iterable[int]] | None = None,
     ) -> None:
+        """``graph``: the team's communication graph (every member's neighbours), as the
+        team was configured; it is what the thresholds (28) were designed on (lambda is
+        its Laplacian's). Without it the robot knows its own neighbours and what their
+        estimates say of theirs (``links``), and it can tell a cut graph only when it has
+        no neighbour left."""
+        x0, pri = self._checked(robot_id, members, neighbours, path, thresholds, dt,
+                                first_measurement, prior)
+        self.id = robot_id
+        self.gains = gains
+        self.detection = detection
+        self.formation = formation
+        self.path = path
+        self.thresholds = thresholds
+        self.dt = dt
+        self._init_rates(gains, detection, thresholds, dt, path, reference)
+        self._init_estimates(members, x0, pri)
+        self._init_team(members, neighbours, heal, graph)
+        self._set_members(tuple(members))
+
+    def _checked(self, robot_id: int, members: tuple[int, ...], neighbours: tuple[int, ...],
+                 path: CentroidPath, thresholds: Thresholds, dt: float,
+                 first_measurement: FloatArray, prior: FloatArray,
+                 ) -> tuple[FloatArray, FloatArray]:
+        """The constructor's arguments checked; the first measurement and the prior as
+        float vectors (sets ``dim``)."""
         if list(members) != sorted(set(members)):
             raise BrainError(f"members must be sorted distinct ids, got {list(members)}")
         if robot_id not in members:
@@ -254,14 +280,11 @@ class Brain:
         missing = [k for k in members if k not in thresholds.constant]
         if missing:
             raise BrainError(f"robot {robot_id}: no threshold for members {missing}")
+        return x0, pri
 
-        self.id = robot_id
-        self.gains = gains
-        self.detection = detection
-        self.formation = formation
-        self.path = path
-        self.thresholds = thresholds
-        self.dt = dt
+    def _init_rates(self, gains: Gains, detection: Detection, thresholds: Thresholds,
+                    dt: float, path: CentroidPath, reference: Reference | None) -> None:
+        """What the step uses of the gains and rules, precomputed once."""
         self._kodt = gains.k_o * dt
         self._ginv = 1.0 / gains.G
         self._phi_alpha = 1.0 if gains.phi_filter_tau <= 0 else min(1.0, dt / gains.phi_filter_tau)
@@ -271,20 +294,22 @@ class Brain:
         self._persist_steps = max(1, math.ceil(detection.persistence_s / dt - 1e-9))
         self._kc = gains.k_c
         self._dtK = dt * gains.K
-        self.reference = reference if reference is not None else Reference(path, formation, gains.k_c)
+        self.reference = reference if reference is not None else Reference(path, self.formation,
+                                                                           gains.k_c)
         if self.reference.k_c != gains.k_c:
             raise BrainError(f"reference has k_c = {self.reference.k_c}, gains say {gains.k_c}")
         self._lt_sq = detection.local_threshold**2
         self._warmup = detection.warmup_s
         self._decay = thresholds.decay
+        self._agreement = detection.resize == "agreement"
+        self._silence = detection.silence_s
 
-        self.neighbours: tuple[int, ...] = tuple(sorted(neighbours))
-        self._topology_neighbours = self.neighbours
-        self.members: tuple[int, ...] = ()
+    def _init_estimates(self, members: tuple[int, ...], x0: FloatArray, pri: FloatArray) -> None:
+        """The observer (6), the local accommodation (15)-(18) and the residuals, at t = 0."""
         # Observer state (6): ^i y_hat and U_i = int ^i u_hat, one row per member.
         m = len(members)
         y0 = np.tile(pri, (m, 1))
-        y0[members.index(robot_id)] = x0
+        y0[members.index(self.id)] = x0
         self.y_hat: FloatArray = y0
         self.U: FloatArray = np.zeros((m, self.dim))
         # Local fault accommodation (15)-(18).
@@ -295,19 +320,27 @@ class Brain:
         self._phi_raw: FloatArray = np.zeros(self.dim)
         self.phi_hat: FloatArray = np.zeros(self.dim)
         self.t_fault: float | None = None
-        # Isolation (24) and exclusion (IV.D).
+        self.last_residual: FloatArray = np.zeros((m, self.dim))
+
+    def _init_team(self, members: tuple[int, ...], neighbours: tuple[int, ...], heal: bool,
+                   graph: Mapping[int, Iterable[int]] | None) -> None:
+        """Isolation (24'), the decisions on sets, the graph, silence, healing, rejoining."""
+        self.members: tuple[int, ...] = ()
+        self.neighbours: tuple[int, ...] = tuple(sorted(neighbours))
+        self._topology_neighbours = self.neighbours
+        # Isolation (24') and exclusion (IV.D).
         self.isolated: dict[int, float] = {}
         self.cause: dict[int, Cause] = {}
         self._pending: dict[int, float] = {}  # robot -> time its block is dropped
         self._streak: dict[int, int] = {}
-        self._multi: frozenset[int] = frozenset()
-        self._multi_streak = 0
-        self.last_residual: FloatArray = np.zeros((m, self.dim))
+        self._streaking: set[int] = set()
         # Verdicts, ambiguity, silence, healing, own exclusion (module docstring).
         self.heal = heal
         self.known: dict[int, set[int]] = {}  # l -> ids known to have isolated l
         self.known_comm: dict[int, set[int]] = {}  # l -> those of them for a comm fault
         self._verdicts: Verdicts = ()
+        #: l -> when this robot first learnt that a teammate it holds healthy isolated l
+        self.told_of: dict[int, float] = {}
         self.suspects: dict[int, float] = {}  # l -> first ambiguous detection naming l
         self._reported_ambiguous: set[frozenset[int]] = set()
         self.unconfirmed: dict[int, float] = {}
@@ -316,14 +349,24 @@ class Brain:
         self.links: dict[int, tuple[int, ...]] = {}
         self.excluded_at: float | None = None
         self.cut = False
+        # The graph: every member's neighbours as configured, plus the edges healing made.
+        # Members outside this robot's component of it (among its members) are unreachable.
+        self._graph_known = graph is not None
+        self._graph: dict[int, set[int]] = {}
+        for a, nbrs in (graph or {}).items():
+            for b in nbrs:
+                self._graph.setdefault(a, set()).add(b)
+                self._graph.setdefault(b, set()).add(a)
+        for b in self.neighbours:
+            self._graph.setdefault(self.id, set()).add(b)
+            self._graph.setdefault(b, set()).add(self.id)
+        self.unreachable: frozenset[int] = frozenset()
         # Healing changes d_i: (28) scales with 2 d_i (+ 1 for the own block), so the
         # constants about the others scale with the degree; and no isolation for warmup_s
         # while the new neighbours' estimates are merged in (a consensus transient).
         self._degree0 = max(1, len(neighbours))
         self._scale = 1.0
         self._quiet_until = 0.0
-        self._agreement = detection.resize == "agreement"
-        self._silence = detection.silence_s
         # Rejoining: robot -> time from which it is a member again (its new start), robots
         # expected back, and (this robot, after its own return) until when a neighbour's
         # estimate without its block is taken for one sent before the team took it back.
@@ -337,7 +380,6 @@ class Brain:
         self._ids0 = frozenset(members)
         #: False once a resize left a team without thresholds of its own (carried over).
         self.thresholds_for_team = True
-        self._set_members(tuple(members))
 
     # ----------------------------------------------------------------- bookkeeping
     def _set_members(self, members: tuple[int, ...]) -> None:
@@ -348,17 +390,17 @@ class Brain:
         table = self.thresholds.after.get(removed) if removed else None
         if table is not None and all(k in table for k in members):
             # Calibrated for this very team (healing included): no degree scaling.
-            self._mu_c = np.array([float(table[k]) for k in members])
+            self._mu_c: FloatArray = np.array([float(table[k]) for k in members])
         else:
             self._mu_c = np.array([self.thresholds.constant[k] * (1.0 if k == self.id else
                                                                   self._scale) for k in members])
         self.thresholds_for_team = not removed or table is not None
-        self._mu_a = np.array([self.thresholds.transient.get(k, 0.0) for k in members])
+        self._mu_a: FloatArray = np.array([self.thresholds.transient.get(k, 0.0) for k in members])
         # Only members not yet isolated by this robot compete in (24).
         self._watch = np.array([k not in self.isolated for k in members])
         self._refresh_watch()
         self._streak = {k: 0 for k in members}
-        self._streaking = False
+        self._streaking = set()
 
     def _refresh_watch(self) -> None:
         # Past the transient of (28) the threshold is constant: once a e^{-lambda t} < c 2^-53,
@@ -410,7 +452,10 @@ class Brain:
         """
         if self.excluded_at is not None or self.cut:
             # Excluded, or cut off from every teammate: park, and stop acting on the
-            # team's formation (nothing it would do could be coordinated any more).
+            # team's formation (nothing it would do could be coordinated any more). An
+            # excluded robot's radio may still work: it passes on the team's verdicts.
+            if self.excluded_at is not None and self._agreement:
+                self._relay(received)
             return StepResult(np.zeros(self.dim), self.estimate())
         self.heard[self.id] = t + self.dt
         result = StepResult(_ZERO, _NO_ESTIMATE)
@@ -467,7 +512,7 @@ class Brain:
             self._isolate(t, r, result)
             if self._silence > 0:
                 self._check_silence(t, result)
-            if self._agreement and (self.isolated or self.suspects):
+            if self._agreement and (self.isolated or self.suspects or self.known):
                 self._agree(t, result)
 
         # Euler updates of (6) and of U = int u_hat.
@@ -541,6 +586,27 @@ class Brain:
             return True
         return False
 
+    def _relay(self, received: Mapping[int, EstimateLike]) -> None:
+        """A parked robot merges its neighbours' verdicts (not their heartbeats: it holds
+        no team any more, so it vouches for nobody being alive), so that teammates that
+        have not dropped it yet still learn the team's confirmations through it: excluding
+        several robots at once must not leave a robot whose only paths to the others run
+        through excluded ones waiting for them."""
+        changed = False
+        known, known_comm = self.known, self.known_comm
+        for j in self.neighbours:
+            est = received.get(j)
+            if est is None:
+                continue
+            for l, conf, comm in est.verdicts:
+                if l in self.rejoined:
+                    continue
+                changed = _merge_ids(known, l, conf) or changed
+                if comm:
+                    changed = _merge_ids(known_comm, l, comm) or changed
+        if changed:
+            self._publish_verdicts()
+
     def _publish_verdicts(self) -> None:
         comm = self.known_comm
         self._verdicts = tuple((l, tuple(sorted(c)), tuple(sorted(c & comm.get(l, set()))))
@@ -551,23 +617,31 @@ class Brain:
 
     def _needed(self, l: int, t: float) -> set[int]:
         """The members whose confirmation dropping l waits for: all but l, this robot, the
-        robots this robot isolated itself, and those it no longer hears of (cut off)."""
+        robots this robot isolated itself, those it no longer hears of, and those in
+        another component of the graph (unreachable)."""
         return {
             k for k in self.members
             if k != l and k != self.id and k not in self.isolated and self._reachable(k, t)
+            and k not in self.unreachable
         }
 
     def _check_silence(self, t: float, result: StepResult) -> None:
         """Members not heard of for ``silence_s``: a communication fault (module docstring)."""
         limit = t - self._silence
         heard = self.heard
+        if self.suspects:
+            self._clear_suspects(limit)
         if min(heard.values()) >= limit:
             return  # nobody (this robot included) last heard of before the limit
         silent = [
             k for k in self.members
             if k != self.id and self.heard[k] < limit and k not in self.isolated
+            and k not in self.unreachable  # in another component: cut off, not silent
         ]
         if not silent:
+            return
+        if self._graph_known:
+            self._judge_silence(silent, t, result)
             return
         # A silent neighbour is direct evidence; silent robots further away may be alive
         # behind it (cut off), so they are isolated only when nothing else explains them.
@@ -583,6 +657,44 @@ class Brain:
         else:
             self._suspect(frozenset(rest), t, result)
 
+    def _judge_silence(self, silent: list[int], t: float, result: StepResult) -> None:
+        """With the graph: a silent member k is a communication fault when a robot that
+        would relay its heartbeats is heard, through robots that are heard: k is next to
+        this robot, or next to a member heard of whose every path here runs through heard
+        members this robot holds healthy. Otherwise k may be alive behind robots that are
+        silent, or that this robot isolated (they may have parked and stopped relaying):
+        it is suspected (ambiguous), not isolated, and the team's verdicts decide."""
+        quiet = set(silent) | set(self.isolated) | self.unreachable
+        quiet.discard(self.id)
+        members = set(self.members)
+        reach: set[int] = set()
+        stack = [self.id]
+        while stack:
+            a = stack.pop()
+            if a not in reach:
+                reach.add(a)
+                stack.extend(b for b in self._adjacent(a)
+                             if b in members and b not in quiet and b not in reach)
+        rest = []
+        for k in silent:
+            if reach.isdisjoint(self._adjacent(k)):
+                rest.append(k)
+            else:
+                self._decide(k, t, result, "silence")
+        if rest:
+            self._suspect(frozenset(rest), t, result)
+
+    def _clear_suspects(self, limit: float) -> None:
+        """Suspects heard of again (a path through live robots came back, e.g. by healing)
+        are no longer suspected."""
+        back = [k for k in self.suspects if self.heard.get(k, -math.inf) >= limit
+                and k not in self.isolated]
+        for k in back:
+            del self.suspects[k]
+        if back:
+            self._reported_ambiguous = {g for g in self._reported_ambiguous
+                                        if g.isdisjoint(back)}
+
     def _suspect(self, robots: frozenset[int], t: float, result: StepResult) -> None:
         for k in robots:
             self.suspects.setdefault(k, t)
@@ -591,16 +703,37 @@ class Brain:
             result.notes.append(Note(self.id, "ambiguous", tuple(sorted(robots)), t))
 
     def _agree(self, t: float, result: StepResult) -> None:
-        """'agreement': drop l once every member still heard of is known to have isolated l."""
+        """'agreement', on sets: drop together every robot that each member still heard of
+        (and reachable) is known to have isolated, once no isolation is waiting.
+
+        A robot l is *agreed* here when this robot has evidence of its own (its isolation,
+        or an ambiguous detection naming l) and every member it still hears of has isolated
+        l; or, Delta_{d,max} after this robot's own isolation of l, when a strict majority
+        of them has (otherwise l stays, "unconfirmed"). An isolation is *waiting* while this
+        robot has evidence of it that the team has not confirmed yet, or while a teammate
+        it holds healthy has isolated l and it has no evidence of its own, for at most
+        Delta_{d,max} from when it learnt of it (the paper's bound on the spread of
+        detection times). The agreed robots are dropped in one resize when nothing is
+        waiting: faults seen while the team confirms the first are removed with it, not in
+        a cascade of resizes. With one fault this is the single-robot rule, step for step.
+        """
         bound = self.detection.delta_d_max
-        for l in sorted(set(self.isolated) | set(self.suspects)):
-            if l == self.id or l not in self._index or l in self._pending:
+        index = self._index
+        mine = self.isolated
+        faulty = set(mine)
+        agreed: list[int] = []
+        waiting = False
+        for l in sorted(faulty | set(self.suspects) | set(self.known)):
+            if l == self.id or l not in index or l in self._pending or l in self.unconfirmed:
                 continue
-            if l in self.unconfirmed:
-                continue
+            own = l in mine
             conf = self.known.get(l, set())
+            if not own and l not in self.suspects:
+                if conf - faulty - {l}:
+                    # A teammate this robot holds healthy isolated l: wait for its own view.
+                    waiting = waiting or t < self.told_of.setdefault(l, t) + bound
+                continue
             needed = self._needed(l, t)
-            own = l in self.isolated
             if needed <= conf and (own or needed):
                 if not own:
                     # Ambiguous evidence of its own, confirmed by every other member: a
@@ -609,18 +742,24 @@ class Brain:
                     others = conf - {self.id}
                     why: Cause = "silence" if others and others <= comm else "agreement"
                     self._decide(l, t, result, why)
-                self._pending[l] = t
+                agreed.append(l)
                 continue
-            if not own or t < self.isolated[l] + bound:
+            if not own:
+                continue  # a suspicion of silence waits for the team, but holds up nothing
+            if t < mine[l] + bound:
+                waiting = True
                 continue
             # Delta_{d,max} passed: a strict majority of the members heard of (this robot
             # included) decides; otherwise the isolation stays unconfirmed, and l stays.
             voters = needed | {self.id}
             if 2 * len(voters & (conf | {self.id})) > len(voters):
-                self._pending[l] = t
+                agreed.append(l)
             else:
                 self.unconfirmed[l] = t
                 result.notes.append(Note(self.id, "unconfirmed", (l,), t))
+        if agreed and not waiting:
+            for l in agreed:
+                self._pending[l] = t
 
     def _consensus(self, y: FloatArray, received: Mapping[int, EstimateLike]) -> FloatArray:
         """sum_{j in N_i} (^j y_hat - ^i y_hat), block by block over the blocks j holds."""
@@ -707,37 +846,38 @@ class Brain:
         return out
 
     def _isolate(self, t: float, r: FloatArray, result: StepResult) -> None:
-        """(24) with persistence: one watched residual over its threshold, all others under."""
+        """(24'), block by block, with persistence: robot i isolates every watched member k
+        whose residual has been over its threshold for ``persistence_s``, whatever the
+        other residuals do. The paper's (24) also asks every other residual to be under
+        its threshold, which can only ever see one fault; the observer (6) is decoupled
+        block by block, and the coupling between blocks in single-fault runs stays far
+        under the thresholds (docs/scheme-multifault.md), so each block is its own test.
+        With one residual over at a time (one fault) the two rules decide the same, at the
+        same step."""
         hits = self._over(t, r)
+        streak = self._streak
         if not hits:
             if self._streaking:
                 self._reset_streaks()
-            self._multi_streak = 0
             return
-        if len(hits) > 1:
-            self._reset_streaks()
-            group = frozenset(self.members[int(h)] for h in hits)
-            if group == self._multi:
-                self._multi_streak += 1
-                if self._multi_streak == self._persist_steps:
-                    self._suspect(group - {self.id}, t, result)
-            else:
-                self._multi = group
-                self._multi_streak = 1
-            return
-        self._multi_streak = 0
-        k = self.members[int(hits[0])]
-        streak = self._streak[k] + 1
-        self._reset_streaks()
-        self._streak[k] = streak
-        self._streaking = True
-        if streak >= self._persist_steps:
+        members = self.members
+        over = {members[h] for h in hits}
+        for q in self._streaking - over:
+            streak[q] = 0
+        self._streaking = over
+        due = []
+        for k in sorted(over):
+            n = streak[k] + 1
+            streak[k] = n
+            if n >= self._persist_steps:
+                due.append(k)
+        for k in due:
             self._decide(k, t, result)
 
     def _reset_streaks(self) -> None:
-        for q in self._streak:
+        for q in self._streaking:
             self._streak[q] = 0
-        self._streaking = False
+        self._streaking = set()
 
     def _decide(self, k: int, t: float, result: StepResult, cause: Cause = "residual") -> None:
         self.isolated[k] = t
@@ -759,34 +899,100 @@ class Brain:
         due = sorted(k for k, when in self._pending.items() if when <= t_next + 1e-12)
         for k in due:
             del self._pending[k]
-            if k not in self._index:
-                continue
-            keep = [p for p, q in enumerate(self.members) if q != k]
-            self.y_hat = self.y_hat[keep]
-            self.U = self.U[keep]
-            self.last_residual = self.last_residual[keep]
-            was_neighbour = k in self.neighbours
-            left = tuple(q for q in self.members if q != k)
-            nbrs = {j for j in self.neighbours if j != k}
-            if was_neighbour and self.heal:
-                new = {j for j in self.links.get(k, ()) if j in left and j != self.id} - nbrs
-                if new:
-                    nbrs |= new
-                    result.notes.append(Note(self.id, "healed", tuple(sorted(new)), t_next))
-            self.neighbours = tuple(sorted(nbrs))
-            result.neighbours_changed = result.neighbours_changed or was_neighbour
-            if self.heal and was_neighbour and self.neighbours:
-                self._scale = max(1.0, len(self.neighbours) / self._degree0)
-                self._quiet_until = t_next + self._warmup
-            self.dropped[k] = t_next
+        gone = tuple(k for k in due if k in self._index)
+        if gone:
+            self._drop(gone, t_next, result)
+
+    def _drop(self, gone: tuple[int, ...], t: float, result: StepResult) -> None:
+        """One resize: drop the blocks of ``gone`` (however many) from ^i y_hat, U_i and
+        the residuals, heal, re-plan for the members left, and tell whether the graph they
+        leave is cut. Each removed robot gets a Resize record with the members left."""
+        out = set(gone)
+        keep = [p for p, q in enumerate(self.members) if q not in out]
+        self.y_hat = self.y_hat[keep]
+        self.U = self.U[keep]
+        self.last_residual = self.last_residual[keep]
+        left = tuple(q for q in self.members if q not in out)
+        was_neighbour = not out.isdisjoint(self.neighbours)
+        nbrs = {j for j in self.neighbours if j not in out}
+        if self.heal:
+            new = self._heal(out, set(left)) - nbrs
+            if was_neighbour and new:
+                nbrs |= new
+                result.notes.append(Note(self.id, "healed", tuple(sorted(new)), t))
+        self.neighbours = tuple(sorted(nbrs))
+        result.neighbours_changed = result.neighbours_changed or was_neighbour
+        if self.heal and was_neighbour and self.neighbours:
+            self._scale = max(1.0, len(self.neighbours) / self._degree0)
+            self._quiet_until = t + self._warmup
+        for k in gone:
+            self.dropped[k] = t
             self.heard.pop(k, None)
             self.suspects.pop(k, None)
-            self._set_members(left)
-            result.resizes.append(Resize(self.id, k, t_next, self.members))
-            if not self.neighbours and len(self.members) > 1 and not self.cut:
-                self.cut = True
-                result.notes.append(Note(self.id, "cut", tuple(q for q in left if q != self.id),
-                                         t_next))
+        self._set_members(left)
+        for k in gone:
+            result.resizes.append(Resize(self.id, k, t, self.members))
+        self._update_components(t, result.notes)
+
+    def _adjacent(self, k: int) -> set[int]:
+        """k's neighbours as far as this robot knows: the graph's, and what k's own
+        estimates said (``links``, when k is a neighbour)."""
+        known = self._graph.get(k, set())
+        links = self.links.get(k)
+        return known | set(links) if links else known
+
+    def _heal(self, out: set[int], left: set[int]) -> set[int]:
+        """``[team] heal``: for each cluster of removed robots (removed robots joined by
+        edges), the members left next to it connect to each other. Every robot adds those
+        edges to its graph (they are the same at every robot that drops the same set);
+        this robot's new neighbours are returned."""
+        mine: set[int] = set()
+        seen: set[int] = set()
+        for k in sorted(out):
+            if k in seen:
+                continue
+            cluster: set[int] = set()
+            stack = [k]
+            while stack:
+                c = stack.pop()
+                if c not in cluster:
+                    cluster.add(c)
+                    stack.extend(n for n in self._adjacent(c) if n in out and n not in cluster)
+            seen |= cluster
+            border = {n for c in cluster for n in self._adjacent(c) if n in left}
+            for a in border:
+                self._graph.setdefault(a, set()).update(border - {a})
+            if self.id in border:
+                mine |= border - {self.id}
+        return mine
+
+    def component(self) -> frozenset[int]:
+        """The members this robot can reach in its graph (its own component)."""
+        members = set(self.members)
+        comp: set[int] = set()
+        stack = [self.id]
+        while stack:
+            a = stack.pop()
+            if a not in comp:
+                comp.add(a)
+                stack.extend(b for b in self._adjacent(a) if b in members and b not in comp)
+        return frozenset(comp)
+
+    def _update_components(self, t: float, notes: list[Note] | None) -> None:
+        """Which members are unreachable: those outside this robot's component of the graph
+        among its members (a cut made by exclusions). Without the graph, only a robot left
+        with no neighbour knows it is cut off. A robot alone parks (``cut``); the others go
+        on with every member, reachable or not (their slots in the formation stay)."""
+        members = self.members
+        alone = not self.neighbours and len(members) > 1
+        if self._graph_known:
+            unreachable = frozenset(members) - self.component()
+        else:
+            unreachable = frozenset(q for q in members if q != self.id) if alone else frozenset()
+        if unreachable and unreachable != self.unreachable and notes is not None:
+            notes.append(Note(self.id, "cut", tuple(sorted(unreachable)), t))
+        self.unreachable = unreachable
+        self.cut = alone
 
     # ----------------------------------------------------------------- external events
     def exclude(self, robot: int, t: float) -> list[Isolation]:
@@ -867,16 +1073,15 @@ class Brain:
             result.neighbours_changed = True
         if self.heal:
             self._scale = max(1.0, len(self.neighbours) / self._degree0)
-        if self.neighbours:
-            self.cut = False
         self._quiet_until = max(self._quiet_until, t + self._warmup)
         self._set_members(members)
+        self._update_components(t, None)
         result.notes.append(Note(self.id, "rejoined", (k,), t))
 
     def _forget(self, k: int) -> None:
         """Drop every decision about ``k`` (it comes back as a new member)."""
         for d in (self.isolated, self.cause, self._pending, self.suspects, self.unconfirmed,
-                  self.dropped):
+                  self.dropped, self.told_of):
             d.pop(k, None)
         self.known.pop(k, None)
         self.known_comm.pop(k, None)
@@ -927,14 +1132,13 @@ class Brain:
         self.y_hat, self.U = y, U
         self.last_residual = np.zeros_like(y)
         for d in (self.isolated, self.cause, self._pending, self.suspects, self.unconfirmed,
-                  self.dropped, self.known, self.known_comm, self.expected):
+                  self.dropped, self.known, self.known_comm, self.expected, self.told_of):
             d.clear()
         self._publish_verdicts()
         self._reported_ambiguous = set()
         self.excluded_at = None
         self.heard = dict.fromkeys(members, t)
         self.neighbours = tuple(j for j in self._topology_neighbours if j in members)
-        self.cut = not self.neighbours and len(members) > 1
         self._scale = max(1.0, len(self.neighbours) / self._degree0) if self.heal else 1.0
         self._z = x0.tolist()
         self._e_int = np.zeros(self.dim)
@@ -942,13 +1146,12 @@ class Brain:
         self._phi_raw = np.zeros(self.dim)
         self.phi_hat = np.zeros(self.dim)
         self.t_fault = None
-        self._multi = frozenset()
-        self._multi_streak = 0
         self.rejoined = {self.id: t}
         self._back = {self.id: set()}
         self._rejoining_until = t + window
         self._quiet_until = t + self._warmup
         self._set_members(members)
+        self._update_components(t, None)
         return Note(self.id, "rejoined", (self.id,), t)
 
 

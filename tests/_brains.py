@@ -53,6 +53,7 @@ def team(
             dt=dt,
             first_measurement=x0[p],
             prior=pri,
+            graph={j: topo.neighbours(j) for j in topo.ids},
         )
         for p, i in enumerate(topo.ids)
     }

@@ -84,10 +84,19 @@ def test_isolation_time_follows_persistence(persistence: float) -> None:
     assert found[0].t == pytest.approx(3.0 + persistence - DT, abs=1e-9)
 
 
-def test_two_residuals_over_at_once_isolate_nobody() -> None:
+def test_two_residuals_over_at_once_isolate_both() -> None:
+    """(24') is block by block: two faults at once are two isolations, at the step each
+    residual has been over for the persistence time (the paper's (24) isolated neither)."""
+    b = robot1(delta_d_max=100.0)
+    found = run(b, 3.0, 1.0, (3, 4))
+    assert sorted(i.robot for i in found) == [3, 4]
+    assert [i.t for i in found] == [pytest.approx(3.0 + 0.5 - DT, abs=1e-9)] * 2
+
+
+def test_residuals_over_in_turn_build_no_streak() -> None:
+    """Each block keeps its own streak: two residuals taking turns over their thresholds,
+    each for less than the persistence time, isolate nobody."""
     b = robot1()
-    assert run(b, 3.0, 5.0, (3, 4)) == []
-    # Alternating between two suspects never builds a streak either.
     t = 8.0
     for _ in range(20):
         assert run(b, t, 0.3, (3,)) == []

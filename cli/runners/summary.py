@@ -28,110 +28,40 @@ _UNDETECTABLE_WHY = {
 
 
 def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str, Any]:
-    # A fault scheduled after the end of the run cannot be missed.
-    started = {f.robot for f in sc.faults if f.t_start < sc.duration}
-    faulty = [r for r in expected_faulty(sc) if r in started]
-    healthy = sorted(set(healthy_ids(sc)) | (set(expected_faulty(sc)) - started))
+    """The run's summary (JSON-ready): what was decided, against what the faults asked for,
+    and whether the run was clean (``exit_code``, ``problems``, each problem saying why)."""
+    faulty, healthy = _parties(sc)
     isolations = [
         {"by": d.by, "robot": d.robot, "t": round(d.t, 6), "cause": d.cause,
          "fault": "communication" if d.cause in COMM_CAUSES else "motion"}
         for d in res.isolations
     ]
-    # Robots left without any neighbour (the graph was cut around them): they park, and the
-    # others lose them as a communication fault, which is neither a false alarm nor a wrong
-    # exclusion but a cut (reported below).
-    cut_off = sorted({n.by for n in res.notes if n.kind == "cut"})
-    false_alarms = [d for d in isolations if d["robot"] not in faulty
-                    and not (d["robot"] in cut_off and d["fault"] == "communication")]
+    graph = _graph(sc, res, healthy)
+    false_alarms = _false_alarms(isolations, faulty, graph)
     found = {(d.by, d.robot) for d in res.isolations}
     missed = [[h, f] for h in healthy for f in faulty if h != f and (h, f) not in found]
     centroid_rms, formation_rms = task_errors(sc, res)
-    phi_rms: dict[str, list[float]] = {}
-    for robot, (t_from, err) in res.phi_err.items():
-        k0 = round(t_from / sc.dt)
-        seg = err[k0:]
-        seg = seg[~np.isnan(seg).any(axis=1)]
-        if len(seg):
-            phi_rms[str(robot)] = [round(float(v), 6) for v in np.sqrt(np.mean(seg**2, axis=0))]
-    detection: dict[str, dict[str, Any]] = {}
-    hset = set(healthy)
-    for f in faulty:
-        t0 = min(x.t_start for x in sc.faults if x.robot == f)
-        times = [d.t - t0 for d in res.isolations if d.robot == f and d.by in hset]
-        if times:
-            detection[str(f)] = {
-                "first_s": round(min(times), 3),
-                "last_s": round(max(times), 3),
-                "by": len(times),
-            }
-        drops = [r.t - t0 for r in res.resizes if r.removed == f and r.by in hset]
-        if drops and str(f) in detection:
-            detection[str(f)] |= {
-                "resized_first_s": round(min(drops), 3),
-                "resized_last_s": round(max(drops), 3),
-                "resized_by": len(drops),
-                # From the last healthy robot's own isolation to the last healthy resize.
-                "resize_after_last_isolation_s": round(max(drops) - max(times), 3),
-            }
-    # Communication faults (silence, liveliness), whoever they hit.
-    comm: dict[str, dict[str, Any]] = {}
-    for d in res.isolations:
-        if d.cause in COMM_CAUSES:
-            c = comm.setdefault(str(d.robot), {"by": [], "causes": []})
-            c["by"].append(d.by)
-            if d.cause not in c["causes"]:
-                c["causes"].append(d.cause)
-    finals = {i: tuple(res.final_members[i]) for i in healthy if i not in cut_off}
+    finals = {i: tuple(res.final_members[i]) for i in healthy if i not in graph["cut_off"]}
     sets = sorted({m for m in finals.values()})
-    agree = len(sets) <= 1
+    hset = set(healthy)
     # A healthy robot dropped by a healthy one: a wrong exclusion.
     wrong = sorted({(r.by, r.removed) for r in res.resizes
-                    if r.removed in hset and r.by in hset and r.removed not in cut_off})
+                    if r.removed in hset and r.by in hset and r.removed not in graph["cut_off"]})
     notes = [{"by": n.by, "kind": n.kind, "robots": list(n.robots), "t": round(n.t, 6)}
              for n in res.notes]
     excluded_told = sorted({n.by for n in res.notes if n.kind == "excluded"})
-    graph = _graph(sc, res, healthy)
     started_faults = [f for f in sc.faults if f.t_start < sc.duration]
     undetectable = [
         {"robot": f.robot, "kind": f.kind.value, "t_start": f.t_start,
          "why": _UNDETECTABLE_WHY.get(f.kind.value, "the scheme cannot see this fault")}
         for f in started_faults if f.expected_with(sc.speed_limit) == "undetectable"
     ]
-    problems: list[str] = []
-    if not agree:
-        problems.append("healthy robots disagree on the members: "
-                        + " vs ".join(str(list(m)) for m in sets))
-    if wrong:
-        problems.append("healthy robots excluded: "
-                        + ", ".join(f"{b} dropped {r}" for b, r in wrong))
-    if false_alarms:
-        problems.append(f"{len(false_alarms)} false alarms")
-    if missed:
-        problems.append(f"{len(missed)} missed isolations")
-    unresolved = [h for h in healthy for f in faulty
-                  if h != f and f in finals.get(h, ()) and h not in excluded_told]
-    if unresolved:
-        problems.append("faulty robots still members at healthy robots "
-                        + str(sorted(set(unresolved))))
-    if cut_off:
-        problems.append(f"robots {cut_off} were cut off from the team (no neighbour left)")
-    if not graph["connected"]:
-        problems.append("the communication graph is cut: components "
-                        + ", ".join(str(c) for c in graph["components"]))
-    for u in undetectable:
-        problems.append(f"robot {u['robot']}: {u['kind']} is undetectable by this scheme")
-    if any(n["kind"] == "ambiguous" for n in notes) and (missed or not agree):
-        problems.append("ambiguous detections left unresolved (see notes)")
-    code = EXIT_DISAGREE if not agree else (EXIT_NOT_CLEAN if problems else EXIT_CLEAN)
-    # Which thresholds the smaller teams ran with: their own (after_resize = "calibrate",
-    # teams of N - 1 ... N - depth), or the full team's, carried over.
-    th = sc.thresholds
-    rule = th.after_resize if isinstance(th, CalibratedThresholds) else "carry"
-    depth = th.depth_for(len(res.ids)) if isinstance(th, CalibratedThresholds) else 0
-    reached = sorted({tuple(sorted(set(res.ids) - set(r.members))) for r in res.resizes},
-                     key=lambda t: (len(t), t))
-    own = after_teams(sc) if depth > 0 else set()
-    carried = [list(t) for t in reached if frozenset(t) not in own]
+    problems = _problems(sc, res, faulty, healthy, finals, graph, false_alarms, missed, wrong,
+                         excluded_told, undetectable)
+    agree = len(sets) <= 1
+    code = (EXIT_DISAGREE if not graph["members_agree_within_components"] else
+            EXIT_NOT_CLEAN if problems else EXIT_CLEAN)
+    outcome = ("disagree" if code == EXIT_DISAGREE else "not_clean" if problems else "clean")
     return {
         "scenario": sc.name,
         "mode": mode,
@@ -159,40 +89,205 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         ],
         "false_alarms": false_alarms,
         "missed": missed,
-        "detection_latency": detection,
+        "detection_latency": _detection(sc, res, faulty, healthy),
         "resize_policy": sc.detection.resize,
         "final_members": {str(i): list(res.final_members[i]) for i in healthy},
         "members_agree": agree,
         "member_sets": [list(m) for m in sets],
         "wrong_exclusions": [[b, r] for b, r in wrong],
-        "communication_faults": comm,
+        "communication_faults": _communication_faults(res),
         "excluded_told": excluded_told,
-        "cut_off": cut_off,
+        "cut_off": graph["cut_off"],
         "notes": notes,
         "graph": graph,
         "undetectable": undetectable,
-        "outcome": "disagree" if not agree else ("not_clean" if problems else "clean"),
+        "outcome": outcome,
         "problems": problems,
-        "hints": _silence_hints(sc, false_alarms, graph),
+        "hints": _silence_hints(sc, false_alarms, graph) + _cut_hints(sc, graph),
         "exit_code": code,
-        "thresholds_after_resize": {
-            "rule": rule,
-            # Teams of N - 1 ... N - depth that stay connected have thresholds of their own.
-            "depth": depth,
-            "teams_reached": [list(t) for t in reached],  # the removed robots, per team
-            "own_thresholds": [list(t) for t in reached if frozenset(t) in own],
-            "carried_over": carried,
-        },
+        "thresholds_after_resize": _after_resize(sc, res, healthy),
         "task_error": {
             "window_s": 20.0,
             "centroid_rms": round(centroid_rms, 6),
             "formation_rms": round(formation_rms, 6),
         },
-        "phi_hat_rms": phi_rms,
+        "phi_hat_rms": _phi_rms(sc, res),
         "links": res.link_counters,
         **_lateness(sc, res),
         "wall_s": round(res.wall_s, 4),
         "rtf": round(sc.duration / res.wall_s, 2) if res.wall_s > 0 else None,
+    }
+
+
+def _parties(sc: Scenario) -> tuple[list[int], list[int]]:
+    """(faulty, healthy): the robots whose faults the scheme should isolate (and that start
+    within the run: one scheduled after its end cannot be missed), and the others."""
+    started = {f.robot for f in sc.faults if f.t_start < sc.duration}
+    faulty = [r for r in expected_faulty(sc) if r in started]
+    healthy = sorted(set(healthy_ids(sc)) | (set(expected_faulty(sc)) - started))
+    return faulty, healthy
+
+
+def _false_alarms(isolations: list[dict[str, Any]], faulty: list[int],
+                  graph: dict[str, Any]) -> list[dict[str, Any]]:
+    """Isolations of robots that are not faulty. Not counted: a communication fault of a
+    robot cut off from the team (no neighbour left: it parks), or in another component of
+    the graph than the robot that isolated it (unreachable, not silent): that is the cut,
+    reported as such."""
+    where = {r: n for n, comp in enumerate(graph["components"]) for r in comp}
+    out = []
+    for d in isolations:
+        if d["robot"] in faulty:
+            continue
+        if d["fault"] == "communication" and (
+                d["robot"] in graph["cut_off"]
+                or where.get(d["robot"], -1) != where.get(d["by"], -2)):
+            continue
+        out.append(d)
+    return out
+
+
+def _detection(sc: Scenario, res: RunResult, faulty: list[int],
+               healthy: list[int]) -> dict[str, dict[str, Any]]:
+    """Per faulty robot: how long after its fault the healthy robots isolated and dropped it."""
+    detection: dict[str, dict[str, Any]] = {}
+    hset = set(healthy)
+    for f in faulty:
+        t0 = min(x.t_start for x in sc.faults if x.robot == f)
+        times = [d.t - t0 for d in res.isolations if d.robot == f and d.by in hset]
+        if times:
+            detection[str(f)] = {
+                "first_s": round(min(times), 3),
+                "last_s": round(max(times), 3),
+                "by": len(times),
+            }
+        drops = [r.t - t0 for r in res.resizes if r.removed == f and r.by in hset]
+        if drops and str(f) in detection:
+            detection[str(f)] |= {
+                "resized_first_s": round(min(drops), 3),
+                "resized_last_s": round(max(drops), 3),
+                "resized_by": len(drops),
+                # From the last healthy robot's own isolation to the last healthy resize.
+                "resize_after_last_isolation_s": round(max(drops) - max(times), 3),
+            }
+    return detection
+
+
+def _communication_faults(res: RunResult) -> dict[str, dict[str, Any]]:
+    """Communication faults (silence, liveliness), whoever they hit."""
+    comm: dict[str, dict[str, Any]] = {}
+    for d in res.isolations:
+        if d.cause in COMM_CAUSES:
+            c = comm.setdefault(str(d.robot), {"by": [], "causes": []})
+            c["by"].append(d.by)
+            if d.cause not in c["causes"]:
+                c["causes"].append(d.cause)
+    return comm
+
+
+def _phi_rms(sc: Scenario, res: RunResult) -> dict[str, list[float]]:
+    phi_rms: dict[str, list[float]] = {}
+    for robot, (t_from, err) in res.phi_err.items():
+        k0 = round(t_from / sc.dt)
+        seg = err[k0:]
+        seg = seg[~np.isnan(seg).any(axis=1)]
+        if len(seg):
+            phi_rms[str(robot)] = [round(float(v), 6) for v in np.sqrt(np.mean(seg**2, axis=0))]
+    return phi_rms
+
+
+def _problems(sc: Scenario, res: RunResult, faulty: list[int], healthy: list[int],
+              finals: dict[int, tuple[int, ...]], graph: dict[str, Any],
+              false_alarms: list[dict[str, Any]], missed: list[list[int]],
+              wrong: list[tuple[int, int]], excluded_told: list[int],
+              undetectable: list[dict[str, Any]]) -> list[str]:
+    """What went wrong, each with why where the run shows it."""
+    problems: list[str] = []
+    sets = sorted({m for m in finals.values()})
+    if not graph["members_agree_within_components"]:
+        problems.append("healthy robots disagree on the members: "
+                        + " vs ".join(str(list(m)) for m in sets))
+    elif len(sets) > 1:
+        problems.append("the members agree within each component of the cut graph, not "
+                        "across it: " + "; ".join(
+                            f"{c['robots']} hold {' or '.join(map(str, c['member_sets']))}"
+                            for c in graph["holding"]))
+    if wrong:
+        problems.append("healthy robots excluded: "
+                        + ", ".join(f"{b} dropped {r}" for b, r in wrong))
+    if false_alarms:
+        problems.append(f"{len(false_alarms)} false alarms")
+    if missed:
+        problems.append(f"{len(missed)} missed isolations" + _why_missed(res, missed, graph))
+    unresolved = [h for h in healthy for f in faulty
+                  if h != f and f in finals.get(h, ()) and h not in excluded_told]
+    if unresolved:
+        problems.append("faulty robots still members at healthy robots "
+                        + str(sorted(set(unresolved))))
+    if graph["cut_off"]:
+        problems.append(f"robots {graph['cut_off']} were cut off from the team "
+                        "(no neighbour left)")
+    if not graph["connected"]:
+        problems.append("the communication graph is cut: components "
+                        + ", ".join(str(c) for c in graph["components"])
+                        + (f" ({graph['cut_by_text']})" if graph["cut_by_text"] else ""))
+    for u in undetectable:
+        problems.append(f"robot {u['robot']}: {u['kind']} is undetectable by this scheme")
+    ambiguous = any(n.kind == "ambiguous" for n in res.notes)
+    if ambiguous and (missed or len(sets) > 1):
+        problems.append("ambiguous detections left unresolved (see notes)")
+    half = _half_isolated(sc, res, healthy)
+    if half:
+        problems.append(half)
+    return problems
+
+
+def _why_missed(res: RunResult, missed: list[list[int]], graph: dict[str, Any]) -> str:
+    """Why the missed isolations were missed, where the run says: the faulty robot was in
+    another component (unreachable), or the robot's own isolation stayed unconfirmed."""
+    where = {r: n for n, comp in enumerate(graph["components"]) for r in comp}
+    apart = [(h, f) for h, f in missed
+             if f in where and h in where and where[h] != where[f]]
+    cut = sorted({h for h, _ in missed if h in graph["cut_off"]})
+    why = []
+    if apart:
+        why.append("unreachable across the cut: " + ", ".join(f"{h} of {f}" for h, f in apart))
+    if cut:
+        why.append(f"robots {cut} were cut off")
+    return f" ({'; '.join(why)})" if why else ""
+
+
+def _half_isolated(sc: Scenario, res: RunResult, healthy: list[int]) -> str:
+    """A robot some healthy robots isolated and others kept as a member at the end: say so
+    (the run ends with a fault half-isolated, whatever the fault was meant to be)."""
+    hset = set(healthy)
+    out = []
+    for l in sorted({d.robot for d in res.isolations if d.by in hset}):
+        by = sorted({d.by for d in res.isolations if d.robot == l and d.by in hset})
+        keep = sorted(h for h in healthy if h != l and h not in by
+                      and l in res.final_members.get(h, ()))
+        if by and keep:
+            out.append(f"robot {l} isolated by {by} but kept as a member by {keep}")
+    return ("half-isolated: " + "; ".join(out)) if out else ""
+
+
+def _after_resize(sc: Scenario, res: RunResult, healthy: list[int]) -> dict[str, Any]:
+    """Which thresholds the smaller teams ran with: their own (after_resize = "calibrate",
+    teams of N - 1 ... N - depth), or the full team's, carried over."""
+    th = sc.thresholds
+    rule = th.after_resize if isinstance(th, CalibratedThresholds) else "carry"
+    depth = th.depth_for(len(res.ids)) if isinstance(th, CalibratedThresholds) else 0
+    hset = set(healthy)
+    reached = sorted({tuple(sorted(set(res.ids) - set(r.members))) for r in res.resizes
+                      if r.by in hset}, key=lambda t: (len(t), t))
+    own = after_teams(sc) if depth > 0 else set()
+    return {
+        "rule": rule,
+        # Teams of N - 1 ... N - depth that stay connected have thresholds of their own.
+        "depth": depth,
+        "teams_reached": [list(t) for t in reached],  # the removed robots, per team
+        "own_thresholds": [list(t) for t in reached if frozenset(t) in own],
+        "carried_over": [list(t) for t in reached if frozenset(t) not in own],
     }
 
 
@@ -235,23 +330,86 @@ def _silence_hints(sc: Scenario, false_alarms: list[dict[str, Any]],
 
 
 def _graph(sc: Scenario, res: RunResult, healthy: list[int]) -> dict[str, Any]:
-    """The communication graph left among the final members (of the first healthy robot),
-    with the links each robot ended with (healing adds some): connected or cut."""
+    """The communication graph the run left: the robots still in the team (members at a
+    healthy robot, not parked), linked by the links each robot ended with (healing adds
+    some) less the links that are down. Connected, or cut: its components, whether the
+    healthy robots' member lists agree within each, and what cut it (the exclusions, the
+    links down, or both)."""
+    topo = sc.topology()
+    nbrs = res.final_neighbours or {i: topo.neighbours(i) for i in res.ids}
+    cut_noted = sorted({n.by for n in res.notes if n.kind == "cut"})
+    # Cut off: left with no neighbour (it parks). Recordings without final neighbours: any
+    # robot that noted a cut.
+    cut_off = [i for i in cut_noted if not nbrs.get(i)] if res.final_neighbours else cut_noted
+    told = {n.by for n in res.notes if n.kind == "excluded"}
+    hset = set(healthy)
+    present = {k for h in healthy for k in res.final_members.get(h, ())}
+    nodes = sorted((present - told) | (hset - told))
+    node_set = set(nodes)
+
+    def down(a: int, b: int) -> bool:
+        net = sc.network
+        return net.settings_for(a, b).down or net.settings_for(b, a).down
+
+    linked = {(min(a, b), max(a, b)) for a in nodes for b in nbrs.get(a, ())
+              if b in node_set and a != b}
+    links_down = sorted(e for e in linked | set(topo.edges) if down(*e))
+    edges = frozenset(e for e in linked if e not in links_down)
+    comps = Topology(tuple(nodes), edges).components() if nodes else []
+    where = {r: n for n, c in enumerate(comps) for r in c}
+    holding = []
+    within = True
+    for c in comps:
+        lists = sorted({tuple(res.final_members[h]) for h in c
+                        if h in hset and h not in cut_off})
+        within = within and len(lists) <= 1
+        holding.append({"robots": [h for h in c if h in hset],
+                        "member_sets": [list(m) for m in lists]})
+    excluded = sorted({r.removed for r in res.resizes if r.by in hset} - node_set)
+    cut_by: dict[str, Any] = {"exclusions": [], "links": []}
+    if len(comps) > 1:
+        # The exclusions cut it when the configured graph less the excluded robots (with the
+        # links healing made) is already cut among these robots; a link down cuts it when it
+        # joins two components.
+        design = {e for e in topo.edges if e[0] in node_set and e[1] in node_set} | set(linked)
+        if len(Topology(tuple(nodes), frozenset(design)).components()) > 1:
+            cut_by["exclusions"] = excluded
+        cut_by["links"] = [list(e) for e in links_down
+                           if e[0] in where and e[1] in where and where[e[0]] != where[e[1]]]
+    text = []
+    if cut_by["exclusions"]:
+        text.append(f"cut by the exclusion of robots {cut_by['exclusions']}")
+    if cut_by["links"]:
+        text.append("cut by link" + ("s " if len(cut_by["links"]) > 1 else " ")
+                    + ", ".join(f"{a}-{b}" for a, b in cut_by["links"]) + " down")
     ref = healthy[0] if healthy else res.ids[0]
-    members = tuple(res.final_members.get(ref, res.ids))
-    nbrs = res.final_neighbours or {i: sc.topology().neighbours(i) for i in res.ids}
-    edges = frozenset(
-        (min(a, b), max(a, b)) for a in members for b in nbrs.get(a, ())
-        if b in members and a != b
-    )
-    comps = Topology(tuple(sorted(members)), edges).components()
     return {
         "heal": sc.team.heal,
-        "members": list(members),
+        "members": list(res.final_members.get(ref, res.ids)),
         "connected": len(comps) <= 1,
         "components": [list(c) for c in comps],
         "edges": [list(e) for e in sorted(edges)],
+        "links_down": [list(e) for e in links_down],
+        "cut_off": cut_off,
+        "cut_by": cut_by,
+        "cut_by_text": "; ".join(text),
+        "members_agree_within_components": within,
+        "holding": holding,
     }
+
+
+def _cut_hints(sc: Scenario, graph: dict[str, Any]) -> list[str]:
+    """What would have kept a cut graph whole."""
+    hints = []
+    if graph["cut_by"]["exclusions"] and not sc.team.heal:
+        hints.append("excluding robots " + str(graph["cut_by"]["exclusions"]) + " cut the "
+                     "communication graph: --heal ([team] heal = true) connects the "
+                     "neighbours of an excluded robot to each other and keeps it whole")
+    if graph["cut_by"]["links"]:
+        hints.append("links " + ", ".join(f"{a}-{b}" for a, b in graph["cut_by"]["links"])
+                     + " are down and cut the graph: bring them up (fdir net SPEC) or add "
+                     "links (--topology)")
+    return hints
 
 
 def _lateness(sc: Scenario, res: RunResult) -> dict[str, Any]:
@@ -313,7 +471,7 @@ def render(summary: dict[str, Any]) -> str:
             "ambiguous": "residuals about robots {r} over at once: ambiguous",
             "unconfirmed": "its isolation of robot {r} was not confirmed by a majority: kept",
             "excluded": "learnt it was excluded: parked",
-            "cut": "has no neighbour left: the graph is cut",
+            "cut": "cannot reach robots {r}: the graph is cut (unreachable, not silent)",
             "healed": "connected to robots {r} (healing)",
             "rejoined": "counts robots {r} as members again (rejoin rule)",
         }[n["kind"]]
@@ -342,10 +500,13 @@ def render(summary: dict[str, Any]) -> str:
             + (f"carried over from the full team for the teams without {carried}"
                if carried else "")
             + (f" ([thresholds] after_resize = {after['rule']!r})"))
-    if not s["graph"]["connected"]:
+    g = s["graph"]
+    if not g["connected"]:
         lines.append("communication graph cut: components "
-                     + ", ".join(str(c) for c in s["graph"]["components"])
-                     + ("" if s["graph"]["heal"] else "  ([team] heal = true reconnects it)"))
+                     + ", ".join(str(c) for c in g["components"])
+                     + (f", {g['cut_by_text']}" if g.get("cut_by_text") else "")
+                     + ("" if g["heal"] or not g.get("cut_by", {}).get("exclusions")
+                        else "  (--heal keeps it whole)"))
     te = s["task_error"]
     lines.append(
         f"task error (last {te['window_s']:g} s): centroid {te['centroid_rms']:.4f} m, "

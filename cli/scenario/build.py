@@ -137,6 +137,7 @@ def make_brain(
         prior=prior,
         reference=reference,
         heal=sc.team.heal,
+        graph={i: topo.neighbours(i) for i in topo.ids},
     )
 
 
