@@ -108,6 +108,16 @@ class CalibratedThresholds(_Frozen):
     )
     fingerprint: str | None = None
     values: tuple[tuple[float, ...], ...] | None = None
+    floor: Literal["local", "none"] = Field(
+        "local",
+        description=(
+            "'local': no threshold about another robot below K (local_threshold + 3 sigma_e) "
+            "/ k_o, the residual a fault leaves while it is still too small for the local "
+            "test (15)-(18) to compensate it (agents/thresholds.py local_floor); so a "
+            "recoverable fault is compensated before any residual sees it. 'none': the "
+            "calibrated values as they are"
+        ),
+    )
     after_resize: Literal["carry", "calibrate"] = Field(
         "carry",
         description=(

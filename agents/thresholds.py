@@ -180,5 +180,36 @@ def y0_bound(n_robots: int, start_radius: float, eta_bar: float) -> float:
     return math.sqrt((n_robots - 1) * start_radius**2 + eta_bar**2)
 
 
+def local_noise(sigma: float, dt: float, K: float, tau: float) -> float:
+    """Standard deviation, per component, of the low-passed local innovation x_m - z that
+    the local test of (15)-(18) compares with ``local_threshold``, for a healthy robot.
+
+    With no fault, z of (16) tracks x exactly but for the noise: e = x_m - z is the noise
+    eta high-passed by s / (s + K) (white, variance sigma^2 dt per step), and the test
+    low-passes it with time constant ``tau``: its variance is sigma^2 dt / (2 tau (K tau + 1))
+    (at most sigma^2: no filter).
+    """
+    if tau <= dt:
+        return sigma
+    return sigma * min(1.0, math.sqrt(dt / (2.0 * tau * (K * tau + 1.0))))
+
+
+def local_floor(K: float, k_o: float, local_threshold: float, noise: float) -> float:
+    """The smallest threshold (28) about another robot that a recoverable fault cannot
+    cross before the local test starts compensating it.
+
+    A slow fault phi on robot k (a ramp, a small bias) is uncompensated until the low-passed
+    x_m - z passes ``local_threshold``: x_m - z is about phi / K for a slow phi, so the
+    test fires once ||phi|| reaches K (local_threshold + 3 noise) at the latest (the noise
+    pointing against the fault by 3 standard deviations). Meanwhile every robot's estimate
+    of block k moves with y_k at the uncompensated velocity phi, so each robot's residual
+    about k (22) is d(^i y_hat_k)/dt / k_o, about ||phi|| / k_o, a little less with the
+    consensus lag. A threshold about k below K (local_threshold + 3 noise) / k_o lets the
+    residuals see a recoverable fault before the local test does, and only at the robots
+    with the lower thresholds: the fault ends half-isolated.
+    """
+    return K * (local_threshold + 3.0 * noise) / k_o
+
+
 def as_table(values: Mapping[int, Mapping[int, float]], ids: tuple[int, ...]) -> list[list[float]]:
     return [[float(values[i][k]) for k in ids] for i in ids]

@@ -420,9 +420,13 @@ class Status(Message):
     counters: dict[str, Scalar] = {}
     isolations: tuple[tuple[int, float], ...] = ()
     resizes: tuple[tuple[int, float], ...] = ()
+    #: Members the robot cannot reach: in another component of its graph (a cut).
+    unreachable: tuple[int, ...] = ()
 
     def _check(self, lim: Limits) -> None:
         _check_robot(self.robot, "robot", lim)
+        if self.unreachable:
+            _check_ids(self.unreachable, "unreachable", lim)
         for k, _t in (*self.isolations, *self.resizes):
             _check_robot(k, "isolations/resizes robot", lim)
         if self.sender != self.robot:
@@ -621,7 +625,7 @@ _FIELDS: dict[type[Message], tuple[str, ...]] = {
 }
 _TUPLE_FIELDS = {"members", "ids", "isolated", "links", "lateness", "isolations", "resizes",
                  "robots", "heard", "causes", "neighbours", "readmitting",
-                 "position"}
+                 "position", "unreachable"}
 _DEEP_TUPLE_FIELDS = {"verdicts", "notes"}
 
 

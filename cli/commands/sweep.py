@@ -9,8 +9,10 @@ from typing import Annotated, Any
 
 import typer
 from fdir.agents.params import CalibratedThresholds, Detection
+from fdir.agents.topology import TopologyKind
 from fdir.cli.report.sweep_figures import draw
 from fdir.cli.scenario.model import ScenarioError, load_scenario
+from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.study.sweep import Grid, Settings, SweepError, parse_list, sweep
 from rich.console import Console
 from rich.progress import (
@@ -69,11 +71,20 @@ def sweep_cmd(
     window: Annotated[float, typer.Option("--window", min=0.1, help="task error window after recovery (s)")] = 10.0,
     tail: Annotated[float | None, typer.Option("--tail", min=1.0, help="longest run after the fault when it does not recover (s; default delta_d_max + 30 + settle + window)")] = None,
     no_figures: Annotated[bool, typer.Option("--no-figures", help="tables only")] = False,
+    clear_faults: Annotated[bool, typer.Option("--clear-faults", help="drop the file's faults first")] = False,
+    fault: Annotated[
+        list[str] | None,
+        typer.Option("--fault", help="ROBOT:KIND@T[:key=value...], e.g. 1:stop@40 (repeatable: a fault set, isolated together)"),
+    ] = None,
+    robots: Annotated[int | None, typer.Option("--robots", min=3, help="team size N")] = None,
+    topology: Annotated[TopologyKind | None, typer.Option("--topology", help="communication graph")] = None,
+    heal: Annotated[bool | None, typer.Option("--heal/--no-heal", help="neighbours of a removed robot connect to each other")] = None,
 ) -> None:
     """Run SCENARIO over a grid of network conditions x resize policies x margins x seeds
     (in-process, deterministic), resumable; write runs and cells (CSV, JSON) and heat maps."""
     try:
-        sc = load_scenario(scenario)
+        sc = apply_overrides(load_scenario(scenario), robots=robots, topology=topology,
+                             clear_faults=clear_faults, faults=fault or (), heal=heal)
         if after_resize is not None:
             if after_resize not in ("carry", "calibrate"):
                 raise SweepError(f"--after-resize {after_resize!r}: carry or calibrate")

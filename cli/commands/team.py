@@ -654,6 +654,11 @@ def status(
                   f"{sum(procs.values())}/{len(procs)} processes alive"
                   + (f"; DOWN: {', '.join(down)}" if down else ""), highlight=False)
         out.print(robots_table(snap))
+        comps = snap.components()
+        if len(comps) > 1:
+            out.print("graph cut: components " + " | ".join(str(list(c)) for c in comps)
+                      + " (robots in another component are unreachable, not silent)",
+                      highlight=False)
         out.print(links_table(snap))
     if not all_up:
         raise typer.Exit(code=3)

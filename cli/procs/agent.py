@@ -954,6 +954,7 @@ class AgentProcess(ProcessBase):
             counters=counters,
             isolations=tuple((d.robot, d.t) for d in self.isolations),
             resizes=tuple((r.removed, r.t) for r in self.resizes),
+            unreachable=tuple(sorted(brain.unreachable)),
         )
 
 

@@ -8,11 +8,13 @@ from dataclasses import dataclass
 import numpy as np
 from fdir.agents.brain import Brain, Thresholds
 from fdir.agents.formation import CentroidPath, Reference
-from fdir.agents.params import AnalyticThresholds
+from fdir.agents.params import AnalyticThresholds, CalibratedThresholds
 from fdir.agents.thresholds import (
     analytic_beta,
     analytic_constants,
     decay_rate,
+    local_floor,
+    local_noise,
     transient_coefficients,
     y0_bound,
 )
@@ -105,10 +107,24 @@ def thresholds_from_table(
             f"thresholds.values must be a {len(ids)} x {len(ids)} table, got {len(table)} rows"
         )
     trans, lam = transient_and_decay(sc, topo)
+    floor = threshold_floor(sc)
     return {
-        i: Thresholds({k: float(table[a][b]) for b, k in enumerate(ids)}, trans[i], lam)
+        i: Thresholds({k: float(table[a][b]) if k == i else max(float(table[a][b]), floor)
+                       for b, k in enumerate(ids)}, trans[i], lam)
         for a, i in enumerate(ids)
     }
+
+
+def threshold_floor(sc: Scenario) -> float:
+    """The floor of every calibrated threshold about another robot
+    (agents/thresholds.py :func:`local_floor`; 0 with ``[thresholds] floor = "none"`` or
+    analytic thresholds)."""
+    th = sc.thresholds
+    if not isinstance(th, CalibratedThresholds) or th.floor == "none":
+        return 0.0
+    g, det = sc.gains, sc.detection
+    noise = local_noise(sc.noise.sigma, sc.dt, g.K, det.local_filter_tau)
+    return local_floor(g.K, g.k_o, det.local_threshold, noise)
 
 
 def make_brain(

@@ -34,7 +34,12 @@ from fdir.agents.brain import Brain, Thresholds
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import Topology
 from fdir.cli.engine.inprocess import InProcessRun, Recorder, run_inprocess
-from fdir.cli.scenario.build import analytic_thresholds, thresholds_from_table, transient_and_decay
+from fdir.cli.scenario.build import (
+    analytic_thresholds,
+    threshold_floor,
+    thresholds_from_table,
+    transient_and_decay,
+)
 from fdir.cli.scenario.model import Scenario
 
 
@@ -334,18 +339,19 @@ class AfterCalibration:
                    tuple(int(v) for v in d["seeds"]), tuple(float(v) for v in d["t_drops"]),
                    float(d["duration"]), tuple(TeamCalibration.from_json(t) for t in d["teams"]))
 
-    def tables(self, margin: float | None = None
+    def tables(self, margin: float | None = None, floor: float = 0.0
                ) -> dict[int, dict[frozenset[int], dict[int, float]]]:
         """Robot -> removed set -> its constant about each robot left (``Thresholds.after``);
         ``margin``: the maxima times this one instead (``fdir sweep --margin``), by exactly
-        :func:`calibrate`'s rule."""
+        :func:`calibrate`'s rule; ``floor``: the least constant about another robot (as
+        fdir.cli.scenario.build.thresholds_from_table applies to the full team's)."""
         out: dict[int, dict[frozenset[int], dict[int, float]]] = {}
         for team in self.teams:
             rows = team.values if margin is None else tuple(
                 tuple(float(max(v, 1e-9) * margin) for v in row) for row in team.maxima)
             for row, i in zip(rows, team.ids, strict=True):
-                out.setdefault(i, {})[frozenset(team.removed)] = dict(
-                    zip(team.ids, row, strict=True))
+                out.setdefault(i, {})[frozenset(team.removed)] = {
+                    k: v if k == i else max(v, floor) for k, v in zip(team.ids, row, strict=True)}
         return out
 
 
@@ -626,7 +632,8 @@ def resolve_thresholds(sc: Scenario, progress: Any = None) -> dict[int, Threshol
             sc, full_progress if progress is not None else None).values)
     if after_depth(sc) > 0:
         out = with_after(out, cached_after(
-            sc, after_progress if progress is not None else None).tables())
+            sc, after_progress if progress is not None else None).tables(
+                floor=threshold_floor(sc)))
     return out
 
 

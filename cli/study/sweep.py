@@ -53,6 +53,7 @@ from fdir.cli.scenario.build import (
     analytic_thresholds,
     make_brain,
     make_reference,
+    threshold_floor,
     thresholds_from_table,
 )
 from fdir.cli.scenario.model import Scenario, ScenarioError
@@ -68,8 +69,10 @@ from fdir.cli.study.calibrate import (
     fingerprint,
     with_after,
 )
+from fdir.cli.study.summary import summarise
 from fdir.netem.config import combine
 from fdir.netem.errors import NetSpecError
+from fdir.plant.faults import format_fault_spec
 
 SCHEMA = 1
 
@@ -243,7 +246,8 @@ def thresholds_for(sc: Scenario, cal: dict[str, Any] | None, margin: float) -> d
     table = tuple(tuple(float(max(v, 1e-9) * margin) for v in row) for row in maxima)
     out = thresholds_from_table(sc, topo, table)
     if "after" in cal:
-        out = with_after(out, AfterCalibration.from_json(cal["after"]).tables(margin))
+        out = with_after(out, AfterCalibration.from_json(cal["after"]).tables(
+            margin, floor=threshold_floor(sc)))
     return out
 
 
@@ -416,7 +420,9 @@ def run_point(
     if t_fault is not None and len(policies) > 1:
         base = InProcessRun(first, thresholds, seed=seed, recorder=Recorder(watch))
         watch.ex = base.exchange
-        base.advance(until=round(t_fault / first.dt), stop=lambda t: bool(base.isolations))
+        # Up to the first fault the scheme should isolate (several faults: the earliest).
+        t_first = min(f.t_start for f in first.faults if f.robot in faulty)
+        base.advance(until=round(t_first / first.dt), stop=lambda t: bool(base.isolations))
         shared = base.t if not base.isolations else 0.0
         base.recorder = None
         watch.ex = None  # each fork gets its own copy of the watch, bound to its exchange
@@ -462,12 +468,15 @@ def _row(
     last: float | None = None
     isolated_all = bool(faulty)
     if t_fault is not None:
+        # Each isolation from its own robot's fault (several faults: each its own start).
+        starts = {f: min(x.t_start for x in sc.faults if x.robot == f) for f in faulty}
         found = {(d.by, d.robot): d.t for d in res.isolations if d.robot in faulty}
-        times = [t - t_fault for (by, _), t in found.items() if by in healthy]
+        times = [t - starts[f] for (by, f), t in found.items() if by in healthy]
         first = min(times) if times else None
-        per = [found.get((h, f)) for h in healthy for f in faulty if h != f]
+        per = [found[(h, f)] - starts[f] if (h, f) in found else None
+               for h in healthy for f in faulty if h != f]
         isolated_all = all(v is not None for v in per)
-        last = max(v for v in per if v is not None) - t_fault if isolated_all and per else None
+        last = max(v for v in per if v is not None) if isolated_all and per else None
     finals = {h: res.final_members[h] for h in healthy}
     agree = len(set(finals.values())) == 1
     th = sc.thresholds
@@ -486,6 +495,10 @@ def _row(
 
     def rel(v: float | None) -> float | None:
         return None if v is None else round(v, 4)
+
+    # What `fdir run` would say of the run as far as it went (several faults, a cut graph).
+    summary = summarise(sc.model_copy(update={"duration": end}), res, mode="sweep")
+    graph = summary["graph"]
 
     return {
         "key": f"{group.key}_s{seed}",
@@ -521,6 +534,11 @@ def _row(
         "observed_s": round(end, 3),
         "stopped_early": res.stopped_at is not None,
         "cap_s": cap,
+        "exit_code": summary["exit_code"],
+        "problems": summary["problems"],
+        "components": graph["components"],
+        "cut_by": graph["cut_by"],
+        "members_agree_within_components": graph["members_agree_within_components"],
         "wall_s": round(res.wall_s, 3),
     }
 
@@ -719,7 +737,60 @@ def sweep(
     validate(sc, grid)
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
-    man = manifest(sc, settings)
+    man = _claim(out, manifest(sc, settings))
+    cal_dir = out / "calibration"
+    cal_dir.mkdir(exist_ok=True)
+    runs_path = out / "runs.jsonl"
+    have = _read_rows(runs_path)
+    todo, skipped = _plan(sc, grid, have)
+    cals, need_cal = _stored_calibrations(sc, todo, cal_dir)
+    workers = jobs if jobs is not None else (os.cpu_count() or 1)
+    pool: _Pool
+    if cluster is not None:
+        pool = _Dask(cluster)
+    elif workers <= 1 or len(todo) + len(need_cal) <= 1:
+        pool = _Inline()
+    else:
+        pool = _Local(workers)
+    work = _Work(sc, settings, grid, todo, cals, cal_dir, have, pool, workers, progress)
+    try:
+        work.run(need_cal, runs_path)
+    finally:
+        pool.close()
+    wall = time.perf_counter() - t0
+    grps = groups(sc, grid)
+    seeds = run_seeds(sc, grid)
+    rows = [have[f"{g.key}_s{s}"] for g in grps for s in seeds if f"{g.key}_s{s}" in have]
+    by_group: dict[str, list[dict[str, Any]]] = {}
+    for r in rows:
+        by_group.setdefault(r["group"], []).append(r)
+    cells = [aggregate(g, by_group[g.key]) for g in grps if g.key in by_group]
+    ran = work.done_runs - sum(1 for x in work.failed if not x.startswith("calibration of"))
+    meta = {
+        **man,
+        "grid": {
+            "delay_ms": list(grid.delays_ms), "loss_pct": list(grid.losses_pct),
+            "jitter_ms": list(grid.jitters_ms), "burst": list(grid.bursts),
+            "policy": list(grid.policies),
+            "margin": list(grid.margins) or [base_margin(sc)], "seeds": seeds,
+        },
+        "faults": [format_fault_spec(f) for f in sc.faults],
+        "runs_total": len(grps) * len(seeds),
+        "runs_done_now": ran,
+        "runs_skipped": skipped,
+        "calibrations_now": len(need_cal),
+        "failed": work.failed,
+        "complete": len(rows) == len(grps) * len(seeds),
+        "wall_s": round(wall, 2),
+        "workers": "cluster " + cluster if cluster else workers,
+        "load_avg": list(os.getloadavg()),
+    }
+    write_tables(out, rows, cells, meta)
+    return SweepResult(out, rows, cells, ran, skipped, work.failed, len(need_cal), wall, meta)
+
+
+def _claim(out: Path, man: dict[str, Any]) -> dict[str, Any]:
+    """``out``'s manifest: written if new, and a directory of another sweep refused."""
     man_path = out / "manifest.json"
     if man_path.exists():
         try:
@@ -734,32 +805,38 @@ def sweep(
             )
     else:
         man_path.write_text(json.dumps(man, indent=1), encoding="utf-8")
-    cal_dir = out / "calibration"
-    cal_dir.mkdir(exist_ok=True)
-    runs_path = out / "runs.jsonl"
-    have = _read_rows(runs_path)
+    return man
 
-    grps = groups(sc, grid)
-    seeds = run_seeds(sc, grid)
-    margins = grid.margins or (base_margin(sc),)
-    # A point is (cell, margin, seed): its policies' runs share their beginning (run_point).
-    todo: dict[Cell, list[tuple[float, int, tuple[str, ...]]]] = {}
+
+Todo = dict[Cell, list[tuple[float, int, tuple[str, ...]]]]
+
+
+def _plan(sc: Scenario, grid: Grid, have: dict[str, dict[str, Any]]) -> tuple[Todo, int]:
+    """The points still to run, per cell: (margin, seed, the policies missing); and how many
+    runs are already there. A point is (cell, margin, seed): its policies' runs share their
+    beginning (run_point)."""
+    todo: Todo = {}
     skipped = 0
     for cell in grid.cells():
-        for m in margins:
-            for s in seeds:
+        for m in grid.margins or (base_margin(sc),):
+            for s in run_seeds(sc, grid):
                 missing = tuple(
                     p for p in grid.policies if f"{Group(cell, p, m).key}_s{s}" not in have
                 )
                 skipped += len(grid.policies) - len(missing)
                 if missing:
                     todo.setdefault(cell, []).append((m, s, missing))
+    return todo, skipped
 
-    calibrated = isinstance(sc.thresholds, CalibratedThresholds)
+
+def _stored_calibrations(sc: Scenario, todo: Todo, cal_dir: Path
+                         ) -> tuple[dict[Cell, dict[str, Any] | None], list[Cell]]:
+    """The cells' calibrations already in ``cal_dir`` (current ones), and the cells that
+    need one (none with analytic thresholds)."""
     cals: dict[Cell, dict[str, Any] | None] = {}
     need_cal: list[Cell] = []
     for cell in todo:
-        if not calibrated:
+        if not isinstance(sc.thresholds, CalibratedThresholds):
             cals[cell] = None
             continue
         p = cal_dir / f"{cell.key}.json"
@@ -771,115 +848,93 @@ def sweep(
         except (OSError, ValueError):
             pass
         need_cal.append(cell)
+    return cals, need_cal
 
-    total = sum(len(pts[2]) for v in todo.values() for pts in v)
-    n_cal = len(need_cal)
-    done_runs = 0
-    done_cal = 0
-    failed: list[str] = []
-    if progress is not None:
-        progress("start", 0, total + n_cal)
-    pool: _Pool
-    workers = jobs if jobs is not None else (os.cpu_count() or 1)
-    if cluster is not None:
-        pool = _Dask(cluster)
-    elif workers <= 1 or len(todo) + n_cal <= 1:
-        pool = _Inline()
-    else:
-        pool = _Local(workers)
-    pending: dict[Any, tuple[str, Cell, float, int, tuple[str, ...]]] = {}
 
-    def point_keys(cell: Cell, m: float, s: int, pols: tuple[str, ...]) -> list[str]:
+class _Work:
+    """The sweep's runs and calibrations on a pool: calibrations first (each unblocks its
+    cell's runs), then runs, seed by seed across the cells (the first seed of every cell,
+    then the second...), with a few in flight: a sweep cut short has every cell it reached
+    with some seeds rather than some cells with all of them. Each finished run is appended
+    to the runs file at once."""
+
+    def __init__(self, sc: Scenario, settings: Settings, grid: Grid, todo: Todo,
+                 cals: dict[Cell, dict[str, Any] | None], cal_dir: Path,
+                 have: dict[str, dict[str, Any]], pool: _Pool, workers: int,
+                 progress: Progress | None) -> None:
+        self.sc, self.settings, self.todo, self.cals = sc, settings, todo, cals
+        self.cal_dir, self.have, self.pool, self.progress = cal_dir, have, pool, progress
+        self.failed: list[str] = []
+        self.done_runs = 0
+        self.done_cal = 0
+        self.total = sum(len(pts[2]) for v in todo.values() for pts in v)
+        self.n_cal = 0
+        self.pending: dict[Any, tuple[str, Cell, float, int, tuple[str, ...]]] = {}
+        self.order = {c: n for n, c in enumerate(grid.cells())}
+        self.seed_rank = {s: n for n, s in enumerate(run_seeds(sc, grid))}
+        self.ready: list[tuple[int, int, float, Cell, int, tuple[str, ...]]] = []
+        self.in_flight = max(2, 2 * pool.width(workers))
+
+    def run(self, need_cal: list[Cell], runs_path: Path) -> None:
+        self.n_cal = len(need_cal)
+        if self.progress is not None:
+            self.progress("start", 0, self.total + self.n_cal)
+        for cell in need_cal:
+            self.pending[self.pool.submit(calibrate_cell, self.sc, cell)] = ("cal", cell, 0.0,
+                                                                             0, ())
+        for cell in self.todo:
+            if cell in self.cals:
+                self._launch(cell)
+        self._fill()
+        with runs_path.open("a", encoding="utf-8") as sink:
+            while self.pending:
+                finished, _ = self.pool.wait_any(set(self.pending))
+                for f in finished:
+                    self._finished(f, sink)
+                self._fill()
+
+    def _keys(self, cell: Cell, m: float, s: int, pols: tuple[str, ...]) -> list[str]:
         return [f"{Group(cell, p, m).key}_s{s}" for p in pols]
 
-    # Runs wait in a queue, seed by seed across the cells (the first seed of every cell,
-    # then the second...), with a few in flight: a sweep cut short has every cell it
-    # reached with some seeds rather than some cells with all of them.
-    order = {c: n for n, c in enumerate(grid.cells())}
-    seed_rank = {s: n for n, s in enumerate(seeds)}
-    ready: list[tuple[int, int, float, Cell, int, tuple[str, ...]]] = []
-    in_flight = max(2, 2 * pool.width(workers))
+    def _launch(self, cell: Cell) -> None:
+        for m, s, pols in self.todo[cell]:
+            heapq.heappush(self.ready, (self.seed_rank[s], self.order[cell], m, cell, s, pols))
 
-    try:
-        def launch(cell: Cell) -> None:
-            for m, s, pols in todo[cell]:
-                heapq.heappush(ready, (seed_rank[s], order[cell], m, cell, s, pols))
+    def _fill(self) -> None:
+        running = sum(1 for v in self.pending.values() if v[0] == "run")
+        while self.ready and running < self.in_flight:
+            _, _, m, cell, s, pols = heapq.heappop(self.ready)
+            f = self.pool.submit(run_point, self.sc, cell, m, s, pols, self.cals[cell],
+                                 self.settings)
+            self.pending[f] = ("run", cell, m, s, pols)
+            running += 1
 
-        def fill() -> None:
-            running = sum(1 for v in pending.values() if v[0] == "run")
-            while ready and running < in_flight:
-                _, _, m, cell, s, pols = heapq.heappop(ready)
-                f = pool.submit(run_point, sc, cell, m, s, pols, cals[cell], settings)
-                pending[f] = ("run", cell, m, s, pols)
-                running += 1
-
-        # Calibrations first (each unblocks its cell's runs), then runs as cells are ready.
-        for cell in need_cal:
-            pending[pool.submit(calibrate_cell, sc, cell)] = ("cal", cell, 0.0, 0, ())
-        for cell in todo:
-            if cell in cals:
-                launch(cell)
-        fill()
-        with runs_path.open("a", encoding="utf-8") as sink:
-            while pending:
-                finished, _ = pool.wait_any(set(pending))
-                for f in finished:
-                    kind, cell, m, s, pols = pending.pop(f)
-                    exc = f.exception()
-                    if kind == "cal":
-                        done_cal += 1
-                        if exc is not None:
-                            failed.append(f"calibration of {cell.label()}: {exc!r}")
-                            for mm, ss, pp in todo[cell]:
-                                failed.extend(f"{k}: not run (no calibration)"
-                                              for k in point_keys(cell, mm, ss, pp))
-                        else:
-                            cal = f.result()
-                            cals[cell] = cal
-                            (cal_dir / f"{cell.key}.json").write_text(json.dumps(cal))
-                            launch(cell)
-                    else:
-                        done_runs += len(pols)
-                        if exc is not None:
-                            failed.extend(f"{k}: {exc!r}" for k in point_keys(cell, m, s, pols))
-                        else:
-                            for row in f.result():
-                                have[row["key"]] = row
-                                sink.write(json.dumps(row) + "\n")
-                            sink.flush()
-                    if progress is not None:
-                        progress(kind, done_runs + done_cal, total + n_cal)
-                fill()
-    finally:
-        pool.close()
-
-    wall = time.perf_counter() - t0
-    ran = done_runs - sum(1 for x in failed if not x.startswith("calibration of"))
-    rows = [have[f"{g.key}_s{s}"] for g in grps for s in seeds if f"{g.key}_s{s}" in have]
-    by_group: dict[str, list[dict[str, Any]]] = {}
-    for r in rows:
-        by_group.setdefault(r["group"], []).append(r)
-    cells = [aggregate(g, by_group[g.key]) for g in grps if g.key in by_group]
-    meta = {
-        **man,
-        "grid": {
-            "delay_ms": list(grid.delays_ms), "loss_pct": list(grid.losses_pct),
-            "jitter_ms": list(grid.jitters_ms), "burst": list(grid.bursts),
-            "policy": list(grid.policies),
-            "margin": list(grid.margins) or [base_margin(sc)], "seeds": seeds,
-        },
-        "runs_total": len(grps) * len(seeds),
-        "runs_done_now": ran,
-        "runs_skipped": skipped,
-        "calibrations_now": n_cal,
-        "failed": failed,
-        "complete": len(rows) == len(grps) * len(seeds),
-        "wall_s": round(wall, 2),
-        "workers": "cluster " + cluster if cluster else workers,
-        "load_avg": list(os.getloadavg()),
-    }
-    write_tables(out, rows, cells, meta)
-    return SweepResult(out, rows, cells, ran, skipped, failed, n_cal, wall, meta)
+    def _finished(self, f: Any, sink: Any) -> None:
+        kind, cell, m, s, pols = self.pending.pop(f)
+        exc = f.exception()
+        if kind == "cal":
+            self.done_cal += 1
+            if exc is not None:
+                self.failed.append(f"calibration of {cell.label()}: {exc!r}")
+                for mm, ss, pp in self.todo[cell]:
+                    self.failed.extend(f"{k}: not run (no calibration)"
+                                       for k in self._keys(cell, mm, ss, pp))
+            else:
+                cal = f.result()
+                self.cals[cell] = cal
+                (self.cal_dir / f"{cell.key}.json").write_text(json.dumps(cal))
+                self._launch(cell)
+        else:
+            self.done_runs += len(pols)
+            if exc is not None:
+                self.failed.extend(f"{k}: {exc!r}" for k in self._keys(cell, m, s, pols))
+            else:
+                for row in f.result():
+                    self.have[row["key"]] = row
+                    sink.write(json.dumps(row) + "\n")
+                sink.flush()
+        if self.progress is not None:
+            self.progress(kind, self.done_runs + self.done_cal, self.total + self.n_cal)
 
 
 def _flat(v: Any) -> Any:

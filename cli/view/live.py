@@ -65,6 +65,25 @@ class Snapshot:
                     out.setdefault(link, {})[counter] = int(value)
         return dict(sorted(out.items(), key=lambda kv: _link_order(kv[0])))
 
+    def components(self) -> list[tuple[int, ...]]:
+        """The components of the team's graph as its robots report them (each robot's
+        members less those it cannot reach): one per group of robots that reach each other.
+        Empty when no robot reports a cut."""
+        reach = {i: set(rv.status.members) - set(rv.status.unreachable)
+                 for i, rv in self.robots.items() if rv.status is not None}
+        if not any(rv.status is not None and rv.status.unreachable
+                   for rv in self.robots.values()):
+            return []
+        comps: list[set[int]] = []
+        for i in sorted(reach):
+            group = {i} | {j for j in reach[i] if j in reach}
+            merged = [c for c in comps if c & group]
+            for c in merged:
+                comps.remove(c)
+                group |= c
+            comps.append(group)
+        return sorted(tuple(sorted(c)) for c in comps)
+
     def to_json(self) -> dict[str, Any]:
         robots = {}
         for i, rv in sorted(self.robots.items()):
@@ -74,6 +93,7 @@ class Snapshot:
                 "position": list(rv.position) if rv.position is not None else None,
                 "members": list(s.members) if s else None,
                 "isolated": list(s.isolated) if s else None,
+                "unreachable": list(s.unreachable) if s else None,
                 "ratio": ({str(m): round(float(r), 4) for m, r in zip(s.members, s.ratio,
                                                                       strict=True)}
                           if s else None),
@@ -83,7 +103,8 @@ class Snapshot:
             }
         return {"team": self.team, "plant_alive": self.plant_alive,
                 "launcher_alive": self.launcher_alive, "t": self.sim_t, "robots": robots,
-                "links": self.link_counters(), "events": self.events}
+                "links": self.link_counters(), "events": self.events,
+                "components": [list(c) for c in self.components()]}
 
 
 def _link_order(link: str) -> tuple[int, int]:
@@ -103,7 +124,7 @@ _NOTE_TEXT = {
     "ambiguous": "sees robots {r} over their thresholds at once: ambiguous",
     "unconfirmed": "kept robot {r}: its isolation was not confirmed by a majority",
     "excluded": "learnt it was excluded: parked",
-    "cut": "has no neighbour left: the communication graph is cut",
+    "cut": "cannot reach robots {r}: the communication graph is cut",
     "healed": "connected to robots {r} (healing)",
 }
 
@@ -420,8 +441,12 @@ def links_table(snap: Snapshot, limit: int = 24) -> Table:
 def render(snap: Snapshot, events: int = 10, hint: str = "") -> Group:
     """One frame of the live view."""
     ev = Text("\n".join(snap.events[-events:]) or "(no events yet)")
-    parts: list[Any] = [robots_table(snap), links_table(snap), Text("recent events", "bold"),
-                        ev]
+    parts: list[Any] = [robots_table(snap)]
+    comps = snap.components()
+    if len(comps) > 1:
+        parts.append(Text("graph cut: components " + " | ".join(map(str, map(list, comps))),
+                          "bold yellow"))
+    parts += [links_table(snap), Text("recent events", "bold"), ev]
     if hint:
         parts.append(Text(hint, "dim"))
     return Group(*parts)
