@@ -17,12 +17,21 @@ Equations (SPEC.md numbering):
        low-pass of time constant ``phi_filter_tau`` (the SPEC 5 noise pitfall)
 - (22)/(23) r = the innovation of (6); r_k its block k
 - (28) mu_k = (2 d_i + delta_ik) ||y~*_k(0)|| e^{-lambda t} + c_ik (c_ik analytic or calibrated)
-- (24) isolate l when ||r_l|| > mu_l while ||r_k|| <= mu_k for every other k, held for
-       ``persistence_s`` (the persistence rule), after ``warmup_s``
+- (24') isolate every k with ||r_k|| > mu_k held for ``persistence_s`` (the persistence
+       rule), after ``warmup_s``, block by block: the paper's (24) also asks every other
+       residual to be under its threshold, which can only see one fault at a time
+       (docs/scheme-multifault.md 9.2; with one residual over at a time they are the same)
 - IV.D exclusion: drop block l and re-plan from t_d + Delta_{d,max} ('paper'), at t_d
        ('immediate'), or ('agreement') once this robot has isolated l and knows that every
-       other member it can still hear of has isolated l too; neighbours' blocks are aligned
-       by the member ids each estimate carries.
+       other member it can still hear of has isolated l too, together with every other
+       robot so agreed, once no isolation is waiting (agreement on sets, one resize: 9.4);
+       neighbours' blocks are aligned by the member ids each estimate carries.
+
+The decision logic, in one place (the batched path of issue 21 must reproduce it): the
+residual test :meth:`Brain._isolate` (24'), the silence rules :meth:`Brain._check_silence`
+and :meth:`Brain._judge_silence`, the team's decision :meth:`Brain._agree`, and the resize
+:meth:`Brain._drop` with healing (:meth:`Brain._heal`) and the components
+(:meth:`Brain._update_components`).
 
 What the paper does not model, closed here (SPEC 7, "known gaps"):
 
@@ -37,20 +46,27 @@ What the paper does not model, closed here (SPEC 7, "known gaps"):
   that every other member confirmed is then a communication fault (cause "silence", not
   "agreement") when every one of them isolated l for one, so the rule for a robot that
   comes back judges by what the team saw.
-- Ambiguity. Two faults at once put two residuals over their thresholds, which (24) cannot
-  separate: a set that stays over for ``persistence_s`` is reported as ambiguous, and counts
-  as this robot's evidence about each robot in it.
+- Several faults. Each block is its own test (24'); the robots agreed on are dropped in one
+  resize (:meth:`Brain._agree`), and an excluded robot still relays the team's verdicts
+  (its radio may work), so a robot whose paths to the others run through excluded robots
+  still learns the confirmations.
+- The graph. With ``graph`` (the team's communication graph as configured), each robot
+  holds it with the edges healing made and its excluded set; members outside its
+  component among its members are unreachable (a cut): kept as members (their slots
+  stay), not waited for, not isolated for silence; it notes the cut ("cut", naming them).
 - Silence. Each estimate carries heartbeats (the newest time its sender has heard of each
   member, directly or through its own neighbours). A member not heard of for
-  ``silence_s`` is isolated as a communication fault when this robot is its neighbour or
-  it is the only silent member; several silent non-neighbours are ambiguous (they may be
-  cut off behind the silent one).
+  ``silence_s`` is isolated as a communication fault when a robot that would relay its
+  heartbeats is heard (with the graph: it is next to this robot, or next to a member heard
+  of through heard members held healthy; without it: it is a neighbour, or the only silent
+  member); otherwise it is suspected (ambiguous: it may be cut off behind silent robots),
+  which counts as this robot's evidence about it.
 - Exclusion of oneself. A robot that learns it was excluded (every other member confirmed
   it, or every neighbour's estimate has dropped its block) stops acting on the formation,
   parks (u = 0) and reports it.
-- Healing. With ``heal``, the neighbours of a dropped robot connect to each other (each
-  estimate carries its sender's neighbour list); a robot left with no neighbour reports
-  that the graph is cut, and parks.
+- Healing. With ``heal``, the members next to each cluster of dropped robots connect to
+  each other (from the graph, and the neighbour list each estimate carries); a robot left
+  with no neighbour reports that the graph is cut, and parks.
 - Rejoining (the inverse of the resize). A robot excluded for a communication fault that is
   back, once the caller has agreed it with the team (the scenario's rule), re-initialises
   (:meth:`Brain.rejoin`): every block from its neighbours' estimates, aligned by id, its own
@@ -125,7 +141,7 @@ class EstimateLike(Protocol):
     def links(self) -> tuple[int, ...]: ...
 
 
-#: Why a robot isolated another: its residual (24); an ambiguous detection confirmed by
+#: Why a robot isolated another: its residual (24'); an ambiguous detection confirmed by
 #: every other member ("agreement"; "silence" when each of them isolated it for a
 #: communication fault); silence past ``silence_s``; its liveliness token gone.
 Cause = Literal["residual", "agreement", "silence", "liveliness"]
@@ -151,10 +167,12 @@ NoteKind = Literal["ambiguous", "unconfirmed", "excluded", "cut", "healed", "rej
 class Note:
     """Something robot ``by`` found at ``t`` that is not an isolation or a resize.
 
-    ``ambiguous``: residuals (or silences) about all of ``robots`` over at once, which (24)
-    cannot separate; ``unconfirmed``: Delta_{d,max} passed without a majority confirming
-    this robot's isolation of ``robots[0]``, which it keeps; ``excluded``: this robot learnt
-    it was excluded (it parks); ``cut``: no neighbour left; ``healed``: new neighbours
+    ``ambiguous``: ``robots`` went silent where nothing tells whether they are faulty or
+    cut off behind other silent robots; ``unconfirmed``: Delta_{d,max} passed without a
+    majority confirming this robot's isolation of ``robots[0]``, which it keeps;
+    ``excluded``: this robot learnt it was excluded (it parks); ``cut``: ``robots`` are
+    members it can no longer reach (another component of the graph; all the others: no
+    neighbour left, it parks); ``healed``: new neighbours
     ``robots`` after a removal; ``rejoined``: ``robots[0]`` is a member again (this robot
     re-initialised, or it inserted that robot's block).
     """
@@ -991,6 +1009,8 @@ class Brain:
             unreachable = frozenset(q for q in members if q != self.id) if alone else frozenset()
         if unreachable and unreachable != self.unreachable and notes is not None:
             notes.append(Note(self.id, "cut", tuple(sorted(unreachable)), t))
+        for k in unreachable.intersection(self.suspects):
+            del self.suspects[k]  # suspected of silence, now known to be cut off
         self.unreachable = unreachable
         self.cut = alone
 

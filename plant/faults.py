@@ -4,7 +4,7 @@ CONTRACT (owned by the plant helper; fields may be added, not renamed):
   FaultSpec(robot, kind, t_start, t_end=None, expect=None, value=None, tau=None,
             rate=None, gain=None, period=None, duty=None)
   FaultSpec.expected -> "isolate" | "compensate"   (kind default unless ``expect`` is set)
-  FaultSpec.expected_with(speed_limit) -> "isolate" | "compensate"
+  FaultSpec.expected_with(speed_limit, horizon=None, rate_limit=None) -> "isolate" | ...
   check_fault(fault, dim) -> fault                 (raises FaultError)
   fault_from_fields({"robot": 5, "kind": "stop", "t_start": 60}, dim) -> FaultSpec
   parse_fault_spec("5:stop@60", dim) -> FaultSpec   (raises FaultSpecError)
@@ -191,31 +191,46 @@ class FaultSpec(BaseModel):
             return "isolate" if self.gain is not None and self.gain >= 1.0 else "compensate"
         return "compensate"
 
-    def additive_size(self) -> float | None:
+    def additive_size(self, horizon: float | None = None) -> float | None:
         """Largest ||phi|| an additive motion fault reaches, None for the other kinds.
 
-        bias, intermittent: ||value||; onset: ||value|| (its limit); ramp: ||rate|| (t_end -
-        t_start), infinite when it never ends.
+        bias, intermittent: ||value||; onset: ||value|| (its limit); ramp: ||rate|| times
+        how long it acts: to t_end, or to ``horizon`` (the end of the run) if that comes
+        first; infinite when it never ends and no horizon is given.
         """
         if self.kind in (FaultKind.BIAS, FaultKind.ONSET, FaultKind.INTERMITTENT):
             assert self.value is not None
             return math.hypot(*self.value)
         if self.kind is FaultKind.RAMP:
             assert self.rate is not None
-            if self.t_end is None:
+            end = min(math.inf if self.t_end is None else self.t_end,
+                      math.inf if horizon is None else horizon)
+            if math.isinf(end):
                 return math.inf
-            return math.hypot(*self.rate) * (self.t_end - self.t_start)
+            return math.hypot(*self.rate) * max(0.0, end - self.t_start)
         return None
 
-    def expected_with(self, speed_limit: float | None) -> Expect:
-        """:attr:`expected` under actuator saturation ||u_i|| <= ``speed_limit``.
+    def expected_with(self, speed_limit: float | None, horizon: float | None = None,
+                      rate_limit: float | None = None) -> Expect:
+        """:attr:`expected` under actuator saturation ||u_i|| <= ``speed_limit``, over a run
+        that ends at ``horizon``, for a scheme whose local estimator (17)/(18) keeps a ramp
+        compensated up to the rate ``rate_limit`` (docs/scheme-multifault.md, "Slow
+        faults": G ||rate|| is the ramp's steady tracking error, and the residuals are
+        built to see an uncompensated fault that large).
 
-        An additive fault larger than the limit cannot be cancelled by u_i = ... - phi_hat_i
-        (15), so it is "isolate" unless ``expect`` says otherwise.
+        An additive fault larger than the limit by the end of the run cannot be cancelled by
+        u_i = ... - phi_hat_i (15), and a ramp at ``rate_limit`` or faster is not tracked
+        closely enough: "isolate" unless ``expect`` says otherwise. A ramp slower than that,
+        within the limit until the horizon: "compensate".
         """
-        if self.expect is not None or speed_limit is None:
+        if self.expect is not None:
             return self.expected
-        size = self.additive_size()
+        if (self.kind is FaultKind.RAMP and rate_limit is not None and self.rate is not None
+                and math.hypot(*self.rate) >= rate_limit):
+            return "isolate"
+        if speed_limit is None:
+            return self.expected
+        size = self.additive_size(horizon)
         if size is not None and size > speed_limit:
             return "isolate"
         return self.expected

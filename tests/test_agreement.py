@@ -54,24 +54,40 @@ def _run(
 def test_two_near_simultaneous_stops_are_both_isolated_and_the_ring_heals(
     base: tuple[Scenario, dict[int, Thresholds]],
 ) -> None:
-    """The issue's first case: robot 1 sees 2 and 4 over at once (ambiguous), the team's
-    verdicts resolve it; with healing robot 3 (between 2 and 4) stays in the team."""
+    """Two stops half a second apart: every healthy robot isolates both on its own
+    residuals (24', block by block; the paper's (24) saw them over together and could
+    isolate neither), and drops both in one resize; with healing robot 3 (between 2 and 4)
+    stays in the team."""
     s, _ = _run(base, ["2:stop@40", "4:stop@40.5"], 60.0, heal=True)
     assert s["members_agree"] and s["member_sets"] == [[1, 3, 5]]
     assert not s["false_alarms"] and not s["missed"] and not s["wrong_exclusions"]
-    assert any(n["kind"] == "ambiguous" and n["by"] == 1 for n in s["notes"])
-    assert any(d["cause"] == "agreement" and d["by"] == 1 for d in s["isolations"])
+    assert not any(n["kind"] == "ambiguous" for n in s["notes"])
+    healthy = {1, 3, 5}
+    assert {(d["by"], d["robot"]) for d in s["isolations"] if d["by"] in healthy} == {
+        (i, k) for i in healthy for k in (2, 4)}
+    assert all(d["cause"] == "residual" for d in s["isolations"])
+    for i in healthy:  # one resize: both blocks dropped at the same step
+        assert len({r["t"] for r in s["resizes"] if r["robot"] == i}) == 1, s["resizes"]
     assert s["excluded_told"] == [2, 4]
     assert s["outcome"] == "clean" and s["exit_code"] == EXIT_CLEAN
     assert s["graph"]["connected"]
 
 
 def test_without_healing_the_cut_is_reported(base: tuple[Scenario, dict[int, Thresholds]]) -> None:
+    """Robot 3, between the two stopped robots, is left alone: it parks; robots 1 and 5 know
+    from the graph that it is unreachable (not silent): no isolation of it, no false alarm,
+    and the summary names what cut the graph."""
     s, _ = _run(base, ["2:stop@40", "4:stop@40.5"], 60.0)
     assert s["cut_off"] == [3]
     assert s["exit_code"] == EXIT_NOT_CLEAN and s["outcome"] == "not_clean"
     assert any("cut off" in p for p in s["problems"])
     assert not s["wrong_exclusions"] and not s["false_alarms"]
+    assert not any(d["robot"] == 3 for d in s["isolations"])
+    assert {(n["by"], tuple(n["robots"])) for n in s["notes"] if n["kind"] == "cut"} == {
+        (1, (3,)), (5, (3,)), (3, (1, 5))}
+    assert s["graph"]["components"] == [[1, 5], [3]]
+    assert s["graph"]["cut_by"]["exclusions"] == [2, 4]
+    assert any("--heal" in h for h in s["hints"])
 
 
 def test_two_sequential_stops_leave_a_team_of_three_in_formation(
@@ -142,9 +158,7 @@ def test_star_hub_then_leaf_with_healing(base: tuple[Scenario, dict[int, Thresho
 
 
 class _TwoHang(TransportExchange):
-    """Robots 3 and 4 (next to each other on team.toml's ring) hang at 4 s: robot 1, whose
-    neighbours are 2 and 5, sees both go silent beyond them (ambiguous: either may only be
-    cut off behind the other) and drops them on its teammates' agreement."""
+    """Robots 3 and 4 (next to each other on team.toml's ring) hang at 4 s."""
 
     strip_comm = False
 
@@ -162,15 +176,7 @@ class _TwoHangNoComm(_TwoHang):
     strip_comm = True
 
 
-@pytest.mark.parametrize("exchange_cls, cause", [(_TwoHang, "silence"),
-                                                 (_TwoHangNoComm, "agreement")])
-def test_an_agreed_isolation_keeps_the_communication_cause_of_the_team(
-        exchange_cls: type[_TwoHang], cause: str) -> None:
-    """Robot 1's isolations of 3 and 4 come from its teammates' agreement; each of them saw
-    silence, and the verdicts say so, so robot 1's cause is "silence" (a communication
-    fault: the rejoin rule may take them back), not "agreement". Without that part of the
-    verdicts the same run gives "agreement" (residual evidence: refused)."""
-    from fdir.agents.brain import COMM_CAUSES
+def _two_hang(exchange_cls: type[_TwoHang]) -> RunResult:
     from fdir.cli.scenario.build import thresholds_from_table
 
     sc = apply_overrides(load_scenario(SCENARIOS / "team.toml"), clear_faults=True,
@@ -178,7 +184,48 @@ def test_an_agreed_isolation_keeps_the_communication_cause_of_the_team(
     assert sc.detection.resize == "agreement" and sc.thresholds.values is not None  # type: ignore[union-attr]
     th = thresholds_from_table(sc, sc.topology(), sc.thresholds.values)  # type: ignore[union-attr]
     ex = exchange_cls(sc, sc.topology(), Streams.from_seed(sc.seed).net_seed)
-    res = run_inprocess(sc, th, exchange=ex)
+    return run_inprocess(sc, th, exchange=ex)
+
+
+def test_two_hung_neighbours_are_each_isolated_for_silence() -> None:
+    """Robots 3 and 4 hang together. Each other robot knows the graph: next to each silent
+    robot is a robot it hears of through robots it hears (2 next to 3, 5 next to 4), which
+    would relay its heartbeats if it were alive; so both are communication faults, isolated
+    by every other robot on its own evidence (no ambiguity) and dropped in one resize."""
+    from fdir.agents.brain import COMM_CAUSES
+
+    res = _two_hang(_TwoHang)
+    assert not any(n.kind == "ambiguous" for n in res.notes), res.notes
+    got = {(d.by, d.robot): d.cause for d in res.isolations if d.by in (1, 2, 5)}
+    assert set(got) == {(i, k) for i in (1, 2, 5) for k in (3, 4)}, res.isolations
+    assert set(got.values()) <= COMM_CAUSES
+    for i in (1, 2, 5):
+        assert len({z.t for z in res.resizes if z.by == i}) == 1, res.resizes
+    assert {res.final_members[i] for i in (1, 2, 5)} == {(1, 2, 5)}
+
+
+@pytest.mark.parametrize("exchange_cls, cause", [(_TwoHang, "silence"),
+                                                 (_TwoHangNoComm, "agreement")])
+def test_an_agreed_isolation_keeps_the_communication_cause_of_the_team(
+        exchange_cls: type[_TwoHang], cause: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Robots that know only their neighbours (not the graph): robot 1, whose neighbours
+    are 2 and 5, sees 3 and 4 go silent beyond them (ambiguous: either may only be cut off
+    behind the other) and drops them on its teammates' agreement. Each of them saw silence,
+    and the verdicts say so, so robot 1's cause is "silence" (a communication fault: the
+    rejoin rule may take them back), not "agreement". Without that part of the verdicts the
+    same run gives "agreement" (residual evidence: refused)."""
+    from fdir.agents.brain import COMM_CAUSES
+    from fdir.cli.engine import inprocess
+    from fdir.cli.scenario.build import make_brain as made
+
+    def without_graph(*args: Any, **kw: Any) -> Brain:
+        b = made(*args, **kw)
+        b._graph_known = False  # what it knows of the graph: its own links only
+        b._graph = {b.id: set(b.neighbours), **{j: {b.id} for j in b.neighbours}}
+        return b
+
+    monkeypatch.setattr(inprocess, "make_brain", without_graph)
+    res = _two_hang(exchange_cls)
     assert any(n.by == 1 and n.kind == "ambiguous" and n.robots == (3, 4) for n in res.notes)
     by1 = {d.robot: d.cause for d in res.isolations if d.by == 1}
     assert by1 == {3: cause, 4: cause}, res.isolations
@@ -186,3 +233,20 @@ def test_an_agreed_isolation_keeps_the_communication_cause_of_the_team(
     assert set(others) == {(2, 3), (2, 4), (5, 3), (5, 4)}, res.isolations
     assert set(others.values()) <= COMM_CAUSES
     assert {res.final_members[i] for i in (1, 2, 5)} == {(1, 2, 5)}
+
+
+def test_two_stops_at_once_on_a_complete_graph_reform_as_a_triangle() -> None:
+    """`fdir up --robots 5 --topology complete`, then robots 1 and 2 stop together (as
+    `fdir inject 1 stop` and `fdir inject 2 stop` within a second): every healthy robot
+    isolates both, drops them in one resize, and the three re-form as a triangle."""
+    sc = apply_overrides(load_scenario(SCENARIOS / "team.toml"), topology=TopologyKind.COMPLETE,
+                         clear_faults=True, faults=["1:stop@10", "2:stop@10.6"], duration=40.0)
+    res = run_inprocess(sc, resolve_thresholds(sc))
+    s = summarise(sc, res)
+    assert s["exit_code"] == EXIT_CLEAN, s["problems"]
+    assert {(d["by"], d["robot"]) for d in s["isolations"] if d["by"] > 2} == {
+        (i, k) for i in (3, 4, 5) for k in (1, 2)}
+    assert s["member_sets"] == [[3, 4, 5]] and not s["false_alarms"]
+    for i in (3, 4, 5):
+        assert len({r["t"] for r in s["resizes"] if r["robot"] == i}) == 1, s["resizes"]
+    assert s["task_error"]["formation_rms"] < 0.01

@@ -216,15 +216,19 @@ def assert_realtime_matches(inproc: dict[str, Any], rt: dict[str, Any]) -> None:
 @pytest.mark.multiprocess
 @pytest.mark.timeout(300)
 def test_lockstep_with_healing_equals_inprocess(tmp_path: Path) -> None:
-    """A star of 6 loses its hub, heals (the leaves subscribe to each other at run time),
-    then a leaf stops: the links made at run time take the same messages in both runs (from
-    two steps after the heal), so lockstep is still the in-process run, links included."""
+    """A star of 6 loses its hub and a leaf together (several faults: isolated block by
+    block, dropped in one resize), heals (the leaves subscribe to each other at run time),
+    then another leaf stops: the links made at run time take the same messages in both runs
+    (from two steps after the heal), so lockstep is still the in-process run, links
+    included."""
     args = (str(ROOT / "scenarios" / "team.toml"), "--robots", "6", "--topology", "star",
-            "--heal", "--clear-faults", "--fault", "1:stop@4", "--fault", "3:stop@12",
-            "--duration", "18")
+            "--heal", "--clear-faults", "--fault", "1:stop@4", "--fault", "3:stop@4",
+            "--fault", "5:stop@12", "--duration", "18")
     inproc = inprocess_json(*args)
     lock = fdir_json(*args, "--mode", "lockstep", "--port", str(free_port()), timeout=250,
                      env_dir=tmp_path)
-    assert inproc["final_members"] == {str(i): [2, 4, 5, 6] for i in (2, 4, 5, 6)}
+    assert inproc["final_members"] == {str(i): [2, 4, 6] for i in (2, 4, 6)}
+    first = [r for r in inproc["resizes"] if r["removed"] in (1, 3) and r["robot"] == 2]
+    assert len({r["t"] for r in first}) == 1 and len(first) == 2  # one resize of {1, 3}
     for key in (*SAME, "links", "notes"):
         assert lock[key] == inproc[key], key

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from fdir.agents.brain import Isolation, Note, Resize
 from fdir.agents.formation import CentroidPath
+from fdir.cli.scenario.build import fault_expect
 from fdir.cli.scenario.model import Scenario
 from numpy.typing import NDArray
 
@@ -53,7 +54,7 @@ class RunResult:
 
 def expected_faulty(sc: Scenario) -> list[int]:
     """Robots whose faults the scheme should isolate (not compensate)."""
-    return sorted({f.robot for f in sc.faults if f.expected_with(sc.speed_limit) == "isolate"})
+    return sorted({f.robot for f in sc.faults if fault_expect(sc, f) == "isolate"})
 
 
 def healthy_ids(sc: Scenario) -> list[int]:
@@ -73,7 +74,7 @@ def compensated(sc: Scenario) -> dict[int, float]:
     return {
         f.robot: f.t_start + COMPENSATION_SETTLE_S
         for f in sc.faults
-        if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
+        if fault_expect(sc, f) == "compensate" and f.kind != "sensor_bias"
     }
 
 

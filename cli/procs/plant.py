@@ -389,7 +389,7 @@ class PlantProcess(ProcessBase):
 
         sc = self.spec.scenario
         with self._lock:
-            faults = fault_rows(self.plant.faults, sc.speed_limit)
+            faults = fault_rows(self.plant.faults, sc)
         epoch = self.start.epoch if self.start is not None else time.time()
         save_plant(Path(folder), xs, phis, faults, epoch)
 

@@ -19,6 +19,7 @@ from fdir.agents.brain import Thresholds
 from fdir.cli.engine.result import RunResult, healthy_ids
 from fdir.cli.engine.trace import RobotTrace
 from fdir.cli.record.recording import Recording, scenario_faults, table_of
+from fdir.cli.scenario.build import fault_expect
 from fdir.cli.scenario.model import Scenario
 from fdir.plant.faults import FaultSpec
 from numpy.typing import NDArray
@@ -47,10 +48,10 @@ def save_plant(folder: Path, x: FloatArray, phi: FloatArray, faults: list[dict[s
     tmp.replace(plant_part(folder))
 
 
-def fault_rows(faults: Iterable[FaultSpec], speed_limit: float | None) -> list[dict[str, Any]]:
+def fault_rows(faults: Iterable[FaultSpec], sc: Scenario) -> list[dict[str, Any]]:
     return [
         {"t": f.t_start, "robot": f.robot, "kind": f.kind.value, "label": f.label,
-         "t_start": f.t_start, "t_end": f.t_end, "expect": f.expected_with(speed_limit)}
+         "t_start": f.t_start, "t_end": f.t_end, "expect": fault_expect(sc, f)}
         for f in faults
     ]
 

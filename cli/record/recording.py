@@ -25,7 +25,7 @@ from fdir.agents.formation import CentroidPath
 from fdir.cli.engine.result import RunResult
 from fdir.cli.engine.trace import RobotTrace, RunTrace
 from fdir.cli.record import schema as sch
-from fdir.cli.scenario.build import thresholds_from_table
+from fdir.cli.scenario.build import fault_expect, thresholds_from_table
 from fdir.cli.scenario.model import Scenario, validate_scenario
 from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 from mcap.reader import make_reader
@@ -109,7 +109,7 @@ class Recording:
         comp = {
             f.robot: f.t_start + 5.0
             for f in sc.faults
-            if f.expected_with(sc.speed_limit) == "compensate" and f.kind != "sensor_bias"
+            if fault_expect(sc, f) == "compensate" and f.kind != "sensor_bias"
         }
         row = {r: p for p, r in enumerate(self.ids)}
         phi_err = {}
@@ -137,7 +137,7 @@ def table_of(thresholds: dict[int, Thresholds], ids: tuple[int, ...]) -> tuple[
 def scenario_faults(sc: Scenario) -> list[dict[str, Any]]:
     return [
         {"t": f.t_start, "robot": f.robot, "kind": f.kind.value, "label": f.label,
-         "t_start": f.t_start, "t_end": f.t_end, "expect": f.expected_with(sc.speed_limit)}
+         "t_start": f.t_start, "t_end": f.t_end, "expect": fault_expect(sc, f)}
         for f in sc.faults
     ]  # the same rows as cli/record/parts.py's fault_rows
 

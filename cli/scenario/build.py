@@ -21,6 +21,7 @@ from fdir.agents.thresholds import (
 from fdir.agents.topology import Topology
 from fdir.cli.scenario.model import Scenario, ScenarioError
 from fdir.plant.dynamics import Plant
+from fdir.plant.faults import Expect, FaultSpec
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -113,6 +114,24 @@ def thresholds_from_table(
                        for b, k in enumerate(ids)}, trans[i], lam)
         for a, i in enumerate(ids)
     }
+
+
+def ramp_rate_limit(sc: Scenario) -> float:
+    """The fastest ramp the scheme compensates: its local estimator (17)/(18) tracks a ramp
+    of rate rho with a steady error G rho (the integral in (18) takes the low-pass on
+    phi_hat out of it), and an uncompensated fault of K (local_threshold + 3 sigma_e), the
+    one the local test catches, is what the residuals are set to see (the floor of the
+    thresholds): so rho* = K (local_threshold + 3 sigma_e) / G."""
+    g, det = sc.gains, sc.detection
+    noise = local_noise(sc.noise.sigma, sc.dt, g.K, det.local_filter_tau)
+    return local_floor(g.K, g.k_o, det.local_threshold, noise) * g.k_o / g.G
+
+
+def fault_expect(sc: Scenario, fault: FaultSpec) -> Expect:
+    """What the scheme should do about ``fault`` in ``sc``: its ``expect``, or what follows
+    from its kind, the run's length, the speed limit and the local estimator's reach
+    (:meth:`FaultSpec.expected_with`, :func:`ramp_rate_limit`)."""
+    return fault.expected_with(sc.speed_limit, sc.duration, ramp_rate_limit(sc))
 
 
 def threshold_floor(sc: Scenario) -> float:

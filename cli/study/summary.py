@@ -9,6 +9,7 @@ from fdir.agents.brain import COMM_CAUSES
 from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import Topology
 from fdir.cli.engine.result import RunResult, expected_faulty, healthy_ids, task_errors
+from fdir.cli.scenario.build import fault_expect
 from fdir.cli.scenario.model import Scenario
 from fdir.cli.study.calibrate import after_teams
 
@@ -54,7 +55,7 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
     undetectable = [
         {"robot": f.robot, "kind": f.kind.value, "t_start": f.t_start,
          "why": _UNDETECTABLE_WHY.get(f.kind.value, "the scheme cannot see this fault")}
-        for f in started_faults if f.expected_with(sc.speed_limit) == "undetectable"
+        for f in started_faults if fault_expect(sc, f) == "undetectable"
     ]
     problems = _problems(sc, res, faulty, healthy, finals, graph, false_alarms, missed, wrong,
                          excluded_told, undetectable)
@@ -78,7 +79,7 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
                 "kind": f.kind.value,
                 "t_start": f.t_start,
                 "t_end": f.t_end,
-                "expect": f.expected_with(sc.speed_limit),
+                "expect": fault_expect(sc, f),
             }
             for f in sc.faults
         ],
@@ -468,7 +469,7 @@ def render(summary: dict[str, Any]) -> str:
         )
     for n in s["notes"]:
         text = {
-            "ambiguous": "residuals about robots {r} over at once: ambiguous",
+            "ambiguous": "suspects robots {r}: silent, maybe cut off behind silent robots",
             "unconfirmed": "its isolation of robot {r} was not confirmed by a majority: kept",
             "excluded": "learnt it was excluded: parked",
             "cut": "cannot reach robots {r}: the graph is cut (unreachable, not silent)",

@@ -121,7 +121,7 @@ _CAUSE_TEXT = {
     "agreement": " (ambiguous detection, confirmed by the team)",
 }
 _NOTE_TEXT = {
-    "ambiguous": "sees robots {r} over their thresholds at once: ambiguous",
+    "ambiguous": "suspects robots {r}: silent, maybe cut off behind silent robots",
     "unconfirmed": "kept robot {r}: its isolation was not confirmed by a majority",
     "excluded": "learnt it was excluded: parked",
     "cut": "cannot reach robots {r}: the communication graph is cut",
