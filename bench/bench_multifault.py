@@ -18,6 +18,9 @@ A run succeeds when:
   (the exclusions that cut it), no false alarm, and the members agreeing within each
   component.
 
+``cases --ramps``: a ramp on robot 2 at rates from 0.0005 to 2 m/s², the same way: slower
+than the scheme's rate limit it must be compensated (no robot isolates it), faster isolated.
+
 ``coupling``: single-fault runs (each robot of each graph stopping in turn), and the
 largest ||^i r_j|| / ^i mu_j of the other blocks j while the fault acts, against the same
 before the fault: the measurement that chose the block-by-block isolation rule (24').
@@ -105,8 +108,20 @@ CASES: tuple[Case, ...] = (
 )
 
 
+#: Ramps on robot 2 of the paper's experiment from 40 s (no speed limit): slower than the
+#: scheme's rate limit rho* = K (l_t + 3 sigma_e) / G (0.84 m/s^2 for the paper's gains),
+#: compensated; faster, isolated (docs/scheme-multifault.md 9.7).
+RAMPS: tuple[Case, ...] = tuple(
+    Case("ramp, ring 5", 5, "ring", False, (f"2:ramp@40:rate={rate},0",),
+         "compensated" if rate < 0.84 else "isolated", f"{rate} m/s²")
+    for rate in (0.0005, 0.002, 0.01, 0.05, 0.2, 2.0)
+)
+
+
 def succeeded(row: dict[str, Any], expect: str) -> bool:
     """A sweep row's run as the case asks (module docstring)."""
+    if expect == "compensated":
+        return bool(row["exit_code"] == 0 and row["false_alarms"] == 0)
     if expect == "isolated":
         return bool(row["exit_code"] == 0 and row["false_alarms"] == 0
                     and row["formation_rms"] <= 0.01)
@@ -117,7 +132,7 @@ def succeeded(row: dict[str, Any], expect: str) -> bool:
 def cmd_cases(args: argparse.Namespace) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    pick = [c for c in CASES if not args.only or args.only in c.name]
+    pick = [c for c in (RAMPS if args.ramps else CASES) if not args.only or args.only in c.name]
     results: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     load0 = os.getloadavg()
@@ -141,8 +156,9 @@ def cmd_cases(args: argparse.Namespace) -> None:
     print(table)
     meta = {"seeds": args.seeds, "wall_s": round(time.perf_counter() - t0, 1),
             "load_before": load0, "load_after": os.getloadavg()}
-    (out / "cases.json").write_text(json.dumps({"meta": meta, "cases": results}, indent=1))
-    (out / "cases.md").write_text(table + "\n")
+    name = "ramps" if args.ramps else "cases"
+    (out / f"{name}.json").write_text(json.dumps({"meta": meta, "cases": results}, indent=1))
+    (out / f"{name}.md").write_text(table + "\n")
 
 
 def _table(results: list[dict[str, Any]]) -> str:
@@ -153,7 +169,8 @@ def _table(results: list[dict[str, Any]]) -> str:
         for label in NETS:
             v = r[label]
             cells.append(f"{v['ok']}/{v['runs']} ({100 * v['ok'] / max(1, v['runs']):.0f} %)")
-        what = "all isolated, exit 0" if r["expect"] == "isolated" else "cut named, exit 4"
+        what = {"isolated": "all isolated, exit 0", "diagnosed": "cut named, exit 4",
+                "compensated": "none isolates, exit 0"}[r["expect"]]
         lines.append(f"| {r['case']} | {r['f']} | {' '.join(r['faults'])} | {what} | "
                      f"{cells[0]} | {cells[1]} |")
     return "\n".join(lines)
@@ -311,6 +328,8 @@ def main() -> None:
     c.add_argument("--seeds", type=int, default=20)
     c.add_argument("--jobs", type=int, default=None)
     c.add_argument("--only", default="", help="only the cases whose name holds this")
+    c.add_argument("--ramps", action="store_true",
+                   help="the ramps of several rates instead of the five cases")
     c.add_argument("--out", default="/tmp/bench-multifault")
     k = sub.add_parser("coupling", help="the coupling between blocks in single-fault runs")
     k.add_argument("--jobs", type=int, default=None)

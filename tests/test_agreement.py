@@ -66,11 +66,21 @@ def test_two_near_simultaneous_stops_are_both_isolated_and_the_ring_heals(
     assert {(d["by"], d["robot"]) for d in s["isolations"] if d["by"] in healthy} == {
         (i, k) for i in healthy for k in (2, 4)}
     assert all(d["cause"] == "residual" for d in s["isolations"])
-    for i in healthy:  # one resize: both blocks dropped at the same step
-        assert len({r["t"] for r in s["resizes"] if r["robot"] == i}) == 1, s["resizes"]
+    _together_unless_later(s, healthy, 2, 4)
     assert s["excluded_told"] == [2, 4]
     assert s["outcome"] == "clean" and s["exit_code"] == EXIT_CLEAN
     assert s["graph"]["connected"]
+
+
+def _together_unless_later(s: dict[str, Any], healthy: set[int], first: int,
+                           second: int) -> None:
+    """Agreement on sets: each healthy robot dropped ``second`` in the same resize as
+    ``first``, unless nobody had isolated ``second`` yet when it dropped ``first`` (then a
+    second resize; it could not have known)."""
+    began = min(d["t"] for d in s["isolations"] if d["robot"] == second)
+    for i in healthy:
+        drops = {r["removed"]: r["t"] for r in s["resizes"] if r["robot"] == i}
+        assert drops[first] == drops[second] or began > drops[first], (i, began, drops)
 
 
 def test_without_healing_the_cut_is_reported(base: tuple[Scenario, dict[int, Thresholds]]) -> None:
@@ -247,6 +257,25 @@ def test_two_stops_at_once_on_a_complete_graph_reform_as_a_triangle() -> None:
     assert {(d["by"], d["robot"]) for d in s["isolations"] if d["by"] > 2} == {
         (i, k) for i in (3, 4, 5) for k in (1, 2)}
     assert s["member_sets"] == [[3, 4, 5]] and not s["false_alarms"]
-    for i in (3, 4, 5):
-        assert len({r["t"] for r in s["resizes"] if r["robot"] == i}) == 1, s["resizes"]
+    _together_unless_later(s, {3, 4, 5}, 1, 2)
     assert s["task_error"]["formation_rms"] < 0.01
+
+
+def test_a_ring_of_six_cut_by_two_exclusions_is_a_diagnosis_not_false_alarms() -> None:
+    """Without healing, dropping 2 and then 5 leaves {1, 6} and {3, 4}: each robot knows from
+    the graph that the others are unreachable (no isolation for silence, no false alarm),
+    all keep the same members (their slots of the square), and the summary names the
+    components and what cut them, suggests --heal, and exits 4 (not 3)."""
+    sc = apply_overrides(load_scenario(SCENARIOS / "team.toml"), robots=6, clear_faults=True,
+                         faults=["2:stop@8", "5:stop@20"], duration=32.0)
+    s = summarise(sc, run_inprocess(sc, resolve_thresholds(sc)))
+    assert s["exit_code"] == EXIT_NOT_CLEAN, s["problems"]
+    assert not s["false_alarms"] and not s["missed"] and not s["wrong_exclusions"]
+    assert s["member_sets"] == [[1, 3, 4, 6]]
+    assert s["graph"]["components"] == [[1, 6], [3, 4]]
+    assert s["graph"]["cut_by"] == {"exclusions": [2, 5], "links": []}
+    assert s["graph"]["members_agree_within_components"]
+    assert any("cut by the exclusion of robots [2, 5]" in p for p in s["problems"])
+    assert any("--heal" in h for h in s["hints"])
+    assert {(n["by"], tuple(n["robots"])) for n in s["notes"] if n["kind"] == "cut"} == {
+        (1, (3, 4)), (6, (3, 4)), (3, (1, 6)), (4, (1, 6))}

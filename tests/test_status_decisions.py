@@ -48,3 +48,24 @@ def test_a_monitor_that_joins_late_shows_the_isolations() -> None:
                                                                              [5, 12.5]]
     finally:
         monitor.close()
+
+
+def test_status_shows_the_components_of_a_cut_graph() -> None:
+    """The ring of 6 without healing once 2 and 5 are dropped: each robot's Status names the
+    members it cannot reach (over the wire), and the snapshot groups the robots into the
+    components `fdir status` and the live view show."""
+    bus = MemoryBus()
+    viewer = bus.transport(wire=True)
+    monitor = TeamMonitor(viewer, TEAM, [1, 2, 3, 4, 5, 6], 0.01)
+    senders = {i: bus.transport(wire=True) for i in (1, 3, 4, 6)}
+    try:
+        assert monitor.snapshot().components() == []
+        for i, cut in ((1, (3, 4)), (6, (3, 4)), (3, (1, 6)), (4, (1, 6))):
+            s = _status(i, (1, 3, 4, 6), ((2, 31.6), (5, 61.7)), ((2, 34.2), (5, 65.9)))
+            senders[i].publish(keys.status(TEAM, i), s.model_copy(update={"unreachable": cut}))
+        snap = monitor.snapshot()
+        assert snap.components() == [(1, 6), (3, 4)]
+        doc = snap.to_json()
+        assert doc["components"] == [[1, 6], [3, 4]] and doc["robots"]["3"]["unreachable"] == [1, 6]
+    finally:
+        monitor.close()

@@ -21,6 +21,7 @@ import pytest
 from fdir.agents.brain import Thresholds
 from fdir.cli.engine.inprocess import InProcessRun
 from fdir.cli.procs.runspec import RunSpec, TeamThresholds, after_tables, attach_after
+from fdir.cli.scenario.build import threshold_floor
 from fdir.cli.scenario.model import Scenario, load_scenario, packaged_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.study.calibrate import (
@@ -73,6 +74,8 @@ def test_every_team_of_n_minus_1_and_n_minus_2_is_calibrated(
     # Every team of four (lines), and the teams of three that stay connected without
     # healing: two neighbours on the ring removed (two apart would leave one robot alone).
     adjacent = [(1, 2), (1, 5), (2, 3), (3, 4), (4, 5)]
+    floor = threshold_floor(sc)
+    assert 0.0 < floor < math.inf
     assert [t.removed for t in cal.teams] == [(l,) for l in sc.ids] + adjacent
     assert after_teams(sc) == {frozenset(t.removed) for t in cal.teams}
     assert not stays_connected(sc, (1, 3)) and stays_connected(sc, (1, 2))
@@ -81,7 +84,9 @@ def test_every_team_of_n_minus_1_and_n_minus_2_is_calibrated(
         assert t.ids == tuple(i for i in sc.ids if i not in t.removed)
         assert all(0 < v < math.inf for row in t.values for v in row)
         for i, row in zip(t.ids, t.values, strict=True):
-            assert th[i].after[frozenset(t.removed)] == dict(zip(t.ids, row, strict=True))
+            # The calibrated values, with the floor of the thresholds about other robots.
+            assert th[i].after[frozenset(t.removed)] == {
+                k: v if k == i else max(v, floor) for k, v in zip(t.ids, row, strict=True)}
     # The line left by a ring is not the ring: some thresholds differ from the full team's.
     full = {(i, k): th[i].constant[k] for i in sc.ids for k in sc.ids}
     assert any(v != full[i, k] for t in cal.teams
