@@ -379,6 +379,13 @@ class Brain:
             self._graph.setdefault(self.id, set()).add(b)
             self._graph.setdefault(b, set()).add(self.id)
         self.unreachable: frozenset[int] = frozenset()
+        # The configured graph (design), whose edges a neighbour's links can report down;
+        # each neighbour's own newest heartbeat as it came directly; the neighbours whose
+        # link to this robot is down (heard of through others, nothing directly).
+        self._design = {a: set(b) for a, b in self._graph.items()}
+        self._direct: dict[int, float] = {}
+        self.links_down: frozenset[int] = frozenset()
+        self._links_changed = False
         # Healing changes d_i: (28) scales with 2 d_i (+ 1 for the own block), so the
         # constants about the others scale with the degree; and no isolation for warmup_s
         # while the new neighbours' estimates are merged in (a consensus transient).
@@ -458,7 +465,14 @@ class Brain:
 
     def estimate(self) -> Estimate:
         return Estimate(self.members, self.y_hat, self._verdicts,
-                        tuple(map(self.heard.__getitem__, self.members)), self.neighbours)
+                        tuple(map(self.heard.__getitem__, self.members)), self._live_links())
+
+    def _live_links(self) -> tuple[int, ...]:
+        """The neighbours this robot hears directly (all of them unless a link is down):
+        what its estimates carry as ``links``."""
+        if not self.links_down:
+            return self.neighbours
+        return tuple(j for j in self.neighbours if j not in self.links_down)
 
     # ----------------------------------------------------------------- the step
     def step(self, t: float, x_m: FloatArray, received: Mapping[int, EstimateLike]) -> StepResult:
@@ -541,7 +555,8 @@ class Brain:
             self._apply_resizes(t + self.dt, result)
         members = self.members
         result.estimate = Estimate(members, self.y_hat, self._verdicts,
-                                   tuple(map(self.heard.__getitem__, members)), self.neighbours)
+                                   tuple(map(self.heard.__getitem__, members)),
+                                   self._live_links())
         return result
 
     def _listen(self, t: float, received: Mapping[int, EstimateLike], result: StepResult) -> bool:
@@ -579,13 +594,20 @@ class Brain:
                 for k, h in zip(est_members, hb, strict=True):
                     if h > heard.get(k, inf):
                         heard[k] = h
+                if j in est_members:
+                    own = hb[est_members.index(j)]
+                    if own > self._direct.get(j, -inf):
+                        self._direct[j] = own  # j's own heartbeat, as it came from j
             elif t > heard[j]:
                 heard[j] = t  # an estimate without heartbeats (hand-made): heard of now
+                self._direct[j] = t
             for l, conf, comm in est.verdicts:
                 changed = _merge_ids(known, l, conf) or changed
                 if comm:
                     changed = _merge_ids(known_comm, l, comm) or changed
             if est.links:
+                if self.links.get(j) != est.links:
+                    self._links_changed = True
                 self.links[j] = est.links
         if changed:
             self._publish_verdicts()
@@ -647,6 +669,8 @@ class Brain:
         """Members not heard of for ``silence_s``: a communication fault (module docstring)."""
         limit = t - self._silence
         heard = self.heard
+        if self._graph_known:
+            self._check_links(t, limit, result)
         if self.suspects:
             self._clear_suspects(limit)
         if min(heard.values()) >= limit:
@@ -674,6 +698,20 @@ class Brain:
             self._decide(rest[0], t, result, "silence")
         else:
             self._suspect(frozenset(rest), t, result)
+
+    def _check_links(self, t: float, limit: float, result: StepResult) -> None:
+        """A neighbour heard of through others but not directly for ``silence_s``: the
+        link between them is down (not the neighbour). Its estimates then say so to its
+        neighbours (``links`` leaves it out), and the components follow (a cut made by a
+        link). A link that a neighbour's links report down counts too (from there on)."""
+        heard, direct, was = self.heard, self._direct, self.links_down
+        # Down once heard of through others and not directly; down until it comes directly.
+        down = frozenset(j for j in self.neighbours if direct.get(j, 0.0) < limit
+                         and (j in was or heard.get(j, -math.inf) >= limit))
+        if down != self.links_down or self._links_changed:
+            self.links_down = down
+            self._links_changed = False
+            self._update_components(t, result.notes)
 
     def _judge_silence(self, silent: list[int], t: float, result: StepResult) -> None:
         """With the graph: a silent member k is a communication fault when a robot that
@@ -954,10 +992,29 @@ class Brain:
 
     def _adjacent(self, k: int) -> set[int]:
         """k's neighbours as far as this robot knows: the graph's, and what k's own
-        estimates said (``links``, when k is a neighbour)."""
+        estimates said (``links``, when k is a neighbour), less the links known to be down:
+        this robot's own, and configured links that a neighbour's estimates leave out."""
         known = self._graph.get(k, set())
         links = self.links.get(k)
-        return known | set(links) if links else known
+        adj = known | set(links) if links else known
+        down = self._down_edges()
+        if down:
+            adj = {x for x in adj if (k, x) not in down}
+        return adj
+
+    def _down_edges(self) -> set[tuple[int, int]]:
+        """The links known to be down, both ways round: this robot's to the neighbours it
+        hears of only through others, and each neighbour's configured links that its last
+        estimate leaves out (for a member: the link is down, or that neighbour dropped it)."""
+        down: set[tuple[int, int]] = set()
+        for j in self.links_down:
+            down |= {(self.id, j), (j, self.id)}
+        members = self._index
+        for k, links in self.links.items():
+            for x in self._design.get(k, ()):
+                if x not in links and x in members and k in members:
+                    down |= {(k, x), (x, k)}
+        return down
 
     def _heal(self, out: set[int], left: set[int]) -> set[int]:
         """``[team] heal``: for each cluster of removed robots (removed robots joined by
@@ -1004,7 +1061,9 @@ class Brain:
         members = self.members
         alone = not self.neighbours and len(members) > 1
         if self._graph_known:
-            unreachable = frozenset(members) - self.component()
+            mine = self.component()
+            unreachable = frozenset(members) - mine
+            alone = len(mine) == 1 and len(members) > 1  # no live link left
         else:
             unreachable = frozenset(q for q in members if q != self.id) if alone else frozenset()
         if unreachable and unreachable != self.unreachable and notes is not None:

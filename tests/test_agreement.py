@@ -279,3 +279,19 @@ def test_a_ring_of_six_cut_by_two_exclusions_is_a_diagnosis_not_false_alarms() -
     assert any("--heal" in h for h in s["hints"])
     assert {(n["by"], tuple(n["robots"])) for n in s["notes"] if n["kind"] == "cut"} == {
         (1, (3, 4)), (6, (3, 4)), (3, (1, 6)), (4, (1, 6))}
+
+
+def test_a_link_down_that_cuts_the_graph_is_named() -> None:
+    """Link 1-2 is down from the start and robot 5 stops: once 5 is dropped, robot 1 has no
+    live link left. Robots 1 and 2 know the link is down (they hear of each other only
+    through the others), robot 3 learns it from 2's estimates: robot 1 parks, cut off, and
+    2 and 3 hold it unreachable, not silent. The summary names the link and the exclusion."""
+    sc = apply_overrides(load_scenario(SCENARIOS / "team.toml"), clear_faults=True,
+                         faults=["5:stop@8"], net=["1-2:down"], duration=20.0)
+    s = summarise(sc, run_inprocess(sc, resolve_thresholds(sc)))
+    assert s["exit_code"] == EXIT_NOT_CLEAN, s["problems"]
+    assert not s["false_alarms"] and not s["wrong_exclusions"] and s["cut_off"] == [1]
+    assert not any(d["by"] in (1, 2, 3) and d["robot"] in (1, 2) for d in s["isolations"])
+    assert s["graph"]["cut_by"] == {"exclusions": [5], "links": [[1, 2]]}
+    cut = {n["by"]: n["robots"] for n in s["notes"] if n["kind"] == "cut"}
+    assert cut[1] == [2, 3, 4] and cut[2] == [1] and cut[3] == [1]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -41,7 +42,7 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
     false_alarms = _false_alarms(isolations, faulty, graph)
     found = {(d.by, d.robot) for d in res.isolations}
     missed = [[h, f] for h in healthy for f in faulty if h != f and (h, f) not in found]
-    centroid_rms, formation_rms = task_errors(sc, res)
+    centroid_rms, formation_rms = task_errors(sc, _as_seen_by(res, graph, healthy))
     finals = {i: tuple(res.final_members[i]) for i in healthy if i not in graph["cut_off"]}
     sets = sorted({m for m in finals.values()})
     hset = set(healthy)
@@ -118,6 +119,23 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "wall_s": round(res.wall_s, 4),
         "rtf": round(sc.duration / res.wall_s, 2) if res.wall_s > 0 else None,
     }
+
+
+def _as_seen_by(res: RunResult, graph: dict[str, Any], healthy: list[int]) -> RunResult:
+    """``res`` with the team over time as the healthy robot of the largest component sees
+    it (the task error's team), when the usual reference (the lowest healthy id) ended cut
+    off: a parked robot's member list is no team."""
+    ref = min(healthy) if healthy else None
+    if ref is None or ref not in graph["cut_off"]:
+        return res
+    comps: list[list[int]] = [[h for h in c if h in healthy and h not in graph["cut_off"]]
+                              for c in graph["components"]]
+    comps = [c for c in comps if c]
+    if not comps:
+        return res
+    other = min(max(comps, key=lambda c: (len(c), -min(c))))
+    team = [(0.0, res.ids)] + [(z.t, z.members) for z in res.resizes if z.by == other]
+    return dataclasses.replace(res, team_members=team)
 
 
 def _parties(sc: Scenario) -> tuple[list[int], list[int]]:
@@ -227,7 +245,7 @@ def _problems(sc: Scenario, res: RunResult, faulty: list[int], healthy: list[int
                         + str(sorted(set(unresolved))))
     if graph["cut_off"]:
         problems.append(f"robots {graph['cut_off']} were cut off from the team "
-                        "(no neighbour left)")
+                        "(no neighbour left that they hear)")
     if not graph["connected"]:
         problems.append("the communication graph is cut: components "
                         + ", ".join(str(c) for c in graph["components"])
@@ -237,7 +255,7 @@ def _problems(sc: Scenario, res: RunResult, faulty: list[int], healthy: list[int
     ambiguous = any(n.kind == "ambiguous" for n in res.notes)
     if ambiguous and (missed or len(sets) > 1):
         problems.append("ambiguous detections left unresolved (see notes)")
-    half = _half_isolated(sc, res, healthy)
+    half = _half_isolated(res, healthy, graph)
     if half:
         problems.append(half)
     return problems
@@ -258,14 +276,17 @@ def _why_missed(res: RunResult, missed: list[list[int]], graph: dict[str, Any]) 
     return f" ({'; '.join(why)})" if why else ""
 
 
-def _half_isolated(sc: Scenario, res: RunResult, healthy: list[int]) -> str:
-    """A robot some healthy robots isolated and others kept as a member at the end: say so
-    (the run ends with a fault half-isolated, whatever the fault was meant to be)."""
-    hset = set(healthy)
+def _half_isolated(res: RunResult, healthy: list[int], graph: dict[str, Any]) -> str:
+    """A robot some healthy robots isolated and others of its component kept as a member at
+    the end: say so (the run ends with a fault half-isolated, whatever the fault was meant to
+    be). Across a cut, robots cannot agree: not counted (the cut is reported)."""
+    hset = set(healthy) - set(graph["cut_off"])
+    where = {r: n for n, comp in enumerate(graph["components"]) for r in comp}
     out = []
     for l in sorted({d.robot for d in res.isolations if d.by in hset}):
-        by = sorted({d.by for d in res.isolations if d.robot == l and d.by in hset})
-        keep = sorted(h for h in healthy if h != l and h not in by
+        same = [h for h in hset if where.get(h, -1) == where.get(l, -2)]
+        by = sorted({d.by for d in res.isolations if d.robot == l and d.by in same})
+        keep = sorted(h for h in same if h != l and h not in by
                       and l in res.final_members.get(h, ()))
         if by and keep:
             out.append(f"robot {l} isolated by {by} but kept as a member by {keep}")
@@ -339,9 +360,6 @@ def _graph(sc: Scenario, res: RunResult, healthy: list[int]) -> dict[str, Any]:
     topo = sc.topology()
     nbrs = res.final_neighbours or {i: topo.neighbours(i) for i in res.ids}
     cut_noted = sorted({n.by for n in res.notes if n.kind == "cut"})
-    # Cut off: left with no neighbour (it parks). Recordings without final neighbours: any
-    # robot that noted a cut.
-    cut_off = [i for i in cut_noted if not nbrs.get(i)] if res.final_neighbours else cut_noted
     told = {n.by for n in res.notes if n.kind == "excluded"}
     hset = set(healthy)
     present = {k for h in healthy for k in res.final_members.get(h, ())}
@@ -358,6 +376,11 @@ def _graph(sc: Scenario, res: RunResult, healthy: list[int]) -> dict[str, Any]:
     edges = frozenset(e for e in linked if e not in links_down)
     comps = Topology(tuple(nodes), edges).components() if nodes else []
     where = {r: n for n, c in enumerate(comps) for r in c}
+    # Cut off: a robot that noted a cut and ended alone (no live link left: it parks).
+    # Recordings without final neighbours: any robot that noted a cut.
+    alone = {c[0] for c in comps if len(c) == 1}
+    cut_off = ([i for i in cut_noted if i in alone or not nbrs.get(i)]
+               if res.final_neighbours else cut_noted)
     holding = []
     within = True
     for c in comps:
@@ -369,19 +392,23 @@ def _graph(sc: Scenario, res: RunResult, healthy: list[int]) -> dict[str, Any]:
     excluded = sorted({r.removed for r in res.resizes if r.by in hset} - node_set)
     cut_by: dict[str, Any] = {"exclusions": [], "links": []}
     if len(comps) > 1:
-        # The exclusions cut it when the configured graph less the excluded robots (with the
-        # links healing made) is already cut among these robots; a link down cuts it when it
-        # joins two components.
+        # A link down cuts it when it joins two components. The exclusions cut it when the
+        # configured graph less the excluded robots (with the links healing made) is cut
+        # among these robots, or when the graph with its links down but every robot in it
+        # (the excluded ones too) is whole: then they cut it together with the links.
         design = {e for e in topo.edges if e[0] in node_set and e[1] in node_set} | set(linked)
-        if len(Topology(tuple(nodes), frozenset(design)).components()) > 1:
-            cut_by["exclusions"] = excluded
         cut_by["links"] = [list(e) for e in links_down
                            if e[0] in where and e[1] in where and where[e[0]] != where[e[1]]]
+        whole = frozenset(e for e in topo.edges if e not in links_down)
+        if len(Topology(tuple(nodes), frozenset(design)).components()) > 1 or (
+                excluded and len(Topology(topo.ids, whole).components()) <= 1):
+            cut_by["exclusions"] = excluded
     text = []
     if cut_by["exclusions"]:
         text.append(f"cut by the exclusion of robots {cut_by['exclusions']}")
     if cut_by["links"]:
-        text.append("cut by link" + ("s " if len(cut_by["links"]) > 1 else " ")
+        text.append(("with" if text else "cut by") + " link"
+                    + ("s " if len(cut_by["links"]) > 1 else " ")
                     + ", ".join(f"{a}-{b}" for a, b in cut_by["links"]) + " down")
     ref = healthy[0] if healthy else res.ids[0]
     return {
@@ -393,7 +420,7 @@ def _graph(sc: Scenario, res: RunResult, healthy: list[int]) -> dict[str, Any]:
         "links_down": [list(e) for e in links_down],
         "cut_off": cut_off,
         "cut_by": cut_by,
-        "cut_by_text": "; ".join(text),
+        "cut_by_text": " ".join(text),
         "members_agree_within_components": within,
         "holding": holding,
     }
