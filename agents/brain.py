@@ -910,7 +910,14 @@ class Brain:
         under the thresholds (docs/scheme-multifault.md), so each block is its own test.
         With one residual over at a time (one fault) the two rules decide the same, at the
         same step."""
-        hits = self._over(t, r)
+        self._count(t, self._over(t, r), result)
+
+    def _count(self, t: float, hits: list[int], result: StepResult) -> None:
+        """The decision part of (24'), on the positions (in member order) of the watched
+        members whose residual is over its threshold at ``t`` (:meth:`_over`): each one's
+        streak grows, every other streak ends, and a streak of ``persistence_s`` isolates.
+        A batched path that computes the residual norms itself calls this with the same
+        hits to decide the same."""
         streak = self._streak
         if not hits:
             if self._streaking:

@@ -949,6 +949,8 @@ def decode_generic(o: list[Any], lim: Limits) -> Message:
     names = _FIELDS[cls]
     if cls is YHat and len(o) == 8:
         o = [*o, [], [], []]  # a YHat without team info (verdicts, heartbeats, links)
+    elif cls is Status and len(o) == 4 + len(names):
+        o = [*o, []]  # a Status from before it named the unreachable members
     if len(o) != 5 + len(names):
         raise WireError("bad_field", f"{cls.__name__} has {5 + len(names)} items, got {len(o)}")
     data: dict[str, Any] = {"version": o[0], "sender": o[2], "seq": o[3],

@@ -138,8 +138,8 @@ def test_arrays_are_raw_little_endian_float64() -> None:
         (encode(SAMPLES[1][1]), keys.meas(T, 3), "sender_mismatch"),
         (encode(_y()), keys.input_(T, 2), "kind_mismatch"),
         (msgpack.packb([1, 7, 0, 0, 0.0, {"loss": 3.0}, None, False]), None, "bad_field"),
-        (msgpack.packb([1, 8, 1, 0, 0.0, 0, 1, [1, 2], [], [[3], b"\0" * 24], {}, [], []]), None,
-         "size_mismatch"),
+        (msgpack.packb([1, 8, 1, 0, 0.0, 0, 1, [1, 2], [], [[3], b"\0" * 24], {}, [], [], []]),
+         None, "size_mismatch"),
     ],
 )
 def test_each_reason(payload: bytes, key: str | None, reason: str) -> None:

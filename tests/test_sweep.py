@@ -175,6 +175,25 @@ def test_sweep_command_grid_tables_figures_and_resume(tmp_path: Path) -> None:
     assert "another scenario" in other.output
 
 
+def test_sweep_takes_a_fault_set(tmp_path: Path) -> None:
+    """`fdir sweep --clear-faults --fault ... --fault ...`: a run per seed with the two
+    stops together; each row says that every healthy robot isolated both (latencies from
+    each robot's own fault), the exit code `fdir run` gives, and the components."""
+    out = tmp_path / "out"
+    r = CliRunner().invoke(app, [
+        "sweep", str(short_toml(tmp_path)), "--delay", "0ms", "--loss", "0%", "--policy",
+        "agreement", "--seeds", "1", "--out", str(out), "--no-figures", "--jobs", "1",
+        "--clear-faults", "--fault", "2:stop@8", "--fault", "4:stop@8.5", "--heal", *CLI_SHORT])
+    assert r.exit_code == 0, r.output
+    (row,) = json.loads((out / "runs.json").read_text())
+    assert row["faulty"] == [2, 4] and row["healthy"] == [1, 3, 5]
+    assert row["isolated_by_all"] is True and row["false_alarms"] == 0
+    assert row["final_members"] == [[1, 3, 5]] and row["members_expected"]
+    assert row["exit_code"] == 0 and row["components"] == [[1, 3, 5]]
+    assert 0.0 < row["first_isolation_s"] <= row["last_isolation_s"] < 6.0
+    assert json.loads((out / "sweep.json").read_text())["faults"] == ["2:stop@8", "4:stop@8.5"]
+
+
 def test_bad_grid_values_are_named() -> None:
     with pytest.raises(SweepError, match="'abc%' is not a number"):
         parse_list("0,abc%", "%", "--loss")

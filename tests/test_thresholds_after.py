@@ -25,6 +25,7 @@ from fdir.cli.scenario.build import threshold_floor
 from fdir.cli.scenario.model import Scenario, load_scenario, packaged_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.study.calibrate import (
+    AfterCalibration,
     after_depth,
     after_teams,
     cached_after,
@@ -219,12 +220,17 @@ def test_the_sweep_calibrates_its_cells_smaller_teams(tmp_path: Path) -> None:
     sc = cell_scenario(short, cell)
     at_file, at_3 = thresholds_for(sc, cal, 2.5), thresholds_for(sc, cal, 3.0)
     assert at_file == resolve_thresholds(sc)  # the file's margin: what `fdir run --net` uses
-    # Another margin rescales the smaller teams' thresholds as it does the full team's.
+    # Another margin rescales the smaller teams' thresholds as it does the full team's (the
+    # calibrated values; the floor of the thresholds about the others stays).
     assert len(at_3[1].after) == 4 + 3  # robot 1 is in 4 teams of four, 3 of three
+    after = AfterCalibration.from_json(cal["after"])
+    raw_file, raw_3, floor = after.tables(2.5), after.tables(3.0), threshold_floor(sc)
     for i, t in at_3.items():
         for removed, row in t.after.items():
-            assert row == pytest.approx(
-                {k: v * 3.0 / 2.5 for k, v in at_file[i].after[removed].items()}, rel=1e-12)
+            assert raw_3[i][removed] == pytest.approx(
+                {k: v * 3.0 / 2.5 for k, v in raw_file[i][removed].items()}, rel=1e-12)
+            assert row == {k: v if k == i else max(v, floor)
+                           for k, v in raw_3[i][removed].items()}
 
 
 @pytest.mark.multiprocess
