@@ -27,11 +27,13 @@ Equations (SPEC.md numbering):
        robot so agreed, once no isolation is waiting (agreement on sets, one resize: 9.4);
        neighbours' blocks are aligned by the member ids each estimate carries.
 
-The decision logic, in one place (the batched path of issue 21 must reproduce it): the
-residual test :meth:`Brain._isolate` (24'), the silence rules :meth:`Brain._check_silence`
-and :meth:`Brain._judge_silence`, the team's decision :meth:`Brain._agree`, and the resize
+The decision logic, in one place (a batched path must reproduce it): the residual test
+(24'), :meth:`Brain._over` (which members are over their thresholds at this step) then
+:meth:`Brain._count` (streaks and isolations, on those hits alone); the links and silence
+rules :meth:`Brain._check_links`, :meth:`Brain._check_silence` and
+:meth:`Brain._judge_silence`; the team's decision :meth:`Brain._agree`; and the resize
 :meth:`Brain._drop` with healing (:meth:`Brain._heal`) and the components
-(:meth:`Brain._update_components`).
+(:meth:`Brain._update_components`). They run in that order in :meth:`Brain.step`.
 
 What the paper does not model, closed here (SPEC 7, "known gaps"):
 

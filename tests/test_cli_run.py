@@ -10,6 +10,7 @@ import fdir.cli.study.calibrate as calibrate_module
 import pytest
 from fdir.agents.params import CalibratedThresholds
 from fdir.cli.commands import app
+from fdir.cli.scenario.build import threshold_floor
 from fdir.cli.scenario.model import load_scenario
 from fdir.cli.study.calibrate import fingerprint, resolve_thresholds
 from typer.testing import CliRunner
@@ -178,9 +179,11 @@ def test_calibrate_write_then_run_uses_the_written_values(
     monkeypatch.setattr(calibrate_module, "calibrate", no_calibration)
     monkeypatch.setattr(calibrate_module, "cached_calibration", no_calibration)
     used = resolve_thresholds(sc)
+    floor = threshold_floor(sc)  # under every threshold about another robot
     for a, i in enumerate(sc.ids):
         for b, k in enumerate(sc.ids):
-            assert used[i].constant[k] == pytest.approx(th.values[a][b], rel=1e-5)
+            want = th.values[a][b] if i == k else max(th.values[a][b], floor)
+            assert used[i].constant[k] == pytest.approx(want, rel=1e-5)
     run = runner.invoke(app, ["run", str(short_sim), "--json"])
     assert run.exit_code == 0, run.stderr
     s = one_json(run.stdout)
