@@ -18,6 +18,7 @@ from fdir.cli.engine.trace import RunTrace
 from fdir.cli.launch.distributed import DistributedRunError, run_distributed
 from fdir.cli.launch.launcher import LauncherError, needs_calibration
 from fdir.cli.procs.runspec import Mode, after_tables
+from fdir.cli.scenario.build import threshold_floor
 from fdir.cli.scenario.model import Scenario, ScenarioError, load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.study.calibrate import (
@@ -386,6 +387,10 @@ def calibrate_cmd(
         typer.echo("      " + "".join(f"{k:>9d}" for k in ids))
         for i, row in zip(ids, cal.values, strict=True):
             typer.echo(f"  {i:3d} " + "".join(f"{v:9.4f}" for v in row))
+        floor = threshold_floor(sc)
+        if floor > 0:
+            typer.echo(f"runs raise the thresholds about other robots to at least {floor:.4f} "
+                       "(the local test's reach, [thresholds] floor; docs/scheme.md §9.3)")
     if write:
         _write_values(scenario, sc, cal.values, cal.margin, len(cal.seeds))
         if not json_out:
