@@ -724,15 +724,7 @@ class Brain:
         it is suspected (ambiguous), not isolated, and the team's verdicts decide."""
         quiet = set(silent) | set(self.isolated) | self.unreachable
         quiet.discard(self.id)
-        members = set(self.members)
-        reach: set[int] = set()
-        stack = [self.id]
-        while stack:
-            a = stack.pop()
-            if a not in reach:
-                reach.add(a)
-                stack.extend(b for b in self._adjacent(a)
-                             if b in members and b not in quiet and b not in reach)
+        reach = self._reach(set(self.members) - quiet)
         rest = []
         for k in silent:
             if reach.isdisjoint(self._adjacent(k)):
@@ -1052,15 +1044,18 @@ class Brain:
 
     def component(self) -> frozenset[int]:
         """The members this robot can reach in its graph (its own component)."""
-        members = set(self.members)
+        return frozenset(self._reach(set(self.members)))
+
+    def _reach(self, through: set[int]) -> set[int]:
+        """The robots of ``through`` this robot reaches by edges of its graph among them."""
         comp: set[int] = set()
         stack = [self.id]
         while stack:
             a = stack.pop()
             if a not in comp:
                 comp.add(a)
-                stack.extend(b for b in self._adjacent(a) if b in members and b not in comp)
-        return frozenset(comp)
+                stack.extend(b for b in self._adjacent(a) if b in through and b not in comp)
+        return comp
 
     def _update_components(self, t: float, notes: list[Note] | None) -> None:
         """Which members are unreachable: those outside this robot's component of the graph
