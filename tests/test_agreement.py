@@ -295,3 +295,24 @@ def test_a_link_down_that_cuts_the_graph_is_named() -> None:
     assert s["graph"]["cut_by"] == {"exclusions": [5], "links": [[1, 2]]}
     cut = {n["by"]: n["robots"] for n in s["notes"] if n["kind"] == "cut"}
     assert cut[1] == [2, 3, 4] and cut[2] == [1] and cut[3] == [1]
+
+
+@pytest.mark.parametrize("rate, expect", [(0.002, "compensate"), (2.0, "isolate")])
+def test_a_ramp_is_compensated_or_isolated_by_all_as_its_expect_says(
+        rate: float, expect: str) -> None:
+    """A ramp slower than the scheme's rate limit (docs/scheme.md §9.7) is compensated: the
+    local test catches it before any residual can (the threshold floor), so nobody isolates
+    it. Faster, its steady tracking error G rate is what the residuals see: every healthy
+    robot isolates it. Never half-isolated."""
+    from fdir.cli.scenario.build import fault_expect, ramp_rate_limit, thresholds_from_table
+
+    sc = apply_overrides(load_scenario(SCENARIOS / "team.toml"), clear_faults=True,
+                         faults=[f"2:ramp@8:rate={rate},0"], duration=40.0)
+    assert ramp_rate_limit(sc) == pytest.approx(0.845, abs=0.001)
+    assert fault_expect(sc, sc.faults[0]) == expect
+    th = thresholds_from_table(sc, sc.topology(), sc.thresholds.values)  # type: ignore[union-attr, arg-type]
+    s = summarise(sc, run_inprocess(sc, th))
+    assert s["faults"][0]["expect"] == expect
+    assert s["exit_code"] == EXIT_CLEAN, s["problems"]
+    by = {d["by"] for d in s["isolations"] if d["robot"] == 2}
+    assert by == (set() if expect == "compensate" else {1, 3, 4, 5})
