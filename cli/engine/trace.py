@@ -194,9 +194,12 @@ class RobotTrace:
             out.isolations = [Isolation(out.robot, int(r), float(t), CAUSES[int(c)])
                               for (r, t), c in zip(z["isolations"], causes, strict=True)]
             members = list(ids)
-            for r, t in z["resizes"]:
-                members.remove(int(r))
-                out.resizes.append(Resize(out.robot, int(r), float(t), tuple(members)))
+            pairs = [(int(r), float(t)) for r, t in z["resizes"]]
+            for r, t in pairs:
+                # One resize drops every robot of the same step (the brain's records).
+                gone = {q for q, tq in pairs if tq == t}
+                members = [m for m in members if m not in gone]
+                out.resizes.append(Resize(out.robot, r, t, tuple(members)))
         return out
 
 

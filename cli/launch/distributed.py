@@ -174,7 +174,10 @@ def run_distributed(
     for i, rep in sorted(reports.items()):
         members = list(ids)  # the Report carries (removed, t); rebuild what was left
         for r, t in rep.resizes:
-            members = [m for m in members if m != int(r)]
+            # One resize drops every robot of the same step: each record names the
+            # members left after all of them (as the brain's Resize records do).
+            gone = {int(q) for q, tq in rep.resizes if tq == t}
+            members = [m for m in members if m not in gone]
             resizes.append(Resize(i, int(r), float(t), tuple(members)))
     links: dict[str, dict[str, int]] = {}
     for rep in reports.values():
