@@ -488,8 +488,8 @@ class Brain:
             # Excluded, or cut off from every teammate: park, and stop acting on the
             # team's formation (nothing it would do could be coordinated any more). An
             # excluded robot's radio may still work: it passes on the team's verdicts.
-            if self.excluded_at is not None and self._agreement:
-                self._relay(received)
+            if self.excluded_at is not None and self._agreement and self._relay(received):
+                return self._relay_step(t, x_m, received)
             return StepResult(np.zeros(self.dim), self.estimate())
         self.heard[self.id] = t + self.dt
         result = StepResult(_ZERO, _NO_ESTIMATE)
@@ -628,14 +628,17 @@ class Brain:
             return True
         return False
 
-    def _relay(self, received: Mapping[int, EstimateLike]) -> None:
-        """A parked robot merges its neighbours' verdicts (not their heartbeats: it holds
-        no team any more, so it vouches for nobody being alive), so that teammates that
-        have not dropped it yet still learn the team's confirmations through it: excluding
-        several robots at once must not leave a robot whose only paths to the others run
-        through excluded ones waiting for them."""
+    def _relay(self, received: Mapping[int, EstimateLike]) -> bool:
+        """A parked robot merges its neighbours' verdicts, so that teammates that have not
+        dropped it yet still learn the team's confirmations through it: excluding several
+        robots at once must not leave a robot whose only paths to the others run through
+        excluded ones waiting for them. While the team's verdicts name other robots too (a
+        set being dropped), it passes on their heartbeats as well (it still hears them), so
+        such a robot does not take the others for silent meanwhile; its own stays frozen.
+        True while the verdicts name other members (see :meth:`_relay_step`)."""
         changed = False
-        known, known_comm = self.known, self.known_comm
+        known, known_comm, heard = self.known, self.known_comm, self.heard
+        others = any(l != self.id for l in known if l in self._index)
         for j in self.neighbours:
             est = received.get(j)
             if est is None:
@@ -646,8 +649,30 @@ class Brain:
                 changed = _merge_ids(known, l, conf) or changed
                 if comm:
                     changed = _merge_ids(known_comm, l, comm) or changed
+            if others and len(est.heard) == len(est.members):
+                for k, h in zip(est.members, est.heard, strict=True):
+                    if k != self.id and h > heard.get(k, math.inf):
+                        heard[k] = h
         if changed:
             self._publish_verdicts()
+        return others
+
+    def _relay_step(self, t: float, x_m: FloatArray,
+                    received: Mapping[int, EstimateLike]) -> StepResult:
+        """A parked robot while a set is being dropped: it keeps its observer (6) running
+        (its input stays 0), so that the teammates that still hold it, waiting for the rest
+        of the set, keep a live neighbour rather than a frozen estimate (which would hold
+        their estimates back, and every residual with them)."""
+        y = self.y_hat
+        x_hat = y + self.U
+        u_hat = self.reference.feedforward(t, self.members) - self._kc * x_hat
+        r = self._consensus(y, received)
+        s = self._self
+        r[s] += x_m - x_hat[s]
+        self.last_residual = r
+        self.y_hat = y + self._kodt * r
+        self.U += self.dt * u_hat
+        return StepResult(np.zeros(self.dim), self.estimate())
 
     def _publish_verdicts(self) -> None:
         comm = self.known_comm
@@ -1123,6 +1148,8 @@ class Brain:
             rows = []
             heard = since
             for j in self.neighbours + ((k,) if k not in self.neighbours else ()):
+                if j != k and j in self.isolated:
+                    continue  # a robot this one holds faulty (it may have parked) holds no new block
                 est = received.get(j)
                 if est is not None and _holds_since(est, k, since):
                     p = est.members.index(k)
