@@ -49,9 +49,14 @@ What the paper does not model, closed here (SPEC 7, "known gaps"):
   "agreement") when every one of them isolated l for one, so the rule for a robot that
   comes back judges by what the team saw.
 - Several faults. Each block is its own test (24'); the robots agreed on are dropped in one
-  resize (:meth:`Brain._agree`), and an excluded robot still relays the team's verdicts
-  (its radio may work), so a robot whose paths to the others run through excluded robots
-  still learns the confirmations.
+  resize (:meth:`Brain._agree`). While the team's verdicts name other members too (a set
+  being dropped), an excluded robot, whose radio and computer may work, keeps relaying:
+  its observer keeps running and it passes on the verdicts and heartbeats it hears
+  (:meth:`Brain._relay`, :meth:`Brain._relay_step`), so the teammates that still hold it
+  keep a live neighbour. With one fault it parks frozen, as before.
+- Links down. A neighbour heard of through others but not directly for ``silence_s``: the
+  link is down (:meth:`Brain._check_links`); the estimates' ``links`` then leave it out, so
+  the neighbours know too, and the components follow.
 - The graph. With ``graph`` (the team's communication graph as configured), each robot
   holds it with the edges healing made and its excluded set; members outside its
   component among its members are unreachable (a cut): kept as members (their slots
@@ -1019,7 +1024,8 @@ class Brain:
     def _adjacent(self, k: int) -> set[int]:
         """k's neighbours as far as this robot knows: the graph's, and what k's own
         estimates said (``links``, when k is a neighbour), less the links known to be down:
-        this robot's own, and configured links that a neighbour's estimates leave out."""
+        this robot's own, and configured links to members it holds healthy that a
+        neighbour's estimates leave out."""
         known = self._graph.get(k, set())
         links = self.links.get(k)
         adj = known | set(links) if links else known
@@ -1030,15 +1036,18 @@ class Brain:
 
     def _down_edges(self) -> set[tuple[int, int]]:
         """The links known to be down, both ways round: this robot's to the neighbours it
-        hears of only through others, and each neighbour's configured links that its last
-        estimate leaves out (for a member: the link is down, or that neighbour dropped it)."""
+        hears of only through others, and each neighbour's configured links to members this
+        robot holds healthy that its last estimate leaves out (the link is down, or that
+        neighbour dropped the member)."""
         down: set[tuple[int, int]] = set()
         for j in self.links_down:
             down |= {(self.id, j), (j, self.id)}
-        members = self._index
+        members, faulty = self._index, self.isolated
         for k, links in self.links.items():
             for x in self._design.get(k, ()):
-                if x not in links and x in members and k in members:
+                # A robot this one holds faulty is left out because k dropped it (earlier
+                # than this robot will): not a link down.
+                if x not in links and x in members and k in members and x not in faulty:
                     down |= {(k, x), (x, k)}
         return down
 
