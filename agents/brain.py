@@ -6,7 +6,7 @@ time: at step time ``t`` the brain consumes its measurement x_{i,m}(t) and the l
 estimates its neighbours published, and produces its input u_i(t) and its estimate for the
 next step, y_hat(t + dt) (explicit Euler on (6), (16), (17)).
 
-Equations (SPEC.md numbering):
+Equations (the paper's numbering, as docs/scheme.md states them):
 
 - (6)  d y_hat/dt = k_o [ sum_j (y_hat^j - y_hat) + Pi_i (y_m - y_hat) ],  y_{m,i} = x_{i,m} - Gamma_i U
 - (13) u_hat = J^+ (d sigma_d/dt + k_c (sigma_d - J x_hat)) = x_d_dot + k_c (x_d - x_hat)
@@ -14,13 +14,13 @@ Equations (SPEC.md numbering):
 - (15) u_i = Gamma_i u_hat - phi_hat_i
 - (16) dz/dt = Gamma_i u_hat + K (x_{i,m} - z)
 - (17)/(18) phi_hat = G^{-1} (e + K int_{t_f}^t e), e = x_{i,m} - z, then a first-order
-       low-pass of time constant ``phi_filter_tau`` (the SPEC 5 noise pitfall)
+       low-pass of time constant ``phi_filter_tau`` (the noise pitfall of docs/scheme.md §5)
 - (22)/(23) r = the innovation of (6); r_k its block k
 - (28) mu_k = (2 d_i + delta_ik) ||y~*_k(0)|| e^{-lambda t} + c_ik (c_ik analytic or calibrated)
 - (24') isolate every k with ||r_k|| > mu_k held for ``persistence_s`` (the persistence
        rule), after ``warmup_s``, block by block: the paper's (24) also asks every other
        residual to be under its threshold, which can only see one fault at a time
-       (docs/scheme-multifault.md 9.2; with one residual over at a time they are the same)
+       (docs/scheme.md §9.2; with one residual over at a time they are the same)
 - IV.D exclusion: drop block l and re-plan from t_d + Delta_{d,max} ('paper'), at t_d
        ('immediate'), or ('agreement') once this robot has isolated l and knows that every
        other member it can still hear of has isolated l too, together with every other
@@ -35,7 +35,7 @@ rules :meth:`Brain._check_links`, :meth:`Brain._check_silence` and
 :meth:`Brain._drop` with healing (:meth:`Brain._heal`) and the components
 (:meth:`Brain._update_components`). They run in that order in :meth:`Brain.step`.
 
-What the paper does not model, closed here (SPEC 7, "known gaps"):
+What the paper does not model, closed here (docs/scheme.md §7, "the gaps of the paper"):
 
 - Verdicts. Each estimate carries, for every robot l some member isolated, the ids known
   to have isolated l (merged from the neighbours' estimates, so the knowledge spreads past
@@ -931,7 +931,7 @@ class Brain:
         other residuals do. The paper's (24) also asks every other residual to be under
         its threshold, which can only ever see one fault; the observer (6) is decoupled
         block by block, and the coupling between blocks in single-fault runs stays far
-        under the thresholds (docs/scheme-multifault.md), so each block is its own test.
+        under the thresholds (docs/scheme.md §9.1), so each block is its own test.
         With one residual over at a time (one fault) the two rules decide the same, at the
         same step."""
         self._count(t, self._over(t, r), result)

@@ -82,7 +82,7 @@ def _stops(robots: list[int], t0: float, step: float = 0.0) -> tuple[str, ...]:
     return tuple(f"{r}:stop@{t0 + n * step:g}" for n, r in enumerate(robots))
 
 
-#: The issue's five cases, each with its graph's bound f (docs/scheme-multifault.md): with
+#: The issue's five cases, each with its graph's bound f (docs/scheme.md §9.6): with
 #: healing any set of up to N - 2 faulty robots leaves the others connected; without it,
 #: up to kappa(G) - 1 (the graph's vertex connectivity less one). At f + 1, a team of one
 #: is left (with healing), or a cut graph (without).
@@ -110,7 +110,7 @@ CASES: tuple[Case, ...] = (
 
 #: Ramps on robot 2 of the paper's experiment from 40 s (no speed limit): slower than the
 #: scheme's rate limit rho* = K (l_t + 3 sigma_e) / G (0.84 m/s^2 for the paper's gains),
-#: compensated; faster, isolated (docs/scheme-multifault.md 9.7).
+#: compensated; faster, isolated (docs/scheme.md §9.7).
 RAMPS: tuple[Case, ...] = tuple(
     Case("ramp, ring 5", 5, "ring", False, (f"2:ramp@40:rate={rate},0",),
          "compensated" if rate < 0.84 else "isolated", f"{rate} m/s²")

@@ -28,7 +28,7 @@ start order, each one on the velocity the previous ones left:
   sensor_bias   x_{i,m} <- x_i + eta_i + value  in (3); no effect on the motion
 
 ``FaultSpec.expected`` says what the scheme should do about a fault: "compensate" it locally
-(Section 5 of SPEC, (15)-(18)) or "isolate" the robot (Sections 6 and 7).
+(docs/scheme.md §5, (15)-(18)) or "isolate" the robot (Sections 6 and 7).
 """
 
 from __future__ import annotations
@@ -214,7 +214,7 @@ class FaultSpec(BaseModel):
                       rate_limit: float | None = None) -> Expect:
         """:attr:`expected` under actuator saturation ||u_i|| <= ``speed_limit``, over a run
         that ends at ``horizon``, for a scheme whose local estimator (17)/(18) keeps a ramp
-        compensated up to the rate ``rate_limit`` (docs/scheme-multifault.md, "Slow
+        compensated up to the rate ``rate_limit`` (docs/scheme.md §9.7, "Slow
         faults": G ||rate|| is the ramp's steady tracking error, and the residuals are
         built to see an uncompensated fault that large).
 

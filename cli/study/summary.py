@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -11,8 +12,9 @@ from fdir.agents.params import CalibratedThresholds
 from fdir.agents.topology import Topology
 from fdir.cli.engine.result import RunResult, expected_faulty, healthy_ids, task_errors
 from fdir.cli.scenario.build import fault_expect
-from fdir.cli.scenario.model import Scenario
+from fdir.cli.scenario.model import Scenario, overloads_of
 from fdir.cli.study.calibrate import after_teams
+from fdir.netem.load import tail_drop_problem
 
 #: ``fdir run``'s exit codes (also ``exit_code`` in the summary). 1 and 2 are errors (the run
 #: could not be done, bad input).
@@ -105,7 +107,8 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         "undetectable": undetectable,
         "outcome": outcome,
         "problems": problems,
-        "hints": _silence_hints(sc, false_alarms, graph) + _cut_hints(sc, graph),
+        "hints": ([h.text() for h in silence_hints(sc, false_alarms, graph)]
+                  + _cut_hints(sc, graph)),
         "exit_code": code,
         "thresholds_after_resize": _after_resize(sc, res, healthy),
         "task_error": {
@@ -252,6 +255,9 @@ def _problems(sc: Scenario, res: RunResult, faulty: list[int], healthy: list[int
                         + (f" ({graph['cut_by_text']})" if graph["cut_by_text"] else ""))
     for u in undetectable:
         problems.append(f"robot {u['robot']}: {u['kind']} is undetectable by this scheme")
+    full_queues = tail_drop_problem(res.link_counters, overloads_of(sc))
+    if full_queues:
+        problems.append(full_queues)
     ambiguous = any(n.kind == "ambiguous" for n in res.notes)
     if ambiguous and (missed or len(sets) > 1):
         problems.append("ambiguous detections left unresolved (see notes)")
@@ -313,8 +319,35 @@ def _after_resize(sc: Scenario, res: RunResult, healthy: list[int]) -> dict[str,
     }
 
 
-def _silence_hints(sc: Scenario, false_alarms: list[dict[str, Any]],
-                   graph: dict[str, Any]) -> list[str]:
+@dataclass(frozen=True)
+class SilenceHint:
+    """A healthy robot isolated for silence because the network, not the member, is slow:
+    robot ``by`` isolated robot ``robot`` at ``t``, ``hops`` hops away, each hop ``per_hop_s``
+    (the largest delay plus jitter on the team's links, plus a step), against
+    ``[detection] silence_s``. :meth:`text` is the summary's ``hints`` line."""
+
+    by: int
+    robot: int
+    t: float
+    hops: int
+    per_hop_s: float
+    silence_s: float
+
+    @property
+    def stale_s(self) -> float:
+        """How old the member's heartbeats are when they arrive: about hops x per hop."""
+        return self.hops * self.per_hop_s
+
+    def text(self) -> str:
+        return (f"robot {self.by} isolated robot {self.robot} for silence at {self.t:.2f} s: "
+                f"it is {self.hops} hops away over the team's links at the end, so its "
+                f"heartbeats arrive about {self.hops} x {self.per_hop_s:.2f} s = "
+                f"{self.stale_s:.2f} s old, against [detection] silence_s = "
+                f"{self.silence_s:g} s; set silence_s above that")
+
+
+def silence_hints(sc: Scenario, false_alarms: list[dict[str, Any]],
+                  graph: dict[str, Any]) -> list[SilenceHint]:
     """Why a healthy robot was isolated for silence, when the network explains it: the
     heartbeats that say a member is alive are relayed hop by hop, so over h hops of delay d
     they are about h (d + jitter + dt) old; when that reaches ``silence_s``, a live member
@@ -341,13 +374,9 @@ def _silence_hints(sc: Scenario, false_alarms: list[dict[str, Any]],
             hops += 1
         if d["robot"] not in seen:
             continue
-        stale = hops * (per_hop + sc.dt)
-        if stale >= silence:
-            hints.append(
-                f"robot {d['by']} isolated robot {d['robot']} for silence at {d['t']:.2f} s: "
-                f"it is {hops} hops away over the team's links at the end, so its heartbeats "
-                f"arrive about {hops} x {per_hop + sc.dt:.2f} s = {stale:.2f} s old, against "
-                f"[detection] silence_s = {silence:g} s; set silence_s above that")
+        hint = SilenceHint(d["by"], d["robot"], d["t"], hops, per_hop + sc.dt, silence)
+        if hint.stale_s >= silence:
+            hints.append(hint)
     return hints
 
 
