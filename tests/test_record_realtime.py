@@ -20,6 +20,7 @@ from fdir.cli.record.recording import read_mcap
 from fdir.cli.record.replay import replay
 from mcap.reader import make_reader
 
+from tests._realtime import assert_clean_but_for_lateness
 from tests._short import short_experiment
 
 pytestmark = pytest.mark.multiprocess
@@ -43,8 +44,10 @@ def realtime_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[s
          "--net", "delay=50ms,loss=10%", "--record", str(mcap), "--json"],
         capture_output=True, text=True, timeout=150, check=False,
     )
-    assert r.returncode == 0, r.stderr
-    return mcap, json.loads(r.stdout)
+    printed = json.loads(r.stdout)
+    # Exit 0; or 4 when the machine did not keep up and that is the run's only problem.
+    assert_clean_but_for_lateness(printed, r.returncode)
+    return mcap, printed
 
 
 @pytest.mark.timeout(200)

@@ -33,10 +33,10 @@ from fdir.cli.procs.runspec import ForcedIsolation, Mode
 from fdir.cli.scenario.model import Scenario, load_scenario, packaged_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.study.calibrate import resolve_thresholds
-from fdir.cli.study.summary import EXIT_CLEAN, EXIT_NOT_CLEAN, summarise
+from fdir.cli.study.summary import EXIT_NOT_CLEAN, summarise
 from fdir.netem.zconfig import free_port
 
-from tests._realtime import assert_says_it_did_not_keep_up
+from tests._realtime import assert_clean_but_for_lateness, assert_says_it_did_not_keep_up
 
 pytestmark = pytest.mark.multiprocess
 
@@ -91,7 +91,7 @@ def test_two_sequential_stops_leave_a_team_of_three_in_formation(tmp_path: Path)
             assert lat["by"] == 3 and lat["resized_by"] == 3, lat
         assert not s["false_alarms"] and not s["missed"] and not s["wrong_exclusions"], s
         assert s["excluded_told"] == [4, 5], s["notes"]
-        assert s["outcome"] == "clean" and s["exit_code"] == EXIT_CLEAN, s["problems"]
+        assert_clean_but_for_lateness(s)
         assert s["thresholds_after_resize"] == {
             "rule": "carry", "depth": 0, "teams_reached": [[5], [4, 5]], "own_thresholds": [],
             "carried_over": [[5], [4, 5]]}
@@ -123,7 +123,7 @@ def test_star_hub_then_leaf_with_healing(tmp_path: Path) -> None:
         assert healed == {2, 3, 4, 5, 6}, s["notes"]
         assert not s["false_alarms"] and not s["wrong_exclusions"] and not s["cut_off"], s
         assert s["graph"]["connected"] and len(s["graph"]["edges"]) == 6, s["graph"]
-        assert s["outcome"] == "clean" and s["exit_code"] == EXIT_CLEAN, s["problems"]
+        assert_clean_but_for_lateness(s)
         formation = task_errors(sc, res, window=2.0)[1]
         assert formation < FORMATION_M, formation
 

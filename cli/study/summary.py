@@ -60,8 +60,9 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
          "why": _UNDETECTABLE_WHY.get(f.kind.value, "the scheme cannot see this fault")}
         for f in started_faults if fault_expect(sc, f) == "undetectable"
     ]
+    lateness = _lateness(sc, res)
     problems = _problems(sc, res, faulty, healthy, finals, graph, false_alarms, missed, wrong,
-                         excluded_told, undetectable)
+                         excluded_told, undetectable) + _not_kept_up(sc, lateness)
     agree = len(sets) <= 1
     code = (EXIT_DISAGREE if not graph["members_agree_within_components"] else
             EXIT_NOT_CLEAN if problems else EXIT_CLEAN)
@@ -118,7 +119,7 @@ def summarise(sc: Scenario, res: RunResult, mode: str = "inprocess") -> dict[str
         },
         "phi_hat_rms": _phi_rms(sc, res),
         "links": res.link_counters,
-        **_lateness(sc, res),
+        **lateness,
         "wall_s": round(res.wall_s, 4),
         "rtf": round(sc.duration / res.wall_s, 2) if res.wall_s > 0 else None,
     }
@@ -483,6 +484,21 @@ def _lateness(sc: Scenario, res: RunResult) -> dict[str, Any]:
         # Ticks later than a step: the robots acted on stale data, the loop's delay grew.
         "kept_up": worst_p99 <= sc.dt,
     }
+
+
+#: How the problem of a realtime run whose ticks ran late begins (tests/_realtime.py looks
+#: for it: the one problem a loaded machine alone explains).
+NOT_KEPT_UP = "the machine did not keep up"
+
+
+def _not_kept_up(sc: Scenario, lateness: dict[str, Any]) -> list[str]:
+    """A realtime run whose worst robot's p99 tick lateness exceeds one step acted on stale
+    data: a problem (exit 4 at least), whatever its decisions were."""
+    if lateness.get("kept_up", True):
+        return []
+    worst = max(v["p99"] for v in lateness["lateness_ms"].values())
+    return [f"{NOT_KEPT_UP}: realtime tick lateness p99 {worst:.1f} ms > one step "
+            f"({1e3 * sc.dt:g} ms); try a lower --speed or --mode lockstep"]
 
 
 def render(summary: dict[str, Any]) -> str:
