@@ -53,10 +53,11 @@ from fdir.cli.engine.inprocess import InProcessRun, Recorder
 from fdir.cli.scenario.model import Scenario, load_scenario, packaged_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.study.calibrate import resolve_thresholds
-from fdir.cli.study.sweep import Grid, Settings, sweep
+from fdir.cli.study.sweep import Cell, Grid, Settings, cell_scenario, sweep
 
 ROOT = Path(__file__).resolve().parents[1]
 NETS = {"ideal": (0.0, 0.0), "100 ms + 20 %": (100.0, 20.0)}
+NET_CELLS = {"": Cell(0.0, 0.0), "delay=100ms,loss=20%": Cell(100.0, 20.0)}
 
 
 @dataclass(frozen=True)
@@ -132,7 +133,8 @@ def succeeded(row: dict[str, Any], expect: str) -> bool:
 def cmd_cases(args: argparse.Namespace) -> None:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    pick = [c for c in (RAMPS if args.ramps else CASES) if not args.only or args.only in c.name]
+    pick = [c for c in (RAMPS if args.ramps else CASES)
+            if args.only in c.name and args.rows in c.f]
     results: list[dict[str, Any]] = []
     t0 = time.perf_counter()
     load0 = os.getloadavg()
@@ -190,7 +192,8 @@ def coupling_run(topo: str, robots: int, heal: bool, net: str, k: int,
     sc = load_scenario(packaged_scenario("paper_experiment"))
     sc = apply_overrides(sc, clear_faults=True, duration=120.0, resize="agreement",
                          robots=robots, topology=TopologyKind(topo), heal=heal,
-                         faults=[f"{k}:stop@{t0:g}"], net=[net] if net else [])
+                         faults=[f"{k}:stop@{t0:g}"])
+    sc = cell_scenario(sc, NET_CELLS[net])  # as the sweep's cells: their calibrations serve
     th = resolve_thresholds(sc)
     peak = dict.fromkeys(("before", "other", "own", "faulty"), 0.0)
 
@@ -251,7 +254,7 @@ def cmd_figure(args: argparse.Namespace) -> None:
     import matplotlib.pyplot as plt
 
     case = CASES[0]
-    sc = apply_overrides(case.scenario(), net=["delay=100ms,loss=20%"])
+    sc = cell_scenario(case.scenario(), Cell(100.0, 20.0))
     th = resolve_thresholds(sc)
     who = 3
     ts: list[float] = []
@@ -328,6 +331,8 @@ def main() -> None:
     c.add_argument("--seeds", type=int, default=20)
     c.add_argument("--jobs", type=int, default=None)
     c.add_argument("--only", default="", help="only the cases whose name holds this")
+    c.add_argument("--rows", default="",
+                   help="only the rows whose faulty-robot column holds this ('case', 'f =')")
     c.add_argument("--ramps", action="store_true",
                    help="the ramps of several rates instead of the five cases")
     c.add_argument("--out", default="/tmp/bench-multifault")
