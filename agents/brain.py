@@ -789,9 +789,10 @@ class Brain:
         A robot l is *agreed* here when this robot has evidence of its own (its isolation,
         or an ambiguous detection naming l) and every member it still hears of has isolated
         l; or, Delta_{d,max} after this robot's own isolation of l, when a strict majority
-        of them has (otherwise l stays, "unconfirmed"). An isolation is *waiting* while this
-        robot has evidence of it that the team has not confirmed yet, or while a teammate
-        it holds healthy has isolated l and it has no evidence of its own, for at most
+        of them has (otherwise l stays, "unconfirmed", until every one of them has). An
+        isolation is *waiting* while this robot has evidence of it that the team has not
+        confirmed yet, or while a teammate it holds healthy has isolated l and it has no
+        evidence of its own, for at most
         Delta_{d,max} from when it learnt of it (the paper's bound on the spread of
         detection times). The agreed robots are dropped in one resize when nothing is
         waiting: faults seen while the team confirms the first are removed with it, not in
@@ -804,7 +805,14 @@ class Brain:
         agreed: list[int] = []
         waiting = False
         for l in sorted(faulty | set(self.suspects) | set(self.known)):
-            if l == self.id or l not in index or l in self._pending or l in self.unconfirmed:
+            if l == self.id or l not in index or l in self._pending:
+                continue
+            if l in self.unconfirmed:
+                # Kept for want of a majority at Delta_{d,max}; dropped once every member
+                # heard of has isolated it too (teammates that resized before the verdicts
+                # reached them, and saw l late): else it stays here and goes elsewhere.
+                if l in mine and self._needed(l, t) <= self.known.get(l, set()):
+                    agreed.append(l)
                 continue
             own = l in mine
             conf = self.known.get(l, set())

@@ -130,6 +130,32 @@ def test_a_mistaken_isolation_does_not_get_a_teammate_dropped(
     assert [(n["by"], n["kind"], n["robots"]) for n in s["notes"]] == [(1, "unconfirmed", [3])]
 
 
+def test_an_unconfirmed_isolation_is_dropped_once_the_team_confirms_it(
+    base: tuple[Scenario, dict[int, Thresholds]],
+) -> None:
+    """Robot 1's isolation of robot 3 (forced at 10 s) finds no majority at 28 s and stays
+    'unconfirmed'; at 29 s robots 2, 4 and 5 isolate robot 3 too (teammates that saw it
+    late: the healed star of 6 losing its hub and a leaf did that, docs/scheme.md 9.4).
+    Robot 1 then drops robot 3 with them, not keep it for good: one member list."""
+    done: set[float] = set()
+
+    def force(t: float, brains: dict[int, Brain]) -> None:
+        if 10.0 not in done and t >= 10.0:
+            done.add(10.0)
+            brains[1].force_isolation(3, t)
+        if 29.0 not in done and t >= 29.0:
+            done.add(29.0)
+            for i in (2, 4, 5):
+                brains[i].force_isolation(3, t)
+
+    s, res = _run(base, [], 34.0, recorder=Recorder(force))
+    assert [(n["by"], n["kind"], n["robots"]) for n in s["notes"]
+            if n["kind"] == "unconfirmed"] == [(1, "unconfirmed", [3])]
+    assert {(r.by, r.removed) for r in res.resizes} >= {(i, 3) for i in (1, 2, 4, 5)}
+    assert {i: s["final_members"][str(i)] for i in (1, 2, 4, 5)} == {
+        i: [1, 2, 4, 5] for i in (1, 2, 4, 5)}
+
+
 class _Hangs(TransportExchange):
     """Robot 3's process hangs at 10 s: it publishes nothing from then on."""
 
