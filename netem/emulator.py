@@ -12,6 +12,13 @@ Per link it counts (see :class:`LinkStats`) what the sender sent (from its seque
 what arrived at the emulator, what the emulation did with it, and separately the sequence
 gaps: messages the transport itself lost, which are never counted as emulated drops.
 
+Each link is a :class:`~fdir.netem.links.LinkModel` (the seam): a
+:class:`~fdir.netem.links.NetemLink`, or with a ``[network.radio]`` a
+:class:`~fdir.netem.radio.RadioLink`, which asks the radio, as each copy leaves the link,
+whether it is received at the robots' current true positions (``radio.positions``, handed to
+the emulator by the process, from the plant; never seen by a brain). Radio losses count in
+``dropped`` (and ``dropped_radio``).
+
 Lockstep: the receiver of step ``k`` waits until :meth:`EmulatedTransport.has_step` says every
 neighbour's raw step-``k`` message has arrived (whatever the emulation then does to it), then
 runs its clock to ``t_k``; with ``clock="stamp"`` the delivery time depends only on
@@ -32,7 +39,8 @@ from fdir.netem import keys
 from fdir.netem.clock import Clock, quantise
 from fdir.netem.config import NetworkConfig
 from fdir.netem.errors import NetSpecError, TransportClosedError
-from fdir.netem.links import LinkModel, LinkSettings, link_rng
+from fdir.netem.links import LinkModel, LinkSettings, NetemLink, link_rng
+from fdir.netem.radio import RadioChannel, RadioLink, radio_rng
 from fdir.netem.transport import (
     Callback,
     LivelinessCallback,
@@ -60,7 +68,8 @@ class LinkStats(BaseModel):
 
     ``sent``: from the sender's sequence numbers (highest seen - first seen + 1);
     ``arrived``: reached the emulator; ``seq_gaps``: sent but never arrived (the transport's
-    own losses); ``dropped``: dropped by emulation (``dropped_down`` of them: link down);
+    own losses); ``dropped``: dropped by emulation (``dropped_down`` of them: link down;
+    ``dropped_radio``: lost by the radio as they left the link);
     ``tail_drops``: copies dropped because the link already held its ``limit`` of messages
     (a full queue, netem's tail drop; not in ``dropped``);
     ``duplicated``/``reordered``: emulation decisions; ``out_of_order``: delivered after a
@@ -75,6 +84,7 @@ class LinkStats(BaseModel):
     delivered: int = 0
     dropped: int = 0
     dropped_down: int = 0
+    dropped_radio: int = 0
     tail_drops: int = 0
     duplicated: int = 0
     reordered: int = 0
@@ -90,6 +100,20 @@ STATUS_LINK_FIELDS: tuple[str, ...] = ("sent", "delivered", "dropped", "tail_dro
                                        "duplicated", "reordered")
 
 
+def message_totals(counters: Mapping[str, Mapping[str, int]]) -> dict[str, float]:
+    """The team's messages over every link, from per-link counters (:class:`LinkStats`
+    fields): sent, delivered, lost (dropped by the emulation, the radio's included, plus the
+    copies a full queue dropped and the transport's own sequence gaps), lost_radio, and lost
+    as a percentage of sent."""
+    sent = sum(int(c.get("sent", 0)) for c in counters.values())
+    delivered = sum(int(c.get("delivered", 0)) for c in counters.values())
+    lost = sum(int(c.get("dropped", 0)) + int(c.get("tail_drops", 0)) + int(c.get("seq_gaps", 0))
+               for c in counters.values())
+    radio = sum(int(c.get("dropped_radio", 0)) for c in counters.values())
+    return {"sent": sent, "delivered": delivered, "lost": lost, "lost_radio": radio,
+            "loss_pct": round(100.0 * lost / sent, 3) if sent else 0.0}
+
+
 @dataclass(slots=True)
 class _Link:
     src: int
@@ -102,6 +126,7 @@ class _Link:
     delivered: int = 0
     dropped: int = 0
     dropped_down: int = 0
+    dropped_radio: int = 0
     tail_drops: int = 0
     duplicated: int = 0
     reordered: int = 0
@@ -115,8 +140,8 @@ class _Link:
         """:meth:`stats` as a plain tuple, in :class:`LinkStats`' field order."""
         sent = 0 if self.first_seq is None else self.max_seq - self.first_seq + 1
         return (sent, self.arrived, self.delivered, self.dropped, self.dropped_down,
-                self.tail_drops, self.duplicated, self.reordered, self.out_of_order,
-                max(0, sent - self.arrived), self.in_flight)
+                self.dropped_radio, self.tail_drops, self.duplicated, self.reordered,
+                self.out_of_order, max(0, sent - self.arrived), self.in_flight)
 
     def stats(self) -> LinkStats:
         return LinkStats(**self.stats_dict())
@@ -158,7 +183,10 @@ class EmulatedTransport(TransportBase):
     after the computed time. ``seed``: with (src, dst), the seed of each link's generator.
     ``listen_commands``: apply NetCommands arriving on ``fdir/<team>/net/cmd``.
     ``poll`` (with ``sources``): the sources' y_hat wait in mailboxes until :meth:`pump`
-    (no callback per arrival; a realtime robot pumps once per tick).
+    (no callback per arrival; a realtime robot pumps once per tick). ``radio``: the radio
+    channel the links go through (several emulators of one process may share one); by
+    default one of its own when ``config.radio`` is set (its ``positions`` are then fed by
+    the owner, see :attr:`radio`).
     """
 
     _closed = "this emulated transport is closed"
@@ -178,6 +206,7 @@ class EmulatedTransport(TransportBase):
         size_of: Callable[[Message], int] | None = None,
         sources: Iterable[int] | None = None,
         poll: bool = False,
+        radio: RadioChannel | None = None,
     ) -> None:
         if quantum is not None and not quantum > 0:
             raise ValueError(f"quantum = {quantum!r}: must be > 0")
@@ -187,6 +216,9 @@ class EmulatedTransport(TransportBase):
         self._scheduler = scheduler
         self._config = config or NetworkConfig()
         self._seed = seed
+        if radio is None and self._config.radio is not None:
+            radio = RadioChannel(self._config.radio, seed, dt=quantum)
+        self.radio = radio
         self._quantum = quantum
         self._use_stamp = clock == "stamp"
         self._size_of = size_of or (lambda m: len(encode(m)))
@@ -358,10 +390,13 @@ class EmulatedTransport(TransportBase):
     def _link(self, src: int) -> _Link:
         link = self._links.get(src)
         if link is None:
-            settings = self._config.settings_for(src, self.robot)
-            link = _Link(src, self.robot, LinkModel(settings, link_rng(self._seed, src,
-                                                                       self.robot),
-                                                    self._quantum), ideal=settings.is_ideal)
+            dst = self.robot
+            netem = NetemLink(self._config.settings_for(src, dst), link_rng(self._seed, src, dst),
+                              self._quantum)
+            model: LinkModel = netem
+            if self.radio is not None:
+                model = RadioLink(netem, self.radio, src, dst, radio_rng(self._seed, src, dst))
+            link = _Link(src, dst, model, ideal=model.is_ideal)
             self._links[src] = link
         return link
 
@@ -403,7 +438,7 @@ class EmulatedTransport(TransportBase):
                 # runs stay reproducible), one delivery at the stamp's step.
                 when = msg.stamp if self._quantum is None else quantise(msg.stamp, self._quantum)
                 link.in_flight += 1
-                self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True),
+                self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True, when),
                                         (src,))
             elif ideal:
                 # Delivered now, from here (_deliver's bookkeeping, under the same lock).
@@ -444,18 +479,26 @@ class EmulatedTransport(TransportBase):
                     deliver_now += 1
                 else:
                     link.in_flight += 1
-                    self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True),
+                    self._scheduler.call_at(when, partial(self._deliver, link, key, msg, True, when),
                                             (src,))
         for _ in range(deliver_now):
             self._deliver(link, key, msg, False)
         for fn in self._listeners:
             fn(src, msg)
 
-    def _deliver(self, link: _Link, key: str, msg: Message, scheduled: bool) -> None:
+    def _deliver(self, link: _Link, key: str, msg: Message, scheduled: bool,
+                 when: float | None = None) -> None:
+        """A copy leaves the link: at ``when``, the time it was scheduled for (its clock
+        may run it later: a lockstep robot runs late arrivals at its next step), else now."""
         if self._state is not TransportState.OPEN:
             return
         with self._lock:
             link.in_flight -= scheduled
+            if link.model.exit_stage and not link.model.arrives(
+                    self._scheduler.now() if when is None else when):
+                link.dropped += 1
+                link.dropped_radio += 1
+                return
             link.delivered += 1
             if msg.seq < link.max_delivered_seq:
                 link.out_of_order += 1
@@ -500,7 +543,7 @@ class EmulatedTransport(TransportBase):
             self._config = config
             for link in self._links.values():
                 link.model.settings = config.settings_for(link.src, link.dst)
-                link.ideal = link.model.settings.is_ideal
+                link.ideal = link.model.is_ideal
 
     def _on_command(self, _key: str, msg: Message) -> None:
         if not isinstance(msg, NetCommand):
@@ -530,6 +573,18 @@ class EmulatedTransport(TransportBase):
 
     def settings_for(self, src: int) -> LinkSettings:
         return self._config.settings_for(src, self.robot)
+
+    def link_states(self) -> dict[str, dict[str, float]]:
+        """What each link that has seen traffic is like now, ``"j>i"`` -> its model's
+        state (the radio: ``distance`` in m, ``loss`` the PER at the current positions)."""
+        with self._lock:
+            links = list(self._links.values())
+        out = {}
+        for k in links:
+            st = k.model.state()
+            if st:
+                out[f"{k.src}>{k.dst}"] = st
+        return out
 
     def arrived_step(self, src: int) -> int:
         """The highest step of a raw y_hat from ``src`` that reached the emulator (-1: none)."""

@@ -330,12 +330,12 @@ def test_a_ramp_is_compensated_or_isolated_by_all_as_its_expect_says(
     local test catches it before any residual can (the threshold floor), so nobody isolates
     it. Faster, its steady tracking error G rate is what the residuals see: every healthy
     robot isolates it. Never half-isolated."""
-    from fdir.cli.scenario.build import fault_expect, ramp_rate_limit, thresholds_from_table
+    from fdir.cli.scenario.build import ramp_rate_limit, thresholds_from_table
 
     sc = apply_overrides(load_scenario(SCENARIOS / "team.toml"), clear_faults=True,
                          faults=[f"2:ramp@8:rate={rate},0"], duration=40.0)
     assert ramp_rate_limit(sc) == pytest.approx(0.845, abs=0.001)
-    assert fault_expect(sc, sc.faults[0]) == expect
+    assert sc.expect(sc.faults[0]) == expect
     th = thresholds_from_table(sc, sc.topology(), sc.thresholds.values)  # type: ignore[union-attr, arg-type]
     s = summarise(sc, run_inprocess(sc, th))
     assert s["faults"][0]["expect"] == expect

@@ -503,9 +503,11 @@ def _now(transport: ZenohTransport, team: str, dt: float, timeout: float = 3.0) 
 def inject(
     robot: Annotated[int, typer.Argument(help="robot id (1..N)", min=1)],
     kind: Annotated[str | None, typer.Argument(
-        help="bias, onset, ramp, stop, stuck, gain, intermittent, sensor_bias")] = None,
+        help="bias, onset, ramp, stop, stuck, gain, intermittent, sensor_bias; on a unicycle "
+             "plant also wheel_stop, wheel_gain, wheel_bias (wheel=left|right)")] = None,
     params: Annotated[list[str] | None, typer.Argument(
-        help="the kind's parameters as key=value, e.g. value=0.1,0 (also until=, for=)")
+        help="the kind's parameters as key=value, e.g. value=0.1,0 or wheel=left gain=0.5 "
+             "(also until=, for=)")
     ] = None,
     at: Annotated[float | None, typer.Option("--at", min=0,
                                              help="simulated start time (default: now)")
@@ -738,6 +740,8 @@ def _settings_table(net: NetworkConfig) -> Table:
         # Only what differs from the default (a spec read back from JSON names every field).
         t.add_row(o.link, _settings_text({k: v for k, v in o.changes.items()
                                           if v != base.get(k)}))
+    if net.radio is not None:  # under every link: losses that follow the distance
+        t.add_row("radio", _settings_text(net.radio.model_dump()))
     return t
 
 
@@ -798,6 +802,7 @@ def net(
             if json_out:
                 sys.stdout.write(json.dumps({
                     "team": team, "links": snap.link_counters(),
+                    "radio": snap.link_states(),  # distance (m), loss now, per link
                     "settings": config.model_dump(mode="json"),
                     "fields": list(LINK_FIELDS)}) + "\n")
             else:

@@ -36,7 +36,7 @@ KINDS: dict[int, tuple[str, tuple[str, ...]]] = {
     1: ("YHat", ("step", "members", "y_hat", "verdicts", "heard", "links")),
     2: ("Measurement", ("step", "robot", "x_m")),
     3: ("Input", ("step", "u")),
-    4: ("Truth", ("step", "ids", "x", "phi")),
+    4: ("Truth", ("step", "ids", "x", "phi", "heading")),
     5: ("FaultCommand", ("action", "robot", "fault")),
     6: ("FaultAck", ("ok", "message")),
     7: ("NetCommand", ("changes", "links", "replace")),
@@ -57,7 +57,8 @@ KINDS: dict[int, tuple[str, tuple[str, ...]]] = {
 ARRAYS = frozenset({"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"})
 #: Fields appended to a kind since its first form, in groups, oldest first: a sender from
 #: before a group leaves it (and the later ones) out; read them as empty.
-APPENDED: dict[int, tuple[tuple[str, ...], ...]] = {1: (("verdicts", "heard", "links"),)}
+APPENDED: dict[int, tuple[tuple[str, ...], ...]] = {1: (("verdicts", "heard", "links"),),
+                                                  4: (("heading",),)}
 
 
 def array(value: Sequence[Any]) -> list[Any]:
