@@ -98,10 +98,13 @@ class Snapshot:
 
         From the robots: each Status carries whom its robot cannot reach (``unreachable``,
         the members in another component of its graph); each robot's members less those,
-        merged over the robots that reach each other."""
+        merged over the robots that reach each other. A robot no other robot holds as a
+        member (excluded: parked, its own member list stale) is in no component."""
         reported = {i: rv.status for i, rv in self.robots.items() if rv.status is not None}
         if not any(s.unreachable for s in reported.values()):
             return []
+        reported = {i: s for i, s in reported.items()
+                    if any(i in o.members for j, o in reported.items() if j != i)}
         reach = {i: set(s.members) - set(s.unreachable) for i, s in reported.items()}
         comps: list[set[int]] = []
         for i in sorted(reach):
