@@ -150,8 +150,11 @@ def cmd_cases(args: argparse.Namespace) -> None:
             ok = [succeeded(r, case.expect) for r in res.rows]
             fails = [(r["seed"], r["exit_code"], r["problems"]) for r, good in
                      zip(res.rows, ok, strict=True) if not good]
-            row[label] = {"ok": sum(ok), "runs": len(ok), "fails": fails[:5]}
-            print(f"{case.name:20s} {case.f:16s} {label:14s} {sum(ok)}/{len(ok)}"
+            # A run that raised has no row: it counts against the case, named.
+            fails += [(None, None, [f"run failed: {f}"]) for f in res.failed]
+            runs = len(ok) + len(res.failed)
+            row[label] = {"ok": sum(ok), "runs": runs, "fails": fails[:5]}
+            print(f"{case.name:20s} {case.f:16s} {label:14s} {sum(ok)}/{runs}"
                   f"  (load {' '.join(f'{v:.1f}' for v in os.getloadavg())})", flush=True)
         results.append(row)
     table = _table(results)
