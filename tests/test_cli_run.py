@@ -97,8 +97,10 @@ def test_a_shorter_run_keeps_the_scenarios_thresholds(experiment_json: dict[str,
     """`--duration 80` of the 160 s experiment: the same calibration (no new one, the same
     cache entry), so the same isolations at the same times, up to the run's end."""
     res = runner.invoke(app, ["run", EXPERIMENT, "--duration", "80", "--json"])
-    # 3: the paper's resize of robots 1 and 4 (81.01 s) falls after the end.
-    assert res.exit_code == 3, res.stderr
+    # 4: the paper's resize (robots 2 and 3 at 80.93 s since the threshold floor of
+    # docs/scheme.md 9.3, 79.44 s before it; robots 1 and 4 at 81.01 s) falls after the
+    # end: nobody has dropped robot 5 yet, so the members agree and the run is not clean.
+    assert res.exit_code == 4, res.stderr
     assert "calibrating" not in res.stderr
     short = one_json(res.stdout)
     assert short["duration_s"] == 80.0 and short["calibration_s"] == 0.0
