@@ -19,11 +19,7 @@ LIMIT = 120
 
 #: ``module:qualified name`` -> who is splitting it (issues 18, 22). Remove an entry when its
 #: split lands.
-KNOWN: dict[str, str] = {
-    "fdir.agents.brain:Brain.__init__": "multifault",
-    "fdir.cli.study.summary:summarise": "multifault",
-    "fdir.cli.study.sweep:sweep": "multifault",
-}
+KNOWN: dict[str, str] = {}
 
 
 def functions(root: Path, folders: dict[str, str] = FOLDERS

@@ -96,17 +96,16 @@ class Snapshot:
         """The components of the team's graph when it is cut (empty when it is whole, or
         when nothing says it is cut).
 
-        From the robots when their Status carries whom they cannot reach (``unreachable``:
-        each robot's members less those, merged over the robots that reach each other);
-        from a Status without that field, from the topology (:func:`_topology_components`)."""
-        if "unreachable" not in Status.model_fields:
-            parts = _topology_components(self)
-            return parts if len(parts) > 1 else []
+        From the robots: each Status carries whom its robot cannot reach (``unreachable``,
+        the members in another component of its graph); each robot's members less those,
+        merged over the robots that reach each other. A robot no other robot holds as a
+        member (excluded: parked, its own member list stale) is in no component."""
         reported = {i: rv.status for i, rv in self.robots.items() if rv.status is not None}
-        if not any(getattr(s, "unreachable", ()) for s in reported.values()):
+        if not any(s.unreachable for s in reported.values()):
             return []
-        reach = {i: set(s.members) - set(getattr(s, "unreachable", ()))
-                 for i, s in reported.items()}
+        reported = {i: s for i, s in reported.items()
+                    if any(i in o.members for j, o in reported.items() if j != i)}
+        reach = {i: set(s.members) - set(s.unreachable) for i, s in reported.items()}
         comps: list[set[int]] = []
         for i in sorted(reach):
             group = {i} | {j for j in reach[i] if j in reach}
@@ -126,6 +125,7 @@ class Snapshot:
                 "position": list(rv.position) if rv.position is not None else None,
                 "members": list(s.members) if s else None,
                 "isolated": list(s.isolated) if s else None,
+                "unreachable": list(s.unreachable) if s else None,
                 "ratio": ({str(m): round(float(r), 4) for m, r in zip(s.members, s.ratio,
                                                                       strict=True)}
                           if s else None),
@@ -392,45 +392,6 @@ def dropped_by_most(snap: Snapshot) -> set[int]:
         if others and 2 * sum(k not in m for m in others) > len(others):
             out.add(k)
     return out
-
-
-def _topology_components(snap: Snapshot) -> list[tuple[int, ...]]:
-    """The connected components of the robots still in the team, when the robots do not
-    say whom they cannot reach (their Status has no ``unreachable``): a robot is out when
-    more than half of the other robots that report dropped it from their members; the graph
-    is the topology's edges among the robots left plus, with healing, the edges the
-    neighbours of each robot that is out made to each other (as each brain heals). Empty
-    without the topology."""
-    if not snap.edges:
-        return []
-    ids = sorted(snap.robots)
-    out = sorted(dropped_by_most(snap))
-    adj: dict[int, set[int]] = {i: set() for i in ids}
-    for a, b in snap.edges:
-        if a in adj and b in adj:
-            adj[a].add(b)
-            adj[b].add(a)
-    for k in out:
-        nbrs = adj.pop(k, set())
-        for j in nbrs:
-            adj[j].discard(k)
-            if snap.heal:
-                adj[j] |= nbrs - {j}
-    seen: set[int] = set()
-    parts: list[tuple[int, ...]] = []
-    for start in sorted(adj):
-        if start in seen:
-            continue
-        stack, part = [start], []
-        seen.add(start)
-        while stack:
-            i = stack.pop()
-            part.append(i)
-            for j in adj[i] - seen:
-                seen.add(j)
-                stack.append(j)
-        parts.append(tuple(sorted(part)))
-    return parts
 
 
 def members_text(members: Sequence[int], team: Sequence[int]) -> str:
