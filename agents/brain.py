@@ -17,12 +17,23 @@ Equations (the paper's numbering, as docs/scheme.md states them):
        low-pass of time constant ``phi_filter_tau`` (the noise pitfall of docs/scheme.md §5)
 - (22)/(23) r = the innovation of (6); r_k its block k
 - (28) mu_k = (2 d_i + delta_ik) ||y~*_k(0)|| e^{-lambda t} + c_ik (c_ik analytic or calibrated)
-- (24) isolate l when ||r_l|| > mu_l while ||r_k|| <= mu_k for every other k, held for
-       ``persistence_s`` (the persistence rule), after ``warmup_s``
+- (24') isolate every k with ||r_k|| > mu_k held for ``persistence_s`` (the persistence
+       rule), after ``warmup_s``, block by block: the paper's (24) also asks every other
+       residual to be under its threshold, which can only see one fault at a time
+       (docs/scheme.md §9.2; with one residual over at a time they are the same)
 - IV.D exclusion: drop block l and re-plan from t_d + Delta_{d,max} ('paper'), at t_d
        ('immediate'), or ('agreement') once this robot has isolated l and knows that every
-       other member it can still hear of has isolated l too; neighbours' blocks are aligned
-       by the member ids each estimate carries.
+       other member it can still hear of has isolated l too, together with every other
+       robot so agreed, once no isolation is waiting (agreement on sets, one resize: 9.4);
+       neighbours' blocks are aligned by the member ids each estimate carries.
+
+The decision logic, in one place (a batched path must reproduce it): the residual test
+(24'), :meth:`Brain._over` (which members are over their thresholds at this step) then
+:meth:`Brain._count` (streaks and isolations, on those hits alone); the links and silence
+rules :meth:`Brain._check_links`, :meth:`Brain._check_silence` and
+:meth:`Brain._judge_silence`; the team's decision :meth:`Brain._agree`; and the resize
+:meth:`Brain._drop` with healing (:meth:`Brain._heal`) and the components
+(:meth:`Brain._update_components`). They run in that order in :meth:`Brain.step`.
 
 What the paper does not model, closed here (docs/scheme.md §7, "the gaps of the paper"):
 
@@ -37,20 +48,32 @@ What the paper does not model, closed here (docs/scheme.md §7, "the gaps of the
   that every other member confirmed is then a communication fault (cause "silence", not
   "agreement") when every one of them isolated l for one, so the rule for a robot that
   comes back judges by what the team saw.
-- Ambiguity. Two faults at once put two residuals over their thresholds, which (24) cannot
-  separate: a set that stays over for ``persistence_s`` is reported as ambiguous, and counts
-  as this robot's evidence about each robot in it.
+- Several faults. Each block is its own test (24'); the robots agreed on are dropped in one
+  resize (:meth:`Brain._agree`). While the team's verdicts name other members too (a set
+  being dropped), an excluded robot, whose radio and computer may work, keeps relaying:
+  its observer keeps running and it passes on the verdicts and heartbeats it hears
+  (:meth:`Brain._relay`, :meth:`Brain._relay_step`), so the teammates that still hold it
+  keep a live neighbour. With one fault it parks frozen, as before.
+- Links down. A neighbour heard of through others but not directly for ``silence_s``: the
+  link is down (:meth:`Brain._check_links`); the estimates' ``links`` then leave it out, so
+  the neighbours know too, and the components follow.
+- The graph. With ``graph`` (the team's communication graph as configured), each robot
+  holds it with the edges healing made and its excluded set; members outside its
+  component among its members are unreachable (a cut): kept as members (their slots
+  stay), not waited for, not isolated for silence; it notes the cut ("cut", naming them).
 - Silence. Each estimate carries heartbeats (the newest time its sender has heard of each
   member, directly or through its own neighbours). A member not heard of for
-  ``silence_s`` is isolated as a communication fault when this robot is its neighbour or
-  it is the only silent member; several silent non-neighbours are ambiguous (they may be
-  cut off behind the silent one).
+  ``silence_s`` is isolated as a communication fault when a robot that would relay its
+  heartbeats is heard (with the graph: it is next to this robot, or next to a member heard
+  of through heard members held healthy; without it: it is a neighbour, or the only silent
+  member); otherwise it is suspected (ambiguous: it may be cut off behind silent robots),
+  which counts as this robot's evidence about it.
 - Exclusion of oneself. A robot that learns it was excluded (every other member confirmed
   it, or every neighbour's estimate has dropped its block) stops acting on the formation,
   parks (u = 0) and reports it.
-- Healing. With ``heal``, the neighbours of a dropped robot connect to each other (each
-  estimate carries its sender's neighbour list); a robot left with no neighbour reports
-  that the graph is cut, and parks.
+- Healing. With ``heal``, the members next to each cluster of dropped robots connect to
+  each other (from the graph, and the neighbour list each estimate carries); a robot left
+  with no neighbour reports that the graph is cut, and parks.
 - Rejoining (the inverse of the resize). A robot excluded for a communication fault that is
   back, once the caller has agreed it with the team (the scenario's rule), re-initialises
   (:meth:`Brain.rejoin`): every block from its neighbours' estimates, aligned by id, its own
@@ -69,7 +92,7 @@ What the paper does not model, closed here (docs/scheme.md §7, "the gaps of the
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
@@ -125,7 +148,7 @@ class EstimateLike(Protocol):
     def links(self) -> tuple[int, ...]: ...
 
 
-#: Why a robot isolated another: its residual (24); an ambiguous detection confirmed by
+#: Why a robot isolated another: its residual (24'); an ambiguous detection confirmed by
 #: every other member ("agreement"; "silence" when each of them isolated it for a
 #: communication fault); silence past ``silence_s``; its liveliness token gone.
 Cause = Literal["residual", "agreement", "silence", "liveliness"]
@@ -151,10 +174,12 @@ NoteKind = Literal["ambiguous", "unconfirmed", "excluded", "cut", "healed", "rej
 class Note:
     """Something robot ``by`` found at ``t`` that is not an isolation or a resize.
 
-    ``ambiguous``: residuals (or silences) about all of ``robots`` over at once, which (24)
-    cannot separate; ``unconfirmed``: Delta_{d,max} passed without a majority confirming
-    this robot's isolation of ``robots[0]``, which it keeps; ``excluded``: this robot learnt
-    it was excluded (it parks); ``cut``: no neighbour left; ``healed``: new neighbours
+    ``ambiguous``: ``robots`` went silent where nothing tells whether they are faulty or
+    cut off behind other silent robots; ``unconfirmed``: Delta_{d,max} passed without a
+    majority confirming this robot's isolation of ``robots[0]``, which it keeps;
+    ``excluded``: this robot learnt it was excluded (it parks); ``cut``: ``robots`` are
+    members it can no longer reach (another component of the graph; all the others: no
+    neighbour left, it parks); ``healed``: new neighbours
     ``robots`` after a removal; ``rejoined``: ``robots[0]`` is a member again (this robot
     re-initialised, or it inserted that robot's block).
     """
@@ -232,7 +257,33 @@ class Brain:
         prior: FloatArray,
         reference: Reference | None = None,
         heal: bool = False,
+        graph: Mapping[int, Iterable[int]] | None = None,
     ) -> None:
+        """``graph``: the team's communication graph (every member's neighbours), as the
+        team was configured; it is what the thresholds (28) were designed on (lambda is
+        its Laplacian's). Without it the robot knows its own neighbours and what their
+        estimates say of theirs (``links``), and it can tell a cut graph only when it has
+        no neighbour left."""
+        x0, pri = self._checked(robot_id, members, neighbours, path, thresholds, dt,
+                                first_measurement, prior)
+        self.id = robot_id
+        self.gains = gains
+        self.detection = detection
+        self.formation = formation
+        self.path = path
+        self.thresholds = thresholds
+        self.dt = dt
+        self._init_rates(gains, detection, thresholds, dt, path, reference)
+        self._init_estimates(members, x0, pri)
+        self._init_team(members, neighbours, heal, graph)
+        self._set_members(tuple(members))
+
+    def _checked(self, robot_id: int, members: tuple[int, ...], neighbours: tuple[int, ...],
+                 path: CentroidPath, thresholds: Thresholds, dt: float,
+                 first_measurement: FloatArray, prior: FloatArray,
+                 ) -> tuple[FloatArray, FloatArray]:
+        """The constructor's arguments checked; the first measurement and the prior as
+        float vectors (sets ``dim``)."""
         if list(members) != sorted(set(members)):
             raise BrainError(f"members must be sorted distinct ids, got {list(members)}")
         if robot_id not in members:
@@ -254,14 +305,11 @@ class Brain:
         missing = [k for k in members if k not in thresholds.constant]
         if missing:
             raise BrainError(f"robot {robot_id}: no threshold for members {missing}")
+        return x0, pri
 
-        self.id = robot_id
-        self.gains = gains
-        self.detection = detection
-        self.formation = formation
-        self.path = path
-        self.thresholds = thresholds
-        self.dt = dt
+    def _init_rates(self, gains: Gains, detection: Detection, thresholds: Thresholds,
+                    dt: float, path: CentroidPath, reference: Reference | None) -> None:
+        """What the step uses of the gains and rules, precomputed once."""
         self._kodt = gains.k_o * dt
         self._ginv = 1.0 / gains.G
         self._phi_alpha = 1.0 if gains.phi_filter_tau <= 0 else min(1.0, dt / gains.phi_filter_tau)
@@ -271,20 +319,22 @@ class Brain:
         self._persist_steps = max(1, math.ceil(detection.persistence_s / dt - 1e-9))
         self._kc = gains.k_c
         self._dtK = dt * gains.K
-        self.reference = reference if reference is not None else Reference(path, formation, gains.k_c)
+        self.reference = reference if reference is not None else Reference(path, self.formation,
+                                                                           gains.k_c)
         if self.reference.k_c != gains.k_c:
             raise BrainError(f"reference has k_c = {self.reference.k_c}, gains say {gains.k_c}")
         self._lt_sq = detection.local_threshold**2
         self._warmup = detection.warmup_s
         self._decay = thresholds.decay
+        self._agreement = detection.resize == "agreement"
+        self._silence = detection.silence_s
 
-        self.neighbours: tuple[int, ...] = tuple(sorted(neighbours))
-        self._topology_neighbours = self.neighbours
-        self.members: tuple[int, ...] = ()
+    def _init_estimates(self, members: tuple[int, ...], x0: FloatArray, pri: FloatArray) -> None:
+        """The observer (6), the local accommodation (15)-(18) and the residuals, at t = 0."""
         # Observer state (6): ^i y_hat and U_i = int ^i u_hat, one row per member.
         m = len(members)
         y0 = np.tile(pri, (m, 1))
-        y0[members.index(robot_id)] = x0
+        y0[members.index(self.id)] = x0
         self.y_hat: FloatArray = y0
         self.U: FloatArray = np.zeros((m, self.dim))
         # Local fault accommodation (15)-(18).
@@ -295,19 +345,27 @@ class Brain:
         self._phi_raw: FloatArray = np.zeros(self.dim)
         self.phi_hat: FloatArray = np.zeros(self.dim)
         self.t_fault: float | None = None
-        # Isolation (24) and exclusion (IV.D).
+        self.last_residual: FloatArray = np.zeros((m, self.dim))
+
+    def _init_team(self, members: tuple[int, ...], neighbours: tuple[int, ...], heal: bool,
+                   graph: Mapping[int, Iterable[int]] | None) -> None:
+        """Isolation (24'), the decisions on sets, the graph, silence, healing, rejoining."""
+        self.members: tuple[int, ...] = ()
+        self.neighbours: tuple[int, ...] = tuple(sorted(neighbours))
+        self._topology_neighbours = self.neighbours
+        # Isolation (24') and exclusion (IV.D).
         self.isolated: dict[int, float] = {}
         self.cause: dict[int, Cause] = {}
         self._pending: dict[int, float] = {}  # robot -> time its block is dropped
         self._streak: dict[int, int] = {}
-        self._multi: frozenset[int] = frozenset()
-        self._multi_streak = 0
-        self.last_residual: FloatArray = np.zeros((m, self.dim))
+        self._streaking: set[int] = set()
         # Verdicts, ambiguity, silence, healing, own exclusion (module docstring).
         self.heal = heal
         self.known: dict[int, set[int]] = {}  # l -> ids known to have isolated l
         self.known_comm: dict[int, set[int]] = {}  # l -> those of them for a comm fault
         self._verdicts: Verdicts = ()
+        #: l -> when this robot first learnt that a teammate it holds healthy isolated l
+        self.told_of: dict[int, float] = {}
         self.suspects: dict[int, float] = {}  # l -> first ambiguous detection naming l
         self._reported_ambiguous: set[frozenset[int]] = set()
         self.unconfirmed: dict[int, float] = {}
@@ -316,14 +374,31 @@ class Brain:
         self.links: dict[int, tuple[int, ...]] = {}
         self.excluded_at: float | None = None
         self.cut = False
+        # The graph: every member's neighbours as configured, plus the edges healing made.
+        # Members outside this robot's component of it (among its members) are unreachable.
+        self._graph_known = graph is not None
+        self._graph: dict[int, set[int]] = {}
+        for a, nbrs in (graph or {}).items():
+            for b in nbrs:
+                self._graph.setdefault(a, set()).add(b)
+                self._graph.setdefault(b, set()).add(a)
+        for b in self.neighbours:
+            self._graph.setdefault(self.id, set()).add(b)
+            self._graph.setdefault(b, set()).add(self.id)
+        self.unreachable: frozenset[int] = frozenset()
+        # The configured graph (design), whose edges a neighbour's links can report down;
+        # each neighbour's own newest heartbeat as it came directly; the neighbours whose
+        # link to this robot is down (heard of through others, nothing directly).
+        self._design = {a: set(b) for a, b in self._graph.items()}
+        self._direct: dict[int, float] = {}
+        self.links_down: frozenset[int] = frozenset()
+        self._links_changed = False
         # Healing changes d_i: (28) scales with 2 d_i (+ 1 for the own block), so the
         # constants about the others scale with the degree; and no isolation for warmup_s
         # while the new neighbours' estimates are merged in (a consensus transient).
         self._degree0 = max(1, len(neighbours))
         self._scale = 1.0
         self._quiet_until = 0.0
-        self._agreement = detection.resize == "agreement"
-        self._silence = detection.silence_s
         # Rejoining: robot -> time from which it is a member again (its new start), robots
         # expected back, and (this robot, after its own return) until when a neighbour's
         # estimate without its block is taken for one sent before the team took it back.
@@ -337,7 +412,6 @@ class Brain:
         self._ids0 = frozenset(members)
         #: False once a resize left a team without thresholds of its own (carried over).
         self.thresholds_for_team = True
-        self._set_members(tuple(members))
 
     # ----------------------------------------------------------------- bookkeeping
     def _set_members(self, members: tuple[int, ...]) -> None:
@@ -348,17 +422,17 @@ class Brain:
         table = self.thresholds.after.get(removed) if removed else None
         if table is not None and all(k in table for k in members):
             # Calibrated for this very team (healing included): no degree scaling.
-            self._mu_c = np.array([float(table[k]) for k in members])
+            self._mu_c: FloatArray = np.array([float(table[k]) for k in members])
         else:
             self._mu_c = np.array([self.thresholds.constant[k] * (1.0 if k == self.id else
                                                                   self._scale) for k in members])
         self.thresholds_for_team = not removed or table is not None
-        self._mu_a = np.array([self.thresholds.transient.get(k, 0.0) for k in members])
+        self._mu_a: FloatArray = np.array([self.thresholds.transient.get(k, 0.0) for k in members])
         # Only members not yet isolated by this robot compete in (24).
         self._watch = np.array([k not in self.isolated for k in members])
         self._refresh_watch()
         self._streak = {k: 0 for k in members}
-        self._streaking = False
+        self._streaking = set()
 
     def _refresh_watch(self) -> None:
         # Past the transient of (28) the threshold is constant: once a e^{-lambda t} < c 2^-53,
@@ -398,7 +472,14 @@ class Brain:
 
     def estimate(self) -> Estimate:
         return Estimate(self.members, self.y_hat, self._verdicts,
-                        tuple(map(self.heard.__getitem__, self.members)), self.neighbours)
+                        tuple(map(self.heard.__getitem__, self.members)), self._live_links())
+
+    def _live_links(self) -> tuple[int, ...]:
+        """The neighbours this robot hears directly (all of them unless a link is down):
+        what its estimates carry as ``links``."""
+        if not self.links_down:
+            return self.neighbours
+        return tuple(j for j in self.neighbours if j not in self.links_down)
 
     # ----------------------------------------------------------------- the step
     def step(self, t: float, x_m: FloatArray, received: Mapping[int, EstimateLike]) -> StepResult:
@@ -410,7 +491,10 @@ class Brain:
         """
         if self.excluded_at is not None or self.cut:
             # Excluded, or cut off from every teammate: park, and stop acting on the
-            # team's formation (nothing it would do could be coordinated any more).
+            # team's formation (nothing it would do could be coordinated any more). An
+            # excluded robot's radio may still work: it passes on the team's verdicts.
+            if self.excluded_at is not None and self._agreement and self._relay(received):
+                return self._relay_step(t, x_m, received)
             return StepResult(np.zeros(self.dim), self.estimate())
         self.heard[self.id] = t + self.dt
         result = StepResult(_ZERO, _NO_ESTIMATE)
@@ -467,7 +551,7 @@ class Brain:
             self._isolate(t, r, result)
             if self._silence > 0:
                 self._check_silence(t, result)
-            if self._agreement and (self.isolated or self.suspects):
+            if self._agreement and (self.isolated or self.suspects or self.known):
                 self._agree(t, result)
 
         # Euler updates of (6) and of U = int u_hat.
@@ -478,7 +562,8 @@ class Brain:
             self._apply_resizes(t + self.dt, result)
         members = self.members
         result.estimate = Estimate(members, self.y_hat, self._verdicts,
-                                   tuple(map(self.heard.__getitem__, members)), self.neighbours)
+                                   tuple(map(self.heard.__getitem__, members)),
+                                   self._live_links())
         return result
 
     def _listen(self, t: float, received: Mapping[int, EstimateLike], result: StepResult) -> bool:
@@ -516,13 +601,20 @@ class Brain:
                 for k, h in zip(est_members, hb, strict=True):
                     if h > heard.get(k, inf):
                         heard[k] = h
+                if j in est_members:
+                    own = hb[est_members.index(j)]
+                    if own > self._direct.get(j, -inf):
+                        self._direct[j] = own  # j's own heartbeat, as it came from j
             elif t > heard[j]:
                 heard[j] = t  # an estimate without heartbeats (hand-made): heard of now
+                self._direct[j] = t
             for l, conf, comm in est.verdicts:
                 changed = _merge_ids(known, l, conf) or changed
                 if comm:
                     changed = _merge_ids(known_comm, l, comm) or changed
             if est.links:
+                if self.links.get(j) != est.links:
+                    self._links_changed = True
                 self.links[j] = est.links
         if changed:
             self._publish_verdicts()
@@ -541,6 +633,52 @@ class Brain:
             return True
         return False
 
+    def _relay(self, received: Mapping[int, EstimateLike]) -> bool:
+        """A parked robot merges its neighbours' verdicts, so that teammates that have not
+        dropped it yet still learn the team's confirmations through it: excluding several
+        robots at once must not leave a robot whose only paths to the others run through
+        excluded ones waiting for them. While the team's verdicts name other robots too (a
+        set being dropped), it passes on their heartbeats as well (it still hears them), so
+        such a robot does not take the others for silent meanwhile; its own stays frozen.
+        True while the verdicts name other members (see :meth:`_relay_step`)."""
+        changed = False
+        known, known_comm, heard = self.known, self.known_comm, self.heard
+        others = any(l != self.id for l in known if l in self._index)
+        for j in self.neighbours:
+            est = received.get(j)
+            if est is None:
+                continue
+            for l, conf, comm in est.verdicts:
+                if l in self.rejoined:
+                    continue
+                changed = _merge_ids(known, l, conf) or changed
+                if comm:
+                    changed = _merge_ids(known_comm, l, comm) or changed
+            if others and len(est.heard) == len(est.members):
+                for k, h in zip(est.members, est.heard, strict=True):
+                    if k != self.id and h > heard.get(k, math.inf):
+                        heard[k] = h
+        if changed:
+            self._publish_verdicts()
+        return others
+
+    def _relay_step(self, t: float, x_m: FloatArray,
+                    received: Mapping[int, EstimateLike]) -> StepResult:
+        """A parked robot while a set is being dropped: it keeps its observer (6) running
+        (its input stays 0), so that the teammates that still hold it, waiting for the rest
+        of the set, keep a live neighbour rather than a frozen estimate (which would hold
+        their estimates back, and every residual with them)."""
+        y = self.y_hat
+        x_hat = y + self.U
+        u_hat = self.reference.feedforward(t, self.members) - self._kc * x_hat
+        r = self._consensus(y, received)
+        s = self._self
+        r[s] += x_m - x_hat[s]
+        self.last_residual = r
+        self.y_hat = y + self._kodt * r
+        self.U += self.dt * u_hat
+        return StepResult(np.zeros(self.dim), self.estimate())
+
     def _publish_verdicts(self) -> None:
         comm = self.known_comm
         self._verdicts = tuple((l, tuple(sorted(c)), tuple(sorted(c & comm.get(l, set()))))
@@ -551,23 +689,33 @@ class Brain:
 
     def _needed(self, l: int, t: float) -> set[int]:
         """The members whose confirmation dropping l waits for: all but l, this robot, the
-        robots this robot isolated itself, and those it no longer hears of (cut off)."""
+        robots this robot isolated itself, those it no longer hears of, and those in
+        another component of the graph (unreachable)."""
         return {
             k for k in self.members
             if k != l and k != self.id and k not in self.isolated and self._reachable(k, t)
+            and k not in self.unreachable
         }
 
     def _check_silence(self, t: float, result: StepResult) -> None:
         """Members not heard of for ``silence_s``: a communication fault (module docstring)."""
         limit = t - self._silence
         heard = self.heard
+        if self._graph_known:
+            self._check_links(t, limit, result)
+        if self.suspects:
+            self._clear_suspects(limit)
         if min(heard.values()) >= limit:
             return  # nobody (this robot included) last heard of before the limit
         silent = [
             k for k in self.members
             if k != self.id and self.heard[k] < limit and k not in self.isolated
+            and k not in self.unreachable  # in another component: cut off, not silent
         ]
         if not silent:
+            return
+        if self._graph_known:
+            self._judge_silence(silent, t, result)
             return
         # A silent neighbour is direct evidence; silent robots further away may be alive
         # behind it (cut off), so they are isolated only when nothing else explains them.
@@ -583,6 +731,50 @@ class Brain:
         else:
             self._suspect(frozenset(rest), t, result)
 
+    def _check_links(self, t: float, limit: float, result: StepResult) -> None:
+        """A neighbour heard of through others but not directly for ``silence_s``: the
+        link between them is down (not the neighbour). Its estimates then say so to its
+        neighbours (``links`` leaves it out), and the components follow (a cut made by a
+        link). A link that a neighbour's links report down counts too (from there on)."""
+        heard, direct, was = self.heard, self._direct, self.links_down
+        # Down once heard of through others and not directly; down until it comes directly.
+        down = frozenset(j for j in self.neighbours if direct.get(j, 0.0) < limit
+                         and (j in was or heard.get(j, -math.inf) >= limit))
+        if down != self.links_down or self._links_changed:
+            self.links_down = down
+            self._links_changed = False
+            self._update_components(t, result.notes)
+
+    def _judge_silence(self, silent: list[int], t: float, result: StepResult) -> None:
+        """With the graph: a silent member k is a communication fault when a robot that
+        would relay its heartbeats is heard, through robots that are heard: k is next to
+        this robot, or next to a member heard of whose every path here runs through heard
+        members this robot holds healthy. Otherwise k may be alive behind robots that are
+        silent, or that this robot isolated (they may have parked and stopped relaying):
+        it is suspected (ambiguous), not isolated, and the team's verdicts decide."""
+        quiet = set(silent) | set(self.isolated) | self.unreachable
+        quiet.discard(self.id)
+        reach = self._reach(set(self.members) - quiet)
+        rest = []
+        for k in silent:
+            if reach.isdisjoint(self._adjacent(k)):
+                rest.append(k)
+            else:
+                self._decide(k, t, result, "silence")
+        if rest:
+            self._suspect(frozenset(rest), t, result)
+
+    def _clear_suspects(self, limit: float) -> None:
+        """Suspects heard of again (a path through live robots came back, e.g. by healing)
+        are no longer suspected."""
+        back = [k for k in self.suspects if self.heard.get(k, -math.inf) >= limit
+                and k not in self.isolated]
+        for k in back:
+            del self.suspects[k]
+        if back:
+            self._reported_ambiguous = {g for g in self._reported_ambiguous
+                                        if g.isdisjoint(back)}
+
     def _suspect(self, robots: frozenset[int], t: float, result: StepResult) -> None:
         for k in robots:
             self.suspects.setdefault(k, t)
@@ -591,16 +783,45 @@ class Brain:
             result.notes.append(Note(self.id, "ambiguous", tuple(sorted(robots)), t))
 
     def _agree(self, t: float, result: StepResult) -> None:
-        """'agreement': drop l once every member still heard of is known to have isolated l."""
+        """'agreement', on sets: drop together every robot that each member still heard of
+        (and reachable) is known to have isolated, once no isolation is waiting.
+
+        A robot l is *agreed* here when this robot has evidence of its own (its isolation,
+        or an ambiguous detection naming l) and every member it still hears of has isolated
+        l; or, Delta_{d,max} after this robot's own isolation of l, when a strict majority
+        of them has (otherwise l stays, "unconfirmed", until every one of them has). An
+        isolation is *waiting* while this robot has evidence of it that the team has not
+        confirmed yet, or while a teammate it holds healthy has isolated l and it has no
+        evidence of its own, for at most
+        Delta_{d,max} from when it learnt of it (the paper's bound on the spread of
+        detection times). The agreed robots are dropped in one resize when nothing is
+        waiting: faults seen while the team confirms the first are removed with it, not in
+        a cascade of resizes. With one fault this is the single-robot rule, step for step.
+        """
         bound = self.detection.delta_d_max
-        for l in sorted(set(self.isolated) | set(self.suspects)):
-            if l == self.id or l not in self._index or l in self._pending:
+        index = self._index
+        mine = self.isolated
+        faulty = set(mine)
+        agreed: list[int] = []
+        waiting = False
+        for l in sorted(faulty | set(self.suspects) | set(self.known)):
+            if l == self.id or l not in index or l in self._pending:
                 continue
             if l in self.unconfirmed:
+                # Kept for want of a majority at Delta_{d,max}; dropped once every member
+                # heard of has isolated it too (teammates that resized before the verdicts
+                # reached them, and saw l late): else it stays here and goes elsewhere.
+                if l in mine and self._needed(l, t) <= self.known.get(l, set()):
+                    agreed.append(l)
                 continue
+            own = l in mine
             conf = self.known.get(l, set())
+            if not own and l not in self.suspects:
+                if conf - faulty - {l}:
+                    # A teammate this robot holds healthy isolated l: wait for its own view.
+                    waiting = waiting or t < self.told_of.setdefault(l, t) + bound
+                continue
             needed = self._needed(l, t)
-            own = l in self.isolated
             if needed <= conf and (own or needed):
                 if not own:
                     # Ambiguous evidence of its own, confirmed by every other member: a
@@ -609,18 +830,24 @@ class Brain:
                     others = conf - {self.id}
                     why: Cause = "silence" if others and others <= comm else "agreement"
                     self._decide(l, t, result, why)
-                self._pending[l] = t
+                agreed.append(l)
                 continue
-            if not own or t < self.isolated[l] + bound:
+            if not own:
+                continue  # a suspicion of silence waits for the team, but holds up nothing
+            if t < mine[l] + bound:
+                waiting = True
                 continue
             # Delta_{d,max} passed: a strict majority of the members heard of (this robot
             # included) decides; otherwise the isolation stays unconfirmed, and l stays.
             voters = needed | {self.id}
             if 2 * len(voters & (conf | {self.id})) > len(voters):
-                self._pending[l] = t
+                agreed.append(l)
             else:
                 self.unconfirmed[l] = t
                 result.notes.append(Note(self.id, "unconfirmed", (l,), t))
+        if agreed and not waiting:
+            for l in agreed:
+                self._pending[l] = t
 
     def _consensus(self, y: FloatArray, received: Mapping[int, EstimateLike]) -> FloatArray:
         """sum_{j in N_i} (^j y_hat - ^i y_hat), block by block over the blocks j holds."""
@@ -707,37 +934,45 @@ class Brain:
         return out
 
     def _isolate(self, t: float, r: FloatArray, result: StepResult) -> None:
-        """(24) with persistence: one watched residual over its threshold, all others under."""
-        hits = self._over(t, r)
+        """(24'), block by block, with persistence: robot i isolates every watched member k
+        whose residual has been over its threshold for ``persistence_s``, whatever the
+        other residuals do. The paper's (24) also asks every other residual to be under
+        its threshold, which can only ever see one fault; the observer (6) is decoupled
+        block by block, and the coupling between blocks in single-fault runs stays far
+        under the thresholds (docs/scheme.md §9.1), so each block is its own test.
+        With one residual over at a time (one fault) the two rules decide the same, at the
+        same step."""
+        self._count(t, self._over(t, r), result)
+
+    def _count(self, t: float, hits: list[int], result: StepResult) -> None:
+        """The decision part of (24'), on the positions (in member order) of the watched
+        members whose residual is over its threshold at ``t`` (:meth:`_over`): each one's
+        streak grows, every other streak ends, and a streak of ``persistence_s`` isolates.
+        A batched path that computes the residual norms itself calls this with the same
+        hits to decide the same."""
+        streak = self._streak
         if not hits:
             if self._streaking:
                 self._reset_streaks()
-            self._multi_streak = 0
             return
-        if len(hits) > 1:
-            self._reset_streaks()
-            group = frozenset(self.members[int(h)] for h in hits)
-            if group == self._multi:
-                self._multi_streak += 1
-                if self._multi_streak == self._persist_steps:
-                    self._suspect(group - {self.id}, t, result)
-            else:
-                self._multi = group
-                self._multi_streak = 1
-            return
-        self._multi_streak = 0
-        k = self.members[int(hits[0])]
-        streak = self._streak[k] + 1
-        self._reset_streaks()
-        self._streak[k] = streak
-        self._streaking = True
-        if streak >= self._persist_steps:
+        members = self.members
+        over = {members[h] for h in hits}
+        for q in self._streaking - over:
+            streak[q] = 0
+        self._streaking = over
+        due = []
+        for k in sorted(over):
+            n = streak[k] + 1
+            streak[k] = n
+            if n >= self._persist_steps:
+                due.append(k)
+        for k in due:
             self._decide(k, t, result)
 
     def _reset_streaks(self) -> None:
-        for q in self._streak:
+        for q in self._streaking:
             self._streak[q] = 0
-        self._streaking = False
+        self._streaking = set()
 
     def _decide(self, k: int, t: float, result: StepResult, cause: Cause = "residual") -> None:
         self.isolated[k] = t
@@ -759,34 +994,130 @@ class Brain:
         due = sorted(k for k, when in self._pending.items() if when <= t_next + 1e-12)
         for k in due:
             del self._pending[k]
-            if k not in self._index:
-                continue
-            keep = [p for p, q in enumerate(self.members) if q != k]
-            self.y_hat = self.y_hat[keep]
-            self.U = self.U[keep]
-            self.last_residual = self.last_residual[keep]
-            was_neighbour = k in self.neighbours
-            left = tuple(q for q in self.members if q != k)
-            nbrs = {j for j in self.neighbours if j != k}
-            if was_neighbour and self.heal:
-                new = {j for j in self.links.get(k, ()) if j in left and j != self.id} - nbrs
-                if new:
-                    nbrs |= new
-                    result.notes.append(Note(self.id, "healed", tuple(sorted(new)), t_next))
-            self.neighbours = tuple(sorted(nbrs))
-            result.neighbours_changed = result.neighbours_changed or was_neighbour
-            if self.heal and was_neighbour and self.neighbours:
-                self._scale = max(1.0, len(self.neighbours) / self._degree0)
-                self._quiet_until = t_next + self._warmup
-            self.dropped[k] = t_next
+        gone = tuple(k for k in due if k in self._index)
+        if gone:
+            self._drop(gone, t_next, result)
+
+    def _drop(self, gone: tuple[int, ...], t: float, result: StepResult) -> None:
+        """One resize: drop the blocks of ``gone`` (however many) from ^i y_hat, U_i and
+        the residuals, heal, re-plan for the members left, and tell whether the graph they
+        leave is cut. Each removed robot gets a Resize record with the members left."""
+        out = set(gone)
+        keep = [p for p, q in enumerate(self.members) if q not in out]
+        self.y_hat = self.y_hat[keep]
+        self.U = self.U[keep]
+        self.last_residual = self.last_residual[keep]
+        left = tuple(q for q in self.members if q not in out)
+        was_neighbour = not out.isdisjoint(self.neighbours)
+        nbrs = {j for j in self.neighbours if j not in out}
+        if self.heal:
+            new = self._heal(out, set(left)) - nbrs
+            if was_neighbour and new:
+                nbrs |= new
+                result.notes.append(Note(self.id, "healed", tuple(sorted(new)), t))
+        self.neighbours = tuple(sorted(nbrs))
+        result.neighbours_changed = result.neighbours_changed or was_neighbour
+        if self.heal and was_neighbour and self.neighbours:
+            self._scale = max(1.0, len(self.neighbours) / self._degree0)
+            self._quiet_until = t + self._warmup
+        for k in gone:
+            self.dropped[k] = t
             self.heard.pop(k, None)
             self.suspects.pop(k, None)
-            self._set_members(left)
-            result.resizes.append(Resize(self.id, k, t_next, self.members))
-            if not self.neighbours and len(self.members) > 1 and not self.cut:
-                self.cut = True
-                result.notes.append(Note(self.id, "cut", tuple(q for q in left if q != self.id),
-                                         t_next))
+        self._set_members(left)
+        for k in gone:
+            result.resizes.append(Resize(self.id, k, t, self.members))
+        self._update_components(t, result.notes)
+
+    def _adjacent(self, k: int) -> set[int]:
+        """k's neighbours as far as this robot knows: the graph's, and what k's own
+        estimates said (``links``, when k is a neighbour), less the links known to be down:
+        this robot's own, and configured links to members it holds healthy that a
+        neighbour's estimates leave out."""
+        known = self._graph.get(k, set())
+        links = self.links.get(k)
+        adj = known | set(links) if links else known
+        down = self._down_edges()
+        if down:
+            adj = {x for x in adj if (k, x) not in down}
+        return adj
+
+    def _down_edges(self) -> set[tuple[int, int]]:
+        """The links known to be down, both ways round: this robot's to the neighbours it
+        hears of only through others, and each neighbour's configured links to members this
+        robot holds healthy that its last estimate leaves out (the link is down, or that
+        neighbour dropped the member)."""
+        down: set[tuple[int, int]] = set()
+        for j in self.links_down:
+            down |= {(self.id, j), (j, self.id)}
+        members, faulty = self._index, self.isolated
+        for k, links in self.links.items():
+            for x in self._design.get(k, ()):
+                # A robot this one holds faulty is left out because k dropped it (earlier
+                # than this robot will): not a link down.
+                if x not in links and x in members and k in members and x not in faulty:
+                    down |= {(k, x), (x, k)}
+        return down
+
+    def _heal(self, out: set[int], left: set[int]) -> set[int]:
+        """``[team] heal``: for each cluster of removed robots (removed robots joined by
+        edges), the members left next to it connect to each other. Every robot adds those
+        edges to its graph (they are the same at every robot that drops the same set);
+        this robot's new neighbours are returned."""
+        mine: set[int] = set()
+        seen: set[int] = set()
+        for k in sorted(out):
+            if k in seen:
+                continue
+            cluster: set[int] = set()
+            stack = [k]
+            while stack:
+                c = stack.pop()
+                if c not in cluster:
+                    cluster.add(c)
+                    stack.extend(n for n in self._adjacent(c) if n in out and n not in cluster)
+            seen |= cluster
+            border = {n for c in cluster for n in self._adjacent(c) if n in left}
+            for a in border:
+                self._graph.setdefault(a, set()).update(border - {a})
+            if self.id in border:
+                mine |= border - {self.id}
+        return mine
+
+    def component(self) -> frozenset[int]:
+        """The members this robot can reach in its graph (its own component)."""
+        return frozenset(self._reach(set(self.members)))
+
+    def _reach(self, through: set[int]) -> set[int]:
+        """The robots of ``through`` this robot reaches by edges of its graph among them."""
+        comp: set[int] = set()
+        stack = [self.id]
+        while stack:
+            a = stack.pop()
+            if a not in comp:
+                comp.add(a)
+                stack.extend(b for b in self._adjacent(a) if b in through and b not in comp)
+        return comp
+
+    def _update_components(self, t: float, notes: list[Note] | None) -> None:
+        """Which members are unreachable: those outside this robot's component of the graph
+        among its members (a cut made by exclusions). Without the graph, only a robot left
+        with no neighbour knows it is cut off. A robot alone parks (``cut``); the others go
+        on with every member, reachable or not (their slots in the formation stay)."""
+        members = self.members
+        alone = not self.neighbours and len(members) > 1
+        if self._graph_known:
+            mine = self.component()
+            unreachable = frozenset(members) - mine
+            alone = len(mine) == 1 and len(members) > 1  # no live link left
+        else:
+            unreachable = frozenset(q for q in members if q != self.id) if alone else frozenset()
+        if unreachable and unreachable != self.unreachable and notes is not None:
+            notes.append(Note(self.id, "cut", tuple(sorted(unreachable)), t))
+        for k in unreachable.intersection(self.suspects):
+            del self.suspects[k]  # suspected of silence, now known to be cut off
+        self.unreachable = unreachable
+        self.cut = alone
 
     # ----------------------------------------------------------------- external events
     def exclude(self, robot: int, t: float) -> list[Isolation]:
@@ -834,6 +1165,8 @@ class Brain:
             rows = []
             heard = since
             for j in self.neighbours + ((k,) if k not in self.neighbours else ()):
+                if j != k and j in self.isolated:
+                    continue  # a robot this one holds faulty (it may have parked) holds no new block
                 est = received.get(j)
                 if est is not None and _holds_since(est, k, since):
                     p = est.members.index(k)
@@ -867,16 +1200,15 @@ class Brain:
             result.neighbours_changed = True
         if self.heal:
             self._scale = max(1.0, len(self.neighbours) / self._degree0)
-        if self.neighbours:
-            self.cut = False
         self._quiet_until = max(self._quiet_until, t + self._warmup)
         self._set_members(members)
+        self._update_components(t, None)
         result.notes.append(Note(self.id, "rejoined", (k,), t))
 
     def _forget(self, k: int) -> None:
         """Drop every decision about ``k`` (it comes back as a new member)."""
         for d in (self.isolated, self.cause, self._pending, self.suspects, self.unconfirmed,
-                  self.dropped):
+                  self.dropped, self.told_of):
             d.pop(k, None)
         self.known.pop(k, None)
         self.known_comm.pop(k, None)
@@ -927,14 +1259,13 @@ class Brain:
         self.y_hat, self.U = y, U
         self.last_residual = np.zeros_like(y)
         for d in (self.isolated, self.cause, self._pending, self.suspects, self.unconfirmed,
-                  self.dropped, self.known, self.known_comm, self.expected):
+                  self.dropped, self.known, self.known_comm, self.expected, self.told_of):
             d.clear()
         self._publish_verdicts()
         self._reported_ambiguous = set()
         self.excluded_at = None
         self.heard = dict.fromkeys(members, t)
         self.neighbours = tuple(j for j in self._topology_neighbours if j in members)
-        self.cut = not self.neighbours and len(members) > 1
         self._scale = max(1.0, len(self.neighbours) / self._degree0) if self.heal else 1.0
         self._z = x0.tolist()
         self._e_int = np.zeros(self.dim)
@@ -942,13 +1273,12 @@ class Brain:
         self._phi_raw = np.zeros(self.dim)
         self.phi_hat = np.zeros(self.dim)
         self.t_fault = None
-        self._multi = frozenset()
-        self._multi_streak = 0
         self.rejoined = {self.id: t}
         self._back = {self.id: set()}
         self._rejoining_until = t + window
         self._quiet_until = t + self._warmup
         self._set_members(members)
+        self._update_components(t, None)
         return Note(self.id, "rejoined", (self.id,), t)
 
 

@@ -50,6 +50,16 @@ CASES: dict[str, tuple[str, dict[str, Any]]] = {
         "duration": 14.0, "topology": "complete", "clear_faults": True,
         "faults": ["1:stop@3", "2:stop@3"], "resize": "agreement",
         "net": ["delay=40ms,jitter=20ms,loss=15%,duplicate=3%,reorder=10%,limit=5"]}),
+    # Several faults one after the other under 'agreement': robot 1 is excluded while the
+    # team's verdicts on 4 go round, so it relays (its observer runs while it is parked).
+    "relay": ("team", {"duration": 14.0, "robots": 6, "clear_faults": True,
+                       "faults": ["1:stop@3", "4:stop@6"]}),
+    # A ring of 6 cut by two exclusions (components, unreachable members).
+    "cut_ring": ("team", {"duration": 16.0, "robots": 6, "clear_faults": True,
+                          "faults": ["2:stop@3", "5:stop@8"]}),
+    # Link 1-2 down from the start (the graph knows it: links down, then a cut) and 5 stops.
+    "link_down": ("team", {"duration": 12.0, "clear_faults": True, "faults": ["5:stop@6"],
+                           "net": ["1-2:down"]}),
     # The Khepera III unicycles through the plant-model seam, on lossy netem links (no
     # radio): the arithmetic and the drops (these short thresholds see no decision here).
     "unicycle": ("khepera", {"duration": 10.0, "clear_faults": True, "faults": ["5:stop@3"],
@@ -96,7 +106,9 @@ def _thresholds(case: str) -> dict[int, Thresholds]:
 _STATE = ("y_hat", "U", "last_residual", "phi_hat", "_e_int", "_phi_raw")
 _PLAIN = ("_z", "_e_filt", "t_fault", "members", "neighbours", "isolated", "cause", "heard",
           "links", "known", "known_comm", "excluded_at", "cut", "_pending", "suspects",
-          "unconfirmed", "dropped", "_verdicts", "_scale", "_quiet_until")
+          "unconfirmed", "dropped", "_verdicts", "_scale", "_quiet_until", "_streak",
+          "_streaking", "told_of", "unreachable", "links_down", "_direct", "_links_changed",
+          "_graph", "_reported_ambiguous", "expected", "rejoined")
 
 
 def _outcome(run: InProcessRun) -> dict[str, Any]:
@@ -115,10 +127,20 @@ def _outcome(run: InProcessRun) -> dict[str, Any]:
 
 
 def _run(case: str, th: dict[int, Thresholds], reference: bool) -> dict[str, Any]:
+    """The outcome, and at every step what each Brain holds of the graph and its verdicts
+    (the batch steps a robot by its Brain whenever that may change: the step it changes
+    must be the reference's too, even where nothing else shows it)."""
     sc = _scenario(*CASES[case])
-    run = InProcessRun(sc, th, sc.seed, reference=reference)
+    trail: list[tuple[Any, ...]] = []
+
+    def look(t: float, brains: dict[int, Brain]) -> None:
+        trail.append(tuple((b.links_down, b.unreachable, b.cut, b.excluded_at,
+                            tuple(b.isolated), tuple(b.suspects), b._verdicts)
+                           for b in brains.values()))
+
+    run = InProcessRun(sc, th, sc.seed, recorder=Recorder(look), reference=reference)
     run.advance()
-    return _outcome(run)
+    return {**_outcome(run), "trail": trail}
 
 
 def _differences(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
@@ -174,6 +196,12 @@ def test_the_cases_decide(outcomes: dict[str, tuple[dict[str, Any], dict[str, An
     assert any(v["tail_drops"] for v in ref["two_faults_net"]["counters"].values())
     assert any(v["dropped_down"] for v in ref["heal_bursts"]["counters"].values())
     assert not np.allclose(ref["simulation"]["phi_hat"][2], 0.0)
+    # Robot 1, excluded, learnt the verdicts on 4: it relayed (Brain._relay_step).
+    relay = ref["relay"]
+    assert relay["1.excluded_at"] is not None and 4 in relay["1.known"]
+    assert {r.removed for r in relay["resizes"]} == {1, 4}
+    assert ref["cut_ring"]["3.unreachable"] and ref["cut_ring"]["1.unreachable"]
+    assert any(row[0][0] for row in ref["link_down"]["trail"])  # robot 1: link 1-2 down
 
 
 @pytest.mark.timeout(240)

@@ -10,6 +10,7 @@ import fdir.cli.study.calibrate as calibrate_module
 import pytest
 from fdir.agents.params import CalibratedThresholds
 from fdir.cli.commands import app
+from fdir.cli.scenario.build import threshold_floor
 from fdir.cli.scenario.model import load_scenario
 from fdir.cli.scenario.overrides import apply_overrides
 from fdir.cli.study.calibrate import calibration_horizon, fingerprint, resolve_thresholds
@@ -96,8 +97,10 @@ def test_a_shorter_run_keeps_the_scenarios_thresholds(experiment_json: dict[str,
     """`--duration 80` of the 160 s experiment: the same calibration (no new one, the same
     cache entry), so the same isolations at the same times, up to the run's end."""
     res = runner.invoke(app, ["run", EXPERIMENT, "--duration", "80", "--json"])
-    # 3: the paper's resize of robots 1 and 4 (81.01 s) falls after the end.
-    assert res.exit_code == 3, res.stderr
+    # 4: the paper's resize (robots 2 and 3 at 80.93 s since the threshold floor of
+    # docs/scheme.md 9.3, 79.44 s before it; robots 1 and 4 at 81.01 s) falls after the
+    # end: nobody has dropped robot 5 yet, so the members agree and the run is not clean.
+    assert res.exit_code == 4, res.stderr
     assert "calibrating" not in res.stderr
     short = one_json(res.stdout)
     assert short["duration_s"] == 80.0 and short["calibration_s"] == 0.0
@@ -208,9 +211,11 @@ def test_calibrate_write_then_run_uses_the_written_values(
     monkeypatch.setattr(calibrate_module, "calibrate", no_calibration)
     monkeypatch.setattr(calibrate_module, "cached_calibration", no_calibration)
     used = resolve_thresholds(sc)
+    floor = threshold_floor(sc)  # under every threshold about another robot
     for a, i in enumerate(sc.ids):
         for b, k in enumerate(sc.ids):
-            assert used[i].constant[k] == pytest.approx(th.values[a][b], rel=1e-5)
+            want = th.values[a][b] if i == k else max(th.values[a][b], floor)
+            assert used[i].constant[k] == pytest.approx(want, rel=1e-5)
     run = runner.invoke(app, ["run", str(short_sim), "--json"])
     assert run.exit_code == 0, run.stderr
     s = one_json(run.stdout)

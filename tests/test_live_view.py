@@ -36,9 +36,7 @@ def _status(robot: int, ids: list[int], gone: dict[int, float], t: float) -> Sta
                      f"{j}>{robot}.seq_gaps": 0, f"{j}>{robot}.duplicated": 0,
                      f"{j}>{robot}.reordered": 0}
     mine = tuple((k, tk) for k, tk in gone.items() if k != robot)
-    extra: dict[str, tuple[int, ...]] = {}
-    if "unreachable" in Status.model_fields:  # the robots say whom they cannot reach
-        extra["unreachable"] = _unreachable(robot, ids, gone)
+    extra: dict[str, tuple[int, ...]] = {"unreachable": _unreachable(robot, ids, gone)}
     return Status(sender=robot, seq=1, stamp=t, step=round(t / 0.01), robot=robot,
                   members=members, isolated=tuple(k for k, _ in mine),
                   ratio=np.linspace(0.05, 0.9, len(members)), counters=counters,
@@ -188,12 +186,6 @@ def test_a_cut_graph_shows_its_components() -> None:
     assert any("graph cut: components {1,6}  {3,4}" in ln for ln in lines), lines
     assert "all − 2,5" in _row(lines, 1)
     assert snap.to_json()["components"] == [[1, 6], [3, 4]]
-    if "unreachable" in Status.model_fields:
-        return  # the robots say whom they reach: healing is theirs to report
-    # From the topology, healed: the ring closes around them, one component, nothing said.
-    healed = Snapshot(snap.team, snap.robots, True, True, 70.0, [], _ring(6), heal=True)
-    assert healed.components() == []  # whole
-    assert not any("graph cut" in ln for ln in _draw(healed, 80, 24))
 
 
 def test_members_read_against_the_team() -> None:

@@ -261,6 +261,9 @@ def test_arrays_are_raw_little_endian_float64() -> None:
         (encode(SAMPLES[1][1]), keys.meas(T, 3), "sender_mismatch"),
         (encode(_y()), keys.input_(T, 2), "kind_mismatch"),
         (msgpack.packb([1, 7, 0, 0, 0.0, {"loss": 3.0}, None, False]), None, "bad_field"),
+        (msgpack.packb([1, 8, 1, 0, 0.0, 0, 1, [1, 2], [], [[3], b"\0" * 24], {}, [], [], []]),
+         None, "size_mismatch"),
+        # (a Status from before it named the unreachable members: one item fewer)
         (msgpack.packb([1, 8, 1, 0, 0.0, 0, 1, [1, 2], [], [[3], b"\0" * 24], {}, [], []]), None,
          "size_mismatch"),
     ],
@@ -457,3 +460,15 @@ def test_constructing_a_bad_message_raises_a_value_error() -> None:
         Input(sender=1, step=0, u=[math.nan, 0.0])
     with pytest.raises(ValueError, match="sender_mismatch"):
         Measurement(sender=3, step=0, robot=1, x_m=[0.0])
+
+
+def test_a_status_without_its_unreachable_members_still_decodes() -> None:
+    """Status.unreachable (the members in another component of a cut graph) came last: a
+    sender from before it sends one item fewer, read with no unreachable member."""
+    s = Status(sender=1, robot=1, step=3, members=(1, 2, 3), ratio=np.zeros(3),
+               unreachable=(3,))
+    back = decode(encode(s), keys.status(T, 1), LIM)
+    assert isinstance(back, Status) and back.unreachable == (3,)
+    old = msgpack.unpackb(encode(s))[:-1]
+    got = decode(msgpack.packb(old), keys.status(T, 1), LIM)
+    assert isinstance(got, Status) and got.unreachable == () and got.members == (1, 2, 3)

@@ -574,6 +574,7 @@ class TeamBatch:
         self._decay = np.zeros(m)
         self._tr_end = np.full(m, -math.inf)
         self._flag_keys: dict[int, tuple[Any, ...]] = {}
+        self._links_rows: set[int] = set()  # rows whose Brain must run its links check
         self._group_changed = self._flags_changed = self._presence_changed = False
         self._slots()
         for r in np.flatnonzero(self.group).tolist():
@@ -613,18 +614,26 @@ class TeamBatch:
         present: list[list[_Link]] = []
         self._absent_at = math.inf  # the first step an ideal link absent now delivers
         self._absent_lossy: set[int] = set()
+        # The oldest direct heartbeat (Brain._direct) of a neighbour not heard from yet, by
+        # row: it stays as it is until that neighbour's first estimate arrives.
+        self._absent_direct = np.full(m, math.inf)
         for r, k in enumerate(self.members):
             row: list[_Link] = []
             if self.group[r]:
-                for j in self.by_id[k].neighbours:
+                b = self.by_id[k]
+                for j in b.neighbours:
                     link = self._by_pair[(j, k)]
                     if self._current(link) is not None:
                         row.append(link)
-                    elif link.ideal:
+                        continue
+                    if link.ideal:
                         self._absent_at = min(self._absent_at, link.from_step)
                     else:
                         self._absent_lossy.add(link.index)
+                    self._absent_direct[r] = min(self._absent_direct[r],
+                                                 b._direct.get(j, 0.0))
             present.append(row)
+        self._dir_next = -math.inf  # when the links screen looks next
         deg = [len(x) for x in present]
         width = max(deg) if deg else 0
         w1 = max(width, 1)
@@ -666,6 +675,10 @@ class TeamBatch:
         steps, and before each advance: a caller may have changed it). True if any of it
         changed (the Brain makes new threshold arrays whenever it changes them)."""
         b = self.by_id[self.members[r]]
+        if b._links_changed and b._graph_known and b._silence > 0:
+            self._links_rows.add(r)  # its next links check (Brain._check_links) is due
+        else:
+            self._links_rows.discard(r)
         key = (min(b._pending.values()) if b._pending else math.inf,
                max(b._warmup, b._quiet_until), b._silence, b._mu_sq_watch, b._decay,
                b._transient_end)
@@ -701,6 +714,13 @@ class TeamBatch:
         self._sil_any = bool(on.size)
         self._sil = float(on.min()) if on.size else 0.0  # the shortest: the screen is wide
         self._sil_next = -math.inf  # when the silence screen looks next
+        # Links down (Brain._check_links, with the graph): a neighbour not heard from
+        # directly for close to silence_s.
+        dsil = [b._silence for b in (self.by_id[self.members[r]] for r in g.tolist())
+                if b._graph_known and b._silence > 0]
+        self._dir_any = bool(dsil)
+        self._dir_sil = min(dsil) if dsil else 0.0  # the shortest: the screen is wide
+        self._dir_next = -math.inf
         # Local fault test: rows still unnoticed (nan t_fault) and batched.
         unnoticed = group & np.isnan(self.TF)
         lt = self._lt_sq
@@ -786,13 +806,24 @@ class TeamBatch:
         tf = float(self.TF[r])
         b.t_fault = None if math.isnan(tf) else tf
         b.heard.update(zip(self.members, rec.h[r].tolist(), strict=True))
+        direct = b._direct
         for link in self._slot_links[r]:
             if link is not None:
                 got = self._current(link)
                 if got is not None:
-                    links = self._message(got, link.src).links
+                    msg = self._message(got, link.src)
+                    links = msg.links
                     if links:
+                        if b.links.get(link.src) != links:
+                            b._links_changed = True  # as Brain._listen notes it
                         b.links[link.src] = links
+                    # The neighbour's own heartbeat as it came from it (Brain._listen):
+                    # the newest estimate on a link carries the newest, so it is the maximum.
+                    j, hb = link.src, msg.heard
+                    if j in msg.members and len(hb) == len(msg.members):
+                        own = hb[msg.members.index(j)]
+                        if own > direct.get(j, -math.inf):
+                            direct[j] = own
 
     def sync(self, light: bool = False) -> None:
         """Write the group's state into its brains. ``light``: only what is an array (y_hat,
@@ -879,7 +910,6 @@ class TeamBatch:
         # (22): the consensus, a left fold over the neighbours, then the own block.
         R = self._consensus(Y, Yg)
         R.reshape(-1, d)[::diag] += xg - XH.reshape(-1, d)[::diag]
-
         self._screens(t, R, Hn, Hg, dyn)
 
         Yn = Y + self._kodt * R
@@ -994,7 +1024,8 @@ class TeamBatch:
     def _screens(self, t: float, R: FloatArray, Hn: FloatArray, Hg: FloatArray | None,
                  dyn: list[int]) -> None:
         """The rows whose Brains must step at t onto ``dyn``: a residual near its threshold
-        (24), a member close to silence, a resize due."""
+        (24'), a member close to silence, a link that may be down, a links change to take
+        in, a resize due."""
         dt = self.dt
         if t >= self._mu_until:
             self._screen_thresholds(t)
@@ -1015,8 +1046,32 @@ class TeamBatch:
                 self._sil_next = t + dt
             else:
                 self._sil_next = float(oldest.min()) + self._sil - _SILENCE_MARGIN
+        if self._dir_any and t >= self._dir_next:
+            self._links_screen(t, Hg, dyn)
+        if self._links_rows:
+            # A links change to take in at its Brain's first links check (after warmup).
+            isol_from = self._isol_from
+            dyn.extend(r for r in self._links_rows if t >= isol_from[r])
         if t + dt + 1e-6 >= self._pend_min:
             dyn.extend(np.flatnonzero(self.group & (self._pend <= t + dt + 1e-6)).tolist())
+
+    def _links_screen(self, t: float, Hg: FloatArray | None, dyn: list[int]) -> None:
+        """Rows that may find a link down at t (Brain._check_links: a neighbour heard of
+        only through others for silence_s) step by their Brains: those with a neighbour
+        whose own heartbeat, as it came directly (the newest estimate on its link carries
+        the newest), is within the margin of silence_s old. Such heartbeats only grow, so
+        the oldest one tells when to look next."""
+        dmin = self._absent_direct
+        if Hg is not None:
+            m, w = Hg.shape[0], Hg.shape[1]
+            own = Hg[np.arange(m)[:, None], np.arange(w)[None, :], self._nidx]  # (m, w)
+            dmin = np.minimum(np.where(self._watched, own, math.inf).min(axis=1), dmin)
+        late = np.flatnonzero(dmin < t - self._dir_sil + _SILENCE_MARGIN).tolist()
+        if late:
+            dyn.extend(late)
+            self._dir_next = t + self.dt
+        else:
+            self._dir_next = float(dmin.min()) + self._dir_sil - _SILENCE_MARGIN
 
     def _accommodate(self, E: FloatArray, UN: FloatArray
                      ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -1054,6 +1109,12 @@ class TeamBatch:
                 self._checked[r, s] = vid
                 links = self._versions[vid].links
                 if links:
+                    if b.links.get(link.src) != links:
+                        # What Brain._listen notes: the components follow at the step's
+                        # links check (Brain._check_links), which its Brain then runs.
+                        b._links_changed = True
+                        if b._graph_known and b._silence > 0:
+                            self._links_rows.add(r)
                     b.links[link.src] = links  # what Brain._listen records
             else:
                 dyn.append(r)
@@ -1098,8 +1159,11 @@ class TeamBatch:
             res: StepResult = b.step(t, xm[p], _Inbox(self, self._into[b.id]))
             self.brain_steps += 1
             u[p] = res.u
-            if parked and (b.excluded_at is not None or b.cut):
-                self._parked[b.id] = (seen, res.estimate)
+            if parked:
+                if _frozen(b):
+                    self._parked[b.id] = (seen, res.estimate)
+                else:
+                    self._parked.pop(b.id, None)
             if res.isolations:
                 isolations.extend(res.isolations)
             if res.resizes:
@@ -1185,14 +1249,24 @@ def _batchable(b: Brain) -> bool:
     return b.excluded_at is None and not b.cut and not b.expected and not b.rejoined
 
 
+def _frozen(b: Brain) -> bool:
+    """Whether parked Brain b's next step, with the same verdicts in its inbox, is its last
+    one again: it is parked and does not relay (Brain._relay: an excluded robot under
+    'agreement' keeps its observer running while the verdicts it knows name other robots;
+    a wider test than the Brain's, which also asks them to be members)."""
+    if b.excluded_at is None and not b.cut:
+        return False
+    if b.excluded_at is not None and b._agreement:
+        return not any(l != b.id for l in b.known)
+    return True
+
+
 def _must_step(b: Brain) -> bool:
     """Whether Brain b's next step may change a decision whatever the residuals do: a streak
-    of (24) or an ambiguous set running, a suspicion open, or under 'agreement' an isolation
-    or verdict it has not settled (every one that :meth:`Brain._agree` would look at)."""
-    multi: int = getattr(b, "_multi_streak", 0)  # (24)'s ambiguous sets (the exclusive rule)
-    if b._streaking or multi:
-        return True
-    if b.suspects:
+    of (24') running, a suspicion open, a link down (it may come back: Brain._check_links),
+    or under 'agreement' an isolation or verdict it has not settled (every one that
+    :meth:`Brain._agree` would look at)."""
+    if b._streaking or b.suspects or b.links_down:
         return True
     if b._agreement:
         if b.id in b.known:

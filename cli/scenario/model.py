@@ -17,6 +17,7 @@ from typing import Annotated, Any, Literal
 
 from fdir.agents.formation import CentroidPath, Formation, HoldPath, PathSpec
 from fdir.agents.params import AnalyticThresholds, CalibratedThresholds, Detection, Gains
+from fdir.agents.thresholds import local_floor, local_noise
 from fdir.agents.topology import Topology, TopologyKind, make_topology
 from fdir.netem.config import NetworkConfig, check_links
 from fdir.netem.errors import NetSpecError
@@ -171,8 +172,21 @@ class Scenario(_Frozen):
 
     def expect(self, fault: FaultSpec) -> Expect:
         """What the scheme should do about ``fault`` here: its ``expect`` rule under this
-        scenario's speed limit and, on wheels, the wheels' limit along the path."""
-        return fault.expected_with(self.speed_limit, self.wheel_envelope)
+        scenario's speed limit, on wheels the wheels' limit along the path, over the run's
+        length, and for a ramp the local estimator's reach (:meth:`ramp_rate_limit`)."""
+        return fault.expected_with(self.speed_limit, self.wheel_envelope, self.duration,
+                                   self.ramp_rate_limit())
+
+    def ramp_rate_limit(self) -> float:
+        """The fastest ramp the scheme compensates: its local estimator (17)/(18) tracks a
+        ramp of rate rho with a steady error G rho (the integral in (18) takes the low-pass
+        on phi_hat out of it), and an uncompensated fault of K (local_threshold + 3
+        sigma_e), the one the local test catches, is what the residuals are set to see (the
+        floor of the thresholds): so rho* = K (local_threshold + 3 sigma_e) / G
+        (docs/scheme.md 9.7)."""
+        g, det = self.gains, self.detection
+        noise = local_noise(self.noise.sigma, self.dt, g.K, det.local_filter_tau)
+        return local_floor(g.K, g.k_o, det.local_threshold, noise) * g.k_o / g.G
 
     def with_overrides(self, **changes: Any) -> Scenario:
         """A validated copy with dotted-path overrides, e.g. ``{"team.robots": 6}``."""

@@ -142,9 +142,15 @@ class Status(Message):
     counters: dict[str, Scalar] = Field(default_factory=dict)
     isolations: tuple[tuple[int, float], ...] = ()
     resizes: tuple[tuple[int, float], ...] = ()
+    #: Members the robot cannot reach: in another component of its graph (a cut).
+    unreachable: tuple[int, ...] = ()
+    #: A Status from before it named the unreachable members still decodes.
+    APPENDED: ClassVar[tuple[tuple[str, ...], ...]] = (("unreachable",),)
 
     def _check(self, lim: Limits) -> None:
         check_robot(self.robot, "robot", lim)
+        if self.unreachable:
+            check_ids(self.unreachable, "unreachable", lim)
         for k, _t in (*self.isolations, *self.resizes):
             check_robot(k, "isolations/resizes robot", lim)
         if self.sender != self.robot:
