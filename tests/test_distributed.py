@@ -52,15 +52,9 @@ def fdir_run(
     import os
 
     full_env = {**os.environ, **env}
-    out = subprocess.run(
-        [sys.executable, "-m", "fdir.cli", "run", *args, "--json"],
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=ROOT,
-        env=full_env,
-        check=False,
-    )
+    out = subprocess.run([sys.executable, "-m", "fdir.cli", "run", *args, "--json"],
+                         capture_output=True, text=True, timeout=timeout, cwd=ROOT,
+                         env=full_env, check=False)
     assert out.returncode in codes, out.stderr[-3000:]
     return _one_result(out.stdout, out.returncode), out.stderr
 

@@ -343,19 +343,8 @@ def test_inject_validates() -> None:
         p.inject(fault("stop", 1.0, robot=9))
     with pytest.raises(FaultError, match=r"value = \[0.1\] needs 2 components"):
         p.inject(fault("bias", 1.0, value=(0.1,)))
-    bad = FaultSpec.model_construct(
-        robot=1,
-        kind=FaultKind.BIAS,
-        t_start=1.0,
-        t_end=None,
-        expect=None,
-        value=None,
-        tau=None,
-        rate=None,
-        gain=None,
-        period=None,
-        duty=None,
-    )
+    # A bias whose value went missing after validation (model_copy does not validate).
+    bad = fault("bias", 1.0, value=(0.1, 0.0)).model_copy(update={"value": None})
     with pytest.raises(FaultError, match="value is required"):
         p.inject(bad)
     with pytest.raises(PlantError, match="robot 5 is not in the plant"):
