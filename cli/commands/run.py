@@ -227,17 +227,25 @@ def run(
     tls: Annotated[bool, typer.Option(
         "--tls", help="with --secure: over mutual TLS, a certificate per process (see fdir up "
         "--secure --tls)")] = False,
+    reference: Annotated[bool, typer.Option(
+        "--reference", help="inprocess: step each robot's Brain on its own (the reference "
+        "path) instead of the whole team as one batch; the same run, bit for bit, slower")] = False,
 ) -> None:
     """Run a scenario headless and print what the team decided and how well it did."""
     sc = _load(scenario, seed, robots, topology, dim, duration, clear_faults, fault, net,
                resize, heal, rejoin)
     _check_security(mode, secure, tls)
+    if reference and mode is not RunMode.INPROCESS:
+        err.print("[red]error:[/red] --reference is for --mode inprocess: the robot processes "
+                  "of lockstep and realtime runs always step each robot's own Brain",
+                  markup=True, highlight=False)
+        raise typer.Exit(code=2)
     with _parts_dir(record, mode) as parts:
         try:
             with _progress_bar(_progress_wanted(json_out)) as bar:
                 thresholds, cal_s = _thresholds(sc, bar)
                 res, trace = _simulate(sc, thresholds, bar, mode, speed, port, parts,
-                                       record is not None, secure, tls)
+                                       record is not None, secure, tls, reference)
         except ScenarioError as exc:
             err.print(f"[red]error:[/red] {exc}", markup=True, highlight=False)
             raise typer.Exit(code=2) from None
@@ -304,7 +312,7 @@ def _thresholds(sc: Scenario, bar: Progress) -> tuple[dict[int, Thresholds], flo
 
 def _simulate(sc: Scenario, thresholds: dict[int, Thresholds], bar: Progress, mode: RunMode,
               speed: float, port: int | None, parts: Path | None, record: bool, secure: bool,
-              tls: bool) -> tuple[RunResult, RunTrace | None]:
+              tls: bool, reference: bool = False) -> tuple[RunResult, RunTrace | None]:
     """The run itself: in this process (with its trace when recorded), or one OS process
     per robot and the plant (their parts in ``parts`` when recorded)."""
     task = bar.add_task("simulating", total=sc.duration, info="")
@@ -314,7 +322,8 @@ def _simulate(sc: Scenario, thresholds: dict[int, Thresholds], bar: Progress, mo
 
     if mode is RunMode.INPROCESS:
         trace = RunTrace(sc.ids, sc.dim, sc.dt, round(sc.duration / sc.dt)) if record else None
-        return run_inprocess(sc, thresholds, progress=progress, sink=trace), trace
+        return run_inprocess(sc, thresholds, progress=progress, sink=trace,
+                             reference=reference), trace
     ids = sc.ids
     table = tuple(tuple(thresholds[i].constant[k] for k in ids) for i in ids)
     res = run_distributed(

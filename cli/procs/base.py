@@ -277,7 +277,7 @@ class ProcessBase:
         self._waker = Waker(loop)
         self._loop = loop
         self.clock: Clock = (
-            Clock(sc.dt) if self.lockstep
+            Clock(sc.dt, block=self.owns_loop) if self.lockstep
             else RealtimeClock(sc.dt, speed=spec.speed, loop=loop, block=self.owns_loop)
         )
         transport = self._transport = self._factory(self.name)

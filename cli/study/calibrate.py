@@ -84,7 +84,7 @@ _CODE = (
     "fdir.agents.thresholds", "fdir.agents.topology", "fdir.plant.dynamics",
     "fdir.plant.models", "fdir.netem.radio",
     "fdir.cli.scenario.build", "fdir.cli.engine.exchange", "fdir.cli.engine.inprocess",
-    "fdir.netem.emulator", "fdir.netem.links", "fdir.netem.clock",
+    "fdir.cli.engine.batch", "fdir.netem.emulator", "fdir.netem.links", "fdir.netem.clock",
 )
 
 
