@@ -41,7 +41,7 @@ KINDS: dict[int, tuple[str, tuple[str, ...]]] = {
     6: ("FaultAck", ("ok", "message")),
     7: ("NetCommand", ("changes", "links", "replace")),
     8: ("Status", ("step", "robot", "members", "isolated", "ratio", "counters", "isolations",
-                   "resizes")),
+                   "resizes", "unreachable")),
     9: ("Control", ("action", "epoch")),
     10: ("Event", ("kind", "subject", "t", "members", "cause")),
     11: ("Report", ("steps", "members", "isolations", "resizes", "causes", "notes",
@@ -58,7 +58,8 @@ ARRAYS = frozenset({"y_hat", "x_m", "u", "x", "phi", "ratio", "phi_hat"})
 #: Fields appended to a kind since its first form, in groups, oldest first: a sender from
 #: before a group leaves it (and the later ones) out; read them as empty.
 APPENDED: dict[int, tuple[tuple[str, ...], ...]] = {1: (("verdicts", "heard", "links"),),
-                                                  4: (("heading",),)}
+                                                  4: (("heading",),),
+                                                  8: (("unreachable",),)}
 
 
 def array(value: Sequence[Any]) -> list[Any]:
