@@ -56,7 +56,9 @@ What the paper does not model, closed here (docs/scheme.md §7, "the gaps of the
   keep a live neighbour. With one fault it parks frozen, as before.
 - Links down. A neighbour heard of through others but not directly for ``silence_s``: the
   link is down (:meth:`Brain._check_links`); the estimates' ``links`` then leave it out, so
-  the neighbours know too, and the components follow.
+  the neighbours know too, and the components follow. A robot cut off by links (it still
+  has neighbours) keeps listening and its heartbeat going while it parks
+  (:meth:`Brain._cut_step`): once a link is up it goes on.
 - The graph. With ``graph`` (the team's communication graph as configured), each robot
   holds it with the edges healing made and its excluded set; members outside its
   component among its members are unreachable (a cut): kept as members (their slots
@@ -495,6 +497,8 @@ class Brain:
             # excluded robot's radio may still work: it passes on the team's verdicts.
             if self.excluded_at is not None and self._agreement and self._relay(received):
                 return self._relay_step(t, x_m, received)
+            if self.excluded_at is None and self.listens_while_cut():
+                return self._cut_step(t, received)
             return StepResult(np.zeros(self.dim), self.estimate())
         self.heard[self.id] = t + self.dt
         result = StepResult(_ZERO, _NO_ESTIMATE)
@@ -678,6 +682,39 @@ class Brain:
         self.y_hat = y + self._kodt * r
         self.U += self.dt * u_hat
         return StepResult(np.zeros(self.dim), self.estimate())
+
+    def listens_while_cut(self) -> bool:
+        """Whether this robot, cut off, may be so by links that come back: it still has
+        neighbours (with the graph, alone means every link to them is known down: its own,
+        or as their estimates report), so it keeps listening (:meth:`_cut_step`). A robot
+        cut by exclusions has none left."""
+        return bool(self.neighbours) and self._graph_known and self._silence > 0
+
+    def _cut_step(self, t: float, received: Mapping[int, EstimateLike]) -> StepResult:
+        """A robot cut off by links known down: it parks (u = 0; its observer stays as it
+        was), but keeps its heartbeat going and listens, so that its neighbours hear it
+        directly again and it hears them: links are down only until a direct message
+        comes (:meth:`_check_links`). Once one is up it is no longer alone, not ``cut``,
+        and goes on with the formation from its next step. (A transient outage of every
+        link at once must not park it for good: a parked robot that neither listened nor
+        beat would keep its neighbours' links to it down, and they its, for ever.) No
+        decision about anybody meanwhile; it still learns that it was excluded."""
+        self.heard[self.id] = t + self.dt
+        result = StepResult(np.zeros(self.dim), _NO_ESTIMATE)
+        if not self._listen(t, received, result):
+            self._check_links(t, t - self._silence, result)
+        result.estimate = self.estimate()
+        return result
+
+    def hear_all(self, t: float) -> None:
+        """Every member counts as heard of at ``t``, every neighbour as heard directly (a
+        caller's grace: this robot's own outage, or the team's reconnection after it, is no
+        silence, and no link down either)."""
+        heard, direct = self.heard, self._direct
+        for k in heard:
+            heard[k] = max(heard[k], t)
+        for j in self.neighbours:
+            direct[j] = max(direct.get(j, -math.inf), t)
 
     def _publish_verdicts(self) -> None:
         comm = self.known_comm

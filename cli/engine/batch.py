@@ -1253,12 +1253,14 @@ def _frozen(b: Brain) -> bool:
     """Whether parked Brain b's next step, with the same verdicts in its inbox, is its last
     one again: it is parked and does not relay (Brain._relay: an excluded robot under
     'agreement' keeps its observer running while the verdicts it knows name other robots;
-    a wider test than the Brain's, which also asks them to be members)."""
+    a wider test than the Brain's, which also asks them to be members), nor listens (a
+    robot cut off by links known down: Brain._cut_step)."""
     if b.excluded_at is None and not b.cut:
         return False
     if b.excluded_at is not None and b._agreement:
         return not any(l != b.id for l in b.known)
-    return True
+    # Cut off by links known down, it keeps its heartbeat and listens (Brain._cut_step).
+    return b.excluded_at is not None or not b.listens_while_cut()
 
 
 def _must_step(b: Brain) -> bool:

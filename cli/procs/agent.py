@@ -556,8 +556,7 @@ class AgentProcess(ProcessBase):
             # for RECONNECT_GRACE_S they count as heard.
             self._heard_until = time.time() + RECONNECT_GRACE_S
         if self._heard_until and time.time() < self._heard_until:
-            for member in brain.heard:
-                brain.heard[member] = max(brain.heard[member], run.t)
+            brain.hear_all(run.t)  # heard of, and each neighbour directly: no link down
         return True
 
     def _measurement(self, run: _Run) -> FloatArray:
