@@ -110,7 +110,7 @@ def test_star_hub_then_leaf_with_healing(tmp_path: Path) -> None:
     hear only each other, isolate it too and re-form."""
     star = _team(robots=6, topology=TopologyKind.STAR, heal=True).with_overrides(
         **{"thresholds.seeds": 2, "thresholds.duration": 20.0})
-    sc = apply_overrides(star, faults=["1:stop@4", "3:stop@12"], duration=17.0)
+    sc = apply_overrides(star, faults=["1:stop@4", "3:stop@12"], duration=20.0)
     s, res = _run(sc, star, tmp_path)
 
     def checks() -> None:
