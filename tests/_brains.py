@@ -10,6 +10,8 @@ from fdir.agents.brain import Brain, Estimate, StepResult, Thresholds
 from fdir.agents.formation import CentroidPath, Formation, HoldPath, PathSpec
 from fdir.agents.params import Detection, Gains
 from fdir.agents.topology import Topology
+from fdir.cli.scenario.model import Scenario
+from fdir.plant.dynamics import Plant
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
@@ -77,3 +79,30 @@ def lockstep(
         u[p] = res.u
         out[i] = res
     return x + dt * u, out
+
+
+def calibrated_team(seed: int = 3) -> tuple[Scenario, Topology, Plant, dict[int, Brain],
+                                            dict[int, Estimate]]:
+    """team.toml's five robots (a ring) with their calibrated thresholds, noise and the
+    plant, for tests that step the brains in lockstep by hand: the scenario, its topology,
+    the plant, the brains and what each published at t = 0."""
+    from fdir.cli.scenario.build import (
+        Streams,
+        initial_positions,
+        make_brain,
+        make_reference,
+        thresholds_from_table,
+    )
+    from fdir.cli.scenario.model import load_scenario
+
+    sc = load_scenario("scenarios/team.toml")
+    topo = sc.topology()
+    assert sc.thresholds.values is not None  # type: ignore[union-attr]
+    th = thresholds_from_table(sc, topo, sc.thresholds.values)  # type: ignore[union-attr]
+    streams = Streams.from_seed(seed)
+    plant = Plant(topo.ids, initial_positions(sc, streams.start), sc.noise.sigma,
+                  streams.noise, (), sc.speed_limit)
+    ref = make_reference(sc)
+    xm = plant.measure(0.0)
+    brains = {i: make_brain(sc, topo, i, th[i], xm[p], ref) for p, i in enumerate(topo.ids)}
+    return sc, topo, plant, brains, {i: b.estimate() for i, b in brains.items()}

@@ -25,15 +25,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from fdir.agents.brain import Brain, Estimate, EstimateLike, Isolation, Note
-from fdir.cli.scenario.build import (
-    Streams,
-    initial_positions,
-    make_brain,
-    make_reference,
-    thresholds_from_table,
-)
-from fdir.cli.scenario.model import load_scenario
-from fdir.plant.dynamics import Plant
+
+from tests._brains import calibrated_team
 
 T0, HOLD, LOSS, GRACE, END = 3.0, 3.05, 3.5, 5.0, 12.0
 LOST = {(2, 1), (3, 2)}  # (from, to): the links mode's one-way losses
@@ -44,17 +37,7 @@ def _run(mode: str, grace: str = "hear_all"
          ) -> tuple[dict[int, Brain], float, list[Isolation], list[Note], set[int]]:
     """The brains at END, the formation's error then (m: the bodies' pairwise distances
     less the pentagon's), every isolation and note, and the robots ever cut off."""
-    sc = load_scenario("scenarios/team.toml")
-    topo = sc.topology()
-    assert sc.thresholds.values is not None  # type: ignore[union-attr]
-    th = thresholds_from_table(sc, topo, sc.thresholds.values)  # type: ignore[union-attr]
-    streams = Streams.from_seed(3)
-    plant = Plant(topo.ids, initial_positions(sc, streams.start), sc.noise.sigma,
-                  streams.noise, (), sc.speed_limit)
-    ref = make_reference(sc)
-    xm = plant.measure(0.0)
-    brains = {i: make_brain(sc, topo, i, th[i], xm[p], ref) for p, i in enumerate(topo.ids)}
-    published: dict[int, Estimate] = {i: b.estimate() for i, b in brains.items()}
+    sc, topo, plant, brains, published = calibrated_team()
     inbox: dict[int, dict[int, EstimateLike]] = {i: {} for i in topo.ids}
     isolations: list[Isolation] = []
     notes: list[Note] = []

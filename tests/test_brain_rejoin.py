@@ -15,14 +15,13 @@ import numpy as np
 import pytest
 from fdir.agents.brain import Brain, BrainError, Estimate, Isolation, Note
 from fdir.cli.scenario.build import (
-    Streams,
-    initial_positions,
     make_brain,
-    make_reference,
     thresholds_from_table,
 )
 from fdir.cli.scenario.model import load_scenario
 from fdir.plant.dynamics import Plant
+
+from tests._brains import calibrated_team
 
 GONE, BACK, END = 6.0, 12.0, 22.0
 VICTIM = 3
@@ -32,17 +31,7 @@ AGAIN, LATE = 15.0, 1
 
 def _run(rejoin: bool, again: bool = False,
          end: float = END) -> tuple[dict[int, Brain], Plant, list[Isolation], list[Note], float]:
-    sc = load_scenario("scenarios/team.toml")
-    topo = sc.topology()
-    assert sc.thresholds.values is not None  # type: ignore[union-attr]
-    th = thresholds_from_table(sc, topo, sc.thresholds.values)  # type: ignore[union-attr]
-    streams = Streams.from_seed(3)
-    plant = Plant(topo.ids, initial_positions(sc, streams.start), sc.noise.sigma,
-                  streams.noise, (), sc.speed_limit)
-    ref = make_reference(sc)
-    xm = plant.measure(0.0)
-    brains = {i: make_brain(sc, topo, i, th[i], xm[p], ref) for p, i in enumerate(topo.ids)}
-    published: dict[int, Estimate] = {i: b.estimate() for i, b in brains.items()}
+    sc, topo, plant, brains, published = calibrated_team()
     isolations: list[Isolation] = []
     notes: list[Note] = []
     dt = sc.dt
